@@ -270,7 +270,7 @@ def _evaluate_in(
 
     if remote is not None:
         keypose, dense = (None if args.dense_only else remote.keypose), remote.dense
-        conditioned, cameras = remote.conditioned, remote.cameras
+        conditioned, cameras, execute_steps = remote.conditioned, remote.cameras, remote.execute_steps
         on_reset = lambda seed: remote.reset(prompt, seed)  # noqa: E731
     else:
         from homer_policy.checkpoint import load_policy
@@ -279,6 +279,7 @@ def _evaluate_in(
         dense = load_policy(dense_dir) if dense_dir else None
         conditioned = bool(keypose is not None and keypose.config.conditioned)
         cameras = tuple(dense.config.cameras) if dense is not None else ("base1", "base2", "wrist")
+        execute_steps = dense.config.execute_steps if dense is not None else AgentConfig.execute_steps
 
         def on_reset(seed: int) -> None:
             if dense is not None:
@@ -297,7 +298,7 @@ def _evaluate_in(
     agent = HybridAgent(
         keypose,
         dense,
-        AgentConfig(cameras=cameras, start_mode="dense" if args.dense_only else "keypose"),
+        AgentConfig(cameras=cameras, execute_steps=execute_steps, start_mode="dense" if args.dense_only else "keypose"),
         salient_point_fn=salient_fn,
     )
     seed_start = EVALUATION_SEED_START if args.seed_start is None else args.seed_start

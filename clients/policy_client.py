@@ -208,6 +208,7 @@ class PolicyClient(ServiceClient):
         self.session_restarts = 0  # lost sessions started again (on_lost_session="reset")
         self._started: tuple[str, str, int] | None = None  # (session id, prompt, seed) of the last reset()
         self._session_mode = "keypose"  # the mode the server's session is in, as its last answer said
+        self._sequence = 0  # Act calls of the current session (ActRequest.sequence)
         self._stub = policy_pb2_grpc.PolicyServiceStub(self._channel)
         self._info: PolicyInfo | None = None
 
@@ -240,6 +241,7 @@ class PolicyClient(ServiceClient):
         self.session_id = reply.session_id
         self._started = (reply.session_id, prompt, int(seed))
         self._session_mode = "keypose"
+        self._sequence = 0
         return self.session_id
 
     def act(
@@ -265,7 +267,12 @@ class PolicyClient(ServiceClient):
                 salient_point=salient_point if point_cloud else None,
                 image_format=self.image_format,
             )
-        request = policy_pb2.ActRequest(session_id=self.session_id, observation=observation, mode=mode)
+        # Retries inside ``_call`` resend this very request, sequence included: the server answers a
+        # repeated sequence from its cache, so a retry never advances the session twice.
+        self._sequence += 1
+        request = policy_pb2.ActRequest(
+            session_id=self.session_id, observation=observation, mode=mode, sequence=self._sequence
+        )
         try:
             reply: policy_pb2.ActResponse = self._call(self._stub.Act, request, "Act")
         except ServiceError as exc:
@@ -273,6 +280,8 @@ class PolicyClient(ServiceClient):
                 raise
             request.mode = mode or self._session_mode  # the fresh session starts in keypose mode
             self._restart_session()
+            self._sequence += 1
+            request.sequence = self._sequence
             reply = self._call(self._stub.Act, request, "Act")
         self._session_mode = reply.next_mode
         return self._result(reply)

@@ -127,6 +127,11 @@ class RemoteStack:
     def cameras(self) -> tuple[str, ...]:
         return tuple(self._info.cameras) or ("base1", "base2", "wrist")
 
+    @property
+    def execute_steps(self) -> int:
+        """Dense actions the server returns per chunk (its dense checkpoint's ``execute_steps``)."""
+        return int(self._info.chunk_execute_steps) or 8
+
     def reset(self, prompt: str, seed: int) -> None:
         self.policy.reset(prompt=prompt, seed=seed)
 

@@ -123,6 +123,14 @@ class DenseConfig:
     beta_schedule: Literal["squaredcos_cap_v2", "linear"] = "squaredcos_cap_v2"
     # Training data: only the dense segments (HoMeR), or every step (the DP (WBC) baseline).
     train_on_all_steps: bool = False
+    # Colour augmentation: with this probability per training sample, every camera's image of
+    # the sample is turned about the grey axis of RGB space by one angle ~ U(-pi, pi) (a hue
+    # rotation: greys stay grey, saturation and brightness are kept).
+    hue_rotation_prob: float = 0.0
+    # Whether the condition sees the end effector's world x, y. False zeroes those two
+    # normalised proprio entries: a grasp is steered by what the cameras see, and 20
+    # demonstrations' world positions are few enough to be memorised.
+    proprio_world_xy: bool = True
 
     def __post_init__(self) -> None:
         if len(self.cameras) == 0:
@@ -135,6 +143,8 @@ class DenseConfig:
             raise ValueError("execute_steps must be in [1, horizon]")
         if not 1 <= self.num_inference_steps <= self.num_train_timesteps:
             raise ValueError("num_inference_steps must be in [1, num_train_timesteps]")
+        if not 0.0 <= self.hue_rotation_prob <= 1.0:
+            raise ValueError(f"hue_rotation_prob is a probability in [0, 1], got {self.hue_rotation_prob}")
 
 
 @dataclass(frozen=True)
@@ -191,7 +201,11 @@ def dense_preset(name: str, cameras: tuple[str, ...] = ("base1", "base2", "wrist
     ``cpu``: 128x128 frames resized to 72x72 and cropped to 64x64, ResNet-18 at width 16
     (channels 16/32/64/128, no stem max-pool so the last feature map is 4x4 rather than 2x2)
     with a 32-keypoint spatial softmax to 64 features per camera,
-    UNet down dims (64, 128), 10 DDIM steps at inference.
+    UNet down dims (64, 128), 10 DDIM steps at inference; 4 of the 16 predicted actions executed
+    before predicting again (the paper executes 8). Measured with the first cpu checkpoints on
+    12 held-out ``cube`` seeds (oracle salient point): executing 8 open-loop steps, the chunk's
+    close came while the fingers were still up to 5 cm above the cube centre and 5/12 episodes
+    succeeded; re-planning after 4 closed at the cube's height and 8/12 succeeded.
     """
     _check_preset(name)
     if name == "paper":
@@ -205,6 +219,9 @@ def dense_preset(name: str, cameras: tuple[str, ...] = ("base1", "base2", "wrist
         spatial_softmax_keypoints=32,
         image_feature_dim=64,
         unet_down_dims=(64, 128),
+        execute_steps=4,
+        hue_rotation_prob=0.5,
+        proprio_world_xy=False,
         step_embed_dim=64,
         mode_head_hidden=128,
     )

@@ -17,7 +17,9 @@ services:
   travels in clear text, which is fine on 127.0.0.1 (the default bind address) only.
 
 ``translate_errors`` wraps a handler so that ``ValueError`` becomes ``INVALID_ARGUMENT`` and any
-other exception ``INTERNAL``, both with a message, and the server keeps serving.
+other exception ``INTERNAL``, both with a message, and the server keeps serving; bytes that do
+not parse as the method's request message are ``INVALID_ARGUMENT`` too
+(:class:`RequestDecodingInterceptor`), not gRPC's bare ``INTERNAL``.
 ``add_server_arguments`` / ``server_kwargs_from_args`` / ``serve_until_signalled`` give every
 ``homer <service> serve`` command the same flags and the same SIGINT/SIGTERM shutdown.
 """
@@ -134,6 +136,48 @@ def _refusal_like(handler: grpc.RpcMethodHandler, code: grpc.StatusCode, details
     return grpc.unary_unary_rpc_method_handler(refuse, **kwargs)
 
 
+class RequestDecodingInterceptor(grpc.ServerInterceptor):
+    """Turns a unary request that does not parse into ``INVALID_ARGUMENT`` naming the message type.
+
+    gRPC's own deserialisation failure is an ``INTERNAL`` "Exception deserializing request!",
+    which reads like a server bug. Here the handler receives the raw bytes and parses them
+    itself: ``FromString`` errors abort with ``INVALID_ARGUMENT: request to /pkg.Service/Method
+    is not a valid serialized pkg.Message (...)``; parsed requests go to the servicer unchanged.
+    """
+
+    def intercept_service(
+        self,
+        continuation: Callable[[grpc.HandlerCallDetails], grpc.RpcMethodHandler | None],
+        handler_call_details: grpc.HandlerCallDetails,
+    ) -> grpc.RpcMethodHandler | None:
+        handler = continuation(handler_call_details)
+        if (
+            handler is None
+            or handler.request_streaming
+            or handler.response_streaming
+            or handler.request_deserializer is None
+            or handler.unary_unary is None
+        ):
+            return handler
+        parse, behaviour, method = handler.request_deserializer, handler.unary_unary, handler_call_details.method
+        message = getattr(getattr(parse, "__self__", None), "DESCRIPTOR", None)
+        type_name = message.full_name if message is not None else "message"
+
+        def decode_then_call(raw: bytes, context: grpc.ServicerContext) -> Any:
+            try:
+                request = parse(raw)
+            except Exception as exc:  # protobuf's DecodeError and friends
+                context.abort(
+                    grpc.StatusCode.INVALID_ARGUMENT,
+                    f"request to {method} is not a valid serialized {type_name} ({len(raw)} bytes: {exc})",
+                )
+            return behaviour(request, context)
+
+        return grpc.unary_unary_rpc_method_handler(
+            decode_then_call, request_deserializer=None, response_serializer=handler.response_serializer
+        )
+
+
 # --------------------------------------------------------------------------- the server
 
 
@@ -202,7 +246,8 @@ def build_server(
     if max_workers < 1:
         raise ValueError(f"max_workers must be >= 1, got {max_workers}")
 
-    interceptors = [BearerTokenInterceptor(token)] if token else []
+    interceptors: list[grpc.ServerInterceptor] = [BearerTokenInterceptor(token)] if token else []
+    interceptors.append(RequestDecodingInterceptor())
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=max_workers, thread_name_prefix="homer-grpc"),
         interceptors=interceptors,

@@ -3,6 +3,7 @@ and a tiny model overfitting real training steps."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -10,7 +11,7 @@ import pytest
 import torch
 
 from homer_policy.config import DenseConfig, TrainConfig, dense_preset
-from homer_policy.dense.model import DenseDiffusionModel
+from homer_policy.dense.model import DenseDiffusionModel, hue_rotation_matrices, rotate_hue
 from homer_policy.dense.policy import DensePolicy
 from homer_policy.dense.resnet import ResNet18Encoder
 from homer_policy.dense.scheduler import DiffusionSchedule
@@ -100,6 +101,45 @@ def test_random_crop_in_training_centre_crop_at_inference() -> None:
     assert float(a.min()) >= -1.0 and float(a.max()) <= 1.0
     with pytest.raises(ValueError, match="images must be"):
         model.preprocess(images[:, :1], train=False)
+
+
+def test_hue_rotation_keeps_greys_and_saturation_and_turns_red_to_green() -> None:
+    rotation = hue_rotation_matrices(torch.tensor([0.0, 2 * math.pi / 3, 1.1]))
+    np.testing.assert_allclose(rotation[0].numpy(), np.eye(3), atol=1e-7)
+    np.testing.assert_allclose((rotation[1] @ torch.tensor([1.0, 0.0, 0.0])).numpy(), [0, 1, 0], atol=1e-6)
+    grey = torch.full((3,), 0.4)
+    for r in rotation:
+        np.testing.assert_allclose((r @ grey).numpy(), grey.numpy(), atol=1e-6)
+        np.testing.assert_allclose((r @ r.T).numpy(), np.eye(3), atol=1e-6)
+    images = torch.rand(6, 2, 3, 8, 8)
+    out = rotate_hue(images, prob=1.0)
+    assert out.shape == images.shape and float(out.min()) >= 0.0 and float(out.max()) <= 1.0
+    # both cameras of a sample turn by the same angle: the per-sample mean colour moves together
+    assert not torch.allclose(out, images)
+    torch.testing.assert_close(rotate_hue(images, prob=0.0), images)
+
+
+def test_hue_rotation_is_a_training_augmentation_only() -> None:
+    model = DenseDiffusionModel(dataclasses.replace(TINY, hue_rotation_prob=1.0, crop_hw=(36, 36)))
+    images = torch.from_numpy(np.stack([s["images"] for s in dense_samples(2, num_cameras=2)]))
+    torch.manual_seed(0)
+    plain = DenseDiffusionModel(dataclasses.replace(TINY, crop_hw=(36, 36))).preprocess(images, train=True)
+    assert not torch.allclose(model.preprocess(images, train=True), plain)
+    torch.testing.assert_close(model.preprocess(images, train=False), plain)
+
+
+def test_condition_without_world_xy_ignores_the_end_effector_position() -> None:
+    images = torch.from_numpy(np.stack([s["images"] for s in dense_samples(2, num_cameras=2)]))
+    proprio = torch.rand(2, 8) * 2 - 1
+    moved = proprio.clone()
+    moved[:, :2] += 0.5
+    blind = DenseDiffusionModel(dataclasses.replace(TINY, proprio_world_xy=False)).eval()
+    seeing = DenseDiffusionModel(TINY).eval()
+    torch.testing.assert_close(blind.condition(images, proprio, train=False), blind.condition(images, moved, train=False))
+    assert not torch.allclose(seeing.condition(images, proprio, train=False), seeing.condition(images, moved, train=False))
+    height = proprio.clone()
+    height[:, 2] += 0.5  # the height still counts
+    assert not torch.allclose(blind.condition(images, proprio, train=False), blind.condition(images, height, train=False))
 
 
 def test_policy_predict_unnormalises_and_checks_inputs() -> None:

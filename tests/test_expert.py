@@ -27,6 +27,7 @@ from clients.sim.expert import (
     run_expert_episode,
 )
 from clients.sim.tasks import TASK_NAMES, CubeLiftTask, HingedDoorTask
+from clients.sim.tasks.cubes import LIFT_HEIGHT_M
 from clients.sim.tasks.cubes import PlacedObject
 from homer.cli import main as homer_main
 from homer.geometry import quat_angle_between, quat_to_matrix
@@ -232,3 +233,16 @@ def test_collect_refuses_evaluation_seeds_and_bad_options(tmp_path: Path, capsys
     with pytest.raises(ValueError, match="KEY=VALUE"):
         collect_module.parse_variant(["target"])
     assert collect_module.parse_variant(["target=red", "n=3"]) == {"target": "red", "n": 3}
+
+
+def test_cube_demonstrations_terminate_only_after_the_full_lift() -> None:
+    """The terminate label falls on a finished lift (the gripper at its lift height, held), well
+    past the 10 cm success line -- not on the step the cube first crossed it."""
+    env, episode = _episode("cube", seed=2)
+    assert episode.success, episode.failure
+    modes = [a["mode"] for a in episode.actions]
+    first_terminate = modes.index(TERMINATE)
+    ee_z = episode.observations[first_terminate]["ee_pose_world"][2]
+    assert ee_z > LIFT_HEIGHT_M + 0.08, ee_z
+    cube_z = env.data.body(env.task.target_body).xpos[2]
+    assert cube_z > LIFT_HEIGHT_M + 0.05, cube_z

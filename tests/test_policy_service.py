@@ -259,6 +259,36 @@ def test_session_mode_follows_the_predictions(server, client) -> None:
     assert isinstance(client.act(obs), KeyposeAction)  # a restarted session is in keypose mode again
 
 
+def test_a_retried_act_is_answered_again_without_advancing_the_session(server, client) -> None:
+    """A repeat of the last sequence (a retry after a lost reply) gets the same reply; the session's
+    noise stream, mode and counters move once; an older sequence is refused."""
+    obs = make_obs(45)
+    session = client.reset(seed=5)
+    observation = observation_message(obs, point_cloud=False, cameras=CAMERAS)
+    with open_channel(server.address, token=TOKEN) as channel:
+        stub = policy_pb2_grpc.PolicyServiceStub(channel)
+
+        def act(sequence: int) -> policy_pb2.ActResponse:
+            request = policy_pb2.ActRequest(session_id=session, observation=observation, mode="dense", sequence=sequence)
+            return stub.Act(request, timeout=30)
+
+        first, repeated, second = act(1), act(1), act(2)
+        assert repeated == first
+        state = server.servicer.sessions.get(session)
+        assert (state.acts, state.dense_chunks, state.last_sequence) == (2, 2, 2)
+        code, details = _code_and_details(lambda: act(1))
+        assert code == grpc.StatusCode.INVALID_ARGUMENT and "older than" in details
+    # the same seed without the repeat: the second chunk is the one after a single noise draw
+    client.reset(seed=5)
+    assert client.act_dense(obs).actions.tolist() == client_chunk_actions(first)
+    assert client.act_dense(obs).actions.tolist() == client_chunk_actions(second)
+
+
+def client_chunk_actions(reply: policy_pb2.ActResponse) -> list[list[float]]:
+    """The chunk of a raw reply as ``PolicyClient`` decodes it (actions (n, 7))."""
+    return PolicyClient._result(reply).actions.tolist()
+
+
 def test_unknown_and_pushed_out_sessions_are_not_found(checkpoints, client) -> None:
     client.session_id = "no-such-session"
     code, details = _code_and_details(lambda: client.act_keypose(make_obs(0)))

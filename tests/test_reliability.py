@@ -215,7 +215,8 @@ def test_garbage_bytes_get_a_clear_error_and_the_server_stays_up(name, services,
             with pytest.raises(grpc.RpcError) as info:
                 raw(payload, timeout=10)
             code, details = info.value.code(), info.value.details()
-            assert code in (grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.INTERNAL), (payload, code, details)
+            assert code == grpc.StatusCode.INVALID_ARGUMENT, (payload, code, details)
+            assert f"request to {METHODS[name]} is not a valid serialized" in details, details
             assert details, f"{name}: no message for {payload!r}"
             assert services.processes[name].alive()
             assert_serving(name, addresses[name], scene_obs)

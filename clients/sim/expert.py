@@ -15,8 +15,12 @@ and labels every step:
   noise on every move: descend, close, lift for cubes; approach, close on the handle and pull
   along the door's arc for doors (the pulled pose is rotated about the hinge axis, so the
   position follows the circle around the axis and the orientation turns with the door).
-- **terminate**: once the environment reports success, ``TERMINATE_STEPS`` more steps holding
-  the last target.
+- **terminate**: once the plan has finished its motion with the task succeeded,
+  ``TERMINATE_STEPS`` more steps holding the last target. Plans finish what they are doing
+  after the environment first reports success (cubes: the lift to its full height and a short
+  hold; doors: a few more pulling steps), so that the terminate label falls on an unambiguous
+  "done" state, well past the success threshold. (Labelling terminate the moment the cube crossed
+  the 10 cm threshold taught policies to terminate mid-lift, a few centimetres short of it.)
 
 Variety like a person's, all drawn from the episode's ``rng``: approach height and tilt and the
 pre-grasp yaw (cubes) or stand-off and lateral offset (doors), grasp offsets, wrist roll, speeds,
@@ -55,6 +59,7 @@ from homer_wbc.robot_model import FINGER_OPEN_GAP_M
 
 KEYPOSE, DENSE, TERMINATE = "keypose", "dense", "terminate"
 TERMINATE_STEPS = 3
+FINISH_HOLD_STEPS = 3  # steps a plan keeps going after its motion is done, before it ends
 ALIGNED_RAD = np.deg2rad(3.0)  # the descent ends once the gripper is this close to the grasp yaw
 KEYPOSE_STEP_LIMIT = 80  # control steps a keypose segment may take before the expert gives up
 GRIPPER_DOWN = np.diag([1.0, -1.0, -1.0])  # tool x = world x, tool z (approach) = world -z
@@ -301,9 +306,10 @@ def cube_plan(env: StepEnv, task: CubeLiftTask, obs: dict[str, Any], rng: np.ran
     lift_pose[2] = LIFT_HEIGHT_M + rng.uniform(0.10, 0.18)
     while np.linalg.norm(dense.pose[:3] - lift_pose[:3]) > 0.003:
         obs = yield PlannedAction(dense.toward(lift_pose, lift_speed), 1.0, DENSE)
-    for _ in range(10):
+    for _ in range(FINISH_HOLD_STEPS):
         obs = yield PlannedAction(dense.hold(), 1.0, DENSE)
-    raise ExpertFailure(f"lifted the gripper but the {task.prompt()} is at z = {data.body(task.target_body).xpos[2]:.3f} m")
+    if not task.success(env.model, data):
+        raise ExpertFailure(f"lifted the gripper but the {task.prompt()} is at z = {data.body(task.target_body).xpos[2]:.3f} m")
 
 
 # --------------------------------------------------------------------------- doors
@@ -349,20 +355,24 @@ def door_plan(env: StepEnv, task: HingedDoorTask, obs: dict[str, Any], rng: np.r
     for _ in range(int(rng.integers(5, 8))):
         obs = yield PlannedAction(dense.hold(), 1.0, DENSE)
 
-    # Pull: rotate the commanded pose about the hinge axis, arc speed v, until the environment
-    # reports success (the driver then terminates) or the commanded angle runs far past it.
+    # Pull: rotate the commanded pose about the hinge axis, arc speed v, until the door is open
+    # (then FINISH_HOLD_STEPS more pulling steps, so the motion visibly completes before the
+    # driver labels terminate) or the commanded angle runs far past it.
     hinge_point, hinge_axis = task.hinge_axis_world(model, data)
     radial = dense.pose[:3] - hinge_point
     radius_m = float(np.linalg.norm(radial - (radial @ hinge_axis) * hinge_axis))
     pull_speed = rng.uniform(0.015, 0.03)
+    step_rad = pull_speed / radius_m
     commanded_rad = task.door_angle_rad(model, data)
-    while commanded_rad < task.success_angle_rad + 0.4:
-        step_rad = pull_speed / radius_m
+    while not task.success(model, data):
+        if commanded_rad > task.success_angle_rad + 0.4:
+            raise ExpertFailure(
+                f"pulled to {commanded_rad:.2f} rad but the door is at {task.door_angle_rad(model, data):.2f} rad"
+            )
         commanded_rad += step_rad
         obs = yield PlannedAction(dense.rotate_about(hinge_point, hinge_axis, step_rad), 1.0, DENSE)
-    raise ExpertFailure(
-        f"pulled to {commanded_rad:.2f} rad but the door is at {task.door_angle_rad(model, data):.2f} rad"
-    )
+    for _ in range(FINISH_HOLD_STEPS):
+        obs = yield PlannedAction(dense.rotate_about(hinge_point, hinge_axis, step_rad), 1.0, DENSE)
 
 
 # --------------------------------------------------------------------------- episodes
@@ -385,8 +395,8 @@ def run_expert_episode(
     on_step: Callable[[dict[str, Any], dict[str, Any]], None] | None = None,
     keep_observations: bool = False,
 ) -> ExpertEpisode:
-    """Reset ``env`` with ``seed`` and run the task's scripted expert until success (+ terminate steps),
-    failure or ``task.max_steps``.
+    """Reset ``env`` with ``seed`` and run the task's scripted expert to the end of its plan
+    (+ terminate steps, if the task succeeded), a failure or ``task.max_steps``.
 
     Every step calls ``on_step(obs, action)`` with the observation at step t and the action
     executed from it: ``{"ee_target_world" (7,), "gripper", "mode", "segment"}`` (only the first
@@ -404,7 +414,8 @@ def run_expert_episode(
     last_target: np.ndarray | None = None
     last_gripper = 0.0
     success = False
-    success_steps = 0
+    plan_done = False
+    terminate_steps = 0
 
     def close_keypose(end_step: int) -> None:
         if current_goal is not None:
@@ -418,12 +429,12 @@ def run_expert_episode(
     try:
         planned = next(plan)
         for step in range(task.max_steps):
-            if success:
-                if success_steps >= TERMINATE_STEPS:
+            if plan_done:
+                if terminate_steps >= TERMINATE_STEPS:
                     break
                 assert last_target is not None
                 mode, target, gripper, key = TERMINATE, last_target, last_gripper, (TERMINATE, None)
-                success_steps += 1
+                terminate_steps += 1
             else:
                 mode, target, gripper = planned.mode, planned.ee_target_world, planned.gripper
                 key = (mode, id(planned.keypose) if planned.keypose is not None else None)
@@ -441,18 +452,23 @@ def run_expert_episode(
             episode.actions.append(action)
             obs, success_now, _, _ = env.step({"ee_target_world": action["ee_target_world"], "gripper": action["gripper"]})
             last_target, last_gripper = action["ee_target_world"], action["gripper"]
-            success = success or bool(success_now)
-            if not success:
-                planned = plan.send(obs)
+            success = bool(success_now)
+            if not plan_done:
+                try:
+                    planned = plan.send(obs)
+                except StopIteration:
+                    plan_done = True
+                    if not success:
+                        raise ExpertFailure("the plan ended without success") from None
         else:
-            if not success:
+            if not plan_done:
                 raise ExpertFailure(f"no success within the task's {task.max_steps} steps")
         close_keypose(len(episode.actions))
         episode.success = success
     except ExpertFailure as exc:
         close_keypose(len(episode.actions))
         episode.failure = str(exc)
-    except StopIteration:
+    except StopIteration:  # the plan ended before its first action
         close_keypose(len(episode.actions))
         episode.failure = "the plan ended without success"
     finally:

@@ -50,14 +50,16 @@ class Observation(_message.Message):
     def __init__(self, point_cloud: _Optional[_Union[_common_pb2.Tensor, _Mapping]] = ..., frames: _Optional[_Iterable[_Union[_common_pb2.CameraFrame, _Mapping]]] = ..., proprio: _Optional[_Union[Proprioception, _Mapping]] = ..., salient_point_world: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class ActRequest(_message.Message):
-    __slots__ = ("session_id", "observation", "mode")
+    __slots__ = ("session_id", "observation", "mode", "sequence")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     OBSERVATION_FIELD_NUMBER: _ClassVar[int]
     MODE_FIELD_NUMBER: _ClassVar[int]
+    SEQUENCE_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     observation: Observation
     mode: str
-    def __init__(self, session_id: _Optional[str] = ..., observation: _Optional[_Union[Observation, _Mapping]] = ..., mode: _Optional[str] = ...) -> None: ...
+    sequence: int
+    def __init__(self, session_id: _Optional[str] = ..., observation: _Optional[_Union[Observation, _Mapping]] = ..., mode: _Optional[str] = ..., sequence: _Optional[int] = ...) -> None: ...
 
 class DeltaAction(_message.Message):
     __slots__ = ("delta", "gripper", "next_mode")

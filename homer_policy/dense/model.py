@@ -2,7 +2,9 @@
 
 Condition ``c = [f_1(I_1), ..., f_C(I_C), proprio_n]`` with one ResNet-18 encoder ``f_j`` per
 camera. Images (uint8, (B, C, H, W, 3)) are resized to ``resize_hw``, cropped to ``crop_hw``
-(uniform random offset per image in training, centred at inference) and scaled to [-1, 1].
+(uniform random offset per image in training, centred at inference), in training hue-rotated
+with probability ``hue_rotation_prob`` per sample (:func:`rotate_hue`), and scaled to [-1, 1].
+With ``proprio_world_xy`` off, the normalised end-effector x, y entries of the condition are 0.
 
 ``forward`` is the training loss (so data-parallel wrappers see it) =
 ``mean((eps_hat(x_k, k, c) - eps)^2)`` (DDPM noise prediction on the normalised
@@ -23,6 +25,32 @@ from homer_policy.dense.scheduler import DiffusionSchedule
 from homer_policy.dense.unet import ConditionalUnet1D
 
 NUM_MODES = 3
+
+
+def hue_rotation_matrices(angles_rad: torch.Tensor) -> torch.Tensor:
+    """(N, 3, 3) rotations of RGB space about the grey axis ``k = (1, 1, 1) / sqrt(3)``.
+
+    Rodrigues: ``R = cos(a) I + sin(a) [k]_x + (1 - cos(a)) k k^T``; ``R k = k``, so greys are
+    fixed and each colour keeps its distance from the grey axis (its saturation).
+    """
+    k = torch.full((3,), 3.0**-0.5, dtype=angles_rad.dtype, device=angles_rad.device)
+    cross = torch.tensor([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]], dtype=angles_rad.dtype,
+                         device=angles_rad.device)
+    cos, sin = torch.cos(angles_rad)[:, None, None], torch.sin(angles_rad)[:, None, None]
+    eye = torch.eye(3, dtype=angles_rad.dtype, device=angles_rad.device)
+    return cos * eye + sin * cross + (1.0 - cos) * torch.outer(k, k)
+
+
+def rotate_hue(images: torch.Tensor, prob: float) -> torch.Tensor:
+    """Images (B, C, 3, h, w) in [0, 1], each sample's cameras hue-rotated together with probability ``prob``.
+
+    The angle is ``U(-pi, pi)`` per sample; results are clamped back into [0, 1].
+    """
+    batch = images.shape[0]
+    angles = (torch.rand(batch, device=images.device) * 2.0 - 1.0) * torch.pi
+    angles = torch.where(torch.rand(batch, device=images.device) < prob, angles, torch.zeros_like(angles))
+    rotation = hue_rotation_matrices(angles.to(images.dtype))
+    return torch.einsum("bij,bcjhw->bcihw", rotation, images).clamp(0.0, 1.0)
 
 
 class DenseDiffusionModel(nn.Module):
@@ -73,12 +101,17 @@ class DenseDiffusionModel(nn.Module):
         else:
             y0, x0 = max_y // 2, max_x // 2
             x = x[:, :, y0 : y0 + crop_h, x0 : x0 + crop_w]
-        return (2.0 * x - 1.0).reshape(batch, cams, 3, crop_h, crop_w)
+        x = x.reshape(batch, cams, 3, crop_h, crop_w)
+        if train and cfg.hue_rotation_prob > 0:
+            x = rotate_hue(x, cfg.hue_rotation_prob)
+        return 2.0 * x - 1.0
 
     def condition(self, images: torch.Tensor, proprio_n: torch.Tensor, train: bool) -> torch.Tensor:
         """Global condition (B, C * feature_dim + 8) from uint8 images and normalised proprio."""
         x = self.preprocess(images, train)
         features = [encoder(x[:, j]) for j, encoder in enumerate(self.encoders)]
+        if not self.config.proprio_world_xy:
+            proprio_n = torch.cat([torch.zeros_like(proprio_n[:, :2]), proprio_n[:, 2:]], dim=-1)
         return torch.cat([*features, proprio_n], dim=-1)
 
     def forward(

@@ -223,6 +223,13 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
         except UnknownSessionError as exc:
             context.abort(grpc.StatusCode.NOT_FOUND, str(exc))
         with session.lock:
+            if request.sequence and request.sequence == session.last_sequence:
+                return session.last_response  # a retry: answered already, the session stays put
+            if request.sequence and request.sequence < session.last_sequence:
+                raise ValueError(
+                    f"sequence: {request.sequence} is older than this session's last answered call "
+                    f"({session.last_sequence}); sequences count the session's Act calls from 1 after Reset"
+                )
             mode = _mode_of_request(request.mode, session)
             if mode == "terminate":
                 response = policy_pb2.ActResponse(mode="terminate", next_mode="terminate")
@@ -243,6 +250,8 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
                     session.dense_chunks += 1
             session.mode = response.next_mode
             session.acts += 1
+            if request.sequence:
+                session.last_sequence, session.last_response = int(request.sequence), response
         return response
 
     def _act_keypose(self, observation: policy_pb2.Observation) -> policy_pb2.ActResponse:

@@ -6,6 +6,10 @@ different sessions never share state. A :class:`SessionStore` keeps at most ``ma
 of them, least recently used first out: a session that a new ``Reset`` pushes out is gone
 (``get`` raises :class:`UnknownSessionError`), and its client must ``Reset`` again.
 
+Retries: a session remembers its last answered ``ActRequest.sequence`` and reply; the server
+answers a repeat of that sequence from it without running the policy, so a client that retries
+after a lost reply cannot draw the session's noise, or switch its mode, twice.
+
 ``Reset`` of an existing id replaces the session with a fresh one (mode ``keypose``, counters
 zero, noise restarted from the new seed). A call already running on the old one finishes on
 the old object and does not touch the new one.
@@ -46,6 +50,8 @@ class Session:
     acts: int = 0  # Act calls answered
     keypose_decisions: int = 0
     dense_chunks: int = 0
+    last_sequence: int = 0  # ``ActRequest.sequence`` of the last answered call (0: none)
+    last_response: Any = None  # its reply, answered again to a retry of the same sequence
     created_s: float = field(default_factory=time.monotonic)
     lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
