@@ -41,6 +41,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from homer_policy.agent import AgentConfig  # numpy only
+
 SALIENT_SOURCES = ("auto", "none", "oracle", "keypoints")
 
 
@@ -298,7 +300,8 @@ def _evaluate_in(
     agent = HybridAgent(
         keypose,
         dense,
-        AgentConfig(cameras=cameras, execute_steps=execute_steps, start_mode="dense" if args.dense_only else "keypose"),
+        AgentConfig(cameras=cameras, execute_steps=execute_steps, start_mode="dense" if args.dense_only else "keypose",
+                    gripper_threshold=args.gripper_threshold),
         salient_point_fn=salient_fn,
     )
     seed_start = EVALUATION_SEED_START if args.seed_start is None else args.seed_start
@@ -338,6 +341,16 @@ def write_results(summaries: list[EvalSummary], out: str) -> Path:
     return path
 
 
+def gripper_threshold_arg(text: str) -> float | None:
+    """``--gripper-threshold``: a number, or ``none`` for continuous gripper commands."""
+    if text.lower() == "none":
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or 'none', got {text!r}") from None
+
+
 def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     from clients.sim.tasks import TASK_NAMES
 
@@ -360,6 +373,9 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=None, help="folder for results.json")
     parser.add_argument("--label", default=None, help="name of the policy in the table")
     parser.add_argument("--keep-going", action="store_true", help="count a crashing episode as a failure and go on")
+    parser.add_argument("--gripper-threshold", type=gripper_threshold_arg, default=AgentConfig.gripper_threshold,
+                        help="gripper commands are closed (1) above this predicted value, open (0) below "
+                             f"(default {AgentConfig.gripper_threshold}); 'none' sends the predicted value itself")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON instead of a table")
     remote = parser.add_argument_group("remote evaluation through the services")
     remote.add_argument("--remote", action="store_true", help="use the WBC, policy and keypoint servers")

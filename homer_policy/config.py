@@ -66,13 +66,19 @@ class KeyposeConfig:
     distractor_cluster_points: int = 24
     distractor_radius_m: float = 0.03
     temporal_augmentation: float = 0.2
+    # HoMeR-Cond: with this probability a training sample that gets the conditioning map also has
+    # its cloud's colours hue-rotated by one angle ~ U(-pi, pi) (``homer_policy.hue``). The map
+    # names the object, so the target's colour must not matter; the samples without the map keep
+    # their colours, so the policy still finds the demonstrated object unprompted.
+    cond_hue_rotation_prob: float = 0.0
 
     def __post_init__(self) -> None:
         if self.hidden_dim % self.num_heads != 0:
             raise ValueError(f"hidden_dim {self.hidden_dim} must be divisible by num_heads {self.num_heads}")
         if self.top_k < 1 or self.top_k > self.num_points:
             raise ValueError(f"top_k must be in [1, num_points={self.num_points}], got {self.top_k}")
-        for name in ("cond_given_prob", "drop_rgb_prob", "distractor_prob", "dropout", "attention_dropout"):
+        for name in ("cond_given_prob", "drop_rgb_prob", "distractor_prob", "dropout", "attention_dropout",
+                     "cond_hue_rotation_prob"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"{name} is a probability in [0, 1], got {value}")
@@ -179,8 +185,15 @@ class TrainConfig:
             raise ValueError("ema_max_decay must be in [0, 1)")
 
 
-def keypose_preset(name: str) -> KeyposeConfig:
-    """Keypose model preset.
+# HoMeR-Cond's robustness augmentations (``augmentations=False``, the "NoAugs" ablation, turns them off).
+COND_DROP_RGB_PROB = 0.5
+COND_DISTRACTOR_PROB = 0.5
+COND_HUE_ROTATION_PROB_CPU = 0.5
+
+
+def keypose_preset(name: str, conditioned: bool = False, augmentations: bool = True) -> KeyposeConfig:
+    """Keypose model preset; ``conditioned`` for HoMeR-Cond, with its augmentations unless
+    ``augmentations`` is False.
 
     ``cpu``: 512 points (random subset of the stored 1024), 4 layers, 128-dim, 4 heads, no
     attention-weight dropout. Measured on the 2-core machine, 2 torch threads, forward +
@@ -188,11 +201,27 @@ def keypose_preset(name: str) -> KeyposeConfig:
     Bernoulli masks of the (B, H, N, N) weights were 37% of the step and batch 8 took 0.8 s);
     the paper size (6 x 512 over 1024 points) takes ~9 s/step at batch 8. Inference 20 ms on
     one thread (``homer bench policy``).
+
+    HoMeR-Cond's augmentations: the paper's RGB drop and distractor clusters (each with
+    probability 0.5) in both presets; ``cpu`` adds the hue rotation of conditioned samples
+    (``cond_hue_rotation_prob`` 0.5). Measured with the first cpu HoMeR-Cond checkpoint on 20
+    held-out ``cube_specified`` (red) scenes: given the red cube's true centre, its keypose
+    landed 4.4 cm from it on average (1.5-3 cm for the green cube it was trained on) -- the
+    offsets it predicts from red points it never saw are off.
     """
     _check_preset(name)
-    if name == "paper":
-        return KeyposeConfig()
-    return KeyposeConfig(num_points=512, hidden_dim=128, num_layers=4, num_heads=4, dropout=0.1, attention_dropout=0.0)
+    config = KeyposeConfig() if name == "paper" else KeyposeConfig(
+        num_points=512, hidden_dim=128, num_layers=4, num_heads=4, dropout=0.1, attention_dropout=0.0
+    )
+    if not conditioned:
+        return config
+    return dataclasses.replace(
+        config,
+        conditioned=True,
+        drop_rgb_prob=COND_DROP_RGB_PROB if augmentations else 0.0,
+        distractor_prob=COND_DISTRACTOR_PROB if augmentations else 0.0,
+        cond_hue_rotation_prob=COND_HUE_ROTATION_PROB_CPU if augmentations and name == "cpu" else 0.0,
+    )
 
 
 def dense_preset(name: str, cameras: tuple[str, ...] = ("base1", "base2", "wrist")) -> DenseConfig:

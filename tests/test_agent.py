@@ -150,3 +150,17 @@ def test_dense_only_agent_ignores_keypose_predictions() -> None:
     assert dense.calls == 2
     with pytest.raises(ValueError, match="start in dense mode"):
         HybridAgent(None, dense)
+
+
+@pytest.mark.parametrize("threshold, expected", [(0.5, [0.0, 1.0, 1.0, 0.0, 1.0]), (None, [0.3, 0.7, 1.0, 0.0, 0.93])])
+def test_gripper_commands_are_thresholded_unless_asked_otherwise(threshold, expected) -> None:
+    start = np.concatenate([[0.5, 0.0, 0.3], DOWN])
+    chunk = np.zeros((16, 7))
+    chunk[:4, 6] = [0.3, 0.7, 1.4, -0.2]  # denoised values stray from {0, 1}
+    keypose = ScriptedKeypose([SimpleNamespace(position=[0.5, 0.0, 0.3], quaternion=DOWN, gripper=0.93, next_mode=2)])
+    dense = ScriptedDense([SimpleNamespace(actions=chunk, modes=np.ones(16, int))])
+    agent = HybridAgent(None, dense, AgentConfig(start_mode="dense", execute_steps=4, gripper_threshold=threshold))
+    grippers = [g for _, _, g in run(agent, start, 4)]
+    keypose_agent = HybridAgent(keypose, None, AgentConfig(gripper_threshold=threshold))
+    keypose_agent._decide_keypose(make_obs(start))  # the keypose's probability of "closed"
+    assert grippers + [keypose_agent._goal_gripper] == pytest.approx(expected)

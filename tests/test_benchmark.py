@@ -154,6 +154,15 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(tmp_path, monke
     assert calls == []
     assert {run: (tmp_path / "runs" / run / "model.safetensors").stat().st_mtime_ns for run in weights} == weights
 
+    # a checkpoint saved before a config field existed (the field at its default) is still reused
+    config_path = tmp_path / "runs" / "keypose" / "config.json"
+    meta = json.loads(config_path.read_text())
+    del meta["model_config"]["cond_hue_rotation_prob"]
+    config_path.write_text(json.dumps(meta))
+    assert main(argv) == 0
+    assert calls == []
+    assert (tmp_path / "runs" / "keypose" / "model.safetensors").stat().st_mtime_ns == weights["keypose"]
+
     # an interrupted benchmark: only the missing cell is evaluated again
     del document["cells"]["homer_cond/cube_specified_red"]
     (out / "generalization.json").write_text(json.dumps(document))

@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from homer_policy.config import DenseConfig, TrainConfig, dense_preset
-from homer_policy.dense.model import DenseDiffusionModel, hue_rotation_matrices, rotate_hue
+from homer_policy.dense.model import DenseDiffusionModel, rotate_hue
+from homer_policy.hue import hue_rotation_matrices
 from homer_policy.dense.policy import DensePolicy
 from homer_policy.dense.resnet import ResNet18Encoder
 from homer_policy.dense.scheduler import DiffusionSchedule
@@ -104,17 +105,16 @@ def test_random_crop_in_training_centre_crop_at_inference() -> None:
 
 
 def test_hue_rotation_keeps_greys_and_saturation_and_turns_red_to_green() -> None:
-    rotation = hue_rotation_matrices(torch.tensor([0.0, 2 * math.pi / 3, 1.1]))
-    np.testing.assert_allclose(rotation[0].numpy(), np.eye(3), atol=1e-7)
-    np.testing.assert_allclose((rotation[1] @ torch.tensor([1.0, 0.0, 0.0])).numpy(), [0, 1, 0], atol=1e-6)
-    grey = torch.full((3,), 0.4)
+    rotation = hue_rotation_matrices([0.0, 2 * math.pi / 3, 1.1])
+    np.testing.assert_allclose(rotation[0], np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(rotation[1] @ [1.0, 0.0, 0.0], [0, 1, 0], atol=1e-12)
+    grey = np.full(3, 0.4)
     for r in rotation:
-        np.testing.assert_allclose((r @ grey).numpy(), grey.numpy(), atol=1e-6)
-        np.testing.assert_allclose((r @ r.T).numpy(), np.eye(3), atol=1e-6)
+        np.testing.assert_allclose(r @ grey, grey, atol=1e-12)
+        np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
     images = torch.rand(6, 2, 3, 8, 8)
     out = rotate_hue(images, prob=1.0)
     assert out.shape == images.shape and float(out.min()) >= 0.0 and float(out.max()) <= 1.0
-    # both cameras of a sample turn by the same angle: the per-sample mean colour moves together
     assert not torch.allclose(out, images)
     torch.testing.assert_close(rotate_hue(images, prob=0.0), images)
 

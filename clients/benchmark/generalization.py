@@ -55,6 +55,8 @@ from pathlib import Path
 from typing import Any
 
 from clients.benchmark.report import Table, bar_chart, markdown
+from clients.evaluate import gripper_threshold_arg
+from homer_policy.agent import AgentConfig
 
 PAPER_EPISODES = 20
 STAMP_FILE = "benchmark_run.json"
@@ -159,6 +161,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed-start", type=int, default=None,
                         help="first evaluation seed (default: the held-out range, 100000); must not reach training seeds")
     parser.add_argument("--max-steps", type=_positive, default=None, help="cap episodes at N steps (default: the task's limit)")
+    parser.add_argument("--gripper-threshold", type=gripper_threshold_arg, default=AgentConfig.gripper_threshold,
+                        help="homer eval's --gripper-threshold for every cell (default "
+                             f"{AgentConfig.gripper_threshold}; 'none': continuous gripper commands)")
     reuse = parser.add_mutually_exclusive_group()
     reuse.add_argument("--reuse", dest="reuse", action="store_true", default=True,
                        help="reuse finished checkpoints and cached cells with the same settings, resume interrupted training (default)")
@@ -285,7 +290,6 @@ def _json_equal(a: Any, b: Any) -> bool:
 def run_state(run_dir: Path, stamp: dict[str, Any], train_args: argparse.Namespace) -> tuple[str, str]:
     """(``"reuse"`` | ``"resume"`` | ``"train"`` | ``"other"``, why) for a run folder."""
     from homer_policy.checkpoint import CONFIG_FILE, read_config
-    from homer_policy.config import config_to_json
     from homer_policy.train.cli import build_configs
     from homer_policy.train.loop import latest_checkpoint
 
@@ -301,13 +305,25 @@ def run_state(run_dir: Path, stamp: dict[str, Any], train_args: argparse.Namespa
     model_cfg, train_cfg = build_configs(train_args)
     if (run_dir / CONFIG_FILE).is_file():
         meta = read_config(run_dir)
-        if meta.get("preset") != train_args.preset or not _json_equal(meta["model_config"], config_to_json(model_cfg)):
+        # Compared as configs, not as JSON: a field added to the code since (at its default,
+        # which is the behaviour before it existed) does not make a finished run "other".
+        if meta.get("preset") != train_args.preset or _stored_config(type(model_cfg), meta["model_config"]) != model_cfg:
             return "other", f"{run_dir}'s checkpoint has another preset or model configuration than the code's now"
         if int(meta["step"]) >= train_cfg.steps:
             return "reuse", f"finished at step {meta['step']}"
     if latest_checkpoint(run_dir) is not None:
         return "resume", "interrupted"
     return "train", "interrupted before its first checkpoint"
+
+
+def _stored_config(cls: type, values: dict[str, Any]) -> Any:
+    """The checkpoint's model config, or None if the code no longer has one of its fields."""
+    from homer_policy.config import config_from_json
+
+    try:
+        return config_from_json(cls, values)
+    except (TypeError, ValueError):
+        return None
 
 
 def _looks_like_run(run_dir: Path) -> bool:
@@ -382,6 +398,7 @@ def cell_key(method: str, variant: str, args: argparse.Namespace, data: DataInfo
         "salient_point": args.salient_point if m.conditioned else "none",
         "keypoint_backend": args.keypoint_backend if m.conditioned and args.salient_point == "keypoints" else "",
         "remote": bool(args.remote),
+        "gripper_threshold": args.gripper_threshold,
         "checkpoints": {run: runs[run]["sha256"] for run in _policy_runs(m, args.remote)},
     }
 
@@ -405,6 +422,7 @@ def eval_namespace(method: Method, variant: Variant, args: argparse.Namespace, d
         argv += ["--seed-start", str(args.seed_start)]
     if args.max_steps is not None:
         argv += ["--max-steps", str(args.max_steps)]
+    argv += ["--gripper-threshold", "none" if args.gripper_threshold is None else repr(args.gripper_threshold)]
     if method.keypose_run is None:
         argv += ["--dense-only"]
     else:

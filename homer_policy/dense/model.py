@@ -20,6 +20,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from homer_policy.config import DenseConfig
+from homer_policy.hue import hue_rotation_matrices
 from homer_policy.dense.resnet import ResNet18Encoder
 from homer_policy.dense.scheduler import DiffusionSchedule
 from homer_policy.dense.unet import ConditionalUnet1D
@@ -27,29 +28,15 @@ from homer_policy.dense.unet import ConditionalUnet1D
 NUM_MODES = 3
 
 
-def hue_rotation_matrices(angles_rad: torch.Tensor) -> torch.Tensor:
-    """(N, 3, 3) rotations of RGB space about the grey axis ``k = (1, 1, 1) / sqrt(3)``.
-
-    Rodrigues: ``R = cos(a) I + sin(a) [k]_x + (1 - cos(a)) k k^T``; ``R k = k``, so greys are
-    fixed and each colour keeps its distance from the grey axis (its saturation).
-    """
-    k = torch.full((3,), 3.0**-0.5, dtype=angles_rad.dtype, device=angles_rad.device)
-    cross = torch.tensor([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]], dtype=angles_rad.dtype,
-                         device=angles_rad.device)
-    cos, sin = torch.cos(angles_rad)[:, None, None], torch.sin(angles_rad)[:, None, None]
-    eye = torch.eye(3, dtype=angles_rad.dtype, device=angles_rad.device)
-    return cos * eye + sin * cross + (1.0 - cos) * torch.outer(k, k)
-
-
 def rotate_hue(images: torch.Tensor, prob: float) -> torch.Tensor:
     """Images (B, C, 3, h, w) in [0, 1], each sample's cameras hue-rotated together with probability ``prob``.
 
-    The angle is ``U(-pi, pi)`` per sample; results are clamped back into [0, 1].
+    The angle is ``U(-pi, pi)`` per sample (:mod:`homer_policy.hue`); results are clamped back into [0, 1].
     """
     batch = images.shape[0]
     angles = (torch.rand(batch, device=images.device) * 2.0 - 1.0) * torch.pi
     angles = torch.where(torch.rand(batch, device=images.device) < prob, angles, torch.zeros_like(angles))
-    rotation = hue_rotation_matrices(angles.to(images.dtype))
+    rotation = torch.from_numpy(hue_rotation_matrices(angles.cpu().numpy())).to(images)
     return torch.einsum("bij,bcjhw->bcihw", rotation, images).clamp(0.0, 1.0)
 
 

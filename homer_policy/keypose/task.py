@@ -7,7 +7,9 @@ samples into a :class:`~homer_policy.keypose.loss.KeyposeBatch`:
 1. ``num_points`` random points of the stored cloud;
 2. training only: one random translation (``translate_aug_m`` cube) applied to the cloud, the
    salient point, the target position and the end-effector position; with ``drop_rgb_prob``
-   the colours are zeroed; with ``distractor_prob`` blobs of random points are pasted in;
+   the colours are zeroed (else, in a sample that gets the conditioning map, they are
+   hue-rotated with ``cond_hue_rotation_prob``); with ``distractor_prob`` blobs of random
+   points are pasted in;
 3. positions normalised by the checkpoint's :class:`~homer_policy.normalize.PointNormalizer`;
 4. HoMeR-Cond: with ``cond_given_prob`` the sample gets the conditioning map of its
    annotated salient point as the 7th channel and its saliency term is masked out; otherwise
@@ -24,6 +26,7 @@ import numpy as np
 import torch
 
 from homer_policy.config import KeyposeConfig, TrainConfig, config_to_json
+from homer_policy.hue import rotate_rgb
 from homer_policy.keypose import augment
 from homer_policy.keypose.loss import KeyposeBatch, keypose_loss
 from homer_policy.keypose.model import KeyposeTransformer
@@ -107,6 +110,7 @@ class KeyposeTask:
             proprio = np.asarray(sample["proprio"], dtype=np.float32).copy()
             salient = np.asarray(sample["salient_point"], dtype=np.float32).copy()
             target = np.asarray(sample["target_position"], dtype=np.float32).copy()
+            given.append(cfg.conditioned and (not train or rng.random() < cfg.cond_given_prob))
             if train:
                 shift = augment.random_translation(cfg.translate_aug_m, rng)
                 cloud = cloud.copy()
@@ -116,6 +120,8 @@ class KeyposeTask:
                 target += shift
                 if rng.random() < cfg.drop_rgb_prob:
                     cloud = augment.drop_rgb(cloud)
+                elif given[-1] and rng.random() < cfg.cond_hue_rotation_prob:
+                    cloud[:, 3:6] = rotate_rgb(cloud[:, 3:6], rng.uniform(-np.pi, np.pi))
                 if rng.random() < cfg.distractor_prob:
                     cloud = augment.add_distractors(
                         cloud,
@@ -132,7 +138,6 @@ class KeyposeTask:
             proprios.append(proprio)
             salients.append(self.normalizer.normalize(salient))
             targets.append(self.normalizer.normalize(target))
-            given.append(cfg.conditioned and (not train or rng.random() < cfg.cond_given_prob))
         points = torch.from_numpy(np.stack(clouds))
         salient_n = torch.from_numpy(np.stack(salients))
         given_t = torch.tensor(given, dtype=torch.float32)

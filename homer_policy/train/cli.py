@@ -31,11 +31,6 @@ from homer_policy.config import (
     train_preset,
 )
 
-# HoMeR-Cond's robustness augmentations (the "NoAugs" ablation turns them off).
-COND_DROP_RGB_PROB = 0.5
-COND_DISTRACTOR_PROB = 0.5
-
-
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("train", help="train the keypose or the dense policy on a dataset")
     policies = parser.add_subparsers(dest="policy", metavar="POLICY")
@@ -102,17 +97,7 @@ def build_configs(args: argparse.Namespace) -> tuple[KeyposeConfig | DenseConfig
     """Model and train configs from the preset and the flags."""
     model: KeyposeConfig | DenseConfig
     if args.policy == "keypose":
-        model = keypose_preset(args.preset)
-        if args.cond:
-            augs = not args.no_augs
-            model = dataclasses.replace(
-                model,
-                conditioned=True,
-                drop_rgb_prob=COND_DROP_RGB_PROB if augs else 0.0,
-                distractor_prob=COND_DISTRACTOR_PROB if augs else 0.0,
-            )
-        elif args.no_augs:
-            model = dataclasses.replace(model, drop_rgb_prob=0.0, distractor_prob=0.0)
+        model = keypose_preset(args.preset, conditioned=args.cond, augmentations=not args.no_augs)
         if args.num_points is not None:
             model = dataclasses.replace(model, num_points=args.num_points)
     else:
