@@ -164,6 +164,42 @@ def test_distractors_and_rgb_drop() -> None:
     assert np.all(augment.drop_rgb(cloud)[:, 3:] == 0) and np.array_equal(augment.drop_rgb(cloud)[:, :3], cloud[:, :3])
 
 
+def test_cond_hue_rotation_turns_colours_only_where_the_map_is_given() -> None:
+    data = keypose_samples(8, seed=6, num_points=128)
+    cfg = dataclasses.replace(TINY, num_points=128, conditioned=True, cond_hue_rotation_prob=1.0, translate_aug_m=0.0)
+    task = KeyposeTask.from_dataset(cfg, data)
+
+    def colours(given_prob: float, hue_prob: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+        t = KeyposeTask(dataclasses.replace(cfg, cond_given_prob=given_prob, cond_hue_rotation_prob=hue_prob), task.normalizer)
+        rotated = t.collate(data, np.random.default_rng(1), train=True)
+        return rotated.points[..., 3:6], rotated.points[..., :3]
+
+    # sample 0: its points are drawn before any augmentation, so both batches hold the same ones
+    plain_rgb, plain_xyz = (x[0] for x in colours(1.0, hue_prob=0.0))
+    rotated_rgb, rotated_xyz = (x[0] for x in colours(1.0))
+    assert torch.equal(rotated_xyz, plain_xyz)  # the same points, only their colours turn
+    assert not torch.allclose(rotated_rgb, plain_rgb)
+    # the grey axis is kept: each point's mean intensity stays (up to clipping into [0, 1])
+    inside = (rotated_rgb > 0).all(-1) & (rotated_rgb < 1).all(-1)
+    torch.testing.assert_close(rotated_rgb.mean(-1)[inside], plain_rgb.mean(-1)[inside], atol=1e-5, rtol=0)
+    # samples without the map keep their colours: they must still find the object by its colour
+    unrotated_rgb, _ = colours(0.0)
+    free_rgb, _ = colours(0.0, hue_prob=0.0)
+    assert torch.equal(unrotated_rgb, free_rgb)
+
+
+def test_cond_presets_carry_the_augmentations_and_noaugs_drops_them() -> None:
+    from homer_policy.config import keypose_preset
+
+    cond = keypose_preset("cpu", conditioned=True)
+    assert cond.conditioned and cond.drop_rgb_prob == 0.5 and cond.distractor_prob == 0.5 and cond.cond_hue_rotation_prob == 0.5
+    noaugs = keypose_preset("cpu", conditioned=True, augmentations=False)
+    assert noaugs.conditioned and (noaugs.drop_rgb_prob, noaugs.distractor_prob, noaugs.cond_hue_rotation_prob) == (0, 0, 0)
+    paper = keypose_preset("paper", conditioned=True)
+    assert (paper.drop_rgb_prob, paper.distractor_prob, paper.cond_hue_rotation_prob) == (0.5, 0.5, 0.0)  # the paper's own
+    assert not keypose_preset("cpu").conditioned and keypose_preset("cpu").cond_hue_rotation_prob == 0.0
+
+
 class _Oracle(torch.nn.Module):
     """Outputs the ground truth for a fixed normalised target, to check the inference maths."""
 
