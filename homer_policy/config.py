@@ -71,6 +71,12 @@ class KeyposeConfig:
     # names the object, so the target's colour must not matter; the samples without the map keep
     # their colours, so the policy still finds the demonstrated object unprompted.
     cond_hue_rotation_prob: float = 0.0
+    # HoMeR-Cond: standard deviation (m, per axis) of Gaussian noise on the conditioning map's
+    # centre in training. At inference the point comes from a keypoint model pointing at the
+    # object's visible surface, not its annotated centre (the colour backend: ~1.5 cm off in x, y
+    # and 2 cm high on the 4 cm cube), so the policy must place the keypose from the object's
+    # points near the given one rather than from the point itself.
+    cond_point_noise_m: float = 0.0
 
     def __post_init__(self) -> None:
         if self.hidden_dim % self.num_heads != 0:
@@ -84,6 +90,8 @@ class KeyposeConfig:
                 raise ValueError(f"{name} is a probability in [0, 1], got {value}")
         if self.salient_radius_m <= 0 or self.cond_sigma_m <= 0:
             raise ValueError("salient_radius_m and cond_sigma_m must be positive")
+        if self.cond_point_noise_m < 0:
+            raise ValueError(f"cond_point_noise_m must be >= 0, got {self.cond_point_noise_m}")
 
     @property
     def point_channels(self) -> int:
@@ -189,6 +197,7 @@ class TrainConfig:
 COND_DROP_RGB_PROB = 0.5
 COND_DISTRACTOR_PROB = 0.5
 COND_HUE_ROTATION_PROB_CPU = 0.5
+COND_POINT_NOISE_M_CPU = 0.015
 
 
 def keypose_preset(name: str, conditioned: bool = False, augmentations: bool = True) -> KeyposeConfig:
@@ -204,10 +213,13 @@ def keypose_preset(name: str, conditioned: bool = False, augmentations: bool = T
 
     HoMeR-Cond's augmentations: the paper's RGB drop and distractor clusters (each with
     probability 0.5) in both presets; ``cpu`` adds the hue rotation of conditioned samples
-    (``cond_hue_rotation_prob`` 0.5). Measured with the first cpu HoMeR-Cond checkpoint on 20
-    held-out ``cube_specified`` (red) scenes: given the red cube's true centre, its keypose
-    landed 4.4 cm from it on average (1.5-3 cm for the green cube it was trained on) -- the
-    offsets it predicts from red points it never saw are off.
+    (``cond_hue_rotation_prob`` 0.5) and noise on the conditioning point
+    (``cond_point_noise_m`` 1.5 cm). Measured on 20 held-out scenes each, mean x-y distance of
+    the predicted keypose from the named cube's centre: the first cpu HoMeR-Cond (neither)
+    given the red cube's true centre, 4.4 cm (the offsets it predicts from red points it never
+    saw are off); with the hue rotation 3.1 cm. With the hue rotation, on the green cube: 2.1 cm
+    given the true centre, 3.1 cm given the colour backend's surface point, 1.6 cm given no
+    point at all -- the conditioning point's own error carried into the keypose.
     """
     _check_preset(name)
     config = KeyposeConfig() if name == "paper" else KeyposeConfig(
@@ -221,6 +233,7 @@ def keypose_preset(name: str, conditioned: bool = False, augmentations: bool = T
         drop_rgb_prob=COND_DROP_RGB_PROB if augmentations else 0.0,
         distractor_prob=COND_DISTRACTOR_PROB if augmentations else 0.0,
         cond_hue_rotation_prob=COND_HUE_ROTATION_PROB_CPU if augmentations and name == "cpu" else 0.0,
+        cond_point_noise_m=COND_POINT_NOISE_M_CPU if augmentations and name == "cpu" else 0.0,
     )
 
 

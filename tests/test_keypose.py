@@ -188,15 +188,31 @@ def test_cond_hue_rotation_turns_colours_only_where_the_map_is_given() -> None:
     assert torch.equal(unrotated_rgb, free_rgb)
 
 
+def test_cond_point_noise_moves_the_map_but_not_the_supervision() -> None:
+    data = keypose_samples(4, seed=8, num_points=128)
+    cfg = dataclasses.replace(TINY, num_points=128, conditioned=True, cond_given_prob=1.0, translate_aug_m=0.0)
+    task = KeyposeTask.from_dataset(cfg, data)
+    noisy_task = KeyposeTask(dataclasses.replace(cfg, cond_point_noise_m=0.02), task.normalizer)
+    plain = task.collate(data, np.random.default_rng(2), train=True)
+    noisy = noisy_task.collate(data, np.random.default_rng(2), train=True)
+    assert torch.equal(noisy.salient_point[0], plain.salient_point[0])
+    assert torch.equal(noisy.points[0, :, :6], plain.points[0, :, :6])  # sample 0: the same points
+    assert not torch.allclose(noisy.points[0, :, 6], plain.points[0, :, 6])  # ... under a moved map
+    evaluation = noisy_task.collate(data, np.random.default_rng(2), train=False)
+    assert torch.equal(evaluation.points[..., 6], task.collate(data, np.random.default_rng(2), train=False).points[..., 6])
+
+
 def test_cond_presets_carry_the_augmentations_and_noaugs_drops_them() -> None:
     from homer_policy.config import keypose_preset
 
+    def augs(c):
+        return c.drop_rgb_prob, c.distractor_prob, c.cond_hue_rotation_prob, c.cond_point_noise_m
+
     cond = keypose_preset("cpu", conditioned=True)
-    assert cond.conditioned and cond.drop_rgb_prob == 0.5 and cond.distractor_prob == 0.5 and cond.cond_hue_rotation_prob == 0.5
+    assert cond.conditioned and augs(cond) == (0.5, 0.5, 0.5, 0.015)
     noaugs = keypose_preset("cpu", conditioned=True, augmentations=False)
-    assert noaugs.conditioned and (noaugs.drop_rgb_prob, noaugs.distractor_prob, noaugs.cond_hue_rotation_prob) == (0, 0, 0)
-    paper = keypose_preset("paper", conditioned=True)
-    assert (paper.drop_rgb_prob, paper.distractor_prob, paper.cond_hue_rotation_prob) == (0.5, 0.5, 0.0)  # the paper's own
+    assert noaugs.conditioned and augs(noaugs) == (0, 0, 0, 0)
+    assert augs(keypose_preset("paper", conditioned=True)) == (0.5, 0.5, 0.0, 0.0)  # the paper's own
     assert not keypose_preset("cpu").conditioned and keypose_preset("cpu").cond_hue_rotation_prob == 0.0
 
 

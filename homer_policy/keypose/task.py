@@ -12,7 +12,8 @@ samples into a :class:`~homer_policy.keypose.loss.KeyposeBatch`:
    points are pasted in;
 3. positions normalised by the checkpoint's :class:`~homer_policy.normalize.PointNormalizer`;
 4. HoMeR-Cond: with ``cond_given_prob`` the sample gets the conditioning map of its
-   annotated salient point as the 7th channel and its saliency term is masked out; otherwise
+   annotated salient point (in training moved by ``N(0, cond_point_noise_m^2)`` per axis) as the
+   7th channel and its saliency term is masked out; otherwise
    the channel is zero and saliency is supervised. At evaluation (``train=False``) the map is
    always given.
 """
@@ -103,7 +104,7 @@ class KeyposeTask:
 
     def collate(self, samples: Sequence[Mapping[str, Any]], rng: np.random.Generator, train: bool) -> KeyposeBatch:
         cfg = self.config
-        clouds, proprios, salients, targets, given = [], [], [], [], []
+        clouds, proprios, salients, cond_points, targets, given = [], [], [], [], [], []
         for sample in samples:
             check_sample(sample)
             cloud = augment.subsample(np.asarray(sample["point_cloud"], dtype=np.float32), cfg.num_points, rng)
@@ -137,12 +138,17 @@ class KeyposeTask:
             clouds.append(cloud)
             proprios.append(proprio)
             salients.append(self.normalizer.normalize(salient))
+            cond_point = salient
+            if train and cfg.cond_point_noise_m > 0:  # the map's centre only; supervision keeps the annotation
+                cond_point = salient + rng.normal(0.0, cfg.cond_point_noise_m, 3).astype(np.float32)
+            cond_points.append(self.normalizer.normalize(cond_point))
             targets.append(self.normalizer.normalize(target))
         points = torch.from_numpy(np.stack(clouds))
         salient_n = torch.from_numpy(np.stack(salients))
         given_t = torch.tensor(given, dtype=torch.float32)
         if cfg.conditioned:
-            cond = conditioning_map(points[..., :3], salient_n, cfg.cond_sigma_m / self.normalizer.scale_m)
+            cond_n = torch.from_numpy(np.stack(cond_points))
+            cond = conditioning_map(points[..., :3], cond_n, cfg.cond_sigma_m / self.normalizer.scale_m)
             points = torch.cat([points, (cond * given_t[:, None])[..., None]], dim=-1)
         quaternions = np.stack([np.asarray(s["target_quaternion"], dtype=np.float32) for s in samples])
         quaternions /= np.linalg.norm(quaternions, axis=1, keepdims=True)
