@@ -198,6 +198,9 @@ def test_cond_point_noise_moves_the_map_but_not_the_supervision() -> None:
     assert torch.equal(noisy.salient_point[0], plain.salient_point[0])
     assert torch.equal(noisy.points[0, :, :6], plain.points[0, :, :6])  # sample 0: the same points
     assert not torch.allclose(noisy.points[0, :, 6], plain.points[0, :, 6])  # ... under a moved map
+    # the offsets are regressed where inference takes its top-k: around the point it was given
+    assert torch.equal(plain.offset_point, plain.salient_point)
+    assert not torch.allclose(noisy.offset_point[0], noisy.salient_point[0])
     evaluation = noisy_task.collate(data, np.random.default_rng(2), train=False)
     assert torch.equal(evaluation.points[..., 6], task.collate(data, np.random.default_rng(2), train=False).points[..., 6])
 

@@ -8,8 +8,11 @@ conditioned half, whose saliency map is an input):
    softmax against the soft target minus the target's entropy (a constant, so the gradient is
    the cross-entropy's; the term is the KL divergence and reaches 0 at the target)
    ``CE_b = -sum_i w_bi log softmax(l_b)_i + sum_i w_bi log w_bi``;
-2. offsets: ``mean_b sum_i w_bi * smoothL1(o_bi, target_n_b - xyz_n_bi)`` (mean over xyz),
-   i.e. only the points with positive target saliency are regressed, in normalised units;
+2. offsets: ``mean_b sum_i v_bi * smoothL1(o_bi, target_n_b - xyz_n_bi)`` (mean over xyz),
+   i.e. only the points near the salient point are regressed, in normalised units; ``v = w``,
+   except on HoMeR-Cond's conditioned half, where ``v`` is the same soft target around the
+   conditioning point the sample was given (which training moves by noise): at inference the
+   top-k points are the ones nearest the given point, so those are the offsets to train;
 3. orientation: ``mean((q_hat - s * q)^2)`` with ``q_hat`` the normalised prediction and
    ``s = sign(q_hat . q)`` putting the target on the prediction's hemisphere;
 4. gripper: binary cross-entropy with logits against the 0/1 target;
@@ -40,13 +43,17 @@ class KeyposeBatch:
     target_gripper: torch.Tensor  # (B,) in {0, 1}
     next_mode: torch.Tensor  # (B,) int64
     saliency_supervised: torch.Tensor  # (B,) float mask, 1 = saliency term applies
+    # Where the offsets are regressed (B, 3) normalised: the annotated salient point, or on
+    # HoMeR-Cond's conditioned half the conditioning point the sample was given (the points
+    # inference takes its top-k from). None: the salient point.
+    offset_point: torch.Tensor | None = None
 
     @property
     def xyz(self) -> torch.Tensor:
         return self.points[..., :3]
 
     def to(self, device: torch.device | str) -> KeyposeBatch:
-        return KeyposeBatch(**{k: v.to(device) for k, v in self.__dict__.items()})
+        return KeyposeBatch(**{k: None if v is None else v.to(device) for k, v in self.__dict__.items()})
 
 
 def keypose_loss(output: KeyposeOutput, batch: KeyposeBatch, radius_n: float) -> tuple[torch.Tensor, dict[str, float]]:
@@ -61,7 +68,8 @@ def keypose_loss(output: KeyposeOutput, batch: KeyposeBatch, radius_n: float) ->
 
     offset_target = batch.target_position[:, None, :] - batch.xyz
     offset_error = F.smooth_l1_loss(output.offsets, offset_target, reduction="none", beta=0.05).mean(dim=-1)
-    offset = (target * offset_error).sum(dim=1).mean()
+    offset_weights = target if batch.offset_point is None else soft_saliency_target(batch.xyz, batch.offset_point, radius_n)
+    offset = (offset_weights * offset_error).sum(dim=1).mean()
 
     quaternion_hat = F.normalize(output.quaternion, dim=-1)
     sign = torch.sign((quaternion_hat * batch.target_quaternion).sum(dim=-1, keepdim=True)).detach()

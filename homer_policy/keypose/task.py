@@ -13,7 +13,8 @@ samples into a :class:`~homer_policy.keypose.loss.KeyposeBatch`:
 3. positions normalised by the checkpoint's :class:`~homer_policy.normalize.PointNormalizer`;
 4. HoMeR-Cond: with ``cond_given_prob`` the sample gets the conditioning map of its
    annotated salient point (in training moved by ``N(0, cond_point_noise_m^2)`` per axis) as the
-   7th channel and its saliency term is masked out; otherwise
+   7th channel, its saliency term is masked out and its offsets are regressed around the
+   point it was given (``KeyposeBatch.offset_point``); otherwise
    the channel is zero and saliency is supervised. At evaluation (``train=False``) the map is
    always given.
 """
@@ -146,9 +147,11 @@ class KeyposeTask:
         points = torch.from_numpy(np.stack(clouds))
         salient_n = torch.from_numpy(np.stack(salients))
         given_t = torch.tensor(given, dtype=torch.float32)
+        offset_point = None
         if cfg.conditioned:
             cond_n = torch.from_numpy(np.stack(cond_points))
             cond = conditioning_map(points[..., :3], cond_n, cfg.cond_sigma_m / self.normalizer.scale_m)
+            offset_point = torch.where(given_t[:, None] > 0, cond_n, salient_n)
             points = torch.cat([points, (cond * given_t[:, None])[..., None]], dim=-1)
         quaternions = np.stack([np.asarray(s["target_quaternion"], dtype=np.float32) for s in samples])
         quaternions /= np.linalg.norm(quaternions, axis=1, keepdims=True)
@@ -161,6 +164,7 @@ class KeyposeTask:
             target_gripper=torch.tensor([float(s["target_gripper"]) for s in samples], dtype=torch.float32),
             next_mode=torch.tensor([int(s["next_mode"]) for s in samples], dtype=torch.int64),
             saliency_supervised=1.0 - given_t,
+            offset_point=offset_point,
         )
 
     def loss(self, model: torch.nn.Module, batch: KeyposeBatch) -> tuple[torch.Tensor, dict[str, float]]:
