@@ -19,12 +19,10 @@ in ``details()``).
 
 from __future__ import annotations
 
-import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import grpc
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -107,18 +105,8 @@ class KeypointClient(ServiceClient):
     """A connection to one keypoint server; close it (or use ``with``) when done."""
 
     service = "keypoint"
-
-    def __init__(
-        self,
-        address: str,
-        token: str | None = None,
-        timeout_s: float = 30.0,
-        retry_deadline_s: float = 10.0,
-        tls_ca_path: str | os.PathLike[str] | None = None,
-        interceptors: Sequence[grpc.UnaryUnaryClientInterceptor] = (),
-    ) -> None:
-        super().__init__(address, token, timeout_s, retry_deadline_s, tls_ca_path, interceptors)
-        self._stub = keypoint_pb2_grpc.KeypointServiceStub(self._channel)
+    stub_class = keypoint_pb2_grpc.KeypointServiceStub
+    default_timeout_s = 30.0
 
     def locate_request(self, request: keypoint_pb2.LocateRequest) -> LocateResult:
         """Send a prepared request (retrying ``UNAVAILABLE``; see the module docstring)."""

@@ -185,12 +185,13 @@ class PolicyClient(ServiceClient):
     """A connection to one policy server and the current session; close it (or use ``with``)."""
 
     service = "policy"
+    stub_class = policy_pb2_grpc.PolicyServiceStub
 
     def __init__(
         self,
         address: str,
         token: str | None = None,
-        timeout_s: float = 10.0,
+        timeout_s: float | None = None,
         retry_deadline_s: float = 10.0,
         tls_ca_path: str | os.PathLike[str] | None = None,
         image_format: str = "png",
@@ -209,7 +210,6 @@ class PolicyClient(ServiceClient):
         self._started: tuple[str, str, int] | None = None  # (session id, prompt, seed) of the last reset()
         self._session_mode = "keypose"  # the mode the server's session is in, as its last answer said
         self._sequence = 0  # Act calls of the current session (ActRequest.sequence)
-        self._stub = policy_pb2_grpc.PolicyServiceStub(self._channel)
         self._info: PolicyInfo | None = None
 
     # -- calls ---------------------------------------------------------------------------------

@@ -16,18 +16,14 @@ therefore returns or fails within ``retry_deadline_s + timeout_s``.
 
 from __future__ import annotations
 
-import os
-from collections.abc import Sequence
 from dataclasses import dataclass
 
-import grpc
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from homer import wire
 from homer.channel import ServiceClient
 from homer.v1 import wbc_pb2, wbc_pb2_grpc
-
 
 
 @dataclass(frozen=True)
@@ -59,18 +55,8 @@ class WbcClient(ServiceClient):
     """A connection to one WBC server; close it (or use ``with``) when done."""
 
     service = "WBC"
-
-    def __init__(
-        self,
-        address: str,
-        token: str | None = None,
-        timeout_s: float = 2.0,
-        retry_deadline_s: float = 10.0,
-        tls_ca_path: str | os.PathLike[str] | None = None,
-        interceptors: Sequence[grpc.UnaryUnaryClientInterceptor] = (),
-    ) -> None:
-        super().__init__(address, token, timeout_s, retry_deadline_s, tls_ca_path, interceptors)
-        self._stub = wbc_pb2_grpc.WholeBodyControllerStub(self._channel)
+    stub_class = wbc_pb2_grpc.WholeBodyControllerStub
+    default_timeout_s = 2.0
 
     def info(self) -> WbcInfo:
         """The controller's joint names, limits, retract posture, site and control step."""

@@ -308,20 +308,26 @@ class ServiceClient:
     """One connection to a HoMeR server: a channel with the token and TLS, deadlines on every call,
     retries of ``UNAVAILABLE`` within ``retry_deadline_s`` (:func:`call_with_retry`), errors that
     name the service. Close it (or use ``with``) when done; the clients of the three services
-    subclass it and set ``service`` (the name in error messages) and their stub.
+    subclass it and set ``service`` (the name in error messages), ``stub_class`` (their generated
+    stub, built on the channel as ``self._stub``) and ``default_timeout_s`` (the per-call deadline
+    when ``timeout_s`` is not given).
     """
 
     service = "HoMeR"
+    stub_class: Callable[[grpc.Channel], Any] | None = None
+    default_timeout_s = 10.0
 
     def __init__(
         self,
         address: str,
         token: str | None = None,
-        timeout_s: float = 10.0,
+        timeout_s: float | None = None,
         retry_deadline_s: float = 10.0,
         tls_ca_path: str | os.PathLike[str] | None = None,
         interceptors: Sequence[grpc.UnaryUnaryClientInterceptor] = (),
     ) -> None:
+        if timeout_s is None:
+            timeout_s = self.default_timeout_s
         if timeout_s <= 0:
             raise ValueError(f"timeout_s must be positive, got {timeout_s}")
         if retry_deadline_s < 0:
@@ -330,6 +336,7 @@ class ServiceClient:
         self.timeout_s = float(timeout_s)
         self.retry_deadline_s = float(retry_deadline_s)
         self._channel = open_channel(address, token=token, tls_ca_path=tls_ca_path, interceptors=interceptors)
+        self._stub = self.stub_class(self._channel) if self.stub_class is not None else None
         self._closed = False
 
     def _call(self, rpc: Callable[..., Reply], request: object, method: str) -> Reply:
