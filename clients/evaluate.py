@@ -304,6 +304,8 @@ def _evaluate_in(
                     gripper_threshold=args.gripper_threshold),
         salient_point_fn=salient_fn,
     )
+    if remote is not None:
+        remote.solve_ahead_with(agent.upcoming_target if getattr(args, "solve_ahead", True) else None)
     seed_start = EVALUATION_SEED_START if args.seed_start is None else args.seed_start
     label = args.label or _default_label(keypose_dir, dense_dir, conditioned, source, args)
     results: list[EpisodeResult] = []
@@ -387,6 +389,9 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     remote.add_argument("--timeout-s", type=float, default=10.0, help="deadline of each remote call attempt, s (default 10)")
     remote.add_argument("--retry-deadline-s", type=float, default=10.0,
                         help="keep retrying a service that is down for this long before the episode fails, s (default 10)")
+    remote.add_argument("--solve-ahead", action=argparse.BooleanOptionalAction, default=True,
+                        help="inside a dense chunk, send the next step's Solve while this step runs "
+                        "(same answers, the round trip hidden behind the simulation; default on)")
     remote.add_argument("--lost-session", choices=("reset", "raise"), default="reset",
                         help="a restarted policy server lost the episode's session: reset it with the same seed "
                              "and carry on (default), or end the episode with the error")

@@ -5,7 +5,9 @@ the evaluation needs a salient point) the keypoint server, checks that they are 
 offers exactly the hooks the in-process evaluation uses:
 
 - ``wbc_factory(model, wbc_config)``: a controller for ``HomerEnv`` whose ``solve`` is a
-  ``Solve`` call, so the simulator's joint commands come from the WBC service;
+  ``Solve`` call, so the simulator's joint commands come from the WBC service; with
+  ``solve_ahead_with(agent.upcoming_target)`` it sends a dense chunk's next ``Solve`` while the
+  simulator runs the current step (:class:`RemoteController`, ``homer eval --solve-ahead``);
 - ``keypose`` / ``dense``: the agent's sub-policies as policy-server calls;
 - ``locate(prompt, obs)``: a salient point from the keypoint server;
 - ``reset(prompt, seed)``: a fresh policy-server session per episode, seeded like the
@@ -29,7 +31,7 @@ from __future__ import annotations
 
 import argparse
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -40,7 +42,7 @@ from numpy.typing import NDArray
 
 from clients.keypoint_client import KeypointClient
 from clients.policy_client import PolicyClient, RemoteDense, RemoteKeypose
-from clients.wbc_client import WbcClient
+from clients.wbc_client import PendingSolve, WbcClient
 from homer.channel import is_loopback
 
 
@@ -52,15 +54,59 @@ def image_format_for(address: str, requested: str) -> str:
 
 
 class RemoteController:
-    """``WholeBodyController.solve`` over gRPC, for ``HomerEnv(wbc_factory=...)``."""
+    """``WholeBodyController.solve`` over gRPC, for ``HomerEnv(wbc_factory=...)``.
 
-    def __init__(self, client: WbcClient, dt: float) -> None:
+    Solving ahead: the simulator starts each IK solve from the previous joint command, so once
+    a solve has answered, the next one is known whenever the next end-effector target is --
+    ``upcoming_target()`` (the agent's :meth:`~homer_policy.agent.HybridAgent.upcoming_target`,
+    known inside a dense chunk). Then that solve is sent at once (``WbcClient.solve_ahead``) and
+    runs on the WBC server while this side steps the physics and renders; the next ``solve``
+    whose start joints, target and mode are exactly the ones sent takes its answer, any other
+    drops it and calls as usual. The answers are the ones a call at that moment would get: the
+    same request to a stateless service.
+    """
+
+    def __init__(
+        self, client: WbcClient, dt: float, upcoming_target: Callable[[], NDArray | None] | None = None
+    ) -> None:
         self.client = client
         self.dt = dt
+        self.upcoming_target = upcoming_target
+        self._ahead: tuple[tuple[bytes, bytes, str], PendingSolve] | None = None
+        self.solved_ahead = 0  # solves answered by a call sent ahead (for benchmarks and tests)
 
     def solve(self, q: NDArray, target_pose: tuple[NDArray, NDArray], mode: str = "whole_body") -> Any:
         position, quaternion = target_pose
-        return self.client.solve(q, position, quaternion, mode)
+        key = _solve_key(q, np.concatenate([np.asarray(position, np.float64), np.asarray(quaternion, np.float64)]), mode)
+        ahead, self._ahead = self._ahead, None
+        if ahead is not None and ahead[0] == key:
+            result = ahead[1].result()
+            self.solved_ahead += 1
+        else:
+            if ahead is not None:
+                ahead[1].cancel()
+            result = self.client.solve(q, position, quaternion, mode)
+        self._send_next(result.q_command, mode)
+        return result
+
+    def _send_next(self, q_command: NDArray, mode: str) -> None:
+        target = self.upcoming_target() if self.upcoming_target is not None else None
+        if target is None:
+            return
+        target = np.asarray(target, np.float64)
+        pending = self.client.solve_ahead(q_command, target[:3], target[3:], mode)
+        self._ahead = (_solve_key(q_command, target, mode), pending)
+
+    def close(self) -> None:
+        """Drop a solve sent ahead that no step will use."""
+        if self._ahead is not None:
+            self._ahead[1].cancel()
+            self._ahead = None
+
+
+def _solve_key(q: NDArray, target_world: NDArray, mode: str) -> tuple[bytes, bytes, str]:
+    """Exact identity of a solve request (bit-equal start joints and target, same mode)."""
+    return np.asarray(q, np.float64).tobytes(), np.asarray(target_world, np.float64).tobytes(), mode
 
 
 @dataclass
@@ -70,6 +116,8 @@ class RemoteStack:
     keypoints: KeypointClient | None
     keypoint_backend: str = ""
     image_format: str = "png"  # how locate() sends frames (the policy client has its own)
+    upcoming_target: Callable[[], NDArray | None] | None = None  # see solve_ahead_with
+    controller: RemoteController | None = None  # the WBC controller of the current scene
 
     @classmethod
     def connect(
@@ -109,7 +157,18 @@ class RemoteStack:
         del model  # the service holds its own copy of the robot model
         if abs(self._wbc_info.dt - wbc_config.dt) > 1e-9:
             raise ValueError(f"the WBC service steps {self._wbc_info.dt} s, the simulator {wbc_config.dt} s")
-        return RemoteController(self.wbc, self._wbc_info.dt)
+        if self.controller is not None:
+            self.controller.close()
+        self.controller = RemoteController(self.wbc, self._wbc_info.dt, self._upcoming_target)
+        return self.controller
+
+    def solve_ahead_with(self, upcoming_target: Callable[[], NDArray | None] | None) -> None:
+        """Let the WBC controller send each next ``Solve`` early when ``upcoming_target()`` knows
+        its target (``HybridAgent.upcoming_target``; see :class:`RemoteController`); None stops it."""
+        self.upcoming_target = upcoming_target
+
+    def _upcoming_target(self) -> NDArray | None:
+        return self.upcoming_target() if self.upcoming_target is not None else None
 
     @property
     def keypose(self) -> RemoteKeypose:
@@ -155,6 +214,8 @@ class RemoteStack:
         return None
 
     def close(self) -> None:
+        if self.controller is not None:
+            self.controller.close()
         for client in (self.wbc, self.policy, self.keypoints):
             if client is not None:
                 client.close()

@@ -4,6 +4,9 @@
         info = wbc.info()
         step = wbc.solve(q, position, quaternion, mode="whole_body")
         send_to_robot(step.q_command)
+        pending = wbc.solve_ahead(step.q_command, next_position, next_quaternion)  # in flight ...
+        ...                                                                      # ... while the robot moves
+        step = pending.result()
 
 Every call has a deadline of ``timeout_s``. A call that finds the server ``UNAVAILABLE``
 (not up yet, killed, restarting, connection dropped) is retried with exponential back-off until
@@ -18,6 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import grpc
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -78,19 +82,58 @@ class WbcClient(ServiceClient):
 
         ``q`` is in ``info().joint_names`` order. ``mode``: ``"whole_body"`` or ``"arm_only"``.
         """
+        request = self._solve_request(q, position, quaternion, mode)
+        return _solution(self._call(self._stub.Solve, request, "Solve"))
+
+    def solve_ahead(
+        self, q: ArrayLike, position: ArrayLike, quaternion: ArrayLike, mode: str = "whole_body"
+    ) -> PendingSolve:
+        """Send the same ``Solve`` without waiting for it: one attempt, with the deadline
+        ``timeout_s``. :meth:`PendingSolve.result` returns its answer, or, if that attempt
+        failed in any way, the answer of :meth:`solve` (with its retries) for the same request.
+        """
+        request = self._solve_request(q, position, quaternion, mode)
+        if self._closed:
+            raise RuntimeError(f"{type(self).__name__}({self.address!r}) is closed")
+        return PendingSolve(self, request, self._stub.Solve.future(request, timeout=self.timeout_s))
+
+    @staticmethod
+    def _solve_request(q: ArrayLike, position: ArrayLike, quaternion: ArrayLike, mode: str) -> wbc_pb2.SolveRequest:
         q = np.asarray(q, dtype=np.float64)
         if q.ndim != 1:
             raise ValueError(f"q: expected a 1-D array of joint positions, got shape {q.shape}")
-        request = wbc_pb2.SolveRequest(
+        return wbc_pb2.SolveRequest(
             q=q.tolist(), target=wire.pose_to_proto(position, quaternion, "target", normalize=False), mode=mode
         )
-        reply: wbc_pb2.SolveResponse = self._call(self._stub.Solve, request, "Solve")
-        return WbcSolution(
-            q_command=np.array(reply.q_command, dtype=np.float64),
-            converged=reply.converged,
-            position_error_m=reply.position_error_m,
-            orientation_error_rad=reply.orientation_error_rad,
-            iterations=reply.iterations,
-            solve_time_ms=reply.solve_time_ms,
-        )
+
+
+class PendingSolve:
+    """A ``Solve`` in flight (:meth:`WbcClient.solve_ahead`)."""
+
+    def __init__(self, client: WbcClient, request: wbc_pb2.SolveRequest, future: grpc.Future) -> None:
+        self._client = client
+        self.request = request
+        self._future = future
+
+    def result(self) -> WbcSolution:
+        """The answer; if the call in flight failed, the request again through ``solve``'s retries."""
+        try:
+            return _solution(self._future.result())
+        except grpc.RpcError:
+            return _solution(self._client._call(self._client._stub.Solve, self.request, "Solve"))
+
+    def cancel(self) -> None:
+        """Not needed after all: stop waiting for it (the server may still solve it)."""
+        self._future.cancel()
+
+
+def _solution(reply: wbc_pb2.SolveResponse) -> WbcSolution:
+    return WbcSolution(
+        q_command=np.array(reply.q_command, dtype=np.float64),
+        converged=reply.converged,
+        position_error_m=reply.position_error_m,
+        orientation_error_rad=reply.orientation_error_rad,
+        iterations=reply.iterations,
+        solve_time_ms=reply.solve_time_ms,
+    )
 

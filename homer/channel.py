@@ -100,10 +100,12 @@ class CallStats(grpc.UnaryUnaryClientInterceptor):
     """Per full method name (``/homer.v1.WholeBodyController/Solve``): calls, their round-trip
     seconds, and the server's reported compute seconds (thread-safe).
 
-    Each attempt of a retried call counts once. The round trip is measured around the blocking
-    call, so it includes serialisation, the transport and the server's work; the server's
-    compute is read from the reply's ``solve_time_ms`` / ``inference_time_ms`` when it has one
-    (``SERVER_TIME_FIELDS``), so ``round trip - compute`` is what the transport costs.
+    Each attempt of a retried call counts once. The round trip is measured from the call to
+    its completion (recorded by a done-callback, so a call sent with ``.future()`` is counted
+    without being waited for), so it includes serialisation, the transport and the server's
+    work; the server's compute is read from the reply's ``solve_time_ms`` /
+    ``inference_time_ms`` when it has one (``SERVER_TIME_FIELDS``), so ``round trip - compute``
+    is what the transport costs.
     """
 
     def __init__(self) -> None:
@@ -114,19 +116,23 @@ class CallStats(grpc.UnaryUnaryClientInterceptor):
 
     def intercept_unary_unary(self, continuation: Callable, details: grpc.ClientCallDetails, request: Any) -> Any:
         started = time.perf_counter()
-        outcome = continuation(details, request)
-        elapsed_s = time.perf_counter() - started
-        server_s = 0.0
-        if outcome.exception() is None:
-            reply = outcome.result()
-            for name in SERVER_TIME_FIELDS:
-                if name in type(reply).DESCRIPTOR.fields_by_name:
-                    server_s = getattr(reply, name) / 1e3
         method = details.method
-        with self._lock:
-            self.counts[method] = self.counts.get(method, 0) + 1
-            self.seconds[method] = self.seconds.get(method, 0.0) + elapsed_s
-            self.server_seconds[method] = self.server_seconds.get(method, 0.0) + server_s
+
+        def record(outcome: grpc.Future) -> None:
+            elapsed_s = time.perf_counter() - started
+            server_s = 0.0
+            if not outcome.cancelled() and outcome.exception() is None:
+                reply = outcome.result()
+                for name in SERVER_TIME_FIELDS:
+                    if name in type(reply).DESCRIPTOR.fields_by_name:
+                        server_s = getattr(reply, name) / 1e3
+            with self._lock:
+                self.counts[method] = self.counts.get(method, 0) + 1
+                self.seconds[method] = self.seconds.get(method, 0.0) + elapsed_s
+                self.server_seconds[method] = self.server_seconds.get(method, 0.0) + server_s
+
+        outcome = continuation(details, request)
+        outcome.add_done_callback(record)  # runs at once for a finished (blocking) call
         return outcome
 
     def count(self, method_suffix: str = "") -> int:

@@ -206,6 +206,19 @@ class HybridAgent:
             self.done = True
         raise RuntimeError("agent mode switching did not settle")  # pragma: no cover
 
+    def upcoming_target(self) -> NDArray[np.float64] | None:
+        """The end-effector target (7,) the next :meth:`act` will return whatever it observes, or None.
+
+        Known in advance only in the middle of a dense chunk: the next target is the next delta
+        composed on the commanded target (``apply_delta``, the same arithmetic as :meth:`act`),
+        independent of the next observation. A keypose step interpolates from the *measured*
+        pose, and a new decision needs the next observation, so both give None. A remote WBC
+        client uses this to send the next ``Solve`` while the current step is still running.
+        """
+        if self.done or self.mode != "dense" or not self._chunk or self._commanded is None:
+            return None
+        return apply_delta(self._commanded, self._chunk[0][0])
+
     def _gripper_command(self, value: float) -> float:
         threshold = self.config.gripper_threshold
         if threshold is None:

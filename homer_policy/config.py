@@ -182,6 +182,9 @@ class TrainConfig:
     keep_checkpoints: int = 2
     num_workers: int = 0
     num_threads: int = 0
+    # Read every sample's images / point cloud into memory before training (the samples are
+    # the same; see ``homer_policy.data.readers``), instead of from zarr in each batch.
+    preload_data: bool = False
     mixed_precision: Literal["no", "fp16", "bf16"] = "no"
 
     def __post_init__(self) -> None:
@@ -219,7 +222,10 @@ def keypose_preset(name: str, conditioned: bool = False, augmentations: bool = T
     given the red cube's true centre, 4.4 cm (the offsets it predicts from red points it never
     saw are off); with the hue rotation 3.1 cm. With the hue rotation, on the green cube: 2.1 cm
     given the true centre, 3.1 cm given the colour backend's surface point, 1.6 cm given no
-    point at all -- the conditioning point's own error carried into the keypose.
+    point at all -- the conditioning point's own error carried into the keypose. Weaker paper
+    augmentations were tried for ``cpu`` (RGB drop and distractors at 0.2, no point noise): with
+    the 4000-step dense policy and the colour backend's point, cube 11/20 and red 13/20, against
+    14/20 and 13/20 with this preset, so the preset stayed.
     """
     _check_preset(name)
     config = KeyposeConfig() if name == "paper" else KeyposeConfig(
@@ -278,12 +284,17 @@ def train_preset(name: str, policy: PolicyKind) -> TrainConfig:
     jobs sharing it) with ``homer train`` on 20 ``cube`` demonstrations from ``homer collect``
     (81 keypose samples, 337 dense samples):
 
-    - keypose: batch 16, 700 steps. Compute 0.67 s/step idle (``homer bench policy``), the
-      whole loop 0.76 steps/s (1.3 s/step) with the machine loaded -> 8 min idle, 15 min
-      loaded. The loss reaches 0.43 (from 9) by step 60.
-    - dense: batch 32, 2500 steps, one DataLoader worker (reading 96 zarr frames takes
-      0.16 s per batch, overlapped with compute): 2.6 steps/s -> 16 min. Without the worker it
-      measured 0.58 steps/s on the loaded machine.
+    - keypose: batch 16, 700 steps, point clouds preloaded into memory: 1.49 steps/s on the
+      idle machine (1.37 reading them from zarr in a DataLoader worker) -> 8 min. The loss
+      reaches 0.43 (from 9) by step 60.
+    - dense: batch 32, 4000 steps, images preloaded (69 MiB for 490 samples), no DataLoader
+      worker, so both cores compute: 3.86 steps/s -> 1037 s of training, 17 min 21 s for the
+      whole command. Reading a batch's 96 frames from zarr took 0.23 s, as long as a 2-thread
+      step (0.22 s); with the reads in a worker on the other core the step ran on one thread at
+      2.6 steps/s, which fitted only 2500 steps in the budget, and the diffusion loss was still
+      falling when the learning rate reached 0 (0.107 over the last 100 steps, 0.086 at 4000).
+      On 20 held-out cube episodes with the true cube centre as HoMeR-Cond's point: 17/20 with
+      the 2500-step policy, 19/20 with the 4000-step one.
     """
     _check_preset(name)
     if policy not in ("keypose", "dense"):
@@ -294,11 +305,12 @@ def train_preset(name: str, policy: PolicyKind) -> TrainConfig:
         return TrainConfig(steps=200_000, batch_size=64, warmup_steps=500, weight_decay=1e-6, num_workers=4)
     if policy == "keypose":
         return TrainConfig(
-            steps=700, batch_size=16, lr=3e-4, warmup_steps=50, checkpoint_every=250, log_every=25, num_workers=1
+            steps=700, batch_size=16, lr=3e-4, warmup_steps=50, checkpoint_every=250, log_every=25, num_workers=0,
+            preload_data=True,
         )
     return TrainConfig(
-        steps=2500, batch_size=32, lr=3e-4, warmup_steps=100, weight_decay=1e-6, checkpoint_every=500, log_every=25,
-        num_workers=1,
+        steps=4000, batch_size=32, lr=3e-4, warmup_steps=100, weight_decay=1e-6, checkpoint_every=500, log_every=25,
+        num_workers=0, preload_data=True,
     )
 
 

@@ -34,7 +34,11 @@ is cheap, so that the numbers are about the plumbing -- and prints one JSON obje
   the call, the reply to numpy), ``call_ms_per_step`` (the gRPC calls alone, from a
   ``homer.channel.CallStats`` interceptor), ``server_compute_ms_per_step`` (what the servers
   report -- work the in-process run does too, plus the servers' request decoding) and
-  ``transport_and_handling_ms_per_step`` (call - compute). ``estimated_added_ms_per_step`` =
+  ``transport_and_handling_ms_per_step`` (call - compute). The remote run solves ahead as
+  ``homer eval --remote`` does by default (``clients.remote.RemoteController``: inside a dense
+  chunk the next ``Solve`` is sent while the simulator runs the current step);
+  ``solved_ahead_per_step`` is the share of steps whose solve was answered that way, and their
+  client-side time is the wait for it. ``estimated_added_ms_per_step`` =
   client side - server compute, an estimate of the added time that does not depend on the
   noise of the simulator's own step time (it leaves out the servers' request decoding, so it
   errs low by that much), with ``goal_met_by_estimate``. ``same_results`` says whether both modes gave the same episodes
@@ -370,6 +374,7 @@ def measure_control_loop(addresses: dict[str, str], policy_dir: str, args: argpa
     torch.set_num_threads(1)  # as the policy server runs (--threads 1): a like-for-like comparison
     stats = CallStats()
     client_s: dict[str, float] = {}
+    controllers: list[Any] = []
     seeds = [args.seed_start + i for i in range(args.episodes)]
     per_step_ms: dict[str, list[float]] = {"in_process": [], "remote": []}
     totals = {"in_process": [0.0, 0], "remote": [0.0, 0]}  # wall s, steps
@@ -386,7 +391,7 @@ def measure_control_loop(addresses: dict[str, str], policy_dir: str, args: argpa
             "--image-format", args.image_format,
         )
         stack = RemoteStack.connect(remote_args, interceptors=[stats])  # its GetInfo calls are not counted below
-        _time_client_calls(stack, client_s)
+        _time_client_calls(stack, client_s, controllers)
         try:
             return evaluate(remote_args, remote=stack)[0].results[0]
         finally:
@@ -431,6 +436,7 @@ def measure_control_loop(addresses: dict[str, str], policy_dir: str, args: argpa
         "goal_met": bool(added_ms <= GOAL_ADDED_MS),
         "same_results": bool(same_results),
         "rpcs_per_step": per_step,
+        "solved_ahead_per_step": round(sum(c.solved_ahead for c in controllers) / steps, 4),
         "call_ms_per_step": rtt_ms | {"total": round(sum(rtt_ms.values()), 4)},
         "server_compute_ms_per_step": compute_ms | {"total": round(sum(compute_ms.values()), 4)},
         "transport_and_handling_ms_per_step": rest_ms | {"total": round(sum(rest_ms.values()), 4)},
@@ -440,10 +446,11 @@ def measure_control_loop(addresses: dict[str, str], policy_dir: str, args: argpa
     }
 
 
-def _time_client_calls(stack: Any, seconds: dict[str, float]) -> None:
+def _time_client_calls(stack: Any, seconds: dict[str, float], controllers: list[Any]) -> None:
     """Sum into ``seconds[method]`` the time of each client call of ``stack`` as the loop makes it
-    (message building, the call with its retries, the reply to numpy): the clients' ``solve``,
-    ``act`` (keypose and dense decisions), ``locate`` and ``reset`` of this stack's objects."""
+    (message building, the call with its retries, the reply to numpy): the WBC controllers'
+    ``solve`` (appended to ``controllers`` as the environment builds them), the policy client's
+    ``act`` (keypose and dense decisions) and ``reset``, the keypoint client's ``locate``."""
 
     def timed(owner: Any, attribute: str, method: str) -> None:
         call = getattr(owner, attribute)
@@ -457,7 +464,15 @@ def _time_client_calls(stack: Any, seconds: dict[str, float]) -> None:
 
         setattr(owner, attribute, wrapper)  # an attribute of this instance only
 
-    timed(stack.wbc, "solve", "Solve")
+    factory = stack.wbc_factory
+
+    def timed_factory(model: Any, wbc_config: Any) -> Any:
+        controller = factory(model, wbc_config)
+        timed(controller, "solve", "Solve")  # what a step pays: a call, or waiting for one sent ahead
+        controllers.append(controller)
+        return controller
+
+    stack.wbc_factory = timed_factory
     timed(stack.policy, "act", "Act")
     timed(stack.policy, "reset", "Reset")
     if stack.keypoints is not None:

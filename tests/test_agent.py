@@ -164,3 +164,32 @@ def test_gripper_commands_are_thresholded_unless_asked_otherwise(threshold, expe
     keypose_agent = HybridAgent(keypose, None, AgentConfig(gripper_threshold=threshold))
     keypose_agent._decide_keypose(make_obs(start))  # the keypose's probability of "closed"
     assert grippers + [keypose_agent._goal_gripper] == pytest.approx(expected)
+
+
+def test_upcoming_target_is_the_next_target_exactly_inside_a_dense_chunk() -> None:
+    """What ``upcoming_target`` announces is bit-for-bit the next ``act``'s target, whatever the
+    next observation; outside a chunk (keypose steps, a new decision, the end) it says None."""
+    start = np.concatenate([[0.1, 0.0, 0.5], DOWN])
+    keypose = ScriptedKeypose([SimpleNamespace(position=[0.3, 0.0, 0.3], quaternion=DOWN, gripper=0.0, next_mode="dense")])
+    chunk = np.zeros((16, 7))
+    chunk[:, 0], chunk[:, 5] = 0.01, 0.05
+    ending = np.ones(16, int)
+    ending[0] = 2
+    dense = ScriptedDense([SimpleNamespace(actions=chunk, modes=np.ones(16, int)), SimpleNamespace(actions=chunk, modes=ending)])
+    agent = HybridAgent(keypose, dense, AgentConfig(execute_steps=4))
+    rng = np.random.default_rng(0)
+    pose, announced, modes = start.copy(), [], []
+    for _ in range(40):
+        expected = agent.upcoming_target()
+        action, step = agent.act(make_obs(pose))
+        if action is None:
+            assert expected is None
+            break
+        modes.append(step.mode)
+        if expected is not None:
+            np.testing.assert_array_equal(expected, action["ee_target_world"])
+            announced.append(step.mode)
+        # the arm lags the command by a random amount: the announcement must not depend on it
+        pose = action["ee_target_world"] + np.concatenate([rng.normal(0, 0.003, 3), [0, 0, 0, 0]])
+    assert modes.count("dense") == 5  # 4, then 1 before terminate
+    assert announced == ["dense"] * 3  # the 2nd..4th actions of the first chunk; decisions are not known ahead

@@ -488,6 +488,28 @@ def test_readers_on_random_dataset_cover_every_episode(tmp_path: Path) -> None:
     assert len(ks) == 2  # segments of 2 and 2 steps: floor(0.4) = 0 extra each
 
 
+@pytest.mark.parametrize("all_steps", [False, True])
+def test_preloaded_samples_are_the_samples_read_from_zarr(tmp_path: Path, all_steps: bool) -> None:
+    """preload=True only changes where the frames come from: every sample is equal, and the
+    bytes it says it holds are the frames of the sample steps."""
+    path = tmp_path / "data"
+    write_random_dataset(path)
+    lazy, held = DenseSamples(path, horizon=3, all_steps=all_steps), DenseSamples(path, horizon=3, all_steps=all_steps, preload=True)
+    assert len(lazy) == len(held) > 0
+    for i in range(len(lazy)):
+        a, b = lazy[i], held[i]
+        assert a.keys() == b.keys()
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key])
+    assert held.preload_bytes() == len(held) * 3 * H * W * 3
+    lazy_k, held_k = KeyposeSamples(path, temporal_augmentation=0.5), KeyposeSamples(path, temporal_augmentation=0.5, preload=True)
+    assert len(lazy_k) == len(held_k) > 0
+    for i in range(len(lazy_k)):
+        for key, value in lazy_k[i].items():
+            np.testing.assert_array_equal(value, held_k[i][key])
+    assert held_k.preload_bytes() > 0
+
+
 # --------------------------------------------------------------------------- homer replay / homer info
 
 

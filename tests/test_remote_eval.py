@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from clients.evaluate import add_eval_arguments, evaluate
+from clients.remote import RemoteStack
 from services.launcher import launch_services
 from tests.tiny_policies import save_tiny_policies
 
@@ -30,13 +31,18 @@ def test_remote_evaluation_matches_in_process(tmp_path) -> None:
     threads = torch.get_num_threads()
     local = evaluate(eval_args(*common))[0]
     with launch_services(["--policy", str(run), "--threads", str(threads)], token="e2e-token") as services:
-        remote = evaluate(
-            eval_args(
-                *common, "--remote", "--token", "e2e-token",
-                "--wbc", services.address("wbc"), "--policy-server", services.address("policy"),
-                "--keypoints", services.address("keypoints"),
-            )
-        )[0]
+        args = eval_args(
+            *common, "--remote", "--token", "e2e-token",
+            "--wbc", services.address("wbc"), "--policy-server", services.address("policy"),
+            "--keypoints", services.address("keypoints"),
+        )
+        stack = RemoteStack.connect(args)
+        try:
+            remote = evaluate(args, remote=stack)[0]
+            # Inside dense chunks the next Solve went out while the step ran (the last episode's count).
+            assert stack.controller is not None and stack.controller.solved_ahead > 0
+        finally:
+            stack.close()
     assert len(local.results) == len(remote.results) == 2
     for a, b in zip(local.results, remote.results):
         assert (a.seed, a.steps, a.success, a.decisions) == (b.seed, b.steps, b.success, b.decisions)

@@ -413,6 +413,64 @@ def test_client_retries_while_unavailable(servicer, free_port: int) -> None:
         assert info.value.code() == grpc.StatusCode.UNAVAILABLE
 
 
+def test_remote_controller_solves_ahead_with_the_answers_of_plain_calls(server, controller) -> None:
+    """A solve sent ahead answers the next step only when that step asks for exactly it; the
+    answers equal plain calls', and a step that asks for something else gets a plain call."""
+    from clients.remote import RemoteController
+
+    position, quaternion = _ee_start(controller)
+    targets = [np.concatenate([position + [0.02 * k, 0.01 * k, 0.0], quaternion]) for k in range(1, 6)]
+    upcoming: list[np.ndarray | None] = []
+    with WbcClient(server.address) as client:
+        remote = RemoteController(client, dt=0.1, upcoming_target=lambda: upcoming[0] if upcoming else None)
+        q = np.asarray(controller.retract_q, dtype=float)
+        plain_q = q.copy()
+        for k, target in enumerate(targets):
+            upcoming[:] = [targets[k + 1]] if k + 1 < len(targets) else []
+            answer = remote.solve(q, (target[:3], target[3:]))
+            expected = client.solve(plain_q, target[:3], target[3:])
+            np.testing.assert_array_equal(answer.q_command, expected.q_command)
+            q = plain_q = answer.q_command
+        assert remote.solved_ahead == len(targets) - 1
+        # The next step was announced, but the step asks for another start: a plain call answers.
+        upcoming[:] = [targets[0]]
+        remote.solve(q, (targets[-1][:3], targets[-1][3:]))
+        other = remote.solve(q + 0.01, (targets[0][:3], targets[0][3:]))
+        np.testing.assert_array_equal(other.q_command, client.solve(q + 0.01, targets[0][:3], targets[0][3:]).q_command)
+        assert remote.solved_ahead == len(targets) - 1
+        remote.close()
+
+
+def test_a_solve_sent_ahead_to_a_server_that_dies_fails_like_a_call(model, free_port: int) -> None:
+    """The answer of a solve that was in flight when the server went away is a plain call with
+    its retries: here, with no server coming back, a clear UNAVAILABLE within the retry
+    deadline, not a hang."""
+    from clients.remote import RemoteController
+
+    slow = threading.Event()
+
+    class SlowServicer(WholeBodyControllerServicer):
+        def Solve(self, request, context):  # noqa: N802 (gRPC's name)
+            if slow.is_set():
+                time.sleep(1.0)
+            return super().Solve(request, context)
+
+    running = _serve_on(SlowServicer(controller_factory(model)), free_port)
+    reference = WholeBodyController(model)
+    position, quaternion = _ee_start(reference)
+    target = np.concatenate([position + [0.05, 0.0, 0.0], quaternion])
+    with WbcClient(f"127.0.0.1:{free_port}", timeout_s=0.5, retry_deadline_s=1.0) as client:
+        # The first step's answer comes at once; the solve it sends ahead is still being solved ...
+        remote = RemoteController(client, dt=0.1, upcoming_target=lambda: (slow.set(), target)[1])
+        first = remote.solve(np.asarray(reference.retract_q, float), (target[:3], target[3:]))
+        running.stop(grace=None)  # ... when the server goes away
+        began = time.monotonic()
+        with pytest.raises(grpc.RpcError) as error:
+            remote.solve(first.q_command, (target[:3], target[3:]))
+        assert error.value.code() == grpc.StatusCode.UNAVAILABLE and "WBC service" in str(error.value)
+        assert time.monotonic() - began < 5.0
+
+
 def _serve_on(servicer: WholeBodyControllerServicer, port: int) -> RunningServer:
     return build_server([add_to_server(servicer)], [SERVICE_NAME], port=port)
 

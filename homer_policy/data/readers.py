@@ -6,8 +6,12 @@ with the segment's target. ``DenseSamples`` feeds the dense policy: one sample p
 mode is ``dense``, labelled with the next ``horizon`` actions as world-frame deltas of the
 commanded end-effector targets. Frames and formulas are in the class docstrings and SCHEMA.md.
 
-Both read lazily: the small per-episode arrays (poses, actions, keyposes) are loaded once at
-construction; images and point clouds are read from zarr per sample.
+The small per-episode arrays (poses, actions, keyposes) are loaded once at construction.
+Images and point clouds are read from zarr per sample, or with ``preload=True`` once, at
+construction, for exactly the steps that are samples (the same arrays either way). Reading a
+batch of 32 three-camera dense samples from zarr took 0.23 s on the 2-core machine, as long
+as the training step itself, so small datasets (20 demonstrations: 490 dense samples, 72 MB of
+images) train faster from memory; each reader's ``preload_bytes()`` says how much that takes.
 """
 
 from __future__ import annotations
@@ -101,6 +105,14 @@ def _relative_rotvec(q_to: np.ndarray, q_from: np.ndarray) -> np.ndarray:
     return quat_to_rotvec(quat_multiply(quat_normalize(q_to), quat_conjugate(quat_normalize(q_from))))
 
 
+def _read_steps(episode: Episode, key: str, steps: list[int]) -> dict[int, np.ndarray]:
+    """``episode[key]`` at ``steps`` (one read of the whole array), as ``{step: array}``."""
+    if not steps:
+        return {}
+    values = np.asarray(episode[key][:])
+    return {int(t): values[int(t)].copy() for t in sorted(set(steps))}
+
+
 class KeyposeSamples:
     """Keypose-policy samples: observation at a step of a keypose segment -> the segment's target.
 
@@ -125,6 +137,7 @@ class KeyposeSamples:
         source: str | os.PathLike[str] | Dataset,
         episodes: list[int] | None = None,
         temporal_augmentation: float = 0.2,
+        preload: bool = False,
     ) -> None:
         if not 0.0 <= temporal_augmentation <= 1.0:
             raise ValueError(f"temporal_augmentation is a fraction in [0, 1], got {temporal_augmentation}")
@@ -141,6 +154,21 @@ class KeyposeSamples:
                 for j in range(min(extra, end - start - 1) + 1):
                     index.append((e, start + j, k))
         self._index = index
+        self._clouds: list[dict[int, np.ndarray]] | None = None
+        if preload:
+            self._clouds = [
+                _read_steps(arrays.episode, "point_cloud", [t for e2, t, _ in index if e2 == e])
+                for e, arrays in enumerate(self._episodes)
+            ]
+
+    def preload_bytes(self) -> int:
+        """Bytes of the point clouds of every sample step (what ``preload=True`` holds)."""
+        steps = len({(e, t) for e, t, _ in self._index})
+        if not steps:
+            return 0
+        e, t, _ = self._index[0]
+        shape = self._episodes[e].episode["point_cloud"].shape[1:]
+        return steps * int(np.prod(shape)) * 4
 
     def __len__(self) -> int:
         return len(self._index)
@@ -162,8 +190,9 @@ class KeyposeSamples:
             raise IndexError(f"sample {i} out of range ({len(self)} keypose samples)")
         e, step, k = self._index[i]
         arrays = self._episodes[e]
+        cloud = self._clouds[e][step] if self._clouds is not None else arrays.episode["point_cloud"][step]
         return {
-            "point_cloud": np.asarray(arrays.episode["point_cloud"][step], dtype=np.float32),
+            "point_cloud": np.asarray(cloud, dtype=np.float32),
             "proprio": arrays.proprio(step),
             **self._labels(e, k),
         }
@@ -212,6 +241,7 @@ class DenseSamples:
         cameras: tuple[str, ...] = ("base1", "base2", "wrist"),
         horizon: int = 16,
         all_steps: bool = False,
+        preload: bool = False,
     ) -> None:
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
@@ -244,6 +274,20 @@ class DenseSamples:
             steps = np.arange(T) if self.all_steps else np.flatnonzero(arrays.mode == DENSE)
             index.extend((e, int(t)) for t in steps)
         self._index = index
+        self._images: list[dict[str, dict[int, np.ndarray]]] | None = None
+        if preload:
+            self._images = [
+                {cam: _read_steps(arrays.episode, f"rgb/{cam}", [t for e2, t in index if e2 == e]) for cam in self.cameras}
+                for e, arrays in enumerate(self._episodes)
+            ]
+
+    def preload_bytes(self) -> int:
+        """Bytes of the camera frames of every sample (what ``preload=True`` holds)."""
+        if not self._index:
+            return 0
+        e, _ = self._index[0]
+        frame = sum(int(np.prod(self._episodes[e].episode[f"rgb/{cam}"].shape[1:])) for cam in self.cameras)
+        return len(self._index) * frame
 
     def __len__(self) -> int:
         return len(self._index)
@@ -271,7 +315,10 @@ class DenseSamples:
             raise IndexError(f"sample {i} out of range ({len(self)} dense samples)")
         e, t = self._index[i]
         arrays = self._episodes[e]
-        images = np.stack([np.asarray(arrays.episode[f"rgb/{cam}"][t]) for cam in self.cameras])
+        if self._images is not None:
+            images = np.stack([self._images[e][cam][t] for cam in self.cameras])
+        else:
+            images = np.stack([np.asarray(arrays.episode[f"rgb/{cam}"][t]) for cam in self.cameras])
         actions, modes = self._actions(e, t)
         return {"images": images, "proprio": arrays.proprio(t), "actions": actions, "modes": modes}
 

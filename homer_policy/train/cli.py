@@ -67,6 +67,10 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of initialisation, data order and augmentation")
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     parser.add_argument("--num-workers", type=int, help="DataLoader worker processes (default: the preset's)")
+    parser.add_argument(
+        "--preload", action=argparse.BooleanOptionalAction, default=None,
+        help="read all samples' images / point clouds into memory first (default: the preset's)",
+    )
     parser.add_argument("--checkpoint-every", type=int, help="steps between checkpoints (default: the preset's)")
     parser.add_argument("--mixed-precision", choices=("no", "fp16", "bf16"), help="Accelerate mixed precision")
     parser.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
@@ -115,6 +119,7 @@ def _override_train(train: TrainConfig, args: argparse.Namespace) -> TrainConfig
         ("batch_size", "batch_size"),
         ("lr", "lr"),
         ("num_workers", "num_workers"),
+        ("preload", "preload_data"),
         ("checkpoint_every", "checkpoint_every"),
         ("mixed_precision", "mixed_precision"),
     ):
@@ -141,7 +146,10 @@ def run(args: argparse.Namespace) -> int:
         meta = read_config(checkpoint)
         model_cfg = config_from_json(type(model_cfg), meta["model_config"])
         saved = config_from_json(TrainConfig, meta["train_config"])
-        keep: dict[str, Any] = {"num_workers": train_cfg.num_workers, "num_threads": train_cfg.num_threads}
+        keep: dict[str, Any] = {
+            "num_workers": train_cfg.num_workers, "num_threads": train_cfg.num_threads,
+            "preload_data": train_cfg.preload_data,
+        }
         if args.steps is not None:
             keep["steps"] = args.steps
         train_cfg = dataclasses.replace(saved, **keep)
@@ -152,7 +160,10 @@ def run(args: argparse.Namespace) -> int:
         from homer_policy.data.readers import KeyposeSamples
         from homer_policy.keypose.task import KeyposeTask
 
-        dataset: Any = KeyposeSamples(data_path, episodes=episodes, temporal_augmentation=model_cfg.temporal_augmentation)
+        dataset: Any = KeyposeSamples(
+            data_path, episodes=episodes, temporal_augmentation=model_cfg.temporal_augmentation,
+            preload=train_cfg.preload_data,
+        )
         task: Any = KeyposeTask.from_dataset(model_cfg, dataset)
     else:
         from homer_policy.data.readers import DenseSamples
@@ -160,10 +171,11 @@ def run(args: argparse.Namespace) -> int:
 
         dataset = DenseSamples(
             data_path, episodes=episodes, cameras=model_cfg.cameras, horizon=model_cfg.horizon,
-            all_steps=model_cfg.train_on_all_steps,
+            all_steps=model_cfg.train_on_all_steps, preload=train_cfg.preload_data,
         )
         task = DenseTask.from_dataset(model_cfg, dataset)
-    print(f"homer train {args.policy}: {len(dataset)} samples from {data_path}, preset {preset}, {train_cfg.steps} steps")
+    held = f", {dataset.preload_bytes() / 2**20:.0f} MiB preloaded" if train_cfg.preload_data else ""
+    print(f"homer train {args.policy}: {len(dataset)} samples from {data_path}{held}, preset {preset}, {train_cfg.steps} steps")
     result = train(
         task,
         dataset,

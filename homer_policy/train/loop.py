@@ -54,7 +54,8 @@ from homer_policy.train.schedule import cosine_with_warmup
 CHECKPOINTS_DIR = "checkpoints"
 METRICS_FILE = "metrics.jsonl"
 # Train-config fields that may differ when resuming (they change no tensor of the run so far).
-RESUMABLE_CHANGES = frozenset({"steps", "log_every", "checkpoint_every", "keep_checkpoints", "num_workers", "num_threads"})
+RESUMABLE_CHANGES = frozenset({"steps", "log_every", "checkpoint_every", "keep_checkpoints", "num_workers", "num_threads",
+                               "preload_data"})
 
 
 class Batch(Protocol):
