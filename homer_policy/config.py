@@ -77,6 +77,14 @@ class KeyposeConfig:
     # and 2 cm high on the 4 cm cube), so the policy must place the keypose from the object's
     # points near the given one rather than from the point itself.
     cond_point_noise_m: float = 0.0
+    # HoMeR-Cond: with a radius > 0, the conditioning map's centre in training is one of the
+    # sample's cloud points within this radius of the annotated salient point (uniformly; the
+    # annotated point if there is none), before ``cond_point_noise_m``. A keypoint model points
+    # at a pixel of the object, so the point it gives is on the surface the cameras see (the
+    # colour backend: on average 1.4 cm toward the cameras and 1.9 cm above the 4 cm cube's
+    # centre); trained on centres only, the keypose followed the given point 1.1 cm toward the
+    # cameras. 3 cm takes in the visible faces of the cube and hardly any floor.
+    cond_point_surface_m: float = 0.0
 
     def __post_init__(self) -> None:
         if self.hidden_dim % self.num_heads != 0:
@@ -90,8 +98,11 @@ class KeyposeConfig:
                 raise ValueError(f"{name} is a probability in [0, 1], got {value}")
         if self.salient_radius_m <= 0 or self.cond_sigma_m <= 0:
             raise ValueError("salient_radius_m and cond_sigma_m must be positive")
-        if self.cond_point_noise_m < 0:
-            raise ValueError(f"cond_point_noise_m must be >= 0, got {self.cond_point_noise_m}")
+        if self.cond_point_noise_m < 0 or self.cond_point_surface_m < 0:
+            raise ValueError(
+                f"cond_point_noise_m and cond_point_surface_m must be >= 0, got {self.cond_point_noise_m}, "
+                f"{self.cond_point_surface_m}"
+            )
 
     @property
     def point_channels(self) -> int:
@@ -200,7 +211,8 @@ class TrainConfig:
 COND_DROP_RGB_PROB = 0.5
 COND_DISTRACTOR_PROB = 0.5
 COND_HUE_ROTATION_PROB_CPU = 0.5
-COND_POINT_NOISE_M_CPU = 0.015
+COND_POINT_SURFACE_M_CPU = 0.03
+COND_POINT_NOISE_M_CPU = 0.005
 
 
 def keypose_preset(name: str, conditioned: bool = False, augmentations: bool = True) -> KeyposeConfig:
@@ -239,6 +251,7 @@ def keypose_preset(name: str, conditioned: bool = False, augmentations: bool = T
         drop_rgb_prob=COND_DROP_RGB_PROB if augmentations else 0.0,
         distractor_prob=COND_DISTRACTOR_PROB if augmentations else 0.0,
         cond_hue_rotation_prob=COND_HUE_ROTATION_PROB_CPU if augmentations and name == "cpu" else 0.0,
+        cond_point_surface_m=COND_POINT_SURFACE_M_CPU if augmentations and name == "cpu" else 0.0,
         cond_point_noise_m=COND_POINT_NOISE_M_CPU if augmentations and name == "cpu" else 0.0,
     )
 

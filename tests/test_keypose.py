@@ -205,17 +205,48 @@ def test_cond_point_noise_moves_the_map_but_not_the_supervision() -> None:
     assert torch.equal(evaluation.points[..., 6], task.collate(data, np.random.default_rng(2), train=False).points[..., 6])
 
 
+def test_surface_point_near_picks_a_cloud_point_close_to_the_annotation() -> None:
+    rng = np.random.default_rng(0)
+    xyz = rng.uniform(-0.2, 0.2, size=(400, 3)).astype(np.float32)
+    centre = np.array([0.01, -0.02, 0.03], np.float32)
+    near = int(np.sum(np.linalg.norm(xyz - centre, axis=1) <= 0.08))
+    picks = np.stack([augment.surface_point_near(xyz, centre, 0.08, rng) for _ in range(100)])
+    rows = [np.flatnonzero((xyz == p).all(axis=1)) for p in picks]
+    assert all(r.size == 1 for r in rows)  # always one of the cloud's own points ...
+    assert np.all(np.linalg.norm(picks - centre, axis=1) <= 0.08)  # ... within the radius
+    assert near > 5 and len({int(r[0]) for r in rows}) > near // 2  # drawn among them, not always the nearest
+    far = np.array([5.0, 5.0, 5.0], np.float32)
+    np.testing.assert_array_equal(augment.surface_point_near(xyz, far, 0.05, rng), far)  # none near: the point itself
+
+
+def test_cond_surface_point_centres_the_map_on_a_cloud_point_and_keeps_the_supervision() -> None:
+    data = keypose_samples(4, seed=8, num_points=128)
+    cfg = dataclasses.replace(TINY, num_points=128, conditioned=True, cond_given_prob=1.0, translate_aug_m=0.0)
+    task = KeyposeTask.from_dataset(cfg, data)
+    surface_task = KeyposeTask(dataclasses.replace(cfg, cond_point_surface_m=0.05), task.normalizer)
+    plain = task.collate(data, np.random.default_rng(2), train=True)
+    surface = surface_task.collate(data, np.random.default_rng(2), train=True)
+    assert torch.equal(surface.salient_point, plain.salient_point)
+    assert torch.equal(surface.points[0, :, :6], plain.points[0, :, :6])
+    # the map of sample 0 peaks (value 1) on one of its own points, which lies within 5 cm of the annotation
+    peak = int(torch.argmax(surface.points[0, :, 6]))
+    assert float(surface.points[0, peak, 6]) == pytest.approx(1.0)
+    torch.testing.assert_close(surface.offset_point[0], surface.points[0, peak, :3])
+    distance_m = float(torch.linalg.norm(surface.offset_point[0] - surface.salient_point[0])) * task.normalizer.scale_m
+    assert 0.0 < distance_m <= 0.05 + 1e-6
+
+
 def test_cond_presets_carry_the_augmentations_and_noaugs_drops_them() -> None:
     from homer_policy.config import keypose_preset
 
     def augs(c):
-        return c.drop_rgb_prob, c.distractor_prob, c.cond_hue_rotation_prob, c.cond_point_noise_m
+        return c.drop_rgb_prob, c.distractor_prob, c.cond_hue_rotation_prob, c.cond_point_surface_m, c.cond_point_noise_m
 
     cond = keypose_preset("cpu", conditioned=True)
-    assert cond.conditioned and augs(cond) == (0.5, 0.5, 0.5, 0.015)
+    assert cond.conditioned and augs(cond) == (0.5, 0.5, 0.5, 0.03, 0.005)
     noaugs = keypose_preset("cpu", conditioned=True, augmentations=False)
-    assert noaugs.conditioned and augs(noaugs) == (0, 0, 0, 0)
-    assert augs(keypose_preset("paper", conditioned=True)) == (0.5, 0.5, 0.0, 0.0)  # the paper's own
+    assert noaugs.conditioned and augs(noaugs) == (0, 0, 0, 0, 0)
+    assert augs(keypose_preset("paper", conditioned=True)) == (0.5, 0.5, 0.0, 0.0, 0.0)  # the paper's own
     assert not keypose_preset("cpu").conditioned and keypose_preset("cpu").cond_hue_rotation_prob == 0.0
 
 

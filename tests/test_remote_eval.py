@@ -24,25 +24,39 @@ def eval_args(*argv: str) -> argparse.Namespace:
     return parser.parse_args(list(argv))
 
 
+def _remote(args: argparse.Namespace) -> tuple[object, int]:
+    """The remote evaluation's summary and how many solves were answered by a call sent ahead."""
+    stack = RemoteStack.connect(args)
+    controllers = []  # one per episode's scene
+    factory = stack.wbc_factory
+    stack.wbc_factory = lambda model, config: controllers.append(factory(model, config)) or controllers[-1]
+    try:
+        summary = evaluate(args, remote=stack)[0]
+    finally:
+        stack.close()
+    return summary, sum(c.solved_ahead for c in controllers)
+
+
 def test_remote_evaluation_matches_in_process(tmp_path) -> None:
     run = save_tiny_policies(tmp_path / "run")
     common = ["--task", "cube_distractor", "--episodes", "2", "--max-steps", "60", "--policy", str(run)]
+    dense_only = ["--task", "cube", "--episodes", "1", "--max-steps", "20", "--policy", str(run), "--dense-only"]
     # Same torch thread count on both sides: float reductions differ between thread counts.
     threads = torch.get_num_threads()
     local = evaluate(eval_args(*common))[0]
+    local_dense = evaluate(eval_args(*dense_only))[0]
     with launch_services(["--policy", str(run), "--threads", str(threads)], token="e2e-token") as services:
-        args = eval_args(
-            *common, "--remote", "--token", "e2e-token",
-            "--wbc", services.address("wbc"), "--policy-server", services.address("policy"),
-            "--keypoints", services.address("keypoints"),
-        )
-        stack = RemoteStack.connect(args)
-        try:
-            remote = evaluate(args, remote=stack)[0]
-            # Inside dense chunks the next Solve went out while the step ran (the last episode's count).
-            assert stack.controller is not None and stack.controller.solved_ahead > 0
-        finally:
-            stack.close()
+        connection = [
+            "--remote", "--token", "e2e-token", "--wbc", services.address("wbc"),
+            "--policy-server", services.address("policy"), "--keypoints", services.address("keypoints"),
+        ]
+        remote, _ = _remote(eval_args(*common, *connection))
+        # The tiny dense policy hands back to keypose after one action, so chunks run long only
+        # in dense-only mode: there the next Solve goes out while the current step runs.
+        remote_dense, solved_ahead = _remote(eval_args(*dense_only, *connection))
+    assert solved_ahead > 0
+    assert local_dense.results[0].final_ee_pose_world == pytest.approx(remote_dense.results[0].final_ee_pose_world, abs=1e-9)
+    assert local_dense.results[0].steps == remote_dense.results[0].steps == 20
     assert len(local.results) == len(remote.results) == 2
     for a, b in zip(local.results, remote.results):
         assert (a.seed, a.steps, a.success, a.decisions) == (b.seed, b.steps, b.success, b.decisions)

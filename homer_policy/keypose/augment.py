@@ -73,3 +73,16 @@ def add_distractors(
         out[rows, :3] = centre + rng.normal(0.0, 0.5 * cluster_radius_m, size=(rows.size, 3)).astype(np.float32)
         out[rows, 3:6] = rng.uniform(0.0, 1.0, size=3).astype(np.float32)
     return out
+
+
+def surface_point_near(
+    xyz_m: NDArray[np.floating], point_m: NDArray[np.floating], radius_m: float, rng: np.random.Generator
+) -> NDArray[np.float32]:
+    """One of the points of ``xyz_m`` (N, 3) within ``radius_m`` of ``point_m``, uniformly; ``point_m``
+    itself if none is that close. For an object's annotated centre this is a point of the surface
+    the cameras saw, like the one a keypoint model pointing at the object gives."""
+    point = np.asarray(point_m, dtype=np.float32)
+    near = np.flatnonzero(np.linalg.norm(np.asarray(xyz_m) - point, axis=1) <= radius_m)
+    if near.size == 0:
+        return point.copy()
+    return np.asarray(xyz_m[int(rng.choice(near))], dtype=np.float32).copy()

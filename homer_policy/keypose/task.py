@@ -12,7 +12,9 @@ samples into a :class:`~homer_policy.keypose.loss.KeyposeBatch`:
    points are pasted in;
 3. positions normalised by the checkpoint's :class:`~homer_policy.normalize.PointNormalizer`;
 4. HoMeR-Cond: with ``cond_given_prob`` the sample gets the conditioning map of its
-   annotated salient point (in training moved by ``N(0, cond_point_noise_m^2)`` per axis) as the
+   annotated salient point (in training first replaced by a cloud point within
+   ``cond_point_surface_m`` of it, :func:`~homer_policy.keypose.augment.surface_point_near`, then moved by
+   ``N(0, cond_point_noise_m^2)`` per axis) as the
    7th channel, its saliency term is masked out and its offsets are regressed around the
    point it was given (``KeyposeBatch.offset_point``); otherwise
    the channel is zero and saliency is supervised. At evaluation (``train=False``) the map is
@@ -134,14 +136,16 @@ class KeyposeTask:
                         cfg.distractor_radius_m,
                         keep_out_m=2.0 * cfg.salient_radius_m,
                     )
+            cond_point = salient  # the map's centre only: the supervision keeps the annotation
+            if train and cfg.cond_point_surface_m > 0:
+                cond_point = augment.surface_point_near(cloud[:, :3], salient, cfg.cond_point_surface_m, rng)
+            if train and cfg.cond_point_noise_m > 0:
+                cond_point = cond_point + rng.normal(0.0, cfg.cond_point_noise_m, 3).astype(np.float32)
             cloud[:, :3] = self.normalizer.normalize(cloud[:, :3])
             proprio[:3] = self.normalizer.normalize(proprio[:3])
             clouds.append(cloud)
             proprios.append(proprio)
             salients.append(self.normalizer.normalize(salient))
-            cond_point = salient
-            if train and cfg.cond_point_noise_m > 0:  # the map's centre only; supervision keeps the annotation
-                cond_point = salient + rng.normal(0.0, cfg.cond_point_noise_m, 3).astype(np.float32)
             cond_points.append(self.normalizer.normalize(cond_point))
             targets.append(self.normalizer.normalize(target))
         points = torch.from_numpy(np.stack(clouds))
