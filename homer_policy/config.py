@@ -228,8 +228,9 @@ def keypose_preset(name: str, conditioned: bool = False, augmentations: bool = T
 
     HoMeR-Cond's augmentations: the paper's RGB drop and distractor clusters (each with
     probability 0.5) in both presets; ``cpu`` adds the hue rotation of conditioned samples
-    (``cond_hue_rotation_prob`` 0.5) and noise on the conditioning point
-    (``cond_point_noise_m`` 1.5 cm). Measured on 20 held-out scenes each, mean x-y distance of
+    (``cond_hue_rotation_prob`` 0.5) and a conditioning point like a keypoint model's: one of
+    the object's own cloud points within 3 cm of the annotation (``cond_point_surface_m``) plus
+    5 mm of noise (``cond_point_noise_m``). Measured on 20 held-out scenes each, mean x-y distance of
     the predicted keypose from the named cube's centre: the first cpu HoMeR-Cond (neither)
     given the red cube's true centre, 4.4 cm (the offsets it predicts from red points it never
     saw are off); with the hue rotation 3.1 cm. With the hue rotation, on the green cube: 2.1 cm
@@ -237,7 +238,12 @@ def keypose_preset(name: str, conditioned: bool = False, augmentations: bool = T
     point at all -- the conditioning point's own error carried into the keypose. Weaker paper
     augmentations were tried for ``cpu`` (RGB drop and distractors at 0.2, no point noise): with
     the 4000-step dense policy and the colour backend's point, cube 11/20 and red 13/20, against
-    14/20 and 13/20 with this preset, so the preset stayed.
+    14/20 and 13/20 with 1.5 cm of Gaussian noise around the centre instead of the surface
+    point. With the surface point (this preset), `homer benchmark generalization`: cube 14,
+    size 13, distractors 18, red 18 of 20. The keypose still follows the given point: with the
+    colour backend's point (1.4 cm toward the cameras and 1.9 cm above the cube's centre on
+    average) its x is 3.0 cm short of the centre, with the true centre 1.9 cm (the
+    demonstrations' pre-grasps: 1.9 cm), as for the preset before and for NoAugs.
     """
     _check_preset(name)
     config = KeyposeConfig() if name == "paper" else KeyposeConfig(

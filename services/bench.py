@@ -97,6 +97,11 @@ def register_bench(subparsers: argparse._SubParsersAction) -> None:
         help="how frames travel in the rpc section and the remote control loop; auto (default) = what "
         "homer eval --remote picks: raw on loopback",
     )
+    parser.add_argument(
+        "--solve-ahead", action=argparse.BooleanOptionalAction, default=True,
+        help="the remote control loop sends a dense chunk's next Solve during the current step, as homer eval "
+        "--remote does (default on; --no-solve-ahead measures one call per step on the critical path)",
+    )
     parser.add_argument("--skip-loop", action="store_true", help="only the per-call measurements")
     parser.set_defaults(func=run)
 
@@ -388,7 +393,7 @@ def measure_control_loop(addresses: dict[str, str], policy_dir: str, args: argpa
         remote_args = _eval_args(
             *common, "--remote", "--wbc", addresses["wbc"], "--policy-server", addresses["policy"],
             "--keypoints", addresses["keypoints"], "--keypoint-server-backend", "color",
-            "--image-format", args.image_format,
+            "--image-format", args.image_format, "--solve-ahead" if args.solve_ahead else "--no-solve-ahead",
         )
         stack = RemoteStack.connect(remote_args, interceptors=[stats])  # its GetInfo calls are not counted below
         _time_client_calls(stack, client_s, controllers)
@@ -425,6 +430,7 @@ def measure_control_loop(addresses: dict[str, str], policy_dir: str, args: argpa
         "max_steps": args.max_steps,
         "rounds": args.rounds,
         "image_format": image_format_for(addresses["policy"], args.image_format),
+        "solve_ahead": bool(args.solve_ahead),
         "steps": {mode: int(total[1]) for mode, total in totals.items()},
         "episode_ms_per_step": {mode: [round(v, 2) for v in values] for mode, values in per_step_ms.items()},
         "in_process_ms_per_step": round(in_process_ms, 3),
