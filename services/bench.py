@@ -36,7 +36,8 @@ is cheap, so that the numbers are about the plumbing -- and prints one JSON obje
   report -- work the in-process run does too, plus the servers' request decoding) and
   ``transport_and_handling_ms_per_step`` (call - compute). The remote run solves ahead as
   ``homer eval --remote`` does by default (``clients.remote.RemoteController``: inside a dense
-  chunk the next ``Solve`` is sent while the simulator runs the current step);
+  chunk the next ``Solve`` is sent while the simulator runs the current step; ``--no-solve-ahead``
+  measures without it);
   ``solved_ahead_per_step`` is the share of steps whose solve was answered that way, and their
   client-side time is the wait for it. ``estimated_added_ms_per_step`` =
   client side - server compute, an estimate of the added time that does not depend on the
