@@ -82,8 +82,7 @@ class WbcClient(ServiceClient):
 
         ``q`` is in ``info().joint_names`` order. ``mode``: ``"whole_body"`` or ``"arm_only"``.
         """
-        request = self._solve_request(q, position, quaternion, mode)
-        return _solution(self._call(self._stub.Solve, request, "Solve"))
+        return self._solve_prepared(self._solve_request(q, position, quaternion, mode))
 
     def solve_ahead(
         self, q: ArrayLike, position: ArrayLike, quaternion: ArrayLike, mode: str = "whole_body"
@@ -96,6 +95,9 @@ class WbcClient(ServiceClient):
         if self._closed:
             raise RuntimeError(f"{type(self).__name__}({self.address!r}) is closed")
         return PendingSolve(self, request, self._stub.Solve.future(request, timeout=self.timeout_s))
+
+    def _solve_prepared(self, request: wbc_pb2.SolveRequest) -> WbcSolution:
+        return _solution(self._call(self._stub.Solve, request, "Solve"))
 
     @staticmethod
     def _solve_request(q: ArrayLike, position: ArrayLike, quaternion: ArrayLike, mode: str) -> wbc_pb2.SolveRequest:
@@ -120,7 +122,7 @@ class PendingSolve:
         try:
             return _solution(self._future.result())
         except grpc.RpcError:
-            return _solution(self._client._call(self._client._stub.Solve, self.request, "Solve"))
+            return self._client._solve_prepared(self.request)
 
     def cancel(self) -> None:
         """Not needed after all: stop waiting for it (the server may still solve it)."""

@@ -188,13 +188,20 @@ def test_cond_hue_rotation_turns_colours_only_where_the_map_is_given() -> None:
     assert torch.equal(unrotated_rgb, free_rgb)
 
 
-def test_cond_point_noise_moves_the_map_but_not_the_supervision() -> None:
+def _cond_batches(**changes: float) -> tuple[KeyposeTask, KeyposeTask, list, KeyposeBatch, KeyposeBatch]:
+    """(plain task, task with ``changes``, samples, and their training batches from the same seed):
+    4 samples that always get the conditioning map, no translation."""
     data = keypose_samples(4, seed=8, num_points=128)
     cfg = dataclasses.replace(TINY, num_points=128, conditioned=True, cond_given_prob=1.0, translate_aug_m=0.0)
     task = KeyposeTask.from_dataset(cfg, data)
-    noisy_task = KeyposeTask(dataclasses.replace(cfg, cond_point_noise_m=0.02), task.normalizer)
+    changed_task = KeyposeTask(dataclasses.replace(cfg, **changes), task.normalizer)
     plain = task.collate(data, np.random.default_rng(2), train=True)
-    noisy = noisy_task.collate(data, np.random.default_rng(2), train=True)
+    changed = changed_task.collate(data, np.random.default_rng(2), train=True)
+    return task, changed_task, data, plain, changed
+
+
+def test_cond_point_noise_moves_the_map_but_not_the_supervision() -> None:
+    task, noisy_task, data, plain, noisy = _cond_batches(cond_point_noise_m=0.02)
     assert torch.equal(noisy.salient_point[0], plain.salient_point[0])
     assert torch.equal(noisy.points[0, :, :6], plain.points[0, :, :6])  # sample 0: the same points
     assert not torch.allclose(noisy.points[0, :, 6], plain.points[0, :, 6])  # ... under a moved map
@@ -220,12 +227,7 @@ def test_surface_point_near_picks_a_cloud_point_close_to_the_annotation() -> Non
 
 
 def test_cond_surface_point_centres_the_map_on_a_cloud_point_and_keeps_the_supervision() -> None:
-    data = keypose_samples(4, seed=8, num_points=128)
-    cfg = dataclasses.replace(TINY, num_points=128, conditioned=True, cond_given_prob=1.0, translate_aug_m=0.0)
-    task = KeyposeTask.from_dataset(cfg, data)
-    surface_task = KeyposeTask(dataclasses.replace(cfg, cond_point_surface_m=0.05), task.normalizer)
-    plain = task.collate(data, np.random.default_rng(2), train=True)
-    surface = surface_task.collate(data, np.random.default_rng(2), train=True)
+    task, _, _, plain, surface = _cond_batches(cond_point_surface_m=0.05)
     assert torch.equal(surface.salient_point, plain.salient_point)
     assert torch.equal(surface.points[0, :, :6], plain.points[0, :, :6])
     # the map of sample 0 peaks (value 1) on one of its own points, which lies within 5 cm of the annotation

@@ -105,12 +105,20 @@ def _relative_rotvec(q_to: np.ndarray, q_from: np.ndarray) -> np.ndarray:
     return quat_to_rotvec(quat_multiply(quat_normalize(q_to), quat_conjugate(quat_normalize(q_from))))
 
 
-def _read_steps(episode: Episode, key: str, steps: list[int]) -> dict[int, np.ndarray]:
+def _read_steps(episode: Episode, key: str, steps: set[int]) -> dict[int, np.ndarray]:
     """``episode[key]`` at ``steps`` (one read of the whole array), as ``{step: array}``."""
     if not steps:
         return {}
     values = np.asarray(episode[key][:])
-    return {int(t): values[int(t)].copy() for t in sorted(set(steps))}
+    return {t: values[t].copy() for t in sorted(steps)}
+
+
+def _steps_per_episode(index: list[tuple[int, ...]], num_episodes: int) -> list[set[int]]:
+    """The steps each episode's samples are taken at (``index`` rows are ``(episode, step, ...)``)."""
+    steps: list[set[int]] = [set() for _ in range(num_episodes)]
+    for row in index:
+        steps[row[0]].add(int(row[1]))
+    return steps
 
 
 class KeyposeSamples:
@@ -156,10 +164,8 @@ class KeyposeSamples:
         self._index = index
         self._clouds: list[dict[int, np.ndarray]] | None = None
         if preload:
-            self._clouds = [
-                _read_steps(arrays.episode, "point_cloud", [t for e2, t, _ in index if e2 == e])
-                for e, arrays in enumerate(self._episodes)
-            ]
+            steps = _steps_per_episode(index, len(self._episodes))
+            self._clouds = [_read_steps(arrays.episode, "point_cloud", steps[e]) for e, arrays in enumerate(self._episodes)]
 
     def preload_bytes(self) -> int:
         """Bytes of the point clouds of every sample step (what ``preload=True`` holds)."""
@@ -276,8 +282,9 @@ class DenseSamples:
         self._index = index
         self._images: list[dict[str, dict[int, np.ndarray]]] | None = None
         if preload:
+            steps = _steps_per_episode(index, len(self._episodes))
             self._images = [
-                {cam: _read_steps(arrays.episode, f"rgb/{cam}", [t for e2, t in index if e2 == e]) for cam in self.cameras}
+                {cam: _read_steps(arrays.episode, f"rgb/{cam}", steps[e]) for cam in self.cameras}
                 for e, arrays in enumerate(self._episodes)
             ]
 
