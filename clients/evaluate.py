@@ -180,6 +180,7 @@ def keypoint_salient_point(locate: Callable[[str, dict], np.ndarray | None], pro
 
 def local_keypoint_locator(backend_name: str = "color") -> Callable[[str, dict], np.ndarray | None]:
     """In-process keypoint backend on the observation's base cameras (same code as the server)."""
+    from clients.keypoint_client import first_point_world, observation_frames
     from services.keypoints.backends import BackendOptions, BackendRegistry, Frame
     from services.keypoints.locate import locate
 
@@ -187,20 +188,11 @@ def local_keypoint_locator(backend_name: str = "color") -> Callable[[str, dict],
 
     def _locate(prompt: str, obs: dict) -> np.ndarray | None:
         frames = [
-            Frame(
-                name=cam,
-                rgb=obs["rgb"][cam],
-                depth_m=obs["depth"][cam],
-                intrinsics=obs["intrinsics"][cam],
-                world_from_camera=obs["world_from_camera"][cam],
-            )
-            for cam in ("base1", "base2")
+            Frame(name=f["name"], rgb=f["rgb"], depth_m=f["depth"], intrinsics=f["intrinsics"],
+                  world_from_camera=f["world_from_camera"])
+            for f in observation_frames(obs)
         ]
-        result = locate(backend, prompt, frames)
-        for point in result.points:
-            if point.point_world is not None:
-                return np.asarray(point.point_world, dtype=np.float64)
-        return None
+        return first_point_world(locate(backend, prompt, frames).points)
 
     return _locate
 

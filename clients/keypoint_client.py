@@ -67,6 +67,34 @@ class LocateResult:
         }
 
 
+LOCATE_CAMERAS: tuple[str, ...] = ("base1", "base2")
+"""The cameras a salient point is located in: the two fixed base cameras (the wrist camera's
+view of the object changes with every reach)."""
+
+
+def observation_frames(obs: Mapping[str, Any], cameras: Sequence[str] = LOCATE_CAMERAS) -> list[dict[str, Any]]:
+    """Frames of ``cameras`` from an observation (or a recorded step) holding per-camera dicts
+    ``rgb``, ``depth``, ``intrinsics`` and ``world_from_camera``."""
+    return [
+        {
+            "name": cam,
+            "rgb": obs["rgb"][cam],
+            "depth": obs["depth"][cam],
+            "intrinsics": obs["intrinsics"][cam],
+            "world_from_camera": obs["world_from_camera"][cam],
+        }
+        for cam in cameras
+    ]
+
+
+def first_point_world(points: Sequence[Any]) -> NDArray[np.float64] | None:
+    """The world point of the best located point that has one (``None`` if none has)."""
+    for point in points:
+        if point.point_world is not None:
+            return np.asarray(point.point_world, dtype=np.float64)
+    return None
+
+
 def build_request(
     prompt: str,
     frames: Sequence[Mapping[str, Any]],

@@ -40,7 +40,7 @@ import grpc
 import numpy as np
 from numpy.typing import NDArray
 
-from clients.keypoint_client import KeypointClient
+from clients.keypoint_client import KeypointClient, first_point_world, observation_frames
 from clients.policy_client import PolicyClient, RemoteDense, RemoteKeypose
 from clients.wbc_client import PendingSolve, WbcClient
 from homer.channel import is_loopback
@@ -197,21 +197,10 @@ class RemoteStack:
     def locate(self, prompt: str, obs: dict) -> NDArray[np.float64] | None:
         if self.keypoints is None:
             raise RuntimeError("no keypoint server connected (needed for --salient-point keypoints)")
-        frames = [
-            {
-                "name": cam,
-                "rgb": obs["rgb"][cam],
-                "depth": obs["depth"][cam],
-                "intrinsics": obs["intrinsics"][cam],
-                "world_from_camera": obs["world_from_camera"][cam],
-            }
-            for cam in ("base1", "base2")
-        ]
-        result = self.keypoints.locate(prompt, frames, backend=self.keypoint_backend, image_format=self.image_format)
-        for point in result.points:
-            if point.point_world is not None:
-                return np.asarray(point.point_world, dtype=np.float64)
-        return None
+        result = self.keypoints.locate(
+            prompt, observation_frames(obs), backend=self.keypoint_backend, image_format=self.image_format
+        )
+        return first_point_world(result.points)
 
     def close(self) -> None:
         if self.controller is not None:

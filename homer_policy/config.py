@@ -85,6 +85,12 @@ class KeyposeConfig:
     # centre); trained on centres only, the keypose followed the given point 1.1 cm toward the
     # cameras. 3 cm takes in the visible faces of the cube and hardly any floor.
     cond_point_surface_m: float = 0.0
+    # HoMeR-Cond: centre the conditioning map in training on the point a keypoint backend gave
+    # for the episode's prompt in the sample's own observation (``prompted_point``, written by
+    # ``homer keypoints annotate``), then ``cond_point_noise_m``: the policy learns where the
+    # keypose lies relative to the point the backend it will be run with really gives. Samples
+    # without a prompted point fall back to ``cond_point_surface_m`` around the annotation.
+    cond_point_prompted: bool = False
 
     def __post_init__(self) -> None:
         if self.hidden_dim % self.num_heads != 0:
@@ -259,6 +265,7 @@ def keypose_preset(name: str, conditioned: bool = False, augmentations: bool = T
         cond_hue_rotation_prob=COND_HUE_ROTATION_PROB_CPU if augmentations and name == "cpu" else 0.0,
         cond_point_surface_m=COND_POINT_SURFACE_M_CPU if augmentations and name == "cpu" else 0.0,
         cond_point_noise_m=COND_POINT_NOISE_M_CPU if augmentations and name == "cpu" else 0.0,
+        cond_point_prompted=augmentations and name == "cpu",
     )
 
 

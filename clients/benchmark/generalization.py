@@ -19,16 +19,20 @@ Pipeline:
 
 1. **Data**: ``--data`` must hold at least ``--demos`` ``cube`` demonstrations; missing ones are
    collected with ``homer collect``'s code (seeds after the existing ones).
-2. **Training**: each run folder is trained with ``homer train``'s code on episodes
+2. **Prompted points**: if a run trains HoMeR-Cond on a keypoint backend's points (the ``cpu``
+   preset's ``cond_point_prompted``), the dataset is annotated first with ``homer keypoints
+   annotate``'s code and the ``--keypoint-backend`` the cells are evaluated with (kept if it
+   already is; one annotated with another backend is refused).
+3. **Training**: each run folder is trained with ``homer train``'s code on episodes
    ``0..demos-1``. A folder whose finished checkpoint has the same settings is reused; an
    interrupted one is resumed; one with other settings is refused (``--retrain`` replaces it).
    ``benchmark_run.json`` in each folder records the settings it was trained with.
-3. **Evaluation**: ``--episodes`` episodes per (method, variant) cell with ``homer eval``'s code
+4. **Evaluation**: ``--episodes`` episodes per (method, variant) cell with ``homer eval``'s code
    on the held-out seeds (``--seed-start``, default 100000). A crashing episode counts as a
    failure and its error is kept. Each finished cell is saved to ``generalization.json`` at
    once; with ``--reuse`` (default) a rerun skips cells whose settings and checkpoints are
    unchanged, so an interrupted benchmark continues where it stopped.
-4. **Report**: ``generalization.md`` (this run, the paper's figures, and whether HoMeR-Cond
+5. **Report**: ``generalization.md`` (this run, the paper's figures, and whether HoMeR-Cond
    reached the goal: at least 19, 17, 16, 17 of 20, one above the best paper figure per
    column), ``generalization.json`` (every episode) and ``generalization.png`` (bar chart).
 
@@ -330,14 +334,52 @@ def _looks_like_run(run_dir: Path) -> bool:
     return any((run_dir / name).exists() for name in (STAMP_FILE, "config.json", "checkpoints", "metrics.jsonl"))
 
 
+def runs_on_prompted_points(args: argparse.Namespace, data: DataInfo, runs: Sequence[str]) -> list[str]:
+    """The runs whose keypose config trains on the dataset's prompted points."""
+    from homer_policy.train.cli import build_configs
+
+    parser = _train_parser()
+    return [run for run in runs
+            if getattr(build_configs(parser.parse_args(train_argv(run, args, data)))[0], "cond_point_prompted", False)]
+
+
+def ensure_prompted_points(args: argparse.Namespace, data: DataInfo) -> str:
+    """Annotate ``--data`` with ``--keypoint-backend``'s points unless it already is; the backend."""
+    from clients.evaluate import local_keypoint_locator
+    from homer_policy.data.readers import PROMPTED_POINT_KEY
+    from homer_policy.data.store import open_dataset
+    from services.keypoints.annotate import ANNOTATION_GROUP, annotate_dataset, summary
+
+    backend = args.keypoint_backend
+    episodes = list(open_dataset(data.path))
+    have = {ep.group_attrs(ANNOTATION_GROUP).get("backend") if ep.get(PROMPTED_POINT_KEY) is not None else None
+            for ep in episodes}
+    if have == {backend}:
+        return backend
+    others = sorted(b for b in have if b not in (None, backend))
+    if others:
+        raise BenchmarkError(
+            f"--data {data.path} has prompted points from the {others[0]!r} keypoint backend, and the cells use "
+            f"{backend!r}; run `homer keypoints annotate --data {data.path} --backend {backend} --overwrite`"
+        )
+    print(f"homer benchmark: annotating {data.path} with the {backend!r} keypoint backend", file=sys.stderr)
+    results = annotate_dataset(str(data.path), local_keypoint_locator(backend), backend, overwrite=True)
+    print(f"homer benchmark: prompted points {json.dumps(summary(results))}", file=sys.stderr)
+    return backend
+
+
 def ensure_runs(args: argparse.Namespace, data: DataInfo, runs: Sequence[str]) -> dict[str, dict[str, Any]]:
     """Train, resume or reuse each run folder; returns ``{run: {path, step, fingerprint, ...}}``."""
     parser = _train_parser()
+    prompted = runs_on_prompted_points(args, data, runs)
+    backend = ensure_prompted_points(args, data) if prompted else None
     out: dict[str, dict[str, Any]] = {}
     for run in runs:
         run_dir = Path(args.runs) / run
         argv = train_argv(run, args, data)
         stamp = {"train_argv": argv[1:], "data": str(data.path.resolve()), "seeds": data.seeds}
+        if run in prompted:
+            stamp["prompted_points"] = backend
         execution = ["--threads", str(args.threads), *(["--num-workers", str(args.train_workers)] if args.train_workers is not None else [])]
         train_args = parser.parse_args(argv + execution)
         state, why = run_state(run_dir, stamp, train_args)

@@ -29,6 +29,10 @@ __all__ = ["MODES", "KEYPOSE", "DENSE", "TERMINATE", "KeyposeSamples", "DenseSam
 
 KEYPOSE, DENSE, TERMINATE = (MODES.index(m) for m in ("keypose", "dense", "terminate"))
 
+PROMPTED_POINT_KEY = "keypoints/prompted_point_world"
+"""Optional (T, 3) array written by ``homer keypoints annotate``: the point a keypoint backend
+gave for the episode's prompt at each keypose step, world (m); NaN where it gave none."""
+
 PROPRIO_DIM = 8  # ee position world (3) + ee quaternion wxyz world (4) + gripper opening (1)
 ACTION_DIM = 7  # delta position world (3) + delta rotation vector world (3) + absolute gripper (1)
 
@@ -61,9 +65,12 @@ class _EpisodeArrays:
     mode: np.ndarray  # (T,) int64
     segment: np.ndarray  # (T,) int64
     keyposes: dict[str, np.ndarray]
+    prompted_point_world: np.ndarray  # (T, 3), NaN where the dataset has no prompted point
 
     @classmethod
     def load(cls, episode: Episode) -> _EpisodeArrays:
+        T = int(episode["action/mode"].shape[0])
+        prompted = episode.get(PROMPTED_POINT_KEY)
         return cls(
             episode=episode,
             ee_pose_world=np.asarray(episode["ee_pose_world"][:], dtype=np.float64),
@@ -73,6 +80,9 @@ class _EpisodeArrays:
             mode=np.asarray(episode["action/mode"][:], dtype=np.int64),
             segment=np.asarray(episode["action/segment"][:], dtype=np.int64),
             keyposes=episode.keyposes(),
+            prompted_point_world=(
+                np.full((T, 3), np.nan) if prompted is None else np.asarray(prompted[:], dtype=np.float64)
+            ),
         )
 
     @property
@@ -134,6 +144,9 @@ class KeyposeSamples:
     - ``point_cloud`` float32 (N, 6): xyz world (m) + rgb [0, 1] at the sample step;
     - ``proprio`` float32 (8,): measured ee position world, ee quaternion wxyz world, gripper opening;
     - ``salient_point`` float32 (3,): the segment's salient point, world (m);
+    - ``prompted_point`` float32 (3,): the point a keypoint backend named for the episode's
+      prompt in this step's observation (``homer keypoints annotate``), world (m); NaN if the
+      dataset has none for the step;
     - ``target_position`` float32 (3,), ``target_quaternion`` float32 (4,) wxyz with ``w >= 0``:
       the segment's end-effector target pose, world;
     - ``target_gripper`` float32 scalar in [0, 1];
@@ -179,6 +192,13 @@ class KeyposeSamples:
     def __len__(self) -> int:
         return len(self._index)
 
+    def prompted_fraction(self) -> float:
+        """Share of the samples whose step has a prompted point (0 for a dataset never annotated)."""
+        if not self._index:
+            return 0.0
+        found = [np.all(np.isfinite(self._episodes[e].prompted_point_world[t])) for e, t, _ in self._index]
+        return float(np.mean(found))
+
     def _labels(self, e: int, k: int) -> dict[str, Any]:
         arrays = self._episodes[e]
         table = arrays.keyposes
@@ -200,6 +220,7 @@ class KeyposeSamples:
         return {
             "point_cloud": np.asarray(cloud, dtype=np.float32),
             "proprio": arrays.proprio(step),
+            "prompted_point": arrays.prompted_point_world[step].astype(np.float32),
             **self._labels(e, k),
         }
 

@@ -200,6 +200,21 @@ class Episode:
             raise KeyError(f"{key!r} in episode {self.name} is a group, not an array")
         return node
 
+    def get(self, key: str) -> zarr.Array | None:
+        """The zarr array at ``key``, or ``None`` if the episode has none (optional arrays such as
+        ``keypoints/prompted_point_world``)."""
+        try:
+            return self[key]
+        except KeyError:
+            return None
+
+    def group_attrs(self, key: str) -> dict[str, Any]:
+        """The attrs of the episode's group ``key`` (e.g. ``"keypoints"``: how it was annotated)."""
+        node = self._group.get(key)
+        if not isinstance(node, zarr.Group):
+            raise KeyError(f"episode {self.name} has no group {key!r}")
+        return node.attrs.asdict()
+
     def keys(self) -> list[str]:
         """Paths of every array in the episode, sorted."""
         return sorted(path for path, node in self._group.members(max_depth=None) if isinstance(node, zarr.Array))
@@ -254,6 +269,9 @@ def open_dataset(path: str | os.PathLike[str]) -> Dataset:
 
 
 # --------------------------------------------------------------------------- writing
+
+CORE_GROUPS = frozenset({"rgb", "depth", "intrinsics", "world_from_camera", "action", "keyposes"})
+"""Groups every episode has from recording; annotations may not replace them."""
 
 _KEYPOSE_FIELDS = ("start_step", "end_step", "target_pose_world", "gripper", "salient_point_world")
 
@@ -459,6 +477,59 @@ class EpisodeRecorder:
     def _discard(self) -> None:
         self._release()
         shutil.rmtree(self._tmp_dir, ignore_errors=True)
+
+
+def write_annotation(
+    path: str | os.PathLike[str],
+    episode: str,
+    group: str,
+    arrays: Mapping[str, np.ndarray],
+    attrs: Mapping[str, Any] | None = None,
+    overwrite: bool = False,
+) -> None:
+    """Add the group ``group`` (its ``arrays`` and ``attrs``) to the complete episode ``episode``.
+
+    Annotations are computed from a dataset after recording (``homer keypoints annotate``). The
+    group is written in full under ``episodes/.incomplete-<uuid>/`` and renamed into the episode
+    (``os.rename``, atomic), under the dataset lock: a reader sees the old group or the new one,
+    never a part, and a killed annotator leaves only an incomplete directory that the next writer
+    removes. An existing group of that name is refused unless ``overwrite``; then it is renamed
+    away after the new one is complete and deleted.
+    """
+    root = Path(path)
+    listed = _read_root_attrs(root)["episodes"]
+    if episode not in listed:
+        raise DatasetError(f"dataset {root} has no complete episode {episode!r}")
+    if not re.fullmatch(r"[a-z][a-z0-9_]*", group) or group in CORE_GROUPS:
+        raise DatasetError(
+            f"annotation group must be a lower-case name other than {sorted(CORE_GROUPS)}, got {group!r}"
+        )
+    episodes_dir = root / EPISODES_GROUP
+    final = episodes_dir / episode / group
+    if final.exists() and not overwrite:
+        raise DatasetError(f"episode {episode} already has a {group!r} group (pass overwrite=True to replace it)")
+    tmp_name = f"{INCOMPLETE_PREFIX}{uuid.uuid4().hex}"
+    tmp_dir = episodes_dir / tmp_name
+    with _locked(root / LOCK_FILE):
+        tmp = zarr.open_group(LocalStore(root), path=f"{EPISODES_GROUP}/{tmp_name}", mode="w-")
+        owner_fd = os.open(tmp_dir / _OWNER_LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+        fcntl.flock(owner_fd, fcntl.LOCK_EX)
+    try:
+        for key, values in arrays.items():
+            tmp.create_array(key, data=np.asarray(values))
+        tmp.attrs.update(_jsonable(dict(attrs or {}), f"{group} attrs"))
+        with _locked(root / LOCK_FILE):
+            (tmp_dir / _OWNER_LOCK).unlink()
+            old = episodes_dir / f"{INCOMPLETE_PREFIX}{uuid.uuid4().hex}"
+            if final.exists():
+                os.rename(final, old)
+            os.rename(tmp_dir, final)
+        shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp_dir, ignore_errors=True)
+        raise
+    finally:
+        os.close(owner_fd)
 
 
 class DatasetWriter:

@@ -12,9 +12,10 @@ samples into a :class:`~homer_policy.keypose.loss.KeyposeBatch`:
    points are pasted in;
 3. positions normalised by the checkpoint's :class:`~homer_policy.normalize.PointNormalizer`;
 4. HoMeR-Cond: with ``cond_given_prob`` the sample gets the conditioning map of its
-   annotated salient point (in training first replaced by a cloud point within
-   ``cond_point_surface_m`` of it, :func:`~homer_policy.keypose.augment.surface_point_near`, then moved by
-   ``N(0, cond_point_noise_m^2)`` per axis) as the
+   annotated salient point (in training replaced by the sample's ``prompted_point`` with
+   ``cond_point_prompted`` where it has one, else by a cloud point within
+   ``cond_point_surface_m`` of it, :func:`~homer_policy.keypose.augment.surface_point_near`;
+   then moved by ``N(0, cond_point_noise_m^2)`` per axis) as the
    7th channel, its saliency term is masked out and its offsets are regressed around the
    point it was given (``KeyposeBatch.offset_point``); otherwise
    the channel is zero and saliency is supervised. At evaluation (``train=False``) the map is
@@ -136,9 +137,14 @@ class KeyposeTask:
                         cfg.distractor_radius_m,
                         keep_out_m=2.0 * cfg.salient_radius_m,
                     )
-            cond_point = salient  # the map's centre only: the supervision keeps the annotation
-            if train and cfg.cond_point_surface_m > 0:
+            # The map's centre only: the supervision keeps the annotation.
+            prompted = np.asarray(sample.get("prompted_point", (np.nan,) * 3), dtype=np.float32)
+            if train and cfg.cond_point_prompted and np.all(np.isfinite(prompted)):
+                cond_point = prompted + shift
+            elif train and cfg.cond_point_surface_m > 0:
                 cond_point = augment.surface_point_near(cloud[:, :3], salient, cfg.cond_point_surface_m, rng)
+            else:
+                cond_point = salient
             if train and cfg.cond_point_noise_m > 0:
                 cond_point = cond_point + rng.normal(0.0, cfg.cond_point_noise_m, 3).astype(np.float32)
             cloud[:, :3] = self.normalizer.normalize(cloud[:, :3])

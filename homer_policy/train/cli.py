@@ -44,6 +44,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="turn off RGB dropout and distractor clusters (HoMeR-Cond-NoAugs); spatial translation stays",
     )
     keypose.add_argument("--num-points", type=int, help="points per cloud fed to the model (default: the preset's)")
+    keypose.add_argument(
+        "--prompted-points",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="HoMeR-Cond: condition training samples on the keypoint backend's points stored by "
+        "'homer keypoints annotate' (default: the preset's; the cpu preset does)",
+    )
     keypose.set_defaults(func=run)
     dense = policies.add_parser("dense", help="the Diffusion-Policy dense policy on RGB images")
     _common(dense)
@@ -104,6 +111,8 @@ def build_configs(args: argparse.Namespace) -> tuple[KeyposeConfig | DenseConfig
         model = keypose_preset(args.preset, conditioned=args.cond, augmentations=not args.no_augs)
         if args.num_points is not None:
             model = dataclasses.replace(model, num_points=args.num_points)
+        if args.prompted_points is not None:
+            model = dataclasses.replace(model, cond_point_prompted=args.prompted_points and model.conditioned)
     else:
         model = dense_preset(args.preset, tuple(args.cameras) if args.cameras else ("base1", "base2", "wrist"))
         if args.all_steps:
@@ -164,6 +173,17 @@ def run(args: argparse.Namespace) -> int:
             data_path, episodes=episodes, temporal_augmentation=model_cfg.temporal_augmentation,
             preload=train_cfg.preload_data,
         )
+        if model_cfg.conditioned and model_cfg.cond_point_prompted:
+            share = dataset.prompted_fraction()
+            if share == 0.0:
+                print(
+                    f"homer train: the {preset} HoMeR-Cond preset trains on the points a keypoint backend gives "
+                    f"for the prompt, and {data_path} has none; run `homer keypoints annotate --data {data_path}` "
+                    "first (or pass --no-prompted-points to condition on the annotated salient points)",
+                    file=sys.stderr,
+                )
+                return 2
+            print(f"homer train keypose: {share:.0%} of the samples have a prompted point")
         task: Any = KeyposeTask.from_dataset(model_cfg, dataset)
     else:
         from homer_policy.data.readers import DenseSamples

@@ -5,6 +5,9 @@ checks (``--port 0`` picks a free port; read it from that line) and stops cleanl
 SIGINT/SIGTERM. Backends are built on first use; ``--preload`` builds the default one before
 serving so that a molmo server without weights fails at start rather than on the first call.
 
+``annotate`` stores the backend's point for every keypose step of a dataset, for HoMeR-Cond
+training (``services/keypoints/annotate.py``).
+
 ``locate`` sends one image (PNG/JPEG), optionally with depth (``.npy``, metres, H x W),
 intrinsics and pose, and prints the answer as one JSON object.
 """
@@ -26,6 +29,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sub.required = True
     _add_serve(sub)
     _add_locate(sub)
+    from services.keypoints.annotate import add_parser as add_annotate
+
+    add_annotate(sub)
 
 
 def _add_serve(sub: argparse._SubParsersAction) -> None:

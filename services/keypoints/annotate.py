@@ -1,0 +1,239 @@
+"""``homer keypoints annotate``: label a dataset's keypose steps with the point a keypoint backend
+names for the episode's prompt.
+
+HoMeR-Cond runs conditioned on the point the keypoint server gives for "point to the <object>".
+That point lies where the backend looks: on the object's surface the cameras see, not at the
+centre a demonstration annotates (the colour backend on the 4 cm cube: on average 1.4 cm toward
+the cameras and 1.9 cm above the centre). A keypose policy conditioned in training on the
+annotated centre follows the point it is given, so at run time its keypose moved 1.1 cm toward
+the cameras. Annotating the demonstrations with the backend the policy will run with lets
+training condition on exactly the points it will see (``KeyposeConfig.cond_point_prompted``).
+
+For every complete episode and every step of its keypose segments, the recorded observation of
+the base cameras (rgb, depth, intrinsics, pose) goes to the backend with the prompt
+(``--prompt``, else the episode's ``prompt`` attr, which ``homer collect`` records), in-process
+(``--backend``) or through a keypoint server (``--server HOST:PORT``, e.g. MolMo on a GPU host).
+The best located 3D point is kept if it lies within ``max_distance_m`` of the segment's
+annotated salient point; a point farther away names another object (one the prompt also fits,
+or a miss) and is stored as NaN, like steps outside keypose segments and steps where the backend
+found nothing. Each episode gets ``keypoints/prompted_point_world`` (T, 3) float64, world (m),
+with the attrs ``prompt``, ``backend``, ``cameras``, ``max_distance_m``, ``located`` and
+``annotated``, written atomically (``homer_policy.data.store.write_annotation``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from clients.keypoint_client import LOCATE_CAMERAS
+from homer_policy.data.readers import PROMPTED_POINT_KEY
+from homer_policy.data.store import DatasetError, Episode, open_dataset, write_annotation
+
+Locator = Callable[[str, dict], "NDArray[np.float64] | None"]
+"""``(prompt, observation) -> point world (3,)`` or ``None`` when the backend found nothing."""
+
+DEFAULT_MAX_DISTANCE_M = 0.10
+ANNOTATION_GROUP, POINT_ARRAY = PROMPTED_POINT_KEY.split("/")
+
+
+@dataclass
+class EpisodeAnnotation:
+    """One episode's prompted points and how many of its keypose steps got one."""
+
+    episode: str
+    prompt: str
+    points_world: NDArray[np.float64]  # (T, 3), NaN where none
+    annotated: int  # keypose steps asked
+    located: int  # of those, with a point within max_distance_m
+    too_far: int  # of those, with a point farther than max_distance_m
+    offsets_m: list[NDArray[np.float64]] = field(default_factory=list)  # point - salient, located steps
+
+
+def keypose_steps(episode: Episode) -> list[tuple[int, int]]:
+    """``(step, keypose row)`` for every step of every keypose segment ``[start, end)``."""
+    table = episode.keyposes()
+    return [
+        (t, k)
+        for k in range(table["start_step"].shape[0])
+        for t in range(int(table["start_step"][k]), int(table["end_step"][k]))
+    ]
+
+
+def recorded_observation(episode: Episode, step: int, cameras: Sequence[str]) -> dict[str, Any]:
+    """The per-camera ``rgb``, ``depth``, ``intrinsics`` and ``world_from_camera`` of ``step``."""
+    missing = [cam for cam in cameras for key in ("rgb", "depth") if episode.get(f"{key}/{cam}") is None]
+    if missing:
+        raise DatasetError(
+            f"episode {episode.name} has no rgb/depth for camera(s) {sorted(set(missing))}; "
+            f"it has {episode.keys()}"
+        )
+    return {
+        "rgb": {cam: np.asarray(episode[f"rgb/{cam}"][step]) for cam in cameras},
+        "depth": {cam: np.asarray(episode[f"depth/{cam}"][step]) for cam in cameras},
+        "intrinsics": {cam: episode.intrinsics(cam, step) for cam in cameras},
+        "world_from_camera": {cam: np.asarray(episode[f"world_from_camera/{cam}"][step]) for cam in cameras},
+    }
+
+
+def annotate_episode(
+    episode: Episode,
+    locate: Locator,
+    prompt: str | None = None,
+    cameras: Sequence[str] = LOCATE_CAMERAS,
+    max_distance_m: float = DEFAULT_MAX_DISTANCE_M,
+) -> EpisodeAnnotation:
+    """Ask ``locate`` at every keypose step of ``episode`` (see the module docstring)."""
+    prompt = prompt or str(episode.attrs.get("prompt") or "")
+    if not prompt:
+        raise DatasetError(f"episode {episode.name} records no prompt; pass one (--prompt 'green cube')")
+    salient = episode.keyposes()["salient_point_world"]
+    points = np.full((episode.num_steps, 3), np.nan)
+    steps = keypose_steps(episode)
+    result = EpisodeAnnotation(episode.name, prompt, points, annotated=len(steps), located=0, too_far=0)
+    for step, k in steps:
+        point = locate(prompt, recorded_observation(episode, step, cameras))
+        if point is None:
+            continue
+        point = np.asarray(point, dtype=np.float64).reshape(3)
+        offset = point - salient[k]
+        if float(np.linalg.norm(offset)) > max_distance_m:
+            result.too_far += 1
+            continue
+        points[step] = point
+        result.located += 1
+        result.offsets_m.append(offset)
+    return result
+
+
+def annotate_dataset(
+    path: str,
+    locate: Locator,
+    backend: str,
+    prompt: str | None = None,
+    cameras: Sequence[str] = LOCATE_CAMERAS,
+    max_distance_m: float = DEFAULT_MAX_DISTANCE_M,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> list[EpisodeAnnotation]:
+    """Annotate every complete episode of the dataset at ``path`` and store the points.
+
+    Episodes that already have prompted points are refused unless ``overwrite`` (before any is
+    written). Returns one :class:`EpisodeAnnotation` per episode.
+    """
+    if not max_distance_m > 0:
+        raise ValueError(f"max_distance_m must be positive, got {max_distance_m}")
+    dataset = open_dataset(path)
+    if not overwrite:
+        done = [ep.name for ep in dataset if ep.get(PROMPTED_POINT_KEY) is not None]
+        if done:
+            raise DatasetError(
+                f"{len(done)} episode(s) of {path} already have prompted points ({done[0]}, ...); "
+                "pass --overwrite to replace them"
+            )
+    from tqdm import tqdm
+
+    results = []
+    for episode in tqdm(list(dataset), desc="annotate", unit="episode", disable=not progress):
+        result = annotate_episode(episode, locate, prompt, cameras, max_distance_m)
+        write_annotation(
+            path,
+            episode.name,
+            ANNOTATION_GROUP,
+            {POINT_ARRAY: result.points_world},
+            {
+                "prompt": result.prompt,
+                "backend": backend,
+                "cameras": list(cameras),
+                "max_distance_m": float(max_distance_m),
+                "annotated": result.annotated,
+                "located": result.located,
+            },
+            overwrite=overwrite,
+        )
+        results.append(result)
+    return results
+
+
+def summary(results: Sequence[EpisodeAnnotation]) -> dict[str, Any]:
+    """Counts, and the mean / std of (prompted point - annotated salient point) in metres."""
+    offsets = np.array([o for r in results for o in r.offsets_m]).reshape(-1, 3)
+    return {
+        "episodes": len(results),
+        "keypose_steps": sum(r.annotated for r in results),
+        "located": sum(r.located for r in results),
+        "too_far": sum(r.too_far for r in results),
+        "offset_mean_m": offsets.mean(axis=0).round(4).tolist() if len(offsets) else None,
+        "offset_std_m": offsets.std(axis=0).round(4).tolist() if len(offsets) else None,
+    }
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    from services.keypoints.cli import BACKEND_CHOICES
+
+    parser = sub.add_parser(
+        "annotate",
+        help="store the keypoint backend's point for every keypose step of a dataset (HoMeR-Cond training)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--data", required=True, help="dataset store directory (written by homer collect)")
+    parser.add_argument(
+        "--backend",
+        choices=[b for b in BACKEND_CHOICES if b != "auto"],
+        default="color",
+        help="backend: in-process, or the one the --server should use (default: %(default)s)",
+    )
+    parser.add_argument("--server", default=None, metavar="HOST:PORT", help="ask this keypoint server instead")
+    parser.add_argument("--prompt", default=None, help="object prompt for every episode (default: each episode's)")
+    parser.add_argument(
+        "--max-distance-m",
+        type=float,
+        default=DEFAULT_MAX_DISTANCE_M,
+        help="points farther from the annotated salient point are stored as missing (default: %(default)s)",
+    )
+    parser.add_argument("--overwrite", action="store_true", help="replace existing prompted points")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+
+    client = None
+    try:
+        if args.server:
+            from clients.keypoint_client import KeypointClient, first_point_world, observation_frames
+
+            client = KeypointClient(args.server)
+
+            def locate(prompt: str, obs: dict) -> NDArray[np.float64] | None:
+                return first_point_world(client.locate(prompt, observation_frames(obs), backend=args.backend).points)
+
+            backend = f"{args.backend} @ {args.server}"
+        else:
+            from clients.evaluate import local_keypoint_locator
+
+            locate = local_keypoint_locator(args.backend)
+            backend = args.backend
+        results = annotate_dataset(
+            args.data, locate, backend, args.prompt, max_distance_m=args.max_distance_m,
+            overwrite=args.overwrite, progress=not args.no_progress,
+        )
+    except (FileNotFoundError, DatasetError, ValueError) as exc:
+        print(f"homer keypoints annotate: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if client is not None:
+            client.close()
+    print(json.dumps({"data": args.data, "backend": backend, **summary(results)}))
+    return 0
