@@ -293,7 +293,7 @@ def _evaluate_in(
         keypose,
         dense,
         AgentConfig(cameras=cameras, execute_steps=execute_steps, start_mode="dense" if args.dense_only else "keypose",
-                    gripper_threshold=args.gripper_threshold),
+                    gripper_threshold=args.gripper_threshold, gripper_latch=args.gripper_latch),
         salient_point_fn=salient_fn,
     )
     if remote is not None:
@@ -370,6 +370,9 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gripper-threshold", type=gripper_threshold_arg, default=AgentConfig.gripper_threshold,
                         help="gripper commands are closed (1) above this predicted value, open (0) below "
                              f"(default {AgentConfig.gripper_threshold}); 'none' sends the predicted value itself")
+    parser.add_argument("--gripper-latch", action=argparse.BooleanOptionalAction, default=AgentConfig.gripper_latch,
+                        help="a closed gripper stays closed until a whole dense chunk predicts open "
+                             "(default: %(default)s; see AgentConfig.gripper_latch)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON instead of a table")
     remote = parser.add_argument_group("remote evaluation through the services")
     remote.add_argument("--remote", action="store_true", help="use the WBC, policy and keypoint servers")

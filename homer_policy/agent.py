@@ -17,7 +17,8 @@ Control flow (one call of :meth:`HybridAgent.act` per 10 Hz control step):
   demonstrations' pace: honouring them made roll-outs that lag the demonstrations (a slower
   lift) terminate before the cube was up.
 - ``terminate`` ends the episode (the agent holds its last command).
-- Gripper commands are binary by default (``AgentConfig.gripper_threshold``).
+- Gripper commands are binary by default (``AgentConfig.gripper_threshold``), and a closed
+  gripper stays closed until a whole dense chunk predicts open (``AgentConfig.gripper_latch``).
 
 Every target goes to the whole-body controller through the environment (or the WBC service).
 The agent itself is numpy-only: the sub-policies are any objects with the ``predict`` methods of
@@ -102,6 +103,12 @@ class AgentConfig:
     # cube episodes with the cpu preset: a denoised 0.3-0.5 half-closed the fingers above the
     # cube; thresholding at 0.5 took the success from 14 to 17 of 20.
     gripper_threshold: float | None = 0.5
+    # With a threshold: once closed, the gripper stays closed through every dense chunk that
+    # predicts "closed" at any of its executed steps, and opens only when a whole executed chunk
+    # predicts open. A chunk predicted while the fingers are still closing sees them open and
+    # starts again from an open command before ramping to closed (0.0, 0.7, 0.8, 0.9): thresholded
+    # step by step, the fingers chattered open and closed on the cube and never held it.
+    gripper_latch: bool = True
 
 
 @dataclass
@@ -138,7 +145,7 @@ class HybridAgent:
         self._goal_gripper = 0.0
         self._goal_next_mode = "dense"
         self._goal_steps = 0
-        self._chunk: list[tuple[NDArray, str]] = []
+        self._chunk: list[tuple[NDArray, str, float]] = []  # (delta, mode after it, gripper command)
         self._commanded: NDArray | None = None
         self._gripper = 0.0
         self.decisions: list[dict] = []
@@ -165,8 +172,18 @@ class HybridAgent:
             modes = ["dense" if m == "keypose" else m for m in modes]
         count, after = chunk_plan(modes, self.config.execute_steps)
         actions = np.asarray(pred.actions, np.float64)[:count]
-        self._chunk = [(action, "dense") for action in actions[:-1]] + [(actions[-1], after)]
+        grippers = self._chunk_gripper_commands(actions[:, 6])
+        next_modes = ["dense"] * (count - 1) + [after]
+        self._chunk = list(zip(actions, next_modes, grippers))
         self.decisions.append({"mode": "dense", "actions": actions.copy(), "modes": modes})
+
+    def _chunk_gripper_commands(self, values: NDArray) -> list[float]:
+        """The gripper command of each executed step of a chunk (see ``AgentConfig.gripper_latch``)."""
+        commands = [self._gripper_command(float(v)) for v in values]
+        cfg = self.config
+        if cfg.gripper_latch and cfg.gripper_threshold is not None and self._gripper == 1.0 and max(commands) == 1.0:
+            return [1.0] * len(commands)
+        return commands
 
     # -- control step --------------------------------------------------------------------------
     def act(self, obs: dict) -> tuple[dict | None, AgentStep]:
@@ -193,11 +210,11 @@ class HybridAgent:
                 decision = not self._chunk
                 if decision:
                     self._decide_dense(obs)
-                delta, next_mode = self._chunk.pop(0)
+                delta, next_mode, gripper = self._chunk.pop(0)
                 base = self._commanded if self._commanded is not None else measured
                 target = apply_delta(base, delta)
                 self._commanded = target
-                self._gripper = self._gripper_command(float(delta[6]))
+                self._gripper = gripper
                 action = {"ee_target_world": target, "gripper": self._gripper}
                 if next_mode != "dense":
                     self._chunk = []

@@ -142,6 +142,14 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(tmp_path, monke
     assert np.linalg.norm(first_point - np.array(red["results"][0]["target_point_world"])) < 0.05
     assert cells["homer/cube"]["results"][0]["salient_points"] == []
 
+    # HoMeR-Cond trained on the colour backend's points, which the benchmark stored in the data first
+    from homer_policy.data.store import open_dataset
+
+    stamp = json.loads((tmp_path / "runs" / "keypose_cond" / gen.STAMP_FILE).read_text())
+    assert stamp["prompted_points"] == "color"
+    assert "prompted_points" not in json.loads((tmp_path / "runs" / "keypose" / gen.STAMP_FILE).read_text())
+    assert {ep.group_attrs("keypoints")["backend"] for ep in open_dataset(tmp_path / "data")} == {"color"}
+
     # PNG: a real, non-blank image
     with Image.open(out / "generalization.png") as image:
         assert image.format == "PNG" and image.size[0] >= 800 and image.size[1] >= 400
@@ -203,3 +211,11 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(tmp_path, monke
     before = (keypose_dir / "model.safetensors").stat().st_mtime_ns
     assert gen.ensure_runs(longer, data, ["keypose"])["keypose"]["step"] == 4
     assert (keypose_dir / "model.safetensors").stat().st_mtime_ns != before
+
+    # data annotated with another keypoint backend than the cells use: refused, points kept
+    from services.keypoints.annotate import annotate_dataset
+
+    annotate_dataset(str(tmp_path / "data"), lambda prompt, obs: None, "oracle", overwrite=True, progress=False)
+    with pytest.raises(gen.BenchmarkError, match="from the 'oracle' keypoint backend"):
+        gen.ensure_runs(longer, data, ["keypose_cond"])
+    assert {ep.group_attrs("keypoints")["backend"] for ep in open_dataset(tmp_path / "data")} == {"oracle"}

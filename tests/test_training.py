@@ -154,9 +154,11 @@ def test_homer_train_cli_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixtur
     write_tiny_store(store)
     common = ["--data", str(store), "--preset", "cpu", "--batch-size", "2", "--threads", "1", "--no-progress"]
     out = tmp_path / "kp"
-    assert homer_main(["train", "keypose", *common, "--out", str(out), "--steps", "2", "--cond", "--num-points", "64"]) == 0
+    assert homer_main(["train", "keypose", *common, "--out", str(out), "--steps", "2", "--cond", "--num-points", "64",
+                       "--no-prompted-points"]) == 0  # the hand-made store has no keypoint annotations
     policy = load_policy(out)
     assert isinstance(policy, KeyposePolicy) and policy.config.conditioned and policy.config.drop_rgb_prob == 0.5
+    assert not policy.config.cond_point_prompted
     cloud = np.random.default_rng(1).random((64, 6), dtype=np.float32)
     prediction = policy.predict(cloud, np.r_[0.5, 0, 0.8, 1, 0, 0, 0, 0], np.array([0.5, 0.5, 0.5]))
     assert prediction.position.shape == (3,) and 0 <= prediction.next_mode <= 2

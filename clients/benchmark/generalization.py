@@ -168,6 +168,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gripper-threshold", type=gripper_threshold_arg, default=AgentConfig.gripper_threshold,
                         help="homer eval's --gripper-threshold for every cell (default "
                              f"{AgentConfig.gripper_threshold}; 'none': continuous gripper commands)")
+    parser.add_argument("--gripper-latch", action=argparse.BooleanOptionalAction, default=AgentConfig.gripper_latch,
+                        help="homer eval's --gripper-latch for every cell (default: %(default)s)")
     reuse = parser.add_mutually_exclusive_group()
     reuse.add_argument("--reuse", dest="reuse", action="store_true", default=True,
                        help="reuse finished checkpoints and cached cells with the same settings, resume interrupted training (default)")
@@ -441,6 +443,7 @@ def cell_key(method: str, variant: str, args: argparse.Namespace, data: DataInfo
         "keypoint_backend": args.keypoint_backend if m.conditioned and args.salient_point == "keypoints" else "",
         "remote": bool(args.remote),
         "gripper_threshold": args.gripper_threshold,
+        "gripper_latch": args.gripper_latch,
         "checkpoints": {run: runs[run]["sha256"] for run in _policy_runs(m, args.remote)},
     }
 
@@ -465,6 +468,7 @@ def eval_namespace(method: Method, variant: Variant, args: argparse.Namespace, d
     if args.max_steps is not None:
         argv += ["--max-steps", str(args.max_steps)]
     argv += ["--gripper-threshold", "none" if args.gripper_threshold is None else repr(args.gripper_threshold)]
+    argv += ["--gripper-latch" if args.gripper_latch else "--no-gripper-latch"]
     if method.keypose_run is None:
         argv += ["--dense-only"]
     else:
