@@ -234,9 +234,10 @@ def keypose_preset(name: str, conditioned: bool = False, augmentations: bool = T
 
     HoMeR-Cond's augmentations: the paper's RGB drop and distractor clusters (each with
     probability 0.5) in both presets; ``cpu`` adds the hue rotation of conditioned samples
-    (``cond_hue_rotation_prob`` 0.5) and a conditioning point like a keypoint model's: one of
-    the object's own cloud points within 3 cm of the annotation (``cond_point_surface_m``) plus
-    5 mm of noise (``cond_point_noise_m``). Measured on 20 held-out scenes each, mean x-y distance of
+    (``cond_hue_rotation_prob`` 0.5) and the conditioning point a keypoint model gives: the
+    dataset's prompted point of the sample's step (``cond_point_prompted``, stored by ``homer
+    keypoints annotate``), else one of the object's own cloud points within 3 cm of the
+    annotation (``cond_point_surface_m``), plus 5 mm of noise (``cond_point_noise_m``). Measured on 20 held-out scenes each, mean x-y distance of
     the predicted keypose from the named cube's centre: the first cpu HoMeR-Cond (neither)
     given the red cube's true centre, 4.4 cm (the offsets it predicts from red points it never
     saw are off); with the hue rotation 3.1 cm. With the hue rotation, on the green cube: 2.1 cm
@@ -249,7 +250,12 @@ def keypose_preset(name: str, conditioned: bool = False, augmentations: bool = T
     size 13, distractors 18, red 18 of 20. The keypose still follows the given point: with the
     colour backend's point (1.4 cm toward the cameras and 1.9 cm above the cube's centre on
     average) its x is 3.0 cm short of the centre, with the true centre 1.9 cm (the
-    demonstrations' pre-grasps: 1.9 cm), as for the preset before and for NoAugs.
+    demonstrations' pre-grasps: 1.9 cm), as for the preset before and for NoAugs. Trained on
+    the colour backend's own points instead (``cond_point_prompted``; the 20 demonstrations'
+    343 keypose steps: 340 located, on average 1.2 cm toward the cameras and 1.9 cm above the
+    annotation), it lands 2.3 cm short given that backend's point, and with the same dense
+    policy and gripper commands the benchmark gave cube 19, size 12, distractors 20, red 16 of
+    20 (the surface-point preset: 14, 13, 18, 18).
     """
     _check_preset(name)
     config = KeyposeConfig() if name == "paper" else KeyposeConfig(
