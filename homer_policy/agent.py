@@ -58,7 +58,8 @@ class KeyposePredictor(Protocol):
 
 class DensePredictor(Protocol):
     def predict(self, images: NDArray, proprio: NDArray) -> Any:
-        """Returns an object with ``actions`` (H, 7) and ``modes`` (H,)."""
+        """Returns an object with ``actions`` (H, 7) and ``modes`` (H,), and optionally
+        ``delta_quaternions`` (H, 4): the rotations of the deltas as quaternions (see ``apply_delta``)."""
 
 
 def proprio_from_obs(obs: dict) -> NDArray[np.float32]:
@@ -82,11 +83,19 @@ def chunk_plan(modes: Sequence[str], execute_steps: int) -> tuple[int, str]:
     return min(execute_steps, len(modes)), "dense"
 
 
-def apply_delta(target_world: NDArray, delta: NDArray) -> NDArray[np.float64]:
-    """Compose a world-frame delta (dp (3,), rotation vector (3,)) onto a pose (7,)."""
+def apply_delta(target_world: NDArray, delta: NDArray, delta_quaternion: NDArray | None = None) -> NDArray[np.float64]:
+    """Compose a world-frame delta (dp (3,), rotation vector (3,)) onto a pose (7,).
+
+    ``delta_quaternion`` (4,) w x y z: the same rotation as a quaternion, where the caller has
+    it as such (a remote dense chunk travels as quaternions); by default
+    ``quat_from_rotvec(delta[3:6])``. Composing the quaternion the server computed, rather than
+    one recomputed from the rotation vector it decodes to, keeps a remote roll-out bit-identical
+    to the in-process one.
+    """
+    rotation = quat_from_rotvec(delta[3:6]) if delta_quaternion is None else np.asarray(delta_quaternion, np.float64)
     out = np.empty(7)
     out[:3] = target_world[:3] + delta[:3]
-    out[3:] = quat_normalize(quat_multiply(quat_from_rotvec(delta[3:6]), target_world[3:]))
+    out[3:] = quat_normalize(quat_multiply(rotation, target_world[3:]))
     return out
 
 
@@ -145,7 +154,8 @@ class HybridAgent:
         self._goal_gripper = 0.0
         self._goal_next_mode = "dense"
         self._goal_steps = 0
-        self._chunk: list[tuple[NDArray, str, float]] = []  # (delta, mode after it, gripper command)
+        # (delta (7,), its rotation as a quaternion, the mode after it, the gripper command)
+        self._chunk: list[tuple[NDArray, NDArray, str, float]] = []
         self._commanded: NDArray | None = None
         self._gripper = 0.0
         self.decisions: list[dict] = []
@@ -172,9 +182,11 @@ class HybridAgent:
             modes = ["dense" if m == "keypose" else m for m in modes]
         count, after = chunk_plan(modes, self.config.execute_steps)
         actions = np.asarray(pred.actions, np.float64)[:count]
+        sent = getattr(pred, "delta_quaternions", None)  # a remote chunk's rotations, as the server made them
+        rotations = np.asarray(sent, np.float64)[:count] if sent is not None else [quat_from_rotvec(a[3:6]) for a in actions]
         grippers = self._chunk_gripper_commands(actions[:, 6])
         next_modes = ["dense"] * (count - 1) + [after]
-        self._chunk = list(zip(actions, next_modes, grippers))
+        self._chunk = list(zip(actions, rotations, next_modes, grippers))
         self.decisions.append({"mode": "dense", "actions": actions.copy(), "modes": modes})
 
     def _chunk_gripper_commands(self, values: NDArray) -> list[float]:
@@ -210,9 +222,9 @@ class HybridAgent:
                 decision = not self._chunk
                 if decision:
                     self._decide_dense(obs)
-                delta, next_mode, gripper = self._chunk.pop(0)
+                delta, rotation, next_mode, gripper = self._chunk.pop(0)
                 base = self._commanded if self._commanded is not None else measured
-                target = apply_delta(base, delta)
+                target = apply_delta(base, delta, rotation)
                 self._commanded = target
                 self._gripper = gripper
                 action = {"ee_target_world": target, "gripper": self._gripper}
@@ -234,7 +246,7 @@ class HybridAgent:
         """
         if self.done or self.mode != "dense" or not self._chunk or self._commanded is None:
             return None
-        return apply_delta(self._commanded, self._chunk[0][0])
+        return apply_delta(self._commanded, self._chunk[0][0], self._chunk[0][1])
 
     def _gripper_command(self, value: float) -> float:
         threshold = self.config.gripper_threshold

@@ -212,3 +212,18 @@ def test_upcoming_target_is_the_next_target_exactly_inside_a_dense_chunk() -> No
         pose = action["ee_target_world"] + np.concatenate([rng.normal(0, 0.003, 3), [0, 0, 0, 0]])
     assert modes.count("dense") == 5  # 4, then 1 before terminate
     assert announced == ["dense"] * 3  # the 2nd..4th actions of the first chunk; decisions are not known ahead
+
+
+def test_dense_deltas_compose_the_quaternions_a_remote_chunk_sent() -> None:
+    """A remote chunk's rotations arrive as quaternions; the agent composes those, not ones
+    recomputed from the rotation vectors they decode to (which can differ in the last bit)."""
+    start = np.concatenate([[0.5, 0.0, 0.3], DOWN])
+    chunk = np.zeros((4, 7))
+    chunk[:, 5] = 0.1  # yaw 0.1 rad per step as rotation vectors ...
+    sent = np.tile(yaw_to_quat(0.2), (4, 1))  # ... but the quaternions say 0.2 rad: they win
+    dense = ScriptedDense([SimpleNamespace(actions=chunk, modes=np.ones(4, int), delta_quaternions=sent)])
+    agent = HybridAgent(None, dense, AgentConfig(start_mode="dense", execute_steps=4))
+    action, _ = agent.act(make_obs(start))
+    np.testing.assert_allclose(action["ee_target_world"], apply_delta(start, chunk[0], sent[0]))
+    assert not np.allclose(action["ee_target_world"], apply_delta(start, chunk[0]))
+    np.testing.assert_array_equal(agent.upcoming_target(), apply_delta(action["ee_target_world"], chunk[1], sent[1]))
