@@ -6,8 +6,9 @@ offers exactly the hooks the in-process evaluation uses:
 
 - ``wbc_factory(model, wbc_config)``: a controller for ``HomerEnv`` whose ``solve`` is a
   ``Solve`` call, so the simulator's joint commands come from the WBC service; with
-  ``solve_ahead_with(agent.upcoming_target)`` it sends a dense chunk's next ``Solve`` while the
-  simulator runs the current step (:class:`RemoteController`, ``homer eval --solve-ahead``);
+  ``solve_ahead_with(agent.upcoming_target)`` it sends the next ``Solve`` before the step that
+  needs it, whenever its target is already known: inside a dense chunk, and on a keypose's way
+  once the physics has stepped (:class:`RemoteController`, ``homer eval --solve-ahead``);
 - ``keypose`` / ``dense``: the agent's sub-policies as policy-server calls;
 - ``locate(prompt, obs)``: a salient point from the keypoint server;
 - ``reset(prompt, seed)``: a fresh policy-server session per episode, seeded like the
@@ -58,21 +59,25 @@ class RemoteController:
 
     Solving ahead: the simulator starts each IK solve from the previous joint command, so once
     a solve has answered, the next one is known whenever the next end-effector target is --
-    ``upcoming_target()`` (the agent's :meth:`~homer_policy.agent.HybridAgent.upcoming_target`,
-    known inside a dense chunk). Then that solve is sent at once (``WbcClient.solve_ahead``) and
-    runs on the WBC server while this side steps the physics and renders; the next ``solve``
-    whose start joints, target and mode are exactly the ones sent takes its answer, any other
-    drops it and calls as usual. The answers are the ones a call at that moment would get: the
-    same request to a stateless service.
+    ``upcoming_target(measured_pose)`` (the agent's
+    :meth:`~homer_policy.agent.HybridAgent.upcoming_target`). Inside a dense chunk it is known
+    at once: that solve is sent (``WbcClient.solve_ahead``) as soon as the current one answers
+    and runs on the WBC server while this side steps the physics and renders. On a keypose's
+    way it is known once the physics has stepped (``after_physics``, which ``HomerEnv`` calls
+    with the measured end-effector pose): it is sent then, while the cameras render. The next
+    ``solve`` whose start joints, target and mode are exactly the ones sent takes its answer,
+    any other drops it and calls as usual. The answers are the ones a call at that moment
+    would get: the same request to a stateless service.
     """
 
     def __init__(
-        self, client: WbcClient, dt: float, upcoming_target: Callable[[], NDArray | None] | None = None
+        self, client: WbcClient, dt: float, upcoming_target: Callable[[NDArray | None], NDArray | None] | None = None
     ) -> None:
         self.client = client
         self.dt = dt
         self.upcoming_target = upcoming_target
         self._ahead: tuple[tuple[bytes, bytes, str], PendingSolve] | None = None
+        self._last: tuple[NDArray, str] | None = None  # the last answer's joint command and its mode
         self.solved_ahead = 0  # solves answered by a call sent ahead (for benchmarks and tests)
 
     def solve(self, q: NDArray, target_pose: tuple[NDArray, NDArray], mode: str = "whole_body") -> Any:
@@ -86,13 +91,22 @@ class RemoteController:
             if ahead is not None:
                 ahead[1].cancel()
             result = self.client.solve(q, position, quaternion, mode)
-        self._send_next(result.q_command, mode)
+        self._last = (np.asarray(result.q_command, np.float64), mode)
+        self._send_next(None)
         return result
 
-    def _send_next(self, q_command: NDArray, mode: str) -> None:
-        target = self.upcoming_target() if self.upcoming_target is not None else None
+    def after_physics(self, ee_pose_world: NDArray) -> None:
+        """The physics has stepped to ``ee_pose_world``: send the next solve if that fixes its target."""
+        if self._ahead is None:
+            self._send_next(ee_pose_world)
+
+    def _send_next(self, measured_pose: NDArray | None) -> None:
+        if self.upcoming_target is None or self._last is None:
+            return
+        target = self.upcoming_target(measured_pose)
         if target is None:
             return
+        q_command, mode = self._last
         target = np.asarray(target, np.float64)
         pending = self.client.solve_ahead(q_command, target[:3], target[3:], mode)
         self._ahead = (_solve_key(q_command, target, mode), pending)
@@ -116,7 +130,7 @@ class RemoteStack:
     keypoints: KeypointClient | None
     keypoint_backend: str = ""
     image_format: str = "png"  # how locate() sends frames (the policy client has its own)
-    upcoming_target: Callable[[], NDArray | None] | None = None  # see solve_ahead_with
+    upcoming_target: Callable[[NDArray | None], NDArray | None] | None = None  # see solve_ahead_with
     controller: RemoteController | None = None  # the WBC controller of the current scene
 
     @classmethod
@@ -162,13 +176,13 @@ class RemoteStack:
         self.controller = RemoteController(self.wbc, self._wbc_info.dt, self._upcoming_target)
         return self.controller
 
-    def solve_ahead_with(self, upcoming_target: Callable[[], NDArray | None] | None) -> None:
-        """Let the WBC controller send each next ``Solve`` early when ``upcoming_target()`` knows
-        its target (``HybridAgent.upcoming_target``; see :class:`RemoteController`); None stops it."""
+    def solve_ahead_with(self, upcoming_target: Callable[[NDArray | None], NDArray | None] | None) -> None:
+        """Let the WBC controller send each next ``Solve`` early when ``upcoming_target(measured_pose)``
+        knows its target (``HybridAgent.upcoming_target``; see :class:`RemoteController`); None stops it."""
         self.upcoming_target = upcoming_target
 
-    def _upcoming_target(self) -> NDArray | None:
-        return self.upcoming_target() if self.upcoming_target is not None else None
+    def _upcoming_target(self, measured_pose: NDArray | None) -> NDArray | None:
+        return self.upcoming_target(measured_pose) if self.upcoming_target is not None else None
 
     @property
     def keypose(self) -> RemoteKeypose:

@@ -235,18 +235,32 @@ class HybridAgent:
             self.done = True
         raise RuntimeError("agent mode switching did not settle")  # pragma: no cover
 
-    def upcoming_target(self) -> NDArray[np.float64] | None:
-        """The end-effector target (7,) the next :meth:`act` will return whatever it observes, or None.
+    def upcoming_target(self, measured_pose: NDArray | None = None) -> NDArray[np.float64] | None:
+        """The end-effector target (7,) the next :meth:`act` will return, where it is already known.
 
-        Known in advance only in the middle of a dense chunk: the next target is the next delta
-        composed on the commanded target (``apply_delta``, the same arithmetic as :meth:`act`),
-        independent of the next observation. A keypose step interpolates from the *measured*
-        pose, and a new decision needs the next observation, so both give None. A remote WBC
-        client uses this to send the next ``Solve`` while the current step is still running.
+        - Inside a dense chunk: the next delta composed on the commanded target (``apply_delta``,
+          the same arithmetic as :meth:`act`), independent of the next observation.
+        - On a keypose's way, given ``measured_pose`` -- the end effector's pose the next
+          observation will report: the next interpolation step from it, unless that pose reaches
+          the keypose or the step budget is spent (then the next call switches mode).
+
+        Otherwise (a new decision needs the next observation, or the episode ended) None. A
+        remote WBC client uses this to send the next ``Solve`` before the step that needs it:
+        inside a chunk as soon as the current solve answers, on a keypose's way as soon as the
+        physics has stepped, while the cameras render.
         """
-        if self.done or self.mode != "dense" or not self._chunk or self._commanded is None:
+        if self.done:
             return None
-        return apply_delta(self._commanded, self._chunk[0][0], self._chunk[0][1])
+        if self.mode == "dense":
+            if not self._chunk or self._commanded is None:
+                return None
+            return apply_delta(self._commanded, self._chunk[0][0], self._chunk[0][1])
+        if self.mode == "keypose" and self._goal is not None and measured_pose is not None:
+            measured = np.asarray(measured_pose, np.float64)
+            if keypose_reached(measured, self._goal) or self._goal_steps >= self.config.max_keypose_steps:
+                return None
+            return interpolation_step(measured, self._goal)
+        return None
 
     def _gripper_command(self, value: float) -> float:
         threshold = self.config.gripper_threshold

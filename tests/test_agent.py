@@ -214,6 +214,28 @@ def test_upcoming_target_is_the_next_target_exactly_inside_a_dense_chunk() -> No
     assert announced == ["dense"] * 3  # the 2nd..4th actions of the first chunk; decisions are not known ahead
 
 
+def test_upcoming_target_on_a_keypose_s_way_follows_the_measured_pose() -> None:
+    """Given the pose the next observation reports, ``upcoming_target`` is bit-for-bit the next
+    keypose interpolation step; None where the next step reaches the keypose (a mode switch)."""
+    start = np.concatenate([[0.1, 0.0, 0.5], DOWN])
+    keypose = ScriptedKeypose([SimpleNamespace(position=[0.5, 0.1, 0.3], quaternion=DOWN, gripper=0.0, next_mode=2)])
+    agent = HybridAgent(keypose, None, AgentConfig())
+    rng = np.random.default_rng(1)
+    pose, announced = start.copy(), 0
+    action, _ = agent.act(make_obs(pose))
+    assert agent.upcoming_target() is None  # no measured pose: not known yet
+    for _ in range(20):
+        pose = action["ee_target_world"] + np.concatenate([rng.normal(0, 0.002, 3), [0, 0, 0, 0]])  # tracking error
+        expected = agent.upcoming_target(pose)
+        action, step = agent.act(make_obs(pose))
+        if action is None:
+            assert expected is None
+            break
+        np.testing.assert_array_equal(expected, action["ee_target_world"])
+        announced += 1
+    assert action is None and announced >= 4
+
+
 def test_dense_deltas_compose_the_quaternions_a_remote_chunk_sent() -> None:
     """A remote chunk's rotations arrive as quaternions; the agent composes those, not ones
     recomputed from the rotation vectors they decode to (which can differ in the last bit)."""

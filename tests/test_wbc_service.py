@@ -422,7 +422,7 @@ def test_remote_controller_solves_ahead_with_the_answers_of_plain_calls(server, 
     targets = [np.concatenate([position + [0.02 * k, 0.01 * k, 0.0], quaternion]) for k in range(1, 6)]
     upcoming: list[np.ndarray | None] = []
     with WbcClient(server.address) as client:
-        remote = RemoteController(client, dt=0.1, upcoming_target=lambda: upcoming[0] if upcoming else None)
+        remote = RemoteController(client, dt=0.1, upcoming_target=lambda measured: upcoming[0] if upcoming else None)
         q = np.asarray(controller.retract_q, dtype=float)
         plain_q = q.copy()
         for k, target in enumerate(targets):
@@ -438,6 +438,35 @@ def test_remote_controller_solves_ahead_with_the_answers_of_plain_calls(server, 
         other = remote.solve(q + 0.01, (targets[0][:3], targets[0][3:]))
         np.testing.assert_array_equal(other.q_command, client.solve(q + 0.01, targets[0][:3], targets[0][3:]).q_command)
         assert remote.solved_ahead == len(targets) - 1
+        remote.close()
+
+
+def test_remote_controller_solves_ahead_once_the_physics_has_stepped(server, controller) -> None:
+    """On a keypose's way the next target depends on the measured pose: the solve goes out when
+    ``HomerEnv`` reports it (``after_physics``), and answers the step that asks for it."""
+    from clients.remote import RemoteController
+
+    position, quaternion = _ee_start(controller)
+    goal = np.concatenate([position + [0.3, 0.0, -0.1], quaternion])
+    asked: list[np.ndarray | None] = []
+
+    def upcoming(measured):
+        asked.append(measured)
+        return None if measured is None else np.concatenate([measured[:3] + 0.5 * (goal[:3] - measured[:3]), goal[3:]])
+
+    with WbcClient(server.address) as client:
+        remote = RemoteController(client, dt=0.1, upcoming_target=upcoming)
+        q = np.asarray(controller.retract_q, dtype=float)
+        measured = np.concatenate([position, quaternion])
+        for _ in range(4):
+            target = upcoming(measured)
+            answer = remote.solve(q, (target[:3], target[3:]))
+            np.testing.assert_array_equal(answer.q_command, client.solve(q, target[:3], target[3:]).q_command)
+            q = answer.q_command
+            measured = np.concatenate([measured[:3] + 0.3 * (target[:3] - measured[:3]), quaternion])  # "physics"
+            remote.after_physics(measured)
+        assert remote.solved_ahead == 3  # every step but the first
+        assert sum(m is None for m in asked) == 4  # after each answer it asked first, without a measured pose
         remote.close()
 
 
@@ -461,7 +490,7 @@ def test_a_solve_sent_ahead_to_a_server_that_dies_fails_like_a_call(model, free_
     target = np.concatenate([position + [0.05, 0.0, 0.0], quaternion])
     with WbcClient(f"127.0.0.1:{free_port}", timeout_s=0.5, retry_deadline_s=1.0) as client:
         # The first step's answer comes at once; the solve it sends ahead is still being solved ...
-        remote = RemoteController(client, dt=0.1, upcoming_target=lambda: (slow.set(), target)[1])
+        remote = RemoteController(client, dt=0.1, upcoming_target=lambda measured: (slow.set(), target)[1])
         first = remote.solve(np.asarray(reference.retract_q, float), (target[:3], target[3:]))
         running.stop(grace=None)  # ... when the server goes away
         began = time.monotonic()

@@ -170,7 +170,11 @@ class HomerEnv:
     ) -> None:
         """``wbc_factory(model, wbc_config)`` builds the controller for each compiled scene; the
         default is the in-process :class:`WholeBodyController`. Anything with the same ``solve``
-        (for example a client of the WBC service) can stand in, as ``homer eval --remote`` does."""
+        (for example a client of the WBC service) can stand in, as ``homer eval --remote`` does.
+        A controller with an ``after_physics(ee_pose_world)`` method has it called in each
+        ``step`` once the physics has stepped, before the cameras render, with the end
+        effector's pose exactly as the step's observation reports it (the remote controller
+        sends the next keypose step's ``Solve`` then)."""
         self.task: Task = _resolve_task(task, task_options)
         self.config = config if config is not None else EnvConfig()
         self._wbc_factory = wbc_factory or WholeBodyController
@@ -237,6 +241,9 @@ class HomerEnv:
         # so the observation (poses, images) is of the final qpos. The state itself is unchanged.
         mujoco.mj_forward(model, data)
         self.step_count += 1
+        after_physics_hook = getattr(self.wbc, "after_physics", None)
+        if after_physics_hook is not None:
+            after_physics_hook(_pose_array(self._world_from_ee()))
         after_physics = time.perf_counter()
         success = bool(self.task.success(model, data))
         done = success or self.step_count >= self.task.max_steps
