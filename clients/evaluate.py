@@ -385,8 +385,9 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     remote.add_argument("--retry-deadline-s", type=float, default=10.0,
                         help="keep retrying a service that is down for this long before the episode fails, s (default 10)")
     remote.add_argument("--solve-ahead", action=argparse.BooleanOptionalAction, default=True,
-                        help="inside a dense chunk, send the next step's Solve while this step runs "
-                        "(same answers, the round trip hidden behind the simulation; default on)")
+                        help="send the next step's Solve as soon as its target is known (inside a dense chunk, "
+                        "and on a keypose's way once the physics has stepped) while the simulation runs "
+                        "(same answers, the round trip hidden behind it; default on)")
     remote.add_argument("--lost-session", choices=("reset", "raise"), default="reset",
                         help="a restarted policy server lost the episode's session: reset it with the same seed "
                              "and carry on (default), or end the episode with the error")

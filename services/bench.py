@@ -35,9 +35,10 @@ is cheap, so that the numbers are about the plumbing -- and prints one JSON obje
   ``homer.channel.CallStats`` interceptor), ``server_compute_ms_per_step`` (what the servers
   report -- work the in-process run does too, plus the servers' request decoding) and
   ``transport_and_handling_ms_per_step`` (call - compute). The remote run solves ahead as
-  ``homer eval --remote`` does by default (``clients.remote.RemoteController``: inside a dense
-  chunk the next ``Solve`` is sent while the simulator runs the current step; ``--no-solve-ahead``
-  measures without it);
+  ``homer eval --remote`` does by default (``clients.remote.RemoteController``: the next
+  ``Solve`` is sent as soon as its target is known -- inside a dense chunk when the current solve
+  answers, on a keypose's way when the physics has stepped -- and runs while the simulator
+  steps and renders; ``--no-solve-ahead`` measures without it);
   ``solved_ahead_per_step`` is the share of steps whose solve was answered that way, and their
   client-side time is the wait for it. ``estimated_added_ms_per_step`` =
   client side - server compute, an estimate of the added time that does not depend on the
@@ -100,7 +101,7 @@ def register_bench(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument(
         "--solve-ahead", action=argparse.BooleanOptionalAction, default=True,
-        help="the remote control loop sends a dense chunk's next Solve during the current step, as homer eval "
+        help="the remote control loop sends each next Solve as soon as its target is known, as homer eval "
         "--remote does (default on; --no-solve-ahead measures one call per step on the critical path)",
     )
     parser.add_argument("--skip-loop", action="store_true", help="only the per-call measurements")
