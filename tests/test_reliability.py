@@ -146,8 +146,9 @@ class Restartable(AbstractContextManager):
 
 def kill_at_call(monkeypatch: pytest.MonkeyPatch, owner: type, method: str, n: int, action: Callable[[], None]) -> dict:
     """Run ``action`` (kill, restart ...) just before the ``n``-th call of ``owner.method``; the
-    returned dict gets ``killed_at`` (monotonic s), ``call_s`` (that call's duration) and
-    ``failed_at`` (when a call of the method raised ``ServiceError`` first)."""
+    returned dict gets ``killed_at`` (monotonic s), ``call_s`` (that call's duration),
+    ``slowest_s`` (the longest call from the ``n``-th on) and ``failed_at`` (when a call of the
+    method raised ``ServiceError`` first)."""
     original = getattr(owner, method)
     calls = itertools.count(1)
     record: dict = {}
@@ -166,6 +167,8 @@ def kill_at_call(monkeypatch: pytest.MonkeyPatch, owner: type, method: str, n: i
         finally:
             if number == n:
                 record["call_s"] = time.monotonic() - started
+            if number >= n:
+                record["slowest_s"] = max(record.get("slowest_s", 0.0), time.monotonic() - started)
 
     monkeypatch.setattr(owner, method, wrapper)
     return record
@@ -366,7 +369,9 @@ def test_killed_wbc_restarted_within_the_deadline_the_episode_continues(
         restarts[0].join()
     result = summary.results[0]
     assert not result.error
-    assert record["call_s"] > 0.3  # the solve after the kill waited for the restarted server
+    # A solve after the kill waited for the restarted server. (Not necessarily the first: that
+    # step's solve may have been sent ahead and answered before the kill.)
+    assert record["slowest_s"] > 0.3
     # the WBC is stateless: the interrupted episode is the uninterrupted one
     assert (result.steps, result.decisions, result.salient_points) == (expected.steps, expected.decisions, expected.salient_points)
     assert result.final_ee_pose_world == pytest.approx(expected.final_ee_pose_world, abs=1e-9)
