@@ -50,11 +50,12 @@ def test_remote_evaluation_matches_in_process(tmp_path) -> None:
             "--remote", "--token", "e2e-token", "--wbc", services.address("wbc"),
             "--policy-server", services.address("policy"), "--keypoints", services.address("keypoints"),
         ]
-        remote, _ = _remote(eval_args(*common, *connection))
-        # The tiny dense policy hands back to keypose after one action, so chunks run long only
-        # in dense-only mode: there the next Solve goes out while the current step runs.
+        # On a keypose's way the next Solve goes out once the physics has stepped ...
+        remote, solved_ahead_hybrid = _remote(eval_args(*common, *connection))
+        # ... and inside a dense chunk once the current one answers. The tiny dense policy hands
+        # back to keypose after one action, so chunks run long only in dense-only mode.
         remote_dense, solved_ahead = _remote(eval_args(*dense_only, *connection))
-    assert solved_ahead > 0
+    assert solved_ahead > 0 and solved_ahead_hybrid > 0
     assert local_dense.results[0].final_ee_pose_world == pytest.approx(remote_dense.results[0].final_ee_pose_world, abs=1e-9)
     assert local_dense.results[0].steps == remote_dense.results[0].steps == 20
     assert len(local.results) == len(remote.results) == 2
