@@ -371,7 +371,7 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
                         help="gripper commands are closed (1) above this predicted value, open (0) below "
                              f"(default {AgentConfig.gripper_threshold}); 'none' sends the predicted value itself")
     parser.add_argument("--gripper-latch", action=argparse.BooleanOptionalAction, default=AgentConfig.gripper_latch,
-                        help="a closed gripper stays closed until a whole dense chunk predicts open "
+                        help="a closed gripper stays closed through dense chunks that end closed "
                              "(default: %(default)s; see AgentConfig.gripper_latch)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON instead of a table")
     remote = parser.add_argument_group("remote evaluation through the services")

@@ -18,7 +18,7 @@ Control flow (one call of :meth:`HybridAgent.act` per 10 Hz control step):
   lift) terminate before the cube was up.
 - ``terminate`` ends the episode (the agent holds its last command).
 - Gripper commands are binary by default (``AgentConfig.gripper_threshold``), and a closed
-  gripper stays closed until a whole dense chunk predicts open (``AgentConfig.gripper_latch``).
+  gripper stays closed through dense chunks that end closed (``AgentConfig.gripper_latch``).
 
 Every target goes to the whole-body controller through the environment (or the WBC service).
 The agent itself is numpy-only: the sub-policies are any objects with the ``predict`` methods of
@@ -112,11 +112,11 @@ class AgentConfig:
     # cube episodes with the cpu preset: a denoised 0.3-0.5 half-closed the fingers above the
     # cube; thresholding at 0.5 took the success from 14 to 17 of 20.
     gripper_threshold: float | None = 0.5
-    # With a threshold: once closed, the gripper stays closed through every dense chunk that
-    # predicts "closed" at any of its executed steps, and opens only when a whole executed chunk
-    # predicts open. A chunk predicted while the fingers are still closing sees them open and
-    # starts again from an open command before ramping to closed (0.0, 0.7, 0.8, 0.9): thresholded
-    # step by step, the fingers chattered open and closed on the cube and never held it.
+    # With a threshold: once closed, the gripper stays closed through every dense chunk whose
+    # last executed step predicts "closed"; a chunk that ends open is executed as predicted (a
+    # release). A chunk predicted while the fingers are still closing sees them open and starts
+    # again from an open command before ramping to closed (0.0, 0.7, 0.8, 0.9): thresholded step
+    # by step, the fingers chattered open and closed on the cube and never held it.
     gripper_latch: bool = True
 
 
@@ -193,7 +193,7 @@ class HybridAgent:
         """The gripper command of each executed step of a chunk (see ``AgentConfig.gripper_latch``)."""
         commands = [self._gripper_command(float(v)) for v in values]
         cfg = self.config
-        if cfg.gripper_latch and cfg.gripper_threshold is not None and self._gripper == 1.0 and max(commands) == 1.0:
+        if cfg.gripper_latch and cfg.gripper_threshold is not None and self._gripper == 1.0 and commands[-1] == 1.0:
             return [1.0] * len(commands)
         return commands
 

@@ -167,22 +167,24 @@ def test_gripper_commands_are_thresholded_unless_asked_otherwise(threshold, expe
 
 
 @pytest.mark.parametrize("latch", [True, False])
-def test_a_closed_gripper_stays_closed_until_a_whole_chunk_predicts_open(latch) -> None:
+def test_a_closed_gripper_stays_closed_through_chunks_that_end_closed(latch) -> None:
     """Chunks predicted while the fingers close start again from "open" before ramping to closed;
-    latched, the command stays closed through them and opens only on an all-open chunk."""
+    latched, the command stays closed through them. A chunk that ends open is a release and runs
+    as predicted, latched or not."""
     start = np.concatenate([[0.5, 0.0, 0.3], DOWN])
     chunks = []
-    for values in ([0.0, 0.7, 0.9, 0.95], [0.02, 0.6, 0.9, 0.9], [0.1, 0.3, 0.2, 0.6], [0.1, 0.2, 0.1, 0.0],
-                   [0.0, 0.0, 0.8, 0.9]):
+    for values in ([0.0, 0.7, 0.9, 0.95], [0.02, 0.6, 0.9, 0.9], [0.1, 0.3, 0.2, 0.6], [0.9, 0.8, 0.2, 0.1],
+                   [0.1, 0.2, 0.1, 0.0], [0.0, 0.0, 0.8, 0.9]):
         chunk = np.zeros((16, 7))
         chunk[:4, 6] = values
         chunks.append(SimpleNamespace(actions=chunk, modes=np.ones(16, int)))
     agent = HybridAgent(None, ScriptedDense(chunks), AgentConfig(start_mode="dense", execute_steps=4, gripper_latch=latch))
-    grippers = [g for _, _, g in run(agent, start, 20)]
+    grippers = [g for _, _, g in run(agent, start, 24)]
+    release = [1, 1, 0, 0]
     if latch:
-        assert grippers == [0, 1, 1, 1] + [1] * 4 + [1] * 4 + [0] * 4 + [0, 0, 1, 1]
+        assert grippers == [0, 1, 1, 1] + [1] * 4 + [1] * 4 + release + [0] * 4 + [0, 0, 1, 1]
     else:
-        assert grippers == [0, 1, 1, 1] + [0, 1, 1, 1] + [0, 0, 0, 1] + [0] * 4 + [0, 0, 1, 1]
+        assert grippers == [0, 1, 1, 1] + [0, 1, 1, 1] + [0, 0, 0, 1] + release + [0] * 4 + [0, 0, 1, 1]
 
 
 def test_upcoming_target_is_the_next_target_exactly_inside_a_dense_chunk() -> None:
