@@ -108,7 +108,8 @@ def test_a_keypoint_server_gives_the_in_process_points(data, tmp_path) -> None:
     for a, b in zip(open_dataset(local), open_dataset(data)):
         # PNG is lossless and depth travels as float32: the same pixels, the same points
         np.testing.assert_allclose(a[PROMPTED_POINT_KEY][:], b[PROMPTED_POINT_KEY][:], rtol=0, atol=1e-9)
-    assert open_dataset(data).episode(0).group_attrs("keypoints")["backend"] == f"color @ {running.address}"
+    attrs = open_dataset(data).episode(0).group_attrs("keypoints")
+    assert attrs["backend"] == "color" and attrs["server"] == running.address
 
 
 def test_points_far_from_the_annotation_and_misses_are_stored_as_missing(data) -> None:
@@ -175,3 +176,44 @@ def test_cond_training_conditions_on_the_prompted_point(data, capsys) -> None:
     distance_m = torch.linalg.norm(fallback.offset_point - fallback.salient_point, dim=-1) * task.normalizer.scale_m
     assert float(distance_m.max()) <= cfg.cond_point_surface_m + 1e-5
     assert not torch.allclose(fallback.offset_point, batch.offset_point)
+
+
+def test_a_failed_replacement_keeps_the_old_group_and_stale_folders_are_swept(data, monkeypatch) -> None:
+    import homer_policy.data.store as store
+
+    name = open_dataset(data).episodes[0]
+    write_annotation(data, name, "keypoints", {"a": np.arange(3.0)})
+    stale = data / "episodes" / ".incomplete-killedannotator"  # what a killed annotator leaves
+    stale.mkdir()
+    real_rename = os.rename
+
+    failed = []
+
+    def rename(src, dst):
+        if Path(dst).name == "keypoints" and not failed:  # the new group's move into the episode fails ...
+            failed.append(src)
+            raise OSError("disk gone")
+        real_rename(src, dst)
+
+    monkeypatch.setattr(store.os, "rename", rename)
+    with pytest.raises(OSError, match="disk gone"):
+        write_annotation(data, name, "keypoints", {"a": np.zeros(3)}, overwrite=True)
+    monkeypatch.setattr(store.os, "rename", real_rename)
+    # ... and the old group is back in place, whole; nothing is left over
+    np.testing.assert_array_equal(open_dataset(data).episode(0)["keypoints/a"][:], np.arange(3.0))
+    assert not [p for p in (data / "episodes").iterdir() if p.name.startswith(".")]
+
+
+def test_steps_without_depth_or_with_non_finite_points_are_missing(data) -> None:
+    calls = []
+
+    def locate(prompt: str, obs: dict):
+        calls.append(prompt)
+        if len(calls) % 2:
+            raise LookupError("no valid depth within 7x7 px")  # what backproject raises
+        return np.array([np.nan, 0.0, 0.0])
+
+    results = annotate_dataset(str(data), locate, "test", progress=False)
+    assert sum(r.annotated for r in results) == len(calls) > 0
+    assert sum(r.located for r in results) == 0
+    assert all(np.isnan(np.asarray(ep[PROMPTED_POINT_KEY][:])).all() for ep in open_dataset(data))

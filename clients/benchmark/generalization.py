@@ -349,7 +349,7 @@ def ensure_prompted_points(args: argparse.Namespace, data: DataInfo) -> str:
     """Annotate ``--data`` with ``--keypoint-backend``'s points unless it already is; the backend."""
     from clients.evaluate import local_keypoint_locator
     from homer_policy.data.readers import PROMPTED_POINT_KEY
-    from homer_policy.data.store import open_dataset
+    from homer_policy.data.store import DatasetError, open_dataset
     from services.keypoints.annotate import ANNOTATION_GROUP, annotate_dataset, summary
 
     backend = args.keypoint_backend
@@ -365,7 +365,10 @@ def ensure_prompted_points(args: argparse.Namespace, data: DataInfo) -> str:
             f"{backend!r}; run `homer keypoints annotate --data {data.path} --backend {backend} --overwrite`"
         )
     print(f"homer benchmark: annotating {data.path} with the {backend!r} keypoint backend", file=sys.stderr)
-    results = annotate_dataset(str(data.path), local_keypoint_locator(backend), backend, overwrite=True)
+    try:
+        results = annotate_dataset(str(data.path), local_keypoint_locator(backend), backend, overwrite=True)
+    except DatasetError as exc:
+        raise BenchmarkError(f"annotating --data {data.path} with the {backend!r} keypoint backend: {exc}") from None
     print(f"homer benchmark: prompted points {json.dumps(summary(results))}", file=sys.stderr)
     return backend
 

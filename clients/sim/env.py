@@ -241,10 +241,10 @@ class HomerEnv:
         # so the observation (poses, images) is of the final qpos. The state itself is unchanged.
         mujoco.mj_forward(model, data)
         self.step_count += 1
+        after_physics = time.perf_counter()
         after_physics_hook = getattr(self.wbc, "after_physics", None)
         if after_physics_hook is not None:
             after_physics_hook(_pose_array(self._world_from_ee()))
-        after_physics = time.perf_counter()
         success = bool(self.task.success(model, data))
         done = success or self.step_count >= self.task.max_steps
         obs, observe_timing = self._observe_timed()

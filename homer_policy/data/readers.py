@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from homer.geometry import quat_canonical, quat_conjugate, quat_multiply, quat_normalize, quat_to_rotvec
-from homer_policy.data.store import MODES, Dataset, Episode, open_dataset
+from homer_policy.data.store import MODES, Dataset, DatasetError, Episode, open_dataset
 
 __all__ = ["MODES", "KEYPOSE", "DENSE", "TERMINATE", "KeyposeSamples", "DenseSamples", "array_stats"]
 
@@ -71,6 +71,11 @@ class _EpisodeArrays:
     def load(cls, episode: Episode) -> _EpisodeArrays:
         T = int(episode["action/mode"].shape[0])
         prompted = episode.get(PROMPTED_POINT_KEY)
+        if prompted is not None and tuple(prompted.shape) != (T, 3):
+            raise DatasetError(
+                f"episode {episode.name}: {PROMPTED_POINT_KEY} has shape {tuple(prompted.shape)}, expected ({T}, 3); "
+                "annotate it again (homer keypoints annotate --overwrite)"
+            )
         return cls(
             episode=episode,
             ee_pose_world=np.asarray(episode["ee_pose_world"][:], dtype=np.float64),

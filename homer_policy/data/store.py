@@ -490,11 +490,14 @@ def write_annotation(
     """Add the group ``group`` (its ``arrays`` and ``attrs``) to the complete episode ``episode``.
 
     Annotations are computed from a dataset after recording (``homer keypoints annotate``). The
-    group is written in full under ``episodes/.incomplete-<uuid>/`` and renamed into the episode
-    (``os.rename``, atomic), under the dataset lock: a reader sees the old group or the new one,
-    never a part, and a killed annotator leaves only an incomplete directory that the next writer
-    removes. An existing group of that name is refused unless ``overwrite``; then it is renamed
-    away after the new one is complete and deleted.
+    group is written in full under ``episodes/.incomplete-<uuid>/`` (holding an owner lock, like
+    an episode being recorded) and renamed into the episode (``os.rename``, atomic) under the
+    dataset lock, so a reader sees no group or a complete one, never a part. An existing group of
+    that name is refused unless ``overwrite``. Replacing one takes two renames, the old group out
+    of the way and the new one in: between them (microseconds) a reader sees none, an error in
+    the second puts the old one back, and a process killed exactly there leaves the episode
+    without the group (it is derived data: annotate again). Directories left by killed
+    annotators or writers are removed by the next ``write_annotation`` or ``DatasetWriter``.
     """
     root = Path(path)
     listed = _read_root_attrs(root)["episodes"]
@@ -506,30 +509,68 @@ def write_annotation(
         )
     episodes_dir = root / EPISODES_GROUP
     final = episodes_dir / episode / group
-    if final.exists() and not overwrite:
-        raise DatasetError(f"episode {episode} already has a {group!r} group (pass overwrite=True to replace it)")
+
+    def refuse_existing() -> None:
+        if final.exists() and not overwrite:
+            raise DatasetError(f"episode {episode} already has a {group!r} group (pass overwrite=True to replace it)")
+
+    refuse_existing()
     tmp_name = f"{INCOMPLETE_PREFIX}{uuid.uuid4().hex}"
     tmp_dir = episodes_dir / tmp_name
     with _locked(root / LOCK_FILE):
+        _clean_up_store(root)
         tmp = zarr.open_group(LocalStore(root), path=f"{EPISODES_GROUP}/{tmp_name}", mode="w-")
         owner_fd = os.open(tmp_dir / _OWNER_LOCK, os.O_RDWR | os.O_CREAT, 0o644)
-        fcntl.flock(owner_fd, fcntl.LOCK_EX)
+        try:  # locked before the dataset lock is released, so that no clean-up takes it for stale
+            fcntl.flock(owner_fd, fcntl.LOCK_EX)
+        except BaseException:
+            os.close(owner_fd)
+            shutil.rmtree(tmp_dir, ignore_errors=True)
+            raise
     try:
         for key, values in arrays.items():
             tmp.create_array(key, data=np.asarray(values))
         tmp.attrs.update(_jsonable(dict(attrs or {}), f"{group} attrs"))
+        old: Path | None = None
         with _locked(root / LOCK_FILE):
+            refuse_existing()  # again: another annotator may have written it meanwhile
             (tmp_dir / _OWNER_LOCK).unlink()
-            old = episodes_dir / f"{INCOMPLETE_PREFIX}{uuid.uuid4().hex}"
             if final.exists():
+                old = episodes_dir / f"{INCOMPLETE_PREFIX}{uuid.uuid4().hex}"
                 os.rename(final, old)
-            os.rename(tmp_dir, final)
-        shutil.rmtree(old, ignore_errors=True)
+            try:
+                os.rename(tmp_dir, final)
+            except BaseException:
+                if old is not None:
+                    os.rename(old, final)
+                raise
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
     except BaseException:
         shutil.rmtree(tmp_dir, ignore_errors=True)
         raise
     finally:
         os.close(owner_fd)
+
+
+def _clean_up_store(path: Path) -> None:
+    """Remove directories of dead writers and annotators, and unlisted ``ep_*`` directories.
+
+    The caller holds the dataset lock."""
+    listed = set(_read_root_attrs(path)["episodes"])
+    episodes_dir = path / EPISODES_GROUP
+    for entry in episodes_dir.iterdir():
+        if entry.name.startswith(INCOMPLETE_PREFIX):
+            owner = entry / _OWNER_LOCK
+            if owner.exists():
+                with _locked(owner, blocking=False) as free:
+                    if not free:
+                        continue  # a live writer is still recording it
+            shutil.rmtree(entry, ignore_errors=True)
+        elif _EPISODE_NAME.match(entry.name) and entry.name not in listed:
+            shutil.rmtree(entry, ignore_errors=True)
+    for partial in path.glob("*.partial"):  # zarr's temporary files from a killed attrs write
+        partial.unlink(missing_ok=True)
 
 
 class DatasetWriter:
@@ -606,20 +647,7 @@ class DatasetWriter:
 
     def _clean_up(self) -> None:
         """Remove episodes of dead writers and unlisted ``ep_*`` directories. Caller holds the dataset lock."""
-        listed = set(_read_root_attrs(self.path)["episodes"])
-        episodes_dir = self.path / EPISODES_GROUP
-        for entry in episodes_dir.iterdir():
-            if entry.name.startswith(INCOMPLETE_PREFIX):
-                owner = entry / _OWNER_LOCK
-                if owner.exists():
-                    with _locked(owner, blocking=False) as free:
-                        if not free:
-                            continue  # a live writer is still recording it
-                shutil.rmtree(entry, ignore_errors=True)
-            elif _EPISODE_NAME.match(entry.name) and entry.name not in listed:
-                shutil.rmtree(entry, ignore_errors=True)
-        for partial in self.path.glob("*.partial"):  # zarr's temporary files from a killed attrs write
-            partial.unlink(missing_ok=True)
+        _clean_up_store(self.path)
 
     @contextlib.contextmanager
     def episode(self, task: str, seed: int, attrs: Mapping[str, Any] | None = None) -> Iterator[EpisodeRecorder]:

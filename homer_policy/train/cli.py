@@ -3,6 +3,7 @@
 Examples::
 
     homer train keypose --data data/cube --preset cpu --out runs/cube-keypose
+    homer keypoints annotate --data data/cube --backend color   # the points the cpu HoMeR-Cond trains on
     homer train keypose --data data/cube --preset cpu --out runs/cube-cond --cond
     homer train dense --data data/cube --preset cpu --out runs/cube-dense --steps 500
     accelerate launch -m homer.cli train dense --data data/cube --preset paper --out runs/dense
@@ -37,7 +38,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     policies.required = True
     keypose = policies.add_parser("keypose", help="the point-cloud keypose Transformer (HoMeR / HoMeR-Cond)")
     _common(keypose)
-    keypose.add_argument("--cond", action="store_true", help="HoMeR-Cond: condition on the annotated salient point")
+    keypose.add_argument("--cond", action="store_true", help="HoMeR-Cond: condition on a given salient point (in training the annotated one, or with "
+                         "the cpu preset the keypoint backend's point stored by 'homer keypoints annotate')")
     keypose.add_argument(
         "--no-augs",
         action="store_true",
@@ -178,7 +180,7 @@ def run(args: argparse.Namespace) -> int:
             if share == 0.0:
                 print(
                     f"homer train: the {preset} HoMeR-Cond preset trains on the points a keypoint backend gives "
-                    f"for the prompt, and {data_path} has none; run `homer keypoints annotate --data {data_path}` "
+                    f"for the prompt, and {data_path} has none; run `homer keypoints annotate --data {data_path} --backend color` "
                     "first (or pass --no-prompted-points to condition on the annotated salient points)",
                     file=sys.stderr,
                 )

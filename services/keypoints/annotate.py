@@ -16,9 +16,10 @@ the base cameras (rgb, depth, intrinsics, pose) goes to the backend with the pro
 The best located 3D point is kept if it lies within ``max_distance_m`` of the segment's
 annotated salient point; a point farther away names another object (one the prompt also fits,
 or a miss) and is stored as NaN, like steps outside keypose segments and steps where the backend
-found nothing. Each episode gets ``keypoints/prompted_point_world`` (T, 3) float64, world (m),
-with the attrs ``prompt``, ``backend``, ``cameras``, ``max_distance_m``, ``located`` and
-``annotated``, written atomically (``homer_policy.data.store.write_annotation``).
+found nothing or pointed at a pixel without valid depth. Each episode gets
+``keypoints/prompted_point_world`` (T, 3) float64, world (m), with the attrs ``prompt``,
+``backend``, ``server`` (its address, or "" in-process), ``cameras``, ``max_distance_m``,
+``located`` and ``annotated``, written atomically (``homer_policy.data.store.write_annotation``).
 """
 
 from __future__ import annotations
@@ -98,10 +99,15 @@ def annotate_episode(
     steps = keypose_steps(episode)
     result = EpisodeAnnotation(episode.name, prompt, points, annotated=len(steps), located=0, too_far=0)
     for step, k in steps:
-        point = locate(prompt, recorded_observation(episode, step, cameras))
+        try:
+            point = locate(prompt, recorded_observation(episode, step, cameras))
+        except LookupError:  # the pointed pixel has no valid depth near it: no 3D point at this step
+            point = None
         if point is None:
             continue
         point = np.asarray(point, dtype=np.float64).reshape(3)
+        if not np.all(np.isfinite(point)):
+            continue
         offset = point - salient[k]
         if float(np.linalg.norm(offset)) > max_distance_m:
             result.too_far += 1
@@ -117,6 +123,7 @@ def annotate_dataset(
     locate: Locator,
     backend: str,
     prompt: str | None = None,
+    server: str = "",
     cameras: Sequence[str] = LOCATE_CAMERAS,
     max_distance_m: float = DEFAULT_MAX_DISTANCE_M,
     overwrite: bool = False,
@@ -150,6 +157,7 @@ def annotate_dataset(
             {
                 "prompt": result.prompt,
                 "backend": backend,
+                "server": server,
                 "cameras": list(cameras),
                 "max_distance_m": float(max_distance_m),
                 "annotated": result.annotated,
@@ -209,6 +217,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import json
 
+    import grpc
+
     client = None
     try:
         if args.server:
@@ -217,23 +227,29 @@ def run(args: argparse.Namespace) -> int:
             client = KeypointClient(args.server)
 
             def locate(prompt: str, obs: dict) -> NDArray[np.float64] | None:
-                return first_point_world(client.locate(prompt, observation_frames(obs), backend=args.backend).points)
+                try:
+                    reply = client.locate(prompt, observation_frames(obs), backend=args.backend)
+                except grpc.RpcError as exc:
+                    # FAILED_PRECONDITION is also "this backend cannot run here": only the server's
+                    # NoValidDepthError (no 3D point at this step) is a miss; the rest ends the run.
+                    if exc.code() == grpc.StatusCode.FAILED_PRECONDITION and "no valid depth" in (exc.details() or ""):
+                        raise LookupError(exc.details()) from None
+                    raise
+                return first_point_world(reply.points)
 
-            backend = f"{args.backend} @ {args.server}"
         else:
             from clients.evaluate import local_keypoint_locator
 
             locate = local_keypoint_locator(args.backend)
-            backend = args.backend
         results = annotate_dataset(
-            args.data, locate, backend, args.prompt, max_distance_m=args.max_distance_m,
-            overwrite=args.overwrite, progress=not args.no_progress,
+            args.data, locate, args.backend, args.prompt, server=args.server or "",
+            max_distance_m=args.max_distance_m, overwrite=args.overwrite, progress=not args.no_progress,
         )
-    except (FileNotFoundError, DatasetError, ValueError) as exc:
+    except (FileNotFoundError, DatasetError, ValueError, grpc.RpcError) as exc:
         print(f"homer keypoints annotate: {exc}", file=sys.stderr)
         return 2
     finally:
         if client is not None:
             client.close()
-    print(json.dumps({"data": args.data, "backend": backend, **summary(results)}))
+    print(json.dumps({"data": args.data, "backend": args.backend, "server": args.server or "", **summary(results)}))
     return 0
