@@ -197,7 +197,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--data", required=True, help="dataset store directory (written by homer collect)")
     parser.add_argument(
         "--backend",
-        choices=[b for b in BACKEND_CHOICES if b != "auto"],
+        choices=[b for b in BACKEND_CHOICES if b not in ("auto", "oracle")],  # datasets store no segmentation
         default="color",
         help="backend: in-process, or the one the --server should use (default: %(default)s)",
     )
