@@ -297,7 +297,7 @@ def _evaluate_in(
         salient_point_fn=salient_fn,
     )
     if remote is not None:
-        remote.solve_ahead_with(agent.upcoming_target if getattr(args, "solve_ahead", True) else None)
+        remote.solve_ahead_with(agent.upcoming_target if args.solve_ahead else None)
     seed_start = EVALUATION_SEED_START if args.seed_start is None else args.seed_start
     label = args.label or _default_label(keypose_dir, dense_dir, conditioned, source, args)
     results: list[EpisodeResult] = []

@@ -237,9 +237,9 @@ def keypose_preset(name: str, conditioned: bool = False, augmentations: bool = T
     (``cond_hue_rotation_prob`` 0.5) and the conditioning point a keypoint model gives: the
     dataset's prompted point of the sample's step (``cond_point_prompted``, stored by ``homer
     keypoints annotate``), else one of the object's own cloud points within 3 cm of the
-    annotation (``cond_point_surface_m``), plus 5 mm of noise (``cond_point_noise_m``). Measured on 20 held-out scenes each, mean x-y distance of
-    the predicted keypose from the named cube's centre: the first cpu HoMeR-Cond (neither)
-    given the red cube's true centre, 4.4 cm (the offsets it predicts from red points it never
+    annotation (``cond_point_surface_m``), plus 5 mm of noise (``cond_point_noise_m``).
+    Measured on 20 held-out scenes each, mean x-y distance of the predicted keypose from the
+    named cube's centre: the first cpu HoMeR-Cond (neither) given the red cube's true centre, 4.4 cm (the offsets it predicts from red points it never
     saw are off); with the hue rotation 3.1 cm. With the hue rotation, on the green cube: 2.1 cm
     given the true centre, 3.1 cm given the colour backend's surface point, 1.6 cm given no
     point at all -- the conditioning point's own error carried into the keypose. Weaker paper
@@ -253,9 +253,10 @@ def keypose_preset(name: str, conditioned: bool = False, augmentations: bool = T
     demonstrations' pre-grasps: 1.9 cm), as for the preset before and for NoAugs. Trained on
     the colour backend's own points instead (``cond_point_prompted``; the 20 demonstrations'
     343 keypose steps: 340 located, on average 1.2 cm toward the cameras and 1.9 cm above the
-    annotation), it lands 2.3 cm short given that backend's point, and with the same dense
-    policy and gripper commands the benchmark gave cube 19, size 12, distractors 20, red 16 of
-    20 (the surface-point preset: 14, 13, 18, 18).
+    annotation), it lands 2.3 cm short given that backend's point. With the same dense policy
+    the benchmark gave cube 19, size 12, distractors 20, red 16 of 20 (two torch threads, no
+    gripper latch; the surface-point preset: 14, 13, 18, 18), and 19, 15, 20, 17 with the
+    agent's gripper latch (``AgentConfig.gripper_latch``, one thread).
     """
     _check_preset(name)
     config = KeyposeConfig() if name == "paper" else KeyposeConfig(

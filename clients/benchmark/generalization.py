@@ -336,13 +336,15 @@ def _looks_like_run(run_dir: Path) -> bool:
     return any((run_dir / name).exists() for name in (STAMP_FILE, "config.json", "checkpoints", "metrics.jsonl"))
 
 
-def runs_on_prompted_points(args: argparse.Namespace, data: DataInfo, runs: Sequence[str]) -> list[str]:
+def runs_on_prompted_points(
+    parser: argparse.ArgumentParser, args: argparse.Namespace, data: DataInfo, runs: Sequence[str]
+) -> list[str]:
     """The runs whose keypose config trains on the dataset's prompted points."""
+    from homer_policy.config import KeyposeConfig
     from homer_policy.train.cli import build_configs
 
-    parser = _train_parser()
-    return [run for run in runs
-            if getattr(build_configs(parser.parse_args(train_argv(run, args, data)))[0], "cond_point_prompted", False)]
+    configs = {run: build_configs(parser.parse_args(train_argv(run, args, data)))[0] for run in runs}
+    return [run for run, cfg in configs.items() if isinstance(cfg, KeyposeConfig) and cfg.cond_point_prompted]
 
 
 def ensure_prompted_points(args: argparse.Namespace, data: DataInfo) -> str:
@@ -376,7 +378,7 @@ def ensure_prompted_points(args: argparse.Namespace, data: DataInfo) -> str:
 def ensure_runs(args: argparse.Namespace, data: DataInfo, runs: Sequence[str]) -> dict[str, dict[str, Any]]:
     """Train, resume or reuse each run folder; returns ``{run: {path, step, fingerprint, ...}}``."""
     parser = _train_parser()
-    prompted = runs_on_prompted_points(args, data, runs)
+    prompted = runs_on_prompted_points(parser, args, data, runs)
     backend = ensure_prompted_points(args, data) if prompted else None
     out: dict[str, dict[str, Any]] = {}
     for run in runs:

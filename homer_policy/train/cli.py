@@ -38,12 +38,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     policies.required = True
     keypose = policies.add_parser("keypose", help="the point-cloud keypose Transformer (HoMeR / HoMeR-Cond)")
     _common(keypose)
-    keypose.add_argument("--cond", action="store_true", help="HoMeR-Cond: condition on a given salient point (in training the annotated one, or with "
-                         "the cpu preset the keypoint backend's point stored by 'homer keypoints annotate')")
+    keypose.add_argument(
+        "--cond",
+        action="store_true",
+        help="HoMeR-Cond: condition on a given salient point (in training the annotated one, or with "
+        "the cpu preset the keypoint backend's point stored by 'homer keypoints annotate')",
+    )
     keypose.add_argument(
         "--no-augs",
         action="store_true",
-        help="turn off RGB dropout and distractor clusters (HoMeR-Cond-NoAugs); spatial translation stays",
+        help="HoMeR-Cond-NoAugs: turn off RGB dropout, distractor clusters and (cpu preset) the hue rotation "
+        "and the conditioning point's prompted/surface point and noise; spatial translation stays",
     )
     keypose.add_argument("--num-points", type=int, help="points per cloud fed to the model (default: the preset's)")
     keypose.add_argument(
