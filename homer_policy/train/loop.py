@@ -13,6 +13,12 @@ weights and its update count -- continues bitwise as if the run had not stopped 
 and thread count). The learning rate is a pure function of the step
 (:func:`~homer_policy.train.schedule.cosine_with_warmup`).
 
+Data parallel: under ``accelerate launch`` (GPUs) or ``ACCELERATE_USE_CPU=1 torchrun
+--nproc_per_node P`` (CPU processes, gloo) the ``P`` processes each take ``B / P`` samples of
+the global batch and Accelerate's DDP averages their gradients, so the run follows the same
+path as one process with batch ``B`` (up to rounding, where the loss is a per-sample mean and
+the augmentations, which are drawn per rank, are off). Process 0 alone writes.
+
 Output directory ``out``:
 
 - ``checkpoints/step_NNNNNNN/`` -- periodic and final checkpoints with training state (the
@@ -26,6 +32,7 @@ Output directory ``out``:
 from __future__ import annotations
 
 import json
+import os
 import random
 import shutil
 import time
@@ -198,6 +205,13 @@ def train(
         torch.set_num_threads(cfg.num_threads)
     accelerator = Accelerator(mixed_precision=cfg.mixed_precision)
     world, rank = accelerator.num_processes, accelerator.process_index
+    launched = int(os.environ.get("WORLD_SIZE", "1"))
+    if launched != world:
+        # Each process would otherwise train the whole run alone and race on ``out_dir``.
+        raise RuntimeError(
+            f"{launched} processes were launched (WORLD_SIZE) but Accelerate runs {world}: without GPUs "
+            "set ACCELERATE_USE_CPU=1 for data-parallel training on CPU processes (torchrun), or launch one process"
+        )
     if cfg.batch_size % world != 0:
         raise ValueError(f"batch size {cfg.batch_size} must be divisible by the {world} processes")
 
@@ -254,6 +268,7 @@ def train(
                 "normalization": task.normalization_json(),
                 "dataset": dataset_path,
                 "num_samples": len(dataset),
+                "num_processes": world,
                 "step": step,
                 "ema_updates": ema.num_updates,
                 "optimizer": opt_meta,
