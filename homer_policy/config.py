@@ -158,14 +158,6 @@ class DenseConfig:
     # the sample is turned about the grey axis of RGB space by one angle ~ U(-pi, pi) (a hue
     # rotation: greys stay grey, saturation and brightness are kept).
     hue_rotation_prob: float = 0.0
-    # Zoom augmentation: each training image of a camera in ``zoom_cameras`` is scaled about
-    # the pixel of the object the sample is about (``DenseSamples``' ``object_pixel``: the
-    # object stays where it is in the image) by one factor ``s`` with ``log s ~ U(log lo,
-    # log hi)`` for ``zoom_range = (lo, hi)`` (s > 1 magnifies; pixels from outside the image
-    # repeat its border). The object's apparent size then no longer fixes its distance, which a
-    # fixed-size training object otherwise teaches; (1, 1) turns it off.
-    zoom_range: tuple[float, float] = (1.0, 1.0)
-    zoom_cameras: tuple[str, ...] = ()
     # Whether the condition sees the end effector's world x, y. False zeroes those two
     # normalised proprio entries: a grasp is steered by what the cameras see, and 20
     # demonstrations' world positions are few enough to be memorised.
@@ -184,11 +176,6 @@ class DenseConfig:
             raise ValueError("num_inference_steps must be in [1, num_train_timesteps]")
         if not 0.0 <= self.hue_rotation_prob <= 1.0:
             raise ValueError(f"hue_rotation_prob is a probability in [0, 1], got {self.hue_rotation_prob}")
-        if len(self.zoom_range) != 2 or not 0.0 < self.zoom_range[0] <= self.zoom_range[1]:
-            raise ValueError(f"zoom_range must be (lo, hi) with 0 < lo <= hi, got {self.zoom_range}")
-        unknown = [c for c in self.zoom_cameras if c not in self.cameras]
-        if unknown:
-            raise ValueError(f"zoom_cameras {unknown} are not among the policy's cameras {list(self.cameras)}")
 
 
 @dataclass(frozen=True)
@@ -289,9 +276,6 @@ def keypose_preset(name: str, conditioned: bool = False, augmentations: bool = T
     )
 
 
-DENSE_ZOOM_RANGE_CPU = (0.75, 1.33)
-
-
 def dense_preset(name: str, cameras: tuple[str, ...] = ("base1", "base2", "wrist")) -> DenseConfig:
     """Dense model preset.
 
@@ -318,8 +302,6 @@ def dense_preset(name: str, cameras: tuple[str, ...] = ("base1", "base2", "wrist
         unet_down_dims=(64, 128),
         execute_steps=4,
         hue_rotation_prob=0.5,
-        zoom_range=DENSE_ZOOM_RANGE_CPU,
-        zoom_cameras=tuple(c for c in ("wrist",) if c in cameras),
         proprio_world_xy=False,
         step_embed_dim=64,
         mode_head_hidden=128,

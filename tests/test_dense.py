@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from homer_policy.config import DenseConfig, TrainConfig, dense_preset
-from homer_policy.dense.model import DenseDiffusionModel, rotate_hue, zoom_images
+from homer_policy.dense.model import DenseDiffusionModel, rotate_hue
 from homer_policy.hue import hue_rotation_matrices
 from homer_policy.dense.policy import DensePolicy
 from homer_policy.dense.resnet import ResNet18Encoder
@@ -126,55 +126,6 @@ def test_hue_rotation_is_a_training_augmentation_only() -> None:
     plain = DenseDiffusionModel(dataclasses.replace(TINY, crop_hw=(36, 36))).preprocess(images, train=True)
     assert not torch.allclose(model.preprocess(images, train=True), plain)
     torch.testing.assert_close(model.preprocess(images, train=False), plain)
-
-
-def _blob_centre(image: torch.Tensor) -> np.ndarray:
-    """(x, y) in [-1, 1] image coordinates of the brightness-weighted centre of (3, h, w)."""
-    weight = image.sum(0).numpy()
-    h, w = weight.shape
-    ys, xs = np.mgrid[0:h, 0:w]
-    to_norm = lambda v, n: (v + 0.5) / n * 2.0 - 1.0  # noqa: E731
-    return np.array([to_norm((weight * xs).sum() / weight.sum(), w), to_norm((weight * ys).sum() / weight.sum(), h)])
-
-
-def test_zoom_scales_offsets_from_the_centre_and_keeps_the_centre() -> None:
-    image = torch.zeros(1, 3, 64, 64)
-    image[:, :, 36:40, 34:38] = 1.0  # a blob at pixel (35.5, 37.5)
-    blob = _blob_centre(image[0])
-    torch.testing.assert_close(zoom_images(image, torch.ones(1), torch.zeros(1, 2)), image)
-    for center in ((0.0, 0.0), (0.0, 0.68), (-0.3, 0.2), tuple(blob)):
-        for scale in (0.75, 1.33, 2.0):
-            zoomed = zoom_images(image, torch.tensor([scale]), torch.tensor([center]))[0]
-            np.testing.assert_allclose(_blob_centre(zoomed), np.array(center) + scale * (blob - center), atol=0.02)
-            # its area scales with s^2 (the image is big enough that nothing leaves it)
-            assert float(zoomed[0].sum()) == pytest.approx(16.0 * scale**2, rel=0.1)
-
-
-def test_zoom_is_a_training_augmentation_of_the_named_cameras_about_the_object() -> None:
-    cfg = dataclasses.replace(TINY, crop_hw=(36, 36), zoom_range=(0.5, 0.5), zoom_cameras=("wrist",))
-    images = torch.from_numpy(np.stack([s["images"] for s in dense_samples(3, num_cameras=2)]))
-    object_pixel = torch.tensor([[[0.1, 0.2], [0.0, 0.5]], [[0.0, 0.0], [float("nan"), float("nan")]], [[0.0, 0.0], [-0.4, 0.3]]])
-    plain = DenseDiffusionModel(dataclasses.replace(TINY, crop_hw=(36, 36)))
-    model = DenseDiffusionModel(cfg)
-    zoomed = model.preprocess(images, train=True, object_pixel=object_pixel)
-    reference = plain.preprocess(images, train=True)
-    torch.testing.assert_close(zoomed[:, 0], reference[:, 0])  # base1 untouched
-    torch.testing.assert_close(zoomed[1, 1], reference[1, 1])  # no object pixel: not zoomed
-    expected = zoom_images((reference[[0, 2], 1] + 1.0) / 2.0, torch.full((2,), 0.5), object_pixel[[0, 2], 1]) * 2.0 - 1.0
-    torch.testing.assert_close(zoomed[[0, 2], 1], expected)
-    # inference, and training without object pixels, do not zoom
-    torch.testing.assert_close(model.preprocess(images, train=False, object_pixel=object_pixel), plain.preprocess(images, train=False))
-    torch.testing.assert_close(model.preprocess(images, train=True), reference)
-    with pytest.raises(ValueError, match="object_pixel must be"):
-        model.preprocess(images, train=True, object_pixel=object_pixel[:, :1])
-    preset = dense_preset("cpu")
-    assert preset.zoom_cameras == ("wrist",) and preset.zoom_range[0] < 1.0 < preset.zoom_range[1]
-    assert dense_preset("cpu", cameras=("base1", "base2")).zoom_cameras == ()
-    assert dense_preset("paper").zoom_range == (1.0, 1.0)
-    with pytest.raises(ValueError, match="zoom_cameras"):
-        dataclasses.replace(TINY, zoom_cameras=("base2",))
-    with pytest.raises(ValueError, match="zoom_range"):
-        dataclasses.replace(TINY, zoom_range=(1.2, 0.9))
 
 
 def test_condition_without_world_xy_ignores_the_end_effector_position() -> None:

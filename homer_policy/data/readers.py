@@ -22,16 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from homer.geometry import (
-    invert_transform,
-    pose_to_matrix,
-    quat_canonical,
-    quat_conjugate,
-    quat_multiply,
-    quat_normalize,
-    quat_to_rotvec,
-    transform_points,
-)
+from homer.geometry import quat_canonical, quat_conjugate, quat_multiply, quat_normalize, quat_to_rotvec
 from homer_policy.data.store import MODES, Dataset, DatasetError, Episode, open_dataset
 
 __all__ = ["MODES", "KEYPOSE", "DENSE", "TERMINATE", "KeyposeSamples", "DenseSamples", "array_stats"]
@@ -110,57 +101,6 @@ class _EpisodeArrays:
     def mode_after(self, step: int) -> int:
         """Mode label of ``step`` (``TERMINATE`` at or past the end of the episode)."""
         return int(self.mode[step]) if step < self.num_steps else TERMINATE
-
-
-def object_point_world(arrays: _EpisodeArrays) -> np.ndarray:
-    """(T, 3) world point (m) of the object each step is about, NaN before any keypose segment.
-
-    It is the salient point of the latest keypose segment that started at or before the step,
-    until the gripper is commanded closed; from then on (a grasped object moves with the hand)
-    it is that point carried by the end effector: ``ee_world(t) @ inv(ee_world(c)) @ p`` with
-    ``c`` the first closed step. Opening the gripper again hands it back to the latest salient
-    point.
-    """
-    T = arrays.num_steps
-    starts = np.asarray(arrays.keyposes["start_step"], dtype=np.int64)
-    salient = np.asarray(arrays.keyposes["salient_point_world"], dtype=np.float64).reshape(-1, 3)
-    out = np.full((T, 3), np.nan)
-    held_ee: np.ndarray | None = None  # point in the end-effector frame while the gripper is closed
-    for t in range(T):
-        k = int(np.searchsorted(starts, t, side="right")) - 1
-        if k < 0:
-            continue
-        ee_world = pose_to_matrix(arrays.ee_pose_world[t, :3], arrays.ee_pose_world[t, 3:])
-        if arrays.action_gripper[t] >= 0.5:
-            if held_ee is None:
-                held_ee = transform_points(invert_transform(ee_world), salient[k][None])[0]
-            out[t] = transform_points(ee_world, held_ee[None])[0]
-        else:
-            held_ee = None
-            out[t] = salient[k]
-    return out
-
-
-def project_to_image(
-    points_world: np.ndarray, world_from_camera: np.ndarray, intrinsics: np.ndarray, image_hw: tuple[int, int]
-) -> np.ndarray:
-    """(T, 2) pixel of each step's world point in [-1, 1] image coordinates (x right, y down;
-    ``(u + 0.5) / W * 2 - 1`` for the OpenCV pixel ``u``), NaN where the point is unknown,
-    behind the camera or outside the image. ``world_from_camera`` is (T, 4, 4) (OpenCV axes),
-    ``intrinsics`` (3, 3) or (T, 3, 3)."""
-    T = points_world.shape[0]
-    K = np.broadcast_to(np.asarray(intrinsics, dtype=np.float64), (T, 3, 3))
-    camera_from_world = np.linalg.inv(np.asarray(world_from_camera, dtype=np.float64))
-    p_cam = np.einsum("tij,tj->ti", camera_from_world[:, :3, :3], points_world) + camera_from_world[:, :3, 3]
-    uvw = np.einsum("tij,tj->ti", K, p_cam)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        uv = uvw[:, :2] / uvw[:, 2:3]
-    height, width = image_hw
-    out = np.stack([(uv[:, 0] + 0.5) / width * 2 - 1, (uv[:, 1] + 0.5) / height * 2 - 1], axis=1)
-    with np.errstate(invalid="ignore"):
-        bad = ~(p_cam[:, 2] > 1e-3) | ~np.all(np.abs(out) <= 1.0, axis=1)
-    out[bad] = np.nan
-    return out
 
 
 def _resolve(source: str | os.PathLike[str] | Dataset, episodes: list[int] | None) -> tuple[Dataset, list[int]]:
@@ -319,10 +259,7 @@ class DenseSamples:
     is the mode of step ``t + k + 1`` (``TERMINATE`` past the end).
 
     A sample is a dict: ``images`` uint8 (n_cams, H, W, 3), ``proprio`` float32 (8,) (as in
-    ``KeyposeSamples``), ``actions`` float32 (horizon, 7), ``modes`` int64 (horizon,), and
-    ``object_pixel`` float32 (n_cams, 2): where :func:`object_point_world` appears in each
-    camera's image (:func:`project_to_image`, NaN where it does not), the centre of the dense
-    policy's zoom augmentation.
+    ``KeyposeSamples``), ``actions`` float32 (horizon, 7), ``modes`` int64 (horizon,).
 
     ``all_steps=True`` is the DP (WBC) baseline's view of a demonstration: a sample at *every*
     step, the whole episode as one run of per-step deltas (keypose interpolation steps included),
@@ -350,8 +287,6 @@ class DenseSamples:
         self._episodes = [_EpisodeArrays.load(self.dataset.episode(i)) for i in self.episode_indices]
         self._deltas: list[np.ndarray] = []  # per episode (T, 6): row s = target s relative to target s-1
         self._segment_start: list[np.ndarray] = []  # per episode (T,): first step of the step's (segment, mode) run
-        self._object_pixels: list[np.ndarray] = []  # per episode (T, n_cams, 2)
-        image_hw = tuple(self.dataset.meta.image_size)
         index: list[tuple[int, int]] = []
         for e, arrays in enumerate(self._episodes):
             T = arrays.num_steps
@@ -368,11 +303,6 @@ class DenseSamples:
                 starts[s] = starts[s - 1] if same_run else s
             self._deltas.append(deltas)
             self._segment_start.append(starts)
-            point = object_point_world(arrays)
-            self._object_pixels.append(np.stack([
-                project_to_image(point, arrays.episode[f"world_from_camera/{cam}"][:], arrays.episode[f"intrinsics/{cam}"][:], image_hw)
-                for cam in self.cameras
-            ], axis=1).astype(np.float32))
             steps = np.arange(T) if self.all_steps else np.flatnonzero(arrays.mode == DENSE)
             index.extend((e, int(t)) for t in steps)
         self._index = index
@@ -423,8 +353,7 @@ class DenseSamples:
         else:
             images = np.stack([np.asarray(arrays.episode[f"rgb/{cam}"][t]) for cam in self.cameras])
         actions, modes = self._actions(e, t)
-        return {"images": images, "proprio": arrays.proprio(t), "actions": actions, "modes": modes,
-                "object_pixel": self._object_pixels[e][t]}
+        return {"images": images, "proprio": arrays.proprio(t), "actions": actions, "modes": modes}
 
     def stats(self) -> dict[str, dict[str, np.ndarray]]:
         """``array_stats`` of ``actions`` (over every row of every sample) and of ``proprio``."""

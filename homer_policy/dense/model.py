@@ -2,10 +2,8 @@
 
 Condition ``c = [f_1(I_1), ..., f_C(I_C), proprio_n]`` with one ResNet-18 encoder ``f_j`` per
 camera. Images (uint8, (B, C, H, W, 3)) are resized to ``resize_hw``, cropped to ``crop_hw``
-(uniform random offset per image in training, centred at inference), in training zoomed about
-the sample's object pixel before the crop (:func:`zoom_images`, the cameras in ``zoom_cameras``)
-and hue-rotated with probability ``hue_rotation_prob`` per sample (:func:`rotate_hue`), and
-scaled to [-1, 1].
+(uniform random offset per image in training, centred at inference), in training hue-rotated
+with probability ``hue_rotation_prob`` per sample (:func:`rotate_hue`), and scaled to [-1, 1].
 With ``proprio_world_xy`` off, the normalised end-effector x, y entries of the condition are 0.
 
 ``forward`` is the training loss (so data-parallel wrappers see it) =
@@ -16,8 +14,6 @@ the mode is a discrete label, not worth diffusing.
 """
 
 from __future__ import annotations
-
-import math
 
 import torch
 import torch.nn.functional as F
@@ -42,21 +38,6 @@ def rotate_hue(images: torch.Tensor, prob: float) -> torch.Tensor:
     angles = torch.where(torch.rand(batch, device=images.device) < prob, angles, torch.zeros_like(angles))
     rotation = torch.from_numpy(hue_rotation_matrices(angles.cpu().numpy())).to(images)
     return torch.einsum("bij,bcjhw->bcihw", rotation, images).clamp(0.0, 1.0)
-
-
-def zoom_images(images: torch.Tensor, scales: torch.Tensor, centers: torch.Tensor) -> torch.Tensor:
-    """Images (N, 3, h, w) each scaled by ``scales`` (N,) about its ``centers`` (N, 2) (x right,
-    y down, in [-1, 1] image coordinates): output pixel ``p`` samples the input at
-    ``c + (p - c) / s`` (bilinear; outside the image, its border), so ``s > 1`` magnifies,
-    ``s < 1`` shrinks, and what is at ``c`` stays there."""
-    inverse = 1.0 / scales.to(images)
-    centers = centers.to(images)
-    theta = torch.zeros(images.shape[0], 2, 3, dtype=images.dtype, device=images.device)
-    theta[:, 0, 0] = inverse
-    theta[:, 1, 1] = inverse
-    theta[:, :, 2] = centers * (1.0 - inverse)[:, None]
-    grid = F.affine_grid(theta, list(images.shape), align_corners=False)
-    return F.grid_sample(images, grid, mode="bilinear", padding_mode="border", align_corners=False)
 
 
 class DenseDiffusionModel(nn.Module):
@@ -89,12 +70,8 @@ class DenseDiffusionModel(nn.Module):
         )
         self.schedule = DiffusionSchedule(config.num_train_timesteps, config.beta_schedule)
 
-    def preprocess(self, images: torch.Tensor, train: bool, object_pixel: torch.Tensor | None = None) -> torch.Tensor:
-        """uint8 (B, C, H, W, 3) -> float (B, C, 3, h, w) in [-1, 1] (resized, zoomed, cropped).
-
-        ``object_pixel`` (B, C, 2), [-1, 1] image coordinates, NaN where unknown: the centres of
-        the training-time zoom (a camera in ``zoom_cameras`` whose entry is NaN is not zoomed).
-        """
+    def preprocess(self, images: torch.Tensor, train: bool) -> torch.Tensor:
+        """uint8 (B, C, H, W, 3) -> float (B, C, 3, h, w) in [-1, 1] (resized, cropped)."""
         cfg = self.config
         if images.ndim != 5 or images.shape[1] != len(cfg.cameras) or images.shape[-1] != 3:
             raise ValueError(f"images must be (B, {len(cfg.cameras)}, H, W, 3) uint8, got {tuple(images.shape)}")
@@ -102,19 +79,6 @@ class DenseDiffusionModel(nn.Module):
         x = images.permute(0, 1, 4, 2, 3).reshape(batch * cams, 3, height, width).float() / 255.0
         if (height, width) != tuple(cfg.resize_hw):
             x = F.interpolate(x, size=tuple(cfg.resize_hw), mode="bilinear", align_corners=False, antialias=True)
-        lo, hi = cfg.zoom_range
-        if train and object_pixel is not None and cfg.zoom_cameras and (lo, hi) != (1.0, 1.0):
-            if tuple(object_pixel.shape) != (batch, cams, 2):
-                raise ValueError(f"object_pixel must be ({batch}, {cams}, 2), got {tuple(object_pixel.shape)}")
-            x = x.reshape(batch, cams, 3, *cfg.resize_hw)
-            for camera in cfg.zoom_cameras:
-                j = cfg.cameras.index(camera)
-                centers = object_pixel[:, j].to(x)
-                known = torch.isfinite(centers).all(dim=-1)
-                scales = torch.exp(torch.empty(batch).uniform_(math.log(lo), math.log(hi))).to(x)
-                scales = torch.where(known, scales, torch.ones_like(scales))
-                x[:, j] = zoom_images(x[:, j], scales, torch.where(known[:, None], centers, torch.zeros_like(centers)))
-            x = x.reshape(batch * cams, 3, *cfg.resize_hw)
         crop_h, crop_w = cfg.crop_hw
         max_y, max_x = cfg.resize_hw[0] - crop_h, cfg.resize_hw[1] - crop_w
         if train and (max_y > 0 or max_x > 0):
@@ -129,25 +93,18 @@ class DenseDiffusionModel(nn.Module):
             x = rotate_hue(x, cfg.hue_rotation_prob)
         return 2.0 * x - 1.0
 
-    def condition(
-        self, images: torch.Tensor, proprio_n: torch.Tensor, train: bool, object_pixel: torch.Tensor | None = None
-    ) -> torch.Tensor:
+    def condition(self, images: torch.Tensor, proprio_n: torch.Tensor, train: bool) -> torch.Tensor:
         """Global condition (B, C * feature_dim + 8) from uint8 images and normalised proprio."""
-        x = self.preprocess(images, train, object_pixel)
+        x = self.preprocess(images, train)
         features = [encoder(x[:, j]) for j, encoder in enumerate(self.encoders)]
         if not self.config.proprio_world_xy:
             proprio_n = torch.cat([torch.zeros_like(proprio_n[:, :2]), proprio_n[:, 2:]], dim=-1)
         return torch.cat([*features, proprio_n], dim=-1)
 
     def forward(
-        self,
-        images: torch.Tensor,
-        proprio_n: torch.Tensor,
-        actions_n: torch.Tensor,
-        modes: torch.Tensor,
-        object_pixel: torch.Tensor | None = None,
+        self, images: torch.Tensor, proprio_n: torch.Tensor, actions_n: torch.Tensor, modes: torch.Tensor
     ) -> tuple[torch.Tensor, dict[str, float]]:
-        cond = self.condition(images, proprio_n, train=self.training, object_pixel=object_pixel)
+        cond = self.condition(images, proprio_n, train=self.training)
         noise = torch.randn_like(actions_n)
         steps = torch.randint(0, self.config.num_train_timesteps, (actions_n.shape[0],), device=actions_n.device)
         noisy = self.schedule.add_noise(actions_n, noise, steps)

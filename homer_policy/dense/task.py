@@ -1,13 +1,12 @@
 """The dense policy as a training task: statistics, batches, model, loss, optimiser.
 
 A sample is a dict with ``images`` uint8 (n_cams, H, W, 3), ``proprio`` float32 (8,),
-``actions`` float32 (horizon, 7), ``modes`` int64 (horizon,) and optionally ``object_pixel``
-float32 (n_cams, 2), the zoom augmentation's centres (see
+``actions`` float32 (horizon, 7) and ``modes`` int64 (horizon,) (see
 ``homer_policy.data.readers.DenseSamples``). Actions and proprio are normalised per dimension
 to [-1, 1] with :class:`~homer_policy.normalize.RangeNormalizer` fitted on the dataset: from the
 dataset's own ``stats()`` (``{"actions": {"min", "max"}, "proprio": {...}}``, what
 ``DenseSamples.stats`` returns, read without decoding images) when it has one, else from up to
-``max_samples`` evenly spaced samples. Image augmentation (zoom, random crop, hue) happens in the model.
+``max_samples`` evenly spaced samples. Image augmentation (random crop) happens in the model.
 """
 
 from __future__ import annotations
@@ -32,7 +31,6 @@ class DenseBatch:
     proprio: torch.Tensor  # (B, 8) normalised
     actions: torch.Tensor  # (B, horizon, 7) normalised
     modes: torch.Tensor  # (B, horizon) int64
-    object_pixel: torch.Tensor  # (B, C, 2) float32, the zoom centres, NaN where unknown
 
     def to(self, device: torch.device | str) -> DenseBatch:
         return DenseBatch(**{k: v.to(device) for k, v in self.__dict__.items()})
@@ -49,8 +47,6 @@ def check_sample(sample: Mapping[str, Any], config: DenseConfig) -> None:
             f"dense sample 'images' must be uint8 ({len(config.cameras)}, H, W, 3), got {images.dtype} {images.shape}"
         )
     expected = {"proprio": (config.proprio_dim,), "actions": (config.horizon, config.action_dim), "modes": (config.horizon,)}
-    if "object_pixel" in sample:
-        expected["object_pixel"] = (len(config.cameras), 2)
     for key, shape in expected.items():
         if np.shape(sample[key]) != shape:
             raise ValueError(f"dense sample {key!r} must have shape {shape}, got {np.shape(sample[key])}")
@@ -110,16 +106,12 @@ class DenseTask:
         del rng, train  # the random crop is drawn inside the model from the (per-step seeded) torch RNG
         for sample in samples:
             check_sample(sample, self.config)
-        unknown = np.full((len(self.config.cameras), 2), np.nan, dtype=np.float32)
         return DenseBatch(
             images=torch.from_numpy(np.stack([np.asarray(s["images"]) for s in samples])),
             proprio=torch.from_numpy(self.proprio.normalize(np.stack([s["proprio"] for s in samples]))),
             actions=torch.from_numpy(self.actions.normalize(np.stack([s["actions"] for s in samples]))),
             modes=torch.from_numpy(np.stack([np.asarray(s["modes"], dtype=np.int64) for s in samples])),
-            object_pixel=torch.from_numpy(np.stack([
-                np.asarray(s.get("object_pixel", unknown), dtype=np.float32) for s in samples
-            ])),
         )
 
     def loss(self, model: torch.nn.Module, batch: DenseBatch) -> tuple[torch.Tensor, dict[str, float]]:
-        return model(batch.images, batch.proprio, batch.actions, batch.modes, batch.object_pixel)
+        return model(batch.images, batch.proprio, batch.actions, batch.modes)
