@@ -99,10 +99,14 @@ def test_a_keypoint_server_gives_the_in_process_points(data, tmp_path) -> None:
     shutil.copytree(data, local)
     assert exit_code(["keypoints", "annotate", "--data", str(local), "--no-progress"]) == 0
     servicer = KeypointServicer(BackendRegistry(["color"], BackendOptions()), "color")
-    running = build_server([add_to_server(servicer)], [SERVICE_NAME], port=0)
+    running = build_server([add_to_server(servicer)], [SERVICE_NAME], port=0, token="annotate-token")
     try:
+        # a server that wants a token: refused without it (nothing written), served with it
         assert exit_code(["keypoints", "annotate", "--data", str(data), "--server", running.address,
-                          "--no-progress"]) == 0
+                          "--no-progress"]) == 2
+        assert all(ep.get(PROMPTED_POINT_KEY) is None for ep in open_dataset(data))
+        assert exit_code(["keypoints", "annotate", "--data", str(data), "--server", running.address,
+                          "--token", "annotate-token", "--no-progress"]) == 0
     finally:
         running.stop(grace=None)
     for a, b in zip(open_dataset(local), open_dataset(data)):

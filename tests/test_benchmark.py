@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -181,12 +182,25 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(tmp_path, monke
     # --remote: the same cell through real WBC and keypoint servers and a policy server of its own
     from services.launcher import launch_services
 
+    # ... annotating the demonstrations through that keypoint server too (its points are the
+    # in-process ones, so the Cond run is reused)
+    from homer_policy.data.readers import PROMPTED_POINT_KEY
+    from homer_policy.data.store import open_dataset
+    from services.keypoints.annotate import ANNOTATION_GROUP
+
+    in_process = {ep.name: np.asarray(ep[PROMPTED_POINT_KEY][:]) for ep in open_dataset(tmp_path / "data")}
+    for name in in_process:
+        shutil.rmtree(tmp_path / "data" / "episodes" / name / ANNOTATION_GROUP)
     with launch_services(None, token="bench-token") as services:
         remote_argv = [*argv[:2], "--data", str(tmp_path / "data"), "--runs", str(tmp_path / "runs"),
                        "--out", str(tmp_path / "out_remote"), *TINY, "--methods", "homer_cond",
                        "--variants", "cube_specified_red", "--remote", "--token", "bench-token",
                        "--wbc", services.address("wbc"), "--keypoints", services.address("keypoints")]
         assert main(remote_argv) == 0
+        for ep in open_dataset(tmp_path / "data"):
+            assert ep.group_attrs(ANNOTATION_GROUP)["server"] == services.address("keypoints")
+            np.testing.assert_array_equal(np.asarray(ep[PROMPTED_POINT_KEY][:]), in_process[ep.name])
+    assert (tmp_path / "runs" / "keypose_cond" / "model.safetensors").stat().st_mtime_ns == weights["keypose_cond"]
     remote = json.loads((tmp_path / "out_remote" / "generalization.json").read_text())["cells"]
     here = json.loads((out / "generalization.json").read_text())["cells"]["homer_cond/cube_specified_red"]
     assert remote["homer_cond/cube_specified_red"]["key"]["remote"] is True

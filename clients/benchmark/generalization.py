@@ -22,7 +22,8 @@ Pipeline:
 2. **Prompted points**: if a run trains HoMeR-Cond on a keypoint backend's points (the ``cpu``
    preset's ``cond_point_prompted``), the dataset is annotated first with ``homer keypoints
    annotate``'s code and the ``--keypoint-backend`` the cells are evaluated with (kept if it
-   already is; one annotated with another backend is refused).
+   already is; one annotated with another backend is refused), in-process, or with
+   ``--remote`` through the cells' keypoint server (``--keypoints``).
 3. **Training**: each run folder is trained with ``homer train``'s code on episodes
    ``0..demos-1``. A folder whose finished checkpoint has the same settings is reused; an
    interrupted one is resumed; one with other settings is refused (``--retrain`` replaces it).
@@ -352,7 +353,9 @@ def ensure_prompted_points(args: argparse.Namespace, data: DataInfo) -> str:
     from clients.evaluate import local_keypoint_locator
     from homer_policy.data.readers import PROMPTED_POINT_KEY
     from homer_policy.data.store import DatasetError, open_dataset
-    from services.keypoints.annotate import ANNOTATION_GROUP, annotate_dataset, summary
+    import grpc
+
+    from services.keypoints.annotate import ANNOTATION_GROUP, annotate_dataset, server_locator, summary
 
     backend = args.keypoint_backend
     episodes = list(open_dataset(data.path))
@@ -366,11 +369,24 @@ def ensure_prompted_points(args: argparse.Namespace, data: DataInfo) -> str:
             f"--data {data.path} has prompted points from the {others[0]!r} keypoint backend, and the cells use "
             f"{backend!r}; run `homer keypoints annotate --data {data.path} --backend {backend} --overwrite`"
         )
-    print(f"homer benchmark: annotating {data.path} with the {backend!r} keypoint backend", file=sys.stderr)
+    where = f"the keypoint server at {args.keypoints}" if args.remote else "in-process"
+    print(f"homer benchmark: annotating {data.path} with the {backend!r} keypoint backend ({where})", file=sys.stderr)
+    client = None
     try:
-        results = annotate_dataset(str(data.path), local_keypoint_locator(backend), backend, overwrite=True)
-    except DatasetError as exc:
-        raise BenchmarkError(f"annotating --data {data.path} with the {backend!r} keypoint backend: {exc}") from None
+        if args.remote:  # the cells' own keypoint server (MolMo's weights need not be here)
+            from clients.keypoint_client import KeypointClient
+
+            client = KeypointClient(args.keypoints, token=args.token or os.environ.get("HOMER_TOKEN") or None,
+                                    timeout_s=max(args.timeout_s, KeypointClient.default_timeout_s))
+            results = annotate_dataset(str(data.path), server_locator(client, backend), backend, server=args.keypoints,
+                                       overwrite=True)
+        else:
+            results = annotate_dataset(str(data.path), local_keypoint_locator(backend), backend, overwrite=True)
+    except (DatasetError, grpc.RpcError) as exc:
+        raise BenchmarkError(f"annotating --data {data.path} with the {backend!r} keypoint backend ({where}): {exc}") from None
+    finally:
+        if client is not None:
+            client.close()
     print(f"homer benchmark: prompted points {json.dumps(summary(results))}", file=sys.stderr)
     return backend
 

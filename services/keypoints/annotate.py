@@ -182,6 +182,28 @@ def summary(results: Sequence[EpisodeAnnotation]) -> dict[str, Any]:
     }
 
 
+def server_locator(client: Any, backend: str) -> Locator:
+    """A :data:`Locator` asking a keypoint server (``clients.keypoint_client.KeypointClient``)
+    for ``backend``'s point. The server's "no valid depth" answer (no 3D point at this step)
+    is a miss (``LookupError``); every other error ends the run."""
+    import grpc
+
+    from clients.keypoint_client import first_point_world, observation_frames
+
+    def locate(prompt: str, obs: dict) -> NDArray[np.float64] | None:
+        try:
+            reply = client.locate(prompt, observation_frames(obs), backend=backend)
+        except grpc.RpcError as exc:
+            # FAILED_PRECONDITION is also "this backend cannot run here": only the server's
+            # NoValidDepthError is a miss.
+            if exc.code() == grpc.StatusCode.FAILED_PRECONDITION and "no valid depth" in (exc.details() or ""):
+                raise LookupError(exc.details()) from None
+            raise
+        return first_point_world(reply.points)
+
+    return locate
+
+
 # --------------------------------------------------------------------------- CLI
 
 
@@ -202,6 +224,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="backend: in-process, or the one the --server should use (default: %(default)s)",
     )
     parser.add_argument("--server", default=None, metavar="HOST:PORT", help="ask this keypoint server instead")
+    parser.add_argument("--token", default=None, help="the server's bearer token (default: $HOMER_TOKEN if set)")
     parser.add_argument("--prompt", default=None, help="object prompt for every episode (default: each episode's)")
     parser.add_argument(
         "--max-distance-m",
@@ -216,27 +239,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import json
+    import os
 
     import grpc
 
     client = None
     try:
         if args.server:
-            from clients.keypoint_client import KeypointClient, first_point_world, observation_frames
+            from clients.keypoint_client import KeypointClient
 
-            client = KeypointClient(args.server)
-
-            def locate(prompt: str, obs: dict) -> NDArray[np.float64] | None:
-                try:
-                    reply = client.locate(prompt, observation_frames(obs), backend=args.backend)
-                except grpc.RpcError as exc:
-                    # FAILED_PRECONDITION is also "this backend cannot run here": only the server's
-                    # NoValidDepthError (no 3D point at this step) is a miss; the rest ends the run.
-                    if exc.code() == grpc.StatusCode.FAILED_PRECONDITION and "no valid depth" in (exc.details() or ""):
-                        raise LookupError(exc.details()) from None
-                    raise
-                return first_point_world(reply.points)
-
+            client = KeypointClient(args.server, token=args.token or os.environ.get("HOMER_TOKEN") or None)
+            locate = server_locator(client, args.backend)
         else:
             from clients.evaluate import local_keypoint_locator
 
