@@ -71,13 +71,6 @@ class KeyposeConfig:
     # names the object, so the target's colour must not matter; the samples without the map keep
     # their colours, so the policy still finds the demonstrated object unprompted.
     cond_hue_rotation_prob: float = 0.0
-    # HoMeR-Cond: in a training sample that gets the map and distractor clusters, each cluster
-    # takes with this probability the colour of the object the map names (the mean colour of
-    # the cloud within ``salient_radius_m`` of the salient point) instead of a random one: a
-    # look-alike of the demonstrated object elsewhere, so that the map, not the colour, says
-    # which object is meant (at test time the demonstrated green cube is the distractor when
-    # the prompt names the red one).
-    cond_distractor_lookalike_prob: float = 0.0
     # HoMeR-Cond: standard deviation (m, per axis) of Gaussian noise on the conditioning map's
     # centre in training. At inference the point comes from a keypoint model pointing at the
     # object's visible surface, not its annotated centre (the colour backend: ~1.5 cm off in x, y
@@ -105,7 +98,7 @@ class KeyposeConfig:
         if self.top_k < 1 or self.top_k > self.num_points:
             raise ValueError(f"top_k must be in [1, num_points={self.num_points}], got {self.top_k}")
         for name in ("cond_given_prob", "drop_rgb_prob", "distractor_prob", "dropout", "attention_dropout",
-                     "cond_hue_rotation_prob", "cond_distractor_lookalike_prob"):
+                     "cond_hue_rotation_prob"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"{name} is a probability in [0, 1], got {value}")
@@ -224,7 +217,6 @@ class TrainConfig:
 COND_DROP_RGB_PROB = 0.5
 COND_DISTRACTOR_PROB = 0.5
 COND_HUE_ROTATION_PROB_CPU = 0.5
-COND_DISTRACTOR_LOOKALIKE_PROB_CPU = 0.5
 COND_POINT_SURFACE_M_CPU = 0.03
 COND_POINT_NOISE_M_CPU = 0.005
 
@@ -278,7 +270,6 @@ def keypose_preset(name: str, conditioned: bool = False, augmentations: bool = T
         drop_rgb_prob=COND_DROP_RGB_PROB if augmentations else 0.0,
         distractor_prob=COND_DISTRACTOR_PROB if augmentations else 0.0,
         cond_hue_rotation_prob=COND_HUE_ROTATION_PROB_CPU if augmentations and name == "cpu" else 0.0,
-        cond_distractor_lookalike_prob=COND_DISTRACTOR_LOOKALIKE_PROB_CPU if augmentations and name == "cpu" else 0.0,
         cond_point_surface_m=COND_POINT_SURFACE_M_CPU if augmentations and name == "cpu" else 0.0,
         cond_point_noise_m=COND_POINT_NOISE_M_CPU if augmentations and name == "cpu" else 0.0,
         cond_point_prompted=augmentations and name == "cpu",

@@ -162,15 +162,6 @@ def test_distractors_and_rgb_drop() -> None:
     changed = np.any(noisy != cloud, axis=1)
     assert 24 <= changed.sum() <= 72
     assert np.all(augment.drop_rgb(cloud)[:, 3:] == 0) and np.array_equal(augment.drop_rgb(cloud)[:, :3], cloud[:, :3])
-    # look-alikes: every blob in the salient object's own colour, the rest of the cloud as before
-    target_rgb = augment.colour_near(cloud, salient, 0.03)
-    assert target_rgb is not None and target_rgb.shape == (3,)
-    np.testing.assert_allclose(target_rgb, cloud[np.linalg.norm(cloud[:, :3] - salient, axis=1) <= 0.03, 3:].mean(0), atol=1e-6)
-    assert augment.colour_near(cloud, salient + 10.0, 0.03) is None
-    alike = augment.add_distractors(cloud, salient, np.random.default_rng(0), max_clusters=3, cluster_points=24,
-                                    cluster_radius_m=0.03, keep_out_m=0.06, lookalike_rgb=target_rgb, lookalike_prob=1.0)
-    moved = np.any(alike != cloud, axis=1)
-    assert moved.sum() >= 24 and np.allclose(alike[moved, 3:], target_rgb) and np.array_equal(alike[~moved], cloud[~moved])
 
 
 def test_cond_hue_rotation_turns_colours_only_where_the_map_is_given() -> None:
@@ -195,32 +186,6 @@ def test_cond_hue_rotation_turns_colours_only_where_the_map_is_given() -> None:
     unrotated_rgb, _ = colours(0.0)
     free_rgb, _ = colours(0.0, hue_prob=0.0)
     assert torch.equal(unrotated_rgb, free_rgb)
-
-
-def test_lookalike_distractors_only_where_the_map_is_given() -> None:
-    """With the map the blobs take the named object's colour; without it (where the colour is
-    how the object is found) they stay random."""
-    data = keypose_samples(6, seed=9, num_points=128)
-    cfg = dataclasses.replace(TINY, num_points=128, conditioned=True, distractor_prob=1.0, translate_aug_m=0.0,
-                              cond_distractor_lookalike_prob=1.0)
-    task = KeyposeTask.from_dataset(cfg, data)
-
-    def blob_colours(given_prob: float) -> list[np.ndarray]:
-        t = KeyposeTask(dataclasses.replace(cfg, cond_given_prob=given_prob), task.normalizer)
-        plain = KeyposeTask(dataclasses.replace(cfg, cond_given_prob=given_prob, distractor_prob=0.0), task.normalizer)
-        out = []
-        for i, sample in enumerate(data):  # one sample per batch: the same draws up to the distractors
-            batch = t.collate([sample], np.random.default_rng(i), train=True)
-            reference = plain.collate([sample], np.random.default_rng(i), train=True)
-            moved = (batch.points[0, :, :3] != reference.points[0, :, :3]).any(-1)
-            out.append(batch.points[0, moved, 3:6].numpy())
-        return out
-
-    given = blob_colours(1.0)
-    assert all(c.size for c in given)
-    assert all(np.allclose(c, c[0], atol=1e-6) for c in given)  # every blob in the one colour of the object
-    free = blob_colours(0.0)
-    assert any(not np.allclose(c, c[0], atol=1e-3) for c in free if c.size)  # random colours per blob
 
 
 def _cond_batches(**changes: float) -> tuple[KeyposeTask, KeyposeTask, list, KeyposeBatch, KeyposeBatch]:
@@ -277,14 +242,13 @@ def test_cond_presets_carry_the_augmentations_and_noaugs_drops_them() -> None:
     from homer_policy.config import keypose_preset
 
     def augs(c):
-        return (c.drop_rgb_prob, c.distractor_prob, c.cond_hue_rotation_prob, c.cond_distractor_lookalike_prob,
-                c.cond_point_surface_m, c.cond_point_noise_m)
+        return c.drop_rgb_prob, c.distractor_prob, c.cond_hue_rotation_prob, c.cond_point_surface_m, c.cond_point_noise_m
 
     cond = keypose_preset("cpu", conditioned=True)
-    assert cond.conditioned and augs(cond) == (0.5, 0.5, 0.5, 0.5, 0.03, 0.005)
+    assert cond.conditioned and augs(cond) == (0.5, 0.5, 0.5, 0.03, 0.005)
     noaugs = keypose_preset("cpu", conditioned=True, augmentations=False)
-    assert noaugs.conditioned and augs(noaugs) == (0, 0, 0, 0, 0, 0)
-    assert augs(keypose_preset("paper", conditioned=True)) == (0.5, 0.5, 0.0, 0.0, 0.0, 0.0)  # the paper's own
+    assert noaugs.conditioned and augs(noaugs) == (0, 0, 0, 0, 0)
+    assert augs(keypose_preset("paper", conditioned=True)) == (0.5, 0.5, 0.0, 0.0, 0.0)  # the paper's own
     assert not keypose_preset("cpu").conditioned and keypose_preset("cpu").cond_hue_rotation_prob == 0.0
 
 

@@ -44,15 +44,12 @@ def add_distractors(
     cluster_points: int,
     cluster_radius_m: float,
     keep_out_m: float,
-    lookalike_rgb: NDArray[np.floating] | None = None,
-    lookalike_prob: float = 0.0,
 ) -> Cloud:
     """Replace points by 1..``max_clusters`` blobs of ``cluster_points`` points each.
 
     A blob is centred uniformly in the cloud's bounding box but at least ``keep_out_m`` from
     the salient point (up to 20 tries, else skipped), its points are Gaussian around the centre
-    (std ``cluster_radius_m / 2``) with one random colour, or with probability
-    ``lookalike_prob`` the colour ``lookalike_rgb`` (when given). Only points farther than
+    (std ``cluster_radius_m / 2``) with one random colour. Only points farther than
     ``keep_out_m`` from the salient point are replaced, so the supervised region is untouched.
     """
     out = cloud.copy()
@@ -74,17 +71,8 @@ def add_distractors(
         rows = replaceable[cursor : cursor + cluster_points]
         cursor += cluster_points
         out[rows, :3] = centre + rng.normal(0.0, 0.5 * cluster_radius_m, size=(rows.size, 3)).astype(np.float32)
-        if lookalike_rgb is not None and rng.random() < lookalike_prob:
-            out[rows, 3:6] = np.asarray(lookalike_rgb, dtype=np.float32)
-        else:
-            out[rows, 3:6] = rng.uniform(0.0, 1.0, size=3).astype(np.float32)
+        out[rows, 3:6] = rng.uniform(0.0, 1.0, size=3).astype(np.float32)
     return out
-
-
-def colour_near(cloud: Cloud, point_m: NDArray[np.floating], radius_m: float) -> NDArray[np.float32] | None:
-    """Mean rgb (3,) of the cloud's points within ``radius_m`` of ``point_m``; None if there are none."""
-    near = np.linalg.norm(cloud[:, :3] - np.asarray(point_m, dtype=np.float32), axis=1) <= radius_m
-    return cloud[near, 3:6].mean(axis=0).astype(np.float32) if near.any() else None
 
 
 def surface_point_near(

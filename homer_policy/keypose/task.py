@@ -128,11 +128,6 @@ class KeyposeTask:
                 elif given[-1] and rng.random() < cfg.cond_hue_rotation_prob:
                     cloud[:, 3:6] = rotate_rgb(cloud[:, 3:6], rng.uniform(-np.pi, np.pi))
                 if rng.random() < cfg.distractor_prob:
-                    lookalike = (
-                        augment.colour_near(cloud, salient, cfg.salient_radius_m)
-                        if given[-1] and cfg.cond_distractor_lookalike_prob > 0
-                        else None
-                    )
                     cloud = augment.add_distractors(
                         cloud,
                         salient,
@@ -141,8 +136,6 @@ class KeyposeTask:
                         cfg.distractor_cluster_points,
                         cfg.distractor_radius_m,
                         keep_out_m=2.0 * cfg.salient_radius_m,
-                        lookalike_rgb=lookalike,
-                        lookalike_prob=cfg.cond_distractor_lookalike_prob,
                     )
             # The map's centre only: the supervision keeps the annotation.
             prompted = np.asarray(sample.get("prompted_point", (np.nan,) * 3), dtype=np.float32)
