@@ -33,12 +33,13 @@ not start, died, or did not stop cleanly), 2 when a target was not reached withi
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from homer.channel import token_or_env
 
 DEFAULT_STEPS_PER_TARGET = 80
 
@@ -191,7 +192,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument(
         "--token",
-        default=os.environ.get("HOMER_TOKEN") or None,
+        default=token_or_env(None),
         help="bearer token for the server (default: $HOMER_TOKEN if set)",
     )
     parser.add_argument(

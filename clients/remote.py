@@ -31,7 +31,6 @@ Imports stay light (numpy, grpcio, protobuf): this is what runs on the robot's l
 from __future__ import annotations
 
 import argparse
-import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -44,7 +43,7 @@ from numpy.typing import NDArray
 from clients.keypoint_client import KeypointClient, first_point_world, observation_frames
 from clients.policy_client import PolicyClient, RemoteDense, RemoteKeypose
 from clients.wbc_client import PendingSolve, WbcClient
-from homer.channel import is_loopback
+from homer.channel import is_loopback, token_or_env
 
 
 def image_format_for(address: str, requested: str) -> str:
@@ -141,7 +140,7 @@ class RemoteStack:
 
         ``interceptors`` (for example a ``homer.channel.CallStats``) see every call of every client.
         """
-        token = args.token or os.environ.get("HOMER_TOKEN")
+        token = token_or_env(args.token)
         timeout_s = float(getattr(args, "timeout_s", 10.0))
         retry_deadline_s = float(getattr(args, "retry_deadline_s", 10.0))
         requested_format = getattr(args, "image_format", "auto")

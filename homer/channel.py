@@ -34,6 +34,14 @@ from typing import Any, NamedTuple, TypeVar
 import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
+TOKEN_ENV = "HOMER_TOKEN"
+"""The environment variable every HoMeR client and server reads its bearer token from."""
+
+
+def token_or_env(token: str | None) -> str | None:
+    """``token`` if given, else ``$HOMER_TOKEN`` if set and not empty, else None (no token)."""
+    return token or os.environ.get(TOKEN_ENV) or None
+
 DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 # Channel arguments: first reconnect attempt 0.1 s after a connection failure, then back-off
 # growing to at most 1 s between attempts (gRPC's defaults: 1 s growing to 120 s).

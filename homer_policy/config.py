@@ -239,8 +239,9 @@ def keypose_preset(name: str, conditioned: bool = False, augmentations: bool = T
     keypoints annotate``), else one of the object's own cloud points within 3 cm of the
     annotation (``cond_point_surface_m``), plus 5 mm of noise (``cond_point_noise_m``).
     Measured on 20 held-out scenes each, mean x-y distance of the predicted keypose from the
-    named cube's centre: the first cpu HoMeR-Cond (neither) given the red cube's true centre, 4.4 cm (the offsets it predicts from red points it never
-    saw are off); with the hue rotation 3.1 cm. With the hue rotation, on the green cube: 2.1 cm
+    named cube's centre: the first cpu HoMeR-Cond (neither) given the red cube's true centre,
+    4.4 cm (the offsets it predicts from red points it never saw are off); with the hue
+    rotation 3.1 cm. With the hue rotation, on the green cube: 2.1 cm
     given the true centre, 3.1 cm given the colour backend's surface point, 1.6 cm given no
     point at all -- the conditioning point's own error carried into the keypose. Weaker paper
     augmentations were tried for ``cpu`` (RGB drop and distractors at 0.2, no point noise): with

@@ -26,6 +26,7 @@ from collections.abc import Iterator, Sequence
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 
+from homer.channel import TOKEN_ENV, token_or_env
 from services.healthcheck import check
 
 DEFAULT_PORTS = {"wbc": 50051, "keypoints": 50052, "policy": 50053}
@@ -88,9 +89,9 @@ def service_process(
     command = [sys.executable, "-m", "homer.cli", name, "serve", "--host", host, "--port", str(port), *arguments]
     env = dict(os.environ)
     if token:
-        env["HOMER_TOKEN"] = token
+        env[TOKEN_ENV] = token
     else:
-        env.pop("HOMER_TOKEN", None)
+        env.pop(TOKEN_ENV, None)
     process = subprocess.Popen(
         command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT if quiet else None, text=True, env=env
     )
@@ -173,7 +174,7 @@ def policy_arguments_from(args: argparse.Namespace) -> list[str]:
 
 
 def _run(args: argparse.Namespace) -> int:
-    token = args.token or os.environ.get("HOMER_TOKEN")
+    token = token_or_env(args.token)
     ports = {name: getattr(args, f"{name}_port") for name in DEFAULT_PORTS}
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

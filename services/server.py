@@ -43,10 +43,11 @@ import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
+from homer.channel import TOKEN_ENV, token_or_env
+
 _LOGGER = logging.getLogger(__name__)
 
 DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024
-TOKEN_ENV = "HOMER_TOKEN"
 # Methods that answer without a token (see the module docstring).
 OPEN_METHOD_PREFIXES: tuple[str, ...] = (f"/{health.SERVICE_NAME}/",)
 
@@ -305,7 +306,7 @@ def add_server_arguments(parser: argparse.ArgumentParser, default_port: int) -> 
     )
     group.add_argument(
         "--token",
-        default=os.environ.get(TOKEN_ENV) or None,
+        default=token_or_env(None),
         help=f"require 'authorization: Bearer TOKEN' on every call except health checks "
         f"(default: ${TOKEN_ENV} if set, else no authentication)",
     )

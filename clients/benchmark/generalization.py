@@ -352,9 +352,10 @@ def ensure_prompted_points(args: argparse.Namespace, data: DataInfo) -> str:
     """Annotate ``--data`` with ``--keypoint-backend``'s points unless it already is; the backend."""
     from clients.evaluate import local_keypoint_locator
     from homer_policy.data.readers import PROMPTED_POINT_KEY
-    from homer_policy.data.store import DatasetError, open_dataset
     import grpc
 
+    from homer.channel import token_or_env
+    from homer_policy.data.store import DatasetError, open_dataset
     from services.keypoints.annotate import ANNOTATION_GROUP, annotate_dataset, server_locator, summary
 
     backend = args.keypoint_backend
@@ -376,7 +377,7 @@ def ensure_prompted_points(args: argparse.Namespace, data: DataInfo) -> str:
         if args.remote:  # the cells' own keypoint server (MolMo's weights need not be here)
             from clients.keypoint_client import KeypointClient
 
-            client = KeypointClient(args.keypoints, token=args.token or os.environ.get("HOMER_TOKEN") or None,
+            client = KeypointClient(args.keypoints, token=token_or_env(args.token),
                                     timeout_s=max(args.timeout_s, KeypointClient.default_timeout_s))
             results = annotate_dataset(str(data.path), server_locator(client, backend), backend, server=args.keypoints,
                                        overwrite=True)
@@ -515,10 +516,11 @@ def policy_server(method: Method, args: argparse.Namespace, runs: dict[str, dict
     if not args.remote:
         yield None
         return
+    from homer.channel import token_or_env
     from services.launcher import service_process
 
     keypose, dense = _policy_runs(method, remote=True)
-    token = args.token or os.environ.get("HOMER_TOKEN")
+    token = token_or_env(args.token)
     arguments = ["--keypose", runs[keypose]["path"], "--dense", runs[dense]["path"], "--device", "cpu"]
     with service_process("policy", arguments, token=token) as service:
         yield service.address

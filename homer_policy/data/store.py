@@ -622,7 +622,7 @@ class DatasetWriter:
                 self.meta = requested
             else:
                 self.meta = self._check_existing(requested)
-            self._clean_up()
+            _clean_up_store(self.path)
         self._open: EpisodeRecorder | None = None
 
     @property
@@ -644,10 +644,6 @@ class DatasetWriter:
             root = zarr.open_group(LocalStore(self.path), mode="r+")
             root.attrs.update({"metadata": merged})
         return DatasetMeta(**{**existing.__dict__, "metadata": merged})
-
-    def _clean_up(self) -> None:
-        """Remove episodes of dead writers and unlisted ``ep_*`` directories. Caller holds the dataset lock."""
-        _clean_up_store(self.path)
 
     @contextlib.contextmanager
     def episode(self, task: str, seed: int, attrs: Mapping[str, Any] | None = None) -> Iterator[EpisodeRecorder]:

@@ -239,7 +239,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import json
-    import os
 
     import grpc
 
@@ -247,8 +246,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.server:
             from clients.keypoint_client import KeypointClient
+            from homer.channel import token_or_env
 
-            client = KeypointClient(args.server, token=args.token or os.environ.get("HOMER_TOKEN") or None)
+            client = KeypointClient(args.server, token=token_or_env(args.token))
             locate = server_locator(client, args.backend)
         else:
             from clients.evaluate import local_keypoint_locator

@@ -168,13 +168,12 @@ def _load_intrinsics(text: str):  # -> np.ndarray
 
 
 def run_locate(args: argparse.Namespace) -> int:
-    import os
-
     import grpc
     import numpy as np
     from PIL import Image
 
     from clients.keypoint_client import KeypointClient
+    from homer.channel import token_or_env
 
     try:
         rgb = np.asarray(Image.open(args.image).convert("RGB"), dtype=np.uint8)
@@ -194,7 +193,7 @@ def run_locate(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as exc:
         print(f"homer keypoints locate: {exc}", file=sys.stderr)
         return 2
-    token = args.token or os.environ.get("HOMER_TOKEN") or None
+    token = token_or_env(args.token)
     try:
         with KeypointClient(args.address, token=token, timeout_s=args.timeout_s, tls_ca_path=args.tls_ca) as client:
             result = client.locate(args.prompt, [frame], args.backend, segmentation, names)
