@@ -19,7 +19,6 @@ from clients.sim.expert import (
     KEYPOSE,
     TERMINATE,
     TERMINATE_STEPS,
-    CUBE_LANDING_RADIUS_M,
     DenseCommander,
     ExpertEpisode,
     grasp_yaw_candidates,
@@ -110,15 +109,9 @@ def test_episode_annotations(name: str) -> None:
 
     (keypose,) = episode.keyposes
     assert (keypose.start_step, keypose.end_step) == (0, first_dense)
-    # The segment ends once the measured pose is within 1 cm (and 5 degrees) of where it lands:
-    # the keypose plus the landing offset (cubes: horizontal, at most CUBE_LANDING_RADIUS_M).
+    # The segment ends once the measured pose is within 1 cm (and 5 degrees) of the keypose.
     reached = episode.observations[keypose.end_step]["ee_pose_world"]
-    offset = keypose.landing_offset_world
-    if isinstance(task, CubeLiftTask):
-        assert offset[2] == 0.0 and np.linalg.norm(offset) <= CUBE_LANDING_RADIUS_M
-    else:
-        np.testing.assert_array_equal(offset, 0.0)
-    assert np.linalg.norm(reached[:3] - (keypose.target_pose_world[:3] + offset)) <= 0.01
+    assert np.linalg.norm(reached[:3] - keypose.target_pose_world[:3]) <= 0.01
     assert quat_angle_between(reached[3:], keypose.target_pose_world[3:]) <= np.deg2rad(5.0)
     for t in range(keypose.start_step, keypose.end_step):
         step_m = np.linalg.norm(episode.actions[t]["ee_target_world"][:3] - episode.observations[t]["ee_pose_world"][:3])
@@ -144,25 +137,6 @@ def test_episode_annotations(name: str) -> None:
         assert abs(offset @ bar) < task.geometry.handle_length / 2
         to_pre = keypose.target_pose_world[:3] - keypose.salient_point_world
         assert to_pre @ outward > 0.07  # pre-grasp in front of the handle
-
-
-def test_cube_pre_grasps_land_off_the_keypose_and_the_dense_part_recovers() -> None:
-    """The dataset's keypose is the intended pre-grasp; the motion lands up to 3 cm beside it, and
-    the dense segment's labels still take the gripper to the cube (DART-style recoveries)."""
-    offsets_m = []
-    for seed in range(6):
-        env, episode = _episode("cube", seed=seed, expert_seed=seed)
-        assert episode.success, episode.failure
-        (keypose,) = episode.keyposes
-        offsets_m.append(float(np.linalg.norm(keypose.landing_offset_world)))
-        start = episode.observations[keypose.end_step]["ee_pose_world"][:3]
-        close = next(t for t, a in enumerate(episode.actions) if a["gripper"] == 1.0)
-        grasp = episode.observations[close]["ee_pose_world"][:3]
-        cube_xy = np.array(env.task.target.xy)
-        # The dense part ends over the cube, wherever it started.
-        assert np.linalg.norm(grasp[:2] - cube_xy) < 0.012
-        assert np.linalg.norm(start[:2] - cube_xy) > np.linalg.norm(grasp[:2] - cube_xy)
-    assert max(offsets_m) > 0.015 and min(offsets_m) < max(offsets_m)  # spread, not a constant shift
 
 
 def test_same_seeds_same_episode_other_expert_seed_other_demo() -> None:

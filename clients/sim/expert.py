@@ -24,9 +24,7 @@ and labels every step:
 
 Variety like a person's, all drawn from the episode's ``rng``: approach height and tilt and the
 pre-grasp yaw (cubes) or stand-off and lateral offset (doors), grasp offsets, wrist roll, speeds,
-and the dense-action noise. Cubes also land their pre-grasp up to ``CUBE_LANDING_RADIUS_M`` off
-the annotated keypose (``KeyposeGoal.landing_offset_world``), so the dense descent starts from
-where an imprecise keypose prediction would leave it. Cubes: the keypose's yaw depends only on where the cube is (across
+and the dense-action noise. Cubes: the keypose's yaw depends only on where the cube is (across
 the reach direction, +-15 degrees); turning to the nearest face-aligned yaw happens in the dense
 descent, where the wrist camera sees the cube up close -- a cube's yaw is hard to read from a
 few dozen points of a base-camera cloud, and random face choices would make the keypose
@@ -68,7 +66,6 @@ GRIPPER_DOWN = np.diag([1.0, -1.0, -1.0])  # tool x = world x, tool z (approach)
 PAD_HALF_WIDTH_M = 0.012  # finger pad half-size along its closing face
 PAD_THICKNESS_M = 0.012
 MIN_PINCH_HEIGHT_M = 0.022  # the pads reach 1.8 cm below the pinch point: stay off the floor
-CUBE_LANDING_RADIUS_M = 0.03  # the pre-grasp is landed up to 3 cm (horizontally) off its keypose
 
 
 class StepEnv(Protocol):
@@ -89,27 +86,12 @@ class ExpertFailure(RuntimeError):
 
 @dataclass(frozen=True)
 class KeyposeGoal:
-    """One keypose: target pose (7,) world, gripper command, salient point (3,) world, speed.
-
-    ``landing_offset_world`` (3,) m: where the segment actually goes, relative to the target.
-    The annotation keeps ``target_pose_world``; the motion ends at ``landed_pose_world``, so the
-    dense segment after it starts off the keypose and its labels steer back to the object --
-    the recoveries a policy needs when its own keypose prediction lands a few centimetres off
-    (DART, Laskey et al. 2017: perturb the demonstrator, label with its correction).
-    """
+    """One keypose: target pose (7,) world, gripper command, salient point (3,) world, speed."""
 
     target_pose_world: np.ndarray
     gripper: float
     salient_point_world: np.ndarray
     max_step_m: float
-    landing_offset_world: np.ndarray = field(default_factory=lambda: np.zeros(3))
-
-    @property
-    def landed_pose_world(self) -> np.ndarray:
-        """(7,) the pose the segment moves to: the target's position plus the landing offset."""
-        landed = np.array(self.target_pose_world, dtype=np.float64)
-        landed[:3] += self.landing_offset_world
-        return landed
 
 
 @dataclass(frozen=True)
@@ -124,15 +106,13 @@ class PlannedAction:
 
 @dataclass(frozen=True)
 class KeyposeAnnotation:
-    """A keypose segment: steps ``[start_step, end_step)`` move to ``target_pose_world``
-    (landed ``landing_offset_world`` off it, see :class:`KeyposeGoal`; the dataset stores the target)."""
+    """A keypose segment: steps ``[start_step, end_step)`` move to ``target_pose_world``."""
 
     start_step: int
     end_step: int
     target_pose_world: np.ndarray
     gripper: float
     salient_point_world: np.ndarray
-    landing_offset_world: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
 @dataclass
@@ -206,27 +186,19 @@ class DenseCommander:
 
 
 def execute_keypose(obs: dict[str, Any], goal: KeyposeGoal) -> Generator[PlannedAction, dict[str, Any], dict[str, Any]]:
-    """Keypose segment: interpolate from the measured pose to ``goal.landed_pose_world`` until
-    ``keypose_reached``; returns the last obs."""
-    landed = goal.landed_pose_world
+    """Keypose segment: interpolate from the measured pose until ``keypose_reached``; returns the last obs."""
     steps = 0
-    while not keypose_reached(obs["ee_pose_world"], landed):
+    while not keypose_reached(obs["ee_pose_world"], goal.target_pose_world):
         if steps >= KEYPOSE_STEP_LIMIT:
-            error_m = float(np.linalg.norm(obs["ee_pose_world"][:3] - landed[:3]))
+            error_m = float(np.linalg.norm(obs["ee_pose_world"][:3] - goal.target_pose_world[:3]))
             raise ExpertFailure(f"keypose not reached in {KEYPOSE_STEP_LIMIT} steps ({error_m:.3f} m away)")
-        target = interpolation_step(obs["ee_pose_world"], landed, max_step_m=goal.max_step_m)
+        target = interpolation_step(obs["ee_pose_world"], goal.target_pose_world, max_step_m=goal.max_step_m)
         obs = yield PlannedAction(target, goal.gripper, KEYPOSE, goal)
         steps += 1
     return obs
 
 
 # --------------------------------------------------------------------------- cubes
-
-
-def _in_disk(rng: np.random.Generator, radius_m: float) -> np.ndarray:
-    """(3,) a point uniform in the horizontal disk of ``radius_m`` about the origin (z = 0)."""
-    r, phi = radius_m * np.sqrt(rng.uniform()), rng.uniform(-np.pi, np.pi)
-    return np.array([r * np.cos(phi), r * np.sin(phi), 0.0])
 
 
 def _wrap(angle_rad: float) -> float:
@@ -318,8 +290,7 @@ def cube_plan(env: StepEnv, task: CubeLiftTask, obs: dict[str, Any], rng: np.ran
     azimuth = reach_yaw + np.pi + rng.uniform(-np.pi / 3, np.pi / 3)
     approach_up = np.array([np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), np.cos(tilt)])
     pre_grasp = _pose(grasp_position + rng.uniform(0.08, 0.16) * approach_up, _gripper_down_quat(pre_yaw))
-    max_step_m = rng.uniform(0.06, 0.10)
-    goal = KeyposeGoal(pre_grasp, 0.0, center.copy(), max_step_m, landing_offset_world=_in_disk(rng, CUBE_LANDING_RADIUS_M))
+    goal = KeyposeGoal(pre_grasp, 0.0, center.copy(), max_step_m=rng.uniform(0.06, 0.10))
     obs = yield from execute_keypose(obs, goal)
 
     dense = DenseCommander(obs["ee_pose_world"], rng, noise_m=0.0012, noise_rad=0.004)
@@ -451,7 +422,7 @@ def run_expert_episode(
             episode.keyposes.append(
                 KeyposeAnnotation(
                     keypose_start, end_step, current_goal.target_pose_world.copy(), current_goal.gripper,
-                    current_goal.salient_point_world.copy(), current_goal.landing_offset_world.copy(),
+                    current_goal.salient_point_world.copy(),
                 )
             )
 
@@ -506,7 +477,7 @@ def run_expert_episode(
 
 
 __all__ = [
-    "CUBE_LANDING_RADIUS_M", "DENSE", "KEYPOSE", "TERMINATE", "TERMINATE_STEPS", "DenseCommander", "ExpertEpisode", "ExpertFailure",
+    "DENSE", "KEYPOSE", "TERMINATE", "TERMINATE_STEPS", "DenseCommander", "ExpertEpisode", "ExpertFailure",
     "KeyposeAnnotation", "KeyposeGoal", "PlannedAction", "StepEnv", "choose_grasp_yaw", "cube_plan", "door_plan",
     "execute_keypose", "expert_plan", "grasp_yaw_candidates", "handle_grasp_quat", "pad_clearance_m",
     "run_expert_episode",
