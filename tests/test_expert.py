@@ -179,6 +179,30 @@ def test_expert_succeeds_on_19_of_20_seeds(name: str) -> None:
     assert successes >= 19, failures
 
 
+@pytest.mark.slow
+def test_the_cube_grasp_rule_lifts_every_resized_box(monkeypatch: pytest.MonkeyPatch) -> None:
+    """cube_size asks nothing the cube demonstrations do not show: the demonstrator grasping every
+    box as it grasps a cube (the face nearest its pre-grasp yaw, of all four; at the cube's
+    height or MIN_PINCH_HEIGHT_M) lifts the boxes of the 20 evaluation scenes, 8 cm long sides
+    included. What a policy trained on cubes misses there is precision."""
+    monkeypatch.setattr(
+        expert_module, "grasp_yaw_candidates", lambda target, yaw: [expert_module._wrap(yaw + k * np.pi / 2) for k in range(4)]
+    )
+    env = HomerEnv("cube_size", PHYSICS_ONLY)
+    results = [run_expert_episode(env, 100000 + i, np.random.default_rng(i)) for i in range(20)]
+    assert all(r.success for r in results), [(r.seed, r.failure) for r in results if not r.success]
+    across_long_sides_m = []
+    for r in results:
+        env.reset(r.seed)
+        box = env.task.target
+        long_axis = np.array([np.cos(box.yaw_rad), np.sin(box.yaw_rad), 0.0])  # local x is the longer side
+        close = next(a for a in r.actions if a["gripper"] == 1.0)
+        closing_axis = quat_to_matrix(close["ee_target_world"][3:])[:, 0]
+        if abs(closing_axis @ long_axis) > np.cos(np.deg2rad(20.0)):
+            across_long_sides_m.append(2 * box.size[0])
+    assert max(across_long_sides_m) > 0.075, across_long_sides_m  # some grasps span a 7.5+ cm side
+
+
 # --------------------------------------------------------------------------- homer collect
 
 
