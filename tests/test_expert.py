@@ -181,10 +181,10 @@ def test_expert_succeeds_on_19_of_20_seeds(name: str) -> None:
 
 @pytest.mark.slow
 def test_the_cube_grasp_rule_lifts_every_resized_box(monkeypatch: pytest.MonkeyPatch) -> None:
-    """cube_size asks nothing the cube demonstrations do not show: the demonstrator grasping every
-    box as it grasps a cube (the face nearest its pre-grasp yaw, of all four; at the cube's
-    height or MIN_PINCH_HEIGHT_M) lifts the boxes of the 20 evaluation scenes, 8 cm long sides
-    included. What a policy trained on cubes misses there is precision."""
+    """The cube demonstrations' face choice works on cube_size: the demonstrator picking each box's
+    face as it picks a cube's (the nearest to its pre-grasp yaw of all four, not only the narrow
+    pair) lifts the boxes of the 20 evaluation scenes, 7.8-7.9 cm long sides included. (It still
+    closes at each box's centre height, floored at MIN_PINCH_HEIGHT_M.)"""
     monkeypatch.setattr(
         expert_module, "grasp_yaw_candidates", lambda target, yaw: [expert_module._wrap(yaw + k * np.pi / 2) for k in range(4)]
     )
