@@ -6,6 +6,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +27,7 @@ from clients.sim.expert import (
     pad_clearance_m,
     run_expert_episode,
 )
-from clients.sim.tasks import TASK_NAMES, CubeLiftTask, HingedDoorTask
+from clients.sim.tasks import EVALUATION_SEED_START, TASK_NAMES, CubeLiftTask, HingedDoorTask
 from clients.sim.tasks.cubes import LIFT_HEIGHT_M
 from clients.sim.tasks.cubes import PlacedObject
 from homer.cli import main as homer_main
@@ -185,21 +186,23 @@ def test_the_cube_grasp_rule_lifts_every_resized_box(monkeypatch: pytest.MonkeyP
     face as it picks a cube's (the nearest to its pre-grasp yaw of all four, not only the narrow
     pair) lifts the boxes of the 20 evaluation scenes, 7.8-7.9 cm long sides included. (It still
     closes at each box's centre height, floored at MIN_PINCH_HEIGHT_M.)"""
-    monkeypatch.setattr(
-        expert_module, "grasp_yaw_candidates", lambda target, yaw: [expert_module._wrap(yaw + k * np.pi / 2) for k in range(4)]
+    cube_rule = expert_module.grasp_yaw_candidates
+    monkeypatch.setattr(  # every box's faces chosen as a cube's: the same function, given a cube of its height
+        expert_module, "grasp_yaw_candidates", lambda target, yaw: cube_rule(replace(target, size=(target.size[2],) * 3), yaw)
     )
     env = HomerEnv("cube_size", PHYSICS_ONLY)
-    results = [run_expert_episode(env, 100000 + i, np.random.default_rng(i)) for i in range(20)]
-    assert all(r.success for r in results), [(r.seed, r.failure) for r in results if not r.success]
-    across_long_sides_m = []
-    for r in results:
-        env.reset(r.seed)
+    failures, across_long_sides_m = [], []
+    for i in range(20):
+        episode = run_expert_episode(env, EVALUATION_SEED_START + i, np.random.default_rng(i))
+        if not episode.success:
+            failures.append((episode.seed, episode.failure))
         box = env.task.target
         long_axis = np.array([np.cos(box.yaw_rad), np.sin(box.yaw_rad), 0.0])  # local x is the longer side
-        close = next(a for a in r.actions if a["gripper"] == 1.0)
+        close = next(a for a in episode.actions if a["gripper"] == 1.0)
         closing_axis = quat_to_matrix(close["ee_target_world"][3:])[:, 0]
         if abs(closing_axis @ long_axis) > np.cos(np.deg2rad(20.0)):
             across_long_sides_m.append(2 * box.size[0])
+    assert not failures, failures
     assert max(across_long_sides_m) > 0.075, across_long_sides_m  # some grasps span a 7.5+ cm side
 
 
