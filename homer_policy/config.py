@@ -202,7 +202,12 @@ class TrainConfig:
     # Read every sample's images / point cloud into memory before training (the samples are
     # the same; see ``homer_policy.data.readers``), instead of from zarr in each batch.
     preload_data: bool = False
+    # Accelerate's autocast: the weights, their gradients, the optimiser and the EMA stay float32.
     mixed_precision: Literal["no", "fp16", "bf16"] = "no"
+    # Convolution weights (and so activations) in channels-last (NHWC) memory layout, which
+    # oneDNN's CPU convolutions and cuDNN's tensor cores run faster; the results are the same
+    # up to float rounding, and checkpoints are written in the standard layout either way.
+    channels_last: bool = False
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch_size < 1:
@@ -342,9 +347,11 @@ def train_preset(name: str, policy: PolicyKind) -> TrainConfig:
             steps=700, batch_size=16, lr=3e-4, warmup_steps=50, checkpoint_every=250, log_every=25, num_workers=0,
             preload_data=True,
         )
+    from homer_policy.train.precision import native_bf16_cpu
+
     return TrainConfig(
-        steps=4000, batch_size=32, lr=3e-4, warmup_steps=100, weight_decay=1e-6, checkpoint_every=500, log_every=25,
-        num_workers=0, preload_data=True,
+        steps=6000, batch_size=32, lr=3e-4, warmup_steps=100, weight_decay=1e-6, checkpoint_every=500, log_every=25,
+        num_workers=0, preload_data=True, mixed_precision="bf16" if native_bf16_cpu() else "no", channels_last=True,
     )
 
 

@@ -118,6 +118,48 @@ def test_presets_respect_the_cpu_budget_shape() -> None:
         keypose_preset("gpu")
 
 
+def test_the_cpu_dense_preset_uses_bf16_only_where_the_cpu_has_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    import homer_policy.train.precision as precision
+
+    for native, expected in ((True, "bf16"), (False, "no")):
+        monkeypatch.setattr(precision, "native_bf16_cpu", lambda native=native: native)
+        dense = train_preset("cpu", "dense")
+        assert dense.mixed_precision == expected and dense.channels_last
+        assert train_preset("cpu", "keypose").mixed_precision == "no"  # the Transformer preset stays float32
+    assert train_preset("paper", "dense").mixed_precision == "no" and not train_preset("paper", "dense").channels_last
+    assert isinstance(precision.native_bf16_cpu(), bool)
+
+
+def test_channels_last_bf16_dense_training_matches_and_saves_standard_tensors(tmp_path: Path) -> None:
+    """channels_last changes the memory layout, not the result: the first losses agree with the
+    standard layout's; with bf16 autocast on top the run trains, resumes bit-identically, and its
+    checkpoint (written in the standard layout) loads and predicts."""
+    from homer_policy.dense.synthetic import dense_samples
+    from homer_policy.dense.task import DenseTask
+    from homer_policy.tiny import DENSE
+
+    data = dense_samples(6, seed=0, num_cameras=len(DENSE.cameras), image_hw=(40, 48))
+    task = DenseTask.from_dataset(DENSE, data)
+    standard = train(task, data, _train_cfg(steps=3), tmp_path / "standard", progress=False)
+    nhwc = train(task, data, _train_cfg(steps=3, channels_last=True), tmp_path / "nhwc", progress=False)
+    np.testing.assert_allclose(nhwc.losses, standard.losses, rtol=1e-4)
+
+    cfg = _train_cfg(channels_last=True, mixed_precision="bf16")
+    straight = train(task, data, cfg, tmp_path / "bf16", progress=False)
+    assert all(math.isfinite(x) for x in straight.losses)
+    # the same weights and batch before the first update: bf16 rounds differently, and not by much
+    assert straight.losses[0] != standard.losses[0] and straight.losses[0] == pytest.approx(standard.losses[0], rel=0.05)
+    shutil.rmtree(tmp_path / "bf16" / "checkpoints" / "step_0000006")
+    resumed = train(task, data, cfg, tmp_path / "bf16", resume=True, progress=False)
+    assert resumed.losses == straight.losses[3:]
+    weights = load_tensors(tmp_path / "bf16" / "model.safetensors")
+    assert all(t.dtype == torch.float32 for t in weights.values() if t.is_floating_point())
+    assert read_config(tmp_path / "bf16")["train_config"]["mixed_precision"] == "bf16"
+    policy = load_policy(tmp_path / "bf16")
+    chunk = policy.predict(data[0]["images"], data[0]["proprio"])
+    assert chunk.actions.shape == (DENSE.horizon, 7) and np.isfinite(chunk.actions).all()
+
+
 def write_tiny_store(path: Path) -> None:
     """One real dataset store: 2 episodes of 14 steps (keypose, dense, keypose segments)."""
     from homer_policy.data.store import DatasetWriter

@@ -86,7 +86,14 @@ def _common(parser: argparse.ArgumentParser) -> None:
         help="read all samples' images / point clouds into memory first (default: the preset's)",
     )
     parser.add_argument("--checkpoint-every", type=int, help="steps between checkpoints (default: the preset's)")
-    parser.add_argument("--mixed-precision", choices=("no", "fp16", "bf16"), help="Accelerate mixed precision")
+    parser.add_argument(
+        "--mixed-precision", choices=("no", "fp16", "bf16"),
+        help="Accelerate mixed precision (default: the preset's; the cpu dense preset uses bf16 where the CPU has it natively)",
+    )
+    parser.add_argument(
+        "--channels-last", action=argparse.BooleanOptionalAction, default=None,
+        help="convolutions in channels-last memory layout (default: the preset's)",
+    )
     parser.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -138,6 +145,7 @@ def _override_train(train: TrainConfig, args: argparse.Namespace) -> TrainConfig
         ("preload", "preload_data"),
         ("checkpoint_every", "checkpoint_every"),
         ("mixed_precision", "mixed_precision"),
+        ("channels_last", "channels_last"),
     ):
         value = getattr(args, flag)
         if value is not None:

@@ -196,6 +196,7 @@ def train(
 ) -> TrainResult:
     """Train ``task``'s model on ``dataset`` for ``cfg.steps`` steps into ``out_dir``."""
     from accelerate import Accelerator
+    from accelerate.state import AcceleratorState
     from tqdm import tqdm
 
     out_dir = Path(out_dir)
@@ -203,6 +204,10 @@ def train(
         raise ValueError("cannot train on an empty dataset")
     if cfg.num_threads > 0:
         torch.set_num_threads(cfg.num_threads)
+    # Accelerate keeps its settings in a process-wide singleton that refuses a second
+    # mixed_precision; one process training several runs (the benchmark: keypose in float32,
+    # then dense in bf16) starts each from fresh settings. The distributed state is kept.
+    AcceleratorState._reset_state(reset_partial_state=False)
     accelerator = Accelerator(mixed_precision=cfg.mixed_precision)
     world, rank = accelerator.num_processes, accelerator.process_index
     launched = int(os.environ.get("WORLD_SIZE", "1"))
@@ -219,6 +224,8 @@ def train(
     np.random.seed(cfg.seed % 2**32)
     torch.manual_seed(cfg.seed)
     model = task.build_model()
+    if cfg.channels_last:
+        model = model.to(memory_format=torch.channels_last)
     ema = EMA(model, cfg.ema_power, cfg.ema_inv_gamma, cfg.ema_max_decay)
     optimizer = task.make_optimizer(model.parameters(), cfg)
 
