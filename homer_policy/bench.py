@@ -8,7 +8,11 @@ on the weights):
   of 128x128;
 - ``*_train_steps_per_s``: optimisation steps per second (collate + forward + backward + clip
   + optimiser step) on synthetic batches, with the batch size and step count used (the
-  ``paper`` preset uses a small batch and few steps on a CPU, reported as such).
+  ``paper`` preset uses a small batch and few steps on a CPU, reported as such), in the
+  preset's number format and memory layout (``mixed_precision``, ``channels_last`` of its
+  :class:`~homer_policy.config.TrainConfig`; the ``cpu`` dense preset trains in bf16 autocast
+  where the CPU has it natively, channels-last). Where that is not plain float32 the same
+  steps are timed in float32 too, and ``speedup_over_float32`` is the ratio of the two.
 
 Inference runs with ``torch.set_num_threads(1)``; training with ``--train-threads``. The
 ``reference`` is a plain float32 matmul timed in the same run, and ``ratios`` divide the
@@ -67,30 +71,50 @@ def _matmul_reference(repeats: int = 50) -> dict[str, float]:
     return stats
 
 
-def _train_rate(task: Any, samples: list[dict[str, Any]], batch_size: int, steps: int, lr: float) -> dict[str, Any]:
+def _train_rate(
+    task: Any, samples: list[dict[str, Any]], batch_size: int, steps: int, lr: float,
+    mixed_precision: str = "no", channels_last: bool = False,
+) -> dict[str, Any]:
     import torch
 
     model = task.build_model()
+    if channels_last:
+        model = model.to(memory_format=torch.channels_last)
     model.train()
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
     rng = np.random.default_rng(0)
+    autocast_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(mixed_precision)
 
     def step() -> None:
         batch = task.collate([samples[i % len(samples)] for i in range(batch_size)], rng, train=True)
-        loss, _ = task.loss(model, batch)
+        with torch.autocast("cpu", dtype=autocast_dtype, enabled=autocast_dtype is not None):
+            loss, _ = task.loss(model, batch)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
 
     times = _time(step, steps, warmup=1)
-    return {"steps_per_s": float(1.0 / np.median(times)), "s_per_step_p50": float(np.median(times)), "batch_size": batch_size, "steps": steps}
+    return {
+        "steps_per_s": float(1.0 / np.median(times)), "s_per_step_p50": float(np.median(times)), "batch_size": batch_size,
+        "steps": steps, "mixed_precision": mixed_precision, "channels_last": channels_last,
+    }
+
+
+def _preset_train_rate(task: Any, samples: list[dict[str, Any]], batch_size: int, steps: int, train: Any) -> dict[str, Any]:
+    """Training steps/s in the preset's format and layout, and against float32 where they differ."""
+    rate = _train_rate(task, samples, batch_size, steps, 1e-4, train.mixed_precision, train.channels_last)
+    if train.mixed_precision != "no" or train.channels_last:
+        reference = _train_rate(task, samples, batch_size, steps, 1e-4)
+        rate["float32_steps_per_s"] = reference["steps_per_s"]
+        rate["speedup_over_float32"] = rate["steps_per_s"] / reference["steps_per_s"]
+    return rate
 
 
 def _measure_preset(name: str, args: argparse.Namespace) -> dict[str, Any]:
     import torch
 
-    from homer_policy.config import dense_preset, keypose_preset
+    from homer_policy.config import dense_preset, keypose_preset, train_preset
     from homer_policy.dense.policy import DensePolicy
     from homer_policy.dense.synthetic import dense_samples
     from homer_policy.dense.task import DenseTask
@@ -121,8 +145,8 @@ def _measure_preset(name: str, args: argparse.Namespace) -> dict[str, Any]:
     batch_k = args.paper_train_batch if paper else 16
     batch_d = args.paper_train_batch if paper else 32
     steps = 2 if paper else args.train_steps
-    result["keypose_train"] = _train_rate(keypose_task, keypose_data, batch_k, steps, 1e-4)
-    result["dense_train"] = _train_rate(dense_task, dense_data, batch_d, steps, 1e-4)
+    result["keypose_train"] = _preset_train_rate(keypose_task, keypose_data, batch_k, steps, train_preset(name, "keypose"))
+    result["dense_train"] = _preset_train_rate(dense_task, dense_data, batch_d, steps, train_preset(name, "dense"))
     result["train_threads"] = args.train_threads
     if paper:
         result["note"] = f"paper preset trained on CPU with batch {args.paper_train_batch} (not 64) for {steps} steps"

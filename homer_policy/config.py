@@ -326,14 +326,19 @@ def train_preset(name: str, policy: PolicyKind) -> TrainConfig:
     - keypose: batch 16, 700 steps, point clouds preloaded into memory: 1.49 steps/s on the
       idle machine (1.37 reading them from zarr in a DataLoader worker) -> 8 min. The loss
       reaches 0.43 (from 9) by step 60.
-    - dense: batch 32, 4000 steps, images preloaded (69 MiB for 490 samples), no DataLoader
-      worker, so both cores compute: 3.86 steps/s -> 1037 s of training, 17 min 21 s for the
-      whole command. Reading a batch's 96 frames from zarr took 0.23 s, as long as a 2-thread
-      step (0.22 s); with the reads in a worker on the other core the step ran on one thread at
-      2.6 steps/s, which fitted only 2500 steps in the budget, and the diffusion loss was still
-      falling when the learning rate reached 0 (0.107 over the last 100 steps, 0.086 at 4000).
-      On 20 held-out cube episodes with the true cube centre as HoMeR-Cond's point: 17/20 with
-      the 2500-step policy, 19/20 with the 4000-step one.
+    - dense: batch 32, 6000 steps, images preloaded (69 MiB for 490 samples), no DataLoader
+      worker, so both cores compute; bf16 autocast where the CPU has native bf16 (AVX512-BF16
+      or AMX, :func:`homer_policy.train.precision.native_bf16_cpu`; float32 elsewhere) and
+      channels-last convolutions. A step at batch 32 on 2 threads: 0.22 s in float32, 0.21 s
+      channels-last, 0.16 s both (5.2-5.8 steps/s in ``homer train``, 3.9 before): 6000 steps
+      in 1153 s of training (19.2 min), where 4000 float32 steps took 1037 s. Reading a
+      batch's 96 frames from zarr took 0.23 s, as long as a float32 2-thread step; with the
+      reads in a worker on the other core the step ran on one thread at 2.6 steps/s. Measured
+      with the HoMeR-Cond keypose on the 20 benchmark seeds per Cube variant (cube / size /
+      distractors / red):
+      19/15/20/17 with 4000 float32 steps, 19/16/19/18 with these 6000; with 8000 float32
+      steps (34 min) the cube went from 87 to 97 of 100 held-out episodes. Without native bf16
+      the 6000 channels-last float32 steps would take about 21-25 minutes (not run end to end).
     """
     _check_preset(name)
     if policy not in ("keypose", "dense"):
