@@ -109,6 +109,17 @@ def test_seed_makes_runs_repeatable(tmp_path: Path) -> None:
     assert a.losses == b.losses and a.losses != c.losses
 
 
+def test_train_gives_torch_its_thread_count_back(tmp_path: Path) -> None:
+    data = keypose_samples(3, seed=2, num_points=100)
+    task = KeyposeTask.from_dataset(TINY, data)
+    torch.set_num_threads(2)
+    try:
+        train(task, data, _train_cfg(steps=1, num_threads=1), tmp_path / "run", progress=False)
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(1)
+
+
 def test_presets_respect_the_cpu_budget_shape() -> None:
     cpu, paper = keypose_preset("cpu"), keypose_preset("paper")
     assert (paper.num_points, paper.num_layers, paper.hidden_dim, paper.num_heads) == (1024, 6, 512, 8)

@@ -451,6 +451,8 @@ def cell_name(method: str, variant: str) -> str:
 
 def cell_key(method: str, variant: str, args: argparse.Namespace, data: DataInfo, runs: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """What a cell's episodes depend on; a cached cell is reused only when its key is equal."""
+    import torch
+
     from clients.sim.tasks import EVALUATION_SEED_START
 
     m = METHODS[method]
@@ -467,6 +469,9 @@ def cell_key(method: str, variant: str, args: argparse.Namespace, data: DataInfo
         "gripper_threshold": args.gripper_threshold,
         "gripper_latch": args.gripper_latch,
         "checkpoints": {run: runs[run]["sha256"] for run in _policy_runs(m, args.remote)},
+        # in-process, torch's thread count rounds the policies' arithmetic differently, and
+        # close episodes go the other way: a cell is reused only at the same count
+        "inference_threads": 0 if args.remote else torch.get_num_threads(),
     }
 
 

@@ -194,16 +194,39 @@ def train(
     resume: bool = False,
     progress: bool = True,
 ) -> TrainResult:
-    """Train ``task``'s model on ``dataset`` for ``cfg.steps`` steps into ``out_dir``."""
+    """Train ``task``'s model on ``dataset`` for ``cfg.steps`` steps into ``out_dir``.
+
+    ``cfg.num_threads`` (if > 0) holds for the run only: torch's thread count is given back
+    afterwards, so that what the same process does next (the benchmark's evaluation cells)
+    runs as it would have without the training.
+    """
+    threads_before = torch.get_num_threads()
+    if cfg.num_threads > 0:
+        torch.set_num_threads(cfg.num_threads)
+    try:
+        return _train(task, dataset, cfg, Path(out_dir), preset=preset, dataset_path=dataset_path, resume=resume,
+                      progress=progress)
+    finally:
+        torch.set_num_threads(threads_before)
+
+
+def _train(
+    task: PolicyTask,
+    dataset: Sequence[Mapping[str, Any]],
+    cfg: TrainConfig,
+    out_dir: Path,
+    *,
+    preset: str,
+    dataset_path: str,
+    resume: bool,
+    progress: bool,
+) -> TrainResult:
     from accelerate import Accelerator
     from accelerate.state import AcceleratorState
     from tqdm import tqdm
 
-    out_dir = Path(out_dir)
     if len(dataset) == 0:
         raise ValueError("cannot train on an empty dataset")
-    if cfg.num_threads > 0:
-        torch.set_num_threads(cfg.num_threads)
     # Accelerate keeps its settings in a process-wide singleton that refuses a second
     # mixed_precision; one process training several runs (the benchmark: keypose in float32,
     # then dense in bf16) starts each from fresh settings. The distributed state is kept.
