@@ -32,7 +32,8 @@ Pipeline:
    on the held-out seeds (``--seed-start``, default 100000). A crashing episode counts as a
    failure and its error is kept. Each finished cell is saved to ``generalization.json`` at
    once; with ``--reuse`` (default) a rerun skips cells whose settings and checkpoints are
-   unchanged, so an interrupted benchmark continues where it stopped.
+   unchanged (in-process, torch's thread count too: it changes close episodes), so an
+   interrupted benchmark continues where it stopped.
 5. **Report**: ``generalization.md`` (this run, the paper's figures, and whether HoMeR-Cond
    reached the goal: at least 19, 17, 16, 17 of 20, one above the best paper figure per
    column), ``generalization.json`` (every episode) and ``generalization.png`` (bar chart).
