@@ -321,7 +321,7 @@ def train_preset(name: str, policy: PolicyKind) -> TrainConfig:
 
     ``cpu`` -- measured on the 2-core development machine (torch 2.13 CPU, 2 threads, other
     jobs sharing it) with ``homer train`` on 20 ``cube`` demonstrations from ``homer collect``
-    (81 keypose samples, 337 dense samples):
+    (81 keypose samples, 490 dense samples):
 
     - keypose: batch 16, 700 steps, point clouds preloaded into memory: 1.49 steps/s on the
       idle machine (1.37 reading them from zarr in a DataLoader worker) -> 8 min. The loss
@@ -334,11 +334,11 @@ def train_preset(name: str, policy: PolicyKind) -> TrainConfig:
       in 1153 s of training (19.2 min), where 4000 float32 steps took 1037 s. Reading a
       batch's 96 frames from zarr took 0.23 s, as long as a float32 2-thread step; with the
       reads in a worker on the other core the step ran on one thread at 2.6 steps/s. Measured
-      with the HoMeR-Cond keypose on the 20 benchmark seeds per Cube variant (cube / size /
-      distractors / red):
-      19/15/20/17 with 4000 float32 steps, 19/16/19/18 with these 6000; with 8000 float32
-      steps (34 min) the cube went from 87 to 97 of 100 held-out episodes. Without native bf16
-      the 6000 channels-last float32 steps would take about 21-25 minutes (not run end to end).
+      with the HoMeR-Cond keypose (evaluated on one thread): on the 20 benchmark seeds per Cube
+      variant (cube / size / distractors / red) 19/15/20/17 with 4000 float32 steps and
+      19/16/19/17 with these 6000; on 100 held-out episodes 87/65/82/74 and 97/75/91/90 (8000
+      float32 steps, 34 min, had given 97 and 71 on the first two). Without native bf16 the
+      6000 channels-last float32 steps would take about 21-25 minutes (not run end to end).
     """
     _check_preset(name)
     if policy not in ("keypose", "dense"):
