@@ -207,6 +207,19 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(tmp_path, monke
     for field in ("steps", "success", "decisions", "salient_points"):
         assert remote["homer_cond/cube_specified_red"]["results"][0][field] == here["results"][0][field]
 
+    # a finished run trained with train settings the preset no longer has (here its precision;
+    # the argv is the same): refused without --retrain, not resumed or reused
+    config_path = tmp_path / "runs" / "dense" / "config.json"
+    meta = json.loads(config_path.read_text())
+    saved_precision = meta["train_config"]["mixed_precision"]
+    meta["train_config"]["mixed_precision"] = "fp16"
+    config_path.write_text(json.dumps(meta))
+    capsys.readouterr()
+    assert main(argv) == 2
+    assert "other settings than the preset's now (mixed_precision)" in capsys.readouterr().err
+    meta["train_config"]["mixed_precision"] = saved_precision
+    config_path.write_text(json.dumps(meta))
+
     # other training settings on existing run folders: refused without --retrain
     capsys.readouterr()
     assert main(argv[:-len(TINY)] + [*TINY[:6], "--steps", "3", *TINY[8:]]) == 2
@@ -219,6 +232,9 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(tmp_path, monke
     stamp = json.loads((keypose_dir / gen.STAMP_FILE).read_text())
     stamp["train_argv"][stamp["train_argv"].index("--steps") + 1] = "4"  # as if a 4-step run stopped at step 2
     (keypose_dir / gen.STAMP_FILE).write_text(json.dumps(stamp))
+    meta = json.loads((keypose_dir / "config.json").read_text())
+    meta["train_config"]["steps"] = 4
+    (keypose_dir / "config.json").write_text(json.dumps(meta))
     assert gen.ensure_runs(longer, data, ["keypose"])["keypose"]["step"] == 4
     assert json.loads((keypose_dir / "metrics.jsonl").read_text().splitlines()[-1])["step"] == 4
     longer.reuse = False

@@ -56,7 +56,7 @@ import shutil
 import sys
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -317,11 +317,27 @@ def run_state(run_dir: Path, stamp: dict[str, Any], train_args: argparse.Namespa
         # which is the behaviour before it existed) does not make a finished run "other".
         if meta.get("preset") != train_args.preset or _stored_config(type(model_cfg), meta["model_config"]) != model_cfg:
             return "other", f"{run_dir}'s checkpoint has another preset or model configuration than the code's now"
+        changed = _changed_training(meta["train_config"], train_cfg)
+        if changed:
+            return "other", f"{run_dir} was trained with other settings than the preset's now ({', '.join(changed)})"
         if int(meta["step"]) >= train_cfg.steps:
             return "reuse", f"finished at step {meta['step']}"
     if latest_checkpoint(run_dir) is not None:
         return "resume", "interrupted"
     return "train", "interrupted before its first checkpoint"
+
+
+def _changed_training(saved_json: dict[str, Any], now: Any) -> list[str]:
+    """Train-config fields (a preset's step count, precision, layout...) in which a checkpoint's
+    run differs from the code's now; how it was executed (threads, workers, logging) does not count."""
+    from homer_policy.config import TrainConfig
+    from homer_policy.train.loop import RESUMABLE_CHANGES
+
+    saved = _stored_config(TrainConfig, saved_json)
+    if saved is None:
+        return ["a field the code no longer has"]
+    execution = RESUMABLE_CHANGES - {"steps"}
+    return [f.name for f in fields(TrainConfig) if f.name not in execution and getattr(saved, f.name) != getattr(now, f.name)]
 
 
 def _stored_config(cls: type, values: dict[str, Any]) -> Any:
