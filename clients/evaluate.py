@@ -67,6 +67,10 @@ class EpisodeResult:
     salient_points: list[list[float]] = field(default_factory=list)
     target_point_world: list[float] = field(default_factory=list)
     final_ee_pose_world: list[float] = field(default_factory=list)
+    # Horizontal distance (m) from the end effector to the target point when the agent first acts
+    # in dense mode, i.e. how close the keypose hand-off left it; None if it never did.
+    dense_start_offset_m: float | None = None
+    scene: dict = field(default_factory=dict)  # the task's sampled scene (``Task.describe()``)
     wall_s: float = 0.0
     error: str = ""
     video: str = ""
@@ -130,6 +134,7 @@ def run_episode(
         on_reset(seed)
     start = time.perf_counter()
     success, steps, terminated = False, 0, False
+    dense_start_offset_m: float | None = None
     writer = open_video(video_path, fps=10.0) if video_path else None
     font = default_font(1) if writer else None
     try:
@@ -142,6 +147,9 @@ def run_episode(
             if action is None:
                 terminated = True
                 break
+            if dense_start_offset_m is None and info.mode == "dense":
+                target_xy = env.task.target_point_world(env.model, env.data)[:2]
+                dense_start_offset_m = float(np.hypot(*(np.asarray(obs["ee_pose_world"][:2]) - target_xy)))
             action = dict(action, gripper=float(np.clip(action["gripper"], 0.0, 1.0)))
             obs, success, done, _ = env.step(action)
             steps += 1
@@ -162,6 +170,8 @@ def run_episode(
         ],
         target_point_world=[float(x) for x in target],
         final_ee_pose_world=[float(x) for x in obs["ee_pose_world"]],
+        dense_start_offset_m=dense_start_offset_m,
+        scene=env.task.describe(),
         wall_s=time.perf_counter() - start,
         video=video_path or "",
     )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 
 import numpy as np
@@ -71,5 +72,8 @@ def test_full_demo_through_the_three_services(tmp_path, capsys: pytest.CaptureFi
     assert "stopped the services" in printed
     videos = list((out / "videos").glob("*.mp4"))
     assert len(videos) == 1 and videos[0].stat().st_size > 10_000
-    assert (out / "results.json").is_file()
+    episode = json.loads((out / "results.json").read_text())[0]["results"][0]
+    assert len(episode["scene"]["objects"]) == 4  # the green cube and three distractors
+    # The shipped keypose hands over to the dense policy within a few centimetres of the cube.
+    assert episode["dense_start_offset_m"] is not None and episode["dense_start_offset_m"] < 0.08
     assert code == 0
