@@ -338,8 +338,9 @@ def train_preset(name: str, policy: PolicyKind) -> TrainConfig:
       variant (cube / size / distractors / red) 19/15/20/17 with 4000 float32 steps and
       19/16/19/17 with these 6000; on 100 held-out episodes 87/65/82/74 and 97/75/91/90 (8000
       float32 steps, 34 min, had given 97 and 71 on the first two). Those are training seed 0's;
-      seeds 1 and 2 of the same 6000 steps give 82/56/84/67 and 81/52/77/65 of 100. Without native bf16 the
-      6000 channels-last float32 steps would take about 21-25 minutes (not run end to end).
+      seeds 1 and 2 of the same 6000 steps give 82/56/84/67 and 81/52/77/65 of 100. Without
+      native bf16 the 6000 channels-last float32 steps would take about 21-25 minutes (not run
+      end to end).
     """
     _check_preset(name)
     if policy not in ("keypose", "dense"):
