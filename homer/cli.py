@@ -30,6 +30,7 @@ COMMANDS: dict[str, str] = {
     "info": "clients.sim.info",
     "train": "homer_policy.train.cli",
     "eval": "clients.evaluate",
+    "breakdown": "clients.breakdown",
     "up": "services.launcher",
     "demo": "clients.demo",
     "benchmark": "clients.benchmark",
