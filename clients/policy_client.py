@@ -105,7 +105,7 @@ class DenseChunk:
     actions: NDArray[np.float64]  # (H, 7): delta position (m), delta rotation vector (rad), gripper
     modes: NDArray[np.int64]  # (H,) index in MODES of the mode after each action
     delta_quaternions: NDArray[np.float64]  # (H, 4) the deltas' rotations as sent (w x y z)
-    next_mode: str  # the mode of the next decision (the first non-dense per-action mode, else dense)
+    next_mode: str  # the mode of the next decision (chunk_plan: the first action's mode if not dense, else dense)
     inference_time_ms: float
     mode: str = "dense"
 

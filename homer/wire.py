@@ -93,17 +93,25 @@ def numpy_to_tensor(array: ArrayLike, field: str = "tensor") -> common_pb2.Tenso
 
 # --------------------------------------------------------------------------- images
 
+MAX_IMAGE_PIXELS = 4096 * 4096  # a camera frame; far above any the policies or MolMo take
+
 
 def image_to_numpy(image: common_pb2.Image, field: str = "image") -> NDArray[np.uint8]:
     """The uint8 RGB array (height x width x 3) an ``Image`` message holds.
 
-    ``width`` and ``height`` must match the decoded image (for ``"raw"`` they define it).
+    ``width`` and ``height`` must match the decoded image (for ``"raw"`` they define it), and
+    an image may hold at most ``MAX_IMAGE_PIXELS``: the sizes are checked before any pixel is
+    decoded, so a small file that claims a huge image costs nothing.
     """
     if image.format not in IMAGE_FORMATS:
         raise ValueError(f"{field}.format: expected one of {list(IMAGE_FORMATS)}, got {image.format!r}")
     if image.width <= 0 or image.height <= 0:
         raise ValueError(
             f"{field}: width and height must be positive, got width={image.width} height={image.height}"
+        )
+    if image.width * image.height > MAX_IMAGE_PIXELS:
+        raise ValueError(
+            f"{field}: {image.height}x{image.width} is more than the {MAX_IMAGE_PIXELS} pixels an image may hold"
         )
     if image.format == "raw":
         expected_bytes = image.width * image.height * 3
@@ -117,18 +125,19 @@ def image_to_numpy(image: common_pb2.Image, field: str = "image") -> NDArray[np.
     from PIL import Image as PILImage, UnidentifiedImageError
 
     try:
-        with PILImage.open(io.BytesIO(image.data)) as decoded:
+        with PILImage.open(io.BytesIO(image.data)) as decoded:  # reads the header only
             actual_format = (decoded.format or "").lower()
+            if actual_format != image.format:
+                raise ValueError(f"{field}: format says {image.format!r} but the data is {actual_format or 'unknown'!r}")
+            # Compare sizes before decoding the pixels: a small file may claim a huge image.
+            if decoded.size != (image.width, image.height):
+                raise ValueError(
+                    f"{field}: header says {image.height}x{image.width} (height x width), "
+                    f"the encoded image is {decoded.size[1]}x{decoded.size[0]}"
+                )
             rgb = np.array(decoded.convert("RGB"), dtype=np.uint8)  # a writable copy
-    except (UnidentifiedImageError, OSError, SyntaxError) as exc:
+    except (UnidentifiedImageError, OSError, SyntaxError, PILImage.DecompressionBombError) as exc:
         raise ValueError(f"{field}.data: cannot decode as {image.format}: {exc}") from None
-    if actual_format != image.format:
-        raise ValueError(f"{field}: format says {image.format!r} but the data is {actual_format or 'unknown'!r}")
-    if rgb.shape[:2] != (image.height, image.width):
-        raise ValueError(
-            f"{field}: header says {image.height}x{image.width} (height x width), "
-            f"the decoded image is {rgb.shape[0]}x{rgb.shape[1]}"
-        )
     return rgb
 
 

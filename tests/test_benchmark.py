@@ -117,7 +117,7 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(tmp_path, monke
     labels = [v.label for v in gen.VARIANTS.values()]
     assert rows[0] == ["method", *labels]
     assert [r[0] for r in rows[2:]] == [m.label for m in gen.METHODS.values()]
-    assert all(re.fullmatch(r"[01]/1( \(1 crashed\))?", cell) for r in rows[2:] for cell in r[1:])
+    assert all(re.fullmatch(r"[01]/1", cell) for r in rows[2:] for cell in r[1:])
     paper_rows = _table_rows(text, "Paper")
     assert paper_rows[2] == ["DP (WBC) (paper)", "9/20", "6/20", "9/20", "6/20"]
     assert paper_rows[5] == ["HoMeR-Cond (paper)", "16/20", "14/20", "15/20", "16/20"]
@@ -134,6 +134,7 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(tmp_path, monke
     for cell in cells.values():
         assert cell["episodes"] == 1 and len(cell["results"]) == 1
         result = cell["results"][0]
+        assert cell["errors"] == 0 and result["error"] == "", result["error"]
         assert result["seed"] == 100_000 and result["steps"] <= 20
         assert cell["successes"] == int(result["success"])
     red = cells["homer_cond/cube_specified_red"]

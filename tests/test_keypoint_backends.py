@@ -245,10 +245,8 @@ def test_oracle_points_at_the_named_segment_nearest_its_3d_centroid() -> None:
 
 
 def _sim_env():
-    try:
-        from clients.sim.env import EnvConfig, HomerEnv
-    except ImportError as exc:
-        pytest.skip(f"the simulator (clients.sim.env) is not importable yet: {exc}")
+    from clients.sim.env import EnvConfig, HomerEnv
+
     return HomerEnv, EnvConfig
 
 

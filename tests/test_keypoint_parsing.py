@@ -152,6 +152,7 @@ def test_molmo2_counting_sentence_and_percent_scale() -> None:
         '<points coords="0 1 100 100">bad image index</points>',
         "\x00\xff<<<>>>\"'=",
         "<point x=" + "9" * 400 + ' y="1">',
+        '<points coords="' + "9" * 400 + ' 1 500 500">an image index too long for a float</points>',
     ],
 )
 def test_no_point_is_an_empty_list_not_a_crash(answer: str) -> None:

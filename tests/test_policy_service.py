@@ -413,6 +413,9 @@ def test_bad_requests_get_clear_errors_and_the_server_keeps_serving(server, clie
     nan_gripper = request()
     nan_gripper.observation.proprio.gripper_opening = float("nan")
     expect(nan_gripper, invalid, "gripper_opening", "finite")
+    huge_gripper = request()  # finite as a double, infinite as the model's float32
+    huge_gripper.observation.proprio.gripper_opening = 1e39
+    expect(huge_gripper, invalid, "observation.proprio", "must fit float32")
     zero_quaternion = request()
     del zero_quaternion.observation.proprio.ee_pose_world.quaternion[:]
     zero_quaternion.observation.proprio.ee_pose_world.quaternion.extend([0.0, 0.0, 0.0, 0.0])
@@ -546,7 +549,7 @@ def test_cli_serve_answers_health_and_refuses_the_wrong_kind(checkpoints) -> Non
 def test_client_import_does_not_pull_torch() -> None:
     code = (
         "import sys, clients.policy_client; "
-        "heavy = sorted(m for m in ('torch', 'mujoco', 'mink') if m in sys.modules); "
+        "heavy = sorted(m for m in ('torch', 'mujoco', 'mink', 'transformers') if m in sys.modules); "
         "print(heavy); sys.exit(1 if heavy else 0)"
     )
     done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60)

@@ -151,7 +151,7 @@ def test_solve_moves_toward_the_target_within_limits(stub, controller) -> None:
         assert q_command.shape == (10,)
         assert np.all(q_command >= lower - 1e-9) and np.all(q_command <= upper + 1e-9)
         assert np.all(np.abs(q_command - q) <= max_step * (1 + 1e-6) + 1e-9), "a joint moved faster than its limit"
-        assert reply.solve_time_ms > 0 and reply.iterations >= 0
+        assert reply.solve_time_ms > 0 and reply.iterations >= 1
         # the reported error is the error at q_command
         position, _ = controller.ee_pose(q_command)
         assert abs(np.linalg.norm(np.asarray(position) - target_position) - reply.position_error_m) < 1e-6
@@ -382,7 +382,9 @@ def test_client_solves_and_closes(server, controller) -> None:
     assert info.joint_names == CONTROLLED_JOINTS and info.lower.shape == (10,)
     position, quaternion = _ee_start(controller)
     solution = client.solve(info.retract_q, position + [0.2, 0.0, 0.0], quaternion, mode="whole_body")
-    assert solution.q_command.shape == (10,) and solution.position_error_m >= 0
+    assert solution.q_command.shape == (10,)
+    assert not np.allclose(solution.q_command, info.retract_q)
+    assert solution.position_error_m < 0.2 - 1e-3, "one solve did not bring the end effector nearer the target"
     with pytest.raises(grpc.RpcError) as error:
         client.solve(info.retract_q[:5], position, quaternion)
     assert error.value.code() == grpc.StatusCode.INVALID_ARGUMENT

@@ -140,6 +140,7 @@ def test_png_grayscale_and_rgba_come_back_as_rgb() -> None:
         (common_pb2.Image(format="raw", width=2, height=-1, data=b""), "must be positive"),
         (common_pb2.Image(format="raw", width=2, height=2, data=b"\0" * 11), "needs 12 bytes, got 11"),
         (common_pb2.Image(format="png", width=2, height=2, data=b"not a png"), "cannot decode as png"),
+        (common_pb2.Image(format="png", width=5000, height=4000, data=b"\x89PNG"), "more than the 16777216 pixels"),
     ],
 )
 def test_image_to_numpy_refuses(image: common_pb2.Image, words: str) -> None:
@@ -151,7 +152,7 @@ def test_image_to_numpy_refuses(image: common_pb2.Image, words: str) -> None:
 def test_image_header_must_match_data() -> None:
     png = wire.numpy_to_image(_test_image(24, 32), "png")
     wrong_size = common_pb2.Image(format="png", width=31, height=24, data=png.data)
-    with pytest.raises(ValueError, match=r"header says 24x31 .* decoded image is 24x32"):
+    with pytest.raises(ValueError, match=r"header says 24x31 .* encoded image is 24x32"):
         wire.image_to_numpy(wrong_size)
     labelled_jpeg = common_pb2.Image(format="jpeg", width=32, height=24, data=png.data)
     with pytest.raises(ValueError, match="format says 'jpeg' but the data is 'png'"):
@@ -305,9 +306,24 @@ def test_camera_frame_needs_name_and_rgb() -> None:
 def test_robot_side_modules_stay_light() -> None:
     """The robot imports these; they must not pull in torch, mujoco or transformers."""
     code = (
-        "import sys, clients.wbc_client, homer.wire, homer.channel\n"
+        "import sys, clients.wbc_client, clients.keypoint_client, homer.wire, homer.channel\n"
         "heavy = sorted(m for m in ('torch', 'mujoco', 'transformers', 'mink') if m in sys.modules)\n"
         "print(','.join(heavy))\n"
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert result.stdout.strip() == "", f"robot-side imports pulled in {result.stdout.strip()}"
+
+
+def test_a_small_file_claiming_a_huge_image_is_refused_before_decoding() -> None:
+    """A blank 6000 x 5000 PNG compresses to a few tens of kB; its RGB pixels would take 90 MB."""
+    from PIL import Image as PILImage
+
+    buffer = io.BytesIO()
+    PILImage.new("L", (6000, 5000)).save(buffer, format="png")
+    assert len(buffer.getvalue()) < 2_000_000
+    small_header = common_pb2.Image(format="png", width=32, height=24, data=buffer.getvalue())
+    with pytest.raises(ValueError, match="header says 24x32 .* encoded image is 5000x6000"):
+        wire.image_to_numpy(small_header)
+    honest_header = common_pb2.Image(format="png", width=6000, height=5000, data=buffer.getvalue())
+    with pytest.raises(ValueError, match="more than the"):
+        wire.image_to_numpy(honest_header)

@@ -94,6 +94,8 @@ class KeyposePolicy:
         proprio_np = np.asarray(proprio, dtype=np.float32)
         if proprio_np.shape != (8,):
             raise ValueError(f"proprio must be (8,) = ee position (3), quaternion wxyz (4), gripper (1); got {proprio_np.shape}")
+        if not np.all(np.isfinite(proprio_np)):
+            raise ValueError(f"proprio must be finite in float32, got {proprio_np.tolist()}")
         if salient_point is not None and np.shape(salient_point) != (3,):
             raise ValueError(f"salient_point must be (3,) world metres or None, got {np.shape(salient_point)}")
 

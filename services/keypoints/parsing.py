@@ -164,7 +164,7 @@ def _molmo2_points(coords: str, label: str) -> list[AnswerPoint]:
     for image in _COORDS_IMAGE.finditer(coords):
         try:
             image_index = int(float(image.group(1))) - 1  # 1-based in the text
-        except ValueError:
+        except (ValueError, OverflowError):  # OverflowError: a number too long for a float is inf
             continue
         if image_index < 0:
             continue

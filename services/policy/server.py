@@ -16,8 +16,8 @@ it:
   ``DeltaAction`` (world-frame delta position, delta rotation ``quat_from_rotvec(dr)``,
   absolute gripper, the mode after that action). The response's ``next_mode`` is the mode of
   the next decision when the chunk is executed as :class:`homer_policy.agent.HybridAgent`
-  does (stopping at the first action whose mode is not ``dense``): the first per-action mode
-  that is not ``dense``, else ``dense``.
+  does (:func:`homer_policy.agent.chunk_plan`: only the first action when the mode after it is
+  not ``dense``, then that mode; else all of them, then ``dense``).
 - ``terminate``: no inference; the answer's mode is ``terminate``.
 
 ``mode = ""`` runs the session's current mode; after each answer the session's mode is the
@@ -84,7 +84,10 @@ def proprio_from_request(proprio: policy_pb2.Proprioception, field: str = "obser
     gripper = float(proprio.gripper_opening)
     if not np.isfinite(gripper):
         raise ValueError(f"{field}.gripper_opening: must be finite (0 = open, 1 = closed), got {gripper}")
-    return proprio_from_obs({"ee_pose_world": np.concatenate([position, quaternion]), "gripper_opening": gripper})
+    values = np.concatenate([position, quaternion, [gripper]])
+    if np.any(np.abs(values) > np.finfo(np.float32).max):  # finite as doubles, infinite as the model's float32
+        raise ValueError(f"{field}: ee_pose_world and gripper_opening must fit float32, got {values.tolist()}")
+    return proprio_from_obs({"ee_pose_world": values[:7], "gripper_opening": gripper})
 
 
 def point_cloud_from_request(observation: policy_pb2.Observation, field: str = "observation.point_cloud") -> NDArray[np.float32]:

@@ -95,7 +95,8 @@ class MolmoBackend:
         started = time.perf_counter()
         try:
             self.processor = AutoProcessor.from_pretrained(model, trust_remote_code=True)
-            self.model = AutoModelForCausalLM.from_pretrained(model, trust_remote_code=True, **load_kwargs)
+            # safetensors only: a folder holding just pytorch_model.bin would be unpickled.
+            self.model = AutoModelForCausalLM.from_pretrained(model, trust_remote_code=True, use_safetensors=True, **load_kwargs)
         except Exception as exc:  # noqa: BLE001 -- any load failure (files, remote code, CUDA memory) means "unavailable"
             raise BackendUnavailableError(
                 f"cannot load MolMo from {model!r} ({type(exc).__name__}: {exc}). Pass --model with a local copy "
