@@ -6,6 +6,8 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# e.g. --index-url https://download.pytorch.org/whl/cpu for a CPU-only torch on a machine without the local wheel
+TORCH_PIP_ARGS ?=
 export MUJOCO_GL ?= egl
 
 .PHONY: demo test setup protos
@@ -14,8 +16,9 @@ setup: $(STAMP)
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	# The CPU build of torch from local disk; a plain `torch` requirement would pull CUDA.
-	$(BIN)/pip install -q torch==2.13.0 || $(BIN)/pip install -q torch
+	# torch first. The development machines find a local CPU wheel of torch 2.13.0; elsewhere PyPI's
+	# build (CUDA on Linux) comes, unless TORCH_PIP_ARGS names another index (see the README).
+	$(BIN)/pip install -q $(TORCH_PIP_ARGS) torch==2.13.0 || $(BIN)/pip install -q $(TORCH_PIP_ARGS) torch
 	$(BIN)/pip install -q -e '.[policy,molmo,dev]'
 	touch $(STAMP)
 

@@ -51,8 +51,8 @@ services:
     build: {context: ., dockerfile: services/docker/gpu.Dockerfile}
     image: homer-gpu:latest
     command: ["homer", "policy", "serve", "--host", "0.0.0.0", "--port", "50053",
-              "--keypose", "/checkpoints/${HOMER_KEYPOSE_RUN:-cube-keypose-cond}",
-              "--dense", "/checkpoints/${HOMER_DENSE_RUN:-cube-dense}"]
+              "--keypose", "/checkpoints/${HOMER_KEYPOSE_RUN:-cube/keypose-cond}",
+              "--dense", "/checkpoints/${HOMER_DENSE_RUN:-cube/dense}"]
     environment: [HOMER_TOKEN]
     volumes: ["./runs:/checkpoints:ro"]
     ports: ["127.0.0.1:50053:50053"]

@@ -45,17 +45,9 @@ BENCHES: dict[str, str] = {
 }
 
 
-def _available(table: dict[str, str]) -> dict[str, object]:
-    """Import the modules of ``table`` that exist (later parts may not be installed yet)."""
-    found: dict[str, object] = {}
-    for name, module_name in table.items():
-        try:
-            found[name] = importlib.import_module(module_name)
-        except ModuleNotFoundError as exc:
-            # Only a missing command module is tolerated; a broken import inside one is a bug.
-            if exc.name is None or not module_name.startswith(exc.name):
-                raise
-    return found
+def _modules(table: dict[str, str]) -> dict[str, object]:
+    """Import every module of ``table`` (a missing one is a packaging bug, so it raises)."""
+    return {name: importlib.import_module(module_name) for name, module_name in table.items()}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -65,16 +57,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for module in _available(COMMANDS).values():
+    for module in _modules(COMMANDS).values():
         module.register(sub)  # type: ignore[attr-defined]
 
-    benches = _available(BENCHES)
-    if benches:
-        bench = sub.add_parser("bench", help="performance benchmarks; each prints one JSON object")
-        bench_sub = bench.add_subparsers(dest="part", metavar="PART")
-        bench_sub.required = True
-        for name, module in benches.items():
-            module.register_bench(bench_sub)  # type: ignore[attr-defined]
+    bench = sub.add_parser("bench", help="performance benchmarks; each prints one JSON object")
+    bench_sub = bench.add_subparsers(dest="part", metavar="PART")
+    bench_sub.required = True
+    for module in _modules(BENCHES).values():
+        module.register_bench(bench_sub)  # type: ignore[attr-defined]
     return parser
 
 

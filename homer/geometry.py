@@ -148,12 +148,6 @@ def pose_to_matrix(position: ArrayLike, quaternion: ArrayLike) -> FloatArray:
     return T
 
 
-def matrix_to_pose(T: ArrayLike) -> tuple[FloatArray, FloatArray]:
-    """(position, quaternion) of a 4x4 homogeneous transform."""
-    T = np.asarray(T, dtype=np.float64)
-    return T[:3, 3].copy(), matrix_to_quat(T[:3, :3])
-
-
 def invert_transform(T: ArrayLike) -> FloatArray:
     """Inverse of a rigid 4x4 transform: ``b_from_a`` from ``a_from_b``."""
     T = np.asarray(T, dtype=np.float64)

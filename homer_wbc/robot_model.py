@@ -51,7 +51,6 @@ HOME_Q = np.concatenate([np.zeros(3), ARM_HOME_Q])
 
 BASE_VELOCITY_LIMIT = np.array([0.5, 0.5, np.pi / 2])  # m/s, m/s, rad/s
 ARM_VELOCITY_LIMIT = np.deg2rad([80.0, 80.0, 80.0, 80.0, 140.0, 140.0, 140.0])  # rad/s
-VELOCITY_LIMIT = np.concatenate([BASE_VELOCITY_LIMIT, ARM_VELOCITY_LIMIT])
 
 ARM_MOUNT_HEIGHT_M = 0.335  # arm base plate above the floor, on the base centre
 FLANGE_OFFSET_M = 0.061525  # bracelet joint frame to the tool flange, along -z of joint 7
@@ -308,7 +307,7 @@ def controlled_actuator_indices(model: mujoco.MjModel) -> np.ndarray:
 __all__ = [
     "ARM_COLLISION_GEOMS", "ARM_HOME_Q", "ARM_JOINTS", "ARM_LINKS", "ARM_RETRACT_Q", "ARM_VELOCITY_LIMIT",
     "BASE_COLLISION_GEOMS", "BASE_JOINTS", "BASE_VELOCITY_LIMIT", "CAMERAS", "CONTROLLED_JOINTS", "EE_SITE",
-    "FINGER_JOINTS", "GRIPPER_ACTUATOR", "HOME_Q", "RETRACT_Q", "VELOCITY_LIMIT", "build_robot_spec",
+    "FINGER_JOINTS", "GRIPPER_ACTUATOR", "HOME_Q", "RETRACT_Q", "build_robot_spec",
     "controlled_actuator_indices", "controlled_qpos_indices", "gripper_opening", "load_robot_model",
     "look_at_quat",
 ]

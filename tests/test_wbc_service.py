@@ -28,6 +28,7 @@ from homer.channel import open_channel, wait_for_health
 from homer.v1 import common_pb2, wbc_pb2, wbc_pb2_grpc
 from homer_wbc.controller import WholeBodyController
 from homer_wbc.robot_model import CONTROLLED_JOINTS, EE_SITE, RETRACT_Q, load_robot_model
+from services import healthcheck
 from services.server import RunningServer, build_server
 from services.wbc.server import SERVICE_NAME, WholeBodyControllerServicer, add_to_server, controller_factory
 
@@ -367,6 +368,9 @@ def test_tls(servicer, controller, tmp_path: pathlib.Path) -> None:
             with pytest.raises(grpc.RpcError) as info:
                 plain.info()
             assert info.value.code() == grpc.StatusCode.UNAVAILABLE
+        # the container health check: over TLS with the root certificate, never in plaintext
+        assert healthcheck.main([running.address, "--tls-ca", str(cert_path), "--timeout-s", "10"]) == 0
+        assert healthcheck.main([running.address, "--timeout-s", "2"]) == 1
     finally:
         running.stop(grace=None)
     with pytest.raises(ValueError, match="needs both"):

@@ -2,10 +2,10 @@
 
 Examples::
 
-    homer train keypose --data data/cube --preset cpu --out runs/cube-keypose
+    homer train keypose --data data/cube --preset cpu --out runs/cube/keypose
     homer keypoints annotate --data data/cube --backend color   # the points the cpu HoMeR-Cond trains on
-    homer train keypose --data data/cube --preset cpu --out runs/cube-cond --cond
-    homer train dense --data data/cube --preset cpu --out runs/cube-dense --steps 500
+    homer train keypose --data data/cube --preset cpu --out runs/cube/keypose-cond --cond
+    homer train dense --data data/cube --preset cpu --out runs/cube/dense --steps 500
     accelerate launch -m homer.cli train dense --data data/cube --preset paper --out runs/dense
 
 ``--resume`` continues from the newest checkpoint in ``--out`` with that checkpoint's model

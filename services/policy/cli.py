@@ -1,6 +1,6 @@
 """``homer policy serve``: the keypose and dense policies as one gRPC service.
 
-    homer policy serve --keypose runs/cube-keypose-cond --dense runs/cube-dense
+    homer policy serve --keypose runs/cube/keypose-cond --dense runs/cube/dense
     homer policy serve --policy runs/cube          # runs/cube/keypose and runs/cube/dense
 
 Loads the checkpoints (``homer_policy.checkpoint.load_policy``; a checkpoint of the other

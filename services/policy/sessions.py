@@ -20,7 +20,6 @@ This module is torch-free: the noise generator is built by the caller's ``make_g
 from __future__ import annotations
 
 import threading
-import time
 import uuid
 from collections import OrderedDict
 from collections.abc import Callable
@@ -52,7 +51,6 @@ class Session:
     dense_chunks: int = 0
     last_sequence: int = 0  # ``ActRequest.sequence`` of the last answered call (0: none)
     last_response: Any = None  # its reply, answered again to a retry of the same sequence
-    created_s: float = field(default_factory=time.monotonic)
     lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
 
@@ -66,7 +64,6 @@ class SessionStore:
         self._make_generator = make_generator
         self._sessions: OrderedDict[str, Session] = OrderedDict()
         self._lock = threading.Lock()
-        self.evicted = 0  # sessions pushed out by newer ones, since start
 
     def reset(self, session_id: str, prompt: str, seed: int) -> Session:
         """Start (or restart) a session; ``""`` picks a new random id."""
@@ -85,7 +82,6 @@ class SessionStore:
             self._sessions[session.session_id] = session
             while len(self._sessions) > self.max_sessions:
                 self._sessions.popitem(last=False)
-                self.evicted += 1
         return session
 
     def get(self, session_id: str) -> Session:
