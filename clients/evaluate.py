@@ -87,6 +87,7 @@ class EvalSummary:
     mean_steps: float
     mean_step_ms: float
     results: list[EpisodeResult]
+    software: dict = field(default_factory=dict)  # what ran it (``clients.software.software_versions``)
 
     def table_row(self) -> str:
         lo, hi = self.ci95
@@ -100,6 +101,8 @@ TABLE_HEADER = "| task | policy | successes | rate | 95% CI | mean length |\n|--
 
 
 def summarize(task: str, label: str, results: list[EpisodeResult]) -> EvalSummary:
+    from clients.software import software_versions
+
     successes = sum(r.success for r in results)
     steps = [r.steps for r in results] or [0]
     total_steps = max(1, sum(r.steps for r in results))
@@ -113,6 +116,7 @@ def summarize(task: str, label: str, results: list[EpisodeResult]) -> EvalSummar
         mean_steps=float(np.mean(steps)),
         mean_step_ms=1000.0 * sum(r.wall_s for r in results) / total_steps,
         results=results,
+        software=software_versions(),
     )
 
 

@@ -135,6 +135,7 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(tmp_path, monke
         assert cell["episodes"] == 1 and len(cell["results"]) == 1
         result = cell["results"][0]
         assert cell["errors"] == 0 and result["error"] == "", result["error"]
+        assert cell["software"]["mujoco"] and "torch_threads" in cell["software"]
         assert result["seed"] == 100_000 and result["steps"] <= 20
         assert cell["successes"] == int(result["success"])
     red = cells["homer_cond/cube_specified_red"]

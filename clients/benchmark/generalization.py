@@ -611,6 +611,7 @@ def run_cells(args: argparse.Namespace, data: DataInfo, runs: dict[str, dict[str
                     "mean_steps": summary.mean_steps,
                     "mean_step_ms": summary.mean_step_ms,
                     "errors": sum(1 for r in summary.results if r.error),
+                    "software": summary.software,
                     "finished_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                     "results": [asdict(r) for r in summary.results],
                 }
