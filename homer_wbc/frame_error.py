@@ -22,7 +22,7 @@ from mink.lie import SE3, SO3
 from mink.tasks import frame_task as _mink_frame_task
 
 # mink's compiled Lie ops, or None when mink runs its numpy fallback (old builds, MINK_DISABLE_NATIVE).
-_NATIVE = _mink_frame_task._native
+_NATIVE = getattr(_mink_frame_task, "_native", None)
 
 
 def _native_error_and_jlog(target_wxyz_xyz: np.ndarray, xmat: np.ndarray, xpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
