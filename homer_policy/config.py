@@ -338,9 +338,14 @@ def train_preset(name: str, policy: PolicyKind) -> TrainConfig:
       variant (cube / size / distractors / red) 19/15/20/17 with 4000 float32 steps and
       19/16/19/17 with these 6000; on 100 held-out episodes 87/65/82/74 and 97/75/91/90 (8000
       float32 steps, 34 min, had given 97 and 71 on the first two). Those are training seed 0's;
-      seeds 1 and 2 of the same 6000 steps give 82/56/84/67 and 81/52/77/65 of 100. Without
-      native bf16 the 6000 channels-last float32 steps would take about 21-25 minutes (not run
-      end to end).
+      seeds 1 and 2 of the same 6000 steps give 82/56/84/67 and 81/52/77/65 of 100.
+
+    The budgets (keypose <= 15 min, dense <= 20) hold on that machine (an Intel CPU with AMX),
+    not on every 2-core one. On an AMD EPYC without AVX-512 (``homer bench policy --presets
+    cpu``, 2 threads): keypose 0.71 steps/s (700 steps: 16 min); dense float32 3.08 steps/s in
+    the default layout and 2.63 channels-last (6000 steps: 32 min), hence channels-last only
+    with bf16. The step counts stay the same everywhere, so that one command trains the same
+    model on every machine (up to its number format).
     """
     _check_preset(name)
     if policy not in ("keypose", "dense"):
@@ -356,9 +361,10 @@ def train_preset(name: str, policy: PolicyKind) -> TrainConfig:
         )
     from homer_policy.train.precision import native_bf16_cpu
 
+    bf16 = native_bf16_cpu()
     return TrainConfig(
         steps=6000, batch_size=32, lr=3e-4, warmup_steps=100, weight_decay=1e-6, checkpoint_every=500, log_every=25,
-        num_workers=0, preload_data=True, mixed_precision="bf16" if native_bf16_cpu() else "no", channels_last=True,
+        num_workers=0, preload_data=True, mixed_precision="bf16" if bf16 else "no", channels_last=bf16,
     )
 
 

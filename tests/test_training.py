@@ -135,7 +135,7 @@ def test_the_cpu_dense_preset_uses_bf16_only_where_the_cpu_has_it(monkeypatch: p
     for native, expected in ((True, "bf16"), (False, "no")):
         monkeypatch.setattr(precision, "native_bf16_cpu", lambda native=native: native)
         dense = train_preset("cpu", "dense")
-        assert dense.mixed_precision == expected and dense.channels_last
+        assert dense.mixed_precision == expected and dense.channels_last == native  # channels-last paid only with bf16
         assert train_preset("cpu", "keypose").mixed_precision == "no"  # the Transformer preset stays float32
     assert train_preset("paper", "dense").mixed_precision == "no" and not train_preset("paper", "dense").channels_last
     assert isinstance(precision.native_bf16_cpu(), bool)
