@@ -238,6 +238,11 @@ def evaluate(args: argparse.Namespace, remote: Any = None) -> list[EvalSummary]:
     from clients.sim.env import EnvConfig, HomerEnv
 
     keypose_dir, dense_dir = resolve_checkpoints(args)
+    overrides = [flag for flag, value in (("--execute-steps", getattr(args, "execute_steps", None)),
+                                          ("--inference-samples", getattr(args, "inference_samples", None))) if value is not None]
+    if args.remote and overrides:
+        raise ValueError(f"{', '.join(overrides)}: in-process only; with --remote the policy server's dense checkpoint "
+                         "decides (its config.json's model_config)")
     task_options = {"target": args.target} if args.target else {}
     size = (args.image_size, args.image_size)
     env_kwargs: dict[str, Any] = {}
@@ -285,6 +290,8 @@ def _evaluate_in(
 
         keypose = load_policy(keypose_dir) if keypose_dir else None
         dense = load_policy(dense_dir) if dense_dir else None
+        if dense is not None:
+            dense.set_inference(getattr(args, "execute_steps", None), getattr(args, "inference_samples", None))
         conditioned = bool(keypose is not None and keypose.config.conditioned)
         cameras = tuple(dense.config.cameras) if dense is not None else ("base1", "base2", "wrist")
         execute_steps = dense.config.execute_steps if dense is not None else AgentConfig.execute_steps
@@ -373,6 +380,10 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--keypose", default=None, help="keypose checkpoint folder (overrides --policy)")
     parser.add_argument("--dense", default=None, help="dense checkpoint folder (overrides --policy)")
     parser.add_argument("--dense-only", action="store_true", help="the DP (WBC) baseline: the dense policy alone")
+    parser.add_argument("--execute-steps", type=int, default=None,
+                        help="dense actions executed per chunk (default: the checkpoint's; in-process only)")
+    parser.add_argument("--inference-samples", type=int, default=None,
+                        help="DDIM samples averaged into each dense chunk (default: the checkpoint's; in-process only)")
     parser.add_argument("--salient-point", choices=SALIENT_SOURCES, default="auto",
                         help="HoMeR-Cond's conditioning point: keypoints (default for Cond), oracle, or none")
     parser.add_argument("--keypoint-backend", default="color", help="in-process keypoint backend (default: color)")

@@ -151,6 +151,11 @@ class DenseConfig:
     mode_head_hidden: int = 256
     num_train_timesteps: int = 100
     num_inference_steps: int = 10
+    # Inference: each chunk is the mean of this many DDIM samples for the one observation
+    # (drawn as a batch; the encoders run once). Averaging cuts the sampling noise of a
+    # unimodal action distribution; where the demonstrations are multimodal the mean can fall
+    # between modes, so the default is one sample, as in Diffusion Policy.
+    inference_samples: int = 1
     beta_schedule: Literal["squaredcos_cap_v2", "linear"] = "squaredcos_cap_v2"
     # Training data: only the dense segments (HoMeR), or every step (the DP (WBC) baseline).
     train_on_all_steps: bool = False
@@ -174,6 +179,8 @@ class DenseConfig:
             raise ValueError("execute_steps must be in [1, horizon]")
         if not 1 <= self.num_inference_steps <= self.num_train_timesteps:
             raise ValueError("num_inference_steps must be in [1, num_train_timesteps]")
+        if self.inference_samples < 1:
+            raise ValueError(f"inference_samples must be >= 1, got {self.inference_samples}")
         if not 0.0 <= self.hue_rotation_prob <= 1.0:
             raise ValueError(f"hue_rotation_prob is a probability in [0, 1], got {self.hue_rotation_prob}")
 
@@ -288,11 +295,14 @@ def dense_preset(name: str, cameras: tuple[str, ...] = ("base1", "base2", "wrist
     ``cpu``: 128x128 frames resized to 72x72 and cropped to 64x64, ResNet-18 at width 16
     (channels 16/32/64/128, no stem max-pool so the last feature map is 4x4 rather than 2x2)
     with a 32-keypoint spatial softmax to 64 features per camera,
-    UNet down dims (64, 128), 10 DDIM steps at inference; 4 of the 16 predicted actions executed
-    before predicting again (the paper executes 8). Measured with the first cpu checkpoints on
-    12 held-out ``cube`` seeds (oracle salient point): executing 8 open-loop steps, the chunk's
-    close came while the fingers were still up to 5 cm above the cube centre and 5/12 episodes
-    succeeded; re-planning after 4 closed at the cube's height and 8/12 succeeded.
+    UNet down dims (64, 128), 10 DDIM steps at inference; each chunk the mean of 8 samples, and
+    3 of its 16 actions executed before predicting again (the paper: one sample, 8 executed).
+    Measured with the first cpu checkpoints on 12 held-out ``cube`` seeds (oracle salient
+    point): executing 8 open-loop steps, the chunk's close came while the fingers were still up
+    to 5 cm above the cube centre and 5/12 episodes succeeded; re-planning after 4 closed at the
+    cube's height and 8/12 succeeded. With the shipped checkpoint on 100 held-out ``cube_size``
+    episodes: one sample, 4 executed 72/100; 8 samples, 4 executed 78; one sample, 3 executed
+    80 (an earlier install, where 4 executed gave 75); 8 samples, 3 executed 85.
     """
     _check_preset(name)
     if name == "paper":
@@ -306,7 +316,8 @@ def dense_preset(name: str, cameras: tuple[str, ...] = ("base1", "base2", "wrist
         spatial_softmax_keypoints=32,
         image_feature_dim=64,
         unet_down_dims=(64, 128),
-        execute_steps=4,
+        execute_steps=3,
+        inference_samples=8,
         hue_rotation_prob=0.5,
         proprio_world_xy=False,
         step_embed_dim=64,

@@ -158,6 +158,29 @@ def test_policy_predict_unnormalises_and_checks_inputs() -> None:
         policy.predict(data[0]["images"], np.zeros(7))
 
 
+def test_inference_samples_average_that_many_chunks_of_one_observation() -> None:
+    """A chunk with ``inference_samples`` S is the mean of the S chunks that one model samples
+    for S copies of the observation from the same noise draws."""
+    torch.manual_seed(0)
+    single = DenseDiffusionModel(TINY).eval()
+    averaged = DenseDiffusionModel(dataclasses.replace(TINY, inference_samples=4)).eval()
+    averaged.load_state_dict(single.state_dict())
+    data = dense_samples(2, num_cameras=2)
+    images = torch.from_numpy(np.stack([d["images"] for d in data]))  # two observations
+    proprio = torch.zeros(2, 8)
+    with torch.no_grad():
+        mean, mode_logits = averaged.sample(images, proprio, generator=torch.Generator().manual_seed(3))
+        each, single_logits = single.sample(
+            images.repeat_interleave(4, dim=0), proprio.repeat_interleave(4, dim=0), generator=torch.Generator().manual_seed(3)
+        )
+    assert mean.shape == (2, 16, 7) and mode_logits.shape == (2, 16, 3)
+    torch.testing.assert_close(mean, each.reshape(2, 4, 16, 7).mean(dim=1), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(mode_logits, single_logits[::4], atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(each[0], each[1])  # the four samples differ: the mean is not one of them
+    with pytest.raises(ValueError, match="inference_samples must be >= 1"):
+        dataclasses.replace(TINY, inference_samples=0)
+
+
 def test_range_normalizer_round_trip_and_degenerate_dims() -> None:
     values = np.array([[0.0, 1.0, 5.0], [2.0, 3.0, 5.0]])
     norm = RangeNormalizer.fit(values)

@@ -120,15 +120,23 @@ class DenseDiffusionModel(nn.Module):
         num_inference_steps: int | None = None,
         generator: torch.Generator | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """DDIM-sampled normalised actions (B, horizon, action_dim) and mode logits (B, horizon, 3)."""
+        """DDIM-sampled normalised actions (B, horizon, action_dim) and mode logits (B, horizon, 3).
+
+        With ``config.inference_samples`` S > 1, each observation's chunk is the mean of S
+        samples denoised together (the condition repeated S times, S noise draws).
+        """
         cfg = self.config
         cond = self.condition(images, proprio_n, train=False)
+        samples = cfg.inference_samples
+        repeated = cond.repeat_interleave(samples, dim=0) if samples > 1 else cond
         actions = self.schedule.ddim_sample(
-            lambda x, k: self.unet(x, k, cond),
-            (cond.shape[0], cfg.horizon, cfg.action_dim),
+            lambda x, k: self.unet(x, k, repeated),
+            (repeated.shape[0], cfg.horizon, cfg.action_dim),
             num_inference_steps or cfg.num_inference_steps,
             generator=generator,
             device=cond.device,
         )
+        if samples > 1:
+            actions = actions.reshape(cond.shape[0], samples, cfg.horizon, cfg.action_dim).mean(dim=1)
         return actions, self.mode_head(cond).reshape(-1, cfg.horizon, NUM_MODES)
 

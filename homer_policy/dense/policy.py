@@ -15,6 +15,8 @@ policy is reproducible; a caller that keeps several independent noise streams ov
 
 from __future__ import annotations
 
+import dataclasses
+
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -61,6 +63,12 @@ class DensePolicy:
     def reseed(self, seed: int) -> None:
         """Restart the policy's own noise stream from ``seed``."""
         self.generator = self.make_generator(seed)
+
+    def set_inference(self, execute_steps: int | None = None, inference_samples: int | None = None) -> None:
+        """Override the checkpoint's inference settings (training never reads them); None keeps one."""
+        changes = {k: v for k, v in (("execute_steps", execute_steps), ("inference_samples", inference_samples)) if v is not None}
+        self.config = dataclasses.replace(self.config, **changes)  # validated like any DenseConfig
+        self.model.config = self.config
 
     @classmethod
     def from_checkpoint(cls, directory: str | Path, device: str = "cpu", seed: int = 0) -> DensePolicy:

@@ -1,0 +1,55 @@
+"""``homer eval --execute-steps / --inference-samples``: a checkpoint's inference settings, overridden."""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import dataclasses
+
+import pytest
+
+from clients.evaluate import add_eval_arguments, evaluate
+from homer.cli import main
+from homer_policy.checkpoint import load_policy
+from tests.tiny_policies import save_tiny_policies
+
+
+def eval_args(*argv: str) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    add_eval_arguments(parser)
+    return parser.parse_args(list(argv))
+
+
+def test_set_inference_replaces_the_settings_and_validates_them(tmp_path) -> None:
+    dense = load_policy(save_tiny_policies(tmp_path / "run") / "dense")
+    before = dense.config
+    dense.set_inference(execute_steps=2, inference_samples=3)
+    assert (dense.config.execute_steps, dense.config.inference_samples) == (2, 3)
+    assert dense.model.config is dense.config  # the sampler reads the model's copy
+    assert dense.config == dataclasses.replace(before, execute_steps=2, inference_samples=3)
+    dense.set_inference()  # nothing given: nothing changes
+    assert dense.config.execute_steps == 2
+    with pytest.raises(ValueError, match="execute_steps must be in"):
+        dense.set_inference(execute_steps=99)
+    with pytest.raises(ValueError, match="inference_samples must be >= 1"):
+        dense.set_inference(inference_samples=0)
+
+
+def test_eval_executes_the_overridden_number_of_steps_per_chunk(tmp_path) -> None:
+    run = save_tiny_policies(tmp_path / "run")
+    common = ["--task", "cube", "--episodes", "1", "--max-steps", "6", "--policy", str(run), "--dense-only"]
+    default = evaluate(eval_args(*common))[0].results[0]
+    overridden = evaluate(eval_args(*common, "--execute-steps", "2", "--inference-samples", "2"))[0].results[0]
+    assert default.steps == overridden.steps == 6
+    assert default.decisions == 1 and overridden.decisions == 3  # 6 steps: one 8-step chunk, or three of 2
+
+
+def test_overrides_are_refused_with_remote_and_bad_values_exit_2(tmp_path, capsys) -> None:
+    run = save_tiny_policies(tmp_path / "run")
+    with pytest.raises(ValueError, match="--inference-samples: in-process only"):
+        evaluate(eval_args("--task", "cube", "--policy", str(run), "--remote", "--inference-samples", "4"))
+    assert main(["eval", "--task", "cube", "--episodes", "1", "--policy", str(run), "--execute-steps", "0"]) == 2
+    assert "execute_steps must be in" in capsys.readouterr().err
