@@ -354,8 +354,8 @@ def train_preset(name: str, policy: PolicyKind) -> TrainConfig:
     The budgets (keypose <= 15 min, dense <= 20) hold on that machine (an Intel CPU with AMX),
     not on every 2-core one. On an AMD EPYC without AVX-512 (``homer bench policy --presets
     cpu``, 2 threads): keypose 0.71 steps/s (700 steps: 16 min); dense float32 3.08 steps/s in
-    the default layout and 2.63 channels-last (6000 steps: 32 min), hence channels-last only
-    with bf16. The step counts stay the same everywhere, so that one command trains the same
+    the default layout and 2.63 channels-last, hence channels-last only with bf16; ``homer
+    train dense --preset cpu`` there ran 6000 steps in 2196 s (37 min, 2.73 steps/s). The step counts stay the same everywhere, so that one command trains the same
     model on every machine (up to its number format).
     """
     _check_preset(name)
