@@ -295,14 +295,14 @@ def dense_preset(name: str, cameras: tuple[str, ...] = ("base1", "base2", "wrist
     ``cpu``: 128x128 frames resized to 72x72 and cropped to 64x64, ResNet-18 at width 16
     (channels 16/32/64/128, no stem max-pool so the last feature map is 4x4 rather than 2x2)
     with a 32-keypoint spatial softmax to 64 features per camera,
-    UNet down dims (64, 128), 10 DDIM steps at inference; each chunk the mean of 8 samples, and
-    3 of its 16 actions executed before predicting again (the paper: one sample, 8 executed).
+    UNet down dims (64, 128), 10 DDIM steps at inference, one sample per chunk; 4 of the 16
+    predicted actions executed before predicting again (the paper executes 8).
     Measured with the first cpu checkpoints on 12 held-out ``cube`` seeds (oracle salient
     point): executing 8 open-loop steps, the chunk's close came while the fingers were still up
     to 5 cm above the cube centre and 5/12 episodes succeeded; re-planning after 4 closed at the
-    cube's height and 8/12 succeeded. With the shipped checkpoint on 100 held-out ``cube_size``
-    episodes: one sample, 4 executed 72/100; 8 samples, 4 executed 78; one sample, 3 executed
-    80 (an earlier install, where 4 executed gave 75); 8 samples, 3 executed 85.
+    cube's height and 8/12 succeeded. Averaging 8 samples and executing 3 (``inference_samples``,
+    ``execute_steps``) took the shipped checkpoint from 72 to 85 of 100 held-out ``cube_size``
+    episodes but a second training seed from 73 % to 55 %, so the preset keeps these.
     """
     _check_preset(name)
     if name == "paper":
@@ -316,8 +316,7 @@ def dense_preset(name: str, cameras: tuple[str, ...] = ("base1", "base2", "wrist
         spatial_softmax_keypoints=32,
         image_feature_dim=64,
         unet_down_dims=(64, 128),
-        execute_steps=3,
-        inference_samples=8,
+        execute_steps=4,
         hue_rotation_prob=0.5,
         proprio_world_xy=False,
         step_embed_dim=64,
