@@ -174,14 +174,17 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(tmp_path, monke
     assert calls == []
     assert (tmp_path / "runs" / "keypose" / "model.safetensors").stat().st_mtime_ns == weights["keypose"]
 
-    # an inference setting edited in a checkpoint's config: the cells that use it run again
+    # an inference setting edited in a checkpoint's config: not the preset's model, so refused
     dense_config_path = tmp_path / "runs" / "dense" / "config.json"
-    meta = json.loads(dense_config_path.read_text())
+    saved_config = dense_config_path.read_text()
+    meta = json.loads(saved_config)
     meta["model_config"]["inference_samples"] = 2
     dense_config_path.write_text(json.dumps(meta))
-    assert main(argv) == 0
-    assert len(calls) == 12  # HoMeR's and both Cond methods' cells; DP (WBC) has a dense run of its own
-    calls.clear()
+    capsys.readouterr()
+    assert main(argv) == 2
+    assert "another preset or model configuration" in capsys.readouterr().err
+    assert calls == []
+    dense_config_path.write_text(saved_config)
 
     # an interrupted benchmark: only the missing cell is evaluated again
     del document["cells"]["homer_cond/cube_specified_red"]
