@@ -238,8 +238,8 @@ def evaluate(args: argparse.Namespace, remote: Any = None) -> list[EvalSummary]:
     from clients.sim.env import EnvConfig, HomerEnv
 
     keypose_dir, dense_dir = resolve_checkpoints(args)
-    overrides = [flag for flag, value in (("--execute-steps", getattr(args, "execute_steps", None)),
-                                          ("--inference-samples", getattr(args, "inference_samples", None))) if value is not None]
+    overrides = [flag for flag, value in (("--execute-steps", args.execute_steps),
+                                          ("--inference-samples", args.inference_samples)) if value is not None]
     if args.remote and overrides:
         raise ValueError(f"{', '.join(overrides)}: in-process only; with --remote the policy server's dense checkpoint "
                          "decides (its config.json's model_config)")
@@ -291,7 +291,7 @@ def _evaluate_in(
         keypose = load_policy(keypose_dir) if keypose_dir else None
         dense = load_policy(dense_dir) if dense_dir else None
         if dense is not None:
-            dense.set_inference(getattr(args, "execute_steps", None), getattr(args, "inference_samples", None))
+            dense.set_inference(args.execute_steps, args.inference_samples)
         conditioned = bool(keypose is not None and keypose.config.conditioned)
         cameras = tuple(dense.config.cameras) if dense is not None else ("base1", "base2", "wrist")
         execute_steps = dense.config.execute_steps if dense is not None else AgentConfig.execute_steps

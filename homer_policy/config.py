@@ -302,7 +302,7 @@ def dense_preset(name: str, cameras: tuple[str, ...] = ("base1", "base2", "wrist
     to 5 cm above the cube centre and 5/12 episodes succeeded; re-planning after 4 closed at the
     cube's height and 8/12 succeeded. Averaging 8 samples and executing 3 (``inference_samples``,
     ``execute_steps``) took the shipped checkpoint from 72 to 85 of 100 held-out ``cube_size``
-    episodes but a second training seed from 73 % to 55 %, so the preset keeps these.
+    episodes but a second training seed's from 58 to 53, so the preset keeps one sample and 4.
     """
     _check_preset(name)
     if name == "paper":
@@ -354,8 +354,9 @@ def train_preset(name: str, policy: PolicyKind) -> TrainConfig:
     not on every 2-core one. On an AMD EPYC without AVX-512 (``homer bench policy --presets
     cpu``, 2 threads): keypose 0.71 steps/s (700 steps: 16 min); dense float32 3.08 steps/s in
     the default layout and 2.63 channels-last, hence channels-last only with bf16; ``homer
-    train dense --preset cpu`` there ran 6000 steps in 2196 s (37 min, 2.73 steps/s). The step counts stay the same everywhere, so that one command trains the same
-    model on every machine (up to its number format).
+    train dense --preset cpu`` there ran 6000 steps in 2196 s (37 min, 2.73 steps/s). The step
+    counts stay the same everywhere, so that one command trains the same model on every machine
+    (up to its number format).
     """
     _check_preset(name)
     if policy not in ("keypose", "dense"):

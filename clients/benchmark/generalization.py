@@ -444,20 +444,12 @@ def ensure_runs(args: argparse.Namespace, data: DataInfo, runs: Sequence[str]) -
 
 
 def run_record(run_dir: Path) -> dict[str, Any]:
-    """Identity of a finished run folder: its step, preset, the SHA-256 of its weights and of its
-    model config (which holds inference settings too: executed steps, samples averaged), taken
-    with every field present (a field the checkpoint predates counts at its default)."""
+    """Identity of a finished run folder: its step, preset and the SHA-256 of its weights."""
     from homer_policy.checkpoint import MODEL_FILE, read_config
-    from homer_policy.config import DenseConfig, KeyposeConfig, config_to_json
 
     meta = read_config(run_dir)
     digest = hashlib.sha256((run_dir / MODEL_FILE).read_bytes()).hexdigest()
-    config_cls = KeyposeConfig if meta["policy"] == "keypose" else DenseConfig
-    stored = _stored_config(config_cls, meta["model_config"])
-    complete = config_to_json(stored) if stored is not None else meta["model_config"]
-    model_config = json.dumps(complete, sort_keys=True).encode()
-    return {"path": str(run_dir), "step": int(meta["step"]), "preset": meta.get("preset", ""), "sha256": digest,
-            "model_config_sha256": hashlib.sha256(model_config).hexdigest()}
+    return {"path": str(run_dir), "step": int(meta["step"]), "preset": meta.get("preset", ""), "sha256": digest}
 
 
 def runs_needed(methods: Sequence[str], remote: bool) -> list[str]:
@@ -493,7 +485,7 @@ def cell_key(method: str, variant: str, args: argparse.Namespace, data: DataInfo
         "remote": bool(args.remote),
         "gripper_threshold": args.gripper_threshold,
         "gripper_latch": args.gripper_latch,
-        "checkpoints": {run: [runs[run]["sha256"], runs[run]["model_config_sha256"]] for run in _policy_runs(m, args.remote)},
+        "checkpoints": {run: runs[run]["sha256"] for run in _policy_runs(m, args.remote)},
         # in-process, torch's thread count rounds the policies' arithmetic differently, and
         # close episodes go the other way: a cell is reused only at the same count
         "inference_threads": 0 if args.remote else torch.get_num_threads(),

@@ -128,7 +128,7 @@ class DenseDiffusionModel(nn.Module):
         cfg = self.config
         cond = self.condition(images, proprio_n, train=False)
         samples = cfg.inference_samples
-        repeated = cond.repeat_interleave(samples, dim=0) if samples > 1 else cond
+        repeated = cond.repeat_interleave(samples, dim=0)
         actions = self.schedule.ddim_sample(
             lambda x, k: self.unet(x, k, repeated),
             (repeated.shape[0], cfg.horizon, cfg.action_dim),
@@ -136,7 +136,6 @@ class DenseDiffusionModel(nn.Module):
             generator=generator,
             device=cond.device,
         )
-        if samples > 1:
-            actions = actions.reshape(cond.shape[0], samples, cfg.horizon, cfg.action_dim).mean(dim=1)
+        actions = actions.reshape(cond.shape[0], samples, cfg.horizon, cfg.action_dim).mean(dim=1)
         return actions, self.mode_head(cond).reshape(-1, cfg.horizon, NUM_MODES)
 

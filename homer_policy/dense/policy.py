@@ -15,9 +15,7 @@ policy is reproducible; a caller that keeps several independent noise streams ov
 
 from __future__ import annotations
 
-import dataclasses
-
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -67,7 +65,7 @@ class DensePolicy:
     def set_inference(self, execute_steps: int | None = None, inference_samples: int | None = None) -> None:
         """Override the checkpoint's inference settings (training never reads them); None keeps one."""
         changes = {k: v for k, v in (("execute_steps", execute_steps), ("inference_samples", inference_samples)) if v is not None}
-        self.config = dataclasses.replace(self.config, **changes)  # validated like any DenseConfig
+        self.config = replace(self.config, **changes)  # validated like any DenseConfig
         self.model.config = self.config
 
     @classmethod
