@@ -70,6 +70,7 @@ class EpisodeResult:
     # Horizontal distance (m) from the end effector to the target point when the agent first acts
     # in dense mode, i.e. how close the keypose hand-off left it; None if it never did.
     dense_start_offset_m: float | None = None
+    regrasps: int = 0  # missed grasps the agent backed off from and retried (``AgentConfig.regrasps``)
     scene: dict = field(default_factory=dict)  # the task's sampled scene (``Task.describe()``)
     wall_s: float = 0.0
     error: str = ""
@@ -175,6 +176,7 @@ def run_episode(
         target_point_world=[float(x) for x in target],
         final_ee_pose_world=[float(x) for x in obs["ee_pose_world"]],
         dense_start_offset_m=dense_start_offset_m,
+        regrasps=int(getattr(agent, "regrasps", 0)),
         scene=env.task.describe(),
         wall_s=time.perf_counter() - start,
         video=video_path or "",
@@ -314,7 +316,7 @@ def _evaluate_in(
         keypose,
         dense,
         AgentConfig(cameras=cameras, execute_steps=execute_steps, start_mode="dense" if args.dense_only else "keypose",
-                    gripper_threshold=args.gripper_threshold, gripper_latch=args.gripper_latch),
+                    gripper_threshold=args.gripper_threshold, gripper_latch=args.gripper_latch, regrasps=args.regrasps),
         salient_point_fn=salient_fn,
     )
     if remote is not None:
@@ -369,6 +371,17 @@ def gripper_threshold_arg(text: str) -> float | None:
     return value
 
 
+def count_arg(text: str) -> int:
+    """A whole number >= 0 (``--regrasps``)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {value}")
+    return value
+
+
 def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     from clients.sim.tasks import TASK_NAMES
 
@@ -401,6 +414,9 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gripper-latch", action=argparse.BooleanOptionalAction, default=AgentConfig.gripper_latch,
                         help="a closed gripper stays closed through dense chunks that end closed "
                              "(default: %(default)s; see AgentConfig.gripper_latch)")
+    parser.add_argument("--regrasps", type=count_arg, default=AgentConfig.regrasps,
+                        help="missed grasps (the fingers closed on nothing) the agent backs off from and retries per "
+                             "episode (default %(default)s; 0: none, as in the paper's agent; see AgentConfig.regrasps)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON instead of a table")
     remote = parser.add_argument_group("remote evaluation through the services")
     remote.add_argument("--remote", action="store_true", help="use the WBC, policy and keypoint servers")

@@ -19,6 +19,14 @@ Control flow (one call of :meth:`HybridAgent.act` per 10 Hz control step):
 - ``terminate`` ends the episode (the agent holds its last command).
 - Gripper commands are binary by default (``AgentConfig.gripper_threshold``), and a closed
   gripper stays closed through dense chunks that end closed (``AgentConfig.gripper_latch``).
+- A missed grasp is retried (``AgentConfig.regrasps``): when the gripper has been commanded
+  closed and the fingers read closed on nothing (closure ``>= empty_grasp_closure``) for
+  ``empty_grasp_steps`` steps in a row, the agent opens the gripper, backs the end effector
+  ``regrasp_lift_m`` straight up and asks the keypose policy again (the dense policy, without
+  one), at most ``regrasps`` times an episode. A ``terminate`` while the fingers read so (after
+  one step) is a miss too: the policies learnt to stop after a lift, not to check it. The learned policies never see a miss in 20
+  successful demonstrations, so without this a miss ends in a closed gripper hovering until
+  the step limit.
 
 Every target goes to the whole-body controller through the environment (or the WBC service).
 The agent itself is numpy-only: the sub-policies are any objects with the ``predict`` methods of
@@ -27,6 +35,7 @@ The agent itself is numpy-only: the sub-policies are any objects with the ``pred
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol, Sequence
 
@@ -118,6 +127,22 @@ class AgentConfig:
     # again from an open command before ramping to closed (0.0, 0.7, 0.8, 0.9): thresholded step
     # by step, the fingers chattered open and closed on the cube and never held it.
     gripper_latch: bool = True
+    # Missed-grasp recovery (see the module doc); 0 turns it off, as in the HoMeR paper's agent.
+    # Closure is the observation's ``gripper_opening``: 0 open ... 1 fully closed. Measured with
+    # the scripted experts: holding a 4 cm cube 0.56, the resized boxes 0.40-0.71, the door
+    # handles 0.76; closed on nothing 1.0 one control step after the close command.
+    regrasps: int = 2
+    empty_grasp_closure: float = 0.95
+    empty_grasp_steps: int = 2
+    regrasp_lift_m: float = 0.05
+
+    def __post_init__(self) -> None:
+        if self.regrasps < 0 or self.empty_grasp_steps < 1:
+            raise ValueError(f"regrasps must be >= 0 and empty_grasp_steps >= 1, got {self.regrasps}, {self.empty_grasp_steps}")
+        if not 0.0 < self.empty_grasp_closure <= 1.0:
+            raise ValueError(f"empty_grasp_closure is a closure in (0, 1], got {self.empty_grasp_closure}")
+        if not (math.isfinite(self.regrasp_lift_m) and self.regrasp_lift_m >= 0.0):
+            raise ValueError(f"regrasp_lift_m must be a finite distance >= 0, got {self.regrasp_lift_m}")
 
 
 @dataclass
@@ -158,6 +183,8 @@ class HybridAgent:
         self._chunk: list[tuple[NDArray, NDArray, str, float]] = []
         self._commanded: NDArray | None = None
         self._gripper = 0.0
+        self._empty_grasp_steps = 0
+        self.regrasps = 0  # missed grasps recovered from this episode
         self.decisions: list[dict] = []
 
     # -- decisions -----------------------------------------------------------------------------
@@ -201,6 +228,9 @@ class HybridAgent:
     def act(self, obs: dict) -> tuple[dict | None, AgentStep]:
         """The next action ``{"ee_target_world", "gripper"}``, or ``None`` once terminated."""
         measured = np.asarray(obs["ee_pose_world"], np.float64)
+        if self._missed_grasp(obs):
+            self.done = False  # a "terminate" with the fingers closed on nothing is a miss too
+            self._back_off(measured)
         for _ in range(len(MODES) + 1):  # a mode switch may need another decision this step
             if self.done:
                 return None, AgentStep(mode="terminate", decision=False)
@@ -244,8 +274,11 @@ class HybridAgent:
           observation will report: the next interpolation step from it, unless that pose reaches
           the keypose or the step budget is spent (then the next call switches mode).
 
-        Otherwise (a new decision needs the next observation, or the episode ended) None. A
-        remote WBC client uses this to send the next ``Solve`` before the step that needs it:
+        Otherwise (a new decision needs the next observation, or the episode ended) None. The
+        one thing that can still change the next target is a missed grasp the next observation
+        shows (``AgentConfig.regrasps``): the agent then backs off instead, and a solve sent
+        ahead for the announced target goes unused (the remote client keys it on the request
+        and drops it). A remote WBC client uses this to send the next ``Solve`` before the step that needs it:
         inside a chunk as soon as the current solve answers, on a keypose's way as soon as the
         physics has stepped, while the cameras render.
         """
@@ -261,6 +294,29 @@ class HybridAgent:
                 return None
             return interpolation_step(measured, self._goal)
         return None
+
+    def _missed_grasp(self, obs: dict) -> bool:
+        """Whether the fingers have read closed on nothing for ``empty_grasp_steps`` steps of a
+        closed command (one step once the policy has said ``terminate``), with a regrasp left."""
+        cfg = self.config
+        if self.regrasps >= cfg.regrasps or self._gripper < 0.5 or float(obs["gripper_opening"]) < cfg.empty_grasp_closure:
+            self._empty_grasp_steps = 0
+            return False
+        self._empty_grasp_steps += 1
+        return self._empty_grasp_steps >= (1 if self.done else cfg.empty_grasp_steps)
+
+    def _back_off(self, measured: NDArray) -> None:
+        """Open, back ``regrasp_lift_m`` straight up (world z), then decide again."""
+        self.regrasps += 1
+        self._empty_grasp_steps = 0
+        self._chunk = []
+        self.mode = "keypose"
+        self._goal = measured.copy()
+        self._goal[2] += self.config.regrasp_lift_m
+        self._goal_gripper = 0.0
+        self._goal_next_mode = "keypose" if self.keypose is not None else "dense"
+        self._goal_steps = 0
+        self.decisions.append({"mode": "regrasp", "target": self._goal.copy(), "next_mode": self._goal_next_mode})
 
     def _gripper_command(self, value: float) -> float:
         threshold = self.config.gripper_threshold

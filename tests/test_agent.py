@@ -251,3 +251,93 @@ def test_dense_deltas_compose_the_quaternions_a_remote_chunk_sent() -> None:
     np.testing.assert_allclose(action["ee_target_world"], apply_delta(start, chunk[0], sent[0]))
     assert not np.allclose(action["ee_target_world"], apply_delta(start, chunk[0]))
     np.testing.assert_array_equal(agent.upcoming_target(), apply_delta(action["ee_target_world"], chunk[1], sent[1]))
+
+
+def closing_chunk() -> SimpleNamespace:
+    """A dense chunk that closes the gripper at once and then holds still."""
+    chunk = np.zeros((16, 7))
+    chunk[:, 6] = 1.0
+    return SimpleNamespace(actions=chunk, modes=np.ones(16, int))
+
+
+def run_gripper(agent: HybridAgent, start: np.ndarray, steps: int, closure_when_closed: float) -> list:
+    """Perfect tracking; the fingers read ``closure_when_closed`` after a closed command, 0 after an open one."""
+    pose, closure, log = start.copy(), 0.0, []
+    for _ in range(steps):
+        obs = make_obs(pose)
+        obs["gripper_opening"] = closure
+        action, step = agent.act(obs)
+        if action is None:
+            break
+        log.append((step.mode, action["gripper"], action["ee_target_world"].copy()))
+        pose = action["ee_target_world"]
+        closure = closure_when_closed if action["gripper"] >= 0.5 else 0.0
+    return log
+
+
+def test_a_grasp_closed_on_nothing_backs_off_opens_and_asks_the_keypose_policy_again() -> None:
+    start = np.concatenate([[0.5, 0.0, 0.2], DOWN])
+    pre_grasp = SimpleNamespace(position=[0.5, 0.0, 0.2], quaternion=DOWN, gripper=0.0, next_mode="dense")
+    keypose = ScriptedKeypose([pre_grasp, pre_grasp])
+    dense = ScriptedDense([closing_chunk() for _ in range(10)])
+    agent = HybridAgent(keypose, dense, AgentConfig(execute_steps=4, regrasps=1, empty_grasp_steps=2, regrasp_lift_m=0.05))
+    log = run_gripper(agent, start, 20, closure_when_closed=1.0)
+    modes = [m for m, _, _ in log]
+    grippers = [g for _, g, _ in log]
+    # keypose reached at once (1 step); dense closes; the fingers read 1.0 after 2 closed steps;
+    # then the back-off: up 5 cm open (one interpolation step), and the keypose policy again
+    assert modes[:4] == ["keypose", "dense", "dense", "keypose"]
+    assert grippers[1:3] == [1.0, 1.0] and grippers[3] == 0.0
+    np.testing.assert_allclose(log[3][2][:3], [0.5, 0.0, 0.25])
+    assert len(keypose.calls) == 2 and agent.regrasps == 1
+    assert [d["mode"] for d in agent.decisions][:4] == ["keypose", "dense", "regrasp", "keypose"]
+    # the second miss is past the limit: the closed gripper stays closed, as the dense policy says
+    assert grippers[-1] == 1.0 and agent.regrasps == 1 and modes[-1] == "dense"
+
+
+@pytest.mark.parametrize("closure, regrasps", [(0.56, 2), (0.94, 2), (1.0, 0)])
+def test_a_held_object_or_regrasps_off_never_backs_off(closure, regrasps) -> None:
+    """Fingers stopped by an object read below ``empty_grasp_closure``; ``regrasps=0`` is the
+    paper's agent, which never backs off."""
+    start = np.concatenate([[0.5, 0.0, 0.2], DOWN])
+    keypose = ScriptedKeypose([SimpleNamespace(position=[0.5, 0.0, 0.2], quaternion=DOWN, gripper=0.0, next_mode="dense")])
+    dense = ScriptedDense([closing_chunk() for _ in range(10)])
+    agent = HybridAgent(keypose, dense, AgentConfig(execute_steps=4, regrasps=regrasps))
+    log = run_gripper(agent, start, 30, closure_when_closed=closure)
+    assert [m for m, _, _ in log] == ["keypose"] + ["dense"] * 29
+    assert all(g == 1.0 for _, g, _ in log[1:]) and agent.regrasps == 0 and len(keypose.calls) == 1
+
+
+def test_the_dense_policy_alone_backs_off_into_dense_mode() -> None:
+    start = np.concatenate([[0.5, 0.0, 0.2], DOWN])
+    dense = ScriptedDense([closing_chunk() for _ in range(4)])
+    agent = HybridAgent(None, dense, AgentConfig(start_mode="dense", execute_steps=4, regrasps=1))
+    log = run_gripper(agent, start, 12, closure_when_closed=1.0)
+    modes = [m for m, _, _ in log]
+    # the chunk cut short by the back-off, then new chunks from the backed-off pose; one regrasp only
+    assert modes == ["dense", "dense", "keypose"] + ["dense"] * 9 and agent.regrasps == 1
+    np.testing.assert_allclose(log[2][2][:3], [0.5, 0.0, 0.25])
+    assert dense.calls == 4
+
+
+@pytest.mark.parametrize("field, value", [("regrasps", -1), ("empty_grasp_steps", 0), ("empty_grasp_closure", 0.0),
+                                          ("empty_grasp_closure", 1.5), ("regrasp_lift_m", float("nan"))])
+def test_agent_config_refuses_bad_regrasp_settings(field, value) -> None:
+    with pytest.raises(ValueError, match=field):
+        AgentConfig(**{field: value})
+
+
+def test_a_terminate_with_the_fingers_closed_on_nothing_is_a_miss() -> None:
+    """The policies learnt to terminate after a lift; a terminate read with an empty close (one
+    step suffices) is backed off from, while a terminate holding something ends the episode."""
+    start = np.concatenate([[0.5, 0.0, 0.2], DOWN])
+    pre_grasp = SimpleNamespace(position=[0.5, 0.0, 0.2], quaternion=DOWN, gripper=0.0, next_mode="dense")
+    stop = closing_chunk()
+    stop.modes = np.full(16, 2)  # terminate after the first (closing) action
+    # empty: the back-off (up 5 cm), the keypose again (down 5 cm), the closing action, and the end
+    for closure, expected in ((1.0, ["keypose", "dense", "keypose", "keypose", "dense"]), (0.6, ["keypose", "dense"])):
+        keypose = ScriptedKeypose([pre_grasp, pre_grasp])
+        agent = HybridAgent(keypose, ScriptedDense([stop, stop]), AgentConfig(execute_steps=4, regrasps=1))
+        log = run_gripper(agent, start, 10, closure_when_closed=closure)
+        assert [m for m, _, _ in log] == expected and agent.done
+        assert agent.regrasps == (1 if closure == 1.0 else 0)

@@ -61,7 +61,7 @@ from pathlib import Path
 from typing import Any
 
 from clients.benchmark.report import Table, bar_chart, markdown
-from clients.evaluate import gripper_threshold_arg
+from clients.evaluate import count_arg, gripper_threshold_arg
 from homer_policy.agent import AgentConfig
 
 PAPER_EPISODES = 20
@@ -172,6 +172,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              f"{AgentConfig.gripper_threshold}; 'none': continuous gripper commands)")
     parser.add_argument("--gripper-latch", action=argparse.BooleanOptionalAction, default=AgentConfig.gripper_latch,
                         help="homer eval's --gripper-latch for every cell (default: %(default)s)")
+    parser.add_argument("--regrasps", type=count_arg, default=AgentConfig.regrasps,
+                        help="homer eval's --regrasps for every cell: missed grasps retried per episode "
+                             "(default %(default)s; 0: none, as in the paper)")
     reuse = parser.add_mutually_exclusive_group()
     reuse.add_argument("--reuse", dest="reuse", action="store_true", default=True,
                        help="reuse finished checkpoints and cached cells with the same settings, resume interrupted training (default)")
@@ -485,6 +488,7 @@ def cell_key(method: str, variant: str, args: argparse.Namespace, data: DataInfo
         "remote": bool(args.remote),
         "gripper_threshold": args.gripper_threshold,
         "gripper_latch": args.gripper_latch,
+        "regrasps": args.regrasps,
         "checkpoints": {run: runs[run]["sha256"] for run in _policy_runs(m, args.remote)},
         # in-process, torch's thread count rounds the policies' arithmetic differently, and
         # close episodes go the other way: a cell is reused only at the same count
@@ -513,6 +517,7 @@ def eval_namespace(method: Method, variant: Variant, args: argparse.Namespace, d
         argv += ["--max-steps", str(args.max_steps)]
     argv += ["--gripper-threshold", "none" if args.gripper_threshold is None else repr(args.gripper_threshold)]
     argv += ["--gripper-latch" if args.gripper_latch else "--no-gripper-latch"]
+    argv += ["--regrasps", str(args.regrasps)]
     if method.keypose_run is None:
         argv += ["--dense-only"]
     else:
