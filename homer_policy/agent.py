@@ -131,7 +131,11 @@ class AgentConfig:
     # Closure is the observation's ``gripper_opening``: 0 open ... 1 fully closed. Measured with
     # the scripted experts: holding a 4 cm cube 0.56, the resized boxes 0.40-0.71, the door
     # handles 0.76; closed on nothing 1.0 one control step after the close command.
-    regrasps: int = 2
+    # The limit was chosen on validation seeds, not the evaluation ones: on 50 ``cube_size``
+    # episodes from seed 200000 with up to 8 regrasps, the shipped HoMeR-Cond policy lifted 35,
+    # 39, 43, 43, 44 and 45 boxes allowing 0-5 of them, and a dense policy trained with
+    # ``--seed 1`` 34, 37, 37, 38 and 40 (4 or more); 4 takes 84 of the 85.
+    regrasps: int = 4
     empty_grasp_closure: float = 0.95
     empty_grasp_steps: int = 2
     regrasp_lift_m: float = 0.05

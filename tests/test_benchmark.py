@@ -46,6 +46,7 @@ def folders(tmp_path: Path) -> list[str]:
         (["--no-collect"], "--no-collect forbids collecting"),
         (["--reuse", "--retrain"], "not allowed with argument"),
         (["--train-workers", "-1"], "--train-workers must be >= 0"),
+        (["--regrasps", "-1"], "expected a whole number >= 0"),
     ],
 )
 def test_bad_input_exits_2(tmp_path, capsys, extra, message) -> None:

@@ -40,7 +40,8 @@ def test_set_inference_replaces_the_settings_and_validates_them(tmp_path) -> Non
 
 def test_eval_executes_the_overridden_number_of_steps_per_chunk(tmp_path) -> None:
     run = save_tiny_policies(tmp_path / "run")
-    common = ["--task", "cube", "--episodes", "1", "--max-steps", "6", "--policy", str(run), "--dense-only"]
+    # --regrasps 0: the tiny policy closes on nothing, and a back-off would cut a chunk short
+    common = ["--task", "cube", "--episodes", "1", "--max-steps", "6", "--policy", str(run), "--dense-only", "--regrasps", "0"]
     default = evaluate(eval_args(*common))[0].results[0]
     overridden = evaluate(eval_args(*common, "--execute-steps", "2", "--inference-samples", "2"))[0].results[0]
     assert default.steps == overridden.steps == 6
@@ -53,3 +54,25 @@ def test_overrides_are_refused_with_remote_and_bad_values_exit_2(tmp_path, capsy
         evaluate(eval_args("--task", "cube", "--policy", str(run), "--remote", "--inference-samples", "4"))
     assert main(["eval", "--task", "cube", "--episodes", "1", "--policy", str(run), "--execute-steps", "0"]) == 2
     assert "execute_steps must be in" in capsys.readouterr().err
+
+
+def test_regrasps_must_be_a_whole_number_and_reach_the_agent(tmp_path, capsys, monkeypatch) -> None:
+    import homer_policy.agent
+
+    for bad in ("-1", "two", "1.5"):
+        with pytest.raises(SystemExit):
+            eval_args("--task", "cube", "--regrasps", bad)
+        assert "expected a whole number >= 0" in capsys.readouterr().err
+    configs = []
+
+    class Recording(homer_policy.agent.HybridAgent):
+        def __init__(self, *args, **kwargs) -> None:
+            super().__init__(*args, **kwargs)
+            configs.append(self.config)
+
+    monkeypatch.setattr(homer_policy.agent, "HybridAgent", Recording)
+    run = save_tiny_policies(tmp_path / "run")
+    for flag, expected in (([], homer_policy.agent.AgentConfig.regrasps), (["--regrasps", "0"], 0), (["--regrasps", "5"], 5)):
+        result = evaluate(eval_args("--task", "cube", "--episodes", "1", "--max-steps", "3", "--policy", str(run),
+                                    "--dense-only", *flag))[0].results[0]
+        assert configs[-1].regrasps == expected and result.steps == 3

@@ -58,10 +58,12 @@ def test_remote_evaluation_matches_in_process(tmp_path) -> None:
     assert solved_ahead > 0 and solved_ahead_hybrid > 0
     assert local_dense.results[0].final_ee_pose_world == pytest.approx(remote_dense.results[0].final_ee_pose_world, abs=1e-9)
     assert local_dense.results[0].steps == remote_dense.results[0].steps == 20
+    assert local_dense.results[0].regrasps == remote_dense.results[0].regrasps > 0
     assert local_dense.results[0].dense_start_offset_m > 0.3  # dense from the start pose, far from the cube
     assert len(local.results) == len(remote.results) == 2
     for a, b in zip(local.results, remote.results):
-        assert (a.seed, a.steps, a.success, a.decisions) == (b.seed, b.steps, b.success, b.decisions)
+        assert (a.seed, a.steps, a.success, a.decisions, a.regrasps) == (b.seed, b.steps, b.success, b.decisions, b.regrasps)
+        assert a.regrasps > 0  # the tiny policy closes on nothing: the agent's back-off ran through the services too
         assert a.decisions >= 2  # keypose and dense decisions both happened
         assert a.salient_points and a.salient_points == b.salient_points  # the keypoint server's colour backend
         assert a.final_ee_pose_world == pytest.approx(b.final_ee_pose_world, abs=1e-9)
