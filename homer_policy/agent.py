@@ -153,7 +153,7 @@ class AgentConfig:
 class AgentStep:
     """What the agent did this step, for logs and videos."""
 
-    mode: str
+    mode: str  # one of MODES, or "regrasp" on a back-off's way
     decision: bool  # a policy was queried this step
     action: dict = field(default_factory=dict)
 
@@ -188,6 +188,7 @@ class HybridAgent:
         self._commanded: NDArray | None = None
         self._gripper = 0.0
         self._empty_grasp_steps = 0
+        self._backing_off = False  # the keypose-mode goal is a back-off (shown as mode "regrasp")
         self.regrasps = 0  # missed grasps recovered from this episode
         self.decisions: list[dict] = []
 
@@ -251,7 +252,7 @@ class HybridAgent:
                 self._gripper = self._goal_gripper
                 self._commanded = target
                 action = {"ee_target_world": target, "gripper": self._gripper}
-                return action, AgentStep(mode="keypose", decision=decision, action=action)
+                return action, AgentStep(mode="regrasp" if self._backing_off else "keypose", decision=decision, action=action)
             if self.mode == "dense":
                 decision = not self._chunk
                 if decision:
@@ -320,6 +321,7 @@ class HybridAgent:
         self._goal_gripper = 0.0
         self._goal_next_mode = "keypose" if self.keypose is not None else "dense"
         self._goal_steps = 0
+        self._backing_off = True
         self.decisions.append({"mode": "regrasp", "target": self._goal.copy(), "next_mode": self._goal_next_mode})
 
     def _gripper_command(self, value: float) -> float:
@@ -331,6 +333,7 @@ class HybridAgent:
     def _switch(self, mode: str, measured: NDArray | None) -> None:
         self.mode = mode
         self._goal = None
+        self._backing_off = False
         self._chunk = []
         if mode == "dense" and measured is not None:
             self._commanded = measured.copy()  # dense deltas start from where the arm really is

@@ -286,7 +286,7 @@ def test_a_grasp_closed_on_nothing_backs_off_opens_and_asks_the_keypose_policy_a
     grippers = [g for _, g, _ in log]
     # keypose reached at once (1 step); dense closes; the fingers read 1.0 after 2 closed steps;
     # then the back-off: up 5 cm open (one interpolation step), and the keypose policy again
-    assert modes[:4] == ["keypose", "dense", "dense", "keypose"]
+    assert modes[:4] == ["keypose", "dense", "dense", "regrasp"]
     assert grippers[1:3] == [1.0, 1.0] and grippers[3] == 0.0
     np.testing.assert_allclose(log[3][2][:3], [0.5, 0.0, 0.25])
     assert len(keypose.calls) == 2 and agent.regrasps == 1
@@ -315,7 +315,7 @@ def test_the_dense_policy_alone_backs_off_into_dense_mode() -> None:
     log = run_gripper(agent, start, 12, closure_when_closed=1.0)
     modes = [m for m, _, _ in log]
     # the chunk cut short by the back-off, then new chunks from the backed-off pose; one regrasp only
-    assert modes == ["dense", "dense", "keypose"] + ["dense"] * 9 and agent.regrasps == 1
+    assert modes == ["dense", "dense", "regrasp"] + ["dense"] * 9 and agent.regrasps == 1
     np.testing.assert_allclose(log[2][2][:3], [0.5, 0.0, 0.25])
     assert dense.calls == 4
 
@@ -335,7 +335,7 @@ def test_a_terminate_with_the_fingers_closed_on_nothing_is_a_miss() -> None:
     stop = closing_chunk()
     stop.modes = np.full(16, 2)  # terminate after the first (closing) action
     # empty: the back-off (up 5 cm), the keypose again (down 5 cm), the closing action, and the end
-    for closure, expected in ((1.0, ["keypose", "dense", "keypose", "keypose", "dense"]), (0.6, ["keypose", "dense"])):
+    for closure, expected in ((1.0, ["keypose", "dense", "regrasp", "keypose", "dense"]), (0.6, ["keypose", "dense"])):
         keypose = ScriptedKeypose([pre_grasp, pre_grasp])
         agent = HybridAgent(keypose, ScriptedDense([stop, stop]), AgentConfig(execute_steps=4, regrasps=1))
         log = run_gripper(agent, start, 10, closure_when_closed=closure)

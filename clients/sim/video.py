@@ -2,7 +2,8 @@
 
 Used by ``homer replay`` (recorded episodes) and ``homer eval --video-dir`` (policy roll-outs),
 so a demonstration and a roll-out look the same. Modes are colour-coded: keypose blue, dense
-green, terminate red; the gripper value is 0 open ... 1 closed, shown as text and a bar.
+green, terminate red, the agent's regrasp back-off orange; the gripper value is 0 open ... 1
+closed, shown as text and a bar.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ MODE_COLOURS: dict[str, tuple[int, int, int]] = {
     "keypose": (40, 110, 230),
     "dense": (30, 170, 70),
     "terminate": (210, 40, 40),
+    "regrasp": (230, 140, 20),  # the agent backing off a missed grasp (``AgentConfig.regrasps``)
 }
 MACRO_BLOCK = 16  # H.264 encoders want frame sides divisible by this
 
