@@ -19,6 +19,9 @@ Factors, from each episode's ``scene`` (``Task.describe()``) and ``dense_start_o
 - ``dense_start_offset_cm``: the horizontal distance from the end effector to the target when the
   agent first acted in dense mode (the keypose hand-off); episodes that never did are left out.
 
+Beside the factors, ``regrasps`` counts episodes and successes by how many missed grasps the
+agent backed off from (``EpisodeResult.regrasps``; files written before it are left out).
+
 A bin is ``[low, high)``; the last one of each factor also holds ``high``.
 """
 
@@ -50,6 +53,7 @@ class Episode:
     seed: int
     success: bool
     factors: dict[str, float | None]
+    regrasps: int | None = None
 
 
 def _wrap_half_turn(angle_rad: float) -> float:
@@ -114,7 +118,9 @@ def load_groups(paths: list[str]) -> dict[tuple[str, str], list[Episode]]:
                 seed = int(record["seed"])
                 if seed in group:
                     raise ValueError(f"{path}: seed {seed} of {label} on {task} is already in an earlier file")
-                group[seed] = Episode(seed, bool(record["success"]), episode_factors(record))
+                regrasps = record.get("regrasps")
+                group[seed] = Episode(seed, bool(record["success"]), episode_factors(record),
+                                      None if regrasps is None else int(regrasps))
     return {key: [episodes[s] for s in sorted(episodes)] for key, episodes in groups.items()}
 
 
@@ -161,6 +167,7 @@ def breakdown(groups: dict[tuple[str, str], list[Episode]]) -> dict[str, Any]:
                 continue
             outside = [e.seed for e in measured if not edges[0] <= e.factors[factor] <= edges[-1]]
             factors[factor] = {"bins": count_bins(measured, factor, edges), "outside_bins": len(outside)}
+        counted = sorted({e.regrasps for e in episodes if e.regrasps is not None})
         out.append({
             "task": task,
             "policy": label,
@@ -168,6 +175,11 @@ def breakdown(groups: dict[tuple[str, str], list[Episode]]) -> dict[str, Any]:
             "successes": sum(e.success for e in episodes),
             "seeds": _seed_ranges([e.seed for e in episodes]),
             "factors": factors,
+            "regrasps": [
+                {"regrasps": k, "episodes": sum(e.regrasps == k for e in episodes),
+                 "successes": sum(e.success and e.regrasps == k for e in episodes)}
+                for k in counted
+            ],
             "failures": [
                 {"seed": e.seed, **{k: round(v, 2) for k, v in e.factors.items() if v is not None}}
                 for e in episodes if not e.success

@@ -51,9 +51,9 @@ def sampled_scene(task_name: str, seed: int, **options: object) -> dict:
     return task.describe()
 
 
-def episode(seed: int, success: bool, scene: dict, offset_m: float | None = 0.025) -> EpisodeResult:
+def episode(seed: int, success: bool, scene: dict, offset_m: float | None = 0.025, regrasps: int = 0) -> EpisodeResult:
     return EpisodeResult(seed=seed, success=success, steps=10, terminated_by_policy=False, decisions=2,
-                         dense_start_offset_m=offset_m, scene=scene)
+                         dense_start_offset_m=offset_m, scene=scene, regrasps=regrasps)
 
 
 def test_factors_of_a_sampled_box_scene() -> None:
@@ -148,3 +148,17 @@ def test_cli_bad_input_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFi
         path.write_text(content)
     assert main(["breakdown", str(path)]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_episodes_are_counted_by_regrasps_and_older_files_without_them_left_out(tmp_path: Path) -> None:
+    scene = sampled_scene("cube_size", 0)
+    new = write_eval(tmp_path / "a", "cube_size", "p", [episode(0, True, scene), episode(1, True, scene, regrasps=2),
+                                                        episode(2, False, scene, regrasps=4), episode(3, True, scene, regrasps=2)])
+    old_path = Path(write_eval(tmp_path / "b", "cube_size", "p", [episode(4, False, scene)]))
+    old = json.loads(old_path.read_text())
+    del old[0]["results"][0]["regrasps"]  # written before EpisodeResult had the field
+    old_path.write_text(json.dumps(old))
+    (group,) = breakdown(load_groups([new, str(old_path)]))["groups"]
+    assert group["episodes"] == 5
+    assert group["regrasps"] == [{"regrasps": 0, "episodes": 1, "successes": 1}, {"regrasps": 2, "episodes": 2, "successes": 2},
+                                 {"regrasps": 4, "episodes": 1, "successes": 0}]
