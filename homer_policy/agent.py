@@ -24,9 +24,9 @@ Control flow (one call of :meth:`HybridAgent.act` per 10 Hz control step):
   ``empty_grasp_steps`` steps in a row, the agent opens the gripper, backs the end effector
   ``regrasp_lift_m`` straight up and asks the keypose policy again (the dense policy, without
   one), at most ``regrasps`` times an episode. A ``terminate`` while the fingers read so (after
-  one step) is a miss too: the policies learnt to stop after a lift, not to check it. The learned policies never see a miss in 20
-  successful demonstrations, so without this a miss ends in a closed gripper hovering until
-  the step limit.
+  one step) is a miss too: the policies learnt to stop after a lift, not to check it. They never
+  see a miss in 20 successful demonstrations, so without this a miss ends in a closed gripper
+  hovering until the step limit.
 
 Every target goes to the whole-body controller through the environment (or the WBC service).
 The agent itself is numpy-only: the sub-policies are any objects with the ``predict`` methods of
@@ -283,9 +283,9 @@ class HybridAgent:
         one thing that can still change the next target is a missed grasp the next observation
         shows (``AgentConfig.regrasps``): the agent then backs off instead, and a solve sent
         ahead for the announced target goes unused (the remote client keys it on the request
-        and drops it). A remote WBC client uses this to send the next ``Solve`` before the step that needs it:
-        inside a chunk as soon as the current solve answers, on a keypose's way as soon as the
-        physics has stepped, while the cameras render.
+        and drops it). A remote WBC client uses this to send the next ``Solve`` before the step
+        that needs it: inside a chunk as soon as the current solve answers, on a keypose's way as
+        soon as the physics has stepped, while the cameras render.
         """
         if self.done:
             return None
