@@ -371,15 +371,19 @@ def gripper_threshold_arg(text: str) -> float | None:
     return value
 
 
-def count_arg(text: str) -> int:
-    """A whole number >= 0 (``--regrasps``)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {value}")
-    return value
+def whole_number_arg(minimum: int) -> Callable[[str], int]:
+    """An argparse ``type``: a whole number ``>= minimum``, else a message saying so."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number >= {minimum}, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"expected a whole number >= {minimum}, got {value}")
+        return value
+
+    return parse
 
 
 def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
@@ -414,7 +418,7 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gripper-latch", action=argparse.BooleanOptionalAction, default=AgentConfig.gripper_latch,
                         help="a closed gripper stays closed through dense chunks that end closed "
                              "(default: %(default)s; see AgentConfig.gripper_latch)")
-    parser.add_argument("--regrasps", type=count_arg, default=AgentConfig.regrasps,
+    parser.add_argument("--regrasps", type=whole_number_arg(0), default=AgentConfig.regrasps,
                         help="missed grasps (the fingers closed on nothing) the agent backs off from and retries per "
                              "episode (default %(default)s; 0: none, as in the paper's agent; see AgentConfig.regrasps)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON instead of a table")

@@ -40,7 +40,7 @@ def folders(tmp_path: Path) -> list[str]:
         (["--methods", "dp,foo"], "unknown method 'foo'"),
         (["--methods", ","], "unknown method"),
         (["--variants", "cube,sphere"], "unknown variant 'sphere'"),
-        (["--episodes", "0"], "must be >= 1"),
+        (["--episodes", "0"], "expected a whole number >= 1, got 0"),
         (["--demos", "two"], "expected a whole number"),
         (["--seed-start", "10"], "below the held-out evaluation seeds"),
         (["--no-collect"], "--no-collect forbids collecting"),

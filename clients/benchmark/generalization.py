@@ -61,7 +61,7 @@ from pathlib import Path
 from typing import Any
 
 from clients.benchmark.report import Table, bar_chart, markdown
-from clients.evaluate import count_arg, gripper_threshold_arg
+from clients.evaluate import gripper_threshold_arg, whole_number_arg
 from homer_policy.agent import AgentConfig
 
 PAPER_EPISODES = 20
@@ -141,14 +141,7 @@ def _names(kind: str, table: dict[str, Any]) -> Callable[[str], list[str]]:
     return parse
 
 
-def _positive(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
+_positive = whole_number_arg(1)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -172,7 +165,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              f"{AgentConfig.gripper_threshold}; 'none': continuous gripper commands)")
     parser.add_argument("--gripper-latch", action=argparse.BooleanOptionalAction, default=AgentConfig.gripper_latch,
                         help="homer eval's --gripper-latch for every cell (default: %(default)s)")
-    parser.add_argument("--regrasps", type=count_arg, default=AgentConfig.regrasps,
+    parser.add_argument("--regrasps", type=whole_number_arg(0), default=AgentConfig.regrasps,
                         help="homer eval's --regrasps for every cell: missed grasps retried per episode "
                              "(default %(default)s; 0: none, as in the paper)")
     reuse = parser.add_mutually_exclusive_group()
