@@ -316,7 +316,9 @@ def _evaluate_in(
         keypose,
         dense,
         AgentConfig(cameras=cameras, execute_steps=execute_steps, start_mode="dense" if args.dense_only else "keypose",
-                    gripper_threshold=args.gripper_threshold, gripper_latch=args.gripper_latch, regrasps=args.regrasps),
+                    gripper_threshold=args.gripper_threshold, gripper_latch=args.gripper_latch, regrasps=args.regrasps,
+                    regrasp_from_start=args.regrasp_from_start, regrasp_turn_rad=math.radians(args.regrasp_turn_deg),
+                    max_target_lead_m=args.max_target_lead_m),
         salient_point_fn=salient_fn,
     )
     if remote is not None:
@@ -371,6 +373,30 @@ def gripper_threshold_arg(text: str) -> float | None:
     return value
 
 
+def finite_number_arg(text: str) -> float:
+    """An argparse ``type``: a finite number, else a message saying so."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def target_lead_arg(text: str) -> float | None:
+    """``--max-target-lead-m``: a distance in metres > 0, or ``none`` for no limit."""
+    if text.lower() == "none":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a distance in metres > 0 or 'none', got {text!r}") from None
+    if not (math.isfinite(value) and value > 0.0):
+        raise argparse.ArgumentTypeError(f"expected a finite distance in metres > 0 or 'none', got {text!r}")
+    return value
+
+
 def whole_number_arg(minimum: int) -> Callable[[str], int]:
     """An argparse ``type``: a whole number ``>= minimum``, else a message saying so."""
 
@@ -421,6 +447,15 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--regrasps", type=whole_number_arg(0), default=AgentConfig.regrasps,
                         help="missed grasps (the fingers closed on nothing) the agent backs off from and retries per "
                              "episode (default %(default)s; 0: none, as in the paper's agent; see AgentConfig.regrasps)")
+    parser.add_argument("--regrasp-from-start", action=argparse.BooleanOptionalAction, default=AgentConfig.regrasp_from_start,
+                        help="a back-off returns to the episode's start pose before the next decision "
+                             "(default: %(default)s; --no-regrasp-from-start: it stops 5 cm above the miss)")
+    parser.add_argument("--regrasp-turn-deg", type=finite_number_arg, default=math.degrees(AgentConfig.regrasp_turn_rad),
+                        help="every second retry turns a top-down grasp's jaws by this many degrees about the vertical "
+                             "(default %(default)s; 0: every retry repeats the approach; see AgentConfig.regrasp_turn_rad)")
+    parser.add_argument("--max-target-lead-m", type=target_lead_arg, default=AgentConfig.max_target_lead_m,
+                        help="dense targets are kept within this distance (m) of the measured end effector "
+                             "(default %(default)s; 'none': no limit; see AgentConfig.max_target_lead_m)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON instead of a table")
     remote = parser.add_argument_group("remote evaluation through the services")
     remote.add_argument("--remote", action="store_true", help="use the WBC, policy and keypoint servers")

@@ -11,7 +11,10 @@ Control flow (one call of :meth:`HybridAgent.act` per 10 Hz control step):
   rotation vector in the world frame, absolute gripper, and the mode after each action) and
   executes the first ``execute_steps`` of them. Deltas compose on the *commanded* target, which
   starts from the measured pose when dense mode is entered:
-  ``p_t = p_{t-1} + dp``, ``R_t = exp([dr]) R_{t-1}``. The mode switch follows
+  ``p_t = p_{t-1} + dp``, ``R_t = exp([dr]) R_{t-1}``. The commanded position is kept within
+  ``AgentConfig.max_target_lead_m`` of the measured one (:func:`limit_lead`): where contact stops
+  the arm (fingertips on the table), the deltas would otherwise wind the target up far past it,
+  and a later lift would only unwind it. The mode switch follows
   :func:`chunk_plan`: only the mode predicted for the *next* step (after the chunk's first
   action) can end dense mode. Modes further ahead in the chunk are forecasts tied to the
   demonstrations' pace: honouring them made roll-outs that lag the demonstrations (a slower
@@ -42,7 +45,7 @@ from typing import Any, Callable, Protocol, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from homer.geometry import quat_from_rotvec, quat_multiply, quat_normalize
+from homer.geometry import quat_from_rotvec, quat_multiply, quat_normalize, quat_to_matrix, yaw_to_quat
 from homer_wbc.interpolation import interpolation_step, keypose_reached
 
 MODES: tuple[str, ...] = ("keypose", "dense", "terminate")
@@ -108,6 +111,38 @@ def apply_delta(target_world: NDArray, delta: NDArray, delta_quaternion: NDArray
     return out
 
 
+def limit_lead(target_world: NDArray, measured_world: NDArray, max_lead_m: float | None) -> NDArray[np.float64]:
+    """``target_world`` (7,) with its position pulled to within ``max_lead_m`` of the measured one.
+
+    Anti-windup for delta actions: with ``d = p_target - p_measured`` (world frame, metres) and
+    ``|d| > max_lead_m``, the position becomes ``p_measured + d * max_lead_m / |d|``; the
+    orientation is kept. ``None`` leaves the target as it is.
+    """
+    out = np.array(target_world, np.float64)
+    if max_lead_m is None:
+        return out
+    lead = out[:3] - np.asarray(measured_world[:3], np.float64)
+    distance_m = float(np.linalg.norm(lead))
+    if distance_m > max_lead_m:
+        out[:3] = np.asarray(measured_world[:3], np.float64) + lead * (max_lead_m / distance_m)
+    return out
+
+
+def turn_top_down_jaws(quaternion_world: NDArray, angle_rad: float, max_tilt_rad: float) -> NDArray[np.float64] | None:
+    """A top-down grasp orientation (w x y z) turned by ``angle_rad`` about the world vertical,
+    or None where the tool's approach axis (its z) tilts more than ``max_tilt_rad`` from
+    straight down (a handle grasped from the side is not turned).
+
+    ``q' = q_z(angle) * q``: pre-multiplying rotates about the world z axis, so the approach
+    axis stays where it points and the jaws' closing axis turns in the horizontal plane.
+    """
+    q = quat_normalize(quaternion_world)
+    approach_world = quat_to_matrix(q)[:, 2]
+    if approach_world[2] > -math.cos(max_tilt_rad):
+        return None
+    return quat_normalize(quat_multiply(yaw_to_quat(angle_rad), q))
+
+
 @dataclass
 class AgentConfig:
     execute_steps: int = 8  # dense actions executed per chunk
@@ -139,14 +174,37 @@ class AgentConfig:
     empty_grasp_closure: float = 0.95
     empty_grasp_steps: int = 2
     regrasp_lift_m: float = 0.05
+    # Every second retry (the 2nd, the 4th) turns a top-down grasp's jaws by regrasp_turn_rad
+    # about the vertical (turn_top_down_jaws) before the dense policy takes over: a policy that
+    # learnt a cube's four faces closes across whichever pair its first look favours, and on a
+    # long box that pair can be wider than the open jaws, miss after miss. Grasps tilted more
+    # than regrasp_turn_max_tilt_rad from straight down (door handles) are not turned; 0 turns
+    # none. The first retry repeats the approach, so what it recovers stays as it was.
+    # After the lift, the back-off returns to the end-effector pose the episode started from, so
+    # the next decision sees what the demonstrations start from: the base cameras' view of the
+    # object no longer blocked by the arm, and the keypose policy's usual start.
+    regrasp_from_start: bool = True
+    regrasp_turn_rad: float = math.pi / 2
+    regrasp_turn_max_tilt_rad: float = math.radians(30.0)
+    # Anti-windup of dense targets (see limit_lead): the largest distance, in metres, that a
+    # commanded position may lead the measured one. In the 20 ``cube`` demonstrations the
+    # scripted expert's dense-mode target led the measured end effector by at most 4.5 cm; on
+    # a flat box the policy's descent pressed the fingertips on the table while its target
+    # wound 11 cm below it, and the lift that followed never left the table. None turns it off.
+    max_target_lead_m: float | None = None
 
     def __post_init__(self) -> None:
         if self.regrasps < 0 or self.empty_grasp_steps < 1:
             raise ValueError(f"regrasps must be >= 0 and empty_grasp_steps >= 1, got {self.regrasps}, {self.empty_grasp_steps}")
         if not 0.0 < self.empty_grasp_closure <= 1.0:
             raise ValueError(f"empty_grasp_closure is a closure in (0, 1], got {self.empty_grasp_closure}")
+        if not (math.isfinite(self.regrasp_turn_rad) and 0.0 <= self.regrasp_turn_max_tilt_rad < math.pi / 2):
+            raise ValueError(f"regrasp_turn_rad must be finite and regrasp_turn_max_tilt_rad in [0, pi/2), got "
+                             f"{self.regrasp_turn_rad}, {self.regrasp_turn_max_tilt_rad}")
         if not (math.isfinite(self.regrasp_lift_m) and self.regrasp_lift_m >= 0.0):
             raise ValueError(f"regrasp_lift_m must be a finite distance >= 0, got {self.regrasp_lift_m}")
+        if self.max_target_lead_m is not None and not (math.isfinite(self.max_target_lead_m) and self.max_target_lead_m > 0.0):
+            raise ValueError(f"max_target_lead_m must be a finite distance > 0 or None, got {self.max_target_lead_m}")
 
 
 @dataclass
@@ -189,6 +247,9 @@ class HybridAgent:
         self._gripper = 0.0
         self._empty_grasp_steps = 0
         self._backing_off = False  # the keypose-mode goal is a back-off (shown as mode "regrasp")
+        self._turn_next_keypose = False  # the keypose after this back-off turns its jaws
+        self._back_off_waypoints: list[NDArray] = []  # the back-off's legs after the current goal
+        self._start_pose: NDArray | None = None  # the end effector's pose at the episode's first step
         self.regrasps = 0  # missed grasps recovered from this episode
         self.decisions: list[dict] = []
 
@@ -198,11 +259,18 @@ class HybridAgent:
         salient = self.salient_point_fn(obs) if self.salient_point_fn is not None else None
         pred = self.keypose.predict(np.asarray(obs["point_cloud"]), proprio_from_obs(obs), salient)
         self._goal = np.concatenate([np.asarray(pred.position, np.float64), quat_normalize(pred.quaternion)])
+        turned_rad = 0.0
+        if self._turn_next_keypose:
+            self._turn_next_keypose = False
+            turned = turn_top_down_jaws(self._goal[3:], self.config.regrasp_turn_rad, self.config.regrasp_turn_max_tilt_rad)
+            if turned is not None:
+                self._goal[3:], turned_rad = turned, self.config.regrasp_turn_rad
         self._goal_gripper = self._gripper_command(float(pred.gripper))
         self._goal_next_mode = mode_name(pred.next_mode)
         self._goal_steps = 0
         self.decisions.append({"mode": "keypose", "target": self._goal.copy(), "next_mode": self._goal_next_mode,
-                               "salient_point": None if salient is None else np.asarray(salient).copy()})
+                               "salient_point": None if salient is None else np.asarray(salient).copy(),
+                               "turned_rad": turned_rad})
 
     def _decide_dense(self, obs: dict) -> None:
         if self.dense is None:
@@ -233,6 +301,8 @@ class HybridAgent:
     def act(self, obs: dict) -> tuple[dict | None, AgentStep]:
         """The next action ``{"ee_target_world", "gripper"}``, or ``None`` once terminated."""
         measured = np.asarray(obs["ee_pose_world"], np.float64)
+        if self._start_pose is None:
+            self._start_pose = measured.copy()
         if self._missed_grasp(obs):
             self.done = False  # a "terminate" with the fingers closed on nothing is a miss too
             self._back_off(measured)
@@ -245,6 +315,9 @@ class HybridAgent:
                     self._decide_keypose(obs)
                 assert self._goal is not None
                 if (not decision and keypose_reached(measured, self._goal)) or self._goal_steps >= self.config.max_keypose_steps:
+                    if self._back_off_waypoints:  # the back-off's next leg
+                        self._goal, self._goal_steps = self._back_off_waypoints.pop(0), 0
+                        continue
                     self._switch(self._goal_next_mode, measured)
                     continue
                 self._goal_steps += 1
@@ -259,7 +332,7 @@ class HybridAgent:
                     self._decide_dense(obs)
                 delta, rotation, next_mode, gripper = self._chunk.pop(0)
                 base = self._commanded if self._commanded is not None else measured
-                target = apply_delta(base, delta, rotation)
+                target = limit_lead(apply_delta(base, delta, rotation), measured, self.config.max_target_lead_m)
                 self._commanded = target
                 self._gripper = gripper
                 action = {"ee_target_world": target, "gripper": self._gripper}
@@ -274,16 +347,18 @@ class HybridAgent:
         """The end-effector target (7,) the next :meth:`act` will return, where it is already known.
 
         - Inside a dense chunk: the next delta composed on the commanded target (``apply_delta``,
-          the same arithmetic as :meth:`act`), independent of the next observation.
+          the same arithmetic as :meth:`act`). Given ``measured_pose`` it is also held within
+          ``max_target_lead_m`` of it (:func:`limit_lead`), as :meth:`act` will; without, it is
+          the target whenever that limit does not bind, which is the usual case.
         - On a keypose's way, given ``measured_pose`` -- the end effector's pose the next
           observation will report: the next interpolation step from it, unless that pose reaches
           the keypose or the step budget is spent (then the next call switches mode).
 
-        Otherwise (a new decision needs the next observation, or the episode ended) None. The
-        one thing that can still change the next target is a missed grasp the next observation
-        shows (``AgentConfig.regrasps``): the agent then backs off instead, and a solve sent
-        ahead for the announced target goes unused (the remote client keys it on the request
-        and drops it). A remote WBC client uses this to send the next ``Solve`` before the step
+        Otherwise (a new decision needs the next observation, or the episode ended) None. What
+        can still change the next target: a missed grasp the next observation shows
+        (``AgentConfig.regrasps``: the agent backs off instead), or, announced without
+        ``measured_pose``, a lead limit that binds. A solve sent ahead for the announced target
+        then goes unused (the remote client keys it on the request and drops it). A remote WBC client uses this to send the next ``Solve`` before the step
         that needs it: inside a chunk as soon as the current solve answers, on a keypose's way as
         soon as the physics has stepped, while the cameras render.
         """
@@ -292,7 +367,10 @@ class HybridAgent:
         if self.mode == "dense":
             if not self._chunk or self._commanded is None:
                 return None
-            return apply_delta(self._commanded, self._chunk[0][0], self._chunk[0][1])
+            target = apply_delta(self._commanded, self._chunk[0][0], self._chunk[0][1])
+            if measured_pose is None:
+                return target
+            return limit_lead(target, np.asarray(measured_pose, np.float64), self.config.max_target_lead_m)
         if self.mode == "keypose" and self._goal is not None and measured_pose is not None:
             measured = np.asarray(measured_pose, np.float64)
             if keypose_reached(measured, self._goal) or self._goal_steps >= self.config.max_keypose_steps:
@@ -311,7 +389,8 @@ class HybridAgent:
         return self._empty_grasp_steps >= (1 if self.done else cfg.empty_grasp_steps)
 
     def _back_off(self, measured: NDArray) -> None:
-        """Open, back ``regrasp_lift_m`` straight up (world z), then decide again."""
+        """Open, back ``regrasp_lift_m`` straight up (world z), return to the episode's start pose
+        (``regrasp_from_start``), then decide again."""
         self.regrasps += 1
         self._empty_grasp_steps = 0
         self._chunk = []
@@ -322,6 +401,8 @@ class HybridAgent:
         self._goal_next_mode = "keypose" if self.keypose is not None else "dense"
         self._goal_steps = 0
         self._backing_off = True
+        self._back_off_waypoints = [self._start_pose.copy()] if self.config.regrasp_from_start and self._start_pose is not None else []
+        self._turn_next_keypose = self.keypose is not None and self.regrasps % 2 == 0 and self.config.regrasp_turn_rad != 0.0
         self.decisions.append({"mode": "regrasp", "target": self._goal.copy(), "next_mode": self._goal_next_mode})
 
     def _gripper_command(self, value: float) -> float:
@@ -334,6 +415,7 @@ class HybridAgent:
         self.mode = mode
         self._goal = None
         self._backing_off = False
+        self._back_off_waypoints = []
         self._chunk = []
         if mode == "dense" and measured is not None:
             self._commanded = measured.copy()  # dense deltas start from where the arm really is

@@ -7,8 +7,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from homer.geometry import yaw_to_quat
-from homer_policy.agent import AgentConfig, HybridAgent, apply_delta, chunk_plan
+from homer.geometry import quat_from_axis_angle, quat_multiply, quat_to_matrix, yaw_to_quat
+from homer_policy.agent import AgentConfig, HybridAgent, apply_delta, chunk_plan, limit_lead, turn_top_down_jaws
 
 DOWN = np.array([0.0, 1.0, 0.0, 0.0])  # 180 deg about x: tool z pointing down
 
@@ -96,7 +96,7 @@ def test_dense_deltas_compose_on_commanded_target() -> None:
     ending = np.ones(16, int)
     ending[0] = 2  # terminate after the first action of the second chunk
     chunks = [SimpleNamespace(actions=chunk, modes=np.ones(16, int)), SimpleNamespace(actions=chunk, modes=ending)]
-    agent = HybridAgent(keypose, ScriptedDense(chunks))
+    agent = HybridAgent(keypose, ScriptedDense(chunks), AgentConfig(max_target_lead_m=None))
     targets = []
     for _ in range(20):
         action, _ = agent.act(make_obs(start))  # the arm never moves: deltas still accumulate on the command
@@ -112,6 +112,35 @@ def test_dense_deltas_compose_on_commanded_target() -> None:
         assert np.allclose(target, expected)
     assert np.isclose(dense_targets[-1][0], 0.59)
     assert agent.done
+
+
+def test_limit_lead_pulls_a_far_target_back_along_its_lead_and_keeps_its_orientation() -> None:
+    measured = np.concatenate([[0.5, 0.0, 0.02], DOWN])
+    near = np.concatenate([[0.52, 0.01, 0.0], yaw_to_quat(0.3)])
+    np.testing.assert_array_equal(limit_lead(near, measured, 0.05), near)  # within the limit: unchanged
+    far = np.concatenate([[0.56, 0.0, -0.06], yaw_to_quat(0.3)])  # 10 cm ahead: 6 cm in x, 8 cm down
+    limited = limit_lead(far, measured, 0.05)
+    np.testing.assert_allclose(limited[:3], [0.53, 0.0, -0.02])
+    np.testing.assert_array_equal(limited[3:], far[3:])
+    np.testing.assert_array_equal(limit_lead(far, measured, None), far)
+
+
+def test_an_arm_stopped_by_contact_does_not_wind_its_dense_target_up() -> None:
+    """The arm is held at z = 2 cm (fingertips on the table) while the chunk goes 1 cm down per
+    step for 8 steps, then 1 cm up for 8: the target stays within 5 cm of the arm, and the 8 cm
+    lift ends 3 cm above it; without the limit the lift only unwinds 8 cm of wind-up."""
+    start = np.concatenate([[0.5, 0.0, 0.02], DOWN])
+    chunk = np.zeros((16, 7))
+    chunk[:8, 2], chunk[8:, 2] = -0.01, 0.01
+    lifted = {}
+    for lead in (0.05, None):
+        keypose = ScriptedKeypose([SimpleNamespace(position=start[:3], quaternion=DOWN, gripper=0.0, next_mode="dense")])
+        dense = ScriptedDense([SimpleNamespace(actions=chunk, modes=np.ones(16, int))])
+        agent = HybridAgent(keypose, dense, AgentConfig(execute_steps=16, max_target_lead_m=lead))
+        z = [agent.act(make_obs(start))[0]["ee_target_world"][2] for _ in range(17)][1:]  # after the keypose step
+        assert min(z) == pytest.approx(0.02 - (0.05 if lead else 0.08))
+        lifted[lead] = z[-1] - 0.02
+    assert lifted[0.05] == pytest.approx(0.03) and lifted[None] == pytest.approx(0.0, abs=1e-12)
 
 
 def test_chunk_plan() -> None:
@@ -216,6 +245,26 @@ def test_upcoming_target_is_the_next_target_exactly_inside_a_dense_chunk() -> No
     assert announced == ["dense"] * 3  # the 2nd..4th actions of the first chunk; decisions are not known ahead
 
 
+def test_upcoming_target_given_the_measured_pose_is_the_lead_limited_target() -> None:
+    """With the arm held still, the chunk's targets run ahead until the lead limit binds; given
+    the measured pose, ``upcoming_target`` still announces the next target bit for bit."""
+    start = np.concatenate([[0.5, 0.0, 0.3], DOWN])
+    keypose = ScriptedKeypose([SimpleNamespace(position=start[:3], quaternion=DOWN, gripper=0.0, next_mode="dense")])
+    chunk = np.zeros((16, 7))
+    chunk[:, 0] = 0.02
+    dense = ScriptedDense([SimpleNamespace(actions=chunk, modes=np.ones(16, int))])
+    agent = HybridAgent(keypose, dense, AgentConfig(execute_steps=8, max_target_lead_m=0.05))
+    agent.act(make_obs(start))  # the keypose step
+    agent.act(make_obs(start))  # the dense decision and its first action
+    bound = 0
+    for _ in range(7):
+        expected = agent.upcoming_target(start)
+        action, _ = agent.act(make_obs(start))
+        np.testing.assert_array_equal(expected, action["ee_target_world"])
+        bound += bool(np.isclose(np.linalg.norm(action["ee_target_world"][:3] - start[:3]), 0.05))
+    assert bound >= 5
+
+
 def test_upcoming_target_on_a_keypose_s_way_follows_the_measured_pose() -> None:
     """Given the pose the next observation reports, ``upcoming_target`` is bit-for-bit the next
     keypose interpolation step; None where the next step reaches the keypose (a mode switch)."""
@@ -295,6 +344,67 @@ def test_a_grasp_closed_on_nothing_backs_off_opens_and_asks_the_keypose_policy_a
     assert grippers[-1] == 1.0 and agent.regrasps == 1 and modes[-1] == "dense"
 
 
+def test_turn_top_down_jaws_turns_the_closing_axis_about_the_vertical_and_leaves_side_grasps() -> None:
+    down_at_yaw = quat_multiply(yaw_to_quat(0.3), DOWN)
+    turned = turn_top_down_jaws(down_at_yaw, np.pi / 2, np.radians(30))
+    before, after = quat_to_matrix(down_at_yaw), quat_to_matrix(turned)
+    np.testing.assert_allclose(after[:, 2], [0.0, 0.0, -1.0], atol=1e-12)  # still approaching straight down
+    turn_world = quat_to_matrix(yaw_to_quat(np.pi / 2))
+    np.testing.assert_allclose(after[:, :2], turn_world @ before[:, :2], atol=1e-12)  # the jaws' axes turned 90 deg
+    tilted = quat_multiply(quat_from_axis_angle([1.0, 0.0, 0.0], np.radians(20)), DOWN)  # 20 deg from down: turned
+    assert turn_top_down_jaws(tilted, np.pi / 2, np.radians(30)) is not None
+    side = quat_from_axis_angle([0.0, 1.0, 0.0], np.pi / 2)  # tool z along world x: a handle from the side
+    assert turn_top_down_jaws(side, np.pi / 2, np.radians(30)) is None
+
+
+@pytest.mark.parametrize("from_start", [True, False])
+def test_a_back_off_lifts_then_returns_to_the_start_pose_before_the_next_decision(from_start) -> None:
+    """From the home pose to a pre-grasp 60 cm away, a miss: up 5 cm, then (``regrasp_from_start``)
+    back to the home pose, where the keypose policy is asked again; without it, asked 5 cm up."""
+    home = np.concatenate([[0.1, 0.0, 0.5], DOWN])
+    pre_grasp = SimpleNamespace(position=[0.6, 0.0, 0.1], quaternion=DOWN, gripper=0.0, next_mode="dense")
+    keypose = ScriptedKeypose([pre_grasp, pre_grasp])
+    dense = ScriptedDense([closing_chunk() for _ in range(10)])
+    agent = HybridAgent(keypose, dense, AgentConfig(execute_steps=4, regrasps=1, regrasp_from_start=from_start))
+    poses = []
+
+    class Recording(ScriptedKeypose):
+        def predict(self, point_cloud, proprio, salient_point=None):
+            poses.append(proprio[:3].copy())  # where the end effector is at each decision
+            return super().predict(point_cloud, proprio, salient_point)
+
+    keypose.__class__ = Recording
+    log = run_gripper(agent, home, 40, closure_when_closed=1.0)
+    backing = [target[:3] for mode, _, target in log if mode == "regrasp"]
+    assert agent.regrasps == 1 and len(poses) == 2
+    np.testing.assert_allclose(backing[0], [0.6, 0.0, 0.15])  # the lift
+    if from_start:
+        np.testing.assert_allclose(backing[-1], home[:3])  # the way back ends at the start pose
+        np.testing.assert_allclose(poses[1], home[:3])
+    else:
+        assert len(backing) == 1
+        np.testing.assert_allclose(poses[1], [0.6, 0.0, 0.15])
+
+
+@pytest.mark.parametrize("turn_rad", [np.pi / 2, 0.0])
+def test_every_second_retry_turns_a_top_down_grasp(turn_rad) -> None:
+    """Misses 1..3: the keypose after the 1st back-off repeats the approach, the one after the 2nd
+    turns the jaws 90 degrees about the vertical, the 3rd repeats again (``regrasp_turn_rad=0``:
+    none turns)."""
+    start = np.concatenate([[0.5, 0.0, 0.2], DOWN])
+    pre_grasp = SimpleNamespace(position=[0.5, 0.0, 0.2], quaternion=DOWN, gripper=0.0, next_mode="dense")
+    keypose = ScriptedKeypose([pre_grasp] * 4)
+    dense = ScriptedDense([closing_chunk() for _ in range(10)])
+    agent = HybridAgent(keypose, dense, AgentConfig(execute_steps=4, regrasps=3, regrasp_turn_rad=turn_rad))
+    run_gripper(agent, start, 40, closure_when_closed=1.0)
+    keyposes = [d for d in agent.decisions if d["mode"] == "keypose"]
+    assert len(keyposes) == 4 and agent.regrasps == 3
+    assert [d["turned_rad"] for d in keyposes] == [0.0, 0.0, turn_rad, 0.0]
+    expected = turn_top_down_jaws(DOWN, np.pi / 2, np.radians(30)) if turn_rad else DOWN
+    np.testing.assert_allclose(keyposes[2]["target"][3:], expected)
+    np.testing.assert_allclose(keyposes[3]["target"][3:], DOWN)
+
+
 @pytest.mark.parametrize("closure, regrasps", [(0.56, 2), (0.94, 2), (1.0, 0)])
 def test_a_held_object_or_regrasps_off_never_backs_off(closure, regrasps) -> None:
     """Fingers stopped by an object read below ``empty_grasp_closure``; ``regrasps=0`` is the
@@ -314,14 +424,19 @@ def test_the_dense_policy_alone_backs_off_into_dense_mode() -> None:
     agent = HybridAgent(None, dense, AgentConfig(start_mode="dense", execute_steps=4, regrasps=1))
     log = run_gripper(agent, start, 12, closure_when_closed=1.0)
     modes = [m for m, _, _ in log]
-    # the chunk cut short by the back-off, then new chunks from the backed-off pose; one regrasp only
-    assert modes == ["dense", "dense", "regrasp"] + ["dense"] * 9 and agent.regrasps == 1
+    # the chunk cut short by the back-off (up 5 cm, back down to the start pose), then new chunks;
+    # one regrasp only
+    assert modes == ["dense", "dense", "regrasp", "regrasp"] + ["dense"] * 8 and agent.regrasps == 1
     np.testing.assert_allclose(log[2][2][:3], [0.5, 0.0, 0.25])
-    assert dense.calls == 4
+    np.testing.assert_allclose(log[3][2][:3], [0.5, 0.0, 0.2])
+    assert dense.calls == 3
 
 
 @pytest.mark.parametrize("field, value", [("regrasps", -1), ("empty_grasp_steps", 0), ("empty_grasp_closure", 0.0),
-                                          ("empty_grasp_closure", 1.5), ("regrasp_lift_m", float("nan"))])
+                                          ("empty_grasp_closure", 1.5), ("regrasp_lift_m", float("nan")),
+                                          ("max_target_lead_m", 0.0), ("max_target_lead_m", -0.05),
+                                          ("max_target_lead_m", float("inf")), ("regrasp_turn_rad", float("nan")),
+                                          ("regrasp_turn_max_tilt_rad", np.pi / 2)])
 def test_agent_config_refuses_bad_regrasp_settings(field, value) -> None:
     with pytest.raises(ValueError, match=field):
         AgentConfig(**{field: value})
@@ -334,8 +449,9 @@ def test_a_terminate_with_the_fingers_closed_on_nothing_is_a_miss() -> None:
     pre_grasp = SimpleNamespace(position=[0.5, 0.0, 0.2], quaternion=DOWN, gripper=0.0, next_mode="dense")
     stop = closing_chunk()
     stop.modes = np.full(16, 2)  # terminate after the first (closing) action
-    # empty: the back-off (up 5 cm), the keypose again (down 5 cm), the closing action, and the end
-    for closure, expected in ((1.0, ["keypose", "dense", "regrasp", "keypose", "dense"]), (0.6, ["keypose", "dense"])):
+    # empty: the back-off (up 5 cm, then back down to the start pose), the keypose decision's
+    # step, the closing action, and the end
+    for closure, expected in ((1.0, ["keypose", "dense", "regrasp", "regrasp", "keypose", "dense"]), (0.6, ["keypose", "dense"])):
         keypose = ScriptedKeypose([pre_grasp, pre_grasp])
         agent = HybridAgent(keypose, ScriptedDense([stop, stop]), AgentConfig(execute_steps=4, regrasps=1))
         log = run_gripper(agent, start, 10, closure_when_closed=closure)

@@ -47,6 +47,7 @@ def folders(tmp_path: Path) -> list[str]:
         (["--reuse", "--retrain"], "not allowed with argument"),
         (["--train-workers", "-1"], "--train-workers must be >= 0"),
         (["--regrasps", "-1"], "expected a whole number >= 0"),
+        (["--max-target-lead-m", "0"], "distance in metres > 0 or 'none'"),
     ],
 )
 def test_bad_input_exits_2(tmp_path, capsys, extra, message) -> None:

@@ -76,3 +76,35 @@ def test_regrasps_must_be_a_whole_number_and_reach_the_agent(tmp_path, capsys, m
         result = evaluate(eval_args("--task", "cube", "--episodes", "1", "--max-steps", "3", "--policy", str(run),
                                     "--dense-only", *flag))[0].results[0]
         assert configs[-1].regrasps == expected and result.steps == 3
+
+
+def test_agent_flags_are_checked_and_reach_the_agent(tmp_path, capsys, monkeypatch) -> None:
+    import math
+
+    import homer_policy.agent
+
+    for bad in ("0", "-0.1", "far", "nan"):
+        with pytest.raises(SystemExit):
+            eval_args("--task", "cube", "--max-target-lead-m", bad)
+        assert "distance in metres > 0 or 'none'" in capsys.readouterr().err
+    for bad in ("ninety", "inf"):
+        with pytest.raises(SystemExit):
+            eval_args("--task", "cube", "--regrasp-turn-deg", bad)
+        assert "expected a" in capsys.readouterr().err
+    configs = []
+
+    class Recording(homer_policy.agent.HybridAgent):
+        def __init__(self, *args, **kwargs) -> None:
+            super().__init__(*args, **kwargs)
+            configs.append(self.config)
+
+    monkeypatch.setattr(homer_policy.agent, "HybridAgent", Recording)
+    run = save_tiny_policies(tmp_path / "run")
+    default = homer_policy.agent.AgentConfig()
+    for flag, lead, turn in (([], default.max_target_lead_m, default.regrasp_turn_rad),
+                             (["--max-target-lead-m", "none"], None, default.regrasp_turn_rad),
+                             (["--max-target-lead-m", "0.03", "--regrasp-turn-deg", "0"], 0.03, 0.0),
+                             (["--regrasp-turn-deg", "45", "--no-regrasp-from-start"], default.max_target_lead_m, math.pi / 4)):
+        evaluate(eval_args("--task", "cube", "--episodes", "1", "--max-steps", "2", "--policy", str(run), "--dense-only", *flag))
+        assert configs[-1].max_target_lead_m == lead and configs[-1].regrasp_turn_rad == pytest.approx(turn)
+        assert configs[-1].regrasp_from_start == ("--no-regrasp-from-start" not in flag)

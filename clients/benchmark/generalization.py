@@ -51,6 +51,7 @@ import argparse
 import datetime
 import hashlib
 import json
+import math
 import os
 import shutil
 import sys
@@ -61,7 +62,7 @@ from pathlib import Path
 from typing import Any
 
 from clients.benchmark.report import Table, bar_chart, markdown
-from clients.evaluate import gripper_threshold_arg, whole_number_arg
+from clients.evaluate import finite_number_arg, gripper_threshold_arg, target_lead_arg, whole_number_arg
 from homer_policy.agent import AgentConfig
 
 PAPER_EPISODES = 20
@@ -168,6 +169,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--regrasps", type=whole_number_arg(0), default=AgentConfig.regrasps,
                         help="homer eval's --regrasps for every cell: missed grasps retried per episode "
                              "(default %(default)s; 0: none, as in the paper)")
+    parser.add_argument("--regrasp-from-start", action=argparse.BooleanOptionalAction, default=AgentConfig.regrasp_from_start,
+                        help="homer eval's --regrasp-from-start for every cell (default: %(default)s)")
+    parser.add_argument("--regrasp-turn-deg", type=finite_number_arg, default=math.degrees(AgentConfig.regrasp_turn_rad),
+                        help="homer eval's --regrasp-turn-deg for every cell (default %(default)s; 0: no turn)")
+    parser.add_argument("--max-target-lead-m", type=target_lead_arg, default=AgentConfig.max_target_lead_m,
+                        help="homer eval's --max-target-lead-m for every cell (default %(default)s; 'none': no limit)")
     reuse = parser.add_mutually_exclusive_group()
     reuse.add_argument("--reuse", dest="reuse", action="store_true", default=True,
                        help="reuse finished checkpoints and cached cells with the same settings, resume interrupted training (default)")
@@ -482,6 +489,9 @@ def cell_key(method: str, variant: str, args: argparse.Namespace, data: DataInfo
         "gripper_threshold": args.gripper_threshold,
         "gripper_latch": args.gripper_latch,
         "regrasps": args.regrasps,
+        "regrasp_from_start": args.regrasp_from_start,
+        "regrasp_turn_deg": args.regrasp_turn_deg,
+        "max_target_lead_m": args.max_target_lead_m,
         "checkpoints": {run: runs[run]["sha256"] for run in _policy_runs(m, args.remote)},
         # in-process, torch's thread count rounds the policies' arithmetic differently, and
         # close episodes go the other way: a cell is reused only at the same count
@@ -511,6 +521,9 @@ def eval_namespace(method: Method, variant: Variant, args: argparse.Namespace, d
     argv += ["--gripper-threshold", "none" if args.gripper_threshold is None else repr(args.gripper_threshold)]
     argv += ["--gripper-latch" if args.gripper_latch else "--no-gripper-latch"]
     argv += ["--regrasps", str(args.regrasps)]
+    argv += ["--regrasp-from-start" if args.regrasp_from_start else "--no-regrasp-from-start"]
+    argv += ["--regrasp-turn-deg", repr(args.regrasp_turn_deg)]
+    argv += ["--max-target-lead-m", "none" if args.max_target_lead_m is None else repr(args.max_target_lead_m)]
     if method.keypose_run is None:
         argv += ["--dense-only"]
     else:
