@@ -61,12 +61,17 @@ def test_remote_evaluation_matches_in_process(tmp_path) -> None:
     assert local_dense.results[0].regrasps == remote_dense.results[0].regrasps > 0
     assert local_dense.results[0].dense_start_offset_m > 0.3  # dense from the start pose, far from the cube
     assert len(local.results) == len(remote.results) == 2
+    assert any(r.dense_start_offset_m is not None for r in local.results)  # a hand-off to compare
     for a, b in zip(local.results, remote.results):
         assert (a.seed, a.steps, a.success, a.decisions, a.regrasps) == (b.seed, b.steps, b.success, b.decisions, b.regrasps)
         assert a.regrasps > 0  # the tiny policy closes on nothing: the agent's back-off ran through the services too
         assert a.decisions >= 2  # keypose and dense decisions both happened
         assert a.salient_points and a.salient_points == b.salient_points  # the keypoint server's colour backend
         assert a.final_ee_pose_world == pytest.approx(b.final_ee_pose_world, abs=1e-9)
-        # Where the keypose hand-off left the gripper, and the scene it was in, recorded alike.
-        assert a.dense_start_offset_m is not None and a.dense_start_offset_m == pytest.approx(b.dense_start_offset_m, abs=1e-9)
+        # Where the keypose hand-off left the gripper (None: the episode's back-offs to the start
+        # pose left no step for dense mode), and the scene it was in, recorded alike.
+        if a.dense_start_offset_m is None:
+            assert b.dense_start_offset_m is None
+        else:
+            assert a.dense_start_offset_m == pytest.approx(b.dense_start_offset_m, abs=1e-9)
         assert a.scene == b.scene and {o["body"] for o in a.scene["objects"]} >= {"green_cube", "small_red_cube"}
