@@ -11,11 +11,10 @@ Control flow (one call of :meth:`HybridAgent.act` per 10 Hz control step):
   rotation vector in the world frame, absolute gripper, and the mode after each action) and
   executes the first ``execute_steps`` of them. Deltas compose on the *commanded* target, which
   starts from the measured pose when dense mode is entered:
-  ``p_t = p_{t-1} + dp``, ``R_t = exp([dr]) R_{t-1}``. The commanded position is kept within
-  ``AgentConfig.max_target_lead_m`` of the measured one (:func:`limit_lead`): where contact stops
-  the arm (fingertips on the table), the deltas would otherwise wind the target up far past it,
-  and a later lift would only unwind it. The mode switch follows
-  :func:`chunk_plan`: only the mode predicted for the *next* step (after the chunk's first
+  ``p_t = p_{t-1} + dp``, ``R_t = exp([dr]) R_{t-1}``. Where contact stops the arm (fingertips
+  on the table) the deltas wind the target up past it; ``AgentConfig.max_target_lead_m`` (off by
+  default) keeps it within a distance of the measured pose (:func:`limit_lead`). The mode
+  switch follows :func:`chunk_plan`: only the mode predicted for the *next* step (after the chunk's first
   action) can end dense mode. Modes further ahead in the chunk are forecasts tied to the
   demonstrations' pace: honouring them made roll-outs that lag the demonstrations (a slower
   lift) terminate before the cube was up.
@@ -25,11 +24,12 @@ Control flow (one call of :meth:`HybridAgent.act` per 10 Hz control step):
 - A missed grasp is retried (``AgentConfig.regrasps``): when the gripper has been commanded
   closed and the fingers read closed on nothing (closure ``>= empty_grasp_closure``) for
   ``empty_grasp_steps`` steps in a row, the agent opens the gripper, backs the end effector
-  ``regrasp_lift_m`` straight up and asks the keypose policy again (the dense policy, without
-  one), at most ``regrasps`` times an episode. A ``terminate`` while the fingers read so (after
-  one step) is a miss too: the policies learnt to stop after a lift, not to check it. They never
-  see a miss in 20 successful demonstrations, so without this a miss ends in a closed gripper
-  hovering until the step limit.
+  ``regrasp_lift_m`` straight up, returns it to the episode's start pose (``regrasp_from_start``)
+  and asks the keypose policy again (the dense policy, without one), at most ``regrasps`` times
+  an episode; the 2nd and 4th retries turn a top-down grasp's jaws (``regrasp_turn_rad``). A
+  ``terminate`` while the fingers read so (after one step) is a miss too: the policies learnt to
+  stop after a lift, not to check it. They never see a miss in 20 successful demonstrations, so
+  without this a miss ends in a closed gripper hovering until the step limit.
 
 Every target goes to the whole-body controller through the environment (or the WBC service).
 The agent itself is numpy-only: the sub-policies are any objects with the ``predict`` methods of
@@ -174,23 +174,26 @@ class AgentConfig:
     empty_grasp_closure: float = 0.95
     empty_grasp_steps: int = 2
     regrasp_lift_m: float = 0.05
+    # After the lift, the back-off returns to the end-effector pose the episode started from, so
+    # the next decision sees what the demonstrations start from: the base cameras' view of the
+    # object no longer blocked by the arm, and the keypose policy's usual start. Chosen on
+    # validation seeds 200000-200049 (cube_size, with the turn below): 46 -> 49 of 50 boxes for
+    # one checkpoint, 45 -> 45 for the shipped one.
+    regrasp_from_start: bool = True
     # Every second retry (the 2nd, the 4th) turns a top-down grasp's jaws by regrasp_turn_rad
     # about the vertical (turn_top_down_jaws) before the dense policy takes over: a policy that
     # learnt a cube's four faces closes across whichever pair its first look favours, and on a
     # long box that pair can be wider than the open jaws, miss after miss. Grasps tilted more
     # than regrasp_turn_max_tilt_rad from straight down (door handles) are not turned; 0 turns
     # none. The first retry repeats the approach, so what it recovers stays as it was.
-    # After the lift, the back-off returns to the end-effector pose the episode started from, so
-    # the next decision sees what the demonstrations start from: the base cameras' view of the
-    # object no longer blocked by the arm, and the keypose policy's usual start.
-    regrasp_from_start: bool = True
     regrasp_turn_rad: float = math.pi / 2
     regrasp_turn_max_tilt_rad: float = math.radians(30.0)
     # Anti-windup of dense targets (see limit_lead): the largest distance, in metres, that a
-    # commanded position may lead the measured one. In the 20 ``cube`` demonstrations the
-    # scripted expert's dense-mode target led the measured end effector by at most 4.5 cm; on
-    # a flat box the policy's descent pressed the fingertips on the table while its target
-    # wound 11 cm below it, and the lift that followed never left the table. None turns it off.
+    # commanded position may lead the measured one; None (the default) for no limit. On a flat
+    # box the policy's descent pressed the fingertips on the table while its target wound 11 cm
+    # below them. At 0.05 m (the scripted expert led by at most 4.5 cm in the demonstrations)
+    # one checkpoint lifted 85 of 100 boxes instead of 83, the shipped one 86 instead of 91: the
+    # limited target then hovered below the fingers and the policy's lift did not clear it.
     max_target_lead_m: float | None = None
 
     def __post_init__(self) -> None:
@@ -358,9 +361,10 @@ class HybridAgent:
         can still change the next target: a missed grasp the next observation shows
         (``AgentConfig.regrasps``: the agent backs off instead), or, announced without
         ``measured_pose``, a lead limit that binds. A solve sent ahead for the announced target
-        then goes unused (the remote client keys it on the request and drops it). A remote WBC client uses this to send the next ``Solve`` before the step
-        that needs it: inside a chunk as soon as the current solve answers, on a keypose's way as
-        soon as the physics has stepped, while the cameras render.
+        then goes unused (the remote client keys it on the request and drops it). A remote WBC
+        client uses this to send the next ``Solve`` before the step that needs it: inside a chunk
+        as soon as the current solve answers, on a keypose's way as soon as the physics has
+        stepped, while the cameras render.
         """
         if self.done:
             return None
@@ -401,7 +405,8 @@ class HybridAgent:
         self._goal_next_mode = "keypose" if self.keypose is not None else "dense"
         self._goal_steps = 0
         self._backing_off = True
-        self._back_off_waypoints = [self._start_pose.copy()] if self.config.regrasp_from_start and self._start_pose is not None else []
+        from_start = self.config.regrasp_from_start and self._start_pose is not None
+        self._back_off_waypoints = [self._start_pose.copy()] if from_start else []
         self._turn_next_keypose = self.keypose is not None and self.regrasps % 2 == 0 and self.config.regrasp_turn_rad != 0.0
         self.decisions.append({"mode": "regrasp", "target": self._goal.copy(), "next_mode": self._goal_next_mode})
 
