@@ -360,40 +360,35 @@ def write_results(summaries: list[EvalSummary], out: str) -> Path:
     return path
 
 
-def gripper_threshold_arg(text: str) -> float | None:
-    """``--gripper-threshold``: a number, or ``none`` for continuous gripper commands."""
-    if text.lower() == "none":
-        return None
+def _finite_float(text: str, expected: str) -> float:
+    """``text`` as a finite float, else an argparse error: "expected <expected>, got <text>"."""
     try:
         value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number or 'none', got {text!r}") from None
+        value = math.nan
     if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"expected a finite number or 'none', got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
     return value
+
+
+def gripper_threshold_arg(text: str) -> float | None:
+    """``--gripper-threshold``: a number, or ``none`` for continuous gripper commands."""
+    return None if text.lower() == "none" else _finite_float(text, "a finite number or 'none'")
 
 
 def finite_number_arg(text: str) -> float:
     """An argparse ``type``: a finite number, else a message saying so."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
-    return value
+    return _finite_float(text, "a finite number")
 
 
 def target_lead_arg(text: str) -> float | None:
     """``--max-target-lead-m``: a distance in metres > 0, or ``none`` for no limit."""
     if text.lower() == "none":
         return None
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a distance in metres > 0 or 'none', got {text!r}") from None
-    if not (math.isfinite(value) and value > 0.0):
-        raise argparse.ArgumentTypeError(f"expected a finite distance in metres > 0 or 'none', got {text!r}")
+    expected = "a finite distance in metres > 0 or 'none'"
+    value = _finite_float(text, expected)
+    if value <= 0.0:
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
     return value
 
 

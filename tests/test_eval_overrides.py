@@ -23,6 +23,22 @@ def eval_args(*argv: str) -> argparse.Namespace:
     return parser.parse_args(list(argv))
 
 
+@pytest.fixture
+def agent_configs(monkeypatch) -> list:
+    """The ``AgentConfig`` of every agent ``evaluate`` builds, in order."""
+    import homer_policy.agent
+
+    configs = []
+
+    class Recording(homer_policy.agent.HybridAgent):
+        def __init__(self, *args, **kwargs) -> None:
+            super().__init__(*args, **kwargs)
+            configs.append(self.config)
+
+    monkeypatch.setattr(homer_policy.agent, "HybridAgent", Recording)
+    return configs
+
+
 def test_set_inference_replaces_the_settings_and_validates_them(tmp_path) -> None:
     dense = load_policy(save_tiny_policies(tmp_path / "run") / "dense")
     before = dense.config
@@ -56,29 +72,21 @@ def test_overrides_are_refused_with_remote_and_bad_values_exit_2(tmp_path, capsy
     assert "execute_steps must be in" in capsys.readouterr().err
 
 
-def test_regrasps_must_be_a_whole_number_and_reach_the_agent(tmp_path, capsys, monkeypatch) -> None:
+def test_regrasps_must_be_a_whole_number_and_reach_the_agent(tmp_path, capsys, agent_configs) -> None:
     import homer_policy.agent
 
     for bad in ("-1", "two", "1.5"):
         with pytest.raises(SystemExit):
             eval_args("--task", "cube", "--regrasps", bad)
         assert "expected a whole number >= 0" in capsys.readouterr().err
-    configs = []
-
-    class Recording(homer_policy.agent.HybridAgent):
-        def __init__(self, *args, **kwargs) -> None:
-            super().__init__(*args, **kwargs)
-            configs.append(self.config)
-
-    monkeypatch.setattr(homer_policy.agent, "HybridAgent", Recording)
     run = save_tiny_policies(tmp_path / "run")
     for flag, expected in (([], homer_policy.agent.AgentConfig.regrasps), (["--regrasps", "0"], 0), (["--regrasps", "5"], 5)):
         result = evaluate(eval_args("--task", "cube", "--episodes", "1", "--max-steps", "3", "--policy", str(run),
                                     "--dense-only", *flag))[0].results[0]
-        assert configs[-1].regrasps == expected and result.steps == 3
+        assert agent_configs[-1].regrasps == expected and result.steps == 3
 
 
-def test_agent_flags_are_checked_and_reach_the_agent(tmp_path, capsys, monkeypatch) -> None:
+def test_agent_flags_are_checked_and_reach_the_agent(tmp_path, capsys, agent_configs) -> None:
     import math
 
     import homer_policy.agent
@@ -91,14 +99,6 @@ def test_agent_flags_are_checked_and_reach_the_agent(tmp_path, capsys, monkeypat
         with pytest.raises(SystemExit):
             eval_args("--task", "cube", "--regrasp-turn-deg", bad)
         assert "expected a" in capsys.readouterr().err
-    configs = []
-
-    class Recording(homer_policy.agent.HybridAgent):
-        def __init__(self, *args, **kwargs) -> None:
-            super().__init__(*args, **kwargs)
-            configs.append(self.config)
-
-    monkeypatch.setattr(homer_policy.agent, "HybridAgent", Recording)
     run = save_tiny_policies(tmp_path / "run")
     default = homer_policy.agent.AgentConfig()
     for flag, lead, turn in (([], default.max_target_lead_m, default.regrasp_turn_rad),
@@ -106,5 +106,5 @@ def test_agent_flags_are_checked_and_reach_the_agent(tmp_path, capsys, monkeypat
                              (["--max-target-lead-m", "0.03", "--regrasp-turn-deg", "0"], 0.03, 0.0),
                              (["--regrasp-turn-deg", "45", "--no-regrasp-from-start"], default.max_target_lead_m, math.pi / 4)):
         evaluate(eval_args("--task", "cube", "--episodes", "1", "--max-steps", "2", "--policy", str(run), "--dense-only", *flag))
-        assert configs[-1].max_target_lead_m == lead and configs[-1].regrasp_turn_rad == pytest.approx(turn)
-        assert configs[-1].regrasp_from_start == ("--no-regrasp-from-start" not in flag)
+        assert agent_configs[-1].max_target_lead_m == lead and agent_configs[-1].regrasp_turn_rad == pytest.approx(turn)
+        assert agent_configs[-1].regrasp_from_start == ("--no-regrasp-from-start" not in flag)
