@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import io
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -47,8 +48,40 @@ TENSOR_DTYPES: frozenset[str] = frozenset(
     }
 )
 IMAGE_FORMATS: tuple[str, ...] = ("png", "jpeg", "raw")
+# Size limits of the strings a request may carry, checked before anything else reads them.
+MAX_NAME_CHARS = 128  # an identifier: a mode, a backend, a camera or session name
+MAX_PROMPT_CHARS = 2048  # a prompt ("point to the red cube"); MolMo's context is far smaller
+PREVIEW_CHARS = 40  # how much of a bad string an error message quotes
 # A quaternion whose norm is below this (or not finite) has no direction to normalise to.
 _MIN_QUATERNION_NORM = 1e-9
+
+
+# --------------------------------------------------------------------------- strings
+
+
+def preview(text: str, limit: int = PREVIEW_CHARS) -> str:
+    """``repr`` of ``text``, or of its first ``limit`` characters and how long it was.
+
+    Error messages quote what they were given through this, so a 100 KB string never makes
+    a reply too large to deliver.
+    """
+    if len(text) <= limit:
+        return repr(text)
+    return f"{text[:limit]!r}... ({len(text)} characters)"
+
+
+def check_text(value: str, field: str, max_chars: int = MAX_NAME_CHARS) -> str:
+    """``value`` if it has at most ``max_chars`` characters, else a ``ValueError`` naming ``field``."""
+    if len(value) > max_chars:
+        raise ValueError(f"{field}: at most {max_chars} characters, got {len(value)} ({preview(value)})")
+    return value
+
+
+def check_choice(value: str, choices: Sequence[str], field: str) -> str:
+    """``value`` if it is one of ``choices``, else a ``ValueError`` quoting at most a short prefix."""
+    if value not in choices:
+        raise ValueError(f"{field}: expected one of {list(choices)}, got {preview(value)}")
+    return value
 
 
 # --------------------------------------------------------------------------- tensors
@@ -61,7 +94,7 @@ def tensor_to_numpy(tensor: common_pb2.Tensor, field: str = "tensor") -> np.ndar
     """
     if tensor.dtype not in TENSOR_DTYPES:
         raise ValueError(
-            f"{field}.dtype: expected one of {sorted(TENSOR_DTYPES)}, got {tensor.dtype!r}"
+            f"{field}.dtype: expected one of {sorted(TENSOR_DTYPES)}, got {preview(tensor.dtype)}"
         )
     shape = tuple(int(d) for d in tensor.shape)
     negative = [d for d in shape if d < 0]
@@ -104,7 +137,7 @@ def image_to_numpy(image: common_pb2.Image, field: str = "image") -> NDArray[np.
     decoded, so a small file that claims a huge image costs nothing.
     """
     if image.format not in IMAGE_FORMATS:
-        raise ValueError(f"{field}.format: expected one of {list(IMAGE_FORMATS)}, got {image.format!r}")
+        raise ValueError(f"{field}.format: expected one of {list(IMAGE_FORMATS)}, got {preview(image.format)}")
     if image.width <= 0 or image.height <= 0:
         raise ValueError(
             f"{field}: width and height must be positive, got width={image.width} height={image.height}"
@@ -276,6 +309,7 @@ def camera_frame_to_dict(frame: common_pb2.CameraFrame, field: str = "frame") ->
     """
     if not frame.name:
         raise ValueError(f"{field}.name: must not be empty")
+    check_text(frame.name, f"{field}.name")
     if not frame.HasField("rgb"):
         raise ValueError(f"{field}.rgb: missing")
     rgb = image_to_numpy(frame.rgb, f"{field}.rgb")

@@ -43,11 +43,13 @@ import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from homer.channel import TOKEN_ENV, token_or_env
+from homer.channel import DEFAULT_MAX_MESSAGE_BYTES, TOKEN_ENV, token_or_env
 
 _LOGGER = logging.getLogger(__name__)
 
-DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024
+# Status details travel in HTTP/2 trailers (about 8 KiB by default); a longer message would turn
+# the status into RESOURCE_EXHAUSTED "Stream removed", so details are cut to this length.
+MAX_STATUS_DETAILS_CHARS = 1000
 # Methods that answer without a token (see the module docstring).
 OPEN_METHOD_PREFIXES: tuple[str, ...] = (f"/{health.SERVICE_NAME}/",)
 
@@ -73,14 +75,21 @@ def translate_errors(method: Handler) -> Handler:
         except ValueError as exc:
             if _already_aborted(context):
                 raise
-            context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(exc) or type(exc).__name__)
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, status_details(str(exc) or type(exc).__name__))
         except Exception as exc:
             if _already_aborted(context):
                 raise
             _LOGGER.exception("%s failed", method.__qualname__)
-            context.abort(grpc.StatusCode.INTERNAL, f"{type(exc).__name__}: {exc}")
+            context.abort(grpc.StatusCode.INTERNAL, status_details(f"{type(exc).__name__}: {exc}"))
 
     return wrapper  # type: ignore[return-value]
+
+
+def status_details(message: str, limit: int = MAX_STATUS_DETAILS_CHARS) -> str:
+    """``message`` cut to ``limit`` characters (with a note of how long it was) for a status."""
+    if len(message) <= limit:
+        return message
+    return f"{message[:limit]}... (message cut at {limit} of {len(message)} characters)"
 
 
 def _already_aborted(context: grpc.ServicerContext) -> bool:
