@@ -270,7 +270,7 @@ def evaluate_remotely(services, policy: str, args: argparse.Namespace) -> int:
     parser = argparse.ArgumentParser()
     add_eval_arguments(parser)
     argv = [
-        "--task", args.task, "--episodes", str(args.episodes), "--policy", policy, "--remote",
+        "--task", args.task, "--episodes", str(args.episodes), "--remote",
         "--wbc", services.address("wbc"), "--policy-server", services.address("policy"),
         "--keypoints", services.address("keypoints"), "--video-dir", str(Path(args.out) / "videos"),
     ]

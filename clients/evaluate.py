@@ -214,8 +214,22 @@ def local_keypoint_locator(backend_name: str = "color") -> Callable[[str, dict],
 
 
 # -- policies --------------------------------------------------------------------------------------
+LOCAL_CHECKPOINT_FLAGS = (("--policy", "policy"), ("--keypose", "keypose"), ("--dense", "dense"))
+
+
 def resolve_checkpoints(args: argparse.Namespace) -> tuple[str | None, str | None]:
-    """(keypose dir, dense dir) from ``--policy DIR`` (DIR/keypose, DIR/dense) and the explicit flags."""
+    """(keypose dir, dense dir) from ``--policy DIR`` (DIR/keypose, DIR/dense) and the explicit flags.
+
+    With ``--remote`` there are none: the policy server's checkpoints decide, and what the
+    robot side needs of them (conditioned or not, cameras, execute steps) comes from its
+    ``GetInfo``; a local checkpoint flag is refused rather than silently ignored.
+    """
+    if args.remote:
+        given = [flag for flag, name in LOCAL_CHECKPOINT_FLAGS if getattr(args, name)]
+        if given:
+            raise ValueError(f"{', '.join(given)}: with --remote the policy server's checkpoints decide "
+                             "(homer policy serve --keypose/--dense); drop the local checkpoint flags")
+        return None, None
     keypose, dense = args.keypose, args.dense
     if args.policy:
         root = Path(args.policy)

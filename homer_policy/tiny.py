@@ -5,7 +5,12 @@ mode-head biases so that the hybrid agent's mode cycle is deterministic: the key
 always predicts ``dense`` next; the dense model predicts ``keypose`` after action
 ``SWITCH_STEP`` of a chunk and ``dense`` after every other one, so an episode alternates
 keypose decision -> dense chunk (one action: ``homer_policy.agent.chunk_plan`` hands over when
-the mode after the first action is not dense) -> keypose decision ... They are
+the mode after the first action is not dense) -> keypose decision ... Their gripper is set as
+firmly: both always command it closed (the keypose's gripper logit by its bias, the dense
+action's gripper by a normalisation range of [0.9, 1] that every clipped DDIM sample maps
+into), so the fingers close on nothing and the agent's retry of a missed grasp runs. A random
+model's raw outputs sit near the decision thresholds, where CPUs that round differently
+would decide differently; these never do. They are
 saved through the project's own checkpoint code (safetensors + JSON), so anything that loads
 a trained checkpoint (``homer eval --policy``, ``homer policy serve``) loads these. Their
 actions mean nothing; they exercise the plumbing, and their inference is cheap enough that a
@@ -41,18 +46,19 @@ IMAGE_HW = (40, 48)  # an image size for tests that is not the model's 36x36: th
 
 
 def save_keypose(directory: pathlib.Path, config: KeyposeConfig = KEYPOSE) -> pathlib.Path:
-    """A keypose checkpoint (weights from ``torch.manual_seed(0)``) whose next mode is always dense."""
+    """A keypose checkpoint (weights from ``torch.manual_seed(0)``): next mode always dense, gripper closed."""
     torch.manual_seed(0)
     model = KeyposeTransformer(config)
-    with torch.no_grad():  # next mode: dense, clearly
+    with torch.no_grad():  # next mode: dense, and the gripper closed, clearly
         model.mode_head.bias.copy_(torch.tensor([0.0, 6.0, 0.0]))
+        model.gripper_head.bias.fill_(6.0)
     normalization = {"points": PointNormalizer(center_m=(0.5, 0.0, 0.4), scale_m=0.5).to_json()}
     meta = {"policy": "keypose", "preset": "tiny", "model_config": config_to_json(config), "normalization": normalization}
     return save_checkpoint(directory, model.state_dict(), meta)
 
 
 def save_dense(directory: pathlib.Path, config: DenseConfig = DENSE) -> pathlib.Path:
-    """A dense checkpoint (weights from ``torch.manual_seed(1)``) that hands back to keypose after ``SWITCH_STEP``."""
+    """A dense checkpoint (weights from ``torch.manual_seed(1)``): keypose after ``SWITCH_STEP``, gripper closed."""
     torch.manual_seed(1)
     model = DenseDiffusionModel(config)
     bias = torch.zeros(config.horizon, 3)
@@ -60,7 +66,7 @@ def save_dense(directory: pathlib.Path, config: DenseConfig = DENSE) -> pathlib.
     bias[SWITCH_STEP] = torch.tensor([6.0, 0.0, 0.0])  # ... except keypose after action SWITCH_STEP
     with torch.no_grad():
         model.mode_head[-1].bias.copy_(bias.reshape(-1))
-    actions = RangeNormalizer(low=(-0.02,) * 3 + (-0.1,) * 3 + (0.0,), high=(0.02,) * 3 + (0.1,) * 3 + (1.0,))
+    actions = RangeNormalizer(low=(-0.02,) * 3 + (-0.1,) * 3 + (0.9,), high=(0.02,) * 3 + (0.1,) * 3 + (1.0,))
     proprio = RangeNormalizer(low=(0.0, -0.5, 0.0, -1.0, -1.0, -1.0, -1.0, 0.0), high=(1.0, 0.5, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0))
     meta = {
         "policy": "dense", "preset": "tiny", "model_config": config_to_json(config),

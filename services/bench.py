@@ -355,7 +355,7 @@ def _eval_args(policy_dir: str, task: str, episodes: int, max_steps: int, seed_s
     add_eval_arguments(parser)
     return parser.parse_args([
         "--task", task, "--episodes", str(episodes), "--max-steps", str(max_steps), "--seed-start", str(seed_start),
-        "--policy", policy_dir, *extra,
+        *(() if "--remote" in extra else ("--policy", policy_dir)), *extra,  # remote: the server's checkpoints
     ])
 
 

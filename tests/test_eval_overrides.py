@@ -67,7 +67,7 @@ def test_eval_executes_the_overridden_number_of_steps_per_chunk(tmp_path) -> Non
 def test_overrides_are_refused_with_remote_and_bad_values_exit_2(tmp_path, capsys) -> None:
     run = save_tiny_policies(tmp_path / "run")
     with pytest.raises(ValueError, match="--inference-samples: in-process only"):
-        evaluate(eval_args("--task", "cube", "--policy", str(run), "--remote", "--inference-samples", "4"))
+        evaluate(eval_args("--task", "cube", "--remote", "--inference-samples", "4"))
     assert main(["eval", "--task", "cube", "--episodes", "1", "--policy", str(run), "--execute-steps", "0"]) == 2
     assert "execute_steps must be in" in capsys.readouterr().err
 

@@ -83,9 +83,11 @@ def scene_obs() -> dict:
 
 
 def eval_args(run_dir, *argv: str) -> argparse.Namespace:
+    """``homer eval`` flags: in-process on ``run_dir``'s checkpoints, or with ``--remote`` on the servers' alone."""
     parser = argparse.ArgumentParser()
     add_eval_arguments(parser)
-    return parser.parse_args(["--task", TASK, "--policy", str(run_dir), *argv])
+    checkpoints = [] if "--remote" in argv else ["--policy", str(run_dir)]
+    return parser.parse_args(["--task", TASK, *checkpoints, *argv])
 
 
 def remote_flags(addresses: dict[str, str], **override: str) -> list[str]:
@@ -400,7 +402,7 @@ def test_killed_wbc_not_restarted_ends_the_episode_with_a_clear_error(
         kill_at_call(monkeypatch, RemoteController, "solve", 10, wbc.kill)
         capsys.readouterr()
         started = time.monotonic()
-        code = cli.main(["eval", "--task", TASK, "--policy", str(run_dir), "--episodes", "1", *flags])
+        code = cli.main(["eval", "--task", TASK, "--episodes", "1", *flags])
         assert code == 1
         assert time.monotonic() - started < 60
         stderr = capsys.readouterr().err
@@ -455,7 +457,7 @@ def test_killed_policy_server_not_restarted_ends_the_episode_with_a_clear_error(
         policy.start()
         kill_at_call(monkeypatch, PolicyClient, "act", 2, policy.kill)
         capsys.readouterr()
-        code = cli.main(["eval", "--task", TASK, "--policy", str(run_dir), "--episodes", "1", *flags])
+        code = cli.main(["eval", "--task", TASK, "--episodes", "1", *flags])
         assert code == 1
         stderr = capsys.readouterr().err
         assert f"homer eval: policy service at {policy.address} is unavailable: Act failed" in stderr, stderr[-2000:]

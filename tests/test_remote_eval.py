@@ -37,21 +37,24 @@ def _remote(args: argparse.Namespace) -> tuple[object, int]:
     return summary, sum(c.solved_ahead for c in controllers)
 
 
-def test_remote_evaluation_matches_in_process(tmp_path) -> None:
+def test_remote_evaluation_needs_no_local_checkpoint_and_matches_in_process(tmp_path) -> None:
     run = save_tiny_policies(tmp_path / "run")
-    common = ["--task", "cube_distractor", "--episodes", "2", "--max-steps", "60", "--policy", str(run)]
-    dense_only = ["--task", "cube", "--episodes", "1", "--max-steps", "20", "--policy", str(run), "--dense-only"]
+    # The tiny policies always close the gripper (homer_policy.tiny), so every episode misses a
+    # grasp; one retry, and the keypose that follows it hands over to dense mode on any CPU.
+    hybrid = ["--task", "cube_distractor", "--episodes", "2", "--max-steps", "60", "--regrasps", "1"]
+    dense_only = ["--task", "cube", "--episodes", "1", "--max-steps", "20", "--dense-only"]
     # Same torch thread count on both sides: float reductions differ between thread counts.
     threads = torch.get_num_threads()
-    local = evaluate(eval_args(*common))[0]
-    local_dense = evaluate(eval_args(*dense_only))[0]
+    local = evaluate(eval_args(*hybrid, "--policy", str(run)))[0]
+    local_dense = evaluate(eval_args(*dense_only, "--policy", str(run)))[0]
     with launch_services(["--policy", str(run), "--threads", str(threads)], token="e2e-token") as services:
+        # The robot's side names no checkpoint: the policy server's GetInfo says the rest.
         connection = [
             "--remote", "--token", "e2e-token", "--wbc", services.address("wbc"),
             "--policy-server", services.address("policy"), "--keypoints", services.address("keypoints"),
         ]
         # On a keypose's way the next Solve goes out once the physics has stepped ...
-        remote, solved_ahead_hybrid = _remote(eval_args(*common, *connection))
+        remote, solved_ahead_hybrid = _remote(eval_args(*hybrid, *connection))
         # ... and inside a dense chunk once the current one answers. The tiny dense policy hands
         # back to keypose after one action, so chunks run long only in dense-only mode.
         remote_dense, solved_ahead = _remote(eval_args(*dense_only, *connection))
@@ -61,17 +64,19 @@ def test_remote_evaluation_matches_in_process(tmp_path) -> None:
     assert local_dense.results[0].regrasps == remote_dense.results[0].regrasps > 0
     assert local_dense.results[0].dense_start_offset_m > 0.3  # dense from the start pose, far from the cube
     assert len(local.results) == len(remote.results) == 2
-    assert any(r.dense_start_offset_m is not None for r in local.results)  # a hand-off to compare
     for a, b in zip(local.results, remote.results):
         assert (a.seed, a.steps, a.success, a.decisions, a.regrasps) == (b.seed, b.steps, b.success, b.decisions, b.regrasps)
-        assert a.regrasps > 0  # the tiny policy closes on nothing: the agent's back-off ran through the services too
-        assert a.decisions >= 2  # keypose and dense decisions both happened
+        assert a.regrasps == 1  # the agent's back-off ran through the services too
+        assert a.decisions >= 3  # keypose, the back-off, keypose again, then dense
         assert a.salient_points and a.salient_points == b.salient_points  # the keypoint server's colour backend
         assert a.final_ee_pose_world == pytest.approx(b.final_ee_pose_world, abs=1e-9)
-        # Where the keypose hand-off left the gripper (None: the episode's back-offs to the start
-        # pose left no step for dense mode), and the scene it was in, recorded alike.
-        if a.dense_start_offset_m is None:
-            assert b.dense_start_offset_m is None
-        else:
-            assert a.dense_start_offset_m == pytest.approx(b.dense_start_offset_m, abs=1e-9)
+        # Where the keypose hand-off left the gripper, and the scene it was in, recorded alike.
+        assert a.dense_start_offset_m is not None
+        assert a.dense_start_offset_m == pytest.approx(b.dense_start_offset_m, abs=1e-9)
         assert a.scene == b.scene and {o["body"] for o in a.scene["objects"]} >= {"green_cube", "small_red_cube"}
+
+
+def test_remote_evaluation_refuses_local_checkpoint_flags(tmp_path) -> None:
+    for flag in ("--policy", "--keypose", "--dense"):
+        with pytest.raises(ValueError, match=f"{flag}: with --remote the policy server's checkpoints decide"):
+            evaluate(eval_args("--task", "cube", "--remote", flag, str(tmp_path)))

@@ -511,7 +511,9 @@ def eval_namespace(method: Method, variant: Variant, args: argparse.Namespace, d
     from clients.evaluate import add_eval_arguments
 
     argv = ["--task", variant.task, "--episodes", str(args.episodes), "--image-size", str(data.image_size),
-            "--label", method.label, "--keep-going", "--dense", runs[method.dense_run]["path"]]
+            "--label", method.label, "--keep-going"]
+    if not args.remote:  # remote: the cell's policy server holds the checkpoints
+        argv += ["--dense", runs[method.dense_run]["path"]]
     if variant.target is not None:
         argv += ["--target", variant.target]
     if args.seed_start is not None:
@@ -526,7 +528,7 @@ def eval_namespace(method: Method, variant: Variant, args: argparse.Namespace, d
     argv += ["--max-target-lead-m", "none" if args.max_target_lead_m is None else repr(args.max_target_lead_m)]
     if method.keypose_run is None:
         argv += ["--dense-only"]
-    else:
+    elif not args.remote:
         argv += ["--keypose", runs[method.keypose_run]["path"]]
     if method.conditioned:
         argv += ["--salient-point", args.salient_point, "--keypoint-backend", args.keypoint_backend]
