@@ -62,19 +62,32 @@ def valid_depth_mask(depth_m: NDArray[np.floating], max_depth_m: float = DEFAULT
 
 
 def camera_rays(u: ArrayLike, v: ArrayLike, intrinsics: ArrayLike) -> NDArray[np.float64]:
-    """``K^-1 [u, v, 1]`` for arrays of pixels: (N, 3) rays with z = 1 (camera frame)."""
+    """``K^-1 [u, v, 1]`` for arrays of pixels: (N, 3) camera-frame rays (z = 1 / K[2,2], i.e. 1).
+
+    ``K`` is upper triangular (``check_intrinsics``), so this is back-substitution:
+    ``z = 1 / K22``, ``y = (v - K12 z) / K11``, ``x = (u - K01 y - K02 z) / K00``.
+    """
     K = check_intrinsics(intrinsics)
-    pixels = np.stack([np.asarray(u, np.float64).ravel(), np.asarray(v, np.float64).ravel(), np.ones(np.size(u))])
-    return np.linalg.solve(K, pixels).T
+    u = np.asarray(u, np.float64).ravel()
+    v = np.asarray(v, np.float64).ravel()
+    z = 1.0 / K[2, 2]
+    y = (v - K[1, 2] * z) / K[1, 1]
+    x = (u - K[0, 1] * y - K[0, 2] * z) / K[0, 0]
+    return np.stack([x, y, np.full_like(x, z)], axis=1)
 
 
 def pixels_to_world(
     u: ArrayLike, v: ArrayLike, depth_m: ArrayLike, intrinsics: ArrayLike, world_from_camera: ArrayLike
 ) -> NDArray[np.float64]:
-    """World points (N, 3) of pixels ``(u, v)`` at depths ``depth_m`` (all (N,) arrays)."""
-    points_camera = camera_rays(u, v, intrinsics) * np.asarray(depth_m, np.float64).reshape(-1, 1)
+    """World points (N, 3) of pixels ``(u, v)`` at depths ``depth_m`` (all (N,) arrays):
+    ``R (d K^-1 [u, v, 1]) + t`` with ``[R | t]`` the top rows of ``world_from_camera``."""
+    rays = camera_rays(u, v, intrinsics)
+    depth = np.asarray(depth_m, np.float64).ravel()
     T = np.asarray(world_from_camera, dtype=np.float64)
-    return points_camera @ T[:3, :3].T + T[:3, 3]
+    camera = [rays[:, k] * depth for k in range(3)]
+    return np.stack(
+        [T[row, 0] * camera[0] + T[row, 1] * camera[1] + T[row, 2] * camera[2] + T[row, 3] for row in range(3)], axis=1
+    )
 
 
 def backproject_pixel(

@@ -3,7 +3,13 @@
 ``serve`` prints ``serving homer.v1.KeypointService on HOST:PORT`` once it answers health
 checks (``--port 0`` picks a free port; read it from that line) and stops cleanly on
 SIGINT/SIGTERM. Backends are built on first use; ``--preload`` builds the default one before
-serving so that a molmo server without weights fails at start rather than on the first call.
+serving, so that a molmo server without weights exits with status 2 and a message naming the
+weight folder (a container's health check then fails) instead of failing its first call. The
+molmo backend is offered only where it is asked for (``--backend molmo``, ``--backend auto`` on
+a CUDA machine, or ``--backends``); the server runs with ``HF_HUB_OFFLINE=1`` and never
+downloads weights unless ``--allow-download``. Request limits: ``--max-frames``, ``--max-pixels``
+(total RGB pixels of a request) and ``--max-concurrent`` (Locate calls answered at once; more
+are refused with RESOURCE_EXHAUSTED, keeping a handler thread free for health checks).
 
 ``annotate`` stores the backend's point for every keypose step of a dataset, for HoMeR-Cond
 training (``services/keypoints/annotate.py``).
@@ -16,11 +22,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import sys
 
 DEFAULT_PORT = 50052
 BACKEND_CHOICES = ("auto", "color", "molmo", "oracle")
+DEFAULT_BACKENDS = "color,oracle"
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -36,6 +44,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _add_serve(sub: argparse._SubParsersAction) -> None:
     from services.keypoints.backproject import DEFAULT_MAX_DEPTH_M, DEFAULT_WINDOW_PX
+    from services.keypoints.locate import DEFAULT_MAX_FRAMES, DEFAULT_MAX_PIXELS
+    from services.keypoints.server import DEFAULT_MAX_CONCURRENT
     from services.server import add_server_arguments
 
     serve = sub.add_parser(
@@ -55,9 +65,10 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
     )
     group.add_argument(
         "--backends",
-        default="color,molmo,oracle",
+        default=DEFAULT_BACKENDS,
         metavar="LIST",
-        help="comma-separated backends a request may choose (default: %(default)s; each is built on first use)",
+        help="comma-separated backends a request may choose, besides the default one (default: %(default)s; "
+        "add molmo to offer it; each is built on first use)",
     )
     group.add_argument(
         "--model",
@@ -87,7 +98,32 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
         default=DEFAULT_MAX_DEPTH_M,
         help="depths beyond this count as missing (default: %(default)g m)",
     )
-    group.add_argument("--preload", action="store_true", help="build the default backend before serving")
+    group.add_argument(
+        "--preload",
+        action="store_true",
+        help="build the default backend before serving; exit with status 2 if it cannot be built",
+    )
+    group.add_argument(
+        "--allow-download",
+        action="store_true",
+        help="let the molmo backend download weights from the Hugging Face hub (default: offline, HF_HUB_OFFLINE=1)",
+    )
+    group.add_argument(
+        "--max-frames", type=int, default=DEFAULT_MAX_FRAMES, help="camera frames per request (default: %(default)d)"
+    )
+    group.add_argument(
+        "--max-pixels",
+        type=int,
+        default=DEFAULT_MAX_PIXELS,
+        help="RGB pixels per request, all frames together (default: %(default)d = 4 x 1280x720)",
+    )
+    group.add_argument(
+        "--max-concurrent",
+        type=int,
+        default=DEFAULT_MAX_CONCURRENT,
+        help="Locate calls answered at once, below --max-workers; more are refused with RESOURCE_EXHAUSTED "
+        "(default: %(default)d)",
+    )
     serve.set_defaults(func=run_serve)
 
 
@@ -134,19 +170,34 @@ def _default_backend(requested: str) -> str:
 
 def run_serve(args: argparse.Namespace) -> int:
     from services.keypoints.backends import BackendOptions, BackendRegistry, BackendUnavailableError
+    from services.keypoints.locate import RequestLimits
     from services.keypoints.server import SERVICE_NAME, KeypointServicer, add_to_server
     from services.server import build_server, serve_until_signalled, server_kwargs_from_args
 
+    if not args.allow_download:
+        os.environ.setdefault("HF_HUB_OFFLINE", "1")  # read by huggingface_hub when it is first imported
     enabled = [name.strip() for name in args.backends.split(",") if name.strip()]
     default = _default_backend(args.backend)
     if default not in enabled:
         enabled.append(default)
     options = BackendOptions(
-        molmo_model=args.model, device=args.device, molmo_camera=args.molmo_camera, max_depth_m=args.max_depth_m
+        molmo_model=args.model,
+        device=args.device,
+        molmo_camera=args.molmo_camera,
+        max_depth_m=args.max_depth_m,
+        allow_download=args.allow_download,
     )
     try:
+        if not 1 <= args.max_concurrent < args.max_workers:
+            raise ValueError(
+                f"--max-concurrent must be in 1..--max-workers - 1 = {args.max_workers - 1} (a handler thread stays "
+                f"free for health checks), got {args.max_concurrent}"
+            )
+        limits = RequestLimits(max_frames=args.max_frames, max_pixels=args.max_pixels)
         registry = BackendRegistry(enabled, options)
-        servicer = KeypointServicer(registry, default, args.depth_window_px, args.max_depth_m)
+        servicer = KeypointServicer(
+            registry, default, args.depth_window_px, args.max_depth_m, limits, max_concurrent=args.max_concurrent
+        )
         if args.preload:
             registry.get(default)
         running = build_server([add_to_server(servicer)], [SERVICE_NAME], **server_kwargs_from_args(args))

@@ -2,6 +2,14 @@
 
 Steps (the same for every backend):
 
+0. ``check_request_size`` refuses, before anything is decoded, a request over the server's limits
+   (``RequestLimits``): more than ``max_frames`` frames, more than ``max_pixels`` RGB pixels in all
+   (``sum of width x height`` of the frames' ``Image`` headers -- ``homer.wire.image_to_numpy``
+   then checks each PNG/JPEG's declared size against its header before decoding it), a prompt
+   over ``homer.wire.MAX_PROMPT_CHARS`` characters, a backend or camera name over
+   ``homer.wire.MAX_NAME_CHARS``, more segmentations than frames, or more than
+   ``max_segment_names`` segment names. A request's decoded size is then at most
+   ``max_pixels x (3 + 4 + 4)`` bytes (RGB, float32 depth, int32 segmentation) plus its floats.
 1. ``frames_from_request`` validates the request: a prompt, at least one frame, unique
    camera names, every frame decoded by ``homer.wire.camera_frame_to_dict`` (rgb/depth shape
    match, finite positive-focal K, rigid ``world_from_camera``); a frame carries 3D with *all*
@@ -36,6 +44,10 @@ from services.keypoints.backends import Backend, Frame
 from services.keypoints.backproject import DEFAULT_MAX_DEPTH_M, DEFAULT_WINDOW_PX, backproject_pixel, check_intrinsics
 from services.keypoints.parsing import parse_answer
 
+DEFAULT_MAX_FRAMES = 8
+DEFAULT_MAX_PIXELS = 4 * 1280 * 720  # four 1280x720 frames, or twelve 640x480 ones
+DEFAULT_MAX_SEGMENT_NAMES = 1024  # a simulated scene names tens of objects
+
 
 @dataclass(frozen=True)
 class Keypoint:
@@ -53,8 +65,51 @@ class LocateResult:
     raw_answer: str
 
 
-def frames_from_request(request: keypoint_pb2.LocateRequest) -> tuple[list[Frame], dict[int, str]]:
+@dataclass(frozen=True)
+class RequestLimits:
+    """How much one ``Locate`` may ask for (server flags ``--max-frames`` and ``--max-pixels``)."""
+
+    max_frames: int = DEFAULT_MAX_FRAMES
+    max_pixels: int = DEFAULT_MAX_PIXELS
+    max_segment_names: int = DEFAULT_MAX_SEGMENT_NAMES
+
+    def __post_init__(self) -> None:
+        for name in ("max_frames", "max_pixels", "max_segment_names"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+
+def check_request_size(request: keypoint_pb2.LocateRequest, limits: RequestLimits) -> None:
+    """``ValueError`` naming the limit a request exceeds; reads only lengths and headers."""
+    wire.check_text(request.prompt, "prompt", wire.MAX_PROMPT_CHARS)
+    wire.check_text(request.backend, "backend")
+    count = len(request.frames)
+    if count > limits.max_frames:
+        raise ValueError(f"frames: at most {limits.max_frames} per request (server flag --max-frames), got {count}")
+    if len(request.segmentation) > count:
+        raise ValueError(f"segmentation: expected one per frame ({count}), got {len(request.segmentation)}")
+    if len(request.segment_names) > limits.max_segment_names:
+        raise ValueError(
+            f"segment_names: at most {limits.max_segment_names} per request, got {len(request.segment_names)}"
+        )
+    for index, frame in enumerate(request.frames):
+        wire.check_text(frame.name, f"frames[{index}].name")
+    pixels = sum(max(frame.rgb.width, 0) * max(frame.rgb.height, 0) for frame in request.frames)
+    if pixels > limits.max_pixels:
+        sizes = ", ".join(f"{frame.rgb.height}x{frame.rgb.width}" for frame in request.frames)
+        raise ValueError(
+            f"frames: {pixels} pixels in all ({sizes}), more than the {limits.max_pixels} a request may hold "
+            f"(server flag --max-pixels); send fewer or smaller frames"
+        )
+    for segment_id, name in request.segment_names.items():
+        wire.check_text(name, f"segment_names[{segment_id}]")
+
+
+def frames_from_request(
+    request: keypoint_pb2.LocateRequest, limits: RequestLimits | None = None
+) -> tuple[list[Frame], dict[int, str]]:
     """Validated frames and segment names of a request (``ValueError`` naming what is wrong)."""
+    check_request_size(request, limits or RequestLimits())
     if not request.prompt.strip():
         raise ValueError("prompt: must name what to point at, e.g. 'red cube'")
     if len(request.frames) == 0:
@@ -70,13 +125,13 @@ def frames_from_request(request: keypoint_pb2.LocateRequest) -> tuple[list[Frame
         arrays = wire.camera_frame_to_dict(message, field)
         name = arrays["name"]
         if name in seen:
-            raise ValueError(f"{field}.name: camera {name!r} appears twice")
+            raise ValueError(f"{field}.name: camera {wire.preview(name)} appears twice")
         seen.add(name)
         calibration = {key: arrays[key] is not None for key in ("depth", "intrinsics", "world_from_camera")}
         if any(calibration.values()) and not all(calibration.values()):
             missing = [key for key, present in calibration.items() if not present]
             raise ValueError(
-                f"{field} ({name!r}): 3D needs depth, intrinsics and world_from_camera together; missing {missing} "
+                f"{field} ({wire.preview(name)}): 3D needs depth, intrinsics and world_from_camera together; missing {missing} "
                 f"(send none of them for pixels only)"
             )
         intrinsics = arrays["intrinsics"]
@@ -89,7 +144,7 @@ def frames_from_request(request: keypoint_pb2.LocateRequest) -> tuple[list[Frame
                 raise ValueError(f"segmentation[{index}]: expected integer object ids (int32), got {segmentation.dtype}")
             if segmentation.shape != arrays["rgb"].shape[:2]:
                 raise ValueError(
-                    f"segmentation[{index}]: expected frame {name!r}'s height x width {arrays['rgb'].shape[:2]}, "
+                    f"segmentation[{index}]: expected frame {wire.preview(name)}'s height x width {arrays['rgb'].shape[:2]}, "
                     f"got shape {segmentation.shape}"
                 )
             segmentation = segmentation.astype(np.int32)

@@ -1,16 +1,21 @@
 """``homer.v1.KeypointService`` over the pointing backends.
 
-``Locate`` picks the request's ``backend`` among the enabled ones (``""`` = the server's
-default), validates the frames, asks the backend and back-projects its pixels
-(``services.keypoints.locate``). Status codes:
+``Locate`` checks the request's size (``locate.check_request_size``: frames, total pixels, prompt
+and name lengths, all from lengths and headers, before anything is decoded), picks the request's
+``backend`` among the enabled ones (``""`` = the server's default), validates the frames, asks
+the backend and back-projects its pixels (``services.keypoints.locate``). Status codes:
 
-- ``INVALID_ARGUMENT``: bad input -- empty prompt, no frames, undecodable image or tensor bytes,
-  rgb/depth shape mismatch, bad K, non-rigid ``world_from_camera``, partial calibration,
-  missing oracle segmentation, an unknown or disabled backend (the message lists the enabled
-  ones);
+- ``INVALID_ARGUMENT``: bad input -- a request over a limit (the message names it and the flag
+  that sets it), empty prompt, no frames, undecodable image or tensor bytes, rgb/depth shape
+  mismatch, bad K, non-rigid ``world_from_camera``, partial calibration, missing oracle
+  segmentation, an unknown or disabled backend (the message lists the enabled ones). Client
+  strings are quoted through ``homer.wire.preview``, so a reply never grows with them;
 - ``FAILED_PRECONDITION``: the backend cannot run here (e.g. molmo without transformers,
   weights or GPU; the message says how to install or run it), or no valid depth near a pixel
   the backend named;
+- ``RESOURCE_EXHAUSTED``: ``max_concurrent`` calls are being answered already; the call is
+  refused at once, before its frames are decoded, so that the server's handler threads (gRPC's
+  ``--max-workers``, which must be larger) always keep one free for health checks;
 - ``INTERNAL``: a bug, with its message. The server keeps serving after every one of them.
 
 ``inference_time_ms`` is the server-side time of the whole call (decoding, backend, parsing,
@@ -20,6 +25,7 @@ backends are pure functions and run in parallel, the molmo backend serialises ge
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -27,13 +33,15 @@ from typing import Any
 import grpc
 import numpy as np
 
+from homer import wire
 from homer.v1 import keypoint_pb2, keypoint_pb2_grpc
 from services.keypoints.backends import BackendRegistry, BackendUnavailableError
 from services.keypoints.backproject import DEFAULT_MAX_DEPTH_M, DEFAULT_WINDOW_PX, NoValidDepthError
-from services.keypoints.locate import frames_from_request, locate
-from services.server import translate_errors
+from services.keypoints.locate import RequestLimits, check_request_size, frames_from_request, locate
+from services.server import status_details, translate_errors
 
 SERVICE_NAME = keypoint_pb2.DESCRIPTOR.services_by_name["KeypointService"].full_name
+DEFAULT_MAX_CONCURRENT = 4  # Locate calls answered at once; below services.server's 8 handler threads
 
 
 class KeypointServicer(keypoint_pb2_grpc.KeypointServiceServicer):
@@ -45,6 +53,8 @@ class KeypointServicer(keypoint_pb2_grpc.KeypointServiceServicer):
         default_backend: str,
         window_px: int = DEFAULT_WINDOW_PX,
         max_depth_m: float = DEFAULT_MAX_DEPTH_M,
+        limits: RequestLimits | None = None,
+        max_concurrent: int = DEFAULT_MAX_CONCURRENT,
     ) -> None:
         if default_backend not in registry.enabled:
             raise ValueError(f"default backend {default_backend!r} is not enabled ({', '.join(registry.enabled)})")
@@ -52,23 +62,45 @@ class KeypointServicer(keypoint_pb2_grpc.KeypointServiceServicer):
             raise ValueError(f"the depth window must be a positive odd number of pixels, got {window_px}")
         if not max_depth_m > 0:
             raise ValueError(f"max_depth_m must be positive, got {max_depth_m}")
+        if max_concurrent < 1:
+            raise ValueError(f"max_concurrent must be >= 1, got {max_concurrent}")
         self.registry = registry
         self.default_backend = default_backend
         self.window_px = window_px
         self.max_depth_m = max_depth_m
+        self.limits = limits or RequestLimits()
+        self.max_concurrent = max_concurrent
+        self._slots = threading.BoundedSemaphore(max_concurrent)
 
     @translate_errors
     def Locate(self, request: keypoint_pb2.LocateRequest, context: grpc.ServicerContext) -> keypoint_pb2.LocateResponse:
         started = time.perf_counter()
+        check_request_size(request, self.limits)
         name = request.backend or self.default_backend
         if name not in self.registry.enabled:
-            raise ValueError(f"backend: unknown or disabled {name!r}; available: {', '.join(self.registry.enabled)}")
-        frames, segment_names = frames_from_request(request)
+            raise ValueError(
+                f"backend: unknown or disabled {wire.preview(name)}; available: {', '.join(self.registry.enabled)}"
+            )
+        if not self._slots.acquire(blocking=False):
+            context.abort(
+                grpc.StatusCode.RESOURCE_EXHAUSTED,
+                f"busy: {self.max_concurrent} Locate calls are being answered (server flag --max-concurrent); "
+                f"retry shortly",
+            )
+        try:
+            return self._locate(request, name, started, context)
+        finally:
+            self._slots.release()
+
+    def _locate(
+        self, request: keypoint_pb2.LocateRequest, name: str, started: float, context: grpc.ServicerContext
+    ) -> keypoint_pb2.LocateResponse:
+        frames, segment_names = frames_from_request(request, self.limits)
         try:
             backend = self.registry.get(name)
             result = locate(backend, request.prompt, frames, segment_names, self.window_px, self.max_depth_m)
         except (BackendUnavailableError, NoValidDepthError) as exc:
-            context.abort(grpc.StatusCode.FAILED_PRECONDITION, f"{name} backend: {exc}")
+            context.abort(grpc.StatusCode.FAILED_PRECONDITION, status_details(f"{name} backend: {exc}"))
         response = keypoint_pb2.LocateResponse(raw_answer=result.raw_answer, backend=name)
         for point in result.points:
             world = [] if point.point_world is None else np.asarray(point.point_world, dtype=np.float64).tolist()

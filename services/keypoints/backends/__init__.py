@@ -11,7 +11,9 @@ back-projection -- is shared, so every backend goes through the same pipeline.
 
 ``BackendRegistry`` builds each enabled backend lazily, once, on first use; a backend that
 cannot be built raises ``BackendUnavailableError`` (the server answers ``FAILED_PRECONDITION``
-with how to install or run it), and the registry remembers that failure.
+with how to install or run it), and the registry remembers that failure. Building never
+downloads anything unless ``BackendOptions.allow_download`` (``--allow-download``) says so: a
+missing model fails at once rather than after the hub's retries.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from homer import wire
 from services.keypoints.backproject import DEFAULT_MAX_DEPTH_M
 
 BACKEND_NAMES: tuple[str, ...] = ("color", "molmo", "oracle")
@@ -76,6 +79,7 @@ class BackendOptions:
     device: str = "auto"  # "auto" | "cuda" | "cpu"
     molmo_camera: str = "base"  # "base" | "all" | a camera name
     max_depth_m: float = DEFAULT_MAX_DEPTH_M
+    allow_download: bool = False  # let the molmo backend fetch weights from the Hugging Face hub
 
 
 class Backend(Protocol):
@@ -94,7 +98,7 @@ class Backend(Protocol):
 def build_backend(name: str, options: BackendOptions) -> Backend:
     """A new backend ``name`` (imports its module only now)."""
     if name not in _MODULES:
-        raise ValueError(f"backend: unknown {name!r}; known backends: {', '.join(BACKEND_NAMES)}")
+        raise ValueError(f"backend: unknown {wire.preview(name)}; known backends: {', '.join(BACKEND_NAMES)}")
     module = importlib.import_module(_MODULES[name])
     return module.create(options)  # type: ignore[no-any-return]
 
@@ -105,7 +109,8 @@ class BackendRegistry:
     def __init__(self, enabled: Sequence[str], options: BackendOptions | None = None) -> None:
         unknown = [name for name in enabled if name not in BACKEND_NAMES]
         if unknown:
-            raise ValueError(f"unknown backend(s) {unknown}; known backends: {', '.join(BACKEND_NAMES)}")
+            quoted = ", ".join(wire.preview(name) for name in unknown[:4])
+            raise ValueError(f"unknown backend(s) {quoted}; known backends: {', '.join(BACKEND_NAMES)}")
         if not enabled:
             raise ValueError("enable at least one backend")
         self.enabled: tuple[str, ...] = tuple(dict.fromkeys(enabled))
@@ -118,7 +123,7 @@ class BackendRegistry:
         """The backend ``name``; ``ValueError`` if it is not enabled, ``BackendUnavailableError``
         if it cannot be built (then and on every later call)."""
         if name not in self.enabled:
-            raise ValueError(f"backend: unknown or disabled {name!r}; available: {', '.join(self.enabled)}")
+            raise ValueError(f"backend: unknown or disabled {wire.preview(name)}; available: {', '.join(self.enabled)}")
         with self._lock:
             if name in self._built:
                 return self._built[name]

@@ -8,6 +8,8 @@ Per frame:
    saturation and value alone. Several colour words ("red or orange") take the union.
 2. **Mask clean-up**: a 3x3 binary closing bridges highlight and JPEG speckle gaps, then
    8-connected components; blobs under ``MIN_BLOB_PIXELS`` (and 0.01 % of the image) are noise.
+   The components are labelled once and measured in one pass (``regions``), so the cost is
+   linear in the pixel count whatever the image holds (a frame of thousands of dots included).
 3. **Blob choice**: the largest blob, weighted by the shape and size words when present:
    - shape ("cube/box/block" vs "cylinder/can/disc") from the blob's 3D extent when the frame
      has depth: height (z range) over horizontal width (robust 5-95 % spread along the principal
@@ -20,6 +22,15 @@ Per frame:
 4. **Pixel**: the blob's centroid, or the blob pixel nearest it when the centroid falls
    outside a non-convex blob.
 
+**Colour test without a float image.** Saturation and value depend only on a pixel's largest
+and smallest channel ``(M, m)``, so each region's bounds are a 256 x 256 table built once with
+``rgb_to_hsv``'s float64 formula (``S = (M/255 - m/255) / (M/255)``, ``V = M/255``). Hue is the
+ratio of two integers, ``hue = 60 (k C + d) / C`` with ``C = M - m`` and ``(k, d)`` = ``(0, G - B)``
+(``(6, G - B)`` when G < B), ``(2, B - R)`` or ``(4, R - G)`` for a red, green or blue maximum, so
+``low <= hue <= high`` is tested as ``low C <= 60 (k C + d) <= high C`` in integers. The mask is
+the one ``ColorRegion.contains(rgb_to_hsv(rgb))`` gives, except where float64 rounding of a hue
+lying exactly on an interval's end tips it across (exact arithmetic keeps both ends inclusive).
+
 The answer is written as MolMo would (``<point x=".." y=".." alt="..">..</point>``, percent
 of the image size) so the rest of the pipeline is the same for every backend; frames rank by
 blob score. A prompt with no known colour word, or a colour found nowhere, answers with no
@@ -28,6 +39,8 @@ point and says why.
 
 from __future__ import annotations
 
+import functools
+import math
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -35,7 +48,17 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from scipy import ndimage
+
 from services.keypoints.backends import BackendOptions, Frame, FrameAnswer
+from services.keypoints.backends.regions import (
+    EIGHT_CONNECTED,
+    Regions,
+    group_percentiles,
+    measure_regions,
+    principal_spread,
+    spaced_subset,
+)
 from services.keypoints.backproject import pixels_to_world, valid_depth_mask
 from services.keypoints.parsing import format_point_answer, object_phrase, pixel_to_percent
 
@@ -43,6 +66,8 @@ MIN_BLOB_PIXELS = 4
 MIN_BLOB_FRACTION = 1e-4
 MIN_CHROMA_SATURATION = 0.35
 MIN_CHROMA_VALUE = 0.12
+MAX_EXTENT_POINTS = 4096  # a blob's 3D extent is measured on at most this many evenly spaced pixels
+CHUNK_PIXELS = 1 << 18  # the colour mask is computed in row blocks of about this many pixels
 
 
 @dataclass(frozen=True)
@@ -53,16 +78,42 @@ class ColorRegion:
     saturation: tuple[float, float] = (MIN_CHROMA_SATURATION, 1.0)
     value: tuple[float, float] = (MIN_CHROMA_VALUE, 1.0)
 
-    def mask(self, hsv: NDArray[np.float64]) -> NDArray[np.bool_]:
+    def contains(self, hsv: NDArray[np.float64]) -> NDArray[np.bool_]:
+        """Whether each HSV pixel lies in the region (the definition ``mask`` computes faster)."""
         hue, saturation, value = hsv[..., 0], hsv[..., 1], hsv[..., 2]
         inside = (saturation >= self.saturation[0]) & (saturation <= self.saturation[1])
         inside &= (value >= self.value[0]) & (value <= self.value[1])
-        if self.hue_deg:
-            in_hue = np.zeros_like(inside)
-            for low, high in self.hue_deg:
-                in_hue |= (hue >= low) & (hue <= high)
-            inside &= in_hue
-        return inside
+        return inside & self.hue_contains(hue) if self.hue_deg else inside
+
+    def hue_contains(self, hue: NDArray[np.float64]) -> NDArray[np.bool_]:
+        in_hue = np.zeros(hue.shape, dtype=bool)
+        for low, high in self.hue_deg:
+            in_hue |= (hue >= low) & (hue <= high)
+        return in_hue
+
+    def hue_contains_scaled(self, sixty_c: NDArray[np.int32], chroma: NDArray[np.int32]) -> NDArray[np.bool_]:
+        """``hue_contains`` of ``hue = sixty_c / chroma`` (0 where chroma is 0), without dividing:
+        ``low <= hue <= high`` is ``low * C <= sixty_c <= high * C`` for C > 0."""
+        in_hue = np.zeros(sixty_c.shape, dtype=bool)
+        for low, high in self.hue_deg:
+            in_hue |= (sixty_c >= low * chroma) & (sixty_c <= high * chroma)
+        grey_inside = any(low <= 0.0 <= high for low, high in self.hue_deg)
+        return in_hue if grey_inside else in_hue & (chroma > 0)
+
+    def saturation_value_table(self) -> NDArray[np.bool_]:
+        """``table[M * 256 + m]``: the saturation and value bounds for channel max M and min m."""
+        return _saturation_value_table(self.saturation, self.value)
+
+
+@functools.lru_cache(maxsize=64)
+def _saturation_value_table(saturation: tuple[float, float], value: tuple[float, float]) -> NDArray[np.bool_]:
+    largest, smallest = np.divmod(np.arange(256 * 256), 256)
+    v = largest / 255.0
+    chroma = v - smallest / 255.0
+    s = np.divide(chroma, v, out=np.zeros_like(v), where=v > 0)
+    table = (smallest <= largest) & (s >= saturation[0]) & (s <= saturation[1]) & (v >= value[0]) & (v <= value[1])
+    table.flags.writeable = False
+    return table
 
 
 _PURPLE = ColorRegion(((262.0, 338.0),))
@@ -92,18 +143,60 @@ LARGE_WORDS = frozenset({"big", "bigger", "biggest", "large", "larger", "largest
 def rgb_to_hsv(rgb: NDArray[np.uint8]) -> NDArray[np.float64]:
     """HSV of a uint8 RGB image: hue in degrees [0, 360), saturation and value in [0, 1]."""
     x = rgb.astype(np.float64) / 255.0
-    red, green, blue = x[..., 0], x[..., 1], x[..., 2]
     value = x.max(axis=-1)
     chroma = value - x.min(axis=-1)
     saturation = np.divide(chroma, value, out=np.zeros_like(value), where=value > 0)
+    return np.stack([_hue_degrees(x, value, chroma), saturation, value], axis=-1)
+
+
+def _hue_degrees(x: NDArray[np.float64], value: NDArray[np.float64], chroma: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Hue of float RGB in [0, 1]: 60 deg x ((G-B)/C mod 6 | (B-R)/C + 2 | (R-G)/C + 4) by max channel."""
+    red, green, blue = x[..., 0], x[..., 1], x[..., 2]
     safe = np.where(chroma > 0, chroma, 1.0)
     hue = np.where(
         value == red,
         ((green - blue) / safe) % 6.0,
         np.where(value == green, (blue - red) / safe + 2.0, (red - green) / safe + 4.0),
     )
-    hue = np.where(chroma > 0, hue * 60.0, 0.0)
-    return np.stack([hue, saturation, value], axis=-1)
+    return np.where(chroma > 0, hue * 60.0, 0.0)
+
+
+def color_mask(rgb: NDArray[np.uint8], color_regions: Sequence[ColorRegion]) -> NDArray[np.bool_]:
+    """Pixels of ``rgb`` inside any of ``color_regions``, as ``ColorRegion.contains(rgb_to_hsv(rgb))``
+    defines them, without a float image (see the module docstring); row blocks of at most
+    ``CHUNK_PIXELS`` bound the temporaries."""
+    height, width = rgb.shape[:2]
+    mask = np.zeros((height, width), dtype=bool)
+    rows_per_chunk = max(1, CHUNK_PIXELS // max(width, 1))
+    for top in range(0, height, rows_per_chunk):
+        block = rgb[top : top + rows_per_chunk]
+        largest = np.maximum(np.maximum(block[..., 0], block[..., 1]), block[..., 2])
+        smallest = np.minimum(np.minimum(block[..., 0], block[..., 1]), block[..., 2])
+        index = (largest.astype(np.intp) << 8) | smallest
+        out = mask[top : top + rows_per_chunk]
+        sixty_c, chroma = None, None
+        for region in color_regions:
+            passes = region.saturation_value_table()[index]
+            if region.hue_deg and passes.any():
+                if sixty_c is None:
+                    sixty_c, chroma = _sixty_hue_chroma(block, largest, smallest)
+                passes &= region.hue_contains_scaled(sixty_c, chroma)
+            out |= passes
+    return mask
+
+
+def _sixty_hue_chroma(
+    rgb: NDArray[np.uint8], largest: NDArray[np.uint8], smallest: NDArray[np.uint8]
+) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
+    """``(hue_deg x C, C)`` as exact integers, C = max - min channel (hue = their ratio; 0 when C = 0)."""
+    red, green, blue = (rgb[..., k].astype(np.int32) for k in range(3))
+    chroma = largest.astype(np.int32) - smallest
+    sector = np.where(
+        largest == rgb[..., 0],
+        np.where(green >= blue, green - blue, 6 * chroma + green - blue),
+        np.where(largest == rgb[..., 1], 2 * chroma + blue - red, 4 * chroma + red - green),
+    )
+    return 60 * sector, chroma
 
 
 @dataclass(frozen=True)
@@ -125,11 +218,7 @@ class ColorQuery:
         return ColorQuery(phrase, colors, shape, size)
 
     def mask(self, rgb: NDArray[np.uint8]) -> NDArray[np.bool_]:
-        hsv = rgb_to_hsv(rgb)
-        mask = np.zeros(rgb.shape[:2], dtype=bool)
-        for color in self.colors:
-            mask |= COLORS[color].mask(hsv)
-        return mask
+        return color_mask(rgb, [COLORS[color] for color in self.colors])
 
 
 @dataclass(frozen=True)
@@ -144,49 +233,53 @@ class Blob:
 
 
 def find_blobs(mask: NDArray[np.bool_], frame: Frame, max_depth_m: float) -> list[Blob]:
-    """Connected components of ``mask`` (after a 3x3 closing) big enough not to be noise."""
-    from scipy import ndimage
-
-    closed = ndimage.binary_closing(mask, structure=np.ones((3, 3), bool)) | mask
-    labels, count = ndimage.label(closed, structure=np.ones((3, 3), bool))
+    """Connected components of ``mask`` (after a 3x3 closing) big enough not to be noise, in label
+    (raster) order; each measured on its true colour pixels, all in one pass (``regions``)."""
+    if not mask.any():
+        return []
+    closed = ndimage.binary_closing(mask, structure=EIGHT_CONNECTED) | mask
     min_pixels = max(MIN_BLOB_PIXELS, int(MIN_BLOB_FRACTION * mask.size))
-    blobs = []
-    for index in range(1, count + 1):
-        rows, columns = np.nonzero((labels == index) & mask)  # measure on the true colour pixels
-        if rows.size < min_pixels:
-            continue
-        blobs.append(_describe_blob(rows, columns, frame, max_depth_m))
-    return blobs
-
-
-def _describe_blob(rows: NDArray[np.intp], columns: NDArray[np.intp], frame: Frame, max_depth_m: float) -> Blob:
-    v_mean, u_mean = float(rows.mean()), float(columns.mean())
-    nearest = int(np.argmin((rows - v_mean) ** 2 + (columns - u_mean) ** 2))
-    if (rows[nearest] - v_mean) ** 2 + (columns[nearest] - u_mean) ** 2 > 0.5:
-        u_mean, v_mean = float(columns[nearest]), float(rows[nearest])  # centroid outside the blob
-    box_height = float(rows.max() - rows.min() + 1)
-    box_width = float(columns.max() - columns.min() + 1)
-    aspect, width = box_height / box_width, float(np.sqrt(rows.size))
+    regions = measure_regions(closed, mask, min_pixels)
+    if regions.count == 0:
+        return []
+    v, u = regions.centroids()
+    nearest, squared = regions.nearest_to_centroid()
+    outside = squared > 0.5  # the centroid falls outside a non-convex blob: take its nearest pixel
+    u[outside], v[outside] = regions.columns[nearest[outside]], regions.rows[nearest[outside]]
+    box_height, box_width = regions.box_sizes()
+    aspect, width = box_height / box_width, np.sqrt(regions.sizes.astype(np.float64))
     if frame.has_3d:
-        assert frame.depth_m is not None
-        depth = frame.depth_m[rows, columns]
-        valid = valid_depth_mask(depth, max_depth_m)
-        if valid.sum() >= MIN_BLOB_PIXELS:
-            points = pixels_to_world(columns[valid], rows[valid], depth[valid], frame.intrinsics, frame.world_from_camera)
-            aspect, width = _extent_ratio(points)
-    return Blob(int(rows.size), u_mean, v_mean, aspect, width)
+        _extents_3d(regions, frame, max_depth_m, aspect, width)
+    return [
+        Blob(int(n), float(u_i), float(v_i), float(a), float(w))
+        for n, u_i, v_i, a, w in zip(regions.sizes, u, v, aspect, width)
+    ]
 
 
-def _extent_ratio(points_world: NDArray[np.float64]) -> tuple[float, float]:
-    """(height / width, width): z spread over the spread along the principal horizontal axis."""
-    low, high = np.percentile(points_world[:, 2], [5, 95])
-    height = float(high - low)
-    xy = points_world[:, :2] - points_world[:, :2].mean(axis=0)
-    _, _, axes = np.linalg.svd(xy, full_matrices=False)
-    along = xy @ axes[0]
-    low, high = np.percentile(along, [5, 95])
-    width = max(float(high - low), 1e-4)
-    return height / width, width
+def _extents_3d(
+    regions: Regions, frame: Frame, max_depth_m: float, aspect: NDArray[np.float64], width: NDArray[np.float64]
+) -> None:
+    """Overwrite ``aspect`` and ``width`` with 3D ones for blobs with ``MIN_BLOB_PIXELS`` valid depths:
+    height = 5-95 % spread of world z, width = 5-95 % spread along the principal horizontal axis,
+    over at most ``MAX_EXTENT_POINTS`` evenly spaced pixels of valid depth per blob."""
+    assert frame.depth_m is not None
+    depth = frame.depth_m[regions.rows, regions.columns]
+    valid = valid_depth_mask(depth, max_depth_m)
+    group = regions.group[valid]
+    use = np.bincount(group, minlength=regions.count) >= MIN_BLOB_PIXELS
+    chosen = use[group]
+    if not chosen.any():
+        return
+    chosen[chosen] = spaced_subset(group[chosen], regions.count, MAX_EXTENT_POINTS)
+    group = group[chosen]
+    points = pixels_to_world(
+        regions.columns[valid][chosen], regions.rows[valid][chosen], depth[valid][chosen],
+        frame.intrinsics, frame.world_from_camera,
+    )
+    z_low, z_high = group_percentiles(points[:, 2], group, regions.count, (5.0, 95.0))
+    spread = np.maximum(principal_spread(points[:, :2], group, regions.count), 1e-4)
+    aspect[use] = (z_high - z_low)[use] / spread[use]
+    width[use] = spread[use]
 
 
 def blob_score(blob: Blob, query: ColorQuery) -> float:
@@ -198,7 +291,7 @@ def blob_score(blob: Blob, query: ColorQuery) -> float:
     else:
         score = float(blob.pixels)
     if query.shape is not None:
-        squareness = float(np.exp(-abs(np.log(max(blob.aspect, 1e-3)))))  # 1 for aspect 1
+        squareness = math.exp(-abs(math.log(max(blob.aspect, 1e-3))))  # 1 for aspect 1
         score *= 0.5 + 0.5 * (squareness if query.shape == "cube" else 1.0 - squareness)
     return score
 

@@ -14,8 +14,10 @@ Loading and generation follow the model card exactly (remote code, ``trust_remot
 
 On a GPU the weights are bf16 with ``device_map="auto"`` and floating inputs (the image crops)
 are cast to bf16 as the card says; on the CPU (``--device cpu``; very slow for 7B) float32.
-``--model`` is a local directory or a hub id already in the Hugging Face cache (nothing is
-downloaded at serve time when ``HF_HUB_OFFLINE=1``).
+``--model`` is a local directory or a hub id already in the Hugging Face cache. Nothing is
+downloaded unless ``allow_download`` (``--allow-download``): weights load with
+``local_files_only=True``, and a ``--model`` that is neither an existing folder nor a hub id in
+the cache is refused before transformers is asked -- at once, never after the hub's retries.
 
 Molmo's remote code breaks on transformers releases after 4.53, hence the optional extra
 ``molmo`` (``transformers>=4.45,<4.54``); transformers and torch are imported only when the
@@ -30,11 +32,13 @@ Generation is serialised by a lock: one model, one request at a time.
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from homer import wire
 from services.keypoints.backends import BackendOptions, BackendUnavailableError, Frame, FrameAnswer
 from services.keypoints.parsing import molmo_prompt
 
@@ -45,6 +49,28 @@ INSTALL_HINT = (
     "install the optional extra into the server's environment: pip install -e '.[molmo]' "
     "(transformers>=4.45,<4.54, accelerate, einops, torch with CUDA)"
 )
+
+
+def missing_weights(model: str) -> str | None:
+    """Why ``model`` cannot load without a download (``None`` if it may): not an existing folder,
+    and not a hub id with a ``config.json`` in the local Hugging Face cache. Reads only the disk."""
+    if os.path.isdir(model):
+        return None
+    looks_like_path = model.startswith((os.sep, ".", "~")) or model.count("/") > 1
+    if not looks_like_path:
+        try:
+            from huggingface_hub import try_to_load_from_cache
+            from huggingface_hub.constants import HF_HUB_CACHE
+        except ImportError:
+            return f"{model!r} is not a folder, and huggingface_hub is missing to look it up in the cache"
+        try:
+            cached = try_to_load_from_cache(model, "config.json")
+        except ValueError:  # not a valid repo id
+            cached = None
+        if isinstance(cached, str):
+            return None
+        return f"{model!r} is not a folder, and not a hub id in the Hugging Face cache ({HF_HUB_CACHE})"
+    return f"no folder {model!r}"
 
 
 def select_frames(frames: Sequence[Frame], camera: str) -> list[Frame]:
@@ -58,7 +84,7 @@ def select_frames(frames: Sequence[Frame], camera: str) -> list[Frame]:
     if not chosen:
         raise ValueError(
             f"frames: the molmo backend asks camera {camera!r} (server flag --molmo-camera) but the request "
-            f"has {[frame.name for frame in frames]}"
+            f"has {', '.join(wire.preview(frame.name) for frame in frames)}"
         )
     return chosen
 
@@ -68,7 +94,9 @@ class MolmoBackend:
 
     name = "molmo"
 
-    def __init__(self, model: str = DEFAULT_MODEL, device: str = "auto", camera: str = "base") -> None:
+    def __init__(
+        self, model: str = DEFAULT_MODEL, device: str = "auto", camera: str = "base", allow_download: bool = False
+    ) -> None:
         try:
             import torch
             import transformers
@@ -92,17 +120,25 @@ class MolmoBackend:
         load_kwargs: dict[str, Any] = (
             {"torch_dtype": torch.bfloat16, "device_map": "auto"} if device == "cuda" else {"torch_dtype": torch.float32}
         )
+        fix = (
+            f"Pass --model with a local copy of {DEFAULT_MODEL} (huggingface-cli download {DEFAULT_MODEL} "
+            f"--local-dir DIR on a machine with internet) or a hub id already in the Hugging Face cache"
+        )
+        if not allow_download:
+            missing = missing_weights(model)
+            if missing is not None:
+                raise BackendUnavailableError(
+                    f"cannot load MolMo from {model!r}: {missing}; downloads are off (--allow-download "
+                    f"permits them). {fix}"
+                )
         started = time.perf_counter()
+        hub: dict[str, Any] = {"trust_remote_code": True, "local_files_only": not allow_download}
         try:
-            self.processor = AutoProcessor.from_pretrained(model, trust_remote_code=True)
+            self.processor = AutoProcessor.from_pretrained(model, **hub)
             # safetensors only: a folder holding just pytorch_model.bin would be unpickled.
-            self.model = AutoModelForCausalLM.from_pretrained(model, trust_remote_code=True, use_safetensors=True, **load_kwargs)
+            self.model = AutoModelForCausalLM.from_pretrained(model, use_safetensors=True, **hub, **load_kwargs)
         except Exception as exc:  # noqa: BLE001 -- any load failure (files, remote code, CUDA memory) means "unavailable"
-            raise BackendUnavailableError(
-                f"cannot load MolMo from {model!r} ({type(exc).__name__}: {exc}). Pass --model with a local copy "
-                f"of {DEFAULT_MODEL} (huggingface-cli download {DEFAULT_MODEL} --local-dir DIR on a machine with "
-                f"internet) or a hub id already in the Hugging Face cache"
-            ) from None
+            raise BackendUnavailableError(f"cannot load MolMo from {model!r} ({type(exc).__name__}: {exc}). {fix}") from None
         self.model.eval()
         self.load_time_s = time.perf_counter() - started
         self.device = device
@@ -133,4 +169,4 @@ class MolmoBackend:
 
 
 def create(options: BackendOptions) -> MolmoBackend:
-    return MolmoBackend(options.molmo_model, options.device, options.molmo_camera)
+    return MolmoBackend(options.molmo_model, options.device, options.molmo_camera, options.allow_download)
