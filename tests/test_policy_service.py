@@ -1,7 +1,8 @@
 """The policy gRPC server on a free port with tiny checkpoints saved through the project's
 checkpoint code, talked to through real channels: health, reflection, GetInfo, keypose and
 dense decisions equal to the in-process policies, session independence (interleaved and
-8 concurrent clients), the mode bookkeeping, bad requests (and that the server keeps serving),
+8 concurrent clients; batching itself: tests/test_policy_batching.py; size and range limits:
+tests/test_policy_limits.py), the mode bookkeeping, bad requests (and that the server keeps serving),
 the token, the CLI, the remote HybridAgent, and a torch-free client import."""
 
 from __future__ import annotations
@@ -66,6 +67,7 @@ def server(checkpoints):
     running.servicer = servicer  # type: ignore[attr-defined]  # for the session counters
     yield running
     running.stop(grace=None)
+    servicer.close()
 
 
 @pytest.fixture
@@ -205,6 +207,8 @@ def test_interleaved_sessions_equal_each_alone(server) -> None:
 
 
 def test_eight_concurrent_clients_equal_sequential_runs(server) -> None:
+    """Concurrent calls share forward passes (see tests/test_policy_batching.py), so the answers
+    equal the sequential ones up to float rounding of the batched products."""
     observations = [make_obs(30 + i) for i in range(2)]
 
     def episode(seed: int) -> list[np.ndarray]:
@@ -234,7 +238,7 @@ def test_eight_concurrent_clients_equal_sequential_runs(server) -> None:
     assert not errors, errors
     for seed in range(8):
         for got, want in zip(concurrent[seed], sequential[seed]):
-            np.testing.assert_array_equal(got, want)
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-4)
 
 
 # --------------------------------------------------------------------------- modes and sessions
@@ -415,7 +419,7 @@ def test_bad_requests_get_clear_errors_and_the_server_keeps_serving(server, clie
     expect(nan_gripper, invalid, "gripper_opening", "finite")
     huge_gripper = request()  # finite as a double, infinite as the model's float32
     huge_gripper.observation.proprio.gripper_opening = 1e39
-    expect(huge_gripper, invalid, "observation.proprio", "must fit float32")
+    expect(huge_gripper, invalid, "observation.proprio.gripper_opening", "[0, 1]")
     zero_quaternion = request()
     del zero_quaternion.observation.proprio.ee_pose_world.quaternion[:]
     zero_quaternion.observation.proprio.ee_pose_world.quaternion.extend([0.0, 0.0, 0.0, 0.0])

@@ -11,10 +11,12 @@ policy is reproducible; a caller that keeps several independent noise streams ov
 (the policy server: one per session) passes its own ``generator`` (from
 :meth:`DensePolicy.make_generator`) to :meth:`DensePolicy.predict`. A policy reseeded with
 ``s`` and a fresh ``make_generator(s)`` draw the same noise, hence the same chunks.
+:meth:`DensePolicy.predict_batch` samples several chunks at once, each from its own generator.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -24,7 +26,7 @@ from numpy.typing import NDArray
 
 from homer_policy.checkpoint import MODEL_FILE, CheckpointError, load_tensors, read_config
 from homer_policy.config import DenseConfig, config_from_json
-from homer_policy.dense.model import DenseDiffusionModel
+from homer_policy.dense.model import NUM_MODES, DenseDiffusionModel
 from homer_policy.normalize import RangeNormalizer
 
 
@@ -89,14 +91,7 @@ class DensePolicy:
             seed=seed,
         )
 
-    @torch.inference_mode()
-    def predict(
-        self,
-        images: NDArray[np.uint8],
-        proprio: NDArray[np.floating],
-        generator: torch.Generator | None = None,
-    ) -> DensePrediction:
-        """One action chunk; the noise comes from ``generator`` if given, else the policy's own."""
+    def _check_inputs(self, images: NDArray[np.uint8], proprio: NDArray[np.floating]) -> tuple[NDArray[np.uint8], NDArray[np.float32]]:
         images = np.asarray(images)
         cams = len(self.config.cameras)
         if images.dtype != np.uint8 or images.ndim != 4 or images.shape[0] != cams or images.shape[-1] != 3:
@@ -107,14 +102,86 @@ class DensePolicy:
         proprio_np = np.asarray(proprio, dtype=np.float32)
         if proprio_np.shape != (8,) or not np.all(np.isfinite(proprio_np)):
             raise ValueError(f"proprio must be 8 finite values (ee position, quaternion wxyz, gripper), got {proprio_np.shape}")
+        return images, proprio_np
+
+    @torch.inference_mode()
+    def predict(
+        self,
+        images: NDArray[np.uint8],
+        proprio: NDArray[np.floating],
+        generator: torch.Generator | None = None,
+    ) -> DensePrediction:
+        """One action chunk; the noise comes from ``generator`` if given, else the policy's own."""
+        images, proprio_np = self._check_inputs(images, proprio)
         image_t = torch.from_numpy(np.ascontiguousarray(images))[None].to(self.device)
         proprio_t = torch.from_numpy(self.proprio.normalize(proprio_np))[None].to(self.device)
         actions_n, mode_logits = self.model.sample(
             image_t, proprio_t, generator=self.generator if generator is None else generator
         )
-        mode_probs = torch.softmax(mode_logits.float(), dim=-1)[0].cpu().numpy().astype(np.float64)
+        return self._prediction(actions_n[0], mode_logits[0])
+
+    @torch.inference_mode()
+    def predict_batch(
+        self,
+        images: Sequence[NDArray[np.uint8]],
+        proprios: Sequence[NDArray[np.floating]],
+        generators: Sequence[torch.Generator | None],
+    ) -> list[DensePrediction]:
+        """B chunks in one pass of the encoders and of each denoising step; chunk ``i`` is what
+        :meth:`predict` gives ``(images[i], proprios[i], generators[i])`` alone, up to float
+        rounding of the batched products (a batch of one is exactly :meth:`predict`).
+
+        Each element's initial noise, (S, horizon, action_dim) with S = ``inference_samples``,
+        is drawn from its own generator (``None``: the policy's) in the order of the batch and
+        the draws are stacked, so no element's noise depends on the others. DDIM with eta = 0
+        draws nothing after that. Every element's frames must have the same H x W.
+        """
+        if not (len(images) == len(proprios) == len(generators) and len(images) >= 1):
+            raise ValueError(
+                f"predict_batch needs B >= 1 images, proprios and generators, got {len(images)}, {len(proprios)}, {len(generators)}"
+            )
+        if len(images) == 1:
+            return [self.predict(images[0], proprios[0], generators[0])]
+        checked = [self._check_inputs(i, p) for i, p in zip(images, proprios)]
+        sizes = sorted({tuple(i.shape[1:3]) for i, _ in checked})
+        if len(sizes) > 1:
+            raise ValueError(f"predict_batch: frames of different sizes {sizes}; batch equal sizes")
+        cfg = self.config
+        image_t = torch.from_numpy(np.stack([i for i, _ in checked])).to(self.device)
+        proprio_t = torch.from_numpy(np.stack([self.proprio.normalize(p) for _, p in checked])).to(self.device)
+        cond = self.model.condition(image_t, proprio_t, train=False)
+        samples = cfg.inference_samples
+        noise = torch.cat([
+            torch.randn((samples, cfg.horizon, cfg.action_dim), generator=self.generator if g is None else g, device=self.device)
+            for g in generators
+        ])
+        actions_n = self._denoise(noise, cond.repeat_interleave(samples, dim=0))
+        actions_n = actions_n.reshape(len(images), samples, cfg.horizon, cfg.action_dim).mean(dim=1)
+        mode_logits = self.model.mode_head(cond).reshape(-1, cfg.horizon, NUM_MODES)
+        return [self._prediction(a, m) for a, m in zip(actions_n, mode_logits)]
+
+    def _denoise(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """DDIM (eta = 0) from the initial noise ``x``: for ``t`` in ``ddim_timesteps``,
+        ``x0 = clip((x - sqrt(1 - abar_t) eps) / sqrt(abar_t), -1, 1)``,
+        ``x = sqrt(abar_prev) x0 + sqrt(1 - abar_prev) eps`` -- the update of
+        :meth:`DiffusionSchedule.ddim_sample`, which draws its own noise."""
+        schedule = self.model.schedule
+        steps = self.config.num_inference_steps
+        ratio = schedule.num_train_timesteps // steps
+        abar = schedule.alphas_cumprod.to(self.device)
+        for t in schedule.ddim_timesteps(steps):
+            eps = self.model.unet(x, torch.full((x.shape[0],), t, device=self.device, dtype=torch.long), cond)
+            abar_t = abar[t]
+            abar_prev = abar[t - ratio] if t - ratio >= 0 else torch.ones((), device=self.device)
+            x0 = ((x - (1 - abar_t).sqrt() * eps) / abar_t.sqrt()).clamp(-1.0, 1.0)
+            x = abar_prev.sqrt() * x0 + (1 - abar_prev).sqrt() * eps
+        return x
+
+    def _prediction(self, actions_n: torch.Tensor, mode_logits: torch.Tensor) -> DensePrediction:
+        """One chunk from its normalised actions (horizon, 7) and mode logits (horizon, 3)."""
+        mode_probs = torch.softmax(mode_logits.float(), dim=-1).cpu().numpy().astype(np.float64)
         return DensePrediction(
-            actions=self.actions.denormalize(actions_n[0].float().cpu().numpy()),
+            actions=self.actions.denormalize(actions_n.float().cpu().numpy()),
             modes=mode_probs.argmax(axis=-1).astype(np.int64),
             mode_probs=mode_probs,
         )

@@ -15,10 +15,14 @@ for HoMeR-Cond, an optional salient point (3,), and returns a :class:`KeyposePre
 
 An unconditioned model ignores ``salient_point``. ``saliency`` in the result has one value
 per *input* point (0 for points left out by the subset).
+
+:meth:`KeyposePolicy.predict_batch` runs B such requests (clouds reducing to the same number
+of points) in one forward pass; :meth:`KeyposePolicy.predict` is a batch of one.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -79,13 +83,88 @@ class KeyposePolicy:
         normalizer = PointNormalizer.from_json(meta["normalization"]["points"])
         return cls(model, normalizer, preset=str(meta.get("preset", "")), device=device)
 
-    @torch.inference_mode()
+    def points_used(self, n_input: int) -> int:
+        """How many points of an ``n_input``-point cloud the model reads: ``min(n_input, num_points)``."""
+        return min(int(n_input), int(self.config.num_points))
+
     def predict(
         self,
         point_cloud: NDArray[np.floating],
         proprio: NDArray[np.floating],
         salient_point: NDArray[np.floating] | None = None,
     ) -> KeyposePrediction:
+        """One decision: :meth:`predict_batch` of one request."""
+        return self.predict_batch([point_cloud], [proprio], [salient_point])[0]
+
+    @torch.inference_mode()
+    def predict_batch(
+        self,
+        point_clouds: Sequence[NDArray[np.floating]],
+        proprios: Sequence[NDArray[np.floating]],
+        salient_points: Sequence[NDArray[np.floating] | None] | None = None,
+    ) -> list[KeyposePrediction]:
+        """Decisions for B requests in one forward pass; request ``i`` gets what :meth:`predict`
+        gives it alone (up to float rounding of the batched matrix products).
+
+        Each request keeps its own deterministic parts: its cloud's fixed-seed subset, its
+        conditioning channel (the map of its salient point, or zeros without one) and its
+        saliency (soft target of its point, or the softmax of its logits). The clouds must
+        reduce to the same number of points (:meth:`points_used`), so that they stack.
+        """
+        if not (len(point_clouds) == len(proprios) and len(point_clouds) >= 1):
+            raise ValueError(f"predict_batch needs B >= 1 clouds and as many proprios, got {len(point_clouds)} and {len(proprios)}")
+        salients = list(salient_points) if salient_points is not None else [None] * len(point_clouds)
+        if len(salients) != len(point_clouds):
+            raise ValueError(f"salient_points: expected {len(point_clouds)} entries (None for none), got {len(salients)}")
+        prepared = [self._prepare(c, p, s) for c, p, s in zip(point_clouds, proprios, salients)]
+        sizes = sorted({points.shape[0] for points, *_ in prepared})
+        if len(sizes) > 1:
+            raise ValueError(f"predict_batch: the clouds reduce to different numbers of points {sizes}; batch equal sizes")
+        points = torch.from_numpy(np.stack([points for points, *_ in prepared])).to(self.device)
+        proprio_t = torch.from_numpy(np.stack([proprio for _, proprio, *_ in prepared])).to(self.device)
+        given = [i for i, (_, _, salient, *_) in enumerate(prepared) if self.config.conditioned and salient is not None]
+        if given:
+            rows = torch.tensor(given, device=self.device)
+            salient_n = torch.from_numpy(np.stack([prepared[i][2] for i in given])).to(self.device)
+        if self.config.conditioned:
+            cond = torch.zeros(points.shape[:2], device=self.device)
+            if given:
+                cond[rows] = conditioning_map(points[rows, :, :3], salient_n, self.config.cond_sigma_m / self.normalizer.scale_m)
+            points = torch.cat([points, cond[..., None]], dim=-1)
+        output = self.model(points, proprio_t)
+        saliency = torch.softmax(output.saliency_logits.float(), dim=1)
+        if given:
+            saliency[rows] = soft_saliency_target(
+                points[rows, :, :3], salient_n, self.config.salient_radius_m / self.normalizer.scale_m
+            )
+        position_n, _ = topk_position(points[..., :3], output.offsets, saliency, self.config.top_k)
+
+        quaternions = output.quaternion.float().cpu().numpy()
+        mode_probs = torch.softmax(output.mode_logits.float(), dim=-1).cpu().numpy().astype(np.float64)
+        grippers = torch.sigmoid(output.gripper_logit.float()).cpu().numpy()
+        positions = position_n.cpu().numpy()
+        saliency_np = saliency.cpu().numpy()
+        predictions = []
+        for i, (_, _, _, subset, n_input) in enumerate(prepared):
+            saliency_full = np.zeros(n_input, dtype=np.float64)
+            saliency_full[subset] = saliency_np[i]
+            predictions.append(
+                KeyposePrediction(
+                    position=self.normalizer.denormalize(positions[i]),
+                    quaternion=quat_canonical(quat_normalize(quaternions[i])),
+                    gripper=float(grippers[i]),
+                    next_mode=int(mode_probs[i].argmax()),
+                    mode_probs=mode_probs[i],
+                    saliency=saliency_full,
+                )
+            )
+        return predictions
+
+    def _prepare(
+        self, point_cloud: NDArray[np.floating], proprio: NDArray[np.floating], salient_point: NDArray[np.floating] | None
+    ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32] | None, NDArray[np.int64], int]:
+        """One request checked and normalised: (points used (n, 6), proprio (8,), salient point
+        (3,) or None, the subset's indices into the input cloud, the input's point count)."""
         cloud = np.asarray(point_cloud, dtype=np.float32)
         if cloud.ndim != 2 or cloud.shape[1] != 6 or cloud.shape[0] == 0:
             raise ValueError(f"point_cloud must be (N, 6) xyz+rgb with N > 0, got shape {cloud.shape}")
@@ -109,34 +188,5 @@ class KeyposePolicy:
         used[:, :3] = self.normalizer.normalize(used[:, :3])
         proprio_n = proprio_np.copy()
         proprio_n[:3] = self.normalizer.normalize(proprio_n[:3])
-
-        points = torch.from_numpy(used)[None].to(self.device)
-        given = self.config.conditioned and salient_point is not None
-        if self.config.conditioned:
-            if given:
-                salient_n = torch.from_numpy(self.normalizer.normalize(np.asarray(salient_point))[None]).to(self.device)
-                cond = conditioning_map(points[..., :3], salient_n, self.config.cond_sigma_m / self.normalizer.scale_m)
-            else:
-                cond = torch.zeros(points.shape[:2], device=self.device)
-            points = torch.cat([points, cond[..., None]], dim=-1)
-        output = self.model(points, torch.from_numpy(proprio_n)[None].to(self.device))
-        if given:
-            saliency = soft_saliency_target(
-                points[..., :3], salient_n, self.config.salient_radius_m / self.normalizer.scale_m
-            )
-        else:
-            saliency = torch.softmax(output.saliency_logits.float(), dim=1)
-        position_n, _ = topk_position(points[..., :3], output.offsets, saliency, self.config.top_k)
-
-        quaternion = quat_canonical(quat_normalize(output.quaternion[0].float().cpu().numpy()))
-        mode_probs = torch.softmax(output.mode_logits.float(), dim=-1)[0].cpu().numpy().astype(np.float64)
-        saliency_full = np.zeros(n_input, dtype=np.float64)
-        saliency_full[subset] = saliency[0].cpu().numpy()
-        return KeyposePrediction(
-            position=self.normalizer.denormalize(position_n[0].cpu().numpy()),
-            quaternion=quaternion,
-            gripper=float(torch.sigmoid(output.gripper_logit.float())[0]),
-            next_mode=int(mode_probs.argmax()),
-            mode_probs=mode_probs,
-            saliency=saliency_full,
-        )
+        salient_n = self.normalizer.normalize(np.asarray(salient_point)) if salient_point is not None else None
+        return used, proprio_n, salient_n, subset, n_input

@@ -8,7 +8,8 @@ kind is refused with the flag it belongs to), then prints
 ``serving homer.v1.PolicyService on HOST:PORT`` once it answers health checks (``--port 0``
 picks a free port; read it from that line) and stops cleanly on SIGINT/SIGTERM. Without a
 dense checkpoint the server answers keypose decisions only (dense ones get
-FAILED_PRECONDITION).
+FAILED_PRECONDITION). Concurrent ``Act`` calls of one kind are batched into one forward pass
+(``--max-batch``, ``--batch-wait-ms``; see :mod:`services.policy.batching`).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    from services.policy.batching import DEFAULT_BATCH_WAIT_MS, DEFAULT_MAX_BATCH
     from services.policy.sessions import DEFAULT_MAX_SESSIONS
     from services.server import add_server_arguments
 
@@ -57,6 +59,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         type=int,
         default=DEFAULT_MAX_SESSIONS,
         help="sessions kept; the least recently used one is dropped beyond this (default: %(default)d)",
+    )
+    batching = serve.add_argument_group("batching (concurrent Act calls of one kind share a forward pass)")
+    batching.add_argument(
+        "--max-batch",
+        type=int,
+        default=DEFAULT_MAX_BATCH,
+        help="most requests in one forward pass; 1 = one at a time; more than --max-workers cannot fill "
+        "(default: %(default)d)",
+    )
+    batching.add_argument(
+        "--batch-wait-ms",
+        type=float,
+        default=DEFAULT_BATCH_WAIT_MS,
+        help="longest a request waits for others to join its batch, in [0, 1000] ms (default: %(default)g)",
     )
     serve.set_defaults(func=run_serve)
 
@@ -106,18 +122,32 @@ def run_serve(args: argparse.Namespace) -> int:
     if args.threads < 0:
         print(f"homer policy serve: --threads must be >= 0, got {args.threads}", file=sys.stderr)
         return 2
+    if args.max_batch < 1:
+        print(f"homer policy serve: --max-batch must be >= 1, got {args.max_batch}", file=sys.stderr)
+        return 2
+    if not 0.0 <= args.batch_wait_ms <= 1000.0:
+        print(f"homer policy serve: --batch-wait-ms must be in [0, 1000], got {args.batch_wait_ms:g}", file=sys.stderr)
+        return 2
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
         keypose_dir, dense_dir = checkpoint_paths(args)
         keypose = load_checked(keypose_dir, "keypose", "--keypose", device)
         dense = load_checked(dense_dir, "dense", "--dense", device) if dense_dir is not None else None
-        servicer = PolicyServicer(keypose, dense, str(keypose_dir), str(dense_dir or ""), args.max_sessions)
+        servicer = PolicyServicer(
+            keypose, dense, str(keypose_dir), str(dense_dir or ""), args.max_sessions,
+            max_batch=args.max_batch, batch_wait_s=args.batch_wait_ms / 1e3,
+        )
         running = build_server([add_to_server(servicer)], [SERVICE_NAME], **server_kwargs_from_args(args))
     except (ValueError, OSError, RuntimeError) as exc:  # RuntimeError: torch refusing the weights
         print(f"homer policy serve: {exc}", file=sys.stderr)
         return 2
     cond = "HoMeR-Cond" if keypose.config.conditioned else "HoMeR"
     dense_text = f"dense {dense_dir} (cameras {', '.join(dense.config.cameras)})" if dense is not None else "no dense policy"
-    print(f"policies on {device}: keypose {keypose_dir} ({cond}, {keypose.config.num_points} points); {dense_text}", flush=True)
+    batching = f"batches of up to {args.max_batch}, {args.batch_wait_ms:g} ms wait" if args.max_batch > 1 else "one at a time"
+    print(
+        f"policies on {device}: keypose {keypose_dir} ({cond}, {keypose.config.num_points} points); {dense_text}; "
+        f"{batching}; {torch.get_num_threads()} torch threads",
+        flush=True,
+    )
     return serve_until_signalled(running)

@@ -10,6 +10,11 @@ Retries: a session remembers its last answered ``ActRequest.sequence`` and reply
 answers a repeat of that sequence from it without running the policy, so a client that retries
 after a lost reply cannot draw the session's noise, or switch its mode, twice.
 
+Memory: a session holds its prompt (at most ``wire.MAX_PROMPT_CHARS`` characters), its
+generator and its last reply (one chunk), so ``max_sessions`` of them hold a few MB at most;
+the store holds the only lasting reference to a session, so one that is pushed out is freed
+once a call still running on it returns.
+
 ``Reset`` of an existing id replaces the session with a fresh one (mode ``keypose``, counters
 zero, noise restarted from the new seed). A call already running on the old one finishes on
 the old object and does not touch the new one.
@@ -26,8 +31,10 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from homer import wire
+
 DEFAULT_MAX_SESSIONS = 64
-MAX_SESSION_ID_CHARS = 128
+MAX_SESSION_ID_CHARS = wire.MAX_NAME_CHARS
 
 
 class UnknownSessionError(KeyError):
@@ -66,11 +73,13 @@ class SessionStore:
         self._lock = threading.Lock()
 
     def reset(self, session_id: str, prompt: str, seed: int) -> Session:
-        """Start (or restart) a session; ``""`` picks a new random id."""
-        if len(session_id) > MAX_SESSION_ID_CHARS:
-            raise ValueError(f"session_id: at most {MAX_SESSION_ID_CHARS} characters, got {len(session_id)}")
+        """Start (or restart) a session; ``""`` picks a new random id. The id and the prompt are
+        checked first: at most ``MAX_SESSION_ID_CHARS`` printable characters without surrounding
+        spaces, and at most ``wire.MAX_PROMPT_CHARS``."""
+        wire.check_text(session_id, "session_id", MAX_SESSION_ID_CHARS)
+        wire.check_text(prompt, "prompt", wire.MAX_PROMPT_CHARS)
         if session_id != session_id.strip() or any(not c.isprintable() for c in session_id):
-            raise ValueError(f"session_id: printable characters without surrounding spaces, got {session_id!r}")
+            raise ValueError(f"session_id: printable characters without surrounding spaces, got {wire.preview(session_id)}")
         session = Session(
             session_id=session_id or uuid.uuid4().hex,
             prompt=prompt,
@@ -90,7 +99,7 @@ class SessionStore:
             session = self._sessions.get(session_id)
             if session is None:
                 raise UnknownSessionError(
-                    f"unknown session {session_id!r}: never created, or pushed out (the server keeps the "
+                    f"unknown session {wire.preview(session_id)}: never created, or pushed out (the server keeps the "
                     f"{self.max_sessions} most recently used sessions); call Reset to start one"
                 )
             self._sessions.move_to_end(session_id)

@@ -1,0 +1,153 @@
+"""Micro-batching of concurrent inference requests of one kind (keypose or dense).
+
+Handler threads :meth:`Batcher.submit` one request each and block; one worker thread per
+:class:`Batcher` takes the oldest waiting request, then collects more until ``max_batch`` are
+waiting or ``wait_s`` has passed since that oldest one arrived (requests that queued during the
+previous batch's forward pass wait no longer), and runs them:
+
+- requests are grouped by their ``key`` (what must agree to stack them: a cloud's number of
+  used points, a frame size), in order of arrival; each group is one ``run_batch(items)`` call,
+  which returns one result per item, in order;
+- a request's latency is therefore at most ``wait_s`` + its group's forward time more than
+  alone, and a group of ``B`` costs one forward pass instead of ``B``.
+
+``max_batch = 1`` runs the requests one at a time, in arrival order, without waiting.
+:meth:`Batcher.batch_sizes` counts the groups run by size.
+
+An exception of ``run_batch`` fails every request of its group: a group of one re-raises it,
+a larger group raises a ``RuntimeError`` naming it in each request (the inputs were checked
+before submission, so it is a fault of the server, and one request's error text is not sent
+to the others).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable, Hashable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+DEFAULT_MAX_BATCH = 8
+DEFAULT_BATCH_WAIT_MS = 3.0
+_LOGGER = logging.getLogger(__name__)
+
+
+@dataclass
+class BatchResult:
+    """What :meth:`Batcher.submit` returns: the item's result and how its group ran."""
+
+    value: Any
+    batch_size: int  # requests in the group it ran with (1 = alone)
+    compute_s: float  # the group's run_batch time
+
+
+@dataclass
+class _Pending:
+    item: Any
+    key: Hashable
+    arrived: float
+    done: threading.Event = field(default_factory=threading.Event)
+    result: BatchResult | None = None
+    error: BaseException | None = None
+
+
+class Batcher:
+    """Runs submitted items in batches on a worker thread (see the module docstring)."""
+
+    def __init__(
+        self,
+        name: str,
+        run_batch: Callable[[Sequence[Any]], Sequence[Any]],
+        max_batch: int = DEFAULT_MAX_BATCH,
+        wait_s: float = DEFAULT_BATCH_WAIT_MS / 1e3,
+    ) -> None:
+        if max_batch < 1:
+            raise ValueError(f"max_batch must be >= 1, got {max_batch}")
+        if not wait_s >= 0:
+            raise ValueError(f"wait_s must be >= 0, got {wait_s}")
+        self.name = name
+        self.max_batch = int(max_batch)
+        self.wait_s = float(wait_s)
+        self._run_batch = run_batch
+        self._queue: deque[_Pending] = deque()
+        self._ready = threading.Condition()
+        self._closed = False
+        self._sizes: Counter[int] = Counter()
+        self._worker = threading.Thread(target=self._work, name=f"homer-batch-{name}", daemon=True)
+        self._worker.start()
+
+    def submit(self, item: Any, key: Hashable = None) -> BatchResult:
+        """Run ``item`` in the next batch of its ``key``; blocks until its result is ready."""
+        pending = _Pending(item, key, time.monotonic())
+        with self._ready:
+            if self._closed:
+                raise RuntimeError(f"the {self.name} batcher is closed")
+            self._queue.append(pending)
+            self._ready.notify()
+        pending.done.wait()
+        if pending.error is not None:
+            raise pending.error
+        assert pending.result is not None
+        return pending.result
+
+    def batch_sizes(self) -> dict[int, int]:
+        """``{group size: groups run}`` so far."""
+        with self._ready:
+            return dict(self._sizes)
+
+    def close(self) -> None:
+        """Stop the worker once the queue is empty; later submissions raise."""
+        with self._ready:
+            self._closed = True
+            self._ready.notify_all()
+        self._worker.join(timeout=10)
+
+    # -- the worker ------------------------------------------------------------------------------
+    def _next_window(self) -> list[_Pending] | None:
+        with self._ready:
+            while not self._queue and not self._closed:
+                self._ready.wait()
+            if not self._queue:
+                return None
+            deadline = self._queue[0].arrived + self.wait_s
+            while len(self._queue) < self.max_batch and not self._closed:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    break
+                self._ready.wait(remaining)
+            return [self._queue.popleft() for _ in range(min(self.max_batch, len(self._queue)))]
+
+    def _work(self) -> None:
+        while (window := self._next_window()) is not None:
+            groups: dict[Hashable, list[_Pending]] = {}
+            for pending in window:
+                groups.setdefault(pending.key, []).append(pending)
+            for group in groups.values():
+                self._run_group(group)
+
+    def _run_group(self, group: list[_Pending]) -> None:
+        started = time.perf_counter()
+        try:
+            values = list(self._run_batch([pending.item for pending in group]))
+            if len(values) != len(group):
+                raise RuntimeError(f"{self.name}: run_batch returned {len(values)} results for {len(group)} items")
+        except BaseException as exc:  # every waiter must wake up, whatever went wrong
+            if len(group) > 1:
+                _LOGGER.exception("%s inference failed on a batch of %d", self.name, len(group))
+            for pending in group:
+                pending.error = exc if len(group) == 1 else RuntimeError(
+                    f"{self.name} inference failed on a batch of {len(group)}: {type(exc).__name__}"
+                )
+                pending.done.set()
+            with self._ready:
+                self._sizes[len(group)] += 1
+            return
+        compute_s = time.perf_counter() - started
+        with self._ready:
+            self._sizes[len(group)] += 1
+        for pending, value in zip(group, values):
+            pending.result = BatchResult(value, len(group), compute_s)
+            pending.done.set()
