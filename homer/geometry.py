@@ -19,6 +19,17 @@ from numpy.typing import ArrayLike, NDArray
 FloatArray = NDArray[np.float64]
 
 
+def quat_norm(q: ArrayLike) -> float:
+    """``|q|`` without overflow or underflow: ``s |q / s|`` with ``s = max |q_i|`` (0 for q = 0).
+
+    A plain ``sqrt(sum q_i^2)`` is infinite for (1e200, 1e200, 0, 0), and ``q / inf`` is the zero
+    quaternion; scaled first, the same direction normalises to (0.707, 0.707, 0, 0).
+    """
+    q = np.asarray(q, dtype=np.float64)
+    scale = float(np.max(np.abs(q))) if q.size else 0.0
+    return scale * float(np.linalg.norm(q / scale)) if scale > 0 else 0.0
+
+
 def quat_normalize(q: ArrayLike) -> FloatArray:
     """Unit quaternion with the same direction; raises ``ValueError`` if ``q`` is zero or not finite."""
     q = np.asarray(q, dtype=np.float64)
@@ -26,7 +37,7 @@ def quat_normalize(q: ArrayLike) -> FloatArray:
         raise ValueError(f"a quaternion has 4 values (w, x, y, z), got shape {q.shape}")
     if not np.all(np.isfinite(q)):
         raise ValueError("quaternion has non-finite values")
-    norm = float(np.linalg.norm(q))
+    norm = quat_norm(q)
     if norm < 1e-9:
         raise ValueError("quaternion has zero norm and cannot be normalised")
     return q / norm

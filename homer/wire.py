@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from homer.geometry import quat_norm
 from homer.v1 import common_pb2
 
 # Plain numeric dtypes that may travel in a Tensor, by numpy name.
@@ -226,8 +227,7 @@ def _finite_vector(values: ArrayLike, length: int, field: str) -> NDArray[np.flo
 def _normalized_quaternion(values: ArrayLike, field: str) -> NDArray[np.float64]:
     """``q / |q|`` for a (w, x, y, z) quaternion; refuses zero, tiny and overflowing norms."""
     q = _finite_vector(values, 4, field)
-    scale = float(np.max(np.abs(q)))  # scale first so that huge values do not overflow the norm
-    norm = scale * float(np.linalg.norm(q / scale)) if scale > 0 else 0.0
+    norm = quat_norm(q)  # scaled first, so that huge values do not overflow
     if not math.isfinite(norm) or norm < _MIN_QUATERNION_NORM:
         raise ValueError(
             f"{field}: a (w, x, y, z) quaternion needs a norm >= {_MIN_QUATERNION_NORM:g} to be "

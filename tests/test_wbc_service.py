@@ -201,9 +201,10 @@ def _bad_requests(controller: WholeBodyController) -> list[tuple[str, wbc_pb2.So
         return request
 
     q = list(controller.retract_q)
-    q_nan, q_inf = list(q), list(q)
+    q_nan, q_inf, q_far = list(q), list(q), list(q)
     q_nan[4] = math.nan
     q_inf[0] = math.inf
+    q_far[4] = 100.0  # joint_2, limited to +-2.25 rad
     no_target = _valid_request(controller)
     no_target.ClearField("target")
     return [
@@ -219,6 +220,8 @@ def _bad_requests(controller: WholeBodyController) -> list[tuple[str, wbc_pb2.So
         ("3-value quaternion", edited(quaternion=[0, 0, 1]), ["target.quaternion: expected 4 values, got 3"]),
         ("2-value position", edited(position=[0.5, 0.5]), ["target.position: expected 3 values, got 2"]),
         ("unknown mode", edited(mode="base_only"), ["mode: expected one of", "arm_only", "got 'base_only'"]),
+        ("100 KB mode", edited(mode="m" * 100_000), ["mode: expected one of", "(100000 characters)"]),
+        ("joint far outside its limits", edited(q=q_far), ["q[4] (joint_2) = 100 is outside its limits [-2.25, 2.25]"]),
         ("far target", edited(position=[100.0, 0.0, 0.5]), ["target:", "m from the base", "limit is 3 m"]),
     ]
 
@@ -232,6 +235,43 @@ def test_bad_inputs_are_invalid_argument_and_the_server_keeps_serving(stub, cont
         for word in words:
             assert word in info.value.details(), f"{name}: {word!r} not in {info.value.details()!r}"
         assert len(stub.Solve(good, timeout=10).q_command) == 10, f"server stopped serving after {name}"
+
+
+def test_error_messages_quote_only_a_prefix_of_a_long_string(stub, controller) -> None:
+    request = _valid_request(controller, mode="x" * 100_000)
+    with pytest.raises(grpc.RpcError) as info:
+        stub.Solve(request, timeout=10)
+    assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert len(info.value.details()) < 300
+
+
+def test_a_huge_but_valid_quaternion_is_normalised_without_overflow(stub, controller) -> None:
+    """(1e200, 1e200, 0, 0) is the rotation (0.707, 0.707, 0, 0), not a zero quaternion."""
+    huge = _valid_request(controller)
+    huge.target.quaternion[:] = [1e200, 1e200, 0.0, 0.0]
+    unit = _valid_request(controller)
+    unit.target.quaternion[:] = [math.sqrt(0.5), math.sqrt(0.5), 0.0, 0.0]
+    a, b = stub.Solve(huge, timeout=10), stub.Solve(unit, timeout=10)
+    assert list(a.q_command) == list(b.q_command)
+    assert a.orientation_error_rad == b.orientation_error_rad > 0.1  # a real orientation error to reduce
+
+
+def test_a_joint_just_beyond_its_limit_gets_a_command_inside_the_limits(stub, controller) -> None:
+    """Within one control step of its range a joint is brought back inside, as GetInfo's limits promise."""
+    info = stub.GetInfo(wbc_pb2.GetInfoRequest(), timeout=10)
+    lower, upper = np.asarray(info.lower), np.asarray(info.upper)
+    step = np.asarray(info.velocity_limit) * info.dt
+    for joint in np.flatnonzero(np.isfinite(upper)):
+        for beyond in (upper[joint] + 0.999 * step[joint], lower[joint] - 0.999 * step[joint]):
+            request = _valid_request(controller)
+            request.q[joint] = beyond
+            q_command = np.asarray(stub.Solve(request, timeout=10).q_command)
+            assert np.all(q_command >= lower) and np.all(q_command <= upper), (info.joint_names[joint], beyond)
+        request.q[joint] = upper[joint] + 1.001 * step[joint]
+        with pytest.raises(grpc.RpcError) as refused:
+            stub.Solve(request, timeout=10)
+        assert refused.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        assert f"({info.joint_names[joint]})" in refused.value.details()
 
 
 def test_far_target_limit_follows_the_base(stub, controller) -> None:

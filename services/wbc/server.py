@@ -12,7 +12,11 @@ one small controller per thread. One more controller, built at start-up, answers
 server reports SERVING.
 
 Validation at the service edge (``ValueError`` -> ``INVALID_ARGUMENT``, see
-``services.server.translate_errors``): ``q`` has one finite value per joint, the target pose
+``services.server.translate_errors``): ``q`` has one finite value per joint, each within its
+position limits or at most one control step beyond them (``velocity_limit * dt``: the
+controller moves a joint back toward its range no faster than that, so such a ``q`` still gets
+a ``q_command`` inside the limits ``GetInfo`` reports, as the contract promises; a joint
+farther out is a caller's bug, such as degrees or unwrapped angles), the target pose
 passes ``homer.wire.pose_from_proto``, the mode is known, and the target lies within
 ``max_target_distance_m`` of the base origin ``(q[0], q[1], 0)`` (world frame) -- a farther
 target is a caller's bug (wrong frame or units), not a reachable goal.
@@ -69,6 +73,10 @@ class WholeBodyControllerServicer(wbc_pb2_grpc.WholeBodyControllerServicer):
         self.max_target_distance_m = float(max_target_distance_m)
         self.reference = make_controller()  # for GetInfo; never solves
         self.joint_names: tuple[str, ...] = tuple(self.reference.joint_names)
+        # q may lie this far beyond a limit and still be brought inside by one command.
+        step = np.asarray(self.reference.velocity_limit, np.float64) * float(self.reference.dt)
+        self._q_low = np.asarray(self.reference.lower, np.float64) - step
+        self._q_high = np.asarray(self.reference.upper, np.float64) + step
 
     def _controller(self) -> WholeBodyController:
         controller = getattr(self._local, "controller", None)
@@ -87,6 +95,16 @@ class WholeBodyControllerServicer(wbc_pb2_grpc.WholeBodyControllerServicer):
         if bad.size:
             i = int(bad[0])
             raise ValueError(f"q[{i}] ({self.joint_names[i]}) must be finite, got {q[i]}")
+        outside = np.flatnonzero((q < self._q_low) | (q > self._q_high))
+        if outside.size:
+            i = int(outside[0])
+            reference = self.reference
+            raise ValueError(
+                f"q[{i}] ({self.joint_names[i]}) = {q[i]:.6g} is outside its limits "
+                f"[{reference.lower[i]:.4g}, {reference.upper[i]:.4g}] by more than one control step "
+                f"({reference.velocity_limit[i] * reference.dt:.3g} at {reference.velocity_limit[i]:.3g}/s over "
+                f"{reference.dt:g} s; {outside.size} joint(s) outside)"
+            )
         return q
 
     @translate_errors
@@ -96,9 +114,7 @@ class WholeBodyControllerServicer(wbc_pb2_grpc.WholeBodyControllerServicer):
             raise ValueError("target: missing (the desired end-effector pose in the world frame)")
         # Checked here, normalised by the controller itself: the same arithmetic as in-process.
         position, quaternion = wire.pose_from_proto(request.target, "target", normalize=False)
-        mode = request.mode or "whole_body"
-        if mode not in MODES:
-            raise ValueError(f"mode: expected one of {list(MODES)} (or '' for whole_body), got {request.mode!r}")
+        mode = wire.check_choice(request.mode or "whole_body", MODES, "mode")  # '' means whole_body
         base_origin = np.array([q[0], q[1], 0.0])
         distance_m = float(np.linalg.norm(position - base_origin))
         if distance_m > self.max_target_distance_m:
