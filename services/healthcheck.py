@@ -1,23 +1,43 @@
 """Container health check: ``python -m services.healthcheck HOST:PORT [SERVICE] [--tls-ca PEM]``.
 
 Exits 0 when the server's standard ``grpc.health.v1`` service answers SERVING within the
-timeout, 1 otherwise. A server started with ``--tls-cert``/``--tls-key`` is checked over TLS
-with ``--tls-ca`` (the root certificate that signed it; the certificate must name the host of
-``HOST:PORT``). Health checks need no token. Used by ``docker-compose.yml``; imports only grpcio.
+timeout, 1 otherwise, printing ``SERVING`` or ``NOT SERVING: <why>``. A server started with
+``--tls-cert``/``--tls-key`` is checked over TLS with ``--tls-ca`` (the root certificate that
+signed it; the certificate must name the host of ``HOST:PORT``). When a plaintext check fails,
+a TLS handshake tells a TLS server (then the message says to pass ``--tls-ca``) from one that
+is down. Health checks need no token. Used by ``docker-compose.yml``; imports only grpcio and
+the standard library.
 """
 
 from __future__ import annotations
 
 import argparse
 import pathlib
+import socket
+import ssl
 import sys
 
 import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 
-def check(address: str, service: str = "", timeout_s: float = 3.0, tls_ca_path: str | None = None) -> bool:
-    """Whether ``service`` ("" = the whole server) at ``address`` reports SERVING."""
+def speaks_tls(address: str, timeout_s: float = 2.0) -> bool:
+    """Whether a TLS handshake with ``address`` (``host:port``) succeeds, certificate unchecked."""
+    host, _, port = address.rpartition(":")
+    context = ssl.create_default_context()
+    context.check_hostname = False
+    context.verify_mode = ssl.CERT_NONE
+    context.set_alpn_protocols(["h2"])
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s) as raw:
+            with context.wrap_socket(raw, server_hostname=host.strip("[]") or None):
+                return True
+    except (OSError, ValueError):
+        return False
+
+
+def diagnose(address: str, service: str = "", timeout_s: float = 3.0, tls_ca_path: str | None = None) -> str:
+    """``""`` when ``service`` ("" = the whole server) at ``address`` reports SERVING, else why not."""
     if tls_ca_path is None:
         channel = grpc.insecure_channel(address)
     else:
@@ -28,9 +48,18 @@ def check(address: str, service: str = "", timeout_s: float = 3.0, tls_ca_path: 
             reply = health_pb2_grpc.HealthStub(channel).Check(
                 health_pb2.HealthCheckRequest(service=service), timeout=timeout_s
             )
-        except grpc.RpcError:
-            return False
-    return reply.status == health_pb2.HealthCheckResponse.SERVING
+        except grpc.RpcError as exc:
+            if tls_ca_path is None and exc.code() == grpc.StatusCode.UNAVAILABLE and speaks_tls(address, timeout_s):
+                return f"{address} speaks TLS: pass --tls-ca ROOT.pem (the certificate that signed the server's)"
+            return f"{exc.code().name}: {exc.details()}"
+    if reply.status != health_pb2.HealthCheckResponse.SERVING:
+        return f"the server reports {health_pb2.HealthCheckResponse.ServingStatus.Name(reply.status)}"
+    return ""
+
+
+def check(address: str, service: str = "", timeout_s: float = 3.0, tls_ca_path: str | None = None) -> bool:
+    """Whether ``service`` ("" = the whole server) at ``address`` reports SERVING."""
+    return diagnose(address, service, timeout_s, tls_ca_path) == ""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -40,9 +69,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--timeout-s", type=float, default=3.0, help="deadline of the check in seconds")
     parser.add_argument("--tls-ca", default=None, help="PEM root certificate: check a TLS server over TLS")
     args = parser.parse_args(argv)
-    healthy = check(args.address, args.service, args.timeout_s, args.tls_ca)
-    print("SERVING" if healthy else "NOT SERVING")
-    return 0 if healthy else 1
+    problem = diagnose(args.address, args.service, args.timeout_s, args.tls_ca)
+    print(f"NOT SERVING: {problem}" if problem else "SERVING")
+    return 1 if problem else 0
 
 
 if __name__ == "__main__":

@@ -31,7 +31,6 @@ import functools
 import hmac
 import logging
 import os
-import pathlib
 import signal
 import threading
 from collections.abc import Callable, Sequence
@@ -44,6 +43,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from homer.channel import DEFAULT_MAX_MESSAGE_BYTES, TOKEN_ENV, token_or_env
+from services.tls import server_credentials
 
 _LOGGER = logging.getLogger(__name__)
 
@@ -279,10 +279,7 @@ def build_server(
     bind = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
     try:
         if tls_cert_path is not None and tls_key_path is not None:
-            credentials = grpc.ssl_server_credentials(
-                [(pathlib.Path(tls_key_path).read_bytes(), pathlib.Path(tls_cert_path).read_bytes())]
-            )
-            bound_port = server.add_secure_port(bind, credentials)
+            bound_port = server.add_secure_port(bind, server_credentials(tls_cert_path, tls_key_path))
         else:
             bound_port = server.add_insecure_port(bind)
     except RuntimeError as exc:

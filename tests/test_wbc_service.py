@@ -395,7 +395,7 @@ def _self_signed_certificate(directory: pathlib.Path) -> tuple[pathlib.Path, pat
     return cert_path, key_path
 
 
-def test_tls(servicer, controller, tmp_path: pathlib.Path) -> None:
+def test_tls(servicer, controller, tmp_path: pathlib.Path, capsys) -> None:
     cert_path, key_path = _self_signed_certificate(tmp_path)
     running = _serve(servicer, token=TOKEN, tls_cert_path=cert_path, tls_key_path=key_path)
     try:
@@ -410,11 +410,34 @@ def test_tls(servicer, controller, tmp_path: pathlib.Path) -> None:
             assert info.value.code() == grpc.StatusCode.UNAVAILABLE
         # the container health check: over TLS with the root certificate, never in plaintext
         assert healthcheck.main([running.address, "--tls-ca", str(cert_path), "--timeout-s", "10"]) == 0
+        capsys.readouterr()
         assert healthcheck.main([running.address, "--timeout-s", "2"]) == 1
+        assert "speaks TLS: pass --tls-ca" in capsys.readouterr().out
     finally:
         running.stop(grace=None)
     with pytest.raises(ValueError, match="needs both"):
         _serve(servicer, tls_cert_path=cert_path)
+
+
+def test_tls_files_that_are_swapped_missing_or_mismatched_are_named(servicer, tmp_path: pathlib.Path) -> None:
+    cert_path, key_path = _self_signed_certificate(tmp_path)
+    (tmp_path / "other").mkdir()
+    _, other_key = _self_signed_certificate(tmp_path / "other")
+    cases = [
+        ((key_path, cert_path), "the two are swapped"),
+        ((tmp_path / "absent.pem", key_path), "no such file"),
+        ((key_path, key_path), "no PEM certificate"),
+        ((cert_path, cert_path), "no PEM private key"),
+        ((cert_path, other_key), "is not the private key of --tls-cert"),
+    ]
+    for (cert, key), words in cases:
+        with pytest.raises(ValueError, match=words):
+            _serve(servicer, tls_cert_path=cert, tls_key_path=key)
+
+
+def test_the_health_check_says_why_a_server_is_not_serving(free_port, capsys) -> None:
+    assert healthcheck.main([f"127.0.0.1:{free_port}", "--timeout-s", "1"]) == 1
+    assert capsys.readouterr().out.startswith("NOT SERVING: UNAVAILABLE")
 
 
 # --------------------------------------------------------------------------- the client
