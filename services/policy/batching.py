@@ -121,12 +121,21 @@ class Batcher:
             return [self._queue.popleft() for _ in range(min(self.max_batch, len(self._queue)))]
 
     def _work(self) -> None:
-        while (window := self._next_window()) is not None:
-            groups: dict[Hashable, list[_Pending]] = {}
-            for pending in window:
-                groups.setdefault(pending.key, []).append(pending)
-            for group in groups.values():
-                self._run_group(group)
+        while self._run_next_window():
+            pass
+
+    def _run_next_window(self) -> bool:
+        """Run the next window's groups; False once closed. (Its requests are not referenced
+        after it returns, so an idle worker holds no request's inputs.)"""
+        window = self._next_window()
+        if window is None:
+            return False
+        groups: dict[Hashable, list[_Pending]] = {}
+        for pending in window:
+            groups.setdefault(pending.key, []).append(pending)
+        for group in groups.values():
+            self._run_group(group)
+        return True
 
     def _run_group(self, group: list[_Pending]) -> None:
         started = time.perf_counter()
