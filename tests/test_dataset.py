@@ -557,3 +557,16 @@ def test_info_prints_counts(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
     assert "episodes        2" in text and "12 total, 6.0 mean" in text and "cube: 1, drawer: 1" in text
     assert run_cli(["info", str(tmp_path / "nothing")]) == 2
     assert "no dataset" in capsys.readouterr().err
+
+
+def test_info_reports_a_seed_recorded_twice(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "data"
+    write_random_dataset(path)  # cube seed 0, drawer seed 1
+    rng = np.random.default_rng(1)
+    with make_writer(path).episode(task="cube", seed=0) as ep:  # cube seed 0 again, as an appending rerun did
+        for t in range(3):
+            ep.add_step(*random_step(rng, t, mode=MODES[0], segment=0, fx=50.0))
+    assert run_cli(["info", str(path), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["repeated_seeds"] == {"cube": [0]}
+    assert run_cli(["info", str(path)]) == 0
+    assert "WARNING         cube: seeds recorded more than once: 0" in capsys.readouterr().out

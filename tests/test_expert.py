@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -250,6 +251,37 @@ def test_collect_discards_failed_attempts(tmp_path: Path, capsys: pytest.Capture
     assert "cube: 1/2 attempts succeeded (failure share 0.500)" in printed and "failed seed 0" in printed
     dataset = open_dataset(out)
     assert [ep.seed for ep in dataset] == [1]
+
+
+def test_collect_interrupted_then_run_again_records_each_seed_once(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    real = expert_module.run_expert_episode
+
+    def interrupted_at_seed_2(env, seed, rng, **kwargs):  # type: ignore[no-untyped-def]
+        if seed == 2:
+            raise KeyboardInterrupt  # Ctrl-C during the third episode
+        return real(env, seed, rng, **kwargs)
+
+    out = tmp_path / "cube"
+    argv = ["collect", "--task", "cube", "--episodes", "3", "--out", str(out), "--image-size", "48", "--num-points", "256"]
+    monkeypatch.setattr(expert_module, "run_expert_episode", interrupted_at_seed_2)
+    with pytest.raises(KeyboardInterrupt):
+        homer_main(argv)
+    assert [ep.seed for ep in open_dataset(out)] == [0, 1]  # the finished episodes are whole
+    monkeypatch.setattr(expert_module, "run_expert_episode", real)
+    capsys.readouterr()
+    assert homer_main(argv) == 0
+    assert "2 seeds already in the dataset, not recorded again: 0..1" in capsys.readouterr().out
+    assert sorted(ep.seed for ep in open_dataset(out)) == [0, 1, 2]
+    assert homer_main(argv) == 0  # finished: nothing more to record
+    assert sorted(ep.seed for ep in open_dataset(out)) == [0, 1, 2]
+    # another variant of the task in the same dataset is its own set of seeds
+    assert homer_main(["collect", "--task", "cube_size", "--episodes", "1", *argv[5:]]) == 0
+    assert sorted((ep.task, ep.seed) for ep in open_dataset(out))[-1] == ("cube_size", 0)
+    capsys.readouterr()
+    assert homer_main(["info", str(out), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["repeated_seeds"] == {}
 
 
 def test_collect_refuses_evaluation_seeds_and_bad_options(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

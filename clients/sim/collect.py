@@ -10,6 +10,12 @@ are discarded and counted. Attempts stop once ``--episodes`` successes are store
 
 Seeds: collection uses seeds from ``--seed-start`` (default 0) upward; evaluation uses the
 held-out seeds from ``EVALUATION_SEED_START`` (100000) upward, and collection refuses to reach them.
+
+Resuming: collecting into an existing dataset walks the same seeds, and a seed the dataset
+already holds for this task and these task options is not recorded again; it counts towards
+``--episodes``. So the same command run again after an interruption finishes the set (a kill
+during episode 3 of 6, then a rerun: seeds 0..5, each once), and a finished command run again
+records nothing. ``homer info`` reports any seed a dataset holds twice.
 """
 
 from __future__ import annotations
@@ -40,6 +46,20 @@ def parse_variant(items: list[str]) -> dict[str, Any]:
         except json.JSONDecodeError:
             options[key] = value
     return options
+
+
+def recorded_seeds(path: str, task: str, options: dict[str, Any]) -> set[int]:
+    """Seeds of the episodes of ``task`` with ``options`` already in the dataset at ``path`` (none if new)."""
+    from pathlib import Path
+
+    from homer_policy.data.store import open_dataset
+
+    if not Path(path).exists():
+        return set()
+    return {
+        episode.seed for episode in open_dataset(path)
+        if episode.task == task and episode.attrs.get("task_options", {}) == options
+    }
 
 
 def collect(args: argparse.Namespace) -> int:
@@ -76,13 +96,20 @@ def collect(args: argparse.Namespace) -> int:
         metadata={"source": "homer collect (scripted experts)", "mujoco_version": mujoco.__version__},
     )
     task = env.task
+    already = recorded_seeds(args.out, task.name, options)
     successes = attempts = 0
+    skipped: list[int] = []
     failures: list[dict[str, Any]] = []
     progress = tqdm(total=args.episodes, desc=f"collect {task.name}", unit="episode")
     try:
         while successes < args.episodes and attempts < max_attempts:
             seed = args.seed_start + attempts
             attempts += 1
+            if seed in already:
+                skipped.append(seed)
+                successes += 1
+                progress.update(1)
+                continue
             rng = np.random.default_rng([seed, EXPERT_STREAM])
             attrs = {"prompt": task.prompt(), "target_object": task.target_body, "task_options": options}
             try:
@@ -108,9 +135,24 @@ def collect(args: argparse.Namespace) -> int:
         f"{task.name}: {successes}/{attempts} attempts succeeded (failure share {failure_share:.3f}); "
         f"seeds {args.seed_start}..{args.seed_start + attempts - 1}; dataset {args.out}"
     )
+    if skipped:
+        print(f"  {len(skipped)} seeds already in the dataset, not recorded again: {_ranges(skipped)}")
     for failure in failures:
         print(f"  failed seed {failure['seed']}: {failure['reason']}")
     return 0 if successes >= args.episodes else 1
+
+
+def _ranges(seeds: list[int]) -> str:
+    """``[0, 1, 2, 5]`` -> ``"0..2, 5"``."""
+    parts: list[str] = []
+    for seed in sorted(seeds):
+        if parts and seed == last + 1:
+            first = parts[-1].split("..")[0]
+            parts[-1] = f"{first}..{seed}"
+        else:
+            parts.append(str(seed))
+        last = seed
+    return ", ".join(parts)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -122,7 +164,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--task", required=True, choices=TASK_NAMES, help="which simulated task to demonstrate")
     parser.add_argument("--episodes", type=int, default=20, help="successful episodes to store (default 20)")
-    parser.add_argument("--out", required=True, help="dataset directory (created, or appended to if it is a dataset)")
+    parser.add_argument("--out", required=True, help="dataset directory (created, or resumed if it is a dataset: seeds it holds are skipped)")
     parser.add_argument("--seed-start", type=int, default=0, help="first scene seed; attempts use consecutive seeds (default 0)")
     parser.add_argument("--image-size", type=int, default=128, help="square camera image side in pixels (default 128)")
     parser.add_argument("--num-points", type=int, default=1024, help="points per fused point cloud (default 1024)")

@@ -28,7 +28,9 @@ def summarize(dataset: Dataset) -> dict[str, Any]:
     tasks: Counter[str] = Counter()
     successes: list[bool] = []
     mode_counts = np.zeros(len(MODES), dtype=np.int64)
+    seeds: Counter[tuple[str, int]] = Counter()
     for episode in dataset:
+        seeds[(episode.task, episode.seed)] += 1
         steps.append(episode.num_steps)
         keyposes.append(int(episode.attrs["num_keyposes"]))
         tasks[episode.task] += 1
@@ -55,6 +57,9 @@ def summarize(dataset: Dataset) -> dict[str, Any]:
             "min": int(min(keyposes)) if keyposes else 0,
             "max": int(max(keyposes)) if keyposes else 0,
         },
+        # {task: [seed, ...]} of seeds recorded more than once (an episode counted twice in training)
+        "repeated_seeds": {task: sorted(seed for (t, seed), n in seeds.items() if t == task and n > 1)
+                           for task in sorted({t for (t, _), n in seeds.items() if n > 1})},
         "metadata": meta.metadata,
     }
 
@@ -79,6 +84,8 @@ def format_summary(summary: dict[str, Any]) -> str:
         "modes           " + ", ".join(f"{m} {s:.1%}" for m, s in summary["mode_shares"].items()),
         f"keyposes        {kp['mean']:.2f} mean per episode (min {kp['min']}, max {kp['max']})",
     ]
+    for task, seeds in summary["repeated_seeds"].items():
+        lines.append(f"WARNING         {task}: seeds recorded more than once: {', '.join(map(str, seeds))}")
     return "\n".join(lines)
 
 
