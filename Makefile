@@ -30,3 +30,9 @@ test: $(STAMP)
 
 protos: $(STAMP)
 	$(BIN)/python protos/generate.py
+
+# Not part of `make test`: needs a Docker engine. Builds the CPU image, runs the compose stack and a
+# two-episode evaluation through it, tears it down (services/docker/compose_check.sh).
+.PHONY: compose-check
+compose-check:
+	services/docker/compose_check.sh

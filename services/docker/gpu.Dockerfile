@@ -1,16 +1,43 @@
-# GPU image: the policy server and the keypoint server (MolMo in bf16).
-FROM pytorch/pytorch:2.5.1-cuda12.4-cudnn9-runtime
+# GPU image: the policy server and the keypoint server with MolMo (bf16) for compose.gpu.yaml.
+# Same Python base image as the CPU one. PyPI's Linux torch wheels carry their CUDA runtime
+# (the nvidia-* wheels), so this image builds on a machine without a GPU; running it needs an
+# NVIDIA driver on the host and the NVIDIA Container Toolkit.
+FROM python:3.11-slim
+
+# The CUDA build PyPI serves by default; e.g. TORCH_VERSION=2.13.0+cu126 with
+# TORCH_INDEX_URL=https://download.pytorch.org/whl/cu126 for an older driver.
+ARG TORCH_VERSION=2.13.0
+ARG TORCH_INDEX_URL=https://pypi.org/simple
+
 RUN apt-get update \
-    && apt-get install -y --no-install-recommends libegl1 libgl1 \
+    && apt-get install -y --no-install-recommends libegl1 libgl1 libopengl0 \
     && rm -rf /var/lib/apt/lists/*
-ENV PYTHONUNBUFFERED=1 HF_HOME=/models/huggingface
+
+RUN useradd --uid 1000 --user-group --home-dir /home/homer --create-home --shell /usr/sbin/nologin homer \
+    && chmod 1777 /home/homer
+# MolMo's remote code is cached under HOME (HF_HOME); the weights come read-only from /models.
+ENV HOME=/home/homer HF_HOME=/home/homer/.cache/huggingface HF_HUB_OFFLINE=1 PYTHONUNBUFFERED=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
 WORKDIR /app
+
+RUN echo "torch==${TORCH_VERSION}" > /etc/homer-constraints.txt \
+    && pip install --no-cache-dir --extra-index-url "${TORCH_INDEX_URL}" -c /etc/homer-constraints.txt "torch==${TORCH_VERSION}"
+
+# Dependencies (runtime + policy + molmo extras; molmo pins a transformers release its remote
+# code supports) before the source, so that editing code does not reinstall them.
 COPY pyproject.toml README.md ./
+RUN python -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; e = p['optional-dependencies']; \
+print('\n'.join(p['dependencies'] + e['policy'] + e['molmo']))" > /tmp/requirements.txt \
+    && pip install --no-cache-dir -c /etc/homer-constraints.txt -r /tmp/requirements.txt \
+    && rm /tmp/requirements.txt
+
 COPY homer ./homer
 COPY homer_wbc ./homer_wbc
 COPY homer_policy ./homer_policy
 COPY services ./services
 COPY clients ./clients
 COPY protos ./protos
-# torch comes with the base image; the molmo extra pins a transformers release its remote code supports.
-RUN pip install --no-cache-dir '.[policy,molmo]'
+RUN pip install --no-cache-dir --no-deps . \
+    && python -c "import torch; assert torch.version.cuda, torch.__version__; print('torch', torch.__version__, 'CUDA', torch.version.cuda)"
+
+USER homer
