@@ -42,6 +42,7 @@ BENCHES: dict[str, str] = {
     "sim": "clients.sim.bench",
     "policy": "homer_policy.bench",
     "serve": "services.bench",
+    "keypoints": "services.keypoints.bench",
 }
 
 

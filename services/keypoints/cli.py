@@ -174,6 +174,13 @@ def run_serve(args: argparse.Namespace) -> int:
     from services.keypoints.server import SERVICE_NAME, KeypointServicer, add_to_server
     from services.server import build_server, serve_until_signalled, server_kwargs_from_args
 
+    if not 1 <= args.max_concurrent < args.max_workers:
+        print(
+            f"homer keypoints serve: --max-concurrent must be in 1..--max-workers - 1 = {args.max_workers - 1} "
+            f"(a handler thread stays free for health checks), got {args.max_concurrent}",
+            file=sys.stderr,
+        )
+        return 2
     if not args.allow_download:
         os.environ.setdefault("HF_HUB_OFFLINE", "1")  # read by huggingface_hub when it is first imported
     enabled = [name.strip() for name in args.backends.split(",") if name.strip()]
@@ -188,11 +195,6 @@ def run_serve(args: argparse.Namespace) -> int:
         allow_download=args.allow_download,
     )
     try:
-        if not 1 <= args.max_concurrent < args.max_workers:
-            raise ValueError(
-                f"--max-concurrent must be in 1..--max-workers - 1 = {args.max_workers - 1} (a handler thread stays "
-                f"free for health checks), got {args.max_concurrent}"
-            )
         limits = RequestLimits(max_frames=args.max_frames, max_pixels=args.max_pixels)
         registry = BackendRegistry(enabled, options)
         servicer = KeypointServicer(

@@ -71,6 +71,13 @@ class KeypointServicer(keypoint_pb2_grpc.KeypointServiceServicer):
         self.limits = limits or RequestLimits()
         self.max_concurrent = max_concurrent
         self._slots = threading.BoundedSemaphore(max_concurrent)
+        self._count_lock = threading.Lock()
+        self._in_flight = 0
+
+    @property
+    def in_flight(self) -> int:
+        """Locate calls being answered now (admitted, not yet returned)."""
+        return self._in_flight
 
     @translate_errors
     def Locate(self, request: keypoint_pb2.LocateRequest, context: grpc.ServicerContext) -> keypoint_pb2.LocateResponse:
@@ -87,9 +94,13 @@ class KeypointServicer(keypoint_pb2_grpc.KeypointServiceServicer):
                 f"busy: {self.max_concurrent} Locate calls are being answered (server flag --max-concurrent); "
                 f"retry shortly",
             )
+        with self._count_lock:
+            self._in_flight += 1
         try:
             return self._locate(request, name, started, context)
         finally:
+            with self._count_lock:
+                self._in_flight -= 1
             self._slots.release()
 
     def _locate(

@@ -48,12 +48,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from scipy import ndimage
-
 from services.keypoints.backends import BackendOptions, Frame, FrameAnswer
 from services.keypoints.backends.regions import (
-    EIGHT_CONNECTED,
     Regions,
+    close_3x3,
     group_percentiles,
     measure_regions,
     principal_spread,
@@ -66,7 +64,11 @@ MIN_BLOB_PIXELS = 4
 MIN_BLOB_FRACTION = 1e-4
 MIN_CHROMA_SATURATION = 0.35
 MIN_CHROMA_VALUE = 0.12
-MAX_EXTENT_POINTS = 4096  # a blob's 3D extent is measured on at most this many evenly spaced pixels
+# A blob's 3D extent is measured on at most MAX_EXTENT_POINTS evenly spaced pixels, and a frame's
+# blobs on about EXTENT_POINTS_PER_FRAME together (but never fewer than MIN_EXTENT_POINTS a blob).
+MAX_EXTENT_POINTS = 4096
+EXTENT_POINTS_PER_FRAME = 1 << 15
+MIN_EXTENT_POINTS = 16
 CHUNK_PIXELS = 1 << 18  # the colour mask is computed in row blocks of about this many pixels
 
 
@@ -189,14 +191,14 @@ def _sixty_hue_chroma(
     rgb: NDArray[np.uint8], largest: NDArray[np.uint8], smallest: NDArray[np.uint8]
 ) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
     """``(hue_deg x C, C)`` as exact integers, C = max - min channel (hue = their ratio; 0 when C = 0)."""
-    red, green, blue = (rgb[..., k].astype(np.int32) for k in range(3))
-    chroma = largest.astype(np.int32) - smallest
-    sector = np.where(
+    red, green, blue = (rgb[..., k].astype(np.int16) for k in range(3))
+    chroma = largest.astype(np.int16) - smallest
+    sector = np.where(  # k C + d, at most 6 x 255 + 255: int16 is enough
         largest == rgb[..., 0],
         np.where(green >= blue, green - blue, 6 * chroma + green - blue),
         np.where(largest == rgb[..., 1], 2 * chroma + blue - red, 4 * chroma + red - green),
     )
-    return 60 * sector, chroma
+    return 60 * sector.astype(np.int32), chroma.astype(np.int32)
 
 
 @dataclass(frozen=True)
@@ -237,7 +239,7 @@ def find_blobs(mask: NDArray[np.bool_], frame: Frame, max_depth_m: float) -> lis
     (raster) order; each measured on its true colour pixels, all in one pass (``regions``)."""
     if not mask.any():
         return []
-    closed = ndimage.binary_closing(mask, structure=EIGHT_CONNECTED) | mask
+    closed = close_3x3(mask) | mask
     min_pixels = max(MIN_BLOB_PIXELS, int(MIN_BLOB_FRACTION * mask.size))
     regions = measure_regions(closed, mask, min_pixels)
     if regions.count == 0:
@@ -261,7 +263,8 @@ def _extents_3d(
 ) -> None:
     """Overwrite ``aspect`` and ``width`` with 3D ones for blobs with ``MIN_BLOB_PIXELS`` valid depths:
     height = 5-95 % spread of world z, width = 5-95 % spread along the principal horizontal axis,
-    over at most ``MAX_EXTENT_POINTS`` evenly spaced pixels of valid depth per blob."""
+    over evenly spaced pixels of valid depth: all of a blob's up to ``MAX_EXTENT_POINTS``, fewer when
+    the frame holds so many blobs that they would exceed ``EXTENT_POINTS_PER_FRAME`` together."""
     assert frame.depth_m is not None
     depth = frame.depth_m[regions.rows, regions.columns]
     valid = valid_depth_mask(depth, max_depth_m)
@@ -270,7 +273,8 @@ def _extents_3d(
     chosen = use[group]
     if not chosen.any():
         return
-    chosen[chosen] = spaced_subset(group[chosen], regions.count, MAX_EXTENT_POINTS)
+    per_blob = min(MAX_EXTENT_POINTS, max(MIN_EXTENT_POINTS, EXTENT_POINTS_PER_FRAME // int(use.sum())))
+    chosen[chosen] = spaced_subset(group[chosen], regions.count, per_blob)
     group = group[chosen]
     points = pixels_to_world(
         regions.columns[valid][chosen], regions.rows[valid][chosen], depth[valid][chosen],

@@ -1,6 +1,7 @@
 """Connected regions of a binary mask and per-region statistics, in time linear in the pixel count.
 
-``measure_regions`` labels the components of a *connectivity* mask once (``scipy.ndimage.label``)
+``close_3x3`` is a 3x3 binary closing by shifted ORs and ANDs (what ``scipy.ndimage.binary_closing``
+computes, at a fraction of its cost). ``measure_regions`` labels the components of a *connectivity* mask once (``scipy.ndimage.label``)
 and keeps, for each component with at least ``min_pixels`` pixels of the *measured* mask, those
 pixels grouped by region (raster order inside a region, regions in label order). Every statistic
 below is then one pass over the grouped pixels (``bincount`` / ``ufunc.reduceat``), never a scan
@@ -75,28 +76,52 @@ class Regions:
         return height.astype(np.float64), width.astype(np.float64)
 
 
+def close_3x3(mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """``scipy.ndimage.binary_closing(mask, 3x3 square)`` (outside the image counts as 0), by
+    separable shifts: dilation = OR of the 3x3 neighbourhood, then erosion = its AND."""
+    dilated = _neighbourhood(mask, np.logical_or)
+    eroded = _neighbourhood(dilated, np.logical_and)
+    eroded[[0, -1], :] = False  # a border pixel has outside neighbours, which count as 0
+    eroded[:, [0, -1]] = False
+    return eroded
+
+
+def _neighbourhood(mask: NDArray[np.bool_], combine: np.ufunc) -> NDArray[np.bool_]:
+    rows = mask.copy()
+    combine(rows[1:], mask[:-1], out=rows[1:])
+    combine(rows[:-1], mask[1:], out=rows[:-1])
+    both = rows.copy()
+    combine(both[:, 1:], rows[:, :-1], out=both[:, 1:])
+    combine(both[:, :-1], rows[:, 1:], out=both[:, :-1])
+    return both
+
+
 def measure_regions(connect: NDArray[np.bool_], measured: NDArray[np.bool_], min_pixels: int) -> Regions:
     """8-connected components of ``connect`` with at least ``min_pixels`` pixels of ``measured``
     (which must lie inside ``connect``), as grouped pixels of ``measured``."""
     labels, _ = ndimage.label(connect, structure=EIGHT_CONNECTED)
-    rows, columns = np.nonzero(measured)
-    ids = labels[rows, columns]
+    flat = np.flatnonzero(measured)
+    ids = labels.ravel()[flat]
     sizes = np.bincount(ids)
     keep = sizes >= min_pixels
     keep[0] = False  # background (never measured when measured lies inside connect)
     selected = keep[ids]
-    rows, columns, ids = rows[selected], columns[selected], ids[selected]
-    group = (np.cumsum(keep) - 1)[ids]
-    order = np.argsort(group, kind="stable")  # regions in label order, raster order inside each
+    flat = flat[selected]
     kept_sizes = sizes[keep].astype(np.intp)
-    starts = np.concatenate(([0], np.cumsum(kept_sizes)[:-1])).astype(np.intp)
-    return Regions(rows[order], columns[order], group[order].astype(np.intp), kept_sizes, starts)
+    # regions in label order, raster order inside each (a stable sort; radix for < 65536 regions)
+    group = (np.cumsum(keep) - 1)[ids[selected]].astype(np.uint16 if kept_sizes.size < 2**16 else np.intp)
+    order = np.argsort(group, kind="stable")
+    rows, columns = np.divmod(flat[order], measured.shape[1])
+    starts = (np.cumsum(kept_sizes) - kept_sizes).astype(np.intp)
+    return Regions(rows, columns, group[order].astype(np.intp), kept_sizes, starts)
 
 
 def spaced_subset(group: NDArray[np.intp], count: int, max_per_group: int) -> NDArray[np.bool_]:
     """Every k-th element of each group (``k = ceil(n_g / max_per_group)``, from its first), so at
     most ``max_per_group`` of each and all of a group no larger; ``group`` must be non-decreasing."""
     sizes = np.bincount(group, minlength=count)
+    if sizes.max(initial=0) <= max_per_group:
+        return np.ones(group.size, dtype=bool)
     position = np.arange(group.size) - (np.cumsum(sizes) - sizes)[group]
     stride = np.maximum(-(-sizes // max_per_group), 1)
     return position % stride[group] == 0
