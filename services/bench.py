@@ -49,6 +49,14 @@ is cheap, so that the numbers are about the plumbing -- and prints one JSON obje
 ``--image-format auto`` (default) measures what ``homer eval --remote`` sends by default:
 ``raw`` frames to servers on this machine (``clients.remote.image_format_for``).
 
+``--clients N`` adds ``concurrent_clients``: N robots (one channel and session each) calling
+``Act`` back to back against a policy server run one request at a time (``--max-batch 1``) and
+one that batches (``--max-batch``, ``--batch-wait-ms``), keypose and dense: Acts/s, p50/p95
+latency, the server's batch sizes and the in-process forward time at batch 1 vs N
+(:mod:`services.policy.loadtest`). It uses ``--policy`` if given, else the shipped policy
+(``homer_policy.pretrained``): batching is about the cost of real models, not of tiny ones.
+``--clients-only`` measures only that section.
+
 The control-step times include rendering and physics, which dominate; on a busy machine the
 difference of two such numbers is noisy (see ``added_ms_per_step_pairs``), which is why the
 per-step decomposition is given as well. Both modes run torch with one thread (the policy server
@@ -68,6 +76,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from services.policy.batching import DEFAULT_BATCH_WAIT_MS, DEFAULT_MAX_BATCH
 
 GOAL_ADDED_MS = 3.0
 PACED_GAP_S = 0.03  # about the rest of a simulated control step on a CPU (physics, rendering, cloud)
@@ -105,6 +115,15 @@ def register_bench(subparsers: argparse._SubParsersAction) -> None:
         "--remote does (default on; --no-solve-ahead measures one call per step on the critical path)",
     )
     parser.add_argument("--skip-loop", action="store_true", help="only the per-call measurements")
+    concurrent = parser.add_argument_group("several robots against one policy server (concurrent_clients)")
+    concurrent.add_argument("--clients", type=int, default=0, help="concurrent clients; 0 (default) skips the section")
+    concurrent.add_argument("--clients-only", action="store_true", help="measure only the concurrent_clients section")
+    concurrent.add_argument("--client-requests", type=int, default=16, help="timed Act calls per client and kind (default 16)")
+    concurrent.add_argument("--max-batch", type=int, default=DEFAULT_MAX_BATCH, help="the batching server's --max-batch (default %(default)d)")
+    concurrent.add_argument(
+        "--batch-wait-ms", type=float, default=DEFAULT_BATCH_WAIT_MS, help="the batching server's --batch-wait-ms (default %(default)g)"
+    )
+    concurrent.add_argument("--server-threads", type=int, default=1, help="torch threads of both policy servers (default 1)")
     parser.set_defaults(func=run)
 
 
@@ -490,16 +509,37 @@ def _time_client_calls(stack: Any, seconds: dict[str, float], controllers: list[
 # --------------------------------------------------------------------------- the command
 
 
-def run(args: argparse.Namespace) -> int:
+def _per_call_and_loop(policy_dir: str, policy_label: str, obs: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
+    """The ``reference``, ``rpc``, ``image_formats`` and ``control_loop`` sections, on the three servers."""
     from clients.remote import image_format_for
-    from services.launcher import ServiceFailed, launch_services
+    from services.launcher import launch_services
 
-    for flag in ("requests", "episodes", "max_steps", "rounds"):
+    with launch_services(["--policy", policy_dir, "--threads", "1"], keypoint_arguments=("--backend", "color")) as services:
+        addresses = {name: services.address(name) for name in ("wbc", "keypoints", "policy")}
+        image_format = image_format_for(addresses["policy"], args.image_format)
+        out: dict[str, Any] = {
+            "policy": policy_label,
+            "requests": args.requests,
+            "image_format": image_format + (" (auto)" if args.image_format == "auto" else ""),
+        }
+        out |= measure_rpcs(addresses, obs, image_format, args.requests, args.warmup)
+        if not args.skip_loop:
+            out["control_loop"] = measure_control_loop(addresses, policy_dir, args)
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    from services.launcher import ServiceFailed
+
+    for flag in ("requests", "episodes", "max_steps", "rounds", "client_requests", "max_batch", "server_threads"):
         if getattr(args, flag) < 1:
             print(f"homer bench serve: --{flag.replace('_', '-')} must be >= 1", file=sys.stderr)
             return 2
-    if args.warmup < 0:
-        print("homer bench serve: --warmup must be >= 0", file=sys.stderr)
+    if args.warmup < 0 or args.clients < 0 or not 0 <= args.batch_wait_ms <= 1000:
+        print("homer bench serve: --warmup and --clients must be >= 0, --batch-wait-ms in [0, 1000]", file=sys.stderr)
+        return 2
+    if args.clients_only and args.clients < 1:
+        print("homer bench serve: --clients-only needs --clients N (N >= 1)", file=sys.stderr)
         return 2
     with tempfile.TemporaryDirectory(prefix="homer-bench-serve-") as scratch:
         if args.policy:
@@ -514,21 +554,23 @@ def run(args: argparse.Namespace) -> int:
             policy_label = "tiny random checkpoints (homer_policy.tiny, 3 cameras)"
         started = time.perf_counter()
         obs = _scene_observation(args.task, args.seed_start)
+        out: dict[str, Any] = {
+            "bench": "serve",
+            "cpu_count": os.cpu_count(),
+            "load_average_1m_start": round(os.getloadavg()[0], 2),
+        }
         try:
-            with launch_services(["--policy", policy_dir, "--threads", "1"], keypoint_arguments=("--backend", "color")) as services:
-                addresses = {name: services.address(name) for name in ("wbc", "keypoints", "policy")}
-                image_format = image_format_for(addresses["policy"], args.image_format)
-                out: dict[str, Any] = {
-                    "bench": "serve",
-                    "cpu_count": os.cpu_count(),
-                    "load_average_1m_start": round(os.getloadavg()[0], 2),
-                    "policy": policy_label,
-                    "requests": args.requests,
-                    "image_format": image_format + (" (auto)" if args.image_format == "auto" else ""),
-                }
-                out |= measure_rpcs(addresses, obs, image_format, args.requests, args.warmup)
-                if not args.skip_loop:
-                    out["control_loop"] = measure_control_loop(addresses, policy_dir, args)
+            if not args.clients_only:
+                out |= _per_call_and_loop(policy_dir, policy_label, obs, args)
+            if args.clients:
+                from homer_policy.pretrained import DEFAULT_POLICY_DIR
+                from services.policy.loadtest import measure_concurrent
+
+                concurrent_dir = args.policy or str(DEFAULT_POLICY_DIR)
+                out["concurrent_clients"] = {"policy": concurrent_dir} | measure_concurrent(
+                    concurrent_dir, obs, args.clients, args.client_requests, args.warmup, args.max_batch,
+                    args.batch_wait_ms, args.server_threads,
+                )
         except ServiceFailed as exc:
             print(f"homer bench serve: {exc}", file=sys.stderr)
             return 1

@@ -23,7 +23,7 @@ import torch
 from clients.policy_client import PolicyClient
 from homer_policy.checkpoint import load_policy
 from homer_policy.keypose.policy import KeyposePolicy
-from services.policy.batching import Batcher
+from services.policy.batching import Batcher, RecentSources
 from services.policy.server import SERVICE_NAME, PolicyServicer, add_to_server
 from services.server import build_server
 from tests.test_policy_service import make_obs
@@ -110,6 +110,26 @@ def test_max_batch_one_runs_items_alone_and_a_lone_item_runs_after_wait_s() -> N
         waiting.close()
     with pytest.raises(ValueError, match="max_batch"):
         Batcher("bad", list, max_batch=0)
+
+
+def test_the_wait_ends_once_every_recently_active_source_has_a_request_waiting() -> None:
+    recent = RecentSources(window_s=60.0)
+    batcher = Batcher("test", lambda items: list(items), max_batch=8, wait_s=5.0, expected=recent.active)
+    try:
+        recent.touch("robot-a")
+        started = time.monotonic()
+        assert batcher.submit("alone", source="robot-a").batch_size == 1
+        assert time.monotonic() - started < 2.5  # not the 5 s wait: nobody else is expected
+        for name in ("robot-a", "robot-b", "robot-c"):
+            recent.touch(name)
+        results = _run_concurrently([lambda n=n: batcher.submit(n, source=n) for n in ("robot-a", "robot-b", "robot-c")])
+        assert [r.batch_size for r in results] == [3, 3, 3]  # waited for b and c, then ran at once
+    finally:
+        batcher.close()
+    fading = RecentSources(window_s=0.05)
+    fading.touch("gone")
+    time.sleep(0.1)
+    assert fading.active() == set()
 
 
 def test_a_failing_batch_fails_its_requests_and_the_worker_goes_on() -> None:
@@ -276,6 +296,22 @@ def test_a_sessions_answers_do_not_depend_on_its_batch_mates(checkpoints, local)
                 np.testing.assert_allclose(got.actions, want.actions, rtol=0, atol=ATOL)
                 np.testing.assert_array_equal(got.modes, want.modes)
                 assert got.next_mode == want.next_mode
+
+
+def test_a_lone_robot_on_a_batching_server_does_not_wait_for_batch_mates(checkpoints) -> None:
+    servicer, running = _serve(checkpoints, max_batch=8, wait_s=3.0)
+    try:
+        with PolicyClient(running.address, timeout_s=60.0) as client:
+            client.reset(seed=0)
+            obs = make_obs(1)
+            client.act_keypose(obs)  # warm-up
+            started = time.monotonic()
+            client.act_keypose(obs)
+            client.act_dense(obs)
+            assert time.monotonic() - started < 3.0  # a 3 s wait per call would show
+    finally:
+        running.stop(grace=None)
+        servicer.close()
 
 
 def test_cli_refuses_bad_batching_flags(checkpoints) -> None:

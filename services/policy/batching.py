@@ -3,7 +3,10 @@
 Handler threads :meth:`Batcher.submit` one request each and block; one worker thread per
 :class:`Batcher` takes the oldest waiting request, then collects more until ``max_batch`` are
 waiting or ``wait_s`` has passed since that oldest one arrived (requests that queued during the
-previous batch's forward pass wait no longer), and runs them:
+previous batch's forward pass wait no longer) or -- given ``expected``, the sources (sessions)
+recently active, see :class:`RecentSources` -- every expected source has a request waiting:
+a lone robot's request runs at once, without waiting for batch-mates that will not come. Then
+it runs them:
 
 - requests are grouped by their ``key`` (what must agree to stack them: a cloud's number of
   used points, a frame size), in order of arrival; each group is one ``run_batch(items)`` call,
@@ -25,13 +28,14 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import Counter, deque
+from collections import Counter, OrderedDict, deque
 from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 DEFAULT_MAX_BATCH = 8
 DEFAULT_BATCH_WAIT_MS = 3.0
+ACTIVE_S = 1.0  # a source counts as active (its next request expected) this long after it was seen
 _LOGGER = logging.getLogger(__name__)
 
 
@@ -44,10 +48,36 @@ class BatchResult:
     compute_s: float  # the group's run_batch time
 
 
+class RecentSources:
+    """The sources (e.g. session ids) :meth:`touch`-ed within the last ``window_s`` seconds."""
+
+    def __init__(self, window_s: float = ACTIVE_S) -> None:
+        self.window_s = float(window_s)
+        self._seen: OrderedDict[Hashable, float] = OrderedDict()  # oldest touch first
+        self._lock = threading.Lock()
+
+    def touch(self, source: Hashable) -> None:
+        with self._lock:
+            self._seen[source] = time.monotonic()
+            self._seen.move_to_end(source)
+            self._prune()
+
+    def active(self) -> set[Hashable]:
+        with self._lock:
+            self._prune()
+            return set(self._seen)
+
+    def _prune(self) -> None:
+        horizon = time.monotonic() - self.window_s
+        while self._seen and next(iter(self._seen.values())) < horizon:
+            self._seen.popitem(last=False)
+
+
 @dataclass
 class _Pending:
     item: Any
     key: Hashable
+    source: Hashable
     arrived: float
     done: threading.Event = field(default_factory=threading.Event)
     result: BatchResult | None = None
@@ -63,6 +93,7 @@ class Batcher:
         run_batch: Callable[[Sequence[Any]], Sequence[Any]],
         max_batch: int = DEFAULT_MAX_BATCH,
         wait_s: float = DEFAULT_BATCH_WAIT_MS / 1e3,
+        expected: Callable[[], set[Hashable]] | None = None,
     ) -> None:
         if max_batch < 1:
             raise ValueError(f"max_batch must be >= 1, got {max_batch}")
@@ -72,6 +103,7 @@ class Batcher:
         self.max_batch = int(max_batch)
         self.wait_s = float(wait_s)
         self._run_batch = run_batch
+        self._expected = expected
         self._queue: deque[_Pending] = deque()
         self._ready = threading.Condition()
         self._closed = False
@@ -79,9 +111,10 @@ class Batcher:
         self._worker = threading.Thread(target=self._work, name=f"homer-batch-{name}", daemon=True)
         self._worker.start()
 
-    def submit(self, item: Any, key: Hashable = None) -> BatchResult:
-        """Run ``item`` in the next batch of its ``key``; blocks until its result is ready."""
-        pending = _Pending(item, key, time.monotonic())
+    def submit(self, item: Any, key: Hashable = None, source: Hashable = None) -> BatchResult:
+        """Run ``item`` in the next batch of its ``key``; blocks until its result is ready.
+        ``source`` says who sent it (matched against ``expected``)."""
+        pending = _Pending(item, key, source, time.monotonic())
         with self._ready:
             if self._closed:
                 raise RuntimeError(f"the {self.name} batcher is closed")
@@ -114,6 +147,8 @@ class Batcher:
                 return None
             deadline = self._queue[0].arrived + self.wait_s
             while len(self._queue) < self.max_batch and not self._closed:
+                if self._expected is not None and not self._expected() - {p.source for p in self._queue}:
+                    break  # everyone expected is here already
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     break

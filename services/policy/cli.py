@@ -9,16 +9,19 @@ kind is refused with the flag it belongs to), then prints
 picks a free port; read it from that line) and stops cleanly on SIGINT/SIGTERM. Without a
 dense checkpoint the server answers keypose decisions only (dense ones get
 FAILED_PRECONDITION). Concurrent ``Act`` calls of one kind are batched into one forward pass
-(``--max-batch``, ``--batch-wait-ms``; see :mod:`services.policy.batching`).
+(``--max-batch``, ``--batch-wait-ms``; see :mod:`services.policy.batching`); on shutdown the
+server prints how many forward passes of each size it ran (``batch sizes run: {json}``).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import pathlib
 import sys
 
 DEFAULT_PORT = 50053
+BATCH_SIZES_PREFIX = "batch sizes run: "  # then JSON {kind: {size: forward passes}}, printed on shutdown
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -150,4 +153,8 @@ def run_serve(args: argparse.Namespace) -> int:
         f"{batching}; {torch.get_num_threads()} torch threads",
         flush=True,
     )
-    return serve_until_signalled(running)
+    code = serve_until_signalled(running)
+    servicer.close()
+    sizes = {kind: batcher.batch_sizes() for kind, batcher in servicer.batchers.items()}
+    print(f"{BATCH_SIZES_PREFIX}{json.dumps(sizes, sort_keys=True)}", flush=True)
+    return code

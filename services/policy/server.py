@@ -27,8 +27,10 @@ seed ``k`` draws the same chunks as an in-process ``DensePolicy`` after ``reseed
 
 Batching (:mod:`services.policy.batching`): concurrent ``Act`` calls of one kind run as one
 forward pass of up to ``max_batch`` requests, collected for at most ``batch_wait_s`` after
-the oldest arrived; keypose requests are grouped by the number of points the model reads
-(``min(N, num_points)``), dense ones by frame size. A request's answer does not depend on its
+the oldest arrived, and only while some session seen in the last ``batching.ACTIVE_S`` (by
+``Reset`` or ``Act``) has no request waiting yet, so a lone robot is never delayed. Keypose
+requests are grouped by the number of points the model reads (``min(N, num_points)``), dense
+ones by frame size. A request's answer does not depend on its
 batch-mates beyond float rounding of the batched products: its cloud subset, conditioning and
 saliency are its own, and its diffusion noise is drawn from its session's generator. A batch
 of one is exactly the in-process ``predict``. ``max_batch = 1`` runs requests one at a time.
@@ -70,7 +72,7 @@ from homer.v1 import policy_pb2, policy_pb2_grpc
 from homer_policy.agent import MODES, chunk_plan
 from homer_policy.dense.policy import DensePolicy
 from homer_policy.keypose.policy import KeyposePolicy
-from services.policy.batching import DEFAULT_BATCH_WAIT_MS, DEFAULT_MAX_BATCH, Batcher
+from services.policy.batching import DEFAULT_BATCH_WAIT_MS, DEFAULT_MAX_BATCH, Batcher, RecentSources
 from services.policy.requests import (
     check_act_sizes,
     images_from_frames,
@@ -110,9 +112,12 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
         self.dense_checkpoint = str(dense_checkpoint) if dense is not None else ""
         make_generator: Callable[[int], Any] = dense.make_generator if dense is not None else (lambda seed: None)
         self.sessions = SessionStore(make_generator, max_sessions)
-        self.batchers: dict[str, Batcher] = {"keypose": Batcher("keypose", self._keypose_batch, max_batch, batch_wait_s)}
+        self._recent = RecentSources()
+        self.batchers: dict[str, Batcher] = {
+            "keypose": Batcher("keypose", self._keypose_batch, max_batch, batch_wait_s, self._recent.active)
+        }
         if dense is not None:
-            self.batchers["dense"] = Batcher("dense", self._dense_batch, max_batch, batch_wait_s)
+            self.batchers["dense"] = Batcher("dense", self._dense_batch, max_batch, batch_wait_s, self._recent.active)
 
     def close(self) -> None:
         """Stop the batch workers (a closed servicer answers no more decisions)."""
@@ -123,6 +128,7 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
     @translate_errors
     def Reset(self, request: policy_pb2.ResetRequest, context: grpc.ServicerContext) -> policy_pb2.ResetResponse:
         session = self.sessions.reset(request.session_id, request.prompt, request.seed)
+        self._recent.touch(session.session_id)
         return policy_pb2.ResetResponse(session_id=session.session_id)
 
     # -- Act -----------------------------------------------------------------------------------
@@ -135,6 +141,7 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
             session = self.sessions.get(request.session_id)
         except UnknownSessionError as exc:
             context.abort(grpc.StatusCode.NOT_FOUND, str(exc))
+        self._recent.touch(session.session_id)
         with session.lock:
             if request.sequence and request.sequence == session.last_sequence:
                 return session.last_response  # a retry: answered already, the session stays put
@@ -156,7 +163,7 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
                 if not request.HasField("observation"):
                     raise ValueError(f"observation: missing ({mode} mode needs one)")
                 if mode == "keypose":
-                    response = self._act_keypose(request.observation)
+                    response = self._act_keypose(request.observation, session)
                     session.keypose_decisions += 1
                 else:
                     response = self._act_dense(request.observation, session)
@@ -167,13 +174,15 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
                 session.last_sequence, session.last_response = int(request.sequence), response
         return response
 
-    def _act_keypose(self, observation: policy_pb2.Observation) -> policy_pb2.ActResponse:
+    def _act_keypose(self, observation: policy_pb2.Observation, session: Session) -> policy_pb2.ActResponse:
         started = time.perf_counter()
         cloud = point_cloud_from_request(observation)
         proprio = proprio_from_request(observation.proprio)
         salient = salient_point_from_request(observation.salient_point_world)
         decoded = time.perf_counter()
-        done = self.batchers["keypose"].submit((cloud, proprio, salient), key=self.keypose.points_used(len(cloud)))
+        done = self.batchers["keypose"].submit(
+            (cloud, proprio, salient), key=self.keypose.points_used(len(cloud)), source=session.session_id
+        )
         answered = time.perf_counter()
         prediction = done.value
         response = policy_pb2.ActResponse(
@@ -191,7 +200,9 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
         images = images_from_frames(observation, self.dense.config.cameras)
         proprio = proprio_from_request(observation.proprio)
         decoded = time.perf_counter()
-        done = self.batchers["dense"].submit((images, proprio, session.generator), key=images.shape[1:3])
+        done = self.batchers["dense"].submit(
+            (images, proprio, session.generator), key=images.shape[1:3], source=session.session_id
+        )
         answered = time.perf_counter()
         prediction = done.value
         steps = self.dense.config.execute_steps

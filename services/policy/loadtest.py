@@ -1,0 +1,182 @@
+"""Several robots against one policy server: throughput and latency of concurrent ``Act``
+calls with and without batching (the ``concurrent_clients`` section of ``homer bench serve``).
+
+For each server setting (``--max-batch 1``: one request at a time; ``--max-batch N``: batches
+of up to N, ``--batch-wait-ms``) a real ``homer policy serve`` runs in a subprocess on
+127.0.0.1 with the same torch threads. For each kind (keypose, dense), ``clients`` threads --
+one channel and one session each, like separate robots -- send the same prepared request
+(a real scene's observation) back to back, ``requests`` timed calls each after ``warmup``
+untimed ones, all starting together:
+
+- ``acts_per_s`` = timed calls / wall time from the common start until the last answer;
+- ``latency_ms``: p50/p95 of each call's round trip; ``server_compute_ms``: what the server
+  reports (decoding plus its batch's forward pass, without the waits);
+- ``one_client_latency_ms``: the same call from one client alone (a lone request waits up to
+  ``--batch-wait-ms`` for batch-mates that never come);
+- ``batch_sizes``: forward passes run per batch size, as the server prints them on shutdown.
+
+``model_forward_ms`` is the in-process cost of the same requests through ``predict_batch`` at
+batch 1 and at batch ``clients`` (same threads): ``per_item_speedup`` = (B x batch-1 time) /
+batch-B time is the most batching can give when the forward pass is the bottleneck.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections.abc import Callable
+from contextlib import AbstractContextManager
+from typing import Any
+
+import numpy as np
+import torch
+
+from clients.policy_client import observation_message
+from homer.channel import open_channel
+from homer.v1 import policy_pb2, policy_pb2_grpc
+from homer_policy.agent import proprio_from_obs
+from homer_policy.checkpoint import load_policy
+from services.launcher import ServiceProcess, service_process
+from services.policy.cli import BATCH_SIZES_PREFIX
+
+
+def _stats_ms(values_ms: list[float]) -> dict[str, float]:
+    ms = np.asarray(values_ms, dtype=np.float64)
+    return {"p50": round(float(np.percentile(ms, 50)), 3), "p95": round(float(np.percentile(ms, 95)), 3), "n": int(ms.size)}
+
+
+def _requests(obs: dict[str, Any], salient: Any, cameras: tuple[str, ...]) -> dict[str, Callable[[str], Any]]:
+    """``{kind: session id -> ActRequest}`` of the observation, frames as raw RGB."""
+    keypose = observation_message(obs, point_cloud=True, salient_point=salient)
+    dense = observation_message(obs, cameras=cameras, image_format="raw")
+    return {
+        "keypose": lambda session: policy_pb2.ActRequest(session_id=session, observation=keypose, mode="keypose"),
+        "dense": lambda session: policy_pb2.ActRequest(session_id=session, observation=dense, mode="dense"),
+    }
+
+
+def _concurrent_series(address: str, kind: str, obs: dict[str, Any], clients: int, requests: int, warmup: int) -> dict[str, Any]:
+    """``clients`` robots calling ``Act`` of ``kind`` back to back (see the module docstring)."""
+    channels = [open_channel(address) for _ in range(clients)]
+    stubs = [policy_pb2_grpc.PolicyServiceStub(channel) for channel in channels]
+    info = stubs[0].GetInfo(policy_pb2.PolicyInfoRequest(), timeout=30)
+    salient = obs["target_point_world"] if info.conditioned else None
+    build = _requests(obs, salient, tuple(info.cameras))[kind]
+    prepared = [build(stub.Reset(policy_pb2.ResetRequest(seed=i), timeout=30).session_id) for i, stub in enumerate(stubs)]
+    latencies: list[list[float]] = [[] for _ in range(clients)]
+    computes: list[list[float]] = [[] for _ in range(clients)]
+    errors: list[BaseException] = []
+    start = threading.Barrier(clients + 1)
+
+    def robot(index: int) -> None:
+        try:
+            for _ in range(warmup):
+                stubs[index].Act(prepared[index], timeout=120)
+            start.wait(timeout=300)
+            for _ in range(requests):
+                began = time.perf_counter()
+                reply = stubs[index].Act(prepared[index], timeout=120)
+                latencies[index].append(1e3 * (time.perf_counter() - began))
+                computes[index].append(reply.inference_time_ms)
+        except BaseException as exc:  # reported below
+            errors.append(exc)
+            start.abort()
+
+    threads = [threading.Thread(target=robot, args=(i,)) for i in range(clients)]
+    for thread in threads:
+        thread.start()
+    try:
+        start.wait(timeout=300)
+    except threading.BrokenBarrierError:
+        pass
+    began = time.perf_counter()
+    for thread in threads:
+        thread.join()
+    wall_s = time.perf_counter() - began
+    for channel in channels:
+        channel.close()
+    if errors:
+        raise RuntimeError(f"{kind} client failed: {errors[0]!r}")
+    every = [ms for series in latencies for ms in series]
+    return {
+        "acts_per_s": round(len(every) / wall_s, 2),
+        "latency_ms": _stats_ms(every),
+        "server_compute_ms": _stats_ms([ms for series in computes for ms in series]),
+    }
+
+
+def _server(policy_dir: str, threads: int, max_batch: int, wait_ms: float, workers: int) -> AbstractContextManager[ServiceProcess]:
+    return service_process("policy", [
+        "--policy", policy_dir, "--device", "cpu", "--threads", str(threads), "--max-workers", str(workers),
+        "--max-batch", str(max_batch), "--batch-wait-ms", f"{wait_ms:g}",
+    ])
+
+
+def _batch_sizes(log: list[str]) -> dict[str, Any] | None:
+    for _ in range(50):  # the reader thread may still be catching up with the last lines
+        for line in reversed(log):
+            if line.startswith(BATCH_SIZES_PREFIX):
+                return json.loads(line[len(BATCH_SIZES_PREFIX):])
+        time.sleep(0.1)
+    return None
+
+
+def model_forward_ms(policy_dir: str, obs: dict[str, Any], batch: int, threads: int, repeats: int = 5) -> dict[str, Any]:
+    """In-process ``predict_batch`` at batch 1 and ``batch`` (median of ``repeats``)."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        keypose, dense = load_policy(f"{policy_dir}/keypose"), load_policy(f"{policy_dir}/dense")
+        proprio = proprio_from_obs(obs)
+        salient = obs["target_point_world"] if keypose.config.conditioned else None
+        images = np.stack([obs["rgb"][cam] for cam in dense.config.cameras])
+        runs = {
+            "keypose": lambda b: keypose.predict_batch([obs["point_cloud"]] * b, [proprio] * b, [salient] * b),
+            "dense": lambda b: dense.predict_batch([images] * b, [proprio] * b, [dense.make_generator(i) for i in range(b)]),
+        }
+        out: dict[str, Any] = {}
+        for kind, run in runs.items():
+            times = {}
+            for size in (1, batch):
+                run(size)  # warm-up
+                samples = []
+                for _ in range(repeats):
+                    began = time.perf_counter()
+                    run(size)
+                    samples.append(1e3 * (time.perf_counter() - began))
+                times[size] = float(np.median(samples))
+            out[kind] = {
+                "batch_1_ms": round(times[1], 2), f"batch_{batch}_ms": round(times[batch], 2),
+                "per_item_speedup": round(batch * times[1] / times[batch], 3),
+            }
+        return out
+    finally:
+        torch.set_num_threads(previous)
+
+
+def measure_concurrent(
+    policy_dir: str, obs: dict[str, Any], clients: int, requests: int, warmup: int, max_batch: int, wait_ms: float,
+    threads: int,
+) -> dict[str, Any]:
+    """The ``concurrent_clients`` section (see the module docstring)."""
+    settings = {"one_at_a_time": 1, "batched": max_batch}
+    out: dict[str, Any] = {
+        "clients": clients, "requests_per_client": requests, "server_threads": threads,
+        "max_batch": max_batch, "batch_wait_ms": wait_ms,
+    }
+    for label, size in settings.items():
+        with _server(policy_dir, threads, size, wait_ms, workers=max(8, clients + 2)) as server:
+            result = {kind: _concurrent_series(server.address, kind, obs, clients, requests, warmup) for kind in ("keypose", "dense")}
+            for kind in result:
+                result[kind]["one_client_latency_ms"] = _concurrent_series(
+                    server.address, kind, obs, 1, max(5, requests // 2), warmup
+                )["latency_ms"]
+        result["batch_sizes"] = _batch_sizes(server.log)
+        out[label] = result
+    out["throughput_ratio"] = {
+        kind: round(out["batched"][kind]["acts_per_s"] / out["one_at_a_time"][kind]["acts_per_s"], 3)
+        for kind in ("keypose", "dense")
+    }
+    out["model_forward_ms"] = model_forward_ms(policy_dir, obs, clients, threads)
+    return out
