@@ -1,26 +1,30 @@
 """Micro-batching of concurrent inference requests of one kind (keypose or dense).
 
 Handler threads :meth:`Batcher.submit` one request each and block; one worker thread per
-:class:`Batcher` takes the oldest waiting request, then collects more until ``max_batch`` are
-waiting or ``wait_s`` has passed since that oldest one arrived (requests that queued during the
-previous batch's forward pass wait no longer) or -- given ``expected``, the sources (sessions)
-recently active, see :class:`RecentSources` -- every expected source has a request waiting:
-a lone robot's request runs at once, without waiting for batch-mates that will not come. Then
-it runs them:
+:class:`Batcher` takes the oldest waiting request and collects more until the first of:
+
+- ``max_batch`` requests are waiting;
+- ``wait_s`` has passed since the oldest one arrived (requests that queued during the previous
+  batch's forward pass wait no longer);
+- given ``expected`` (the sources, e.g. sessions, active in the last ``ACTIVE_S``:
+  :class:`RecentSources`), every expected source has a request waiting -- so a lone robot's
+  request runs at once instead of waiting for batch-mates that will not come.
+
+Then it runs them:
 
 - requests are grouped by their ``key`` (what must agree to stack them: a cloud's number of
   used points, a frame size), in order of arrival; each group is one ``run_batch(items)`` call,
   which returns one result per item, in order;
-- a request's latency is therefore at most ``wait_s`` + its group's forward time more than
-  alone, and a group of ``B`` costs one forward pass instead of ``B``.
+- a request waits at most ``wait_s`` for batch-mates (plus the forward passes of the groups
+  before it in its window), and a group of ``B`` costs one forward pass instead of ``B``.
 
 ``max_batch = 1`` runs the requests one at a time, in arrival order, without waiting.
 :meth:`Batcher.batch_sizes` counts the groups run by size.
 
-An exception of ``run_batch`` fails every request of its group: a group of one re-raises it,
-a larger group raises a ``RuntimeError`` naming it in each request (the inputs were checked
-before submission, so it is a fault of the server, and one request's error text is not sent
-to the others).
+An exception of ``run_batch`` fails every request of its group: a group of one re-raises it;
+in a larger group each request raises a ``RuntimeError`` naming the batch size and the
+exception's type (the inputs were checked before submission, so it is a fault of the server,
+and one request's error text is not sent to the others; it is logged).
 """
 
 from __future__ import annotations
