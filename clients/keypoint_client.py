@@ -10,8 +10,9 @@ A frame is a dict with ``name`` and ``rgb`` (uint8 H x W x 3) and, for 3D, all o
 (float32 H x W, metres along the optical axis), ``intrinsics`` (3 x 3 K) and
 ``world_from_camera`` (4 x 4, OpenCV camera axes). Images travel as PNG (lossless; ``"jpeg"``
 is smaller, ``"raw"`` fastest). Every call has a deadline of ``timeout_s``; ``UNAVAILABLE``
-(server not up, killed, restarting) is retried with exponential back-off until
-``retry_deadline_s`` (``Locate`` is stateless); then, and for other errors at once, it raises
+(server not up, killed, restarting) and a busy server's ``RESOURCE_EXHAUSTED`` ("busy: ...", every
+handler slot taken; the call was refused before any work) are retried with exponential back-off
+until ``retry_deadline_s`` (``Locate`` is stateless); then, and for other errors at once, it raises
 ``homer.channel.ServiceError``, a ``grpc.RpcError`` whose message names the keypoint service
 and its address (``INVALID_ARGUMENT`` / ``FAILED_PRECONDITION`` carry the server's explanation
 in ``details()``).
@@ -19,15 +20,17 @@ in ``details()``).
 
 from __future__ import annotations
 
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import grpc
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from homer import wire
-from homer.channel import ServiceClient
+from homer.channel import ServiceClient, ServiceError
 from homer.v1 import keypoint_pb2, keypoint_pb2_grpc
 
 
@@ -67,6 +70,7 @@ class LocateResult:
         }
 
 
+BUSY_PREFIX = "busy:"  # how a keypoint server's RESOURCE_EXHAUSTED for a full house begins
 LOCATE_CAMERAS: tuple[str, ...] = ("base1", "base2")
 """The cameras a salient point is located in: the two fixed base cameras (the wrist camera's
 view of the object changes with every reach)."""
@@ -137,8 +141,20 @@ class KeypointClient(ServiceClient):
     default_timeout_s = 30.0
 
     def locate_request(self, request: keypoint_pb2.LocateRequest) -> LocateResult:
-        """Send a prepared request (retrying ``UNAVAILABLE``; see the module docstring)."""
-        reply: keypoint_pb2.LocateResponse = self._call(self._stub.Locate, request, "Locate")
+        """Send a prepared request (retrying ``UNAVAILABLE`` and "busy"; see the module docstring)."""
+        give_up_at = time.monotonic() + self.retry_deadline_s
+        delay_s = 0.05
+        while True:
+            try:
+                reply: keypoint_pb2.LocateResponse = self._call(self._stub.Locate, request, "Locate")
+                break
+            except ServiceError as exc:
+                busy = exc.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and exc.details().startswith(BUSY_PREFIX)
+                remaining_s = give_up_at - time.monotonic()
+                if not busy or remaining_s <= 0:
+                    raise
+                time.sleep(min(delay_s, remaining_s))
+                delay_s = min(delay_s * 2, 1.0)
         points = tuple(
             Keypoint(p.camera, p.u, p.v, np.array(p.point_world, dtype=np.float64) if len(p.point_world) else None)
             for p in reply.points

@@ -53,7 +53,7 @@ def server() -> Iterator[RunningServer]:
 
 
 def _refusal(address: str, request: keypoint_pb2.LocateRequest) -> tuple[grpc.StatusCode, str]:
-    with KeypointClient(address, retry_deadline_s=1.0) as client:
+    with KeypointClient(address, retry_deadline_s=0.0) as client:
         with pytest.raises(grpc.RpcError) as info:
             client.locate_request(request)
     return info.value.code(), info.value.details()
@@ -163,12 +163,15 @@ def test_a_busy_server_refuses_beyond_max_concurrent_and_still_answers_health() 
             thread.start()
         _wait_until(lambda: servicer.in_flight == 2)
         code, details = _refusal(running.address, build_request("red", [_frame()]))
-        assert code == grpc.StatusCode.RESOURCE_EXHAUSTED and "--max-concurrent" in details
+        assert code == grpc.StatusCode.RESOURCE_EXHAUSTED and details.startswith("busy:") and "--max-concurrent" in details
         assert _health(running.address, timeout_s=10.0) == health_pb2.HealthCheckResponse.SERVING
+        patient = threading.Thread(target=call)  # a client that retries "busy" within its deadline
+        patient.start()
+        _wait_until(lambda: servicer.refused_busy >= 2)
         gated.gate.set()
-        for thread in threads:
+        for thread in (*threads, patient):
             thread.join(timeout=30.0)
-        assert len(results) == 2 and servicer.in_flight == 0
+        assert len(results) == 3 and servicer.in_flight == 0
     finally:
         gated.gate.set()
         running.stop(grace=None)

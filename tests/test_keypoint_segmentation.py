@@ -12,7 +12,8 @@ from clients.keypoint_client import KeypointClient
 from homer.geometry import pose_to_matrix, quat_from_rotvec
 from services.keypoints.backends import BackendRegistry, Frame
 from services.keypoints.backends import regions as regions_module
-from services.keypoints.backends.color import COLORS, MIN_BLOB_PIXELS, color_mask, find_blobs, rgb_to_hsv
+from services.keypoints.backends.color import COLORS, MIN_BLOB_PIXELS, find_blobs
+from services.keypoints.backends.colormask import color_mask, rgb_to_hsv
 from services.keypoints.backends.regions import close_3x3
 from services.keypoints.backproject import pixels_to_world, valid_depth_mask
 from services.keypoints.server import SERVICE_NAME, KeypointServicer, add_to_server

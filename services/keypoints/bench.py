@@ -32,6 +32,7 @@ import argparse
 import io
 import json
 import pathlib
+import platform
 import threading
 import time
 from collections.abc import Callable
@@ -76,8 +77,6 @@ def _cpu() -> str:
                 return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    import platform
-
     return platform.processor() or "unknown"
 
 
@@ -188,7 +187,7 @@ def _health_under_load(address: str, height: int, width: int, seconds: float) ->
     lock = threading.Lock()
 
     def load() -> None:
-        with KeypointClient(address, timeout_s=120.0) as client:
+        with KeypointClient(address, timeout_s=120.0, retry_deadline_s=0.0) as client:
             while not stop.is_set():
                 try:
                     client.locate_request(heavy)

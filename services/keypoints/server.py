@@ -13,9 +13,10 @@ the backend and back-projects its pixels (``services.keypoints.locate``). Status
 - ``FAILED_PRECONDITION``: the backend cannot run here (e.g. molmo without transformers,
   weights or GPU; the message says how to install or run it), or no valid depth near a pixel
   the backend named;
-- ``RESOURCE_EXHAUSTED``: ``max_concurrent`` calls are being answered already; the call is
-  refused at once, before its frames are decoded, so that the server's handler threads (gRPC's
-  ``--max-workers``, which must be larger) always keep one free for health checks;
+- ``RESOURCE_EXHAUSTED`` ("busy: ..."): ``max_concurrent`` calls are being answered already; the
+  call is refused at once, before its frames are decoded, so that the server's handler threads
+  (gRPC's ``--max-workers``, which must be larger) always keep one free for health checks.
+  ``clients.keypoint_client.KeypointClient`` retries it within its retry deadline;
 - ``INTERNAL``: a bug, with its message. The server keeps serving after every one of them.
 
 ``inference_time_ms`` is the server-side time of the whole call (decoding, backend, parsing,
@@ -73,6 +74,7 @@ class KeypointServicer(keypoint_pb2_grpc.KeypointServiceServicer):
         self._slots = threading.BoundedSemaphore(max_concurrent)
         self._count_lock = threading.Lock()
         self._in_flight = 0
+        self.refused_busy = 0  # calls refused because every slot was taken
 
     @property
     def in_flight(self) -> int:
@@ -89,6 +91,8 @@ class KeypointServicer(keypoint_pb2_grpc.KeypointServiceServicer):
                 f"backend: unknown or disabled {wire.preview(name)}; available: {', '.join(self.registry.enabled)}"
             )
         if not self._slots.acquire(blocking=False):
+            with self._count_lock:
+                self.refused_busy += 1
             context.abort(
                 grpc.StatusCode.RESOURCE_EXHAUSTED,
                 f"busy: {self.max_concurrent} Locate calls are being answered (server flag --max-concurrent); "

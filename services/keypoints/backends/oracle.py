@@ -22,10 +22,12 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from homer import wire
 from services.keypoints.backends import BackendOptions, Frame, FrameAnswer
 from services.keypoints.backproject import pixels_to_world, valid_depth_mask
 from services.keypoints.parsing import format_point_answer, object_phrase, pixel_to_percent
 
+MAX_LISTED_NAMES = 50  # an answer with no match lists at most this many segment names
 SYNONYMS: dict[str, str] = {"box": "cube", "block": "cube", "can": "cylinder", "cubes": "cube", "cylinders": "cylinder"}
 
 
@@ -75,8 +77,13 @@ class OracleBackend:
                 counts[segment_id] = counts.get(segment_id, 0) + count
         segment_id = match_segment(phrase, segment_names, counts)
         if segment_id is None:
-            names = ", ".join(sorted(segment_names.values()))
-            text = f"There are none. (oracle backend: {phrase!r} matches no segment name; names: {names})"
+            names = sorted(segment_names.values())
+            listed = ", ".join(wire.preview(name, 60) for name in names[:MAX_LISTED_NAMES])
+            more = f" and {len(names) - MAX_LISTED_NAMES} more" if len(names) > MAX_LISTED_NAMES else ""
+            text = (
+                f"There are none. (oracle backend: {wire.preview(phrase, 200)} matches no segment name; "
+                f"names: {listed}{more})"
+            )
             return [FrameAnswer(frame.name, text) for frame in frames]
         name = segment_names[segment_id]
         return [self._answer_frame(frame, segment_id, name) for frame in frames]
