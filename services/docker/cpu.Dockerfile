@@ -28,12 +28,13 @@ RUN echo "torch==${TORCH_VERSION}" > /etc/homer-constraints.txt \
 
 # The project's dependencies (runtime + policy extra) from pyproject.toml, before the source, so
 # that editing code does not reinstall them. The constraint keeps the CPU torch.
-COPY pyproject.toml README.md ./
+COPY pyproject.toml ./
 RUN python -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; \
 print('\n'.join(p['dependencies'] + p['optional-dependencies']['policy']))" > /tmp/requirements.txt \
     && pip install --no-cache-dir -c /etc/homer-constraints.txt -r /tmp/requirements.txt \
     && rm /tmp/requirements.txt
 
+COPY README.md ./
 COPY homer ./homer
 COPY homer_wbc ./homer_wbc
 COPY homer_policy ./homer_policy

@@ -25,12 +25,13 @@ RUN echo "torch==${TORCH_VERSION}" > /etc/homer-constraints.txt \
 
 # Dependencies (runtime + policy + molmo extras; molmo pins a transformers release its remote
 # code supports) before the source, so that editing code does not reinstall them.
-COPY pyproject.toml README.md ./
+COPY pyproject.toml ./
 RUN python -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; e = p['optional-dependencies']; \
 print('\n'.join(p['dependencies'] + e['policy'] + e['molmo']))" > /tmp/requirements.txt \
     && pip install --no-cache-dir -c /etc/homer-constraints.txt -r /tmp/requirements.txt \
     && rm /tmp/requirements.txt
 
+COPY README.md ./
 COPY homer ./homer
 COPY homer_wbc ./homer_wbc
 COPY homer_policy ./homer_policy
