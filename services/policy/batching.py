@@ -37,7 +37,11 @@ from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-DEFAULT_MAX_BATCH = 8
+# The server's default runs requests one at a time: then concurrent sessions' answers equal
+# their answers alone bit for bit (a batch's float rounding depends on its size). Several robots
+# on one host: MULTI_ROBOT_MAX_BATCH.
+DEFAULT_MAX_BATCH = 1
+MULTI_ROBOT_MAX_BATCH = 8
 DEFAULT_BATCH_WAIT_MS = 3.0
 ACTIVE_S = 1.0  # a source counts as active (its next request expected) this long after it was seen
 _LOGGER = logging.getLogger(__name__)
