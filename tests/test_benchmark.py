@@ -6,12 +6,15 @@ import json
 import os
 import re
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 import pytest
+import torch
 
 import clients.evaluate
 from clients.benchmark import generalization as gen
@@ -88,8 +91,21 @@ def _table_rows(text: str, section: str) -> list[list[str]]:
     return [[cell.strip() for cell in row.strip("|").split("|")] for row in rows]
 
 
+@pytest.fixture
+def server_thread_count():
+    """torch's thread count here set to a fresh process's default, the count of the policy
+    server that ``--remote`` starts (``homer policy serve`` without ``--threads``), so that the
+    in-process cells and the remote one round their float reductions alike; restored after."""
+    fresh = subprocess.run([sys.executable, "-c", "import torch; print(torch.get_num_threads())"],
+                           capture_output=True, text=True, check=True, timeout=120)
+    before = torch.get_num_threads()
+    torch.set_num_threads(int(fresh.stdout))
+    yield int(fresh.stdout)
+    torch.set_num_threads(before)
+
+
 @pytest.mark.slow
-def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(tmp_path, monkeypatch, capsys) -> None:
+def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(tmp_path, monkeypatch, capsys, server_thread_count) -> None:
     from PIL import Image
 
     calls: list[tuple[str, str | None, str]] = []
@@ -196,6 +212,8 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(tmp_path, monke
     assert "homer_cond/cube_specified_red" in json.loads((out / "generalization.json").read_text())["cells"]
 
     # --remote: the same cell through real WBC and keypoint servers and a policy server of its own
+    # (at the thread count this process runs at: a dense chunk differs by ~1e-7 between counts,
+    # which the closed loop would carry into the later steps and salient points)
     from services.launcher import launch_services
 
     # ... annotating the demonstrations through that keypoint server too (its points are the

@@ -13,7 +13,7 @@ import itertools
 import os
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import AbstractContextManager
 
@@ -312,20 +312,33 @@ def test_wrong_shapes_are_invalid_argument_and_the_server_stays_up(name, service
 # --------------------------------------------------------------------------- concurrency
 
 
+@pytest.fixture(scope="module")
+def one_at_a_time_policy(run_dir) -> Iterator[str]:
+    """A policy server that runs each Act alone (``--max-batch 1``), so that every answer is the
+    one-request forward pass, whatever other sessions ask at the same time."""
+    with service_process("policy", ["--policy", str(run_dir), "--max-batch", "1"], token=TOKEN) as service:
+        yield service.address
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(420)
-def test_eight_concurrent_evaluations_equal_eight_separate_runs(run_dir, addresses) -> None:
+def test_eight_concurrent_evaluations_equal_eight_separate_runs(run_dir, addresses, one_at_a_time_policy) -> None:
     """Eight threads, each its own environment, clients and policy session, against one set of
     servers. Half run the hybrid agent from keypose mode (Locate + keypose Act, then dense
     chunks), half start in dense mode (several dense chunks, each drawn from the session's noise
-    stream after the previous one, so sessions sharing or reseeding one stream would show)."""
+    stream after the previous one, so sessions sharing or reseeding one stream would show).
+
+    The policy server runs one request at a time: a batched forward pass rounds differently
+    from a lone one (by ~1e-7, depending on the CPU), and 48 closed-loop steps carry that into
+    the final pose, so episodes that shared batches could not equal the separate runs bit for
+    bit. What batching may change and what it must not is tested in tests/test_policy_batching.py."""
     seeds = [SEED + i for i in range(8)]
     max_steps = 48
 
     def one(seed: int) -> EpisodeResult:
         extra = ["--dense-only"] if seed % 2 else []
         args = eval_args(run_dir, "--seed-start", str(seed), "--episodes", "1", "--max-steps", str(max_steps),
-                         *extra, *remote_flags(addresses))
+                         *extra, *remote_flags(addresses, policy=one_at_a_time_policy))
         return evaluate(args)[0].results[0]
 
     separate = [one(seed) for seed in seeds]
