@@ -51,8 +51,9 @@ is cheap, so that the numbers are about the plumbing -- and prints one JSON obje
 
 ``--clients N`` adds ``concurrent_clients``: N robots (one channel and session each) calling
 ``Act`` back to back against a policy server run one request at a time (``--max-batch 1``) and
-one that batches (``--max-batch``, ``--batch-wait-ms``), keypose and dense: Acts/s, p50/p95
-latency, the server's batch sizes and the in-process forward time at batch 1 vs N
+one that batches (``--max-batch``, ``--batch-wait-ms``), both with ``--server-threads``,
+their series alternating over ``--client-rounds``, keypose and dense: Acts/s, p50/p95 latency,
+the servers' batch sizes and the in-process forward time at batch 1 vs N
 (:mod:`services.policy.loadtest`). It uses ``--policy`` if given, else the shipped policy
 (``homer_policy.pretrained``): batching is about the cost of real models, not of tiny ones.
 ``--clients-only`` measures only that section.
@@ -118,7 +119,12 @@ def register_bench(subparsers: argparse._SubParsersAction) -> None:
     concurrent = parser.add_argument_group("several robots against one policy server (concurrent_clients)")
     concurrent.add_argument("--clients", type=int, default=0, help="concurrent clients; 0 (default) skips the section")
     concurrent.add_argument("--clients-only", action="store_true", help="measure only the concurrent_clients section")
-    concurrent.add_argument("--client-requests", type=int, default=16, help="timed Act calls per client and kind (default 16)")
+    concurrent.add_argument(
+        "--client-requests", type=int, default=16, help="timed Act calls per client, kind and server (default 16)"
+    )
+    concurrent.add_argument(
+        "--client-rounds", type=int, default=4, help="rounds the two servers' series alternate in (default 4)"
+    )
     concurrent.add_argument(
         "--max-batch", type=int, default=MULTI_ROBOT_MAX_BATCH, help="the batching server's --max-batch (default %(default)d)"
     )
@@ -533,7 +539,7 @@ def _per_call_and_loop(policy_dir: str, policy_label: str, obs: dict[str, Any], 
 def run(args: argparse.Namespace) -> int:
     from services.launcher import ServiceFailed
 
-    for flag in ("requests", "episodes", "max_steps", "rounds", "client_requests", "max_batch", "server_threads"):
+    for flag in ("requests", "episodes", "max_steps", "rounds", "client_requests", "client_rounds", "max_batch", "server_threads"):
         if getattr(args, flag) < 1:
             print(f"homer bench serve: --{flag.replace('_', '-')} must be >= 1", file=sys.stderr)
             return 2
@@ -571,7 +577,7 @@ def run(args: argparse.Namespace) -> int:
                 concurrent_dir = args.policy or str(DEFAULT_POLICY_DIR)
                 out["concurrent_clients"] = {"policy": concurrent_dir} | measure_concurrent(
                     concurrent_dir, obs, args.clients, args.client_requests, args.warmup, args.max_batch,
-                    args.batch_wait_ms, args.server_threads,
+                    args.batch_wait_ms, args.server_threads, args.client_rounds,
                 )
         except ServiceFailed as exc:
             print(f"homer bench serve: {exc}", file=sys.stderr)

@@ -4,8 +4,10 @@ Handler threads :meth:`Batcher.submit` one request each and block; one worker th
 :class:`Batcher` takes the oldest waiting request and collects more until the first of:
 
 - ``max_batch`` requests are waiting;
-- ``wait_s`` has passed since the oldest one arrived (requests that queued during the previous
-  batch's forward pass wait no longer);
+- ``wait_s`` has passed since the oldest one arrived or, if it arrived during the previous
+  batch's forward pass, since that pass ended (the clients just answered are about to send
+  their next requests: with B robots in a closed loop the batches stay at B instead of
+  splitting into those answered and those that queued meanwhile);
 - given ``expected`` (the sources, e.g. sessions, active in the last ``ACTIVE_S``:
   :class:`RecentSources`), every expected source has a request waiting -- so a lone robot's
   request runs at once instead of waiting for batch-mates that will not come.
@@ -15,8 +17,9 @@ Then it runs them:
 - requests are grouped by their ``key`` (what must agree to stack them: a cloud's number of
   used points, a frame size), in order of arrival; each group is one ``run_batch(items)`` call,
   which returns one result per item, in order;
-- a request waits at most ``wait_s`` for batch-mates (plus the forward passes of the groups
-  before it in its window), and a group of ``B`` costs one forward pass instead of ``B``.
+- a request waits at most ``wait_s`` for batch-mates once the worker is free (plus the
+  forward passes of the groups before it in its window), and a group of ``B`` costs one
+  forward pass instead of ``B``.
 
 ``max_batch = 1`` runs the requests one at a time, in arrival order, without waiting.
 :meth:`Batcher.batch_sizes` counts the groups run by size.
@@ -42,7 +45,11 @@ from typing import Any
 # on one host: MULTI_ROBOT_MAX_BATCH.
 DEFAULT_MAX_BATCH = 1
 MULTI_ROBOT_MAX_BATCH = 8
-DEFAULT_BATCH_WAIT_MS = 3.0
+# Answered clients take a while to send their next requests: with 8 robots (Python gRPC clients)
+# and the server on 2 CPU cores the 8th came back 14-19 ms after the batch's answers; with 3 ms
+# the batches split up, with 10 ms they stayed at 8. The wait ends as soon as every recently
+# active session has a request queued, so it costs latency only while one is missing.
+DEFAULT_BATCH_WAIT_MS = 10.0
 ACTIVE_S = 1.0  # a source counts as active (its next request expected) this long after it was seen
 _LOGGER = logging.getLogger(__name__)
 
@@ -148,12 +155,15 @@ class Batcher:
 
     # -- the worker ------------------------------------------------------------------------------
     def _next_window(self) -> list[_Pending] | None:
+        free = time.monotonic()
         with self._ready:
             while not self._queue and not self._closed:
                 self._ready.wait()
             if not self._queue:
                 return None
-            deadline = self._queue[0].arrived + self.wait_s
+            # from when the oldest request arrived or, if it queued during the previous forward
+            # pass, from now: the clients just answered are about to send their next requests
+            deadline = max(self._queue[0].arrived, free) + self.wait_s
             while len(self._queue) < self.max_batch and not self._closed:
                 if self._expected is not None and not self._expected() - {p.source for p in self._queue}:
                     break  # everyone expected is here already

@@ -1,14 +1,15 @@
 """Several robots against one policy server: throughput and latency of concurrent ``Act``
 calls with and without batching (the ``concurrent_clients`` section of ``homer bench serve``).
 
-For each server setting (``--max-batch 1``: one request at a time; ``--max-batch N``: batches
-of up to N, ``--batch-wait-ms``) a real ``homer policy serve`` runs in a subprocess on
-127.0.0.1 with the same torch threads. For each kind (keypose, dense), ``clients`` threads --
-one channel and one session each, like separate robots -- send the same prepared request
-(a real scene's observation) back to back, ``requests`` timed calls each after ``warmup``
-untimed ones, all starting together:
+Two real ``homer policy serve`` subprocesses run on 127.0.0.1 with the same torch threads:
+``--max-batch 1`` (one request at a time) and ``--max-batch N`` (``--batch-wait-ms``). For
+each kind (keypose, dense), ``clients`` threads -- one channel and one session each, like
+separate robots -- send the same prepared request (a real scene's observation) back to back,
+all starting together, after ``warmup`` untimed calls each. The two servers' series alternate
+over ``rounds`` rounds, so that drifting load on a shared machine weighs on both alike:
 
-- ``acts_per_s`` = timed calls / wall time from the common start until the last answer;
+- ``acts_per_s`` = timed calls / wall time from the common starts until the last answers
+  (``acts_per_s_per_round``: each round's);
 - ``latency_ms``: p50/p95 of each call's round trip; ``server_compute_ms``: what the server
   reports (decoding plus its batch's forward pass, without the waits);
 - ``one_client_latency_ms``: the same call from one client alone (a lone request waits up to
@@ -56,8 +57,9 @@ def _requests(obs: dict[str, Any], salient: Any, cameras: tuple[str, ...]) -> di
     }
 
 
-def _concurrent_series(address: str, kind: str, obs: dict[str, Any], clients: int, requests: int, warmup: int) -> dict[str, Any]:
-    """``clients`` robots calling ``Act`` of ``kind`` back to back (see the module docstring)."""
+def _concurrent_series(address: str, kind: str, obs: dict[str, Any], clients: int, requests: int) -> dict[str, Any]:
+    """``clients`` robots calling ``Act`` of ``kind`` back to back, ``requests`` calls each, all
+    starting together: ``{"latency_ms": [...], "compute_ms": [...], "wall_s": ...}``."""
     channels = [open_channel(address) for _ in range(clients)]
     stubs = [policy_pb2_grpc.PolicyServiceStub(channel) for channel in channels]
     info = stubs[0].GetInfo(policy_pb2.PolicyInfoRequest(), timeout=30)
@@ -71,8 +73,6 @@ def _concurrent_series(address: str, kind: str, obs: dict[str, Any], clients: in
 
     def robot(index: int) -> None:
         try:
-            for _ in range(warmup):
-                stubs[index].Act(prepared[index], timeout=120)
             start.wait(timeout=300)
             for _ in range(requests):
                 began = time.perf_counter()
@@ -98,11 +98,21 @@ def _concurrent_series(address: str, kind: str, obs: dict[str, Any], clients: in
         channel.close()
     if errors:
         raise RuntimeError(f"{kind} client failed: {errors[0]!r}")
-    every = [ms for series in latencies for ms in series]
     return {
-        "acts_per_s": round(len(every) / wall_s, 2),
-        "latency_ms": _stats_ms(every),
-        "server_compute_ms": _stats_ms([ms for series in computes for ms in series]),
+        "latency_ms": [ms for series in latencies for ms in series],
+        "compute_ms": [ms for series in computes for ms in series],
+        "wall_s": wall_s,
+    }
+
+
+def _summary(series: list[dict[str, Any]]) -> dict[str, Any]:
+    """Acts/s over all rounds (calls / wall time) and the pooled latency statistics."""
+    latencies = [ms for one in series for ms in one["latency_ms"]]
+    return {
+        "acts_per_s": round(len(latencies) / sum(one["wall_s"] for one in series), 2),
+        "acts_per_s_per_round": [round(len(one["latency_ms"]) / one["wall_s"], 2) for one in series],
+        "latency_ms": _stats_ms(latencies),
+        "server_compute_ms": _stats_ms([ms for one in series for ms in one["compute_ms"]]),
     }
 
 
@@ -157,26 +167,39 @@ def model_forward_ms(policy_dir: str, obs: dict[str, Any], batch: int, threads: 
 
 def measure_concurrent(
     policy_dir: str, obs: dict[str, Any], clients: int, requests: int, warmup: int, max_batch: int, wait_ms: float,
-    threads: int,
+    threads: int, rounds: int = 4,
 ) -> dict[str, Any]:
-    """The ``concurrent_clients`` section (see the module docstring)."""
+    """The ``concurrent_clients`` section (see the module docstring). Both servers run at once
+    and their series alternate, ``rounds`` times (``requests / rounds`` calls per client each),
+    so that a machine whose load drifts weighs on both settings alike."""
     settings = {"one_at_a_time": 1, "batched": max_batch}
+    kinds = ("keypose", "dense")
+    per_round = max(1, requests // rounds)
     out: dict[str, Any] = {
-        "clients": clients, "requests_per_client": requests, "server_threads": threads,
+        "clients": clients, "requests_per_client": per_round * rounds, "rounds": rounds, "server_threads": threads,
         "max_batch": max_batch, "batch_wait_ms": wait_ms,
     }
-    for label, size in settings.items():
-        with _server(policy_dir, threads, size, wait_ms, workers=max(8, clients + 2)) as server:
-            result = {kind: _concurrent_series(server.address, kind, obs, clients, requests, warmup) for kind in ("keypose", "dense")}
-            for kind in result:
-                result[kind]["one_client_latency_ms"] = _concurrent_series(
-                    server.address, kind, obs, 1, max(5, requests // 2), warmup
-                )["latency_ms"]
-        result["batch_sizes"] = _batch_sizes(server.log)
-        out[label] = result
+    workers = max(8, clients + 2)
+    with _server(policy_dir, threads, 1, wait_ms, workers) as one, _server(policy_dir, threads, max_batch, wait_ms, workers) as batched:
+        servers = {"one_at_a_time": one, "batched": batched}
+        for label, kind in ((label, kind) for label in settings for kind in kinds):
+            if warmup:
+                _concurrent_series(servers[label].address, kind, obs, clients, warmup)
+        series: dict[tuple[str, str], list[dict[str, Any]]] = {(label, kind): [] for label in settings for kind in kinds}
+        lone: dict[tuple[str, str], list[dict[str, Any]]] = {key: [] for key in series}
+        for index in range(rounds):
+            order = list(settings) if index % 2 == 0 else list(settings)[::-1]
+            for kind in kinds:
+                for label in order:
+                    series[label, kind].append(_concurrent_series(servers[label].address, kind, obs, clients, per_round))
+                    lone[label, kind].append(_concurrent_series(servers[label].address, kind, obs, 1, max(2, per_round // 2)))
+    for label in settings:
+        out[label] = {kind: _summary(series[label, kind]) for kind in kinds}
+        for kind in kinds:
+            out[label][kind]["one_client_latency_ms"] = _summary(lone[label, kind])["latency_ms"]
+        out[label]["batch_sizes"] = _batch_sizes(servers[label].log)
     out["throughput_ratio"] = {
-        kind: round(out["batched"][kind]["acts_per_s"] / out["one_at_a_time"][kind]["acts_per_s"], 3)
-        for kind in ("keypose", "dense")
+        kind: round(out["batched"][kind]["acts_per_s"] / out["one_at_a_time"][kind]["acts_per_s"], 3) for kind in kinds
     }
     out["model_forward_ms"] = model_forward_ms(policy_dir, obs, clients, threads)
     return out
