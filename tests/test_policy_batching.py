@@ -24,6 +24,7 @@ from clients.policy_client import PolicyClient
 from homer_policy.checkpoint import load_policy
 from homer_policy.keypose.policy import KeyposePolicy
 from services.policy.batching import Batcher, RecentSources
+from services.policy.loadtest import measure_concurrent
 from services.policy.server import SERVICE_NAME, PolicyServicer, add_to_server
 from services.server import build_server
 from tests.test_policy_service import make_obs
@@ -312,6 +313,19 @@ def test_a_lone_robot_on_a_batching_server_does_not_wait_for_batch_mates(checkpo
     finally:
         running.stop(grace=None)
         servicer.close()
+
+
+def test_the_concurrent_clients_bench_measures_both_servers(checkpoints) -> None:
+    obs = make_obs(3) | {"target_point_world": np.array([0.5, 0.0, 0.4])}
+    out = measure_concurrent(str(checkpoints), obs, clients=2, requests=2, warmup=1, max_batch=2, wait_ms=5.0, threads=1, rounds=1)
+    for label in ("one_at_a_time", "batched"):
+        for kind in ("keypose", "dense"):
+            result = out[label][kind]
+            assert result["acts_per_s"] > 0 and result["latency_ms"]["n"] == 4 and result["one_client_latency_ms"]["n"] == 2
+        assert set(out[label]["batch_sizes"]) == {"keypose", "dense"}  # as the server printed them on shutdown
+    assert set(out["one_at_a_time"]["batch_sizes"]["dense"]) == {"1"}
+    assert set(out["throughput_ratio"]) == {"keypose", "dense"}
+    assert set(out["model_forward_ms"]["dense"]) == {"batch_1_ms", "batch_2_ms", "per_item_speedup"}
 
 
 def test_cli_refuses_bad_batching_flags(checkpoints) -> None:
