@@ -12,8 +12,9 @@ over ``rounds`` rounds, so that drifting load on a shared machine weighs on both
   (``acts_per_s_per_round``: each round's);
 - ``latency_ms``: p50/p95 of each call's round trip; ``server_compute_ms``: what the server
   reports (decoding plus its batch's forward pass, without the waits);
-- ``one_client_latency_ms``: the same call from one client alone (a lone request waits up to
-  ``--batch-wait-ms`` for batch-mates that never come);
+- ``one_client_latency_ms``: the same call from one client alone, measured after the
+  concurrent series (once their sessions no longer count as active, so the batching server
+  does not wait for them);
 - ``batch_sizes``: forward passes run per batch size, as the server prints them on shutdown.
 
 ``model_forward_ms`` is the in-process cost of the same requests through ``predict_batch`` at
@@ -39,6 +40,7 @@ from homer.v1 import policy_pb2, policy_pb2_grpc
 from homer_policy.agent import proprio_from_obs
 from homer_policy.checkpoint import load_policy
 from services.launcher import ServiceProcess, service_process
+from services.policy.batching import ACTIVE_S
 from services.policy.cli import BATCH_SIZES_PREFIX
 
 
@@ -188,10 +190,13 @@ def measure_concurrent(
         series: dict[tuple[str, str], list[dict[str, Any]]] = {(label, kind): [] for label in settings for kind in kinds}
         lone: dict[tuple[str, str], list[dict[str, Any]]] = {key: [] for key in series}
         for index in range(rounds):
-            order = list(settings) if index % 2 == 0 else list(settings)[::-1]
             for kind in kinds:
-                for label in order:
+                for label in settings if index % 2 == 0 else list(settings)[::-1]:
                     series[label, kind].append(_concurrent_series(servers[label].address, kind, obs, clients, per_round))
+        time.sleep(ACTIVE_S)  # the robots above no longer count as active: the lone one is alone
+        for index in range(rounds):
+            for kind in kinds:
+                for label in settings if index % 2 == 0 else list(settings)[::-1]:
                     lone[label, kind].append(_concurrent_series(servers[label].address, kind, obs, 1, max(2, per_round // 2)))
     for label in settings:
         out[label] = {kind: _summary(series[label, kind]) for kind in kinds}
