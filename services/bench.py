@@ -78,7 +78,7 @@ from typing import Any
 
 import numpy as np
 
-from services.policy.batching import DEFAULT_BATCH_WAIT_MS, MULTI_ROBOT_MAX_BATCH
+from services.policy.batching import DEFAULT_BATCH_WAIT_MS, DEFAULT_MAX_BATCH
 
 GOAL_ADDED_MS = 3.0
 PACED_GAP_S = 0.03  # about the rest of a simulated control step on a CPU (physics, rendering, cloud)
@@ -126,7 +126,7 @@ def register_bench(subparsers: argparse._SubParsersAction) -> None:
         "--client-rounds", type=int, default=4, help="rounds the two servers' series alternate in (default 4)"
     )
     concurrent.add_argument(
-        "--max-batch", type=int, default=MULTI_ROBOT_MAX_BATCH, help="the batching server's --max-batch (default %(default)d)"
+        "--max-batch", type=int, default=DEFAULT_MAX_BATCH, help="the batching server's --max-batch (default %(default)d)"
     )
     concurrent.add_argument(
         "--batch-wait-ms", type=float, default=DEFAULT_BATCH_WAIT_MS, help="the batching server's --batch-wait-ms (default %(default)g)"

@@ -241,7 +241,8 @@ def _serve(checkpoints: pathlib.Path, max_batch: int, wait_s: float):
 def test_a_sessions_answers_do_not_depend_on_its_batch_mates(checkpoints, local) -> None:
     """Four sessions act together on a batching server (keypose clouds of 200, 300 and 40
     points -- the first two reduce to the model's 64 -- and dense frames of two sizes), two
-    rounds; each session's answers equal those of the same session on a max_batch = 1 server."""
+    rounds; each session's answers equal those of the same session alone on a max_batch = 1
+    server (to float rounding; on the max_batch = 1 server acting together, bit for bit)."""
     keypose, _ = local
     sizes = (200, 300, 200, 40)
     requests = [clear_keypose_obs(keypose, 300 + 100 * i, salient=i % 2 == 0, points=n) for i, n in enumerate(sizes)]
@@ -278,6 +279,7 @@ def test_a_sessions_answers_do_not_depend_on_its_batch_mates(checkpoints, local)
     batch_servicer, batching = _serve(checkpoints, max_batch=4, wait_s=5.0)  # a batch closes when 4 wait
     try:
         alone = rounds(one.address, together=False)
+        one_at_a_time = rounds(one.address, together=True)
         together = rounds(batching.address, together=True)
         assert set(one_servicer.batchers["keypose"].batch_sizes()) == {1}
         # keypose: 64-point clouds together, the 40-point one alone; dense: by frame size
@@ -287,6 +289,13 @@ def test_a_sessions_answers_do_not_depend_on_its_batch_mates(checkpoints, local)
         for servicer, running in ((one_servicer, one), (batch_servicer, batching)):
             running.stop(grace=None)
             servicer.close()
+    for session_alone, session_one_at_a_time in zip(alone, one_at_a_time):  # max_batch 1: bit for bit
+        for want, got in zip(session_alone, session_one_at_a_time):
+            if hasattr(want, "position"):
+                np.testing.assert_array_equal(got.position, want.position)
+                np.testing.assert_array_equal(got.quaternion, want.quaternion)
+            else:
+                np.testing.assert_array_equal(got.actions, want.actions)
     for session_alone, session_together in zip(alone, together):
         for want, got in zip(session_alone, session_together):
             if hasattr(want, "position"):

@@ -35,7 +35,6 @@ from homer.geometry import quat_from_rotvec
 from homer.v1 import common_pb2, policy_pb2, policy_pb2_grpc
 from homer_policy.agent import MODES, AgentConfig, HybridAgent, proprio_from_obs
 from homer_policy.checkpoint import load_policy
-from services.policy.batching import MULTI_ROBOT_MAX_BATCH
 from services.policy.server import SERVICE_NAME, PolicyServicer, add_to_server
 from services.server import build_server
 from tests.tiny_policies import CAMERAS, DENSE, IMAGE_HW, KEYPOSE, SWITCH_STEP, save_dense, save_keypose
@@ -62,7 +61,7 @@ def local(checkpoints):
 def server(checkpoints):
     servicer = PolicyServicer(
         load_policy(checkpoints / "keypose"), load_policy(checkpoints / "dense"),
-        str(checkpoints / "keypose"), str(checkpoints / "dense"), max_batch=MULTI_ROBOT_MAX_BATCH,
+        str(checkpoints / "keypose"), str(checkpoints / "dense"),
     )
     running = build_server([add_to_server(servicer)], [SERVICE_NAME], port=0, token=TOKEN)
     running.servicer = servicer  # type: ignore[attr-defined]  # for the session counters

@@ -40,11 +40,10 @@ from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-# The server's default runs requests one at a time: then concurrent sessions' answers equal
-# their answers alone bit for bit (a batch's float rounding depends on its size). Several robots
-# on one host: MULTI_ROBOT_MAX_BATCH.
-DEFAULT_MAX_BATCH = 1
-MULTI_ROBOT_MAX_BATCH = 8
+# Up to 8 robots' requests share a forward pass. A batch rounds differently from a lone
+# request in the last bits, so with max_batch > 1 concurrent sessions' answers equal their
+# answers alone only to float rounding; max_batch = 1 makes them equal bit for bit.
+DEFAULT_MAX_BATCH = 8
 # Answered clients take a while to send their next requests: with 8 robots (Python gRPC clients)
 # and the server on 2 CPU cores the 8th came back 14-19 ms after the batch's answers; with 3 ms
 # the batches split up, with 10 ms they stayed at 8. The wait ends as soon as every recently

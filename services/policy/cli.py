@@ -8,9 +8,10 @@ kind is refused with the flag it belongs to), then prints
 ``serving homer.v1.PolicyService on HOST:PORT`` once it answers health checks (``--port 0``
 picks a free port; read it from that line) and stops cleanly on SIGINT/SIGTERM. Without a
 dense checkpoint the server answers keypose decisions only (dense ones get
-FAILED_PRECONDITION). With ``--max-batch N`` (N > 1; e.g. 8 for several robots on one host)
-concurrent ``Act`` calls of one kind share one forward pass (``--batch-wait-ms``; see
-:mod:`services.policy.batching`); the default runs them one at a time. On shutdown the
+FAILED_PRECONDITION). Concurrent ``Act`` calls of one kind (several robots on one host) share
+one forward pass (``--max-batch``, ``--batch-wait-ms``; see :mod:`services.policy.batching`;
+``--max-batch 1`` runs them one at a time); a lone robot's calls run alone, without waiting.
+On shutdown the
 server prints how many forward passes of each size it ran (``batch sizes run: {json}``).
 """
 
@@ -35,7 +36,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    from services.policy.batching import DEFAULT_BATCH_WAIT_MS, DEFAULT_MAX_BATCH, MULTI_ROBOT_MAX_BATCH
+    from services.policy.batching import DEFAULT_BATCH_WAIT_MS, DEFAULT_MAX_BATCH
     from services.policy.sessions import DEFAULT_MAX_SESSIONS
     from services.server import add_server_arguments
 
@@ -69,9 +70,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--max-batch",
         type=int,
         default=DEFAULT_MAX_BATCH,
-        help=f"most requests in one forward pass (default: %(default)d, one at a time: concurrent sessions' "
-        f"answers then equal their answers alone bit for bit; {MULTI_ROBOT_MAX_BATCH} for several robots, whose "
-        f"answers then differ from those alone by float rounding only); more than --max-workers cannot fill",
+        help="most requests in one forward pass (default: %(default)d); concurrent sessions' answers then differ "
+        "from their answers alone by float rounding only; 1 = one at a time, equal bit for bit; more than "
+        "--max-workers cannot fill",
     )
     batching.add_argument(
         "--batch-wait-ms",

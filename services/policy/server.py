@@ -33,8 +33,9 @@ requests are grouped by the number of points the model reads (``min(N, num_point
 ones by frame size. A request's answer does not depend on its
 batch-mates beyond float rounding of the batched products: its cloud subset, conditioning and
 saliency are its own, and its diffusion noise is drawn from its session's generator. A batch
-of one is exactly the in-process ``predict``. ``max_batch = 1`` (the default) runs requests
-one at a time, so concurrent sessions get exactly their answers alone.
+of one is exactly the in-process ``predict`` (a lone robot's answers are bit for bit the
+in-process ones); ``max_batch = 1`` runs requests one at a time, so that concurrent sessions
+too get exactly their answers alone.
 
 Threading: handler threads decode and validate requests in parallel; each session's ``lock``
 serialises its own calls; one worker thread per model runs its batches. ``inference_time_ms``
