@@ -22,19 +22,17 @@ import torch
 
 from clients.policy_client import PolicyClient
 from homer_policy.checkpoint import load_policy
-from homer_policy.keypose.policy import KeyposePolicy
 from services.policy.batching import Batcher, RecentSources
 from services.policy.loadtest import measure_concurrent
 from services.policy.server import SERVICE_NAME, PolicyServicer, add_to_server
 from services.server import build_server
-from tests.test_policy_service import make_obs
+from tests.policy_observations import clear_keypose_obs, make_obs, proprio as proprio_of
 from tests.tiny_policies import CAMERAS, DENSE, KEYPOSE, save_dense, save_keypose
 
 torch.set_num_threads(1)
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 ATOL = 1e-4
-GAP = 1e-3  # relative gap required between the k-th and (k+1)-th saliency of a keypose request
 
 
 @pytest.fixture(scope="module")
@@ -163,34 +161,11 @@ def _outcome(batcher: Batcher, item: str) -> object:
 # --------------------------------------------------------------------------- the policies in-process
 
 
-def clear_keypose_obs(keypose: KeyposePolicy, seed: int, salient: bool, points: int = 200) -> tuple[dict, np.ndarray | None]:
-    """An observation (and salient point or None) from ``seed`` on whose top-k saliency the
-    policy has a clear gap, so that no float rounding can change which points vote."""
-    k = keypose.config.top_k
-    for attempt in range(seed, seed + 50):
-        obs = make_obs(attempt)
-        cloud = obs["point_cloud"][:points].copy()
-        point = None
-        if salient:  # a cluster around the salient point, so that more than k used points are near it
-            point = np.array([0.5, 0.0, 0.4])
-            cluster = np.arange(0, points, max(1, points // 24))
-            cloud[cluster, :3] = point + np.random.default_rng(attempt).uniform(-0.012, 0.012, (len(cluster), 3))
-        obs["point_cloud"] = cloud
-        saliency = np.sort(keypose.predict(cloud, _proprio(obs), point).saliency)[::-1]
-        if saliency[k - 1] - saliency[k] > GAP * saliency[k - 1]:
-            return obs, point
-    raise AssertionError(f"no observation with a clear top-{k} gap near seed {seed}")
-
-
-def _proprio(obs: dict) -> np.ndarray:
-    return np.concatenate([obs["ee_pose_world"], [obs["gripper_opening"]]]).astype(np.float32)
-
-
 def test_keypose_predict_batch_equals_predict_per_request(local) -> None:
     keypose, _ = local
     requests = [clear_keypose_obs(keypose, 100 * i, salient=i % 2 == 1) for i in range(4)]
     clouds = [obs["point_cloud"] for obs, _ in requests]
-    proprios = [_proprio(obs) for obs, _ in requests]
+    proprios = [proprio_of(obs) for obs, _ in requests]
     points = [point for _, point in requests]
     batched = keypose.predict_batch(clouds, proprios, points)
     for prediction, cloud, proprio, point in zip(batched, clouds, proprios, points):
@@ -207,7 +182,7 @@ def test_dense_predict_batch_draws_each_element_from_its_own_generator(local) ->
     _, dense = local
     observations = [make_obs(200 + i) for i in range(3)]
     images = [np.stack([obs["rgb"][cam] for cam in CAMERAS]) for obs in observations]
-    proprios = [_proprio(obs) for obs in observations]
+    proprios = [proprio_of(obs) for obs in observations]
     alone = [dense.predict(i, p, dense.make_generator(seed)) for seed, (i, p) in enumerate(zip(images, proprios))]
     generators = [dense.make_generator(seed) for seed in range(3)]
     batched = dense.predict_batch(images, proprios, generators)

@@ -24,7 +24,7 @@ from homer_policy.checkpoint import load_policy
 from services.policy.requests import MAX_FRAMES, MAX_WORKSPACE_M
 from services.policy.server import SERVICE_NAME, PolicyServicer, add_to_server
 from services.server import build_server
-from tests.test_policy_service import make_obs
+from tests.policy_observations import make_obs
 from tests.tiny_policies import CAMERAS, DENSE, KEYPOSE, save_dense, save_keypose
 
 torch.set_num_threads(1)

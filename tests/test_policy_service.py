@@ -31,13 +31,13 @@ from clients.policy_client import (
     observation_message,
 )
 from homer.channel import open_channel, wait_for_health
-from homer.geometry import quat_from_rotvec
 from homer.v1 import common_pb2, policy_pb2, policy_pb2_grpc
 from homer_policy.agent import MODES, AgentConfig, HybridAgent, proprio_from_obs
 from homer_policy.checkpoint import load_policy
 from services.policy.server import SERVICE_NAME, PolicyServicer, add_to_server
 from services.server import build_server
-from tests.tiny_policies import CAMERAS, DENSE, IMAGE_HW, KEYPOSE, SWITCH_STEP, save_dense, save_keypose
+from tests.policy_observations import clear_keypose_obs, make_obs
+from tests.tiny_policies import CAMERAS, DENSE, KEYPOSE, SWITCH_STEP, save_dense, save_keypose
 
 torch.set_num_threads(1)
 
@@ -74,21 +74,6 @@ def server(checkpoints):
 def client(server):
     with PolicyClient(server.address, token=TOKEN, retry_deadline_s=2.0) as policy:
         yield policy
-
-
-def make_obs(seed: int) -> dict:
-    """A random observation: cloud around the normaliser's centre, unit ee quaternion, 3 cameras."""
-    rng = np.random.default_rng(seed)
-    cloud = np.concatenate(
-        [rng.uniform([0.2, -0.3, 0.1], [0.8, 0.3, 0.7], (200, 3)), rng.uniform(0.0, 1.0, (200, 3))], axis=1
-    ).astype(np.float32)
-    quaternion = quat_from_rotvec(rng.normal(size=3))
-    return {
-        "point_cloud": cloud,
-        "ee_pose_world": np.concatenate([rng.uniform([0.3, -0.2, 0.3], [0.7, 0.2, 0.6]), quaternion]),
-        "gripper_opening": float(rng.uniform()),
-        "rgb": {cam: rng.integers(0, 256, (*IMAGE_HW, 3), dtype=np.uint8) for cam in ("base1", "base2", "wrist")},
-    }
 
 
 def _images(obs: dict) -> np.ndarray:
@@ -206,10 +191,12 @@ def test_interleaved_sessions_equal_each_alone(server) -> None:
     assert not np.array_equal(alone_a[0][1], alone_b[0][1])  # different seeds, different noise
 
 
-def test_eight_concurrent_clients_equal_sequential_runs(server) -> None:
+def test_eight_concurrent_clients_equal_sequential_runs(server, local) -> None:
     """Concurrent calls share forward passes (see tests/test_policy_batching.py), so the answers
-    equal the sequential ones up to float rounding of the batched products."""
-    observations = [make_obs(30 + i) for i in range(2)]
+    equal the sequential ones up to float rounding of the batched products (on observations
+    whose top-k saliency has a clear gap, so that rounding cannot change which points vote)."""
+    keypose_policy, _ = local
+    observations = [clear_keypose_obs(keypose_policy, 30 + 100 * i, salient=False)[0] for i in range(2)]
 
     def episode(seed: int) -> list[np.ndarray]:
         with PolicyClient(server.address, token=TOKEN, timeout_s=60.0) as policy:

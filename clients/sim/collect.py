@@ -144,15 +144,13 @@ def collect(args: argparse.Namespace) -> int:
 
 def _ranges(seeds: list[int]) -> str:
     """``[0, 1, 2, 5]`` -> ``"0..2, 5"``."""
-    parts: list[str] = []
+    runs: list[list[int]] = []  # [first, last] of each run of consecutive seeds
     for seed in sorted(seeds):
-        if parts and seed == last + 1:
-            first = parts[-1].split("..")[0]
-            parts[-1] = f"{first}..{seed}"
+        if runs and seed == runs[-1][1] + 1:
+            runs[-1][1] = seed
         else:
-            parts.append(str(seed))
-        last = seed
-    return ", ".join(parts)
+            runs.append([seed, seed])
+    return ", ".join(str(a) if a == b else f"{a}..{b}" for a, b in runs)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

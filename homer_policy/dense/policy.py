@@ -161,21 +161,9 @@ class DensePolicy:
         return [self._prediction(a, m) for a, m in zip(actions_n, mode_logits)]
 
     def _denoise(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        """DDIM (eta = 0) from the initial noise ``x``: for ``t`` in ``ddim_timesteps``,
-        ``x0 = clip((x - sqrt(1 - abar_t) eps) / sqrt(abar_t), -1, 1)``,
-        ``x = sqrt(abar_prev) x0 + sqrt(1 - abar_prev) eps`` -- the update of
-        :meth:`DiffusionSchedule.ddim_sample`, which draws its own noise."""
-        schedule = self.model.schedule
-        steps = self.config.num_inference_steps
-        ratio = schedule.num_train_timesteps // steps
-        abar = schedule.alphas_cumprod.to(self.device)
-        for t in schedule.ddim_timesteps(steps):
-            eps = self.model.unet(x, torch.full((x.shape[0],), t, device=self.device, dtype=torch.long), cond)
-            abar_t = abar[t]
-            abar_prev = abar[t - ratio] if t - ratio >= 0 else torch.ones((), device=self.device)
-            x0 = ((x - (1 - abar_t).sqrt() * eps) / abar_t.sqrt()).clamp(-1.0, 1.0)
-            x = abar_prev.sqrt() * x0 + (1 - abar_prev).sqrt() * eps
-        return x
+        """DDIM (eta = 0) from the initial noise ``x`` under the condition ``cond``."""
+        unet = self.model.unet
+        return self.model.schedule.ddim_denoise(lambda x_t, t: unet(x_t, t, cond), x, self.config.num_inference_steps)
 
     def _prediction(self, actions_n: torch.Tensor, mode_logits: torch.Tensor) -> DensePrediction:
         """One chunk from its normalised actions (horizon, 7) and mode logits (horizon, 3)."""

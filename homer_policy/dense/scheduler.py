@@ -61,11 +61,22 @@ class DiffusionSchedule:
     ) -> torch.Tensor:
         """Denoise pure noise of ``shape``; ``predict_noise(x_t, t (B,))`` is the model."""
         x = torch.randn(shape, generator=generator, device=device)
+        return self.ddim_denoise(predict_noise, x, num_inference_steps)
+
+    def ddim_denoise(
+        self,
+        predict_noise: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+        x: torch.Tensor,
+        num_inference_steps: int,
+    ) -> torch.Tensor:
+        """DDIM (eta = 0) from the initial noise ``x`` (drawn by the caller, e.g. per batch element
+        from each one's own generator); deterministic: nothing more is drawn."""
+        device = x.device
         timesteps = self.ddim_timesteps(num_inference_steps)
         ratio = self.num_train_timesteps // num_inference_steps
         abar = self.alphas_cumprod.to(device)
         for t in timesteps:
-            eps = predict_noise(x, torch.full((shape[0],), t, device=device, dtype=torch.long))
+            eps = predict_noise(x, torch.full((x.shape[0],), t, device=device, dtype=torch.long))
             abar_t = abar[t]
             prev = t - ratio
             abar_prev = abar[prev] if prev >= 0 else torch.ones((), device=device)
