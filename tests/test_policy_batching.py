@@ -27,7 +27,7 @@ from services.policy.loadtest import measure_concurrent
 from services.policy.server import SERVICE_NAME, PolicyServicer, add_to_server
 from services.server import build_server
 from tests.policy_observations import clear_keypose_obs, make_obs, proprio as proprio_of
-from tests.tiny_policies import CAMERAS, DENSE, KEYPOSE, save_dense, save_keypose
+from tests.tiny_policies import CAMERAS, save_tiny_policies
 
 torch.set_num_threads(1)
 
@@ -37,10 +37,7 @@ ATOL = 1e-4
 
 @pytest.fixture(scope="module")
 def checkpoints(tmp_path_factory) -> pathlib.Path:
-    root = tmp_path_factory.mktemp("policy")
-    save_keypose(root / "keypose", KEYPOSE)
-    save_dense(root / "dense", DENSE)
-    return root
+    return save_tiny_policies(tmp_path_factory.mktemp("policy"))
 
 
 @pytest.fixture(scope="module")

@@ -25,7 +25,7 @@ from services.policy.requests import MAX_FRAMES, MAX_WORKSPACE_M
 from services.policy.server import SERVICE_NAME, PolicyServicer, add_to_server
 from services.server import build_server
 from tests.policy_observations import make_obs
-from tests.tiny_policies import CAMERAS, DENSE, KEYPOSE, save_dense, save_keypose
+from tests.tiny_policies import CAMERAS, save_tiny_policies
 
 torch.set_num_threads(1)
 
@@ -36,10 +36,7 @@ SHORT_DETAILS = 400  # an error about a 100 KB string stays this short
 
 @pytest.fixture(scope="module")
 def checkpoints(tmp_path_factory) -> pathlib.Path:
-    root = tmp_path_factory.mktemp("policy")
-    save_keypose(root / "keypose", KEYPOSE)
-    save_dense(root / "dense", DENSE)
-    return root
+    return save_tiny_policies(tmp_path_factory.mktemp("policy"))
 
 
 @pytest.fixture(scope="module")

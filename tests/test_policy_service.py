@@ -37,7 +37,7 @@ from homer_policy.checkpoint import load_policy
 from services.policy.server import SERVICE_NAME, PolicyServicer, add_to_server
 from services.server import build_server
 from tests.policy_observations import clear_keypose_obs, make_obs
-from tests.tiny_policies import CAMERAS, DENSE, KEYPOSE, SWITCH_STEP, save_dense, save_keypose
+from tests.tiny_policies import CAMERAS, DENSE, KEYPOSE, SWITCH_STEP, save_keypose, save_tiny_policies
 
 torch.set_num_threads(1)
 
@@ -45,10 +45,7 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 TOKEN = "s3cret-policy"
 @pytest.fixture(scope="module")
 def checkpoints(tmp_path_factory) -> pathlib.Path:
-    root = tmp_path_factory.mktemp("policy")
-    save_keypose(root / "keypose", KEYPOSE)
-    save_dense(root / "dense", DENSE)
-    return root
+    return save_tiny_policies(tmp_path_factory.mktemp("policy"))
 
 
 @pytest.fixture(scope="module")
