@@ -1,6 +1,7 @@
 # Set-up and the two entry points. Every target creates and fills .venv on first use.
 #   make demo   the main job: bring the services up and drive the robot end to end
-#   make test   the whole test suite (what CI runs)
+#   make test   the whole test suite (what CI runs, after make lint)
+#   make lint   ruff's lint and format checks (configured in pyproject.toml)
 SHELL := /bin/bash
 PYTHON ?= python3
 VENV := .venv
@@ -10,7 +11,7 @@ STAMP := $(VENV)/.installed
 TORCH_PIP_ARGS ?=
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test setup protos
+.PHONY: demo test lint setup protos
 
 setup: $(STAMP)
 
@@ -27,6 +28,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 
 protos: $(STAMP)
 	$(BIN)/python protos/generate.py

@@ -119,8 +119,9 @@ def load_groups(paths: list[str]) -> dict[tuple[str, str], list[Episode]]:
                 if seed in group:
                     raise ValueError(f"{path}: seed {seed} of {label} on {task} is already in an earlier file")
                 regrasps = record.get("regrasps")
-                group[seed] = Episode(seed, bool(record["success"]), episode_factors(record),
-                                      None if regrasps is None else int(regrasps))
+                group[seed] = Episode(
+                    seed, bool(record["success"]), episode_factors(record), None if regrasps is None else int(regrasps)
+                )
     return {key: [episodes[s] for s in sorted(episodes)] for key, episodes in groups.items()}
 
 
@@ -168,23 +169,29 @@ def breakdown(groups: dict[tuple[str, str], list[Episode]]) -> dict[str, Any]:
             outside = [e.seed for e in measured if not edges[0] <= e.factors[factor] <= edges[-1]]
             factors[factor] = {"bins": count_bins(measured, factor, edges), "outside_bins": len(outside)}
         counted = sorted({e.regrasps for e in episodes if e.regrasps is not None})
-        out.append({
-            "task": task,
-            "policy": label,
-            "episodes": len(episodes),
-            "successes": sum(e.success for e in episodes),
-            "seeds": _seed_ranges([e.seed for e in episodes]),
-            "factors": factors,
-            "regrasps": [
-                {"regrasps": k, "episodes": sum(e.regrasps == k for e in episodes),
-                 "successes": sum(e.success and e.regrasps == k for e in episodes)}
-                for k in counted
-            ],
-            "failures": [
-                {"seed": e.seed, **{k: round(v, 2) for k, v in e.factors.items() if v is not None}}
-                for e in episodes if not e.success
-            ],
-        })
+        out.append(
+            {
+                "task": task,
+                "policy": label,
+                "episodes": len(episodes),
+                "successes": sum(e.success for e in episodes),
+                "seeds": _seed_ranges([e.seed for e in episodes]),
+                "factors": factors,
+                "regrasps": [
+                    {
+                        "regrasps": k,
+                        "episodes": sum(e.regrasps == k for e in episodes),
+                        "successes": sum(e.success and e.regrasps == k for e in episodes),
+                    }
+                    for k in counted
+                ],
+                "failures": [
+                    {"seed": e.seed, **{k: round(v, 2) for k, v in e.factors.items() if v is not None}}
+                    for e in episodes
+                    if not e.success
+                ],
+            }
+        )
     return {"groups": out}
 
 
@@ -253,10 +260,14 @@ def _run(args: argparse.Namespace) -> int:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
-        "breakdown", help="success per bin of the target's shape, pose and hand-off distance, from evaluation results",
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+        "breakdown",
+        help="success per bin of the target's shape, pose and hand-off distance, from evaluation results",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("results", nargs="+", help="results.json (homer eval) or generalization.json (homer benchmark) files")
+    parser.add_argument(
+        "results", nargs="+", help="results.json (homer eval) or generalization.json (homer benchmark) files"
+    )
     parser.add_argument("--plot", default=None, help="write the success rates per bin as a PNG here")
     parser.add_argument("--compact", action="store_true", help="print the JSON on one line")
     parser.set_defaults(func=_run)

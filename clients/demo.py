@@ -84,7 +84,9 @@ def demo_targets(start_position: np.ndarray, start_quaternion: np.ndarray) -> li
 
     ahead = start_position + np.array([1.5, 0.0, 0.0])
     lowered = ahead + np.array([0.0, 0.10, -0.15])
-    turn = quat_multiply(quat_from_axis_angle([0, 0, 1], np.deg2rad(45.0)), quat_from_axis_angle([0, 1, 0], np.deg2rad(20.0)))
+    turn = quat_multiply(
+        quat_from_axis_angle([0, 0, 1], np.deg2rad(45.0)), quat_from_axis_angle([0, 1, 0], np.deg2rad(20.0))
+    )
     return [
         Target("ahead", ahead, start_quaternion, "whole_body"),
         Target("arm only", lowered, start_quaternion, "arm_only"),
@@ -141,7 +143,7 @@ def drive_to_targets(
             solve_times_ms: list[float] = []
             converged = False
             steps = 0
-            for steps in tqdm(range(1, steps_per_target + 1), desc=target.name, leave=False, disable=None):
+            for steps in tqdm(range(1, steps_per_target + 1), desc=target.name, leave=False, disable=None):  # noqa: B007 (read after the loop)
                 q = data.qpos[qpos_index].copy()
                 solution = wbc.solve(q, target.position, target.quaternion, mode=target.mode)
                 solve_times_ms.append(solution.solve_time_ms)
@@ -208,7 +210,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="... and within this rotation angle (default: %(default)g rad)",
     )
     parser.add_argument("--wbc-only", action="store_true", help="only part 1: the WBC service and the four targets")
-    parser.add_argument("--policy", default=None, help="run folder with keypose/ and dense/ (default: the embedded cpu checkpoint)")
+    parser.add_argument(
+        "--policy", default=None, help="run folder with keypose/ and dense/ (default: the embedded cpu checkpoint)"
+    )
     parser.add_argument("--task", default="cube_distractor", help="task of part 2 (default: cube_distractor)")
     parser.add_argument("--episodes", type=int, default=3, help="episodes of part 2 (default: 3)")
     parser.add_argument("--max-steps", type=int, default=None, help="cap each episode at N steps")
@@ -270,9 +274,19 @@ def evaluate_remotely(services, policy: str, args: argparse.Namespace) -> int:
     parser = argparse.ArgumentParser()
     add_eval_arguments(parser)
     argv = [
-        "--task", args.task, "--episodes", str(args.episodes), "--remote",
-        "--wbc", services.address("wbc"), "--policy-server", services.address("policy"),
-        "--keypoints", services.address("keypoints"), "--video-dir", str(Path(args.out) / "videos"),
+        "--task",
+        args.task,
+        "--episodes",
+        str(args.episodes),
+        "--remote",
+        "--wbc",
+        services.address("wbc"),
+        "--policy-server",
+        services.address("policy"),
+        "--keypoints",
+        services.address("keypoints"),
+        "--video-dir",
+        str(Path(args.out) / "videos"),
     ]
     if args.token:
         argv += ["--token", args.token]
@@ -284,6 +298,8 @@ def evaluate_remotely(services, policy: str, args: argparse.Namespace) -> int:
     for summary in summaries:
         print(summary.table_row())
     for result in summaries[0].results:
-        print(f"seed {result.seed}: {'success' if result.success else 'failure'} in {result.steps} steps; video {result.video}")
+        print(
+            f"seed {result.seed}: {'success' if result.success else 'failure'} in {result.steps} steps; video {result.video}"
+        )
     print(f"results in {results}", flush=True)
     return 0

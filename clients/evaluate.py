@@ -35,9 +35,10 @@ import json
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -148,7 +149,11 @@ def run_episode(
             action, info = agent.act(obs)
             if writer is not None:
                 views = [obs["rgb"][cam] for cam in video_cameras]
-                writer.append_data(compose_frame(views, f"seed {seed} step {steps:3d}", info.mode, float(obs["gripper_opening"]), 1, font))
+                writer.append_data(
+                    compose_frame(
+                        views, f"seed {seed} step {steps:3d}", info.mode, float(obs["gripper_opening"]), 1, font
+                    )
+                )
             if action is None:
                 terminated = True
                 break
@@ -189,7 +194,9 @@ def oracle_salient_point(env: Any) -> Callable[[dict], np.ndarray]:
     return lambda obs: np.asarray(env.task.target_point_world(env.model, env.data), dtype=np.float64)
 
 
-def keypoint_salient_point(locate: Callable[[str, dict], np.ndarray | None], prompt: str) -> Callable[[dict], np.ndarray | None]:
+def keypoint_salient_point(
+    locate: Callable[[str, dict], np.ndarray | None], prompt: str
+) -> Callable[[dict], np.ndarray | None]:
     """Ask a keypoint backend for the prompt's object; ``None`` (no conditioning) if it finds nothing."""
     return lambda obs: locate(prompt, obs)
 
@@ -204,8 +211,13 @@ def local_keypoint_locator(backend_name: str = "color") -> Callable[[str, dict],
 
     def _locate(prompt: str, obs: dict) -> np.ndarray | None:
         frames = [
-            Frame(name=f["name"], rgb=f["rgb"], depth_m=f["depth"], intrinsics=f["intrinsics"],
-                  world_from_camera=f["world_from_camera"])
+            Frame(
+                name=f["name"],
+                rgb=f["rgb"],
+                depth_m=f["depth"],
+                intrinsics=f["intrinsics"],
+                world_from_camera=f["world_from_camera"],
+            )
             for f in observation_frames(obs)
         ]
         return first_point_world(locate(backend, prompt, frames).points)
@@ -227,8 +239,10 @@ def resolve_checkpoints(args: argparse.Namespace) -> tuple[str | None, str | Non
     if args.remote:
         given = [flag for flag, name in LOCAL_CHECKPOINT_FLAGS if getattr(args, name)]
         if given:
-            raise ValueError(f"{', '.join(given)}: with --remote the policy server's checkpoints decide "
-                             "(homer policy serve --keypose/--dense); drop the local checkpoint flags")
+            raise ValueError(
+                f"{', '.join(given)}: with --remote the policy server's checkpoints decide "
+                "(homer policy serve --keypose/--dense); drop the local checkpoint flags"
+            )
         return None, None
     keypose, dense = args.keypose, args.dense
     if args.policy:
@@ -240,7 +254,9 @@ def resolve_checkpoints(args: argparse.Namespace) -> tuple[str | None, str | Non
             raise ValueError("--dense-only needs a dense checkpoint (--dense DIR, or --policy DIR with DIR/dense)")
         return None, dense
     if keypose is None:
-        raise ValueError("no keypose checkpoint: pass --policy DIR (with DIR/keypose) or --keypose DIR, or --dense-only")
+        raise ValueError(
+            "no keypose checkpoint: pass --policy DIR (with DIR/keypose) or --keypose DIR, or --dense-only"
+        )
     return keypose, dense
 
 
@@ -254,11 +270,16 @@ def evaluate(args: argparse.Namespace, remote: Any = None) -> list[EvalSummary]:
     from clients.sim.env import EnvConfig, HomerEnv
 
     keypose_dir, dense_dir = resolve_checkpoints(args)
-    overrides = [flag for flag, value in (("--execute-steps", args.execute_steps),
-                                          ("--inference-samples", args.inference_samples)) if value is not None]
+    overrides = [
+        flag
+        for flag, value in (("--execute-steps", args.execute_steps), ("--inference-samples", args.inference_samples))
+        if value is not None
+    ]
     if args.remote and overrides:
-        raise ValueError(f"{', '.join(overrides)}: in-process only; with --remote the policy server's dense checkpoint "
-                         "decides (its config.json's model_config)")
+        raise ValueError(
+            f"{', '.join(overrides)}: in-process only; with --remote the policy server's dense checkpoint "
+            "decides (its config.json's model_config)"
+        )
     task_options = {"target": args.target} if args.target else {}
     size = (args.image_size, args.image_size)
     env_kwargs: dict[str, Any] = {}
@@ -329,10 +350,17 @@ def _evaluate_in(
     agent = HybridAgent(
         keypose,
         dense,
-        AgentConfig(cameras=cameras, execute_steps=execute_steps, start_mode="dense" if args.dense_only else "keypose",
-                    gripper_threshold=args.gripper_threshold, gripper_latch=args.gripper_latch, regrasps=args.regrasps,
-                    regrasp_from_start=args.regrasp_from_start, regrasp_turn_rad=math.radians(args.regrasp_turn_deg),
-                    max_target_lead_m=args.max_target_lead_m),
+        AgentConfig(
+            cameras=cameras,
+            execute_steps=execute_steps,
+            start_mode="dense" if args.dense_only else "keypose",
+            gripper_threshold=args.gripper_threshold,
+            gripper_latch=args.gripper_latch,
+            regrasps=args.regrasps,
+            regrasp_from_start=args.regrasp_from_start,
+            regrasp_turn_rad=math.radians(args.regrasp_turn_deg),
+            max_target_lead_m=args.max_target_lead_m,
+        ),
         salient_point_fn=salient_fn,
     )
     if remote is not None:
@@ -352,7 +380,11 @@ def _evaluate_in(
             if not args.keep_going:
                 raise
             result = EpisodeResult(
-                seed=seed, success=False, steps=0, terminated_by_policy=False, decisions=0,
+                seed=seed,
+                success=False,
+                steps=0,
+                terminated_by_policy=False,
+                decisions=0,
                 error=f"{type(exc).__name__}: {exc}",
             )
         results.append(result)
@@ -360,7 +392,9 @@ def _evaluate_in(
     return summarize(args.task + (f"[{args.target}]" if args.target else ""), label, results)
 
 
-def _default_label(keypose_dir: str | None, dense_dir: str | None, conditioned: bool, source: str, args: argparse.Namespace) -> str:
+def _default_label(
+    keypose_dir: str | None, dense_dir: str | None, conditioned: bool, source: str, args: argparse.Namespace
+) -> str:
     if args.dense_only:
         return "DP (WBC)"
     name = "HoMeR-Cond" if conditioned else "HoMeR"
@@ -432,60 +466,118 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--keypose", default=None, help="keypose checkpoint folder (overrides --policy)")
     parser.add_argument("--dense", default=None, help="dense checkpoint folder (overrides --policy)")
     parser.add_argument("--dense-only", action="store_true", help="the DP (WBC) baseline: the dense policy alone")
-    parser.add_argument("--execute-steps", type=int, default=None,
-                        help="dense actions executed per chunk (default: the checkpoint's; in-process only)")
-    parser.add_argument("--inference-samples", type=int, default=None,
-                        help="DDIM samples averaged into each dense chunk (default: the checkpoint's; in-process only)")
-    parser.add_argument("--salient-point", choices=SALIENT_SOURCES, default="auto",
-                        help="HoMeR-Cond's conditioning point: keypoints (default for Cond), oracle, or none")
+    parser.add_argument(
+        "--execute-steps",
+        type=int,
+        default=None,
+        help="dense actions executed per chunk (default: the checkpoint's; in-process only)",
+    )
+    parser.add_argument(
+        "--inference-samples",
+        type=int,
+        default=None,
+        help="DDIM samples averaged into each dense chunk (default: the checkpoint's; in-process only)",
+    )
+    parser.add_argument(
+        "--salient-point",
+        choices=SALIENT_SOURCES,
+        default="auto",
+        help="HoMeR-Cond's conditioning point: keypoints (default for Cond), oracle, or none",
+    )
     parser.add_argument("--keypoint-backend", default="color", help="in-process keypoint backend (default: color)")
     parser.add_argument("--prompt", default=None, help="object prompt for the keypoint backend (default: the task's)")
-    parser.add_argument("--max-steps", type=int, default=None, help="cap episodes at N steps (default: the task's limit)")
+    parser.add_argument(
+        "--max-steps", type=int, default=None, help="cap episodes at N steps (default: the task's limit)"
+    )
     parser.add_argument("--image-size", type=int, default=128, help="camera image side in pixels (default 128)")
     parser.add_argument("--video-dir", default=None, help="write an MP4 per episode into this folder")
     parser.add_argument("--video-episodes", type=int, default=1_000_000, help="only the first N episodes get videos")
     parser.add_argument("--out", default=None, help="folder for results.json")
     parser.add_argument("--label", default=None, help="name of the policy in the table")
     parser.add_argument("--keep-going", action="store_true", help="count a crashing episode as a failure and go on")
-    parser.add_argument("--gripper-threshold", type=gripper_threshold_arg, default=AgentConfig.gripper_threshold,
-                        help="gripper commands are closed (1) above this predicted value, open (0) below "
-                             f"(default {AgentConfig.gripper_threshold}); 'none' sends the predicted value itself")
-    parser.add_argument("--gripper-latch", action=argparse.BooleanOptionalAction, default=AgentConfig.gripper_latch,
-                        help="a closed gripper stays closed through dense chunks that end closed "
-                             "(default: %(default)s; see AgentConfig.gripper_latch)")
-    parser.add_argument("--regrasps", type=whole_number_arg(0), default=AgentConfig.regrasps,
-                        help="missed grasps (the fingers closed on nothing) the agent backs off from and retries per "
-                             "episode (default %(default)s; 0: none, as in the paper's agent; see AgentConfig.regrasps)")
-    parser.add_argument("--regrasp-from-start", action=argparse.BooleanOptionalAction, default=AgentConfig.regrasp_from_start,
-                        help="a back-off returns to the episode's start pose before the next decision "
-                             "(default: %(default)s; --no-regrasp-from-start: it stops 5 cm above the miss)")
-    parser.add_argument("--regrasp-turn-deg", type=finite_number_arg, default=math.degrees(AgentConfig.regrasp_turn_rad),
-                        help="every second retry turns a top-down grasp's jaws by this many degrees about the vertical "
-                             "(default %(default)s; 0: every retry repeats the approach; see AgentConfig.regrasp_turn_rad)")
-    parser.add_argument("--max-target-lead-m", type=target_lead_arg, default=AgentConfig.max_target_lead_m,
-                        help="dense targets are kept within this distance (m) of the measured end effector "
-                             "(default %(default)s; 'none': no limit; see AgentConfig.max_target_lead_m)")
+    parser.add_argument(
+        "--gripper-threshold",
+        type=gripper_threshold_arg,
+        default=AgentConfig.gripper_threshold,
+        help="gripper commands are closed (1) above this predicted value, open (0) below "
+        f"(default {AgentConfig.gripper_threshold}); 'none' sends the predicted value itself",
+    )
+    parser.add_argument(
+        "--gripper-latch",
+        action=argparse.BooleanOptionalAction,
+        default=AgentConfig.gripper_latch,
+        help="a closed gripper stays closed through dense chunks that end closed "
+        "(default: %(default)s; see AgentConfig.gripper_latch)",
+    )
+    parser.add_argument(
+        "--regrasps",
+        type=whole_number_arg(0),
+        default=AgentConfig.regrasps,
+        help="missed grasps (the fingers closed on nothing) the agent backs off from and retries per "
+        "episode (default %(default)s; 0: none, as in the paper's agent; see AgentConfig.regrasps)",
+    )
+    parser.add_argument(
+        "--regrasp-from-start",
+        action=argparse.BooleanOptionalAction,
+        default=AgentConfig.regrasp_from_start,
+        help="a back-off returns to the episode's start pose before the next decision "
+        "(default: %(default)s; --no-regrasp-from-start: it stops 5 cm above the miss)",
+    )
+    parser.add_argument(
+        "--regrasp-turn-deg",
+        type=finite_number_arg,
+        default=math.degrees(AgentConfig.regrasp_turn_rad),
+        help="every second retry turns a top-down grasp's jaws by this many degrees about the vertical "
+        "(default %(default)s; 0: every retry repeats the approach; see AgentConfig.regrasp_turn_rad)",
+    )
+    parser.add_argument(
+        "--max-target-lead-m",
+        type=target_lead_arg,
+        default=AgentConfig.max_target_lead_m,
+        help="dense targets are kept within this distance (m) of the measured end effector "
+        "(default %(default)s; 'none': no limit; see AgentConfig.max_target_lead_m)",
+    )
     parser.add_argument("--json", action="store_true", help="print the summary as JSON instead of a table")
     remote = parser.add_argument_group("remote evaluation through the services")
     remote.add_argument("--remote", action="store_true", help="use the WBC, policy and keypoint servers")
     remote.add_argument("--wbc", default="127.0.0.1:50051", help="WBC service address")
     remote.add_argument("--policy-server", default="127.0.0.1:50053", help="policy server address")
     remote.add_argument("--keypoints", default="127.0.0.1:50052", help="keypoint server address")
-    remote.add_argument("--keypoint-server-backend", default="", help="backend the keypoint server should use ('' = its default)")
+    remote.add_argument(
+        "--keypoint-server-backend", default="", help="backend the keypoint server should use ('' = its default)"
+    )
     remote.add_argument("--token", default=None, help="shared-secret token for the services (or HOMER_TOKEN)")
-    remote.add_argument("--timeout-s", type=float, default=10.0, help="deadline of each remote call attempt, s (default 10)")
-    remote.add_argument("--retry-deadline-s", type=float, default=10.0,
-                        help="keep retrying a service that is down for this long before the episode fails, s (default 10)")
-    remote.add_argument("--solve-ahead", action=argparse.BooleanOptionalAction, default=True,
-                        help="send the next step's Solve as soon as its target is known (inside a dense chunk, "
-                        "and on a keypose's way once the physics has stepped) while the simulation runs "
-                        "(same answers, the round trip hidden behind it; default on)")
-    remote.add_argument("--lost-session", choices=("reset", "raise"), default="reset",
-                        help="a restarted policy server lost the episode's session: reset it with the same seed "
-                             "and carry on (default), or end the episode with the error")
-    remote.add_argument("--image-format", choices=("auto", "png", "raw", "jpeg"), default="auto",
-                        help="how camera frames travel to the servers: auto (default: raw to a server on this "
-                             "machine, png to others), png or raw (both lossless), jpeg (smallest, lossy)")
+    remote.add_argument(
+        "--timeout-s", type=float, default=10.0, help="deadline of each remote call attempt, s (default 10)"
+    )
+    remote.add_argument(
+        "--retry-deadline-s",
+        type=float,
+        default=10.0,
+        help="keep retrying a service that is down for this long before the episode fails, s (default 10)",
+    )
+    remote.add_argument(
+        "--solve-ahead",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="send the next step's Solve as soon as its target is known (inside a dense chunk, "
+        "and on a keypose's way once the physics has stepped) while the simulation runs "
+        "(same answers, the round trip hidden behind it; default on)",
+    )
+    remote.add_argument(
+        "--lost-session",
+        choices=("reset", "raise"),
+        default="reset",
+        help="a restarted policy server lost the episode's session: reset it with the same seed "
+        "and carry on (default), or end the episode with the error",
+    )
+    remote.add_argument(
+        "--image-format",
+        choices=("auto", "png", "raw", "jpeg"),
+        default="auto",
+        help="how camera frames travel to the servers: auto (default: raw to a server on this "
+        "machine, png to others), png or raw (both lossless), jpeg (smallest, lossy)",
+    )
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -511,7 +603,11 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser("eval", help="evaluate a policy in simulation (in-process or --remote)",
-                                   description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = subparsers.add_parser(
+        "eval",
+        help="evaluate a policy in simulation (in-process or --remote)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     add_eval_arguments(parser)
     parser.set_defaults(func=_run)

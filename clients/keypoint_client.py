@@ -176,4 +176,3 @@ class KeypointClient(ServiceClient):
         id image per frame, in order, and ``{id: name}``).
         """
         return self.locate_request(build_request(prompt, frames, backend, segmentation, segment_names, image_format))
-

@@ -161,7 +161,9 @@ def observation_message(
         for camera in cameras:
             if camera not in rgb:
                 raise ValueError(f"obs['rgb'] has no {camera!r} frame; the dense policy reads {list(cameras)}")
-            message.frames.add(name=camera, rgb=wire.numpy_to_image(rgb[camera], image_format, field=f"rgb[{camera!r}]"))
+            message.frames.add(
+                name=camera, rgb=wire.numpy_to_image(rgb[camera], image_format, field=f"rgb[{camera!r}]")
+            )
     if salient_point is not None:
         point = np.asarray(salient_point, dtype=np.float64)
         if point.shape != (3,):
@@ -335,7 +337,6 @@ class PolicyClient(ServiceClient):
         raise ValueError(f"the server answered an unknown mode {reply.mode!r}")
 
 
-
 # --------------------------------------------------------------------------- agent adapters
 
 
@@ -353,7 +354,9 @@ class RemoteKeypose:
     def __init__(self, client: PolicyClient) -> None:
         self.client = client
 
-    def predict(self, point_cloud: ArrayLike, proprio: ArrayLike, salient_point: ArrayLike | None = None) -> KeyposeAction:
+    def predict(
+        self, point_cloud: ArrayLike, proprio: ArrayLike, salient_point: ArrayLike | None = None
+    ) -> KeyposeAction:
         obs = _obs_from_proprio(proprio) | {"point_cloud": np.asarray(point_cloud)}
         return self.client.act_keypose(obs, salient_point)
 

@@ -36,7 +36,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import grpc
-
 import numpy as np
 from numpy.typing import NDArray
 
@@ -81,7 +80,9 @@ class RemoteController:
 
     def solve(self, q: NDArray, target_pose: tuple[NDArray, NDArray], mode: str = "whole_body") -> Any:
         position, quaternion = target_pose
-        key = _solve_key(q, np.concatenate([np.asarray(position, np.float64), np.asarray(quaternion, np.float64)]), mode)
+        key = _solve_key(
+            q, np.concatenate([np.asarray(position, np.float64), np.asarray(quaternion, np.float64)]), mode
+        )
         ahead, self._ahead = self._ahead, None
         if ahead is not None and ahead[0] == key:
             result = ahead[1].result()
@@ -144,7 +145,12 @@ class RemoteStack:
         timeout_s = float(getattr(args, "timeout_s", 10.0))
         retry_deadline_s = float(getattr(args, "retry_deadline_s", 10.0))
         requested_format = getattr(args, "image_format", "auto")
-        common = {"token": token, "timeout_s": timeout_s, "retry_deadline_s": retry_deadline_s, "interceptors": interceptors}
+        common = {
+            "token": token,
+            "timeout_s": timeout_s,
+            "retry_deadline_s": retry_deadline_s,
+            "interceptors": interceptors,
+        }
         wbc = WbcClient(args.wbc, **common)
         policy = PolicyClient(
             args.policy_server,

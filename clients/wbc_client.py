@@ -75,9 +75,7 @@ class WbcClient(ServiceClient):
             dt=reply.dt,
         )
 
-    def solve(
-        self, q: ArrayLike, position: ArrayLike, quaternion: ArrayLike, mode: str = "whole_body"
-    ) -> WbcSolution:
+    def solve(self, q: ArrayLike, position: ArrayLike, quaternion: ArrayLike, mode: str = "whole_body") -> WbcSolution:
         """Joint command toward the end-effector target (world frame; quaternion w, x, y, z).
 
         ``q`` is in ``info().joint_names`` order. ``mode``: ``"whole_body"`` or ``"arm_only"``.
@@ -138,4 +136,3 @@ def _solution(reply: wbc_pb2.SolveResponse) -> WbcSolution:
         iterations=reply.iterations,
         solve_time_ms=reply.solve_time_ms,
     )
-

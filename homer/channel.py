@@ -42,6 +42,7 @@ def token_or_env(token: str | None) -> str | None:
     """``token`` if given, else ``$HOMER_TOKEN`` if set and not empty, else None (no token)."""
     return token or os.environ.get(TOKEN_ENV) or None
 
+
 DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 # Channel arguments: first reconnect attempt 0.1 s after a connection failure, then back-off
 # growing to at most 1 s between attempts (gRPC's defaults: 1 s growing to 120 s).

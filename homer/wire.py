@@ -94,9 +94,7 @@ def tensor_to_numpy(tensor: common_pb2.Tensor, field: str = "tensor") -> np.ndar
     ``field`` names the message in error messages (for example ``"frames[0].depth"``).
     """
     if tensor.dtype not in TENSOR_DTYPES:
-        raise ValueError(
-            f"{field}.dtype: expected one of {sorted(TENSOR_DTYPES)}, got {preview(tensor.dtype)}"
-        )
+        raise ValueError(f"{field}.dtype: expected one of {sorted(TENSOR_DTYPES)}, got {preview(tensor.dtype)}")
     shape = tuple(int(d) for d in tensor.shape)
     negative = [d for d in shape if d < 0]
     if negative:
@@ -105,8 +103,7 @@ def tensor_to_numpy(tensor: common_pb2.Tensor, field: str = "tensor") -> np.ndar
     expected_bytes = math.prod(shape) * dtype.itemsize
     if len(tensor.data) != expected_bytes:
         raise ValueError(
-            f"{field}.data: shape {list(shape)} of {tensor.dtype} needs {expected_bytes} bytes, "
-            f"got {len(tensor.data)}"
+            f"{field}.data: shape {list(shape)} of {tensor.dtype} needs {expected_bytes} bytes, got {len(tensor.data)}"
         )
     wire = np.frombuffer(tensor.data, dtype=dtype.newbyteorder("<")).reshape(shape)
     return wire.astype(dtype.newbyteorder("="), copy=True)
@@ -118,8 +115,7 @@ def numpy_to_tensor(array: ArrayLike, field: str = "tensor") -> common_pb2.Tenso
     name = array.dtype.name
     if array.dtype.kind not in "biufc" or name not in TENSOR_DTYPES:
         raise ValueError(
-            f"{field}: dtype {array.dtype!s} cannot travel in a Tensor; "
-            f"expected one of {sorted(TENSOR_DTYPES)}"
+            f"{field}: dtype {array.dtype!s} cannot travel in a Tensor; expected one of {sorted(TENSOR_DTYPES)}"
         )
     little = np.ascontiguousarray(array, dtype=array.dtype.newbyteorder("<"))
     return common_pb2.Tensor(dtype=name, shape=list(array.shape), data=little.tobytes())
@@ -140,9 +136,7 @@ def image_to_numpy(image: common_pb2.Image, field: str = "image") -> NDArray[np.
     if image.format not in IMAGE_FORMATS:
         raise ValueError(f"{field}.format: expected one of {list(IMAGE_FORMATS)}, got {preview(image.format)}")
     if image.width <= 0 or image.height <= 0:
-        raise ValueError(
-            f"{field}: width and height must be positive, got width={image.width} height={image.height}"
-        )
+        raise ValueError(f"{field}: width and height must be positive, got width={image.width} height={image.height}")
     if image.width * image.height > MAX_IMAGE_PIXELS:
         raise ValueError(
             f"{field}: {image.height}x{image.width} is more than the {MAX_IMAGE_PIXELS} pixels an image may hold"
@@ -156,13 +150,16 @@ def image_to_numpy(image: common_pb2.Image, field: str = "image") -> NDArray[np.
             )
         return np.frombuffer(image.data, dtype=np.uint8).reshape(image.height, image.width, 3).copy()
 
-    from PIL import Image as PILImage, UnidentifiedImageError
+    from PIL import Image as PILImage
+    from PIL import UnidentifiedImageError
 
     try:
         with PILImage.open(io.BytesIO(image.data)) as decoded:  # reads the header only
             actual_format = (decoded.format or "").lower()
             if actual_format != image.format:
-                raise ValueError(f"{field}: format says {image.format!r} but the data is {actual_format or 'unknown'!r}")
+                raise ValueError(
+                    f"{field}: format says {image.format!r} but the data is {actual_format or 'unknown'!r}"
+                )
             # Compare sizes before decoding the pixels: a small file may claim a huge image.
             if decoded.size != (image.width, image.height):
                 raise ValueError(
@@ -294,9 +291,7 @@ def _check_depth(depth: np.ndarray, rgb_shape: tuple[int, ...], field: str) -> n
     if depth.dtype.kind != "f":
         raise ValueError(f"{field}: expected float32 metres, got dtype {depth.dtype}")
     if depth.shape != rgb_shape[:2]:
-        raise ValueError(
-            f"{field}: expected the rgb image's height x width {rgb_shape[:2]}, got shape {depth.shape}"
-        )
+        raise ValueError(f"{field}: expected the rgb image's height x width {rgb_shape[:2]}, got shape {depth.shape}")
     return depth.astype(np.float32)
 
 

@@ -39,8 +39,9 @@ The agent itself is numpy-only: the sub-policies are any objects with the ``pred
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol, Sequence
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -198,15 +199,21 @@ class AgentConfig:
 
     def __post_init__(self) -> None:
         if self.regrasps < 0 or self.empty_grasp_steps < 1:
-            raise ValueError(f"regrasps must be >= 0 and empty_grasp_steps >= 1, got {self.regrasps}, {self.empty_grasp_steps}")
+            raise ValueError(
+                f"regrasps must be >= 0 and empty_grasp_steps >= 1, got {self.regrasps}, {self.empty_grasp_steps}"
+            )
         if not 0.0 < self.empty_grasp_closure <= 1.0:
             raise ValueError(f"empty_grasp_closure is a closure in (0, 1], got {self.empty_grasp_closure}")
         if not (math.isfinite(self.regrasp_turn_rad) and 0.0 <= self.regrasp_turn_max_tilt_rad < math.pi / 2):
-            raise ValueError(f"regrasp_turn_rad must be finite and regrasp_turn_max_tilt_rad in [0, pi/2), got "
-                             f"{self.regrasp_turn_rad}, {self.regrasp_turn_max_tilt_rad}")
+            raise ValueError(
+                f"regrasp_turn_rad must be finite and regrasp_turn_max_tilt_rad in [0, pi/2), got "
+                f"{self.regrasp_turn_rad}, {self.regrasp_turn_max_tilt_rad}"
+            )
         if not (math.isfinite(self.regrasp_lift_m) and self.regrasp_lift_m >= 0.0):
             raise ValueError(f"regrasp_lift_m must be a finite distance >= 0, got {self.regrasp_lift_m}")
-        if self.max_target_lead_m is not None and not (math.isfinite(self.max_target_lead_m) and self.max_target_lead_m > 0.0):
+        if self.max_target_lead_m is not None and not (
+            math.isfinite(self.max_target_lead_m) and self.max_target_lead_m > 0.0
+        ):
             raise ValueError(f"max_target_lead_m must be a finite distance > 0 or None, got {self.max_target_lead_m}")
 
 
@@ -234,7 +241,9 @@ class HybridAgent:
         self.config = config or AgentConfig()
         self.salient_point_fn = salient_point_fn
         if keypose is None and mode_name(self.config.start_mode) == "keypose":
-            raise ValueError("an agent without a keypose policy must start in dense mode (AgentConfig(start_mode='dense'))")
+            raise ValueError(
+                "an agent without a keypose policy must start in dense mode (AgentConfig(start_mode='dense'))"
+            )
         self.reset()
 
     def reset(self) -> None:
@@ -265,15 +274,23 @@ class HybridAgent:
         turned_rad = 0.0
         if self._turn_next_keypose:
             self._turn_next_keypose = False
-            turned = turn_top_down_jaws(self._goal[3:], self.config.regrasp_turn_rad, self.config.regrasp_turn_max_tilt_rad)
+            turned = turn_top_down_jaws(
+                self._goal[3:], self.config.regrasp_turn_rad, self.config.regrasp_turn_max_tilt_rad
+            )
             if turned is not None:
                 self._goal[3:], turned_rad = turned, self.config.regrasp_turn_rad
         self._goal_gripper = self._gripper_command(float(pred.gripper))
         self._goal_next_mode = mode_name(pred.next_mode)
         self._goal_steps = 0
-        self.decisions.append({"mode": "keypose", "target": self._goal.copy(), "next_mode": self._goal_next_mode,
-                               "salient_point": None if salient is None else np.asarray(salient).copy(),
-                               "turned_rad": turned_rad})
+        self.decisions.append(
+            {
+                "mode": "keypose",
+                "target": self._goal.copy(),
+                "next_mode": self._goal_next_mode,
+                "salient_point": None if salient is None else np.asarray(salient).copy(),
+                "turned_rad": turned_rad,
+            }
+        )
 
     def _decide_dense(self, obs: dict) -> None:
         if self.dense is None:
@@ -286,7 +303,9 @@ class HybridAgent:
         count, after = chunk_plan(modes, self.config.execute_steps)
         actions = np.asarray(pred.actions, np.float64)[:count]
         sent = getattr(pred, "delta_quaternions", None)  # a remote chunk's rotations, as the server made them
-        rotations = np.asarray(sent, np.float64)[:count] if sent is not None else [quat_from_rotvec(a[3:6]) for a in actions]
+        rotations = (
+            np.asarray(sent, np.float64)[:count] if sent is not None else [quat_from_rotvec(a[3:6]) for a in actions]
+        )
         grippers = self._chunk_gripper_commands(actions[:, 6])
         next_modes = ["dense"] * (count - 1) + [after]
         self._chunk = list(zip(actions, rotations, next_modes, grippers))
@@ -317,7 +336,9 @@ class HybridAgent:
                 if decision:
                     self._decide_keypose(obs)
                 assert self._goal is not None
-                if (not decision and keypose_reached(measured, self._goal)) or self._goal_steps >= self.config.max_keypose_steps:
+                if (
+                    not decision and keypose_reached(measured, self._goal)
+                ) or self._goal_steps >= self.config.max_keypose_steps:
                     if self._back_off_waypoints:  # the back-off's next leg
                         self._goal, self._goal_steps = self._back_off_waypoints.pop(0), 0
                         continue
@@ -328,7 +349,9 @@ class HybridAgent:
                 self._gripper = self._goal_gripper
                 self._commanded = target
                 action = {"ee_target_world": target, "gripper": self._gripper}
-                return action, AgentStep(mode="regrasp" if self._backing_off else "keypose", decision=decision, action=action)
+                return action, AgentStep(
+                    mode="regrasp" if self._backing_off else "keypose", decision=decision, action=action
+                )
             if self.mode == "dense":
                 decision = not self._chunk
                 if decision:
@@ -386,7 +409,11 @@ class HybridAgent:
         """Whether the fingers have read closed on nothing for ``empty_grasp_steps`` steps of a
         closed command (one step once the policy has said ``terminate``), with a regrasp left."""
         cfg = self.config
-        if self.regrasps >= cfg.regrasps or self._gripper < 0.5 or float(obs["gripper_opening"]) < cfg.empty_grasp_closure:
+        if (
+            self.regrasps >= cfg.regrasps
+            or self._gripper < 0.5
+            or float(obs["gripper_opening"]) < cfg.empty_grasp_closure
+        ):
             self._empty_grasp_steps = 0
             return False
         self._empty_grasp_steps += 1
@@ -407,7 +434,9 @@ class HybridAgent:
         self._backing_off = True
         from_start = self.config.regrasp_from_start and self._start_pose is not None
         self._back_off_waypoints = [self._start_pose.copy()] if from_start else []
-        self._turn_next_keypose = self.keypose is not None and self.regrasps % 2 == 0 and self.config.regrasp_turn_rad != 0.0
+        self._turn_next_keypose = (
+            self.keypose is not None and self.regrasps % 2 == 0 and self.config.regrasp_turn_rad != 0.0
+        )
         self.decisions.append({"mode": "regrasp", "target": self._goal.copy(), "next_mode": self._goal_next_mode})
 
     def _gripper_command(self, value: float) -> float:

@@ -35,11 +35,17 @@ DENSE_GOAL_MS = 150.0
 
 def register_bench(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("policy", help="keypose/dense inference latency and training steps/s per preset")
-    parser.add_argument("--presets", nargs="+", default=["cpu", "paper"], choices=["cpu", "paper"], help="presets to measure")
+    parser.add_argument(
+        "--presets", nargs="+", default=["cpu", "paper"], choices=["cpu", "paper"], help="presets to measure"
+    )
     parser.add_argument("--repeats", type=int, default=30, help="timed predictions per policy for the cpu preset")
-    parser.add_argument("--paper-repeats", type=int, default=5, help="timed predictions per policy for the paper preset")
+    parser.add_argument(
+        "--paper-repeats", type=int, default=5, help="timed predictions per policy for the paper preset"
+    )
     parser.add_argument("--train-steps", type=int, default=5, help="timed training steps (cpu preset; paper uses 2)")
-    parser.add_argument("--paper-train-batch", type=int, default=4, help="training batch size for the paper preset on CPU")
+    parser.add_argument(
+        "--paper-train-batch", type=int, default=4, help="training batch size for the paper preset on CPU"
+    )
     parser.add_argument(
         "--train-threads", type=int, default=min(2, os.cpu_count() or 1), help="torch threads for training steps"
     )
@@ -72,8 +78,13 @@ def _matmul_reference(repeats: int = 50) -> dict[str, float]:
 
 
 def _train_rate(
-    task: Any, samples: list[dict[str, Any]], batch_size: int, steps: int, lr: float,
-    mixed_precision: str = "no", channels_last: bool = False,
+    task: Any,
+    samples: list[dict[str, Any]],
+    batch_size: int,
+    steps: int,
+    lr: float,
+    mixed_precision: str = "no",
+    channels_last: bool = False,
 ) -> dict[str, Any]:
     import torch
 
@@ -96,12 +107,18 @@ def _train_rate(
 
     times = _time(step, steps, warmup=1)
     return {
-        "steps_per_s": float(1.0 / np.median(times)), "s_per_step_p50": float(np.median(times)), "batch_size": batch_size,
-        "steps": steps, "mixed_precision": mixed_precision, "channels_last": channels_last,
+        "steps_per_s": float(1.0 / np.median(times)),
+        "s_per_step_p50": float(np.median(times)),
+        "batch_size": batch_size,
+        "steps": steps,
+        "mixed_precision": mixed_precision,
+        "channels_last": channels_last,
     }
 
 
-def _preset_train_rate(task: Any, samples: list[dict[str, Any]], batch_size: int, steps: int, train: Any) -> dict[str, Any]:
+def _preset_train_rate(
+    task: Any, samples: list[dict[str, Any]], batch_size: int, steps: int, train: Any
+) -> dict[str, Any]:
     """Training steps/s in the preset's format and layout, and against float32 where they differ."""
     rate = _train_rate(task, samples, batch_size, steps, 1e-4, train.mixed_precision, train.channels_last)
     if train.mixed_precision != "no" or train.channels_last:
@@ -145,7 +162,9 @@ def _measure_preset(name: str, args: argparse.Namespace) -> dict[str, Any]:
     batch_k = args.paper_train_batch if paper else 16
     batch_d = args.paper_train_batch if paper else 32
     steps = 2 if paper else args.train_steps
-    result["keypose_train"] = _preset_train_rate(keypose_task, keypose_data, batch_k, steps, train_preset(name, "keypose"))
+    result["keypose_train"] = _preset_train_rate(
+        keypose_task, keypose_data, batch_k, steps, train_preset(name, "keypose")
+    )
     result["dense_train"] = _preset_train_rate(dense_task, dense_data, batch_d, steps, train_preset(name, "dense"))
     result["train_threads"] = args.train_threads
     if paper:
@@ -167,13 +186,21 @@ def run(args: argparse.Namespace) -> int:
         ratios[f"{name}_keypose_p50_over_matmul"] = values["keypose_predict_ms"]["p50"] / reference_ms
         ratios[f"{name}_dense_p50_over_matmul"] = values["dense_chunk_ms"]["p50"] / reference_ms
     if "cpu" in presets and "paper" in presets:
-        ratios["paper_over_cpu_keypose_p50"] = presets["paper"]["keypose_predict_ms"]["p50"] / presets["cpu"]["keypose_predict_ms"]["p50"]
-        ratios["paper_over_cpu_dense_p50"] = presets["paper"]["dense_chunk_ms"]["p50"] / presets["cpu"]["dense_chunk_ms"]["p50"]
+        ratios["paper_over_cpu_keypose_p50"] = (
+            presets["paper"]["keypose_predict_ms"]["p50"] / presets["cpu"]["keypose_predict_ms"]["p50"]
+        )
+        ratios["paper_over_cpu_dense_p50"] = (
+            presets["paper"]["dense_chunk_ms"]["p50"] / presets["cpu"]["dense_chunk_ms"]["p50"]
+        )
     out: dict[str, Any] = {
         "bench": "policy",
         "torch": torch.__version__,
         "cpu_count": os.cpu_count(),
-        "reference": {"what": "float32 256x256 @ 256x256 matmul, 1 thread", "before": reference_before, "after": reference_after},
+        "reference": {
+            "what": "float32 256x256 @ 256x256 matmul, 1 thread",
+            "before": reference_before,
+            "after": reference_after,
+        },
         "presets": presets,
         "ratios": ratios,
     }

@@ -97,8 +97,14 @@ class KeyposeConfig:
             raise ValueError(f"hidden_dim {self.hidden_dim} must be divisible by num_heads {self.num_heads}")
         if self.top_k < 1 or self.top_k > self.num_points:
             raise ValueError(f"top_k must be in [1, num_points={self.num_points}], got {self.top_k}")
-        for name in ("cond_given_prob", "drop_rgb_prob", "distractor_prob", "dropout", "attention_dropout",
-                     "cond_hue_rotation_prob"):
+        for name in (
+            "cond_given_prob",
+            "drop_rgb_prob",
+            "distractor_prob",
+            "dropout",
+            "attention_dropout",
+            "cond_hue_rotation_prob",
+        ):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"{name} is a probability in [0, 1], got {value}")
@@ -272,8 +278,12 @@ def keypose_preset(name: str, conditioned: bool = False, augmentations: bool = T
     agent's gripper latch (``AgentConfig.gripper_latch``, one thread).
     """
     _check_preset(name)
-    config = KeyposeConfig() if name == "paper" else KeyposeConfig(
-        num_points=512, hidden_dim=128, num_layers=4, num_heads=4, dropout=0.1, attention_dropout=0.0
+    config = (
+        KeyposeConfig()
+        if name == "paper"
+        else KeyposeConfig(
+            num_points=512, hidden_dim=128, num_layers=4, num_heads=4, dropout=0.1, attention_dropout=0.0
+        )
     )
     if not conditioned:
         return config
@@ -367,15 +377,30 @@ def train_preset(name: str, policy: PolicyKind) -> TrainConfig:
         return TrainConfig(steps=200_000, batch_size=64, warmup_steps=500, weight_decay=1e-6, num_workers=4)
     if policy == "keypose":
         return TrainConfig(
-            steps=700, batch_size=16, lr=3e-4, warmup_steps=50, checkpoint_every=250, log_every=25, num_workers=0,
+            steps=700,
+            batch_size=16,
+            lr=3e-4,
+            warmup_steps=50,
+            checkpoint_every=250,
+            log_every=25,
+            num_workers=0,
             preload_data=True,
         )
     from homer_policy.train.precision import native_bf16_cpu
 
     bf16 = native_bf16_cpu()
     return TrainConfig(
-        steps=6000, batch_size=32, lr=3e-4, warmup_steps=100, weight_decay=1e-6, checkpoint_every=500, log_every=25,
-        num_workers=0, preload_data=True, mixed_precision="bf16" if bf16 else "no", channels_last=bf16,
+        steps=6000,
+        batch_size=32,
+        lr=3e-4,
+        warmup_steps=100,
+        weight_decay=1e-6,
+        checkpoint_every=500,
+        log_every=25,
+        num_workers=0,
+        preload_data=True,
+        mixed_precision="bf16" if bf16 else "no",
+        channels_last=bf16,
     )
 
 

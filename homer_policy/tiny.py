@@ -33,13 +33,29 @@ from homer_policy.normalize import PointNormalizer, RangeNormalizer
 
 CAMERAS: tuple[str, ...] = ("base1", "wrist")
 KEYPOSE = KeyposeConfig(
-    num_points=64, hidden_dim=32, num_layers=1, num_heads=2, dropout=0.0, attention_dropout=0.0, top_k=4,
+    num_points=64,
+    hidden_dim=32,
+    num_layers=1,
+    num_heads=2,
+    dropout=0.0,
+    attention_dropout=0.0,
+    top_k=4,
     conditioned=True,
 )
 DENSE = DenseConfig(
-    cameras=CAMERAS, resize_hw=(36, 36), crop_hw=(32, 32), resnet_width=8, resnet_stem_pool=False,
-    spatial_softmax_keypoints=8, image_feature_dim=16, unet_down_dims=(64, 128), step_embed_dim=32,
-    mode_head_hidden=32, num_inference_steps=3, horizon=16, execute_steps=8,
+    cameras=CAMERAS,
+    resize_hw=(36, 36),
+    crop_hw=(32, 32),
+    resnet_width=8,
+    resnet_stem_pool=False,
+    spatial_softmax_keypoints=8,
+    image_feature_dim=16,
+    unet_down_dims=(64, 128),
+    step_embed_dim=32,
+    mode_head_hidden=32,
+    num_inference_steps=3,
+    horizon=16,
+    execute_steps=8,
 )
 SWITCH_STEP = 0  # the tiny dense model predicts keypose after this action, dense after all others
 IMAGE_HW = (40, 48)  # an image size for tests that is not the model's 36x36: the dense policy resizes
@@ -53,7 +69,12 @@ def save_keypose(directory: pathlib.Path, config: KeyposeConfig = KEYPOSE) -> pa
         model.mode_head.bias.copy_(torch.tensor([0.0, 6.0, 0.0]))
         model.gripper_head.bias.fill_(6.0)
     normalization = {"points": PointNormalizer(center_m=(0.5, 0.0, 0.4), scale_m=0.5).to_json()}
-    meta = {"policy": "keypose", "preset": "tiny", "model_config": config_to_json(config), "normalization": normalization}
+    meta = {
+        "policy": "keypose",
+        "preset": "tiny",
+        "model_config": config_to_json(config),
+        "normalization": normalization,
+    }
     return save_checkpoint(directory, model.state_dict(), meta)
 
 
@@ -67,9 +88,13 @@ def save_dense(directory: pathlib.Path, config: DenseConfig = DENSE) -> pathlib.
     with torch.no_grad():
         model.mode_head[-1].bias.copy_(bias.reshape(-1))
     actions = RangeNormalizer(low=(-0.02,) * 3 + (-0.1,) * 3 + (0.9,), high=(0.02,) * 3 + (0.1,) * 3 + (1.0,))
-    proprio = RangeNormalizer(low=(0.0, -0.5, 0.0, -1.0, -1.0, -1.0, -1.0, 0.0), high=(1.0, 0.5, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0))
+    proprio = RangeNormalizer(
+        low=(0.0, -0.5, 0.0, -1.0, -1.0, -1.0, -1.0, 0.0), high=(1.0, 0.5, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
+    )
     meta = {
-        "policy": "dense", "preset": "tiny", "model_config": config_to_json(config),
+        "policy": "dense",
+        "preset": "tiny",
+        "model_config": config_to_json(config),
         "normalization": {"actions": actions.to_json(), "proprio": proprio.to_json()},
     }
     return save_checkpoint(directory, model.state_dict(), meta)

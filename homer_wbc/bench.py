@@ -34,22 +34,29 @@ PROFILE_ROWS = 8
 
 def register_bench(bench_subparsers: argparse._SubParsersAction) -> None:
     parser = bench_subparsers.add_parser(
-        "wbc", help="time the whole-body controller against a plain mink.solve_ik loop (prints JSON)",
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+        "wbc",
+        help="time the whole-body controller against a plain mink.solve_ik loop (prints JSON)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--targets", type=int, default=200, help="number of random reachable targets (default 200)")
     parser.add_argument("--seed", type=int, default=0, help="random seed of the start configurations and targets")
     parser.add_argument(
-        "--solver", choices=("daqp", "clarabel", "quadprog", "osqp"), default=None,
+        "--solver",
+        choices=("daqp", "clarabel", "quadprog", "osqp"),
+        default=None,
         help="QP solver to time (default: daqp and clarabel)",
     )
     parser.add_argument(
-        "--model", choices=("project", "reference"), default="project",
+        "--model",
+        choices=("project", "reference"),
+        default="project",
         help="'project': homer_wbc.robot_model; 'reference': the published TidyBot++ MJCF in "
         "../shared/models/stanford_tidybot",
     )
     parser.add_argument(
-        "--profile", action="store_true",
+        "--profile",
+        action="store_true",
         help="also profile the project's solves (cProfile) and report where the time goes",
     )
     parser.set_defaults(func=run_bench)
@@ -153,7 +160,9 @@ def bench_entry(model, config, problems, progress, profile: bool) -> dict[str, o
     project_p50, project_p95 = _percentiles_us(project_s)
     reference_p50, reference_p95 = _percentiles_us(reference_s)
     ratio = reference_p50 / project_p50
-    same_solution = joint_diff < SAME_SOLUTION_TOLERANCE or max(position_diff, orientation_diff) < SAME_SOLUTION_TOLERANCE
+    same_solution = (
+        joint_diff < SAME_SOLUTION_TOLERANCE or max(position_diff, orientation_diff) < SAME_SOLUTION_TOLERANCE
+    )
     entry: dict[str, object] = {
         "solver": config.solver,
         "collision_avoidance": config.collision_avoidance,
@@ -173,7 +182,9 @@ def bench_entry(model, config, problems, progress, profile: bool) -> dict[str, o
         "mean_iterations": round(float(np.mean(iterations)), 2),
         "goal_p50_us": GOAL_P50_US[config.collision_avoidance],
         "same_solution": bool(same_solution),
-        "goal_met": bool(project_p50 <= GOAL_P50_US[config.collision_avoidance] and ratio >= GOAL_RATIO and same_solution),
+        "goal_met": bool(
+            project_p50 <= GOAL_P50_US[config.collision_avoidance] and ratio >= GOAL_RATIO and same_solution
+        ),
     }
     if profile:
         entry["profile"] = _profile(project, problems)
@@ -207,16 +218,21 @@ def run_bench(args: argparse.Namespace) -> int:
                     print(f"homer bench wbc: {exc}", file=sys.stderr)
                     return 2
     config = WbcConfig()
-    print(json.dumps({
-        "bench": "wbc",
-        "model": args.model,
-        "targets": len(problems),
-        "seed": args.seed,
-        "dt_s": config.dt,
-        "max_iterations": config.max_iterations,
-        "goal": f"p50 <= {GOAL_P50_US[False]:.0f} us without / {GOAL_P50_US[True]:.0f} us with collision avoidance, "
-        f"ratio >= {GOAL_RATIO}, same solution (joints within {SAME_SOLUTION_TOLERANCE} rad or pose errors within "
-        f"{SAME_SOLUTION_TOLERANCE} m / rad)",
-        "entries": entries,
-    }, indent=2))
+    print(
+        json.dumps(
+            {
+                "bench": "wbc",
+                "model": args.model,
+                "targets": len(problems),
+                "seed": args.seed,
+                "dt_s": config.dt,
+                "max_iterations": config.max_iterations,
+                "goal": f"p50 <= {GOAL_P50_US[False]:.0f} us without / {GOAL_P50_US[True]:.0f} us with collision avoidance, "
+                f"ratio >= {GOAL_RATIO}, same solution (joints within {SAME_SOLUTION_TOLERANCE} rad or pose errors within "
+                f"{SAME_SOLUTION_TOLERANCE} m / rad)",
+                "entries": entries,
+            },
+            indent=2,
+        )
+    )
     return 0

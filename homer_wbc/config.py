@@ -97,7 +97,10 @@ class WbcConfig:
         for name, value in non_negative.items():
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"WbcConfig.{name} must be a finite number >= 0, got {value!r}")
-        for name, gain in (("configuration_limit_gain", self.configuration_limit_gain), ("collision_gain", self.collision_gain)):
+        for name, gain in (
+            ("configuration_limit_gain", self.configuration_limit_gain),
+            ("collision_gain", self.collision_gain),
+        ):
             if not 0.0 < gain <= 1.0:
                 raise ValueError(f"WbcConfig.{name} must be in (0, 1], got {gain!r}")
         if self.collision_min_distance_m >= self.collision_detection_distance_m:

@@ -25,14 +25,18 @@ from mink.tasks import frame_task as _mink_frame_task
 _NATIVE = getattr(_mink_frame_task, "_native", None)
 
 
-def _native_error_and_jlog(target_wxyz_xyz: np.ndarray, xmat: np.ndarray, xpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _native_error_and_jlog(
+    target_wxyz_xyz: np.ndarray, xmat: np.ndarray, xpos: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     frame = _NATIVE.xmat_xpos_to_wxyz_xyz(xmat, xpos)
     error = _NATIVE.se3_rminus(target_wxyz_xyz, frame)
     jlog = _NATIVE.se3_jlog(_NATIVE.se3_inverse_multiply(target_wxyz_xyz, frame))
     return error, jlog
 
 
-def _numpy_error_and_jlog(target_wxyz_xyz: np.ndarray, xmat: np.ndarray, xpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _numpy_error_and_jlog(
+    target_wxyz_xyz: np.ndarray, xmat: np.ndarray, xpos: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     frame = SE3.from_rotation_and_translation(SO3.from_matrix(np.reshape(xmat, (3, 3))), np.asarray(xpos))
     target = SE3(wxyz_xyz=np.asarray(target_wxyz_xyz))
     return target.minus(frame), (target.inverse() @ frame).jlog()

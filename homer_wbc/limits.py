@@ -102,7 +102,9 @@ def collision_geom_groups(model: mujoco.MjModel, config: WbcConfig) -> tuple[tup
     return arm_ids, base_ids
 
 
-def collision_pairs(model: mujoco.MjModel, arm_ids: tuple[int, ...], base_ids: tuple[int, ...]) -> list[tuple[int, int]]:
+def collision_pairs(
+    model: mujoco.MjModel, arm_ids: tuple[int, ...], base_ids: tuple[int, ...]
+) -> list[tuple[int, int]]:
     """Geom pairs ``(min_id, max_id)`` of ``arm_ids x base_ids``, filtered like mink's
     ``CollisionAvoidanceLimit`` except for the contype/conaffinity test.
 

@@ -26,8 +26,13 @@ class QpBackend(Protocol):
     name: str
 
     def solve(
-        self, H: np.ndarray, c: np.ndarray, lower: np.ndarray, upper: np.ndarray,
-        G: np.ndarray | None = None, h: np.ndarray | None = None,
+        self,
+        H: np.ndarray,
+        c: np.ndarray,
+        lower: np.ndarray,
+        upper: np.ndarray,
+        G: np.ndarray | None = None,
+        h: np.ndarray | None = None,
     ) -> np.ndarray | None: ...
 
 

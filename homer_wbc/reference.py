@@ -41,8 +41,11 @@ class MinkReferenceLoop:
         n_base = len(BASE_JOINTS)
 
         self.frame_task = mink.FrameTask(
-            frame_name=EE_SITE, frame_type="site", position_cost=cfg.position_cost,
-            orientation_cost=cfg.orientation_cost, lm_damping=cfg.lm_damping,
+            frame_name=EE_SITE,
+            frame_type="site",
+            position_cost=cfg.position_cost,
+            orientation_cost=cfg.orientation_cost,
+            lm_damping=cfg.lm_damping,
         )
         posture_cost = np.zeros(model.nv)
         posture_cost[dof_adr[n_base:]] = cfg.posture_cost
@@ -63,19 +66,20 @@ class MinkReferenceLoop:
                 model.geom_contype[geom_id] |= _PAIRING_BIT
                 model.geom_conaffinity[geom_id] |= _PAIRING_BIT
             self.collision_limit = mink.CollisionAvoidanceLimit(
-                model, geom_pairs=[(list(arm_ids), list(base_ids))], gain=cfg.collision_gain * cfg.substep_dt,
+                model,
+                geom_pairs=[(list(arm_ids), list(base_ids))],
+                gain=cfg.collision_gain * cfg.substep_dt,
                 minimum_distance_from_collisions=cfg.collision_min_distance_m,
                 collision_detection_distance=cfg.collision_detection_distance_m,
             )
             shared_limits.append(self.collision_limit)
         velocity = dict(zip(CONTROLLED_JOINTS, [*cfg.base_velocity_limit, *cfg.arm_velocity_limit]))
-        frozen = {
-            model.joint(j).name: 0.0 for j in range(model.njnt) if model.joint(j).name not in CONTROLLED_JOINTS
-        }
+        frozen = {model.joint(j).name: 0.0 for j in range(model.njnt) if model.joint(j).name not in CONTROLLED_JOINTS}
         arm_velocity = {name: velocity[name] for name in ARM_JOINTS}
         self.limits = {
             "whole_body": shared_limits + [mink.VelocityLimit(model, {**velocity, **frozen})],
-            "arm_only": shared_limits + [mink.VelocityLimit(model, {**arm_velocity, **frozen, **dict.fromkeys(BASE_JOINTS, 0.0)})],
+            "arm_only": shared_limits
+            + [mink.VelocityLimit(model, {**arm_velocity, **frozen, **dict.fromkeys(BASE_JOINTS, 0.0)})],
         }
         self._solver_settings = cfg.solver_settings()
         self.model = model
@@ -95,8 +99,13 @@ class MinkReferenceLoop:
         iterations = 0
         while iterations < cfg.max_iterations and not converged(error, cfg):
             velocity = mink.solve_ik(
-                configuration, self.tasks, cfg.substep_dt, cfg.solver, damping=cfg.qp_damping,
-                limits=self.limits[mode], **self._solver_settings,
+                configuration,
+                self.tasks,
+                cfg.substep_dt,
+                cfg.solver,
+                damping=cfg.qp_damping,
+                limits=self.limits[mode],
+                **self._solver_settings,
             )
             configuration.integrate_inplace(velocity, cfg.substep_dt)
             error = self.frame_task.compute_error(configuration)

@@ -104,7 +104,10 @@ def _quat_rot_x(angle_rad: float) -> np.ndarray:
     return np.array([np.cos(angle_rad / 2), np.sin(angle_rad / 2), 0.0, 0.0])
 
 
-def look_at_quat(position: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
+_WORLD_UP = np.array([0.0, 0.0, 1.0])
+
+
+def look_at_quat(position: np.ndarray, target: np.ndarray, up: np.ndarray = _WORLD_UP) -> np.ndarray:
     """Orientation (w x y z) of a MuJoCo camera at ``position`` looking at ``target``.
 
     MuJoCo cameras look along their -z with +y up, so the camera's axes in the parent frame are
@@ -127,18 +130,33 @@ def _add_base(worldbody: mujoco.MjsBody) -> mujoco.MjsBody:
     hx, hy, hz = BASE_HALF_EXTENTS_M
     base_bits = {"contype": 2, "conaffinity": 2}
     base.add_geom(
-        name="base_body", type=mujoco.mjtGeom.mjGEOM_BOX, size=[hx, hy, hz], pos=[0, 0, hz + 0.015],
-        rgba=[0.55, 0.57, 0.57, 1], mass=50.0, **base_bits,
+        name="base_body",
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=[hx, hy, hz],
+        pos=[0, 0, hz + 0.015],
+        rgba=[0.55, 0.57, 0.57, 1],
+        mass=50.0,
+        **base_bits,
     )
     base.add_geom(
-        name="base_bumper", type=mujoco.mjtGeom.mjGEOM_BOX, size=[hx + 0.03, hy + 0.03, 0.03], pos=[0, 0, 0.045],
-        rgba=[0.1, 0.1, 0.1, 1], mass=5.0, **base_bits,
+        name="base_bumper",
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=[hx + 0.03, hy + 0.03, 0.03],
+        pos=[0, 0, 0.045],
+        rgba=[0.1, 0.1, 0.1, 1],
+        mass=5.0,
+        **base_bits,
     )
     for name, ((mx, my), height, target) in CAMERA_MOUNTS.items():
         bottom = 2 * hz + 0.015
         base.add_geom(
-            name=f"{name}_mount", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.02, 0, 0],
-            fromto=[mx, my, bottom, mx, my, height - 0.03], rgba=[0.15, 0.15, 0.15, 1], mass=0.5, **base_bits,
+            name=f"{name}_mount",
+            type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+            size=[0.02, 0, 0],
+            fromto=[mx, my, bottom, mx, my, height - 0.03],
+            rgba=[0.15, 0.15, 0.15, 1],
+            mass=0.5,
+            **base_bits,
         )
         cam_pos = np.array([mx + 0.025, my, height])
         base.add_camera(name=name, pos=cam_pos, quat=look_at_quat(cam_pos, np.array(target)), fovy=BASE_CAMERA_FOVY_DEG)
@@ -149,8 +167,14 @@ def _add_arm(base: mujoco.MjsBody) -> mujoco.MjsBody:
     """Adds the Gen3 chain; returns the joint-7 (bracelet) body."""
     mount = base.add_body(name="arm_base", pos=[0, 0, ARM_MOUNT_HEIGHT_M])
     mount.add_geom(
-        name="link_0", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.045, 0.07, 0], pos=[0, 0, 0.07],
-        rgba=[0.75, 0.75, 0.75, 1], mass=1.7, contype=0, conaffinity=0,
+        name="link_0",
+        type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+        size=[0.045, 0.07, 0],
+        pos=[0, 0, 0.07],
+        rgba=[0.75, 0.75, 0.75, 1],
+        mass=1.7,
+        contype=0,
+        conaffinity=0,
     )
     # Each link's geometry is a capsule from its joint frame to the next joint (the last one to
     # the flange), i.e. along the next link's offset expressed in this link's frame.
@@ -164,8 +188,12 @@ def _add_arm(base: mujoco.MjsBody) -> mujoco.MjsBody:
             joint_kwargs.update(limited=mujoco.mjtLimited.mjLIMITED_TRUE, range=[-link.limit_rad, link.limit_rad])
         body.add_joint(name=link.joint, type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, 0, 1], **joint_kwargs)
         body.add_geom(
-            name=f"link_{index}", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[link.radius_m, 0, 0],
-            fromto=[0, 0, 0, *end], rgba=[0.78, 0.78, 0.8, 1], mass=link.mass_kg,
+            name=f"link_{index}",
+            type=mujoco.mjtGeom.mjGEOM_CAPSULE,
+            size=[link.radius_m, 0, 0],
+            fromto=[0, 0, 0, *end],
+            rgba=[0.78, 0.78, 0.8, 1],
+            mass=link.mass_kg,
         )
         parent = body
     return parent
@@ -175,14 +203,20 @@ def _add_gripper(bracelet: mujoco.MjsBody) -> None:
     tool = bracelet.add_body(name="tool", pos=[0, 0, -FLANGE_OFFSET_M], quat=_quat_rot_x(np.pi))
     tool.gravcomp = 1.0
     tool.add_geom(
-        name="gripper_palm", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.05, 0.025, 0.03], pos=[0, 0, 0.04],
-        rgba=[0.15, 0.15, 0.15, 1], mass=0.8,
+        name="gripper_palm",
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=[0.05, 0.025, 0.03],
+        pos=[0, 0, 0.04],
+        rgba=[0.15, 0.15, 0.15, 1],
+        mass=0.8,
     )
     tool.add_site(name=EE_SITE, pos=[0, 0, PINCH_OFFSET_M], size=[0.005, 0, 0], rgba=[1, 0.2, 0.2, 0.5], group=4)
     # The wrist camera sits on the flange beside the fingers and looks along the approach axis.
     wrist_pos = np.array([0.0, -0.06, 0.075])
     tool.add_camera(
-        name="wrist", pos=wrist_pos, fovy=WRIST_CAMERA_FOVY_DEG,
+        name="wrist",
+        pos=wrist_pos,
+        fovy=WRIST_CAMERA_FOVY_DEG,
         quat=look_at_quat(wrist_pos, np.array([0.0, 0.0, PINCH_OFFSET_M + 0.08]), up=np.array([0.0, -1.0, 0.0])),
     )
     pad_half = (0.006, 0.012, 0.03)
@@ -190,27 +224,52 @@ def _add_gripper(bracelet: mujoco.MjsBody) -> None:
         finger = tool.add_body(name=f"finger_{side}_body", pos=[0, 0, 0])
         finger.gravcomp = 1.0
         finger.add_joint(
-            name=f"finger_{side}", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[-sign, 0, 0],
-            limited=mujoco.mjtLimited.mjLIMITED_TRUE, range=[0.0, FINGER_STROKE_M], armature=0.01, damping=2.0,
+            name=f"finger_{side}",
+            type=mujoco.mjtJoint.mjJNT_SLIDE,
+            axis=[-sign, 0, 0],
+            limited=mujoco.mjtLimited.mjLIMITED_TRUE,
+            range=[0.0, FINGER_STROKE_M],
+            armature=0.01,
+            damping=2.0,
         )
         x_center = sign * (FINGER_OPEN_GAP_M / 2 + pad_half[0])
         finger.add_geom(
-            name=f"finger_{side}_pad", type=mujoco.mjtGeom.mjGEOM_BOX, size=list(pad_half),
-            pos=[x_center, 0, PINCH_OFFSET_M - 0.012], rgba=[0.3, 0.3, 0.32, 1], mass=0.05,
-            friction=[1.5, 0.02, 0.002], condim=4, solref=[0.004, 1], solimp=[0.95, 0.99, 0.001, 0.5, 2],
+            name=f"finger_{side}_pad",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=list(pad_half),
+            pos=[x_center, 0, PINCH_OFFSET_M - 0.012],
+            rgba=[0.3, 0.3, 0.32, 1],
+            mass=0.05,
+            friction=[1.5, 0.02, 0.002],
+            condim=4,
+            solref=[0.004, 1],
+            solimp=[0.95, 0.99, 0.001, 0.5, 2],
             priority=1,
         )
         finger.add_geom(
-            name=f"finger_{side}_link", type=mujoco.mjtGeom.mjGEOM_BOX, size=[pad_half[0], 0.012, 0.02],
-            pos=[x_center, 0, 0.075], rgba=[0.2, 0.2, 0.2, 1], mass=0.03, contype=0, conaffinity=0,
+            name=f"finger_{side}_link",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[pad_half[0], 0.012, 0.02],
+            pos=[x_center, 0, 0.075],
+            rgba=[0.2, 0.2, 0.2, 1],
+            mass=0.03,
+            contype=0,
+            conaffinity=0,
         )
 
 
 def _add_actuators(spec: mujoco.MjSpec) -> None:
     gains = {  # joint: (kp, kv); kv ~ critical damping of the driven inertia
-        "joint_x": (2.0e5, 2.0e4), "joint_y": (2.0e5, 2.0e4), "joint_th": (2.0e4, 2.5e3),
-        "joint_1": (3000, 150), "joint_2": (3000, 150), "joint_3": (3000, 150), "joint_4": (3000, 150),
-        "joint_5": (1000, 50), "joint_6": (1000, 50), "joint_7": (1000, 50),
+        "joint_x": (2.0e5, 2.0e4),
+        "joint_y": (2.0e5, 2.0e4),
+        "joint_th": (2.0e4, 2.5e3),
+        "joint_1": (3000, 150),
+        "joint_2": (3000, 150),
+        "joint_3": (3000, 150),
+        "joint_4": (3000, 150),
+        "joint_5": (1000, 50),
+        "joint_6": (1000, 50),
+        "joint_7": (1000, 50),
     }
     for joint, (kp, kv) in gains.items():
         act = spec.add_actuator(name=joint, target=joint, trntype=mujoco.mjtTrn.mjTRN_JOINT)
@@ -238,8 +297,11 @@ def _add_actuators(spec: mujoco.MjSpec) -> None:
     grip.forcerange = [-60.0, 60.0]
     # finger_right = finger_left (polynomial coefficients 0 + 1 * q_left).
     coupling = spec.add_equality(
-        type=mujoco.mjtEq.mjEQ_JOINT, name1="finger_right", name2="finger_left",
-        objtype=mujoco.mjtObj.mjOBJ_JOINT, solref=[0.005, 1],
+        type=mujoco.mjtEq.mjEQ_JOINT,
+        name1="finger_right",
+        name2="finger_left",
+        objtype=mujoco.mjtObj.mjOBJ_JOINT,
+        solref=[0.005, 1],
     )
     coupling.data[0:5] = [0.0, 1.0, 0.0, 0.0, 0.0]
 
@@ -269,7 +331,10 @@ def build_robot_spec(floor: bool = True, keyframes: bool = True) -> mujoco.MjSpe
     spec.visual.global_.offheight = 960
     if floor:
         spec.worldbody.add_geom(
-            name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 0.05], rgba=[0.82, 0.8, 0.76, 1],
+            name="floor",
+            type=mujoco.mjtGeom.mjGEOM_PLANE,
+            size=[0, 0, 0.05],
+            rgba=[0.82, 0.8, 0.76, 1],
         )
         spec.worldbody.add_light(pos=[0.5, 0, 3.0], dir=[0, 0, -1], diffuse=[0.7, 0.7, 0.7], castshadow=False)
         spec.worldbody.add_light(pos=[-1.0, 1.0, 2.5], dir=[0.4, -0.3, -1], diffuse=[0.3, 0.3, 0.3], castshadow=False)
@@ -305,9 +370,26 @@ def controlled_actuator_indices(model: mujoco.MjModel) -> np.ndarray:
 
 
 __all__ = [
-    "ARM_COLLISION_GEOMS", "ARM_HOME_Q", "ARM_JOINTS", "ARM_LINKS", "ARM_RETRACT_Q", "ARM_VELOCITY_LIMIT",
-    "BASE_COLLISION_GEOMS", "BASE_JOINTS", "BASE_VELOCITY_LIMIT", "CAMERAS", "CONTROLLED_JOINTS", "EE_SITE",
-    "FINGER_JOINTS", "GRIPPER_ACTUATOR", "HOME_Q", "RETRACT_Q", "build_robot_spec",
-    "controlled_actuator_indices", "controlled_qpos_indices", "gripper_opening", "load_robot_model",
+    "ARM_COLLISION_GEOMS",
+    "ARM_HOME_Q",
+    "ARM_JOINTS",
+    "ARM_LINKS",
+    "ARM_RETRACT_Q",
+    "ARM_VELOCITY_LIMIT",
+    "BASE_COLLISION_GEOMS",
+    "BASE_JOINTS",
+    "BASE_VELOCITY_LIMIT",
+    "CAMERAS",
+    "CONTROLLED_JOINTS",
+    "EE_SITE",
+    "FINGER_JOINTS",
+    "GRIPPER_ACTUATOR",
+    "HOME_Q",
+    "RETRACT_Q",
+    "build_robot_spec",
+    "controlled_actuator_indices",
+    "controlled_qpos_indices",
+    "gripper_opening",
+    "load_robot_model",
     "look_at_quat",
 ]

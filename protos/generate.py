@@ -17,8 +17,9 @@ PROTO_FILES = sorted((PROTO_ROOT / "homer" / "v1").glob("*.proto"))
 
 def generate(out_root: pathlib.Path) -> list[pathlib.Path]:
     """Run protoc for every proto file; returns the files written under ``out_root``."""
-    from grpc_tools import protoc  # imported here: only needed when regenerating
     import importlib.resources
+
+    from grpc_tools import protoc  # imported here: only needed when regenerating
 
     include = str(importlib.resources.files("grpc_tools") / "_proto")
     out_root.mkdir(parents=True, exist_ok=True)

@@ -87,14 +87,18 @@ BENCH_CAMERAS: tuple[str, ...] = ("base1", "base2", "wrist")
 
 def register_bench(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
-        "serve", help="gRPC services: per-call latency (transport vs compute) and remote vs in-process control loop",
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+        "serve",
+        help="gRPC services: per-call latency (transport vs compute) and remote vs in-process control loop",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--requests", type=int, default=50, help="timed calls per RPC kind and format (default 50)")
     parser.add_argument("--warmup", type=int, default=5, help="untimed calls before each timed series (default 5)")
     parser.add_argument("--episodes", type=int, default=2, help="episodes (seeds) of the control loop (default 2)")
     parser.add_argument(
-        "--max-steps", type=int, default=60,
+        "--max-steps",
+        type=int,
+        default=60,
         help="control steps per episode at most (default 60: with the tiny checkpoints a keypose runs its 40-step "
         "budget, so a dense chunk and a second keypose decision come after step 40)",
     )
@@ -102,16 +106,22 @@ def register_bench(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--task", default="cube", help="simulated task of the control loop (default cube)")
     parser.add_argument("--seed-start", type=int, default=100000, help="first episode seed (default 100000)")
     parser.add_argument(
-        "--policy", default=None, metavar="DIR",
+        "--policy",
+        default=None,
+        metavar="DIR",
         help="run folder with keypose/ and dense/ checkpoints (default: tiny random ones in a temporary folder)",
     )
     parser.add_argument(
-        "--image-format", choices=("auto", "png", "jpeg", "raw"), default="auto",
+        "--image-format",
+        choices=("auto", "png", "jpeg", "raw"),
+        default="auto",
         help="how frames travel in the rpc section and the remote control loop; auto (default) = what "
         "homer eval --remote picks: raw on loopback",
     )
     parser.add_argument(
-        "--solve-ahead", action=argparse.BooleanOptionalAction, default=True,
+        "--solve-ahead",
+        action=argparse.BooleanOptionalAction,
+        default=True,
         help="the remote control loop sends each next Solve as soon as its target is known, as homer eval "
         "--remote does (default on; --no-solve-ahead measures one call per step on the critical path)",
     )
@@ -126,12 +136,20 @@ def register_bench(subparsers: argparse._SubParsersAction) -> None:
         "--client-rounds", type=int, default=4, help="rounds the two servers' series alternate in (default 4)"
     )
     concurrent.add_argument(
-        "--max-batch", type=int, default=DEFAULT_MAX_BATCH, help="the batching server's --max-batch (default %(default)d)"
+        "--max-batch",
+        type=int,
+        default=DEFAULT_MAX_BATCH,
+        help="the batching server's --max-batch (default %(default)d)",
     )
     concurrent.add_argument(
-        "--batch-wait-ms", type=float, default=DEFAULT_BATCH_WAIT_MS, help="the batching server's --batch-wait-ms (default %(default)g)"
+        "--batch-wait-ms",
+        type=float,
+        default=DEFAULT_BATCH_WAIT_MS,
+        help="the batching server's --batch-wait-ms (default %(default)g)",
     )
-    concurrent.add_argument("--server-threads", type=int, default=1, help="torch threads of both policy servers (default 1)")
+    concurrent.add_argument(
+        "--server-threads", type=int, default=1, help="torch threads of both policy servers (default 1)"
+    )
     parser.set_defaults(func=run)
 
 
@@ -140,7 +158,11 @@ def register_bench(subparsers: argparse._SubParsersAction) -> None:
 
 def _stats_ms(values_ms: list[float]) -> dict[str, float]:
     ms = np.asarray(values_ms, dtype=np.float64)
-    return {"p50": round(float(np.percentile(ms, 50)), 4), "p95": round(float(np.percentile(ms, 95)), 4), "n": int(ms.size)}
+    return {
+        "p50": round(float(np.percentile(ms, 50)), 4),
+        "p95": round(float(np.percentile(ms, 95)), 4),
+        "n": int(ms.size),
+    }
 
 
 def _timed_once(fn: Callable[[], Any]) -> tuple[float, Any]:
@@ -209,7 +231,9 @@ def _scene_observation(task: str, seed: int) -> dict[str, Any]:
     return obs
 
 
-def measure_rpcs(addresses: dict[str, str], obs: dict[str, Any], image_format: str, repeats: int, warmup: int) -> dict[str, Any]:
+def measure_rpcs(
+    addresses: dict[str, str], obs: dict[str, Any], image_format: str, repeats: int, warmup: int
+) -> dict[str, Any]:
     """The ``reference``, ``rpc`` and ``image_formats`` sections (see the module docstring)."""
     from grpc_health.v1 import health_pb2, health_pb2_grpc
 
@@ -238,7 +262,9 @@ def measure_rpcs(addresses: dict[str, str], obs: dict[str, Any], image_format: s
 
         def solve_request() -> wbc_pb2.SolveRequest:
             return wbc_pb2.SolveRequest(
-                q=q.tolist(), target=wire.pose_to_proto(position, quaternion, "target", normalize=False), mode="whole_body"
+                q=q.tolist(),
+                target=wire.pose_to_proto(position, quaternion, "target", normalize=False),
+                mode="whole_body",
             )
 
         prepared_solve = solve_request()
@@ -247,14 +273,20 @@ def measure_rpcs(addresses: dict[str, str], obs: dict[str, Any], image_format: s
             solve_request,
             lambda: wbc_stub.Solve(prepared_solve, timeout=10),
             lambda reply: reply.solve_time_ms,
-            repeats, warmup,
+            repeats,
+            warmup,
         )
         solve["paced"] = _paced_solve(wbc, q, position, quaternion, repeats)
 
         # Locate: the three cameras, colour backend.
         frames = [
-            {"name": cam, "rgb": obs["rgb"][cam], "depth": obs["depth"][cam], "intrinsics": obs["intrinsics"][cam],
-             "world_from_camera": obs["world_from_camera"][cam]}
+            {
+                "name": cam,
+                "rgb": obs["rgb"][cam],
+                "depth": obs["depth"][cam],
+                "intrinsics": obs["intrinsics"][cam],
+                "world_from_camera": obs["world_from_camera"][cam],
+            }
             for cam in BENCH_CAMERAS
         ]
         keypoint_stub = keypoint_pb2_grpc.KeypointServiceStub(channels["keypoints"])
@@ -266,7 +298,8 @@ def measure_rpcs(addresses: dict[str, str], obs: dict[str, Any], image_format: s
                 lambda: build_request(obs["prompt"], frames, backend="color", image_format=fmt),
                 lambda: keypoint_stub.Locate(prepared, timeout=30),
                 lambda reply: reply.inference_time_ms,
-                repeats, warmup,
+                repeats,
+                warmup,
             )
 
         # Act: one session per format; modes asked for explicitly.
@@ -278,7 +311,9 @@ def measure_rpcs(addresses: dict[str, str], obs: dict[str, Any], image_format: s
 
         def keypose_request() -> policy_pb2.ActRequest:
             observation = observation_message(obs, point_cloud=True, salient_point=salient)
-            return policy_pb2.ActRequest(session_id=policies[image_format].session_id, observation=observation, mode="keypose")
+            return policy_pb2.ActRequest(
+                session_id=policies[image_format].session_id, observation=observation, mode="keypose"
+            )
 
         prepared_keypose = keypose_request()
         keypose = _series(
@@ -286,7 +321,8 @@ def measure_rpcs(addresses: dict[str, str], obs: dict[str, Any], image_format: s
             keypose_request,
             lambda: policy_stub.Act(prepared_keypose, timeout=30),
             lambda reply: reply.inference_time_ms,
-            repeats, warmup,
+            repeats,
+            warmup,
         )
         keypose["points"] = int(np.asarray(obs["point_cloud"]).shape[0])
 
@@ -301,8 +337,12 @@ def measure_rpcs(addresses: dict[str, str], obs: dict[str, Any], image_format: s
 
             prepared = request()
             out = _series(
-                lambda: client.act_dense(obs), request, lambda: policy_stub.Act(prepared, timeout=30),
-                lambda reply: reply.inference_time_ms, repeats, warmup,
+                lambda: client.act_dense(obs),
+                request,
+                lambda: policy_stub.Act(prepared, timeout=30),
+                lambda reply: reply.inference_time_ms,
+                repeats,
+                warmup,
             )
             out["frames"] = len(info.cameras)
             return out
@@ -333,10 +373,17 @@ def measure_rpcs(addresses: dict[str, str], obs: dict[str, Any], image_format: s
         for fmt in ("png", "raw", "jpeg"):
             formats["Act_dense"][fmt] = brief(rpc["Act_dense"] if fmt == image_format else dense_series(fmt))
             formats["Locate"][fmt] = brief(rpc["Locate"] if fmt == image_format else locate_series(fmt))
-        return {"reference": reference, "rpc": rpc, "image_formats": formats, "policy_info": {
-            "cameras": list(info.cameras), "conditioned": info.conditioned, "keypose_preset": info.keypose_preset,
-            "dense_preset": info.dense_preset,
-        }}
+        return {
+            "reference": reference,
+            "rpc": rpc,
+            "image_formats": formats,
+            "policy_info": {
+                "cameras": list(info.cameras),
+                "conditioned": info.conditioned,
+                "keypose_preset": info.keypose_preset,
+                "dense_preset": info.dense_preset,
+            },
+        }
     finally:
         wbc.close()
         keypoints.close()
@@ -362,7 +409,7 @@ def _paced_solve(wbc: Any, q: np.ndarray, position: np.ndarray, quaternion: np.n
         server_ms.append(solution.solve_time_ms)
         time.sleep(PACED_GAP_S)
         local_ms.append(_timed_once(lambda: controller.solve(q, (position, quaternion), mode="whole_body"))[0])
-    added = [r - l for r, l in zip(remote_ms, local_ms)]
+    added = [remote - local for remote, local in zip(remote_ms, local_ms)]
     return {
         "gap_ms": PACED_GAP_S * 1e3,
         "client_call_ms": _stats_ms(remote_ms),
@@ -375,20 +422,31 @@ def _paced_solve(wbc: Any, q: np.ndarray, position: np.ndarray, quaternion: np.n
 # --------------------------------------------------------------------------- the control loop
 
 
-def _eval_args(policy_dir: str, task: str, episodes: int, max_steps: int, seed_start: int, *extra: str) -> argparse.Namespace:
+def _eval_args(
+    policy_dir: str, task: str, episodes: int, max_steps: int, seed_start: int, *extra: str
+) -> argparse.Namespace:
     from clients.evaluate import add_eval_arguments
 
     parser = argparse.ArgumentParser()
     add_eval_arguments(parser)
-    return parser.parse_args([
-        "--task", task, "--episodes", str(episodes), "--max-steps", str(max_steps), "--seed-start", str(seed_start),
-        *(() if "--remote" in extra else ("--policy", policy_dir)), *extra,  # remote: the server's checkpoints
-    ])
+    return parser.parse_args(
+        [
+            "--task",
+            task,
+            "--episodes",
+            str(episodes),
+            "--max-steps",
+            str(max_steps),
+            "--seed-start",
+            str(seed_start),
+            *(() if "--remote" in extra else ("--policy", policy_dir)),
+            *extra,  # remote: the server's checkpoints
+        ]
+    )
 
 
 def _episode_key(result: Any) -> tuple:
-    return (result.seed, result.steps, result.success, result.decisions,
-            tuple(np.round(result.final_ee_pose_world, 9)))
+    return (result.seed, result.steps, result.success, result.decisions, tuple(np.round(result.final_ee_pose_world, 9)))
 
 
 def measure_control_loop(addresses: dict[str, str], policy_dir: str, args: argparse.Namespace) -> dict[str, Any]:
@@ -420,9 +478,19 @@ def measure_control_loop(addresses: dict[str, str], policy_dir: str, args: argpa
         if mode == "in_process":
             return evaluate(_eval_args(*common))[0].results[0]
         remote_args = _eval_args(
-            *common, "--remote", "--wbc", addresses["wbc"], "--policy-server", addresses["policy"],
-            "--keypoints", addresses["keypoints"], "--keypoint-server-backend", "color",
-            "--image-format", args.image_format, "--solve-ahead" if args.solve_ahead else "--no-solve-ahead",
+            *common,
+            "--remote",
+            "--wbc",
+            addresses["wbc"],
+            "--policy-server",
+            addresses["policy"],
+            "--keypoints",
+            addresses["keypoints"],
+            "--keypoint-server-backend",
+            "color",
+            "--image-format",
+            args.image_format,
+            "--solve-ahead" if args.solve_ahead else "--no-solve-ahead",
         )
         stack = RemoteStack.connect(remote_args, interceptors=[stats])  # its GetInfo calls are not counted below
         _time_client_calls(stack, client_s, controllers)
@@ -517,12 +585,16 @@ def _time_client_calls(stack: Any, seconds: dict[str, float], controllers: list[
 # --------------------------------------------------------------------------- the command
 
 
-def _per_call_and_loop(policy_dir: str, policy_label: str, obs: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
+def _per_call_and_loop(
+    policy_dir: str, policy_label: str, obs: dict[str, Any], args: argparse.Namespace
+) -> dict[str, Any]:
     """The ``reference``, ``rpc``, ``image_formats`` and ``control_loop`` sections, on the three servers."""
     from clients.remote import image_format_for
     from services.launcher import launch_services
 
-    with launch_services(["--policy", policy_dir, "--threads", "1"], keypoint_arguments=("--backend", "color")) as services:
+    with launch_services(
+        ["--policy", policy_dir, "--threads", "1"], keypoint_arguments=("--backend", "color")
+    ) as services:
         addresses = {name: services.address(name) for name in ("wbc", "keypoints", "policy")}
         image_format = image_format_for(addresses["policy"], args.image_format)
         out: dict[str, Any] = {
@@ -539,7 +611,16 @@ def _per_call_and_loop(policy_dir: str, policy_label: str, obs: dict[str, Any], 
 def run(args: argparse.Namespace) -> int:
     from services.launcher import ServiceFailed
 
-    for flag in ("requests", "episodes", "max_steps", "rounds", "client_requests", "client_rounds", "max_batch", "server_threads"):
+    for flag in (
+        "requests",
+        "episodes",
+        "max_steps",
+        "rounds",
+        "client_requests",
+        "client_rounds",
+        "max_batch",
+        "server_threads",
+    ):
         if getattr(args, flag) < 1:
             print(f"homer bench serve: --{flag.replace('_', '-')} must be >= 1", file=sys.stderr)
             return 2
@@ -576,8 +657,15 @@ def run(args: argparse.Namespace) -> int:
 
                 concurrent_dir = args.policy or str(DEFAULT_POLICY_DIR)
                 out["concurrent_clients"] = {"policy": concurrent_dir} | measure_concurrent(
-                    concurrent_dir, obs, args.clients, args.client_requests, args.warmup, args.max_batch,
-                    args.batch_wait_ms, args.server_threads, args.client_rounds,
+                    concurrent_dir,
+                    obs,
+                    args.clients,
+                    args.client_requests,
+                    args.warmup,
+                    args.max_batch,
+                    args.batch_wait_ms,
+                    args.server_threads,
+                    args.client_rounds,
                 )
         except ServiceFailed as exc:
             print(f"homer bench serve: {exc}", file=sys.stderr)

@@ -182,7 +182,8 @@ def _run(args: argparse.Namespace) -> int:
     try:
         with launch_services(
             policy_arguments_from(args),
-            keypoint_arguments=["--backend", args.keypoint_backend] + (["--model", args.molmo_model] if args.molmo_model else []),
+            keypoint_arguments=["--backend", args.keypoint_backend]
+            + (["--model", args.molmo_model] if args.molmo_model else []),
             token=token,
             host=args.host,
             ports=ports,
@@ -205,16 +206,28 @@ def _run(args: argparse.Namespace) -> int:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
-        "up", help="start the WBC, keypoint and policy services as local processes",
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+        "up",
+        help="start the WBC, keypoint and policy services as local processes",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--policy", default=None, help="run folder with keypose/ and dense/ checkpoints (default: the shipped cpu policy)")
+    parser.add_argument(
+        "--policy",
+        default=None,
+        help="run folder with keypose/ and dense/ checkpoints (default: the shipped cpu policy)",
+    )
     parser.add_argument("--keypose", default=None, help="keypose checkpoint folder for the policy server")
     parser.add_argument("--dense", default=None, help="dense checkpoint folder for the policy server")
-    parser.add_argument("--keypoint-backend", default="color", help="keypoint server backend: color (default), molmo, oracle")
-    parser.add_argument("--molmo-model", default=None, help="MolMo weights folder or hub id (with --keypoint-backend molmo)")
+    parser.add_argument(
+        "--keypoint-backend", default="color", help="keypoint server backend: color (default), molmo, oracle"
+    )
+    parser.add_argument(
+        "--molmo-model", default=None, help="MolMo weights folder or hub id (with --keypoint-backend molmo)"
+    )
     parser.add_argument("--host", default="127.0.0.1", help="interface the servers bind (default 127.0.0.1)")
     for name, port in DEFAULT_PORTS.items():
-        parser.add_argument(f"--{name}-port", type=int, default=port, help=f"{name} server port (default {port}; 0 = any free)")
+        parser.add_argument(
+            f"--{name}-port", type=int, default=port, help=f"{name} server port (default {port}; 0 = any free)"
+        )
     parser.add_argument("--token", default=None, help="shared-secret token for all services (or HOMER_TOKEN)")
     parser.set_defaults(func=_run)

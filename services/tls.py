@@ -31,8 +31,9 @@ def check_tls_files(cert_path: str | os.PathLike[str], key_path: str | os.PathLi
     certificate (chain) and its private key."""
     cert, key = _read_pem(cert_path, "--tls-cert"), _read_pem(key_path, "--tls-key")
     if _CERTIFICATE_MARK not in cert and _KEY_MARK in cert and _CERTIFICATE_MARK in key:
-        raise ValueError(f"--tls-cert {cert_path} holds a private key and --tls-key {key_path} a certificate: "
-                         "the two are swapped")
+        raise ValueError(
+            f"--tls-cert {cert_path} holds a private key and --tls-key {key_path} a certificate: the two are swapped"
+        )
     if _CERTIFICATE_MARK not in cert:
         raise ValueError(f"--tls-cert {cert_path}: no PEM certificate ('{_CERTIFICATE_MARK}') in the file")
     if _KEY_MARK not in key:

@@ -36,7 +36,9 @@ def proprio(obs: dict) -> np.ndarray:
     return np.concatenate([obs["ee_pose_world"], [obs["gripper_opening"]]]).astype(np.float32)
 
 
-def clear_keypose_obs(keypose: KeyposePolicy, seed: int, salient: bool, points: int = 200) -> tuple[dict, np.ndarray | None]:
+def clear_keypose_obs(
+    keypose: KeyposePolicy, seed: int, salient: bool, points: int = 200
+) -> tuple[dict, np.ndarray | None]:
     """An observation (and salient point or None) from ``seed`` on whose top-k saliency the
     policy has a clear gap, so that no float rounding can change which points vote."""
     k = keypose.config.top_k

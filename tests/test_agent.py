@@ -59,10 +59,12 @@ def run(agent: HybridAgent, start: np.ndarray, steps: int, track: bool = True) -
 
 def test_keypose_dense_keypose_terminate_sequence() -> None:
     start = np.concatenate([[0.1, 0.0, 0.5], DOWN])
-    keypose = ScriptedKeypose([
-        SimpleNamespace(position=[0.6, 0.0, 0.2], quaternion=DOWN, gripper=0.0, next_mode=1),  # then dense
-        SimpleNamespace(position=[0.4, 0.0, 0.4], quaternion=DOWN, gripper=1.0, next_mode="terminate"),
-    ])
+    keypose = ScriptedKeypose(
+        [
+            SimpleNamespace(position=[0.6, 0.0, 0.2], quaternion=DOWN, gripper=0.0, next_mode=1),  # then dense
+            SimpleNamespace(position=[0.4, 0.0, 0.4], quaternion=DOWN, gripper=1.0, next_mode="terminate"),
+        ]
+    )
     down_chunk = np.zeros((16, 7))
     down_chunk[:, 2] = -0.01
     down_chunk[:, 6] = 1.0
@@ -70,10 +72,12 @@ def test_keypose_dense_keypose_terminate_sequence() -> None:
     modes_last = np.ones(16, int)
     modes_last[0] = 0  # after the first action: back to keypose
     modes_last[3] = 2  # a forecast further ahead in the chunk does not end dense mode
-    dense = ScriptedDense([
-        SimpleNamespace(actions=down_chunk, modes=modes_dense),
-        SimpleNamespace(actions=down_chunk, modes=modes_last),
-    ])
+    dense = ScriptedDense(
+        [
+            SimpleNamespace(actions=down_chunk, modes=modes_dense),
+            SimpleNamespace(actions=down_chunk, modes=modes_last),
+        ]
+    )
     agent = HybridAgent(keypose, dense, AgentConfig(execute_steps=8), salient_point_fn=lambda obs: np.ones(3))
     log = run(agent, start, 100)
     modes = [m for m, _, _ in log]
@@ -89,7 +93,9 @@ def test_keypose_dense_keypose_terminate_sequence() -> None:
 
 def test_dense_deltas_compose_on_commanded_target() -> None:
     start = np.concatenate([[0.5, 0.0, 0.3], yaw_to_quat(0.0)])
-    keypose = ScriptedKeypose([SimpleNamespace(position=[0.5, 0.0, 0.3], quaternion=yaw_to_quat(0.0), gripper=0.0, next_mode="dense")])
+    keypose = ScriptedKeypose(
+        [SimpleNamespace(position=[0.5, 0.0, 0.3], quaternion=yaw_to_quat(0.0), gripper=0.0, next_mode="dense")]
+    )
     chunk = np.zeros((16, 7))
     chunk[:, 0] = 0.01
     chunk[:, 5] = 0.1  # 0.1 rad yaw per step
@@ -134,7 +140,9 @@ def test_an_arm_stopped_by_contact_does_not_wind_its_dense_target_up() -> None:
     chunk[:8, 2], chunk[8:, 2] = -0.01, 0.01
     lifted = {}
     for lead in (0.05, None):
-        keypose = ScriptedKeypose([SimpleNamespace(position=start[:3], quaternion=DOWN, gripper=0.0, next_mode="dense")])
+        keypose = ScriptedKeypose(
+            [SimpleNamespace(position=start[:3], quaternion=DOWN, gripper=0.0, next_mode="dense")]
+        )
         dense = ScriptedDense([SimpleNamespace(actions=chunk, modes=np.ones(16, int))])
         agent = HybridAgent(keypose, dense, AgentConfig(execute_steps=16, max_target_lead_m=lead))
         z = [agent.act(make_obs(start))[0]["ee_target_world"][2] for _ in range(17)][1:]  # after the keypose step
@@ -159,7 +167,9 @@ def test_keypose_budget_and_bad_modes() -> None:
     agent = HybridAgent(keypose, None, AgentConfig(max_keypose_steps=5))
     log = run(agent, start, 20, track=False)  # never reaches: the budget ends the keypose
     assert [m for m, _, _ in log] == ["keypose"] * 5 + ["terminate"]
-    bad = HybridAgent(ScriptedKeypose([SimpleNamespace(position=[0, 0, 0], quaternion=DOWN, gripper=0, next_mode=7)]), None)
+    bad = HybridAgent(
+        ScriptedKeypose([SimpleNamespace(position=[0, 0, 0], quaternion=DOWN, gripper=0, next_mode=7)]), None
+    )
     with pytest.raises(ValueError, match="mode index 7"):
         bad.act(make_obs(start))
 
@@ -172,7 +182,9 @@ def test_dense_only_agent_ignores_keypose_predictions() -> None:
     modes_a = np.zeros(16, int)  # "keypose" after every action: no keypose policy to hand to
     modes_b = np.ones(16, int)
     modes_b[0] = 2
-    dense = ScriptedDense([SimpleNamespace(actions=chunk, modes=modes_a), SimpleNamespace(actions=chunk, modes=modes_b)])
+    dense = ScriptedDense(
+        [SimpleNamespace(actions=chunk, modes=modes_a), SimpleNamespace(actions=chunk, modes=modes_b)]
+    )
     agent = HybridAgent(None, dense, AgentConfig(start_mode="dense"))
     log = run(agent, start, 30)
     assert [m for m, _, _ in log] == ["dense"] * 9 + ["terminate"]
@@ -202,12 +214,20 @@ def test_a_closed_gripper_stays_closed_through_chunks_that_end_closed(latch) -> 
     as predicted, latched or not."""
     start = np.concatenate([[0.5, 0.0, 0.3], DOWN])
     chunks = []
-    for values in ([0.0, 0.7, 0.9, 0.95], [0.02, 0.6, 0.9, 0.9], [0.1, 0.3, 0.2, 0.6], [0.9, 0.8, 0.2, 0.1],
-                   [0.1, 0.2, 0.1, 0.0], [0.0, 0.0, 0.8, 0.9]):
+    for values in (
+        [0.0, 0.7, 0.9, 0.95],
+        [0.02, 0.6, 0.9, 0.9],
+        [0.1, 0.3, 0.2, 0.6],
+        [0.9, 0.8, 0.2, 0.1],
+        [0.1, 0.2, 0.1, 0.0],
+        [0.0, 0.0, 0.8, 0.9],
+    ):
         chunk = np.zeros((16, 7))
         chunk[:4, 6] = values
         chunks.append(SimpleNamespace(actions=chunk, modes=np.ones(16, int)))
-    agent = HybridAgent(None, ScriptedDense(chunks), AgentConfig(start_mode="dense", execute_steps=4, gripper_latch=latch))
+    agent = HybridAgent(
+        None, ScriptedDense(chunks), AgentConfig(start_mode="dense", execute_steps=4, gripper_latch=latch)
+    )
     grippers = [g for _, _, g in run(agent, start, 24)]
     release = [1, 1, 0, 0]
     if latch:
@@ -220,12 +240,16 @@ def test_upcoming_target_is_the_next_target_exactly_inside_a_dense_chunk() -> No
     """What ``upcoming_target`` announces is bit-for-bit the next ``act``'s target, whatever the
     next observation; outside a chunk (keypose steps, a new decision, the end) it says None."""
     start = np.concatenate([[0.1, 0.0, 0.5], DOWN])
-    keypose = ScriptedKeypose([SimpleNamespace(position=[0.3, 0.0, 0.3], quaternion=DOWN, gripper=0.0, next_mode="dense")])
+    keypose = ScriptedKeypose(
+        [SimpleNamespace(position=[0.3, 0.0, 0.3], quaternion=DOWN, gripper=0.0, next_mode="dense")]
+    )
     chunk = np.zeros((16, 7))
     chunk[:, 0], chunk[:, 5] = 0.01, 0.05
     ending = np.ones(16, int)
     ending[0] = 2
-    dense = ScriptedDense([SimpleNamespace(actions=chunk, modes=np.ones(16, int)), SimpleNamespace(actions=chunk, modes=ending)])
+    dense = ScriptedDense(
+        [SimpleNamespace(actions=chunk, modes=np.ones(16, int)), SimpleNamespace(actions=chunk, modes=ending)]
+    )
     agent = HybridAgent(keypose, dense, AgentConfig(execute_steps=4))
     rng = np.random.default_rng(0)
     pose, announced, modes = start.copy(), [], []
@@ -329,7 +353,9 @@ def test_a_grasp_closed_on_nothing_backs_off_opens_and_asks_the_keypose_policy_a
     pre_grasp = SimpleNamespace(position=[0.5, 0.0, 0.2], quaternion=DOWN, gripper=0.0, next_mode="dense")
     keypose = ScriptedKeypose([pre_grasp, pre_grasp])
     dense = ScriptedDense([closing_chunk() for _ in range(10)])
-    agent = HybridAgent(keypose, dense, AgentConfig(execute_steps=4, regrasps=1, empty_grasp_steps=2, regrasp_lift_m=0.05))
+    agent = HybridAgent(
+        keypose, dense, AgentConfig(execute_steps=4, regrasps=1, empty_grasp_steps=2, regrasp_lift_m=0.05)
+    )
     log = run_gripper(agent, start, 20, closure_when_closed=1.0)
     modes = [m for m, _, _ in log]
     grippers = [g for _, g, _ in log]
@@ -410,7 +436,9 @@ def test_a_held_object_or_regrasps_off_never_backs_off(closure, regrasps) -> Non
     """Fingers stopped by an object read below ``empty_grasp_closure``; ``regrasps=0`` is the
     paper's agent, which never backs off."""
     start = np.concatenate([[0.5, 0.0, 0.2], DOWN])
-    keypose = ScriptedKeypose([SimpleNamespace(position=[0.5, 0.0, 0.2], quaternion=DOWN, gripper=0.0, next_mode="dense")])
+    keypose = ScriptedKeypose(
+        [SimpleNamespace(position=[0.5, 0.0, 0.2], quaternion=DOWN, gripper=0.0, next_mode="dense")]
+    )
     dense = ScriptedDense([closing_chunk() for _ in range(10)])
     agent = HybridAgent(keypose, dense, AgentConfig(execute_steps=4, regrasps=regrasps))
     log = run_gripper(agent, start, 30, closure_when_closed=closure)
@@ -432,11 +460,21 @@ def test_the_dense_policy_alone_backs_off_into_dense_mode() -> None:
     assert dense.calls == 3
 
 
-@pytest.mark.parametrize("field, value", [("regrasps", -1), ("empty_grasp_steps", 0), ("empty_grasp_closure", 0.0),
-                                          ("empty_grasp_closure", 1.5), ("regrasp_lift_m", float("nan")),
-                                          ("max_target_lead_m", 0.0), ("max_target_lead_m", -0.05),
-                                          ("max_target_lead_m", float("inf")), ("regrasp_turn_rad", float("nan")),
-                                          ("regrasp_turn_max_tilt_rad", np.pi / 2)])
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("regrasps", -1),
+        ("empty_grasp_steps", 0),
+        ("empty_grasp_closure", 0.0),
+        ("empty_grasp_closure", 1.5),
+        ("regrasp_lift_m", float("nan")),
+        ("max_target_lead_m", 0.0),
+        ("max_target_lead_m", -0.05),
+        ("max_target_lead_m", float("inf")),
+        ("regrasp_turn_rad", float("nan")),
+        ("regrasp_turn_max_tilt_rad", np.pi / 2),
+    ],
+)
 def test_agent_config_refuses_bad_regrasp_settings(field, value) -> None:
     with pytest.raises(ValueError, match=field):
         AgentConfig(**{field: value})
@@ -451,7 +489,10 @@ def test_a_terminate_with_the_fingers_closed_on_nothing_is_a_miss() -> None:
     stop.modes = np.full(16, 2)  # terminate after the first (closing) action
     # empty: the back-off (up 5 cm, then back down to the start pose), the keypose decision's
     # step, the closing action, and the end
-    for closure, expected in ((1.0, ["keypose", "dense", "regrasp", "regrasp", "keypose", "dense"]), (0.6, ["keypose", "dense"])):
+    for closure, expected in (
+        (1.0, ["keypose", "dense", "regrasp", "regrasp", "keypose", "dense"]),
+        (0.6, ["keypose", "dense"]),
+    ):
         keypose = ScriptedKeypose([pre_grasp, pre_grasp])
         agent = HybridAgent(keypose, ScriptedDense([stop, stop]), AgentConfig(execute_steps=4, regrasps=1))
         log = run_gripper(agent, start, 10, closure_when_closed=closure)

@@ -88,8 +88,12 @@ def test_annotating_again_needs_overwrite_and_keeps_the_points(data, capsys) -> 
     assert "already have prompted points" in capsys.readouterr().err
     np.testing.assert_array_equal(open_dataset(data).episode(0)[PROMPTED_POINT_KEY][:], before)
     # a prompt naming another colour finds nothing near the annotation: every point is missing
-    assert exit_code(["keypoints", "annotate", "--data", str(data), "--prompt", "red cube", "--overwrite",
-                      "--no-progress"]) == 0
+    assert (
+        exit_code(
+            ["keypoints", "annotate", "--data", str(data), "--prompt", "red cube", "--overwrite", "--no-progress"]
+        )
+        == 0
+    )
     assert np.isnan(open_dataset(data).episode(0)[PROMPTED_POINT_KEY][:]).all()
     assert not [p for p in (data / "episodes").iterdir() if p.name.startswith(".")]  # nothing left over
 
@@ -102,11 +106,26 @@ def test_a_keypoint_server_gives_the_in_process_points(data, tmp_path) -> None:
     running = build_server([add_to_server(servicer)], [SERVICE_NAME], port=0, token="annotate-token")
     try:
         # a server that wants a token: refused without it (nothing written), served with it
-        assert exit_code(["keypoints", "annotate", "--data", str(data), "--server", running.address,
-                          "--no-progress"]) == 2
+        assert (
+            exit_code(["keypoints", "annotate", "--data", str(data), "--server", running.address, "--no-progress"]) == 2
+        )
         assert all(ep.get(PROMPTED_POINT_KEY) is None for ep in open_dataset(data))
-        assert exit_code(["keypoints", "annotate", "--data", str(data), "--server", running.address,
-                          "--token", "annotate-token", "--no-progress"]) == 0
+        assert (
+            exit_code(
+                [
+                    "keypoints",
+                    "annotate",
+                    "--data",
+                    str(data),
+                    "--server",
+                    running.address,
+                    "--token",
+                    "annotate-token",
+                    "--no-progress",
+                ]
+            )
+            == 0
+        )
     finally:
         running.stop(grace=None)
     for a, b in zip(open_dataset(local), open_dataset(data)):
@@ -154,16 +173,36 @@ def test_write_annotation_is_all_or_nothing(data) -> None:
 
 def test_cond_training_conditions_on_the_prompted_point(data, capsys) -> None:
     # unannotated: the cpu HoMeR-Cond preset says what to run first
-    assert exit_code(["train", "keypose", "--cond", "--data", str(data), "--out", str(data.parent / "run"),
-                      "--steps", "1", "--no-progress"]) == 2
+    assert (
+        exit_code(
+            [
+                "train",
+                "keypose",
+                "--cond",
+                "--data",
+                str(data),
+                "--out",
+                str(data.parent / "run"),
+                "--steps",
+                "1",
+                "--no-progress",
+            ]
+        )
+        == 2
+    )
     assert "homer keypoints annotate --data" in capsys.readouterr().err
     assert exit_code(["keypoints", "annotate", "--data", str(data), "--no-progress"]) == 0
     samples = KeyposeSamples(data)
     data_list = [s for s in (samples[i] for i in range(len(samples))) if np.isfinite(s["prompted_point"]).all()][:4]
     assert len(data_list) == 4
     cfg = dataclasses.replace(
-        keypose_preset("cpu", conditioned=True), num_points=64, top_k=4, cond_given_prob=1.0, cond_point_noise_m=0.0,
-        drop_rgb_prob=0.0, distractor_prob=0.0,
+        keypose_preset("cpu", conditioned=True),
+        num_points=64,
+        top_k=4,
+        cond_given_prob=1.0,
+        cond_point_noise_m=0.0,
+        drop_rgb_prob=0.0,
+        distractor_prob=0.0,
     )
     assert cfg.cond_point_prompted
     task = KeyposeTask.from_dataset(cfg, samples)

@@ -21,8 +21,22 @@ from clients.benchmark import generalization as gen
 from clients.benchmark.report import Table, markdown
 from homer.cli import build_parser, main
 
-TINY = ["--demos", "2", "--episodes", "1", "--max-steps", "20", "--steps", "2", "--train-batch-size", "2",
-        "--train-workers", "0", "--image-size", "64"]
+TINY = [
+    "--demos",
+    "2",
+    "--episodes",
+    "1",
+    "--max-steps",
+    "20",
+    "--steps",
+    "2",
+    "--train-batch-size",
+    "2",
+    "--train-workers",
+    "0",
+    "--image-size",
+    "64",
+]
 
 
 def exit_code(argv: list[str]) -> int:
@@ -76,7 +90,10 @@ def test_goal_is_one_above_the_best_paper_figure_and_scales_with_episodes() -> N
     table = Table(methods, variants, 20, measured, paper, 20, "homer_cond", gen.GOAL)
     assert [table.goal_met(v) for v in gen.VARIANTS] == [True, False, True, True]
     assert [table.needed(v) for v in gen.VARIANTS] == [19, 17, 16, 17]
-    assert table.goal_met("cube") is True and Table(methods, variants, 20, {}, paper, 20, "homer_cond", gen.GOAL).goal_met("cube") is None
+    assert (
+        table.goal_met("cube") is True
+        and Table(methods, variants, 20, {}, paper, 20, "homer_cond", gen.GOAL).goal_met("cube") is None
+    )
     ten = Table(methods, variants, 10, {}, paper, 20, "homer_cond", gen.GOAL)
     assert [ten.needed(v) for v in gen.VARIANTS] == [10, 9, 8, 9]  # k/10 >= g/20
     text = markdown(table, "t", "d")
@@ -96,8 +113,13 @@ def server_thread_count():
     """torch's thread count here set to a fresh process's default, the count of the policy
     server that ``--remote`` starts (``homer policy serve`` without ``--threads``), so that the
     in-process cells and the remote one round their float reductions alike; restored after."""
-    fresh = subprocess.run([sys.executable, "-c", "import torch; print(torch.get_num_threads())"],
-                           capture_output=True, text=True, check=True, timeout=120)
+    fresh = subprocess.run(
+        [sys.executable, "-c", "import torch; print(torch.get_num_threads())"],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=120,
+    )
     before = torch.get_num_threads()
     torch.set_num_threads(int(fresh.stdout))
     yield int(fresh.stdout)
@@ -105,7 +127,9 @@ def server_thread_count():
 
 
 @pytest.mark.slow
-def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(tmp_path, monkeypatch, capsys, server_thread_count) -> None:
+def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(
+    tmp_path, monkeypatch, capsys, server_thread_count
+) -> None:
     from PIL import Image
 
     calls: list[tuple[str, str | None, str]] = []
@@ -214,22 +238,38 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(tmp_path, monke
     # --remote: the same cell through real WBC and keypoint servers and a policy server of its own
     # (at the thread count this process runs at: a dense chunk differs by ~1e-7 between counts,
     # which the closed loop would carry into the later steps and salient points)
-    from services.launcher import launch_services
-
     # ... annotating the demonstrations through that keypoint server too (its points are the
     # in-process ones, so the Cond run is reused)
     from homer_policy.data.readers import PROMPTED_POINT_KEY
     from homer_policy.data.store import open_dataset
     from services.keypoints.annotate import ANNOTATION_GROUP
+    from services.launcher import launch_services
 
     in_process = {ep.name: np.asarray(ep[PROMPTED_POINT_KEY][:]) for ep in open_dataset(tmp_path / "data")}
     for name in in_process:
         shutil.rmtree(tmp_path / "data" / "episodes" / name / ANNOTATION_GROUP)
     with launch_services(None, token="bench-token") as services:
-        remote_argv = [*argv[:2], "--data", str(tmp_path / "data"), "--runs", str(tmp_path / "runs"),
-                       "--out", str(tmp_path / "out_remote"), *TINY, "--methods", "homer_cond",
-                       "--variants", "cube_specified_red", "--remote", "--token", "bench-token",
-                       "--wbc", services.address("wbc"), "--keypoints", services.address("keypoints")]
+        remote_argv = [
+            *argv[:2],
+            "--data",
+            str(tmp_path / "data"),
+            "--runs",
+            str(tmp_path / "runs"),
+            "--out",
+            str(tmp_path / "out_remote"),
+            *TINY,
+            "--methods",
+            "homer_cond",
+            "--variants",
+            "cube_specified_red",
+            "--remote",
+            "--token",
+            "bench-token",
+            "--wbc",
+            services.address("wbc"),
+            "--keypoints",
+            services.address("keypoints"),
+        ]
         assert main(remote_argv) == 0
         for ep in open_dataset(tmp_path / "data"):
             assert ep.group_attrs(ANNOTATION_GROUP)["server"] == services.address("keypoints")
@@ -256,7 +296,7 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(tmp_path, monke
 
     # other training settings on existing run folders: refused without --retrain
     capsys.readouterr()
-    assert main(argv[:-len(TINY)] + [*TINY[:6], "--steps", "3", *TINY[8:]]) == 2
+    assert main(argv[: -len(TINY)] + [*TINY[:6], "--steps", "3", *TINY[8:]]) == 2
     assert "trained with other settings" in capsys.readouterr().err
 
     # an interrupted training run is resumed; --retrain trains it from scratch

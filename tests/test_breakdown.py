@@ -52,8 +52,16 @@ def sampled_scene(task_name: str, seed: int, **options: object) -> dict:
 
 
 def episode(seed: int, success: bool, scene: dict, offset_m: float | None = 0.025, regrasps: int = 0) -> EpisodeResult:
-    return EpisodeResult(seed=seed, success=success, steps=10, terminated_by_policy=False, decisions=2,
-                         dense_start_offset_m=offset_m, scene=scene, regrasps=regrasps)
+    return EpisodeResult(
+        seed=seed,
+        success=success,
+        steps=10,
+        terminated_by_policy=False,
+        decisions=2,
+        dense_start_offset_m=offset_m,
+        scene=scene,
+        regrasps=regrasps,
+    )
 
 
 def test_factors_of_a_sampled_box_scene() -> None:
@@ -86,7 +94,9 @@ def write_eval(folder: Path, task: str, label: str, results: list[EpisodeResult]
 def test_files_of_one_policy_merge_and_bins_count_them(tmp_path: Path) -> None:
     scenes = {seed: sampled_scene("cube_size", seed) for seed in range(6)}
     first = write_eval(tmp_path / "a", "cube_size", "HoMeR-Cond", [episode(s, s % 2 == 0, scenes[s]) for s in range(3)])
-    second = write_eval(tmp_path / "b", "cube_size", "HoMeR-Cond", [episode(s, s % 2 == 0, scenes[s]) for s in range(3, 6)])
+    second = write_eval(
+        tmp_path / "b", "cube_size", "HoMeR-Cond", [episode(s, s % 2 == 0, scenes[s]) for s in range(3, 6)]
+    )
     document = breakdown(load_groups([first, second]))
     (group,) = document["groups"]
     assert (group["episodes"], group["successes"], group["seeds"]) == (6, 3, [[0, 5]])
@@ -103,8 +113,12 @@ def test_files_of_one_policy_merge_and_bins_count_them(tmp_path: Path) -> None:
 def test_the_benchmark_file_is_read_per_method(tmp_path: Path) -> None:
     scene = sampled_scene("cube_size", 0)
     cells = {
-        f"{method}/size": {"method": method, "variant": "size", "task": "cube_size",
-                           "results": [asdict(episode(100000, ok, scene))]}
+        f"{method}/size": {
+            "method": method,
+            "variant": "size",
+            "task": "cube_size",
+            "results": [asdict(episode(100000, ok, scene))],
+        }
         for method, ok in (("homer", False), ("homer_cond", True))
     }
     path = tmp_path / "generalization.json"
@@ -141,8 +155,9 @@ def test_cli_prints_json_and_writes_the_plot(tmp_path: Path, capsys: pytest.Capt
         ('[{"task": "cube"}]', "neither homer eval's results.json"),
     ],
 )
-def test_cli_bad_input_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str], content: str | None,
-                                        message: str) -> None:
+def test_cli_bad_input_is_a_clear_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], content: str | None, message: str
+) -> None:
     path = tmp_path / "results.json"
     if content is not None:
         path.write_text(content)
@@ -152,13 +167,25 @@ def test_cli_bad_input_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFi
 
 def test_episodes_are_counted_by_regrasps_and_older_files_without_them_left_out(tmp_path: Path) -> None:
     scene = sampled_scene("cube_size", 0)
-    new = write_eval(tmp_path / "a", "cube_size", "p", [episode(0, True, scene), episode(1, True, scene, regrasps=2),
-                                                        episode(2, False, scene, regrasps=4), episode(3, True, scene, regrasps=2)])
+    new = write_eval(
+        tmp_path / "a",
+        "cube_size",
+        "p",
+        [
+            episode(0, True, scene),
+            episode(1, True, scene, regrasps=2),
+            episode(2, False, scene, regrasps=4),
+            episode(3, True, scene, regrasps=2),
+        ],
+    )
     old_path = Path(write_eval(tmp_path / "b", "cube_size", "p", [episode(4, False, scene)]))
     old = json.loads(old_path.read_text())
     del old[0]["results"][0]["regrasps"]  # written before EpisodeResult had the field
     old_path.write_text(json.dumps(old))
     (group,) = breakdown(load_groups([new, str(old_path)]))["groups"]
     assert group["episodes"] == 5
-    assert group["regrasps"] == [{"regrasps": 0, "episodes": 1, "successes": 1}, {"regrasps": 2, "episodes": 2, "successes": 2},
-                                 {"regrasps": 4, "episodes": 1, "successes": 0}]
+    assert group["regrasps"] == [
+        {"regrasps": 0, "episodes": 1, "successes": 1},
+        {"regrasps": 2, "episodes": 2, "successes": 2},
+        {"regrasps": 4, "episodes": 1, "successes": 0},
+    ]

@@ -172,7 +172,9 @@ def _policy_dirs(service: dict) -> list[str]:
 
 
 def test_default_policy_is_the_shipped_one_and_runs_override_it(compose: dict, gpu: dict) -> None:
-    dockerfiles = {name: (ROOT / "services" / "docker" / name).read_text() for name in ("cpu.Dockerfile", "gpu.Dockerfile")}
+    dockerfiles = {
+        name: (ROOT / "services" / "docker" / name).read_text() for name in ("cpu.Dockerfile", "gpu.Dockerfile")
+    }
     for text in dockerfiles.values():
         assert "WORKDIR /app" in text and "COPY homer_policy ./homer_policy" in text
     for document in (compose, gpu):
@@ -200,7 +202,16 @@ def test_dockerignore_keeps_the_build_context_small() -> None:
     for heavy in (".git", ".venv", "data", "runs", "models", "out", "**/__pycache__", "*.egg-info"):
         assert heavy in patterns, f".dockerignore does not exclude {heavy}"
     assert not any(pattern.startswith("!") for pattern in patterns)
-    for needed in ("homer", "homer_wbc", "homer_policy", "services", "clients", "protos", "pyproject.toml", "README.md"):
+    for needed in (
+        "homer",
+        "homer_wbc",
+        "homer_policy",
+        "services",
+        "clients",
+        "protos",
+        "pyproject.toml",
+        "README.md",
+    ):
         assert needed not in patterns
 
 
@@ -220,7 +231,12 @@ def test_eval_entry_point_runs_the_command_when_out_is_writable(tmp_path: pathli
 
     script = ROOT / "services" / "docker" / "as_host_user.sh"
     env = dict(os.environ, HOMER_UID=str(os.getuid()), HOMER_GID=str(os.getgid()), HOMER_OUT_DIR=str(tmp_path))
-    done = subprocess.run(["sh", str(script), "sh", "-c", "touch \"$0\"/results.json; exit 3", str(tmp_path)],
-                          env=env, capture_output=True, text=True, timeout=30)
+    done = subprocess.run(
+        ["sh", str(script), "sh", "-c", 'touch "$0"/results.json; exit 3', str(tmp_path)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert done.returncode == 3, done.stderr  # the command's own exit status
     assert (tmp_path / "results.json").stat().st_uid == os.getuid()

@@ -24,7 +24,11 @@ pytestmark = pytest.mark.slow
 
 
 def _env(**extra: str) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if k not in ("WORLD_SIZE", "RANK", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")}
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("WORLD_SIZE", "RANK", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")
+    }
     return env | {"OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)} | extra
 
 
@@ -36,7 +40,14 @@ def _torchrun(*args: str, processes: int = 2, cpu: bool = True) -> subprocess.Co
 
 def test_two_processes_end_where_one_process_with_the_whole_batch_does(tmp_path: Path) -> None:
     script = str(ROOT / "tests" / "data_parallel_linear.py")
-    one = subprocess.run([sys.executable, script, str(tmp_path / "one")], cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120)
+    one = subprocess.run(
+        [sys.executable, script, str(tmp_path / "one")],
+        cwd=ROOT,
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert one.returncode == 0, one.stderr
     two = _torchrun(script, str(tmp_path / "two"))
     assert two.returncode == 0, two.stderr[-3000:]
@@ -67,9 +78,32 @@ def test_homer_train_runs_data_parallel_for_both_policies(tmp_path: Path) -> Non
     in each step's loss (HoMeR-Cond's masked supervision included)."""
     store = tmp_path / "store"
     write_tiny_store(store)
-    common = ["--data", str(store), "--preset", "cpu", "--batch-size", "4", "--threads", "1", "--no-progress", "--steps", "2"]
-    keypose = _torchrun("-m", "homer.cli", "train", "keypose", *common, "--out", str(tmp_path / "kp"), "--cond",
-                        "--num-points", "64", "--no-prompted-points")
+    common = [
+        "--data",
+        str(store),
+        "--preset",
+        "cpu",
+        "--batch-size",
+        "4",
+        "--threads",
+        "1",
+        "--no-progress",
+        "--steps",
+        "2",
+    ]
+    keypose = _torchrun(
+        "-m",
+        "homer.cli",
+        "train",
+        "keypose",
+        *common,
+        "--out",
+        str(tmp_path / "kp"),
+        "--cond",
+        "--num-points",
+        "64",
+        "--no-prompted-points",
+    )
     assert keypose.returncode == 0, keypose.stderr[-3000:]
     assert isinstance(load_policy(tmp_path / "kp"), KeyposePolicy)
     dense = _torchrun("-m", "homer.cli", "train", "dense", *common, "--out", str(tmp_path / "dense"))

@@ -32,7 +32,9 @@ H, W, N = 16, 20, 32
 REPO = Path(__file__).resolve().parents[1]
 
 
-def random_step(rng: np.random.Generator, t: int, mode: str = "dense", segment: int = 0, fx: float = 50.0) -> tuple[dict, dict]:
+def random_step(
+    rng: np.random.Generator, t: int, mode: str = "dense", segment: int = 0, fx: float = 50.0
+) -> tuple[dict, dict]:
     """A random but well-formed (obs, action) pair."""
     intrinsics = np.array([[fx, 0, W / 2], [0, fx, H / 2], [0, 0, 1]])
     obs = {
@@ -72,7 +74,9 @@ def write_random_dataset(path: Path, seed: int = 0) -> list[list[tuple[dict, dic
     writer = make_writer(path, metadata={"sim": "synthetic"})
     recorded = []
     for e, (task, T) in enumerate((("cube", 7), ("drawer", 5))):
-        steps = [random_step(rng, t, mode=MODES[t % 3], segment=t // 2, fx=50.0 + (t if e == 1 else 0)) for t in range(T)]
+        steps = [
+            random_step(rng, t, mode=MODES[t % 3], segment=t // 2, fx=50.0 + (t if e == 1 else 0)) for t in range(T)
+        ]
         with writer.episode(task=task, seed=e, attrs={"target_object": f"obj{e}", "tags": ["a", "b"]}) as ep:
             for obs, action in steps:
                 ep.add_step(obs, action)
@@ -97,20 +101,26 @@ def test_round_trip_every_array(tmp_path: Path) -> None:
         T = len(steps)
         assert ep.num_steps == T and ep["rgb/base1"].shape == (T, H, W, 3)
         assert ep.task == ("cube", "drawer")[e] and ep.seed == e and ep.success == (e == 0)
-        assert ep.attrs["target_object"] == f"obj{e}" and ep.attrs["tags"] == ["a", "b"] and ep.attrs["num_keyposes"] == 2
+        assert (
+            ep.attrs["target_object"] == f"obj{e}" and ep.attrs["tags"] == ["a", "b"] and ep.attrs["num_keyposes"] == 2
+        )
         for cam in CAMERAS:
             np.testing.assert_array_equal(ep[f"rgb/{cam}"][:], np.stack([o["rgb"][cam] for o, _ in steps]))
             assert ep[f"rgb/{cam}"].dtype == np.uint8 and ep[f"rgb/{cam}"].chunks == (1, H, W, 3)
             np.testing.assert_array_equal(ep[f"depth/{cam}"][:], np.stack([o["depth"][cam] for o, _ in steps]))
             assert ep[f"depth/{cam}"].dtype == np.float32 and ep[f"depth/{cam}"].chunks == (1, H, W)
-            np.testing.assert_array_equal(ep[f"world_from_camera/{cam}"][:], np.stack([o["world_from_camera"][cam] for o, _ in steps]))
+            np.testing.assert_array_equal(
+                ep[f"world_from_camera/{cam}"][:], np.stack([o["world_from_camera"][cam] for o, _ in steps])
+            )
             for t, (o, _) in enumerate(steps):
                 np.testing.assert_array_equal(ep.intrinsics(cam, t), o["intrinsics"][cam])
         assert ep["intrinsics/wrist"].shape == ((3, 3) if e == 0 else (T, 3, 3))
         np.testing.assert_array_equal(ep["point_cloud"][:], np.stack([o["point_cloud"] for o, _ in steps]))
         for key in ("ee_pose_world", "ee_pose_base", "gripper_opening", "base_pose", "q"):
             np.testing.assert_array_equal(ep[key][:], np.stack([np.asarray(o[key]) for o, _ in steps]))
-        np.testing.assert_array_equal(ep["action/ee_target_world"][:], np.stack([a["ee_target_world"] for _, a in steps]))
+        np.testing.assert_array_equal(
+            ep["action/ee_target_world"][:], np.stack([a["ee_target_world"] for _, a in steps])
+        )
         np.testing.assert_array_equal(ep["action/gripper"][:], [a["gripper"] for _, a in steps])
         np.testing.assert_array_equal(ep["action/mode"][:], [MODES.index(a["mode"]) for _, a in steps])
         assert ep["action/mode"].dtype == np.int8
@@ -118,7 +128,9 @@ def test_round_trip_every_array(tmp_path: Path) -> None:
         kp = ep.keyposes()
         np.testing.assert_array_equal(kp["start_step"], [0, 3])
         np.testing.assert_array_equal(kp["end_step"], [2, T])
-        np.testing.assert_array_equal(kp["target_pose_world"], [np.r_[1, 2, 3, yaw_to_quat(0.3)], np.r_[4, 5, 6, yaw_to_quat(-0.3)]])
+        np.testing.assert_array_equal(
+            kp["target_pose_world"], [np.r_[1, 2, 3, yaw_to_quat(0.3)], np.r_[4, 5, 6, yaw_to_quat(-0.3)]]
+        )
         np.testing.assert_array_equal(kp["gripper"], [1.0, 0.0])
         np.testing.assert_array_equal(kp["salient_point_world"], [[0.5, 0.5, 0.5], [0.1, 0.2, 0.3]])
         assert "segmentation/base1" not in ep.keys()
@@ -494,7 +506,10 @@ def test_preloaded_samples_are_the_samples_read_from_zarr(tmp_path: Path, all_st
     bytes it says it holds are the frames of the sample steps."""
     path = tmp_path / "data"
     write_random_dataset(path)
-    lazy, held = DenseSamples(path, horizon=3, all_steps=all_steps), DenseSamples(path, horizon=3, all_steps=all_steps, preload=True)
+    lazy, held = (
+        DenseSamples(path, horizon=3, all_steps=all_steps),
+        DenseSamples(path, horizon=3, all_steps=all_steps, preload=True),
+    )
     assert len(lazy) == len(held) > 0
     for i in range(len(lazy)):
         a, b = lazy[i], held[i]
@@ -502,7 +517,10 @@ def test_preloaded_samples_are_the_samples_read_from_zarr(tmp_path: Path, all_st
         for key in a:
             np.testing.assert_array_equal(a[key], b[key])
     assert held.preload_bytes() == len(held) * 3 * H * W * 3
-    lazy_k, held_k = KeyposeSamples(path, temporal_augmentation=0.5), KeyposeSamples(path, temporal_augmentation=0.5, preload=True)
+    lazy_k, held_k = (
+        KeyposeSamples(path, temporal_augmentation=0.5),
+        KeyposeSamples(path, temporal_augmentation=0.5, preload=True),
+    )
     assert len(lazy_k) == len(held_k) > 0
     for i in range(len(lazy_k)):
         for key, value in lazy_k[i].items():
@@ -530,7 +548,10 @@ def test_replay_writes_playable_mp4(tmp_path: Path) -> None:
     path = tmp_path / "data"
     write_random_dataset(path)
     out = tmp_path / "videos" / "ep1.mp4"
-    assert run_cli(["replay", str(path), "--episode", "1", "--out", str(out), "--fps", "5", "--cameras", "wrist,base1"]) == 0
+    assert (
+        run_cli(["replay", str(path), "--episode", "1", "--out", str(out), "--fps", "5", "--cameras", "wrist,base1"])
+        == 0
+    )
     with imageio.get_reader(out) as reader:
         frames = [frame for frame in reader]
         assert reader.get_meta_data()["fps"] == pytest.approx(5.0)

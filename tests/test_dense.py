@@ -12,13 +12,13 @@ import torch
 
 from homer_policy.config import DenseConfig, TrainConfig, dense_preset
 from homer_policy.dense.model import DenseDiffusionModel, rotate_hue
-from homer_policy.hue import hue_rotation_matrices
 from homer_policy.dense.policy import DensePolicy
 from homer_policy.dense.resnet import ResNet18Encoder
 from homer_policy.dense.scheduler import DiffusionSchedule
 from homer_policy.dense.synthetic import dense_samples
 from homer_policy.dense.task import DenseTask
 from homer_policy.dense.unet import ConditionalUnet1D
+from homer_policy.hue import hue_rotation_matrices
 from homer_policy.normalize import RangeNormalizer
 from homer_policy.train.loop import train
 
@@ -135,11 +135,17 @@ def test_condition_without_world_xy_ignores_the_end_effector_position() -> None:
     moved[:, :2] += 0.5
     blind = DenseDiffusionModel(dataclasses.replace(TINY, proprio_world_xy=False)).eval()
     seeing = DenseDiffusionModel(TINY).eval()
-    torch.testing.assert_close(blind.condition(images, proprio, train=False), blind.condition(images, moved, train=False))
-    assert not torch.allclose(seeing.condition(images, proprio, train=False), seeing.condition(images, moved, train=False))
+    torch.testing.assert_close(
+        blind.condition(images, proprio, train=False), blind.condition(images, moved, train=False)
+    )
+    assert not torch.allclose(
+        seeing.condition(images, proprio, train=False), seeing.condition(images, moved, train=False)
+    )
     height = proprio.clone()
     height[:, 2] += 0.5  # the height still counts
-    assert not torch.allclose(blind.condition(images, proprio, train=False), blind.condition(images, height, train=False))
+    assert not torch.allclose(
+        blind.condition(images, proprio, train=False), blind.condition(images, height, train=False)
+    )
 
 
 def test_policy_predict_unnormalises_and_checks_inputs() -> None:
@@ -151,7 +157,9 @@ def test_policy_predict_unnormalises_and_checks_inputs() -> None:
     assert prediction.mode_probs.shape == (16, 3) and np.allclose(prediction.mode_probs.sum(-1), 1)
     low, high = np.asarray(task.actions.low), np.asarray(task.actions.high)
     span = np.maximum(high - low, 1e-4)
-    assert np.all(prediction.actions >= low - 0.5 * span - 1e-6) and np.all(prediction.actions <= high + 0.5 * span + 1e-6)
+    assert np.all(prediction.actions >= low - 0.5 * span - 1e-6) and np.all(
+        prediction.actions <= high + 0.5 * span + 1e-6
+    )
     with pytest.raises(ValueError, match="images must be uint8"):
         policy.predict(data[0]["images"].astype(np.float32), data[0]["proprio"])
     with pytest.raises(ValueError, match="proprio must be"):
@@ -171,7 +179,9 @@ def test_inference_samples_average_that_many_chunks_of_one_observation() -> None
     with torch.no_grad():
         mean, mode_logits = averaged.sample(images, proprio, generator=torch.Generator().manual_seed(3))
         each, single_logits = single.sample(
-            images.repeat_interleave(4, dim=0), proprio.repeat_interleave(4, dim=0), generator=torch.Generator().manual_seed(3)
+            images.repeat_interleave(4, dim=0),
+            proprio.repeat_interleave(4, dim=0),
+            generator=torch.Generator().manual_seed(3),
         )
     assert mean.shape == (2, 16, 7) and mode_logits.shape == (2, 16, 3)
     torch.testing.assert_close(mean, each.reshape(2, 4, 16, 7).mean(dim=1), atol=1e-5, rtol=1e-5)
@@ -212,7 +222,9 @@ def test_cpu_preset_is_smaller_than_paper() -> None:
 def test_tiny_model_overfits_a_handful_of_samples(tmp_path) -> None:
     data = dense_samples(4, seed=2, num_cameras=2, image_hw=(36, 36))
     task = DenseTask.from_dataset(TINY, data)
-    train_cfg = TrainConfig(steps=350, batch_size=4, lr=1e-3, warmup_steps=10, log_every=50, checkpoint_every=1000, num_threads=1)
+    train_cfg = TrainConfig(
+        steps=350, batch_size=4, lr=1e-3, warmup_steps=10, log_every=50, checkpoint_every=1000, num_threads=1
+    )
     result = train(task, data, train_cfg, tmp_path / "run", progress=False)
     # the noise-prediction loss is noisy step to step (random diffusion step): average windows
     first, last = np.mean(result.losses[:10]), np.mean(result.losses[-50:])

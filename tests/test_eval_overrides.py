@@ -57,7 +57,19 @@ def test_set_inference_replaces_the_settings_and_validates_them(tmp_path) -> Non
 def test_eval_executes_the_overridden_number_of_steps_per_chunk(tmp_path) -> None:
     run = save_tiny_policies(tmp_path / "run")
     # --regrasps 0: the tiny policy closes on nothing, and a back-off would cut a chunk short
-    common = ["--task", "cube", "--episodes", "1", "--max-steps", "6", "--policy", str(run), "--dense-only", "--regrasps", "0"]
+    common = [
+        "--task",
+        "cube",
+        "--episodes",
+        "1",
+        "--max-steps",
+        "6",
+        "--policy",
+        str(run),
+        "--dense-only",
+        "--regrasps",
+        "0",
+    ]
     default = evaluate(eval_args(*common))[0].results[0]
     overridden = evaluate(eval_args(*common, "--execute-steps", "2", "--inference-samples", "2"))[0].results[0]
     assert default.steps == overridden.steps == 6
@@ -80,9 +92,16 @@ def test_regrasps_must_be_a_whole_number_and_reach_the_agent(tmp_path, capsys, a
             eval_args("--task", "cube", "--regrasps", bad)
         assert "expected a whole number >= 0" in capsys.readouterr().err
     run = save_tiny_policies(tmp_path / "run")
-    for flag, expected in (([], homer_policy.agent.AgentConfig.regrasps), (["--regrasps", "0"], 0), (["--regrasps", "5"], 5)):
-        result = evaluate(eval_args("--task", "cube", "--episodes", "1", "--max-steps", "3", "--policy", str(run),
-                                    "--dense-only", *flag))[0].results[0]
+    for flag, expected in (
+        ([], homer_policy.agent.AgentConfig.regrasps),
+        (["--regrasps", "0"], 0),
+        (["--regrasps", "5"], 5),
+    ):
+        result = evaluate(
+            eval_args(
+                "--task", "cube", "--episodes", "1", "--max-steps", "3", "--policy", str(run), "--dense-only", *flag
+            )
+        )[0].results[0]
         assert agent_configs[-1].regrasps == expected and result.steps == 3
 
 
@@ -101,10 +120,16 @@ def test_agent_flags_are_checked_and_reach_the_agent(tmp_path, capsys, agent_con
         assert "expected a" in capsys.readouterr().err
     run = save_tiny_policies(tmp_path / "run")
     default = homer_policy.agent.AgentConfig()
-    for flag, lead, turn in (([], default.max_target_lead_m, default.regrasp_turn_rad),
-                             (["--max-target-lead-m", "none"], None, default.regrasp_turn_rad),
-                             (["--max-target-lead-m", "0.03", "--regrasp-turn-deg", "0"], 0.03, 0.0),
-                             (["--regrasp-turn-deg", "45", "--no-regrasp-from-start"], default.max_target_lead_m, math.pi / 4)):
-        evaluate(eval_args("--task", "cube", "--episodes", "1", "--max-steps", "2", "--policy", str(run), "--dense-only", *flag))
+    for flag, lead, turn in (
+        ([], default.max_target_lead_m, default.regrasp_turn_rad),
+        (["--max-target-lead-m", "none"], None, default.regrasp_turn_rad),
+        (["--max-target-lead-m", "0.03", "--regrasp-turn-deg", "0"], 0.03, 0.0),
+        (["--regrasp-turn-deg", "45", "--no-regrasp-from-start"], default.max_target_lead_m, math.pi / 4),
+    ):
+        evaluate(
+            eval_args(
+                "--task", "cube", "--episodes", "1", "--max-steps", "2", "--policy", str(run), "--dense-only", *flag
+            )
+        )
         assert agent_configs[-1].max_target_lead_m == lead and agent_configs[-1].regrasp_turn_rad == pytest.approx(turn)
         assert agent_configs[-1].regrasp_from_start == ("--no-regrasp-from-start" not in flag)

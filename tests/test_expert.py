@@ -29,8 +29,7 @@ from clients.sim.expert import (
     run_expert_episode,
 )
 from clients.sim.tasks import EVALUATION_SEED_START, TASK_NAMES, CubeLiftTask, HingedDoorTask
-from clients.sim.tasks.cubes import LIFT_HEIGHT_M
-from clients.sim.tasks.cubes import PlacedObject
+from clients.sim.tasks.cubes import LIFT_HEIGHT_M, PlacedObject
 from homer.cli import main as homer_main
 from homer.geometry import quat_angle_between, quat_to_matrix
 from homer_policy.data.store import MODES, open_dataset
@@ -116,7 +115,9 @@ def test_episode_annotations(name: str) -> None:
     assert np.linalg.norm(reached[:3] - keypose.target_pose_world[:3]) <= 0.01
     assert quat_angle_between(reached[3:], keypose.target_pose_world[3:]) <= np.deg2rad(5.0)
     for t in range(keypose.start_step, keypose.end_step):
-        step_m = np.linalg.norm(episode.actions[t]["ee_target_world"][:3] - episode.observations[t]["ee_pose_world"][:3])
+        step_m = np.linalg.norm(
+            episode.actions[t]["ee_target_world"][:3] - episode.observations[t]["ee_pose_world"][:3]
+        )
         assert step_m <= 0.10 + 1e-9
         np.testing.assert_allclose(episode.actions[t]["gripper"], keypose.gripper)
     # Dense moves are small deltas of the commanded target; the gripper closes during the dense part.
@@ -189,7 +190,9 @@ def test_the_cube_grasp_rule_lifts_every_resized_box(monkeypatch: pytest.MonkeyP
     closes at each box's centre height, floored at MIN_PINCH_HEIGHT_M.)"""
     cube_rule = expert_module.grasp_yaw_candidates
     monkeypatch.setattr(  # every box's faces chosen as a cube's: the same function, given a cube of its height
-        expert_module, "grasp_yaw_candidates", lambda target, yaw: cube_rule(replace(target, size=(target.size[2],) * 3), yaw)
+        expert_module,
+        "grasp_yaw_candidates",
+        lambda target, yaw: cube_rule(replace(target, size=(target.size[2],) * 3), yaw),
     )
     env = HomerEnv("cube_size", PHYSICS_ONLY)
     failures, across_long_sides_m = [], []
@@ -212,8 +215,23 @@ def test_the_cube_grasp_rule_lifts_every_resized_box(monkeypatch: pytest.MonkeyP
 
 def test_collect_writes_annotated_episodes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "red"
-    argv = ["collect", "--task", "cube_specified", "--target", "red", "--episodes", "2", "--out", str(out),
-            "--image-size", "48", "--num-points", "256", "--seed-start", "30"]
+    argv = [
+        "collect",
+        "--task",
+        "cube_specified",
+        "--target",
+        "red",
+        "--episodes",
+        "2",
+        "--out",
+        str(out),
+        "--image-size",
+        "48",
+        "--num-points",
+        "256",
+        "--seed-start",
+        "30",
+    ]
     assert homer_main(argv) == 0
     printed = capsys.readouterr().out
     assert "cube_specified: 2/2 attempts succeeded (failure share 0.000)" in printed
@@ -233,7 +251,9 @@ def test_collect_writes_annotated_episodes(tmp_path: Path, capsys: pytest.Captur
         assert abs(salient[2] - 0.02) < 0.003  # the red cube's centre on the floor
 
 
-def test_collect_discards_failed_attempts(tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
+def test_collect_discards_failed_attempts(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     """A failed attempt (here: the real episode of seed 0, then reported as failed) is not stored."""
     real = expert_module.run_expert_episode
 
@@ -245,7 +265,19 @@ def test_collect_discards_failed_attempts(tmp_path: Path, capsys: pytest.Capture
 
     monkeypatch.setattr(expert_module, "run_expert_episode", first_fails)
     out = tmp_path / "cube"
-    argv = ["collect", "--task", "cube", "--episodes", "1", "--out", str(out), "--image-size", "48", "--num-points", "256"]
+    argv = [
+        "collect",
+        "--task",
+        "cube",
+        "--episodes",
+        "1",
+        "--out",
+        str(out),
+        "--image-size",
+        "48",
+        "--num-points",
+        "256",
+    ]
     assert homer_main(argv) == 0
     printed = capsys.readouterr().out
     assert "cube: 1/2 attempts succeeded (failure share 0.500)" in printed and "failed seed 0" in printed
@@ -264,7 +296,19 @@ def test_collect_interrupted_then_run_again_records_each_seed_once(
         return real(env, seed, rng, **kwargs)
 
     out = tmp_path / "cube"
-    argv = ["collect", "--task", "cube", "--episodes", "3", "--out", str(out), "--image-size", "48", "--num-points", "256"]
+    argv = [
+        "collect",
+        "--task",
+        "cube",
+        "--episodes",
+        "3",
+        "--out",
+        str(out),
+        "--image-size",
+        "48",
+        "--num-points",
+        "256",
+    ]
     monkeypatch.setattr(expert_module, "run_expert_episode", interrupted_at_seed_2)
     with pytest.raises(KeyboardInterrupt):
         homer_main(argv)

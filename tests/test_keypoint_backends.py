@@ -74,7 +74,9 @@ def test_missing_depth_uses_the_nearest_valid_pixel_in_the_window() -> None:
 def test_no_valid_depth_in_the_window_is_an_explicit_error(bad: float) -> None:
     depth = _plane(1.5)
     depth[37:44, 57:64] = bad  # exactly the 7x7 window around (60, 40)
-    with pytest.raises(NoValidDepthError, match=r"no valid depth within 7x7 px of \(u=60.0, v=40.0\) in camera 'base2'"):
+    with pytest.raises(
+        NoValidDepthError, match=r"no valid depth within 7x7 px of \(u=60.0, v=40.0\) in camera 'base2'"
+    ):
         backproject_pixel(60.0, 40.0, depth, K, np.eye(4), camera="base2")
     # one valid pixel at the window's corner is enough
     depth[37, 57] = 1.5
@@ -113,8 +115,12 @@ def _sim_like_scene() -> tuple[np.ndarray, dict[str, np.ndarray]]:
         "magenta_cylinder": ((rows - 60) / 5.0) ** 2 + ((columns - 95) / 9.0) ** 2 <= 1,
         "small_red_cube": (abs(rows - 25) <= 3) & (abs(columns - 90) <= 3),
     }
-    colours = {"green_cube": (25, 190, 38), "blue_cylinder": (25, 64, 230), "magenta_cylinder": (217, 25, 204),
-               "small_red_cube": (217, 25, 25)}
+    colours = {
+        "green_cube": (25, 190, 38),
+        "blue_cylinder": (25, 64, 230),
+        "magenta_cylinder": (217, 25, 204),
+        "small_red_cube": (217, 25, 25),
+    }
     for name, mask in masks.items():
         _shade(mask, colours[name], image, gradient)
     return image, masks
@@ -138,8 +144,12 @@ def _photo_like_scene(seed: int = 0) -> tuple[np.ndarray, dict[str, np.ndarray]]
         "green can": (abs(rows - 90) <= 45) & (abs(columns - 230) <= 20),
         "yellow block": (abs(rows - 200) <= 15) & (abs(columns - 270) <= 25),
     }
-    colours = {"red ball": (200, 30, 35), "blue box": (40, 70, 190), "green can": (40, 150, 60),
-               "yellow block": (225, 200, 40)}
+    colours = {
+        "red ball": (200, 30, 35),
+        "blue box": (40, 70, 190),
+        "green can": (40, 150, 60),
+        "yellow block": (225, 200, 40),
+    }
     for name, mask in masks.items():
         if name == "red ball":  # spherical shading with a specular highlight
             r2 = ((rows - 80) ** 2 + (columns - 70) ** 2) / 28.0**2
@@ -182,8 +192,12 @@ def test_color_backend_on_a_photo_like_image() -> None:
     image, masks = _photo_like_scene()
     frame = Frame("photo", image)
     backend = _color_backend()
-    for prompt, target in [("red ball", "red ball"), ("blue box", "blue box"), ("green can", "green can"),
-                           ("yellow block", "yellow block")]:
+    for prompt, target in [
+        ("red ball", "red ball"),
+        ("blue box", "blue box"),
+        ("green can", "green can"),
+        ("yellow block", "yellow block"),
+    ]:
         pixel = _pointed_pixel(backend, prompt, frame)
         assert pixel is not None and masks[target][pixel], (prompt, pixel)
     assert _pointed_pixel(backend, "magenta cup", frame) is None  # nothing magenta on the table
@@ -272,8 +286,14 @@ def test_color_and_oracle_on_real_renders_land_on_the_target_cube(task, options,
             )
             half = env.model.geom(f"{target_body}_geom").size.copy()
             frames = [
-                Frame(c, obs["rgb"][c], obs["depth"][c], obs["intrinsics"][c], obs["world_from_camera"][c],
-                      obs["segmentation"][c])
+                Frame(
+                    c,
+                    obs["rgb"][c],
+                    obs["depth"][c],
+                    obs["intrinsics"][c],
+                    obs["world_from_camera"][c],
+                    obs["segmentation"][c],
+                )
                 for c in cameras
             ]
             for name in ("color", "oracle"):

@@ -74,7 +74,9 @@ def test_too_many_frames_are_refused_before_any_is_decoded(server) -> None:
 
 
 def test_too_many_pixels_are_refused_before_any_is_decoded(server) -> None:
-    code, details = _refusal(server.address, keypoint_pb2.LocateRequest(prompt="red", frames=_garbage_frames(2, 1200, 900)))
+    code, details = _refusal(
+        server.address, keypoint_pb2.LocateRequest(prompt="red", frames=_garbage_frames(2, 1200, 900))
+    )
     assert code == grpc.StatusCode.INVALID_ARGUMENT
     assert "--max-pixels" in details and "2160000 pixels" in details and "cannot decode" not in details
     buffer = io.BytesIO()
@@ -93,12 +95,23 @@ def test_too_many_pixels_are_refused_before_any_is_decoded(server) -> None:
         ("prompt", lambda: build_request("red " + LONG, [_frame()]), f"prompt: at most {wire.MAX_PROMPT_CHARS}"),
         ("backend", lambda: build_request("red", [_frame()], backend=LONG), "backend: at most"),
         ("camera", lambda: build_request("red", [_frame(LONG)]), "frames[0].name: at most"),
-        ("segment name", lambda: build_request("red", [_frame()], "oracle", [np.zeros((48, 64), np.int32)],
-                                               {1: LONG}), "segment_names[1]: at most"),
-        ("segment count", lambda: build_request("red", [_frame()], "oracle", [np.zeros((48, 64), np.int32)],
-                                                {i: "cube" for i in range(2000)}), "segment_names: at most 1024"),
-        ("segmentations", lambda: build_request("red", [_frame()], "oracle", [np.zeros((48, 64), np.int32)] * 2,
-                                                {1: "cube"}), "expected one per frame (1), got 2"),
+        (
+            "segment name",
+            lambda: build_request("red", [_frame()], "oracle", [np.zeros((48, 64), np.int32)], {1: LONG}),
+            "segment_names[1]: at most",
+        ),
+        (
+            "segment count",
+            lambda: build_request(
+                "red", [_frame()], "oracle", [np.zeros((48, 64), np.int32)], {i: "cube" for i in range(2000)}
+            ),
+            "segment_names: at most 1024",
+        ),
+        (
+            "segmentations",
+            lambda: build_request("red", [_frame()], "oracle", [np.zeros((48, 64), np.int32)] * 2, {1: "cube"}),
+            "expected one per frame (1), got 2",
+        ),
         ("format", lambda: _with_format(LONG), "frames[0].rgb.format"),
     ],
 )
@@ -154,6 +167,7 @@ def test_a_busy_server_refuses_beyond_max_concurrent_and_still_answers_health() 
     running = _serve(servicer)
     results: list[object] = []
     try:
+
         def call() -> None:
             with KeypointClient(running.address, timeout_s=30.0) as client:
                 results.append(client.locate("red", [_frame()]))
@@ -163,7 +177,9 @@ def test_a_busy_server_refuses_beyond_max_concurrent_and_still_answers_health() 
             thread.start()
         _wait_until(lambda: servicer.in_flight == 2)
         code, details = _refusal(running.address, build_request("red", [_frame()]))
-        assert code == grpc.StatusCode.RESOURCE_EXHAUSTED and details.startswith("busy:") and "--max-concurrent" in details
+        assert (
+            code == grpc.StatusCode.RESOURCE_EXHAUSTED and details.startswith("busy:") and "--max-concurrent" in details
+        )
         assert _health(running.address, timeout_s=10.0) == health_pb2.HealthCheckResponse.SERVING
         patient = threading.Thread(target=call)  # a client that retries "busy" within its deadline
         patient.start()
@@ -185,6 +201,7 @@ def test_health_answers_while_eight_heavy_requests_are_in_flight() -> None:
     heavy = build_request("red or green or blue cube", noise, image_format="raw")
     codes: list[grpc.StatusCode] = []
     try:
+
         def call() -> None:
             with KeypointClient(running.address, timeout_s=120.0) as client:
                 try:
@@ -230,9 +247,26 @@ def test_molmo_without_weights_fails_at_once_and_never_reaches_for_the_network(m
 def test_serve_with_preload_exits_non_zero_naming_the_weight_folder(tmp_path) -> None:
     folder = tmp_path / "Molmo-7B-D-0924"
     done = subprocess.run(
-        [sys.executable, "-m", "homer.cli", "keypoints", "serve", "--port", "0", "--backend", "molmo",
-         "--model", str(folder), "--device", "cpu", "--preload"],
-        cwd=REPO, capture_output=True, text=True, timeout=300,
+        [
+            sys.executable,
+            "-m",
+            "homer.cli",
+            "keypoints",
+            "serve",
+            "--port",
+            "0",
+            "--backend",
+            "molmo",
+            "--model",
+            str(folder),
+            "--device",
+            "cpu",
+            "--preload",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert done.returncode == 2, done.stdout + done.stderr
     assert str(folder) in done.stderr and "serving" not in done.stdout
@@ -241,7 +275,10 @@ def test_serve_with_preload_exits_non_zero_naming_the_weight_folder(tmp_path) ->
 def test_molmo_is_offered_only_when_asked_for() -> None:
     serve = subprocess.Popen(
         [sys.executable, "-m", "homer.cli", "keypoints", "serve", "--port", "0", "--backend", "color"],
-        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
     )
     try:
         lines = []

@@ -25,7 +25,9 @@ def _xy(points: list[AnswerPoint]) -> list[tuple[float, float]]:
 # for Molmo outputs (a Chinese prompt, hence the alt text), found through the code-search index
 # (which does not name the repository). The second one is malformed by the model: a stray x1
 # without y1 next to a complete x/y pair.
-REAL_MULTI = '<points x1="14.0" y1="73.2" x2="16.7" y2="63.6" x3="96.5" y3="59.0" alt="红色盖子的物品">红色 cover</points>'
+REAL_MULTI = (
+    '<points x1="14.0" y1="73.2" x2="16.7" y2="63.6" x3="96.5" y3="59.0" alt="红色盖子的物品">红色 cover</points>'
+)
 REAL_STRAY_X1 = (
     '<point x="55.4" y="19.0" x1="14.0"  alt="white cover of the switch cover">white cover of the switch cover</point>'
 )
@@ -43,7 +45,9 @@ REAL_BROKEN_QUOTE = '<point x="62.5 y="47.7" alt="Miaw">Miaw</point'
 # emits when asked to point: Molmo-style tags but in thousandths. Molmo's own reference parser
 # (C. Clark, https://huggingface.co/allenai/Molmo-7B-O-0924/discussions/1) treats any value
 # above 100 as an invalid output; so do we.
-QWEN_THOUSANDTHS = '<points x1="154" y1="104" x2="885" y2="104" alt="parts of the background">parts of the background</points>'
+QWEN_THOUSANDTHS = (
+    '<points x1="154" y1="104" x2="885" y2="104" alt="parts of the background">parts of the background</points>'
+)
 
 
 def test_single_point_with_alt_text() -> None:

@@ -43,7 +43,9 @@ def _squares(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
 
 @pytest.fixture(scope="module")
 def server():
-    running = build_server([add_to_server(KeypointServicer(BackendRegistry(["color"]), "color"))], [SERVICE_NAME], port=0)
+    running = build_server(
+        [add_to_server(KeypointServicer(BackendRegistry(["color"]), "color"))], [SERVICE_NAME], port=0
+    )
     yield running
     running.stop(grace=None)
 
@@ -101,8 +103,9 @@ def _reference_blobs(mask: np.ndarray, frame: Frame, max_depth_m: float) -> list
             depth = frame.depth_m[rows, columns]
             valid = valid_depth_mask(depth, max_depth_m)
             if valid.sum() >= MIN_BLOB_PIXELS:
-                points = pixels_to_world(columns[valid], rows[valid], depth[valid], frame.intrinsics,
-                                         frame.world_from_camera)
+                points = pixels_to_world(
+                    columns[valid], rows[valid], depth[valid], frame.intrinsics, frame.world_from_camera
+                )
                 low, high = np.percentile(points[:, 2], [5, 95])
                 xy = points[:, :2] - points[:, :2].mean(axis=0)
                 along = xy @ np.linalg.svd(xy, full_matrices=False)[2][0]
@@ -150,6 +153,15 @@ def test_the_colour_mask_is_the_float_hsv_definition() -> None:
 
 def test_the_shifted_closing_is_scipys_binary_closing() -> None:
     rng = np.random.default_rng(5)
-    for shape, density in [((1, 1), 1.0), ((1, 7), 0.6), ((2, 2), 1.0), ((3, 3), 0.9), ((61, 83), 0.5), ((90, 40), 0.15)]:
+    for shape, density in [
+        ((1, 1), 1.0),
+        ((1, 7), 0.6),
+        ((2, 2), 1.0),
+        ((3, 3), 0.9),
+        ((61, 83), 0.5),
+        ((90, 40), 0.15),
+    ]:
         mask = rng.random(shape) < density
-        np.testing.assert_array_equal(close_3x3(mask), ndimage.binary_closing(mask, structure=EIGHT), err_msg=str(shape))
+        np.testing.assert_array_equal(
+            close_3x3(mask), ndimage.binary_closing(mask, structure=EIGHT), err_msg=str(shape)
+        )

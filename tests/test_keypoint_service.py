@@ -37,8 +37,13 @@ def _scene() -> dict:
     rgb = np.full((H, W, 3), 130, np.uint8)
     rgb[18:23, 68:73] = (220, 25, 25)  # red 5x5 patch centred on (70, 20)
     rgb[40:46, 10:16] = (25, 200, 40)  # green
-    return {"name": "base1", "rgb": rgb, "depth": np.full((H, W), 1.2, np.float32), "intrinsics": K,
-            "world_from_camera": WORLD_FROM_CAMERA}
+    return {
+        "name": "base1",
+        "rgb": rgb,
+        "depth": np.full((H, W), 1.2, np.float32),
+        "intrinsics": K,
+        "world_from_camera": WORLD_FROM_CAMERA,
+    }
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +83,9 @@ def test_molmo_backend_through_the_stand_in(client) -> None:
     assert "<point" in result.raw_answer and 'alt="red cube"' in result.raw_answer
     # the stand-in points at the first reddest pixel, the patch's top-left corner (68, 18)
     assert (point.u, point.v) == pytest.approx((68.0, 18.0), abs=0.1)
-    np.testing.assert_allclose(point.point_world, pixels_to_world([68], [18], [1.2], K, WORLD_FROM_CAMERA)[0], atol=0.003)
+    np.testing.assert_allclose(
+        point.point_world, pixels_to_world([68], [18], [1.2], K, WORLD_FROM_CAMERA)[0], atol=0.003
+    )
 
 
 def test_oracle_backend(client) -> None:
@@ -121,8 +128,9 @@ def test_bad_requests_get_clear_errors_and_the_server_keeps_serving(server, clie
         assert client.locate_request(good).points, "the server stopped answering after a bad request"
 
     wrong_shape = build_request("red cube", [_scene()])
-    wrong_shape.frames[0].depth.CopyFrom(common_pb2.Tensor(dtype="float32", shape=[H, W + 1],
-                                                           data=np.ones((H, W + 1), np.float32).tobytes()))
+    wrong_shape.frames[0].depth.CopyFrom(
+        common_pb2.Tensor(dtype="float32", shape=[H, W + 1], data=np.ones((H, W + 1), np.float32).tobytes())
+    )
     expect(wrong_shape, grpc.StatusCode.INVALID_ARGUMENT, "frames[0].depth", "height x width")
 
     garbage_image = build_request("red cube", [_scene()])
@@ -141,20 +149,27 @@ def test_bad_requests_get_clear_errors_and_the_server_keeps_serving(server, clie
     partial = build_request("red cube", [{k: v for k, v in _scene().items() if k != "intrinsics"}])
     expect(partial, grpc.StatusCode.INVALID_ARGUMENT, "missing ['intrinsics']")
 
-    expect(build_request("red cube", [_scene()], backend="sam2"), grpc.StatusCode.INVALID_ARGUMENT,
-           "'sam2'", "available: color, molmo, oracle")
+    expect(
+        build_request("red cube", [_scene()], backend="sam2"),
+        grpc.StatusCode.INVALID_ARGUMENT,
+        "'sam2'",
+        "available: color, molmo, oracle",
+    )
     expect(build_request("   ", [_scene()]), grpc.StatusCode.INVALID_ARGUMENT, "prompt")
     expect(build_request("red cube", []), grpc.StatusCode.INVALID_ARGUMENT, "at least one camera frame")
     expect(build_request("red cube", [_scene(), _scene()]), grpc.StatusCode.INVALID_ARGUMENT, "appears twice")
-    expect(build_request("red cube", [_scene()], backend="oracle"), grpc.StatusCode.INVALID_ARGUMENT,
-           "segmentation")
+    expect(build_request("red cube", [_scene()], backend="oracle"), grpc.StatusCode.INVALID_ARGUMENT, "segmentation")
     bad_segmentation = build_request("red cube", [_scene()], "oracle", [np.zeros((3, 3), np.int32)], {1: "red_cube"})
     expect(bad_segmentation, grpc.StatusCode.INVALID_ARGUMENT, "segmentation[0]", "got shape (3, 3)")
 
     holey = _scene()
     holey["depth"][10:30, 60:80] = np.nan  # no valid depth anywhere near the red patch
-    expect(build_request("red cube", [holey]), grpc.StatusCode.FAILED_PRECONDITION,
-           "no valid depth within 7x7 px", "camera 'base1'")
+    expect(
+        build_request("red cube", [holey]),
+        grpc.StatusCode.FAILED_PRECONDITION,
+        "no valid depth within 7x7 px",
+        "camera 'base1'",
+    )
 
 
 def test_unavailable_molmo_is_failed_precondition_with_the_fix() -> None:
@@ -193,9 +208,24 @@ def test_cli_serve_and_locate(tmp_path) -> None:
     np.save(tmp_path / "T.npy", WORLD_FROM_CAMERA)
     env = {**os.environ, "HOMER_TOKEN": TOKEN}
     serve = subprocess.Popen(
-        [sys.executable, "-m", "homer.cli", "keypoints", "serve", "--port", "0", "--backend", "color",
-         "--backends", "color,oracle"],
-        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        [
+            sys.executable,
+            "-m",
+            "homer.cli",
+            "keypoints",
+            "serve",
+            "--port",
+            "0",
+            "--backend",
+            "color",
+            "--backends",
+            "color,oracle",
+        ],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
     )
     try:
         address = None
@@ -208,21 +238,62 @@ def test_cli_serve_and_locate(tmp_path) -> None:
         assert address, "".join(lines)
         fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
         done = subprocess.run(
-            [sys.executable, "-m", "homer.cli", "keypoints", "locate", "--address", address, "--prompt", "red cube",
-             "--image", str(tmp_path / "img.png"), "--depth", str(tmp_path / "d.npy"),
-             "--intrinsics", f"{fx},{fy},{cx},{cy}", "--world-from-camera", str(tmp_path / "T.npy")],
-            cwd=REPO, env=env, capture_output=True, text=True, timeout=60,
+            [
+                sys.executable,
+                "-m",
+                "homer.cli",
+                "keypoints",
+                "locate",
+                "--address",
+                address,
+                "--prompt",
+                "red cube",
+                "--image",
+                str(tmp_path / "img.png"),
+                "--depth",
+                str(tmp_path / "d.npy"),
+                "--intrinsics",
+                f"{fx},{fy},{cx},{cy}",
+                "--world-from-camera",
+                str(tmp_path / "T.npy"),
+            ],
+            cwd=REPO,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=60,
         )
         assert done.returncode == 0, done.stderr
         answer = json.loads(done.stdout)
         assert answer["backend"] == "color"
         np.testing.assert_allclose(answer["points"][0]["point_world"], _expected_red_world(), atol=0.003)
         refused = subprocess.run(
-            [sys.executable, "-m", "homer.cli", "keypoints", "locate", "--address", address, "--prompt", "red cube",
-             "--image", str(tmp_path / "img.png"), "--backend", "molmo"],
-            cwd=REPO, env=env, capture_output=True, text=True, timeout=60,
+            [
+                sys.executable,
+                "-m",
+                "homer.cli",
+                "keypoints",
+                "locate",
+                "--address",
+                address,
+                "--prompt",
+                "red cube",
+                "--image",
+                str(tmp_path / "img.png"),
+                "--backend",
+                "molmo",
+            ],
+            cwd=REPO,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=60,
         )
-        assert refused.returncode == 1 and "INVALID_ARGUMENT" in refused.stderr and "available: color, oracle" in refused.stderr
+        assert (
+            refused.returncode == 1
+            and "INVALID_ARGUMENT" in refused.stderr
+            and "available: color, oracle" in refused.stderr
+        )
     finally:
         serve.terminate()
         serve.wait(timeout=10)

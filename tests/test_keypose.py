@@ -23,7 +23,9 @@ from homer_policy.train.loop import train
 
 torch.set_num_threads(1)
 
-TINY = KeyposeConfig(num_points=64, hidden_dim=32, num_layers=2, num_heads=2, dropout=0.0, attention_dropout=0.0, top_k=4)
+TINY = KeyposeConfig(
+    num_points=64, hidden_dim=32, num_layers=2, num_heads=2, dropout=0.0, attention_dropout=0.0, top_k=4
+)
 
 
 def hand_cloud() -> tuple[torch.Tensor, torch.Tensor]:
@@ -108,7 +110,9 @@ def test_conditioned_half_gets_no_saliency_gradient() -> None:
     batch = _batch_from_truth(points, salient, torch.tensor([[0.0, 0.0, 0.05]]).repeat(2, 1))
     batch.saliency_supervised = torch.tensor([0.0, 1.0])  # sample 0 conditioned (map given)
     logits = torch.randn(2, 5, requires_grad=True)
-    output = KeyposeOutput(logits, torch.zeros(2, 5, 3), torch.tensor([[1.0, 0, 0, 0]]).repeat(2, 1), torch.zeros(2), torch.zeros(2, 3))
+    output = KeyposeOutput(
+        logits, torch.zeros(2, 5, 3), torch.tensor([[1.0, 0, 0, 0]]).repeat(2, 1), torch.zeros(2), torch.zeros(2, 3)
+    )
     total, terms = keypose_loss(output, batch, radius_n=0.02)
     total.backward()
     assert torch.count_nonzero(logits.grad[0]) == 0
@@ -149,14 +153,18 @@ def test_translation_moves_cloud_salient_point_target_and_ee_together() -> None:
     assert torch.allclose(moved.proprio[:, :3] - plain.proprio[:, :3], shift, atol=1e-6)
     # clouds are random subsets; compare their means over the same rows by sorting is fragile,
     # so check the bounding box moved by the shift
-    assert torch.allclose(moved.points[0, :, :3].min(0).values - plain.points[0, :, :3].min(0).values, shift[0], atol=0.05)
+    assert torch.allclose(
+        moved.points[0, :, :3].min(0).values - plain.points[0, :, :3].min(0).values, shift[0], atol=0.05
+    )
 
 
 def test_distractors_and_rgb_drop() -> None:
     cloud = keypose_samples(1, seed=5)[0]["point_cloud"]
     salient = keypose_samples(1, seed=5)[0]["salient_point"]
     rng = np.random.default_rng(0)
-    noisy = augment.add_distractors(cloud, salient, rng, max_clusters=3, cluster_points=24, cluster_radius_m=0.03, keep_out_m=0.06)
+    noisy = augment.add_distractors(
+        cloud, salient, rng, max_clusters=3, cluster_points=24, cluster_radius_m=0.03, keep_out_m=0.06
+    )
     near = np.linalg.norm(cloud[:, :3] - salient, axis=1) <= 0.06
     assert np.array_equal(noisy[near], cloud[near])
     changed = np.any(noisy != cloud, axis=1)
@@ -170,7 +178,9 @@ def test_cond_hue_rotation_turns_colours_only_where_the_map_is_given() -> None:
     task = KeyposeTask.from_dataset(cfg, data)
 
     def colours(given_prob: float, hue_prob: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
-        t = KeyposeTask(dataclasses.replace(cfg, cond_given_prob=given_prob, cond_hue_rotation_prob=hue_prob), task.normalizer)
+        t = KeyposeTask(
+            dataclasses.replace(cfg, cond_given_prob=given_prob, cond_hue_rotation_prob=hue_prob), task.normalizer
+        )
         rotated = t.collate(data, np.random.default_rng(1), train=True)
         return rotated.points[..., 3:6], rotated.points[..., :3]
 
@@ -209,7 +219,9 @@ def test_cond_point_noise_moves_the_map_but_not_the_supervision() -> None:
     assert torch.equal(plain.offset_point, plain.salient_point)
     assert not torch.allclose(noisy.offset_point[0], noisy.salient_point[0])
     evaluation = noisy_task.collate(data, np.random.default_rng(2), train=False)
-    assert torch.equal(evaluation.points[..., 6], task.collate(data, np.random.default_rng(2), train=False).points[..., 6])
+    assert torch.equal(
+        evaluation.points[..., 6], task.collate(data, np.random.default_rng(2), train=False).points[..., 6]
+    )
 
 
 def test_surface_point_near_picks_a_cloud_point_close_to_the_annotation() -> None:
@@ -242,7 +254,13 @@ def test_cond_presets_carry_the_augmentations_and_noaugs_drops_them() -> None:
     from homer_policy.config import keypose_preset
 
     def augs(c):
-        return c.drop_rgb_prob, c.distractor_prob, c.cond_hue_rotation_prob, c.cond_point_surface_m, c.cond_point_noise_m
+        return (
+            c.drop_rgb_prob,
+            c.distractor_prob,
+            c.cond_hue_rotation_prob,
+            c.cond_point_surface_m,
+            c.cond_point_noise_m,
+        )
 
     cond = keypose_preset("cpu", conditioned=True)
     assert cond.conditioned and augs(cond) == (0.5, 0.5, 0.5, 0.03, 0.005)
@@ -311,12 +329,18 @@ def test_tiny_model_overfits_a_handful_of_samples(tmp_path) -> None:
     data = keypose_samples(4, seed=8, num_points=128)
     cfg = dataclasses.replace(TINY, hidden_dim=64, num_heads=4, translate_aug_m=0.0, salient_radius_m=0.05)
     task = KeyposeTask.from_dataset(cfg, data)
-    train_cfg = TrainConfig(steps=300, batch_size=4, lr=1e-3, warmup_steps=10, log_every=50, checkpoint_every=1000, num_threads=1)
+    train_cfg = TrainConfig(
+        steps=300, batch_size=4, lr=1e-3, warmup_steps=10, log_every=50, checkpoint_every=1000, num_threads=1
+    )
     result = train(task, data, train_cfg, tmp_path / "run", progress=False)
     first, last = np.mean(result.losses[:10]), np.mean(result.losses[-10:])
     assert last < first / 10, (first, last)
     policy = KeyposePolicy.from_checkpoint(tmp_path / "run")
-    errors = [np.linalg.norm(policy.predict(s["point_cloud"], s["proprio"]).position - s["target_position"]) for s in data]
+    errors = [
+        np.linalg.norm(policy.predict(s["point_cloud"], s["proprio"]).position - s["target_position"]) for s in data
+    ]
     assert max(errors) < 0.05, errors
-    angle = quat_angle_between(policy.predict(data[0]["point_cloud"], data[0]["proprio"]).quaternion, data[0]["target_quaternion"])
+    angle = quat_angle_between(
+        policy.predict(data[0]["point_cloud"], data[0]["proprio"]).quaternion, data[0]["target_quaternion"]
+    )
     assert angle < 0.5

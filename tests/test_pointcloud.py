@@ -26,7 +26,9 @@ from homer_wbc.robot_model import look_at_quat
 CUBE_HALF_EXTENT_M = 0.02
 
 
-def box_surface_distance(points: np.ndarray, centre: np.ndarray, rotation: np.ndarray, half_extents: np.ndarray) -> np.ndarray:
+def box_surface_distance(
+    points: np.ndarray, centre: np.ndarray, rotation: np.ndarray, half_extents: np.ndarray
+) -> np.ndarray:
     """|signed distance| of world points to the surface of a box (centre, world_from_box rotation, half-extents)."""
     local = (points - centre) @ rotation  # R^T (p - c), row-wise
     excess = np.abs(local) - half_extents
@@ -54,7 +56,9 @@ def test_depth_is_distance_along_the_optical_axis() -> None:
     spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 0.05])
     spec.worldbody.add_light(pos=[0, 0, 3], dir=[0, 0, -1])
     position = np.array([0.2, -0.1, 1.2])
-    spec.worldbody.add_camera(name="tilted", pos=position, quat=look_at_quat(position, np.array([1.0, 0.3, 0.0])), fovy=60)
+    spec.worldbody.add_camera(
+        name="tilted", pos=position, quat=look_at_quat(position, np.array([1.0, 0.3, 0.0])), fovy=60
+    )
     model = spec.compile()
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)

@@ -26,7 +26,8 @@ from services.policy.batching import Batcher, RecentSources
 from services.policy.loadtest import measure_concurrent
 from services.policy.server import SERVICE_NAME, PolicyServicer, add_to_server
 from services.server import build_server
-from tests.policy_observations import clear_keypose_obs, make_obs, proprio as proprio_of
+from tests.policy_observations import clear_keypose_obs, make_obs
+from tests.policy_observations import proprio as proprio_of
 from tests.tiny_policies import CAMERAS, save_tiny_policies
 
 torch.set_num_threads(1)
@@ -118,7 +119,9 @@ def test_the_wait_ends_once_every_recently_active_source_has_a_request_waiting()
         assert time.monotonic() - started < 2.5  # not the 5 s wait: nobody else is expected
         for name in ("robot-a", "robot-b", "robot-c"):
             recent.touch(name)
-        results = _run_concurrently([lambda n=n: batcher.submit(n, source=n) for n in ("robot-a", "robot-b", "robot-c")])
+        results = _run_concurrently(
+            [lambda n=n: batcher.submit(n, source=n) for n in ("robot-a", "robot-b", "robot-c")]
+        )
         assert [r.batch_size for r in results] == [3, 3, 3]  # waited for b and c, then ran at once
     finally:
         batcher.close()
@@ -140,7 +143,9 @@ def test_a_failing_batch_fails_its_requests_and_the_worker_goes_on() -> None:
             batcher.submit("bad")
         outcomes = _run_concurrently([lambda: _outcome(batcher, "bad"), lambda: _outcome(batcher, "good")])
         for outcome in outcomes:  # together: a server fault, the other request's text not shown
-            assert isinstance(outcome, RuntimeError) and "batch of 2" in str(outcome) and "bad input" not in str(outcome)
+            assert (
+                isinstance(outcome, RuntimeError) and "batch of 2" in str(outcome) and "bad input" not in str(outcome)
+            )
         assert batcher.submit("fine").value == "fine"
     finally:
         batcher.close()
@@ -193,7 +198,8 @@ def test_dense_predict_batch_draws_each_element_from_its_own_generator(local) ->
     follow = dense.make_generator(1)
     dense.predict(images[1], proprios[1], follow)
     np.testing.assert_array_equal(
-        dense.predict(images[0], proprios[0], generators[1]).actions, dense.predict(images[0], proprios[0], follow).actions
+        dense.predict(images[0], proprios[0], generators[1]).actions,
+        dense.predict(images[0], proprios[0], follow).actions,
     )
     with pytest.raises(ValueError, match="different sizes"):
         dense.predict_batch([images[0], images[0][:, :20]], proprios[:2], generators[:2])
@@ -204,7 +210,10 @@ def test_dense_predict_batch_draws_each_element_from_its_own_generator(local) ->
 
 def _serve(checkpoints: pathlib.Path, max_batch: int, wait_s: float):
     servicer = PolicyServicer(
-        load_policy(checkpoints / "keypose"), load_policy(checkpoints / "dense"), max_batch=max_batch, batch_wait_s=wait_s
+        load_policy(checkpoints / "keypose"),
+        load_policy(checkpoints / "dense"),
+        max_batch=max_batch,
+        batch_wait_s=wait_s,
     )
     running = build_server([add_to_server(servicer)], [SERVICE_NAME], port=0)
     return servicer, running
@@ -236,7 +245,9 @@ def test_a_sessions_answers_do_not_depend_on_its_batch_mates(checkpoints, local)
             for _ in range(2):
                 for kind in ("keypose", "dense"):
                     calls = [
-                        (lambda c=c, o=o, p=p: c.act_keypose(o, p)) if kind == "keypose" else (lambda c=c, o=o: c.act_dense(o))
+                        (lambda c=c, o=o, p=p: c.act_keypose(o, p))
+                        if kind == "keypose"
+                        else (lambda c=c, o=o: c.act_dense(o))
                         for c, o, p in clients
                     ]
                     results = _run_concurrently(calls) if together else [call() for call in calls]
@@ -298,11 +309,17 @@ def test_a_lone_robot_on_a_batching_server_does_not_wait_for_batch_mates(checkpo
 
 def test_the_concurrent_clients_bench_measures_both_servers(checkpoints) -> None:
     obs = make_obs(3) | {"target_point_world": np.array([0.5, 0.0, 0.4])}
-    out = measure_concurrent(str(checkpoints), obs, clients=2, requests=2, warmup=1, max_batch=2, wait_ms=5.0, threads=1, rounds=1)
+    out = measure_concurrent(
+        str(checkpoints), obs, clients=2, requests=2, warmup=1, max_batch=2, wait_ms=5.0, threads=1, rounds=1
+    )
     for label in ("one_at_a_time", "batched"):
         for kind in ("keypose", "dense"):
             result = out[label][kind]
-            assert result["acts_per_s"] > 0 and result["latency_ms"]["n"] == 4 and result["one_client_latency_ms"]["n"] == 2
+            assert (
+                result["acts_per_s"] > 0
+                and result["latency_ms"]["n"] == 4
+                and result["one_client_latency_ms"]["n"] == 2
+            )
         assert set(out[label]["batch_sizes"]) == {"keypose", "dense"}  # as the server printed them on shutdown
     assert set(out["one_at_a_time"]["batch_sizes"]["dense"]) == {"1"}
     assert set(out["throughput_ratio"]) == {"keypose", "dense"}
@@ -310,9 +327,15 @@ def test_the_concurrent_clients_bench_measures_both_servers(checkpoints) -> None
 
 
 def test_cli_refuses_bad_batching_flags(checkpoints) -> None:
-    for flags, message in ((["--max-batch", "0"], "--max-batch must be >= 1"), (["--batch-wait-ms", "-1"], "--batch-wait-ms")):
+    for flags, message in (
+        (["--max-batch", "0"], "--max-batch must be >= 1"),
+        (["--batch-wait-ms", "-1"], "--batch-wait-ms"),
+    ):
         done = subprocess.run(
             [sys.executable, "-m", "homer.cli", "policy", "serve", "--port", "0", "--policy", str(checkpoints), *flags],
-            cwd=REPO, capture_output=True, text=True, timeout=120,
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=120,
         )
         assert done.returncode == 2 and message in done.stderr, done.stderr

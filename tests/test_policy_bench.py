@@ -12,7 +12,9 @@ from homer_policy.config import train_preset
 
 @pytest.mark.slow
 def test_bench_policy_times_training_in_the_presets_format_against_float32(capsys: pytest.CaptureFixture[str]) -> None:
-    code = homer_main(["bench", "policy", "--presets", "cpu", "--repeats", "2", "--train-steps", "2", "--train-threads", "1"])
+    code = homer_main(
+        ["bench", "policy", "--presets", "cpu", "--repeats", "2", "--train-steps", "2", "--train-threads", "1"]
+    )
     assert code == 0
     report = json.loads(capsys.readouterr().out)
     cpu = report["presets"]["cpu"]

@@ -62,7 +62,9 @@ def session(stub) -> str:
 
 def _act(session: str, mode: str = "keypose", obs: dict | None = None, salient=None) -> policy_pb2.ActRequest:
     obs = make_obs(0) if obs is None else obs
-    observation = observation_message(obs, point_cloud=mode == "keypose", cameras=CAMERAS if mode == "dense" else (), salient_point=salient)
+    observation = observation_message(
+        obs, point_cloud=mode == "keypose", cameras=CAMERAS if mode == "dense" else (), salient_point=salient
+    )
     return policy_pb2.ActRequest(session_id=session, observation=observation, mode=mode)
 
 
@@ -87,7 +89,9 @@ def test_oversized_reset_strings_are_refused_briefly(stub) -> None:
     ):
         details = _refused(lambda: stub.Reset(request, timeout=10), INVALID, *fragments)
         assert len(details) < SHORT_DETAILS, details
-    longest = stub.Reset(policy_pb2.ResetRequest(session_id="r" * wire.MAX_NAME_CHARS, prompt="p" * wire.MAX_PROMPT_CHARS), timeout=10)
+    longest = stub.Reset(
+        policy_pb2.ResetRequest(session_id="r" * wire.MAX_NAME_CHARS, prompt="p" * wire.MAX_PROMPT_CHARS), timeout=10
+    )
     assert longest.session_id == "r" * wire.MAX_NAME_CHARS
 
 
@@ -112,12 +116,24 @@ def test_oversized_repeated_fields_are_refused_first(stub, session) -> None:
         return request
 
     cases = [
-        (lambda o: [o.frames.add(name=f"cam{i}") for i in range(MAX_FRAMES + 1)], "dense", f"at most {MAX_FRAMES} frames"),
+        (
+            lambda o: [o.frames.add(name=f"cam{i}") for i in range(MAX_FRAMES + 1)],
+            "dense",
+            f"at most {MAX_FRAMES} frames",
+        ),
         (lambda o: setattr(o.frames[0], "name", HUGE), "dense", "observation.frames[0].name"),
-        (lambda o: o.salient_point_world.extend([0.1] * 100_000), "keypose", "observation.salient_point_world: at most 3"),
+        (
+            lambda o: o.salient_point_world.extend([0.1] * 100_000),
+            "keypose",
+            "observation.salient_point_world: at most 3",
+        ),
         (lambda o: o.proprio.q.extend([0.0] * 100_000), "keypose", "observation.proprio.q"),
         (lambda o: o.proprio.base_pose.extend([0.0] * 4), "keypose", "observation.proprio.base_pose"),
-        (lambda o: o.proprio.ee_pose_world.position.extend([0.0] * 100_000), "keypose", "ee_pose_world.position: at most 3"),
+        (
+            lambda o: o.proprio.ee_pose_world.position.extend([0.0] * 100_000),
+            "keypose",
+            "ee_pose_world.position: at most 3",
+        ),
         (lambda o: o.point_cloud.shape.extend([1] * 10_000), "keypose", "observation.point_cloud.shape"),
         (lambda o: setattr(o.point_cloud, "dtype", HUGE), "keypose", "observation.point_cloud.dtype"),
     ]
@@ -145,7 +161,9 @@ def test_sessions_keep_bounded_prompts_and_evicted_ones_are_freed(served, stub) 
 # --------------------------------------------------------------------------- ranges
 
 
-def _with_proprio(request: policy_pb2.ActRequest, position=None, quaternion=None, gripper=None) -> policy_pb2.ActRequest:
+def _with_proprio(
+    request: policy_pb2.ActRequest, position=None, quaternion=None, gripper=None
+) -> policy_pb2.ActRequest:
     pose = request.observation.proprio.ee_pose_world
     if position is not None:
         del pose.position[:]
@@ -173,18 +191,29 @@ def test_extreme_proprioception_is_refused_naming_the_field(stub, session, mode)
         request = _with_proprio(_act(session, mode), **change)
         _refused(lambda: stub.Act(request, timeout=30), INVALID, *fragments)
     # in range, at the edges of the slack: answered
-    near_edges = _with_proprio(_act(session, mode), position=[10.0, -5.0, 0.5], quaternion=[1.001, 0.0, 0.0, 0.0], gripper=1.0005)
+    near_edges = _with_proprio(
+        _act(session, mode), position=[10.0, -5.0, 0.5], quaternion=[1.001, 0.0, 0.0, 0.0], gripper=1.0005
+    )
     assert stub.Act(near_edges, timeout=30).mode == mode
 
 
 def test_salient_point_and_cloud_must_lie_in_the_workspace(stub, session) -> None:
-    _refused(lambda: stub.Act(_act(session, salient=[0.1, 0.2, 1e30]), timeout=10), INVALID,
-             "observation.salient_point_world", "world origin")
+    _refused(
+        lambda: stub.Act(_act(session, salient=[0.1, 0.2, 1e30]), timeout=10),
+        INVALID,
+        "observation.salient_point_world",
+        "world origin",
+    )
     obs = make_obs(1)
     far = obs["point_cloud"].copy()
     far[3, :3] = [0.0, 2e2, 0.0]
-    _refused(lambda: stub.Act(_act(session, obs={**obs, "point_cloud": far}), timeout=10), INVALID,
-             "observation.point_cloud", "1 points farther than", "point 3")
+    _refused(
+        lambda: stub.Act(_act(session, obs={**obs, "point_cloud": far}), timeout=10),
+        INVALID,
+        "observation.point_cloud",
+        "1 points farther than",
+        "point 3",
+    )
     assert stub.Act(_act(session, salient=[0.5, 0.0, 0.4]), timeout=10).mode == "keypose"
 
 

@@ -43,6 +43,8 @@ torch.set_num_threads(1)
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 TOKEN = "s3cret-policy"
+
+
 @pytest.fixture(scope="module")
 def checkpoints(tmp_path_factory) -> pathlib.Path:
     return save_tiny_policies(tmp_path_factory.mktemp("policy"))
@@ -57,8 +59,10 @@ def local(checkpoints):
 @pytest.fixture(scope="module")
 def server(checkpoints):
     servicer = PolicyServicer(
-        load_policy(checkpoints / "keypose"), load_policy(checkpoints / "dense"),
-        str(checkpoints / "keypose"), str(checkpoints / "dense"),
+        load_policy(checkpoints / "keypose"),
+        load_policy(checkpoints / "dense"),
+        str(checkpoints / "keypose"),
+        str(checkpoints / "dense"),
     )
     running = build_server([add_to_server(servicer)], [SERVICE_NAME], port=0, token=TOKEN)
     running.servicer = servicer  # type: ignore[attr-defined]  # for the session counters
@@ -81,7 +85,9 @@ def _assert_chunk_equals(remote: DenseChunk, expected_actions: np.ndarray, expec
     steps = DENSE.execute_steps
     assert remote.actions.shape == (steps, 7) and remote.modes.shape == (steps,)
     np.testing.assert_array_equal(remote.actions[:, :3], expected_actions[:steps, :3])  # float64 on the wire
-    np.testing.assert_allclose(remote.actions[:, 3:6], expected_actions[:steps, 3:6], rtol=0, atol=1e-12)  # via quaternion
+    np.testing.assert_allclose(
+        remote.actions[:, 3:6], expected_actions[:steps, 3:6], rtol=0, atol=1e-12
+    )  # via quaternion
     np.testing.assert_array_equal(remote.actions[:, 6], expected_actions[:steps, 6])
     np.testing.assert_array_equal(remote.modes, expected_modes[:steps])
 
@@ -106,7 +112,9 @@ def test_health_reflection_and_info(server, client, checkpoints) -> None:
         names = {service.name for response in responses for service in response.list_services_response.service}
         assert SERVICE_NAME in names
     info = client.info()
-    assert info.keypose_checkpoint == str(checkpoints / "keypose") and info.dense_checkpoint == str(checkpoints / "dense")
+    assert info.keypose_checkpoint == str(checkpoints / "keypose") and info.dense_checkpoint == str(
+        checkpoints / "dense"
+    )
     assert (info.keypose_preset, info.dense_preset) == ("tiny", "tiny")
     assert info.conditioned and info.num_points == 64 and info.has_dense
     assert info.cameras == CAMERAS and info.image_hw == (36, 36) and info.chunk_execute_steps == 8
@@ -257,7 +265,9 @@ def test_a_retried_act_is_answered_again_without_advancing_the_session(server, c
         stub = policy_pb2_grpc.PolicyServiceStub(channel)
 
         def act(sequence: int) -> policy_pb2.ActResponse:
-            request = policy_pb2.ActRequest(session_id=session, observation=observation, mode="dense", sequence=sequence)
+            request = policy_pb2.ActRequest(
+                session_id=session, observation=observation, mode="dense", sequence=sequence
+            )
             return stub.Act(request, timeout=30)
 
         first, repeated, second = act(1), act(1), act(2)
@@ -363,8 +373,11 @@ def test_bad_requests_get_clear_errors_and_the_server_keeps_serving(server, clie
     expect(repeated, invalid, "repeated ['base1']")
     # image sizes and bytes
     sizes = request("dense")
-    sizes.observation.frames[1].rgb.CopyFrom(observation_message(
-        {**obs, "rgb": {"wrist": np.zeros((20, 30, 3), np.uint8)}}, cameras=("wrist",)).frames[0].rgb)
+    sizes.observation.frames[1].rgb.CopyFrom(
+        observation_message({**obs, "rgb": {"wrist": np.zeros((20, 30, 3), np.uint8)}}, cameras=("wrist",))
+        .frames[0]
+        .rgb
+    )
     expect(sizes, invalid, "same height x width", "base1 40x48, wrist 20x30")
     garbage_image = request("dense")
     garbage_image.observation.frames[0].rgb.data = os.urandom(300)
@@ -503,14 +516,35 @@ def test_cli_serve_answers_health_and_refuses_the_wrong_kind(checkpoints) -> Non
     env = {**os.environ, "HOMER_TOKEN": TOKEN}
     refused = subprocess.run(
         [sys.executable, "-m", "homer.cli", "policy", "serve", "--port", "0", "--keypose", str(checkpoints / "dense")],
-        cwd=REPO, env=env, capture_output=True, text=True, timeout=120,
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert refused.returncode == 2, refused.stderr
     assert "holds a dense policy checkpoint, not a keypose one (pass it to --dense)" in refused.stderr
     serve = subprocess.Popen(
-        [sys.executable, "-m", "homer.cli", "policy", "serve", "--port", "0", "--policy", str(checkpoints),
-         "--device", "cpu", "--threads", "1"],
-        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        [
+            sys.executable,
+            "-m",
+            "homer.cli",
+            "policy",
+            "serve",
+            "--port",
+            "0",
+            "--policy",
+            str(checkpoints),
+            "--device",
+            "cpu",
+            "--threads",
+            "1",
+        ],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
     )
     try:
         address, lines = None, []

@@ -41,10 +41,10 @@ def readme_commands() -> list[list[str]]:
             words = shlex.split(re.sub(r"\$(\w+)", lambda m: variables.get(m.group(1), m.group(0)), code))
             for start, word in enumerate(words):
                 if word == "homer":
-                    commands.append(words[start + 1:])
+                    commands.append(words[start + 1 :])
                     break
                 if word == "homer.cli" and start > 0 and words[start - 1] == "-m":
-                    commands.append(words[start + 1:])
+                    commands.append(words[start + 1 :])
                     break
     return commands
 
@@ -72,8 +72,12 @@ def test_the_readme_remote_evaluation_runs_as_written_against_real_servers(tmp_p
     (remote,) = [argv for argv in readme_commands() if argv[:2] == ["eval", "--remote"]]
     run = save_tiny_policies(tmp_path / "run")
     with launch_services(["--policy", str(run)], token=TOKEN) as services:
-        addresses = {"--wbc": services.address("wbc"), "--policy-server": services.address("policy"),
-                     "--keypoints": services.address("keypoints"), "--episodes": "1"}
+        addresses = {
+            "--wbc": services.address("wbc"),
+            "--policy-server": services.address("policy"),
+            "--keypoints": services.address("keypoints"),
+            "--episodes": "1",
+        }
         argv = [addresses.get(previous, word) for previous, word in zip(["", *remote], remote)]
         assert main([*argv, "--max-steps", "5", "--out", str(tmp_path / "out")]) == 0
     assert "| cube_distractor |" in capsys.readouterr().out

@@ -93,14 +93,29 @@ def eval_args(run_dir, *argv: str) -> argparse.Namespace:
 def remote_flags(addresses: dict[str, str], **override: str) -> list[str]:
     chosen = addresses | override
     return [
-        "--remote", "--token", TOKEN, "--wbc", chosen["wbc"], "--policy-server", chosen["policy"],
-        "--keypoints", chosen["keypoints"],
+        "--remote",
+        "--token",
+        TOKEN,
+        "--wbc",
+        chosen["wbc"],
+        "--policy-server",
+        chosen["policy"],
+        "--keypoints",
+        chosen["keypoints"],
     ]
 
 
 def episode_key(result: EpisodeResult) -> tuple:
-    return (result.seed, result.steps, result.success, result.terminated_by_policy, result.decisions,
-            result.salient_points, result.final_ee_pose_world, result.error)
+    return (
+        result.seed,
+        result.steps,
+        result.success,
+        result.terminated_by_policy,
+        result.decisions,
+        result.salient_points,
+        result.final_ee_pose_world,
+        result.error,
+    )
 
 
 def run_remote(args: argparse.Namespace) -> tuple[EvalSummary, RemoteStack]:
@@ -201,8 +216,13 @@ def assert_serving(name: str, address: str, scene_obs: dict) -> None:
 
 def _frames(obs: dict, cameras: tuple[str, ...] = ("base1", "base2", "wrist")) -> list[dict]:
     return [
-        {"name": cam, "rgb": obs["rgb"][cam], "depth": obs["depth"][cam], "intrinsics": obs["intrinsics"][cam],
-         "world_from_camera": obs["world_from_camera"][cam]}
+        {
+            "name": cam,
+            "rgb": obs["rgb"][cam],
+            "depth": obs["depth"][cam],
+            "intrinsics": obs["intrinsics"][cam],
+            "world_from_camera": obs["world_from_camera"][cam],
+        }
         for cam in cameras
     ]
 
@@ -256,14 +276,23 @@ def _wrong_shape_requests(name: str, scene_obs: dict, session_id: str) -> list[t
         target = common_pb2.Pose(position=list(ee[:3]), quaternion=list(ee[3:]))
         return [
             (wbc_pb2.SolveRequest(q=list(scene_obs["q"][:5]), target=target), "expected 10 joint positions"),
-            (wbc_pb2.SolveRequest(q=list(scene_obs["q"]), target=common_pb2.Pose(position=[0.5, 0.0], quaternion=[1, 0, 0, 0])),
-             "target.position"),
+            (
+                wbc_pb2.SolveRequest(
+                    q=list(scene_obs["q"]), target=common_pb2.Pose(position=[0.5, 0.0], quaternion=[1, 0, 0, 0])
+                ),
+                "target.position",
+            ),
         ]
     if name == "keypoints":
+
         def calibrated_frame() -> common_pb2.CameraFrame:
             return wire.camera_frame_from_arrays(
-                "base1", scene_obs["rgb"]["base1"], None, scene_obs["intrinsics"]["base1"],
-                scene_obs["world_from_camera"]["base1"], image_format="raw",
+                "base1",
+                scene_obs["rgb"]["base1"],
+                None,
+                scene_obs["intrinsics"]["base1"],
+                scene_obs["world_from_camera"]["base1"],
+                image_format="raw",
             )
 
         frame = calibrated_frame()
@@ -277,7 +306,9 @@ def _wrong_shape_requests(name: str, scene_obs: dict, session_id: str) -> list[t
     proprio = policy_pb2.Proprioception(
         ee_pose_world=common_pb2.Pose(position=list(ee[:3]), quaternion=list(ee[3:])), gripper_opening=0.0
     )
-    five_columns = policy_pb2.Observation(proprio=proprio, point_cloud=wire.numpy_to_tensor(np.zeros((100, 5), np.float32)))
+    five_columns = policy_pb2.Observation(
+        proprio=proprio, point_cloud=wire.numpy_to_tensor(np.zeros((100, 5), np.float32))
+    )
     small_frames = policy_pb2.Observation(proprio=proprio)
     small_frames.frames.add(name="base1", rgb=wire.numpy_to_image(np.zeros((32, 32, 3), np.uint8), "raw"))
     small_frames.frames.add(name="wrist", rgb=wire.numpy_to_image(np.zeros((16, 16, 3), np.uint8), "raw"))
@@ -297,8 +328,9 @@ def test_wrong_shapes_are_invalid_argument_and_the_server_stays_up(name, service
     channel = open_channel(addresses[name], token=TOKEN)
     try:
         for request, word in _wrong_shape_requests(name, scene_obs, session_id):
-            call = channel.unary_unary(METHODS[name], request_serializer=type(request).SerializeToString,
-                                       response_deserializer=None)
+            call = channel.unary_unary(
+                METHODS[name], request_serializer=type(request).SerializeToString, response_deserializer=None
+            )
             with pytest.raises(grpc.RpcError) as info:
                 call(request, timeout=10)
             assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT, info.value.details()
@@ -337,8 +369,17 @@ def test_eight_concurrent_evaluations_equal_eight_separate_runs(run_dir, address
 
     def one(seed: int) -> EpisodeResult:
         extra = ["--dense-only"] if seed % 2 else []
-        args = eval_args(run_dir, "--seed-start", str(seed), "--episodes", "1", "--max-steps", str(max_steps),
-                         *extra, *remote_flags(addresses, policy=one_at_a_time_policy))
+        args = eval_args(
+            run_dir,
+            "--seed-start",
+            str(seed),
+            "--episodes",
+            "1",
+            "--max-steps",
+            str(max_steps),
+            *extra,
+            *remote_flags(addresses, policy=one_at_a_time_policy),
+        )
         return evaluate(args)[0].results[0]
 
     separate = [one(seed) for seed in seeds]
@@ -360,8 +401,16 @@ def baseline(run_dir, addresses) -> Callable[[int], EpisodeResult]:
     changed in this process, while every server subprocess runs with the same default.)"""
 
     def run(max_steps: int) -> EpisodeResult:
-        args = eval_args(run_dir, "--seed-start", str(SEED), "--episodes", "1", "--max-steps", str(max_steps),
-                         *remote_flags(addresses))
+        args = eval_args(
+            run_dir,
+            "--seed-start",
+            str(SEED),
+            "--episodes",
+            "1",
+            "--max-steps",
+            str(max_steps),
+            *remote_flags(addresses),
+        )
         return evaluate(args)[0].results[0]
 
     return run
@@ -376,10 +425,21 @@ def test_killed_wbc_restarted_within_the_deadline_the_episode_continues(
     with Restartable("wbc", [], free_port) as wbc:
         wbc.start()
         restarts: list[threading.Thread] = []
-        record = kill_at_call(monkeypatch, RemoteController, "solve", 10,
-                              lambda: (wbc.kill(), restarts.append(wbc.start_in_background())))
-        args = eval_args(run_dir, "--seed-start", str(SEED), "--episodes", "1", "--max-steps", "30",
-                         "--retry-deadline-s", "120", *remote_flags(addresses, wbc=wbc.address))
+        record = kill_at_call(
+            monkeypatch, RemoteController, "solve", 10, lambda: (wbc.kill(), restarts.append(wbc.start_in_background()))
+        )
+        args = eval_args(
+            run_dir,
+            "--seed-start",
+            str(SEED),
+            "--episodes",
+            "1",
+            "--max-steps",
+            "30",
+            "--retry-deadline-s",
+            "120",
+            *remote_flags(addresses, wbc=wbc.address),
+        )
         summary, _ = run_remote(args)
         restarts[0].join()
     result = summary.results[0]
@@ -388,7 +448,11 @@ def test_killed_wbc_restarted_within_the_deadline_the_episode_continues(
     # step's solve may have been sent ahead and answered before the kill.)
     assert record["slowest_s"] > 0.3
     # the WBC is stateless: the interrupted episode is the uninterrupted one
-    assert (result.steps, result.decisions, result.salient_points) == (expected.steps, expected.decisions, expected.salient_points)
+    assert (result.steps, result.decisions, result.salient_points) == (
+        expected.steps,
+        expected.decisions,
+        expected.salient_points,
+    )
     assert result.final_ee_pose_world == pytest.approx(expected.final_ee_pose_world, abs=1e-9)
 
 
@@ -400,8 +464,15 @@ def test_killed_wbc_not_restarted_ends_the_episode_with_a_clear_error(
     with Restartable("wbc", [], free_port) as wbc:
         wbc.start()
         record = kill_at_call(monkeypatch, RemoteController, "solve", 10, wbc.kill)
-        flags = ["--seed-start", str(SEED), "--max-steps", "30", "--retry-deadline-s", str(SHORT_DEADLINE_S),
-                 *remote_flags(addresses, wbc=wbc.address)]
+        flags = [
+            "--seed-start",
+            str(SEED),
+            "--max-steps",
+            "30",
+            "--retry-deadline-s",
+            str(SHORT_DEADLINE_S),
+            *remote_flags(addresses, wbc=wbc.address),
+        ]
         # --keep-going: both episodes are recorded as failed with the error, and the run goes on
         summary, _ = run_remote(eval_args(run_dir, "--episodes", "2", "--keep-going", *flags))
         waited_s = record["failed_at"] - record["killed_at"]
@@ -435,10 +506,25 @@ def test_killed_policy_server_restarted_the_session_is_reset_and_the_episode_con
     with Restartable("policy", ["--policy", str(run_dir)], free_port) as policy:
         policy.start()
         restarts: list[threading.Thread] = []
-        record = kill_at_call(monkeypatch, PolicyClient, "act", 2,  # the first dense decision
-                              lambda: (policy.kill(), restarts.append(policy.start_in_background())))
-        args = eval_args(run_dir, "--seed-start", str(SEED), "--episodes", "1", "--max-steps", "60",
-                         "--retry-deadline-s", "120", *remote_flags(addresses, policy=policy.address))
+        record = kill_at_call(
+            monkeypatch,
+            PolicyClient,
+            "act",
+            2,  # the first dense decision
+            lambda: (policy.kill(), restarts.append(policy.start_in_background())),
+        )
+        args = eval_args(
+            run_dir,
+            "--seed-start",
+            str(SEED),
+            "--episodes",
+            "1",
+            "--max-steps",
+            "60",
+            "--retry-deadline-s",
+            "120",
+            *remote_flags(addresses, policy=policy.address),
+        )
         summary, stack = run_remote(args)
         restarts[0].join()
     result = summary.results[0]
@@ -448,7 +534,11 @@ def test_killed_policy_server_restarted_the_session_is_reset_and_the_episode_con
     # The session was lost just before its first dense draw, and the recreated session's noise
     # starts from the same seed, so here the episode equals the uninterrupted one. (Lost after a
     # dense draw, the remaining chunks would differ: see clients/policy_client.py.)
-    assert (result.steps, result.decisions, result.salient_points) == (expected.steps, expected.decisions, expected.salient_points)
+    assert (result.steps, result.decisions, result.salient_points) == (
+        expected.steps,
+        expected.decisions,
+        expected.salient_points,
+    )
     assert result.final_ee_pose_world == pytest.approx(expected.final_ee_pose_world, abs=1e-9)
 
 
@@ -460,8 +550,15 @@ def test_killed_policy_server_not_restarted_ends_the_episode_with_a_clear_error(
     with Restartable("policy", ["--policy", str(run_dir)], free_port) as policy:
         policy.start()
         record = kill_at_call(monkeypatch, PolicyClient, "act", 2, policy.kill)
-        flags = ["--seed-start", str(SEED), "--max-steps", "60", "--retry-deadline-s", str(SHORT_DEADLINE_S),
-                 *remote_flags(addresses, policy=policy.address)]
+        flags = [
+            "--seed-start",
+            str(SEED),
+            "--max-steps",
+            "60",
+            "--retry-deadline-s",
+            str(SHORT_DEADLINE_S),
+            *remote_flags(addresses, policy=policy.address),
+        ]
         summary, _ = run_remote(eval_args(run_dir, "--episodes", "1", "--keep-going", *flags))
         waited_s = record["failed_at"] - record["killed_at"]
         assert SHORT_DEADLINE_S - 0.1 <= waited_s <= SHORT_DEADLINE_S + SLACK_S, waited_s
@@ -503,8 +600,10 @@ def policy_server_on(run_dir) -> Callable[[int], object]:
 def test_a_lost_session_is_reset_with_its_seed_or_raised(policy_server_on, free_port, scene_obs) -> None:
     address = f"127.0.0.1:{free_port}"
     server = policy_server_on(free_port)
-    with PolicyClient(address, on_lost_session="reset", retry_deadline_s=20) as recovering, \
-            PolicyClient(address, on_lost_session="raise", retry_deadline_s=20) as strict:
+    with (
+        PolicyClient(address, on_lost_session="reset", retry_deadline_s=20) as recovering,
+        PolicyClient(address, on_lost_session="raise", retry_deadline_s=20) as strict,
+    ):
         session = recovering.reset(prompt="cube", seed=7)
         strict.reset(seed=7)
         first_chunk = recovering.act_dense(scene_obs).actions

@@ -50,8 +50,15 @@ def test_remote_evaluation_needs_no_local_checkpoint_and_matches_in_process(tmp_
     with launch_services(["--policy", str(run), "--threads", str(threads)], token="e2e-token") as services:
         # The robot's side names no checkpoint: the policy server's GetInfo says the rest.
         connection = [
-            "--remote", "--token", "e2e-token", "--wbc", services.address("wbc"),
-            "--policy-server", services.address("policy"), "--keypoints", services.address("keypoints"),
+            "--remote",
+            "--token",
+            "e2e-token",
+            "--wbc",
+            services.address("wbc"),
+            "--policy-server",
+            services.address("policy"),
+            "--keypoints",
+            services.address("keypoints"),
         ]
         # On a keypose's way the next Solve goes out once the physics has stepped ...
         remote, solved_ahead_hybrid = _remote(eval_args(*hybrid, *connection))
@@ -59,13 +66,21 @@ def test_remote_evaluation_needs_no_local_checkpoint_and_matches_in_process(tmp_
         # back to keypose after one action, so chunks run long only in dense-only mode.
         remote_dense, solved_ahead = _remote(eval_args(*dense_only, *connection))
     assert solved_ahead > 0 and solved_ahead_hybrid > 0
-    assert local_dense.results[0].final_ee_pose_world == pytest.approx(remote_dense.results[0].final_ee_pose_world, abs=1e-9)
+    assert local_dense.results[0].final_ee_pose_world == pytest.approx(
+        remote_dense.results[0].final_ee_pose_world, abs=1e-9
+    )
     assert local_dense.results[0].steps == remote_dense.results[0].steps == 20
     assert local_dense.results[0].regrasps == remote_dense.results[0].regrasps > 0
     assert local_dense.results[0].dense_start_offset_m > 0.3  # dense from the start pose, far from the cube
     assert len(local.results) == len(remote.results) == 2
     for a, b in zip(local.results, remote.results):
-        assert (a.seed, a.steps, a.success, a.decisions, a.regrasps) == (b.seed, b.steps, b.success, b.decisions, b.regrasps)
+        assert (a.seed, a.steps, a.success, a.decisions, a.regrasps) == (
+            b.seed,
+            b.steps,
+            b.success,
+            b.decisions,
+            b.regrasps,
+        )
         assert a.regrasps == 1  # the agent's back-off ran through the services too
         assert a.decisions >= 3  # keypose, the back-off, keypose again, then dense
         assert a.salient_points and a.salient_points == b.salient_points  # the keypoint server's colour backend

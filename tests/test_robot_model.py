@@ -14,7 +14,9 @@ import pytest
 
 from homer_wbc import robot_model as rm
 
-REFERENCE_XML = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "models" / "stanford_tidybot" / "tidybot.xml"
+REFERENCE_XML = (
+    pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "models" / "stanford_tidybot" / "tidybot.xml"
+)
 
 
 @pytest.fixture(scope="module")
@@ -100,7 +102,9 @@ def test_gripper_grasps_and_lifts_a_4cm_cube() -> None:
             configuration.update(q)
             task.set_target(mink.SE3.from_rotation_and_translation(gripper_down, np.array(position)))
             for _ in range(10):
-                configuration.integrate_inplace(mink.solve_ik(configuration, [task], 0.01, "daqp", damping=1.0, limits=limits), 0.01)
+                configuration.integrate_inplace(
+                    mink.solve_ik(configuration, [task], 0.01, "daqp", damping=1.0, limits=limits), 0.01
+                )
             data.ctrl[act] = configuration.q[idx]
             data.ctrl[grip_id] = grip
             for _ in range(50):

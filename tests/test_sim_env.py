@@ -30,7 +30,9 @@ class OneBoxTask(Task):
         self.x = float(rng.uniform(0.6, 1.0))
         body = spec.worldbody.add_body(name="box", pos=[self.x, 0.0, 0.03])
         body.add_freejoint()
-        body.add_geom(name="box_geom", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.03] * 3, density=500, rgba=[0.9, 0.1, 0.1, 1])
+        body.add_geom(
+            name="box_geom", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.03] * 3, density=500, rgba=[0.9, 0.1, 0.1, 1]
+        )
 
     def success(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
         return False
@@ -59,7 +61,9 @@ def test_reset_and_step_follow_the_contract() -> None:
             for cam in CAMERAS:
                 assert current["rgb"][cam].shape == (128, 128, 3) and current["rgb"][cam].dtype == np.uint8
                 assert current["depth"][cam].shape == (128, 128) and current["depth"][cam].dtype == np.float32
-                assert current["segmentation"][cam].shape == (128, 128) and current["segmentation"][cam].dtype == np.int32
+                assert (
+                    current["segmentation"][cam].shape == (128, 128) and current["segmentation"][cam].dtype == np.int32
+                )
                 assert current["intrinsics"][cam].shape == (3, 3) and current["intrinsics"][cam].dtype == np.float64
                 world_from_camera = current["world_from_camera"][cam]
                 assert world_from_camera.shape == (4, 4)
@@ -160,7 +164,9 @@ def test_decoupled_form_drives_the_base_to_its_target() -> None:
     ee_target = np.array([0.9, -0.3, 0.3])
     previous = env.q_command[:3]
     for _ in range(25):
-        obs, _, _, info = env.step({"base_target": base_target, "ee_target_world": np.concatenate([ee_target, GRIPPER_DOWN]), "gripper": 0.0})
+        obs, _, _, info = env.step(
+            {"base_target": base_target, "ee_target_world": np.concatenate([ee_target, GRIPPER_DOWN]), "gripper": 0.0}
+        )
         step = env.q_command[:3] - previous
         assert np.all(np.abs(step) <= np.array([0.05, 0.05, np.pi / 20]) + 1e-12)  # velocity limits x 0.1 s
         previous = env.q_command[:3]

@@ -162,9 +162,18 @@ def test_seeded_ranges_and_spacing() -> None:
 
         distract = make_task("cube_distractor")
         build_scene_only(distract, seed)
-        assert [o.body for o in distract.objects] == ["green_cube", "blue_cylinder", "magenta_cylinder", "small_red_cube"]
+        assert [o.body for o in distract.objects] == [
+            "green_cube",
+            "blue_cylinder",
+            "magenta_cylinder",
+            "small_red_cube",
+        ]
         xy = np.array([o.xy for o in distract.objects])
-        assert 0.5 <= xy[0, 0] <= 1.0 and np.all((xy[1:, 0] >= 0.6) & (xy[1:, 0] <= 0.9)) and np.all(np.abs(xy[:, 1]) <= 0.2)
+        assert (
+            0.5 <= xy[0, 0] <= 1.0
+            and np.all((xy[1:, 0] >= 0.6) & (xy[1:, 0] <= 0.9))
+            and np.all(np.abs(xy[:, 1]) <= 0.2)
+        )
         gaps = np.linalg.norm(xy[:, None] - xy[None], axis=-1)[np.triu_indices(4, 1)]
         assert gaps.min() >= 0.05
 

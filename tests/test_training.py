@@ -27,7 +27,9 @@ from homer_policy.train.schedule import cosine_with_warmup
 
 torch.set_num_threads(1)
 
-TINY = KeyposeConfig(num_points=48, hidden_dim=32, num_layers=2, num_heads=2, dropout=0.1, attention_dropout=0.1, top_k=4)
+TINY = KeyposeConfig(
+    num_points=48, hidden_dim=32, num_layers=2, num_heads=2, dropout=0.1, attention_dropout=0.1, top_k=4
+)
 
 
 def test_cosine_with_warmup_at_known_steps() -> None:
@@ -68,7 +70,16 @@ def test_batch_indices_are_seeded_epoch_permutations() -> None:
 
 def _train_cfg(**kw) -> TrainConfig:
     return TrainConfig(
-        **{"steps": 6, "batch_size": 3, "lr": 1e-3, "warmup_steps": 2, "log_every": 1, "checkpoint_every": 3, "num_threads": 1, **kw}
+        **{
+            "steps": 6,
+            "batch_size": 3,
+            "lr": 1e-3,
+            "warmup_steps": 2,
+            "log_every": 1,
+            "checkpoint_every": 3,
+            "num_threads": 1,
+            **kw,
+        }
     )
 
 
@@ -159,7 +170,9 @@ def test_channels_last_bf16_dense_training_matches_and_saves_standard_tensors(tm
     straight = train(task, data, cfg, tmp_path / "bf16", progress=False)
     assert all(math.isfinite(x) for x in straight.losses)
     # the same weights and batch before the first update: bf16 rounds differently, and not by much
-    assert straight.losses[0] != standard.losses[0] and straight.losses[0] == pytest.approx(standard.losses[0], rel=0.05)
+    assert straight.losses[0] != standard.losses[0] and straight.losses[0] == pytest.approx(
+        standard.losses[0], rel=0.05
+    )
     shutil.rmtree(tmp_path / "bf16" / "checkpoints" / "step_0000006")
     resumed = train(task, data, cfg, tmp_path / "bf16", resume=True, progress=False)
     assert resumed.losses == straight.losses[3:]
@@ -188,14 +201,21 @@ def write_tiny_store(path: Path) -> None:
                     "depth": {c: np.ones((H, W), np.float32) for c in cams},
                     "intrinsics": {c: np.array([[30.0, 0, W / 2], [0, 30.0, H / 2], [0, 0, 1]]) for c in cams},
                     "world_from_camera": {c: np.eye(4) for c in cams},
-                    "point_cloud": np.column_stack([rng.uniform(0, 1, (N, 3)), rng.uniform(0, 1, (N, 3))]).astype(np.float32),
+                    "point_cloud": np.column_stack([rng.uniform(0, 1, (N, 3)), rng.uniform(0, 1, (N, 3))]).astype(
+                        np.float32
+                    ),
                     "ee_pose_world": pose,
                     "ee_pose_base": pose,
                     "gripper_opening": 0.0,
                     "base_pose": np.zeros(3),
                     "q": np.zeros(10),
                 }
-                action = {"ee_target_world": pose + np.r_[0.01, 0, 0, 0, 0, 0, 0], "gripper": float(t > 8), "mode": mode, "segment": segment}
+                action = {
+                    "ee_target_world": pose + np.r_[0.01, 0, 0, 0, 0, 0, 0],
+                    "gripper": float(t > 8),
+                    "mode": mode,
+                    "segment": segment,
+                }
                 ep.add_step(obs, action)
             ep.add_keypose(0, 4, np.r_[0.6, 0.0, 0.5, 0.0, 1.0, 0.0, 0.0], 0.0, [0.6, 0.0, 0.45])
             ep.add_keypose(10, 14, np.r_[0.7, 0.1, 0.6, 0.0, 1.0, 0.0, 0.0], 1.0, [0.7, 0.1, 0.55])
@@ -207,8 +227,24 @@ def test_homer_train_cli_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixtur
     write_tiny_store(store)
     common = ["--data", str(store), "--preset", "cpu", "--batch-size", "2", "--threads", "1", "--no-progress"]
     out = tmp_path / "kp"
-    assert homer_main(["train", "keypose", *common, "--out", str(out), "--steps", "2", "--cond", "--num-points", "64",
-                       "--no-prompted-points"]) == 0  # the hand-made store has no keypoint annotations
+    assert (
+        homer_main(
+            [
+                "train",
+                "keypose",
+                *common,
+                "--out",
+                str(out),
+                "--steps",
+                "2",
+                "--cond",
+                "--num-points",
+                "64",
+                "--no-prompted-points",
+            ]
+        )
+        == 0
+    )  # the hand-made store has no keypoint annotations
     policy = load_policy(out)
     assert isinstance(policy, KeyposePolicy) and policy.config.conditioned and policy.config.drop_rgb_prob == 0.5
     assert not policy.config.cond_point_prompted

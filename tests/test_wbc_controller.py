@@ -40,7 +40,9 @@ def random_start(wbc: WholeBodyController, rng: np.random.Generator) -> np.ndarr
     return np.clip(q, wbc.lower + 0.02, wbc.upper - 0.02)
 
 
-def reachable_target(wbc: WholeBodyController, q: np.ndarray, rng: np.random.Generator, scale: float, arm_only: bool = False):
+def reachable_target(
+    wbc: WholeBodyController, q: np.ndarray, rng: np.random.Generator, scale: float, arm_only: bool = False
+):
     q_goal = q + rng.uniform(-scale, scale, 10)
     if arm_only:
         q_goal[:3] = q[:3]

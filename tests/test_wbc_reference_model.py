@@ -16,7 +16,9 @@ from homer_wbc.limits import collision_geom_groups
 from homer_wbc.reference import MinkReferenceLoop
 from homer_wbc.robot_model import CONTROLLED_JOINTS, HOME_Q
 
-MODEL_XML = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "models" / "stanford_tidybot" / "tidybot.xml"
+MODEL_XML = (
+    pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "models" / "stanford_tidybot" / "tidybot.xml"
+)
 
 pytestmark = pytest.mark.skipif(not MODEL_XML.is_file(), reason=f"published model not found at {MODEL_XML}")
 

@@ -134,7 +134,9 @@ def test_get_info_matches_the_controller(stub, controller) -> None:
     joint = {name: i for i, name in enumerate(info.joint_names)}
     for name in ("joint_x", "joint_y", "joint_1", "joint_3"):
         assert info.lower[joint[name]] == -math.inf and info.upper[joint[name]] == math.inf
-    assert math.isfinite(info.lower[joint["joint_2"]]) and info.lower[joint["joint_2"]] < 0 < info.upper[joint["joint_2"]]
+    assert (
+        math.isfinite(info.lower[joint["joint_2"]]) and info.lower[joint["joint_2"]] < 0 < info.upper[joint["joint_2"]]
+    )
 
 
 def test_solve_moves_toward_the_target_within_limits(stub, controller) -> None:
@@ -339,13 +341,18 @@ def _reflection_services(channel: grpc.Channel) -> list[str]:
 def test_token_authentication(servicer, controller) -> None:
     running = _serve(servicer, token=TOKEN)
     request = _valid_request(controller)
-    channels = {name: open_channel(running.address, token=token) for name, token in
-                (("none", None), ("wrong", "not-the-token"), ("right", TOKEN))}
+    channels = {
+        name: open_channel(running.address, token=token)
+        for name, token in (("none", None), ("wrong", "not-the-token"), ("right", TOKEN))
+    }
     try:
         for name, expected in (("none", "missing 'authorization: Bearer <token>'"), ("wrong", "wrong token")):
             stub = wbc_pb2_grpc.WholeBodyControllerStub(channels[name])
-            for call in (lambda: stub.Solve(request, timeout=5), lambda: stub.GetInfo(wbc_pb2.GetInfoRequest(), timeout=5),
-                         lambda: _reflection_services(channels[name])):
+            for call in (
+                lambda: stub.Solve(request, timeout=5),
+                lambda: stub.GetInfo(wbc_pb2.GetInfoRequest(), timeout=5),
+                lambda: _reflection_services(channels[name]),
+            ):
                 with pytest.raises(grpc.RpcError) as info:
                     call()
                 assert info.value.code() == grpc.StatusCode.UNAUTHENTICATED, name
@@ -371,7 +378,7 @@ def _self_signed_certificate(directory: pathlib.Path) -> tuple[pathlib.Path, pat
 
     key = ec.generate_private_key(ec.SECP256R1())
     name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "localhost")])
-    now = datetime.datetime.now(datetime.timezone.utc)
+    now = datetime.datetime.now(datetime.UTC)
     certificate = (
         x509.CertificateBuilder()
         .subject_name(name)
@@ -580,11 +587,18 @@ def test_homer_wbc_serve_subprocess(controller) -> None:
     env = dict(os.environ, HOMER_TOKEN=TOKEN)
     process = subprocess.Popen(
         [sys.executable, "-m", "homer.cli", "wbc", "serve", "--port", "0", "--solver", "daqp"],
-        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
     )
     try:
         line = process.stdout.readline()
-        assert line.startswith(f"serving {SERVICE_NAME} on 127.0.0.1:"), (line, process.stderr.read() if process.poll() is not None else "")
+        assert line.startswith(f"serving {SERVICE_NAME} on 127.0.0.1:"), (
+            line,
+            process.stderr.read() if process.poll() is not None else "",
+        )
         address = line.split(" on ", 1)[1].strip()
         with WbcClient(address, token=TOKEN) as client:
             info = client.info()
@@ -607,7 +621,10 @@ def test_homer_wbc_serve_subprocess(controller) -> None:
 def test_homer_wbc_serve_reports_a_bad_model_path(tmp_path: pathlib.Path) -> None:
     result = subprocess.run(
         [sys.executable, "-m", "homer.cli", "wbc", "serve", "--port", "0", "--model", str(tmp_path / "missing.xml")],
-        cwd=REPO, capture_output=True, text=True, timeout=60,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert result.returncode == 2
     assert "no MJCF file at" in result.stderr

@@ -15,8 +15,12 @@ import argparse
 def register(subparsers: argparse._SubParsersAction) -> None:
     from clients.benchmark import generalization
 
-    parser = subparsers.add_parser("benchmark", help="reproduce the paper's experiments (train, evaluate, report)",
-                                   description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = subparsers.add_parser(
+        "benchmark",
+        help="reproduce the paper's experiments (train, evaluate, report)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     benchmarks = parser.add_subparsers(dest="benchmark", metavar="BENCHMARK")
     benchmarks.required = True
     generalization.register_benchmark(benchmarks)

@@ -148,52 +148,130 @@ _positive = whole_number_arg(1)
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from homer_policy.config import PRESETS
 
-    parser.add_argument("--data", default="data/cube", help="dataset of cube demonstrations (collected if missing; default data/cube)")
-    parser.add_argument("--runs", default="runs/generalization", help="folder of the run folders dense/, dense_all_steps/, keypose/, keypose_cond_noaugs/, keypose_cond/")
+    parser.add_argument(
+        "--data", default="data/cube", help="dataset of cube demonstrations (collected if missing; default data/cube)"
+    )
+    parser.add_argument(
+        "--runs",
+        default="runs/generalization",
+        help="folder of the run folders dense/, dense_all_steps/, keypose/, keypose_cond_noaugs/, keypose_cond/",
+    )
     parser.add_argument("--out", default="out/generalization", help="folder for generalization.md/.json/.png")
     parser.add_argument("--demos", type=_positive, default=20, help="cube demonstrations to train on (default 20)")
-    parser.add_argument("--episodes", type=_positive, default=20, help="evaluation episodes per (method, variant) cell (default 20)")
-    parser.add_argument("--preset", choices=PRESETS, default="cpu", help="model and training sizes for every policy (default cpu)")
-    parser.add_argument("--methods", type=_names("method", METHODS), default=list(METHODS),
-                        help=f"comma-separated methods (default {','.join(METHODS)})")
-    parser.add_argument("--variants", type=_names("variant", VARIANTS), default=list(VARIANTS),
-                        help=f"comma-separated variants (default {','.join(VARIANTS)})")
-    parser.add_argument("--seed-start", type=int, default=None,
-                        help="first evaluation seed (default: the held-out range, 100000); must not reach training seeds")
-    parser.add_argument("--max-steps", type=_positive, default=None, help="cap episodes at N steps (default: the task's limit)")
-    parser.add_argument("--gripper-threshold", type=gripper_threshold_arg, default=AgentConfig.gripper_threshold,
-                        help="homer eval's --gripper-threshold for every cell (default "
-                             f"{AgentConfig.gripper_threshold}; 'none': continuous gripper commands)")
-    parser.add_argument("--gripper-latch", action=argparse.BooleanOptionalAction, default=AgentConfig.gripper_latch,
-                        help="homer eval's --gripper-latch for every cell (default: %(default)s)")
-    parser.add_argument("--regrasps", type=whole_number_arg(0), default=AgentConfig.regrasps,
-                        help="homer eval's --regrasps for every cell: missed grasps retried per episode "
-                             "(default %(default)s; 0: none, as in the paper)")
-    parser.add_argument("--regrasp-from-start", action=argparse.BooleanOptionalAction, default=AgentConfig.regrasp_from_start,
-                        help="homer eval's --regrasp-from-start for every cell (default: %(default)s)")
-    parser.add_argument("--regrasp-turn-deg", type=finite_number_arg, default=math.degrees(AgentConfig.regrasp_turn_rad),
-                        help="homer eval's --regrasp-turn-deg for every cell (default %(default)s; 0: no turn)")
-    parser.add_argument("--max-target-lead-m", type=target_lead_arg, default=AgentConfig.max_target_lead_m,
-                        help="homer eval's --max-target-lead-m for every cell (default %(default)s; 'none': no limit)")
+    parser.add_argument(
+        "--episodes", type=_positive, default=20, help="evaluation episodes per (method, variant) cell (default 20)"
+    )
+    parser.add_argument(
+        "--preset", choices=PRESETS, default="cpu", help="model and training sizes for every policy (default cpu)"
+    )
+    parser.add_argument(
+        "--methods",
+        type=_names("method", METHODS),
+        default=list(METHODS),
+        help=f"comma-separated methods (default {','.join(METHODS)})",
+    )
+    parser.add_argument(
+        "--variants",
+        type=_names("variant", VARIANTS),
+        default=list(VARIANTS),
+        help=f"comma-separated variants (default {','.join(VARIANTS)})",
+    )
+    parser.add_argument(
+        "--seed-start",
+        type=int,
+        default=None,
+        help="first evaluation seed (default: the held-out range, 100000); must not reach training seeds",
+    )
+    parser.add_argument(
+        "--max-steps", type=_positive, default=None, help="cap episodes at N steps (default: the task's limit)"
+    )
+    parser.add_argument(
+        "--gripper-threshold",
+        type=gripper_threshold_arg,
+        default=AgentConfig.gripper_threshold,
+        help="homer eval's --gripper-threshold for every cell (default "
+        f"{AgentConfig.gripper_threshold}; 'none': continuous gripper commands)",
+    )
+    parser.add_argument(
+        "--gripper-latch",
+        action=argparse.BooleanOptionalAction,
+        default=AgentConfig.gripper_latch,
+        help="homer eval's --gripper-latch for every cell (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--regrasps",
+        type=whole_number_arg(0),
+        default=AgentConfig.regrasps,
+        help="homer eval's --regrasps for every cell: missed grasps retried per episode "
+        "(default %(default)s; 0: none, as in the paper)",
+    )
+    parser.add_argument(
+        "--regrasp-from-start",
+        action=argparse.BooleanOptionalAction,
+        default=AgentConfig.regrasp_from_start,
+        help="homer eval's --regrasp-from-start for every cell (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--regrasp-turn-deg",
+        type=finite_number_arg,
+        default=math.degrees(AgentConfig.regrasp_turn_rad),
+        help="homer eval's --regrasp-turn-deg for every cell (default %(default)s; 0: no turn)",
+    )
+    parser.add_argument(
+        "--max-target-lead-m",
+        type=target_lead_arg,
+        default=AgentConfig.max_target_lead_m,
+        help="homer eval's --max-target-lead-m for every cell (default %(default)s; 'none': no limit)",
+    )
     reuse = parser.add_mutually_exclusive_group()
-    reuse.add_argument("--reuse", dest="reuse", action="store_true", default=True,
-                       help="reuse finished checkpoints and cached cells with the same settings, resume interrupted training (default)")
-    reuse.add_argument("--retrain", dest="reuse", action="store_false",
-                       help="delete this benchmark's run folders and cached cells, then train and evaluate everything again")
-    parser.add_argument("--no-collect", action="store_true", help="fail (exit 2) instead of collecting missing demonstrations")
-    parser.add_argument("--salient-point", choices=("keypoints", "oracle"), default="keypoints",
-                        help="the Cond methods' conditioning point: a keypoint backend (default) or the true object centre")
-    parser.add_argument("--keypoint-backend", default="color", help="keypoint backend for the salient point (default color)")
+    reuse.add_argument(
+        "--reuse",
+        dest="reuse",
+        action="store_true",
+        default=True,
+        help="reuse finished checkpoints and cached cells with the same settings, resume interrupted training (default)",
+    )
+    reuse.add_argument(
+        "--retrain",
+        dest="reuse",
+        action="store_false",
+        help="delete this benchmark's run folders and cached cells, then train and evaluate everything again",
+    )
+    parser.add_argument(
+        "--no-collect", action="store_true", help="fail (exit 2) instead of collecting missing demonstrations"
+    )
+    parser.add_argument(
+        "--salient-point",
+        choices=("keypoints", "oracle"),
+        default="keypoints",
+        help="the Cond methods' conditioning point: a keypoint backend (default) or the true object centre",
+    )
+    parser.add_argument(
+        "--keypoint-backend", default="color", help="keypoint backend for the salient point (default color)"
+    )
     small = parser.add_argument_group("small runs (quick checks; defaults are the presets')")
-    small.add_argument("--steps", type=_positive, default=None, help="training steps of every policy (default: the preset's)")
-    small.add_argument("--train-batch-size", type=_positive, default=None, help="training batch size (default: the preset's)")
-    small.add_argument("--train-workers", type=int, default=None, help="DataLoader workers while training (default: the preset's)")
+    small.add_argument(
+        "--steps", type=_positive, default=None, help="training steps of every policy (default: the preset's)"
+    )
+    small.add_argument(
+        "--train-batch-size", type=_positive, default=None, help="training batch size (default: the preset's)"
+    )
+    small.add_argument(
+        "--train-workers", type=int, default=None, help="DataLoader workers while training (default: the preset's)"
+    )
     small.add_argument("--threads", type=int, default=0, help="torch CPU threads for training (0: torch's default)")
-    small.add_argument("--image-size", type=_positive, default=128,
-                       help="camera image side when collecting new data (default 128; evaluation uses the dataset's)")
+    small.add_argument(
+        "--image-size",
+        type=_positive,
+        default=128,
+        help="camera image side when collecting new data (default 128; evaluation uses the dataset's)",
+    )
     remote = parser.add_argument_group("remote evaluation through the services")
-    remote.add_argument("--remote", action="store_true",
-                        help="evaluate through the WBC and keypoint servers (e.g. from `homer up`) and a policy server per method")
+    remote.add_argument(
+        "--remote",
+        action="store_true",
+        help="evaluate through the WBC and keypoint servers (e.g. from `homer up`) and a policy server per method",
+    )
     remote.add_argument("--wbc", default="127.0.0.1:50051", help="WBC service address")
     remote.add_argument("--keypoints", default="127.0.0.1:50052", help="keypoint server address")
     remote.add_argument("--token", default=None, help="shared-secret token for the services (or HOMER_TOKEN)")
@@ -257,8 +335,17 @@ def ensure_data(args: argparse.Namespace) -> DataInfo:
                 f"(run `homer collect --task {TRAIN_TASK} --episodes {args.demos - have} --seed-start {next_seed} --out {path}` "
                 "or drop --no-collect)"
             )
-        argv = ["collect", "--task", TRAIN_TASK, "--episodes", str(args.demos - have), "--out", str(path),
-                "--seed-start", str(next_seed)]
+        argv = [
+            "collect",
+            "--task",
+            TRAIN_TASK,
+            "--episodes",
+            str(args.demos - have),
+            "--out",
+            str(path),
+            "--seed-start",
+            str(next_seed),
+        ]
         if dataset is not None:
             argv += ["--image-size", str(dataset.meta.image_size[0]), "--num-points", str(dataset.meta.num_points)]
         else:
@@ -269,7 +356,9 @@ def ensure_data(args: argparse.Namespace) -> DataInfo:
         code = collect_args.func(collect_args)
         dataset = _open_demos(path, args.demos)
         if code != 0 or dataset is None or len(dataset) < args.demos:
-            raise RuntimeError(f"collecting {args.demos - have} cube demonstrations into {path} failed (exit code {code})")
+            raise RuntimeError(
+                f"collecting {args.demos - have} cube demonstrations into {path} failed (exit code {code})"
+            )
     assert dataset is not None
     return DataInfo(path, len(dataset), int(dataset.meta.image_size[0]), [e.seed for e in list(dataset)[: args.demos]])
 
@@ -285,8 +374,18 @@ def _train_parser() -> argparse.ArgumentParser:
 
 def train_argv(run: str, args: argparse.Namespace, data: DataInfo) -> list[str]:
     """The ``homer train`` arguments of run folder ``run`` (what defines its weights)."""
-    argv = ["train", *RUNS[run], "--data", str(data.path), "--out", str(Path(args.runs) / run),
-            "--preset", args.preset, "--episodes", f"0-{args.demos - 1}"]
+    argv = [
+        "train",
+        *RUNS[run],
+        "--data",
+        str(data.path),
+        "--out",
+        str(Path(args.runs) / run),
+        "--preset",
+        args.preset,
+        "--episodes",
+        f"0-{args.demos - 1}",
+    ]
     if args.steps is not None:
         argv += ["--steps", str(args.steps)]
     if args.train_batch_size is not None:
@@ -318,7 +417,10 @@ def run_state(run_dir: Path, stamp: dict[str, Any], train_args: argparse.Namespa
         meta = read_config(run_dir)
         # Compared as configs, not as JSON: a field added to the code since (at its default,
         # which is the behaviour before it existed) does not make a finished run "other".
-        if meta.get("preset") != train_args.preset or _stored_config(type(model_cfg), meta["model_config"]) != model_cfg:
+        if (
+            meta.get("preset") != train_args.preset
+            or _stored_config(type(model_cfg), meta["model_config"]) != model_cfg
+        ):
             return "other", f"{run_dir}'s checkpoint has another preset or model configuration than the code's now"
         changed = _changed_training(meta["train_config"], train_cfg)
         if changed:
@@ -340,7 +442,11 @@ def _changed_training(saved_json: dict[str, Any], now: Any) -> list[str]:
     if saved is None:
         return ["a field the code no longer has"]
     execution = RESUMABLE_CHANGES - {"steps"}
-    return [f.name for f in fields(TrainConfig) if f.name not in execution and getattr(saved, f.name) != getattr(now, f.name)]
+    return [
+        f.name
+        for f in fields(TrainConfig)
+        if f.name not in execution and getattr(saved, f.name) != getattr(now, f.name)
+    ]
 
 
 def _stored_config(cls: type, values: dict[str, Any]) -> Any:
@@ -370,18 +476,20 @@ def runs_on_prompted_points(
 
 def ensure_prompted_points(args: argparse.Namespace, data: DataInfo) -> str:
     """Annotate ``--data`` with ``--keypoint-backend``'s points unless it already is; the backend."""
-    from clients.evaluate import local_keypoint_locator
-    from homer_policy.data.readers import PROMPTED_POINT_KEY
     import grpc
 
+    from clients.evaluate import local_keypoint_locator
     from homer.channel import token_or_env
+    from homer_policy.data.readers import PROMPTED_POINT_KEY
     from homer_policy.data.store import DatasetError, open_dataset
     from services.keypoints.annotate import ANNOTATION_GROUP, annotate_dataset, server_locator, summary
 
     backend = args.keypoint_backend
     episodes = list(open_dataset(data.path))
-    have = {ep.group_attrs(ANNOTATION_GROUP).get("backend") if ep.get(PROMPTED_POINT_KEY) is not None else None
-            for ep in episodes}
+    have = {
+        ep.group_attrs(ANNOTATION_GROUP).get("backend") if ep.get(PROMPTED_POINT_KEY) is not None else None
+        for ep in episodes
+    }
     if have == {backend}:
         return backend
     others = sorted(b for b in have if b not in (None, backend))
@@ -397,14 +505,20 @@ def ensure_prompted_points(args: argparse.Namespace, data: DataInfo) -> str:
         if args.remote:  # the cells' own keypoint server (MolMo's weights need not be here)
             from clients.keypoint_client import KeypointClient
 
-            client = KeypointClient(args.keypoints, token=token_or_env(args.token),
-                                    timeout_s=max(args.timeout_s, KeypointClient.default_timeout_s))
-            results = annotate_dataset(str(data.path), server_locator(client, backend), backend, server=args.keypoints,
-                                       overwrite=True)
+            client = KeypointClient(
+                args.keypoints,
+                token=token_or_env(args.token),
+                timeout_s=max(args.timeout_s, KeypointClient.default_timeout_s),
+            )
+            results = annotate_dataset(
+                str(data.path), server_locator(client, backend), backend, server=args.keypoints, overwrite=True
+            )
         else:
             results = annotate_dataset(str(data.path), local_keypoint_locator(backend), backend, overwrite=True)
     except (DatasetError, grpc.RpcError) as exc:
-        raise BenchmarkError(f"annotating --data {data.path} with the {backend!r} keypoint backend ({where}): {exc}") from None
+        raise BenchmarkError(
+            f"annotating --data {data.path} with the {backend!r} keypoint backend ({where}): {exc}"
+        ) from None
     finally:
         if client is not None:
             client.close()
@@ -424,7 +538,11 @@ def ensure_runs(args: argparse.Namespace, data: DataInfo, runs: Sequence[str]) -
         stamp = {"train_argv": argv[1:], "data": str(data.path.resolve()), "seeds": data.seeds}
         if run in prompted:
             stamp["prompted_points"] = backend
-        execution = ["--threads", str(args.threads), *(["--num-workers", str(args.train_workers)] if args.train_workers is not None else [])]
+        execution = [
+            "--threads",
+            str(args.threads),
+            *(["--num-workers", str(args.train_workers)] if args.train_workers is not None else []),
+        ]
         train_args = parser.parse_args(argv + execution)
         state, why = run_state(run_dir, stamp, train_args)
         if not args.reuse and state != "train":
@@ -469,7 +587,9 @@ def cell_name(method: str, variant: str) -> str:
     return f"{method}/{variant}"
 
 
-def cell_key(method: str, variant: str, args: argparse.Namespace, data: DataInfo, runs: dict[str, dict[str, Any]]) -> dict[str, Any]:
+def cell_key(
+    method: str, variant: str, args: argparse.Namespace, data: DataInfo, runs: dict[str, dict[str, Any]]
+) -> dict[str, Any]:
     """What a cell's episodes depend on; a cached cell is reused only when its key is equal."""
     import torch
 
@@ -505,13 +625,28 @@ def _policy_runs(method: Method, remote: bool) -> list[str]:
     return [r for r in (keypose, method.dense_run) if r is not None]
 
 
-def eval_namespace(method: Method, variant: Variant, args: argparse.Namespace, data: DataInfo,
-                   runs: dict[str, dict[str, Any]], policy_server: str | None) -> argparse.Namespace:
+def eval_namespace(
+    method: Method,
+    variant: Variant,
+    args: argparse.Namespace,
+    data: DataInfo,
+    runs: dict[str, dict[str, Any]],
+    policy_server: str | None,
+) -> argparse.Namespace:
     """``homer eval`` arguments of one cell, parsed by eval's own parser."""
     from clients.evaluate import add_eval_arguments
 
-    argv = ["--task", variant.task, "--episodes", str(args.episodes), "--image-size", str(data.image_size),
-            "--label", method.label, "--keep-going"]
+    argv = [
+        "--task",
+        variant.task,
+        "--episodes",
+        str(args.episodes),
+        "--image-size",
+        str(data.image_size),
+        "--label",
+        method.label,
+        "--keep-going",
+    ]
     if not args.remote:  # remote: the cell's policy server holds the checkpoints
         argv += ["--dense", runs[method.dense_run]["path"]]
     if variant.target is not None:
@@ -536,8 +671,19 @@ def eval_namespace(method: Method, variant: Variant, args: argparse.Namespace, d
         argv += ["--salient-point", "none"]
     if args.remote:
         assert policy_server is not None
-        argv += ["--remote", "--wbc", args.wbc, "--keypoints", args.keypoints, "--policy-server", policy_server,
-                 "--keypoint-server-backend", args.keypoint_backend, "--timeout-s", str(args.timeout_s)]
+        argv += [
+            "--remote",
+            "--wbc",
+            args.wbc,
+            "--keypoints",
+            args.keypoints,
+            "--policy-server",
+            policy_server,
+            "--keypoint-server-backend",
+            args.keypoint_backend,
+            "--timeout-s",
+            str(args.timeout_s),
+        ]
         if args.token:
             argv += ["--token", args.token]
     parser = argparse.ArgumentParser(prog="homer eval")
@@ -581,8 +727,13 @@ def write_json(path: Path, document: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-def run_cells(args: argparse.Namespace, data: DataInfo, runs: dict[str, dict[str, Any]], document: dict[str, Any],
-              results_path: Path) -> tuple[int, int]:
+def run_cells(
+    args: argparse.Namespace,
+    data: DataInfo,
+    runs: dict[str, dict[str, Any]],
+    document: dict[str, Any],
+    results_path: Path,
+) -> tuple[int, int]:
     """Evaluate every selected cell not cached with an equal key; returns (evaluated, reused)."""
     from tqdm import tqdm
 
@@ -625,7 +776,7 @@ def run_cells(args: argparse.Namespace, data: DataInfo, runs: dict[str, dict[str
                     "mean_step_ms": summary.mean_step_ms,
                     "errors": sum(1 for r in summary.results if r.error),
                     "software": summary.software,
-                    "finished_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                    "finished_at": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
                     "results": [asdict(r) for r in summary.results],
                 }
                 write_json(results_path, document)
@@ -660,14 +811,17 @@ def describe(args: argparse.Namespace, document: dict[str, Any]) -> str:
     settings = document["settings"]
     seed_start = settings["seed_start"]
     where = "through the services (`--remote`)" if args.remote else "in-process"
-    point = (f"the `{args.keypoint_backend}` keypoint backend" if args.salient_point == "keypoints"
-             else "the true object centre (oracle)")
+    point = (
+        f"the `{args.keypoint_backend}` keypoint backend"
+        if args.salient_point == "keypoints"
+        else "the true object centre (oracle)"
+    )
     return (
         f"{args.episodes} episode{'s' if args.episodes != 1 else ''} per cell on the held-out seeds {seed_start}..{seed_start + args.episodes - 1}"
         + (f", at most {args.max_steps} steps each" if args.max_steps else "")
         + f"; every policy trained with preset `{args.preset}` on {args.demos} scripted `cube` demonstrations "
         f"(green cube only) from `{args.data}`; evaluation {where}; the Cond methods' salient point from {point}, "
-        "prompted with the task's object (\"green cube\", \"red cube\")."
+        'prompted with the task\'s object ("green cube", "red cube").'
     )
 
 
@@ -687,15 +841,25 @@ def run(args: argparse.Namespace) -> int:
     document.update(
         benchmark="generalization",
         settings={
-            "data": str(data.path), "episodes_in_data": data.episodes, "demos": args.demos, "train_seeds": data.seeds,
+            "data": str(data.path),
+            "episodes_in_data": data.episodes,
+            "demos": args.demos,
+            "train_seeds": data.seeds,
             "preset": args.preset,
-            "episodes": args.episodes, "max_steps": args.max_steps,
+            "episodes": args.episodes,
+            "max_steps": args.max_steps,
             "seed_start": EVALUATION_SEED_START if args.seed_start is None else args.seed_start,
-            "salient_point": args.salient_point, "keypoint_backend": args.keypoint_backend, "remote": bool(args.remote),
-            "methods": args.methods, "variants": args.variants,
+            "salient_point": args.salient_point,
+            "keypoint_backend": args.keypoint_backend,
+            "remote": bool(args.remote),
+            "methods": args.methods,
+            "variants": args.variants,
         },
         runs=runs,
-        paper={"episodes": PAPER_EPISODES, "successes": {m.name: dict(zip(VARIANTS, m.paper)) for m in METHODS.values()}},
+        paper={
+            "episodes": PAPER_EPISODES,
+            "successes": {m.name: dict(zip(VARIANTS, m.paper)) for m in METHODS.values()},
+        },
         goal={"method": GOAL_METHOD, "successes_of_20": GOAL},
     )
     document.setdefault("cells", {})
@@ -708,8 +872,11 @@ def run(args: argparse.Namespace) -> int:
     (out / TABLE_FILE).write_text(text)
     bar_chart(table, out / CHART_FILE, f"{title} ({args.episodes} episodes per cell, preset {args.preset})")
     print(text)
-    print(f"homer benchmark generalization: {evaluated} cell(s) evaluated, {reused} reused; "
-          f"wrote {out / TABLE_FILE}, {results_path}, {out / CHART_FILE}", file=sys.stderr)
+    print(
+        f"homer benchmark generalization: {evaluated} cell(s) evaluated, {reused} reused; "
+        f"wrote {out / TABLE_FILE}, {results_path}, {out / CHART_FILE}",
+        file=sys.stderr,
+    )
     return 0
 
 

@@ -79,7 +79,8 @@ def markdown(table: Table, title: str, description: str) -> str:
     lines.append(
         f"| goal (of {table.episodes}) | "
         + " | ".join(
-            f"≥ {table.needed(v)}/{table.episodes}" + (f" (≥ {table.goal[v]}/{table.paper_episodes})" if table.episodes != table.paper_episodes else "")
+            f"≥ {table.needed(v)}/{table.episodes}"
+            + (f" (≥ {table.goal[v]}/{table.paper_episodes})" if table.episodes != table.paper_episodes else "")
             for v, _ in table.variants
         )
         + " |"
@@ -118,9 +119,17 @@ def bar_chart(table: Table, path: str | Path, title: str) -> Path:
         bars = ax.bar(xs, ys, width * 0.92, color=colours[i % len(colours)], label=label, zorder=2)
         for bar, y in zip(bars, ys):  # the count inside tall bars, above short ones (clear of the markers)
             inside = y >= 0.12 * table.episodes
-            ax.text(bar.get_x() + bar.get_width() / 2, y / 2 if inside else y + 0.01 * table.episodes, str(y),
-                    ha="center", va="center" if inside else "bottom", fontsize=9,
-                    color="white" if inside else "black", fontweight="bold" if inside else "normal", zorder=5)
+            ax.text(
+                bar.get_x() + bar.get_width() / 2,
+                y / 2 if inside else y + 0.01 * table.episodes,
+                str(y),
+                ha="center",
+                va="center" if inside else "bottom",
+                fontsize=9,
+                color="white" if inside else "black",
+                fontweight="bold" if inside else "normal",
+                zorder=5,
+            )
         paper = table.paper.get(method, {})
         px = [x for x, (v, _) in zip(xs, table.variants) if v in paper]
         py = [paper[v] * scale for v, _ in table.variants if v in paper]
@@ -142,7 +151,9 @@ def bar_chart(table: Table, path: str | Path, title: str) -> Path:
         Line2D([], [], marker="D", linestyle="none", markerfacecolor="none", markeredgecolor="black", label=paper_note),
         Line2D([], [], color="red", linestyle="--", label=f"goal ({_label(table, table.goal_method)})"),
     ]
-    ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=min(6, len(handles)), frameon=False)
+    ax.legend(
+        handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=min(6, len(handles)), frameon=False
+    )
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -44,16 +44,23 @@ def _image_size(text: str) -> tuple[int, int]:
 
 def register_bench(bench_subparsers: argparse._SubParsersAction) -> None:
     parser = bench_subparsers.add_parser(
-        "sim", help="control steps per second of the simulated env (physics + WBC + cameras + point cloud; prints JSON)",
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+        "sim",
+        help="control steps per second of the simulated env (physics + WBC + cameras + point cloud; prints JSON)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--steps", type=int, default=200, help="timed control steps (default 200)")
-    parser.add_argument("--image-size", type=_image_size, default=(128, 128), help="camera images, HxW or N (default 128x128)")
+    parser.add_argument(
+        "--image-size", type=_image_size, default=(128, 128), help="camera images, HxW or N (default 128x128)"
+    )
     parser.add_argument("--task", default="cube", help="task name from clients.sim.tasks (default cube)")
     parser.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
     parser.add_argument("--warmup", type=int, default=5, help="untimed control steps first (default 5)")
     parser.add_argument(
-        "--cores", type=int, default=1, help="pin the process to this many CPU cores (default 1; 0 leaves affinity alone)"
+        "--cores",
+        type=int,
+        default=1,
+        help="pin the process to this many CPU cores (default 1; 0 leaves affinity alone)",
     )
     parser.set_defaults(func=run)
 
@@ -137,7 +144,9 @@ def run(args: argparse.Namespace) -> int:
         "control_steps_per_s": round(steps_per_s, 2),
         "ms_per_step": round(1e3 * total_s / args.steps, 3),
         "share": {key: round(value, 4) for key, value in shares.items()},
-        "ms_per_step_by_part": {key.removesuffix("_s"): round(1e3 * value / args.steps, 3) for key, value in parts.items()},
+        "ms_per_step_by_part": {
+            key.removesuffix("_s"): round(1e3 * value / args.steps, 3) for key, value in parts.items()
+        },
         "wbc_iterations_mean": round(float(np.mean(iterations)), 2),
         "point_cloud_points_before_sampling_mean": round(float(np.mean(cloud_sizes)), 1),
         "reset_s": round(reset_s, 3),

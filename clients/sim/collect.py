@@ -57,7 +57,8 @@ def recorded_seeds(path: str, task: str, options: dict[str, Any]) -> set[int]:
     if not Path(path).exists():
         return set()
     return {
-        episode.seed for episode in open_dataset(path)
+        episode.seed
+        for episode in open_dataset(path)
         if episode.task == task and episode.attrs.get("task_options", {}) == options
     }
 
@@ -86,12 +87,17 @@ def collect(args: argparse.Namespace) -> int:
         )
         return 2
     try:
-        env = HomerEnv(args.task, EnvConfig(image_size=(args.image_size, args.image_size), num_points=args.num_points), **options)
+        env = HomerEnv(
+            args.task, EnvConfig(image_size=(args.image_size, args.image_size), num_points=args.num_points), **options
+        )
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     writer = DatasetWriter(
-        args.out, cameras=env.config.cameras, image_size=env.config.image_size, control_hz=env.config.control_hz,
+        args.out,
+        cameras=env.config.cameras,
+        image_size=env.config.image_size,
+        control_hz=env.config.control_hz,
         num_points=env.config.num_points,
         metadata={"source": "homer collect (scripted experts)", "mujoco_version": mujoco.__version__},
     )
@@ -118,7 +124,9 @@ def collect(args: argparse.Namespace) -> int:
                     if not episode.success:
                         raise _DiscardEpisode(episode.failure)
                     for k in episode.keyposes:
-                        recorder.add_keypose(k.start_step, k.end_step, k.target_pose_world, k.gripper, k.salient_point_world)
+                        recorder.add_keypose(
+                            k.start_step, k.end_step, k.target_pose_world, k.gripper, k.salient_point_world
+                        )
                     recorder.set_success(True)
             except _DiscardEpisode as exc:
                 failures.append({"seed": seed, "reason": str(exc)})
@@ -162,16 +170,30 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--task", required=True, choices=TASK_NAMES, help="which simulated task to demonstrate")
     parser.add_argument("--episodes", type=int, default=20, help="successful episodes to store (default 20)")
-    parser.add_argument("--out", required=True, help="dataset directory (created, or resumed if it is a dataset: seeds it holds are skipped)")
-    parser.add_argument("--seed-start", type=int, default=0, help="first scene seed; attempts use consecutive seeds (default 0)")
+    parser.add_argument(
+        "--out",
+        required=True,
+        help="dataset directory (created, or resumed if it is a dataset: seeds it holds are skipped)",
+    )
+    parser.add_argument(
+        "--seed-start", type=int, default=0, help="first scene seed; attempts use consecutive seeds (default 0)"
+    )
     parser.add_argument("--image-size", type=int, default=128, help="square camera image side in pixels (default 128)")
     parser.add_argument("--num-points", type=int, default=1024, help="points per fused point cloud (default 1024)")
-    parser.add_argument("--target", choices=("green", "red"), default=None, help="cube_specified: which cube to lift (default green)")
     parser.add_argument(
-        "--variant", action="append", default=[], metavar="KEY=VALUE",
+        "--target", choices=("green", "red"), default=None, help="cube_specified: which cube to lift (default green)"
+    )
+    parser.add_argument(
+        "--variant",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
         help="a task option passed to make_task (repeatable), e.g. target=red",
     )
     parser.add_argument(
-        "--max-attempts", type=int, default=None, help="give up after this many attempts (default 3 x episodes + 10)",
+        "--max-attempts",
+        type=int,
+        default=None,
+        help="give up after this many attempts (default 3 x episodes + 10)",
     )
     parser.set_defaults(func=collect)

@@ -29,8 +29,9 @@ from __future__ import annotations
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 # Offscreen rendering needs EGL on headless machines; MuJoCo reads this when it is first imported.
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -101,7 +102,9 @@ class EnvConfig:
         if self.render and self.point_cloud:
             missing = [cam for cam in POINT_CLOUD_CAMERAS if cam not in self.cameras]
             if missing or not self.depth:
-                raise ValueError(f"the point cloud needs depth from {POINT_CLOUD_CAMERAS}; set depth=True and render them")
+                raise ValueError(
+                    f"the point cloud needs depth from {POINT_CLOUD_CAMERAS}; set depth=True and render them"
+                )
         if self.num_points < 1 or self.fps_max_candidates < self.num_points:
             raise ValueError(
                 f"EnvConfig needs 1 <= num_points <= fps_max_candidates, got {self.num_points}, {self.fps_max_candidates}"
@@ -278,7 +281,11 @@ class HomerEnv:
         decoupled = "base_target" in keys
         allowed = _DECOUPLED_KEYS if decoupled else _WHOLE_BODY_KEYS
         if keys - allowed or not {"ee_target_world", "gripper"} <= keys:
-            form = "decoupled {base_target, ee_target_world, gripper}" if decoupled else "{ee_target_world, gripper[, wbc_mode]}"
+            form = (
+                "decoupled {base_target, ee_target_world, gripper}"
+                if decoupled
+                else "{ee_target_world, gripper[, wbc_mode]}"
+            )
             raise ValueError(f"action keys {sorted(keys)} do not match the {form} form")
         ee_target = _check_pose("ee_target_world", action["ee_target_world"])
         gripper = float(action["gripper"])
@@ -289,7 +296,9 @@ class HomerEnv:
         if decoupled:
             base_target = np.asarray(action["base_target"], dtype=np.float64)
             if base_target.shape != (3,) or not np.all(np.isfinite(base_target)):
-                raise ValueError(f"action['base_target'] must be 3 finite numbers (x, y, theta), got {action['base_target']!r}")
+                raise ValueError(
+                    f"action['base_target'] must be 3 finite numbers (x, y, theta), got {action['base_target']!r}"
+                )
         else:
             mode = action.get("wbc_mode", "whole_body")
             if mode not in MODES:
@@ -386,7 +395,9 @@ class HomerEnv:
     def object_poses(self) -> dict[str, np.ndarray]:
         """(7,) world pose of every body the task names in ``segment_names()``."""
         _, data = self._require_reset()
-        return {body: np.concatenate([data.body(body).xpos, data.body(body).xquat]) for body in self.task.segment_names()}
+        return {
+            body: np.concatenate([data.body(body).xpos, data.body(body).xquat]) for body in self.task.segment_names()
+        }
 
     def render_frame(self, camera: str, size: tuple[int, int] | None = None) -> np.ndarray:
         """(H, W, 3) uint8 colour image of ``camera`` at ``size`` (H, W; default the config's), e.g. for videos."""

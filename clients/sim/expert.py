@@ -47,10 +47,10 @@ from clients.sim.tasks import CubeLiftTask, HingedDoorTask, Task
 from clients.sim.tasks.cubes import LIFT_HEIGHT_M, PlacedObject
 from homer.geometry import (
     matrix_to_quat,
+    quat_angle_between,
     quat_from_axis_angle,
     quat_from_rotvec,
     quat_multiply,
-    quat_angle_between,
     quat_normalize,
     quat_to_matrix,
 )
@@ -243,7 +243,9 @@ def pad_clearance_m(center_xy: np.ndarray, yaw_rad: float, obstacles: list[tuple
 
 
 def choose_grasp_yaw(
-    candidates: list[float], reference_yaw_rad: float, clearance: Callable[[float], float],
+    candidates: list[float],
+    reference_yaw_rad: float,
+    clearance: Callable[[float], float],
     min_clearance_m: float = 0.008,
 ) -> float:
     """The candidate nearest ``reference_yaw_rad`` (the smallest wrist turn) among those whose pads
@@ -295,7 +297,10 @@ def cube_plan(env: StepEnv, task: CubeLiftTask, obs: dict[str, Any], rng: np.ran
 
     dense = DenseCommander(obs["ee_pose_world"], rng, noise_m=0.0012, noise_rad=0.004)
     descend_speed = rng.uniform(0.015, 0.03)
-    while np.linalg.norm(dense.pose[:3] - grasp_position) > 0.003 or quat_angle_between(dense.pose[3:], grasp_pose[3:]) > ALIGNED_RAD:
+    while (
+        np.linalg.norm(dense.pose[:3] - grasp_position) > 0.003
+        or quat_angle_between(dense.pose[3:], grasp_pose[3:]) > ALIGNED_RAD
+    ):
         obs = yield PlannedAction(dense.toward(grasp_pose, descend_speed), 0.0, DENSE)
     for _ in range(int(rng.integers(1, 3))):  # let the arm settle at the grasp point
         obs = yield PlannedAction(dense.toward(grasp_pose, descend_speed), 0.0, DENSE)
@@ -309,7 +314,9 @@ def cube_plan(env: StepEnv, task: CubeLiftTask, obs: dict[str, Any], rng: np.ran
     for _ in range(FINISH_HOLD_STEPS):
         obs = yield PlannedAction(dense.hold(), 1.0, DENSE)
     if not task.success(env.model, data):
-        raise ExpertFailure(f"lifted the gripper but the {task.prompt()} is at z = {data.body(task.target_body).xpos[2]:.3f} m")
+        raise ExpertFailure(
+            f"lifted the gripper but the {task.prompt()} is at z = {data.body(task.target_body).xpos[2]:.3f} m"
+        )
 
 
 # --------------------------------------------------------------------------- doors
@@ -421,7 +428,10 @@ def run_expert_episode(
         if current_goal is not None:
             episode.keyposes.append(
                 KeyposeAnnotation(
-                    keypose_start, end_step, current_goal.target_pose_world.copy(), current_goal.gripper,
+                    keypose_start,
+                    end_step,
+                    current_goal.target_pose_world.copy(),
+                    current_goal.gripper,
                     current_goal.salient_point_world.copy(),
                 )
             )
@@ -450,7 +460,9 @@ def run_expert_episode(
             if keep_observations:
                 episode.observations.append(obs)
             episode.actions.append(action)
-            obs, success_now, _, _ = env.step({"ee_target_world": action["ee_target_world"], "gripper": action["gripper"]})
+            obs, success_now, _, _ = env.step(
+                {"ee_target_world": action["ee_target_world"], "gripper": action["gripper"]}
+            )
             last_target, last_gripper = action["ee_target_world"], action["gripper"]
             success = bool(success_now)
             if not plan_done:
@@ -477,8 +489,24 @@ def run_expert_episode(
 
 
 __all__ = [
-    "DENSE", "KEYPOSE", "TERMINATE", "TERMINATE_STEPS", "DenseCommander", "ExpertEpisode", "ExpertFailure",
-    "KeyposeAnnotation", "KeyposeGoal", "PlannedAction", "StepEnv", "choose_grasp_yaw", "cube_plan", "door_plan",
-    "execute_keypose", "expert_plan", "grasp_yaw_candidates", "handle_grasp_quat", "pad_clearance_m",
+    "DENSE",
+    "KEYPOSE",
+    "TERMINATE",
+    "TERMINATE_STEPS",
+    "DenseCommander",
+    "ExpertEpisode",
+    "ExpertFailure",
+    "KeyposeAnnotation",
+    "KeyposeGoal",
+    "PlannedAction",
+    "StepEnv",
+    "choose_grasp_yaw",
+    "cube_plan",
+    "door_plan",
+    "execute_keypose",
+    "expert_plan",
+    "grasp_yaw_candidates",
+    "handle_grasp_quat",
+    "pad_clearance_m",
     "run_expert_episode",
 ]

@@ -58,8 +58,10 @@ def summarize(dataset: Dataset) -> dict[str, Any]:
             "max": int(max(keyposes)) if keyposes else 0,
         },
         # {task: [seed, ...]} of seeds recorded more than once (an episode counted twice in training)
-        "repeated_seeds": {task: sorted(seed for (t, seed), n in seeds.items() if t == task and n > 1)
-                           for task in sorted({t for (t, _), n in seeds.items() if n > 1})},
+        "repeated_seeds": {
+            task: sorted(seed for (t, seed), n in seeds.items() if t == task and n > 1)
+            for task in sorted({t for (t, _), n in seeds.items() if n > 1})
+        },
         "metadata": meta.metadata,
     }
 

@@ -44,7 +44,9 @@ class WorkspaceCrop:
             if not low < high:
                 raise ValueError(f"WorkspaceCrop.{name} needs low < high, got {(low, high)}")
         if not self.min_height_m < self.max_height_m:
-            raise ValueError(f"WorkspaceCrop needs min_height_m < max_height_m, got {self.min_height_m} >= {self.max_height_m}")
+            raise ValueError(
+                f"WorkspaceCrop needs min_height_m < max_height_m, got {self.min_height_m} >= {self.max_height_m}"
+            )
         if not self.max_depth_m > 0:
             raise ValueError(f"WorkspaceCrop.max_depth_m must be positive, got {self.max_depth_m}")
 
@@ -82,7 +84,9 @@ def fuse_frames(
         depth = frame.depth_m.astype(np.float64).ravel()
         ray_z_world = (rays_y[:, None] * rotation[2, 1] + (rays_x[None, :] * rotation[2, 0] + rotation[2, 2])).ravel()
         z_world = depth * ray_z_world + translation[2]
-        keep = (depth > 0) & (depth < crop.max_depth_m) & (z_world >= crop.min_height_m) & (z_world <= crop.max_height_m)
+        keep = (
+            (depth > 0) & (depth < crop.max_depth_m) & (z_world >= crop.min_height_m) & (z_world <= crop.max_height_m)
+        )
         pixels = np.flatnonzero(keep)
         rays = np.column_stack([rays_x[pixels % width], rays_y[pixels // width], np.ones(len(pixels))])
         points = (depth[pixels, None] * rays) @ rotation.T + translation

@@ -15,6 +15,7 @@ import numpy as np
 from clients.sim.video import compose_frame, default_font, open_video
 from homer_policy.data.store import MODES, Episode, open_dataset
 
+
 def render_frame(
     episode: Episode,
     step: int,
@@ -30,7 +31,9 @@ def render_frame(
     return compose_frame(views, caption, MODES[int(modes[step])], float(gripper_opening[step]), scale, font)
 
 
-def replay(path: str, episode_index: int, out: str, fps: float | None, cameras: tuple[str, ...] | None, scale: int) -> dict[str, object]:
+def replay(
+    path: str, episode_index: int, out: str, fps: float | None, cameras: tuple[str, ...] | None, scale: int
+) -> dict[str, object]:
     """Write episode ``episode_index`` of the dataset at ``path`` to ``out``; returns what was written."""
     from tqdm import tqdm
 
@@ -54,7 +57,13 @@ def replay(path: str, episode_index: int, out: str, fps: float | None, cameras: 
             frame = render_frame(episode, step, tuple(cameras), scale, font, modes, gripper_opening)
             frame_shape = frame.shape
             writer.append_data(frame)
-    return {"out": str(out), "episode": episode.name, "frames": episode.num_steps, "fps": fps, "size": [frame_shape[1], frame_shape[0]]}
+    return {
+        "out": str(out),
+        "episode": episode.name,
+        "frames": episode.num_steps,
+        "fps": fps,
+        "size": [frame_shape[1], frame_shape[0]],
+    }
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -64,16 +73,27 @@ def _run(args: argparse.Namespace) -> int:
     except (FileNotFoundError, ValueError, IndexError) as exc:  # DatasetError is a ValueError
         print(f"homer replay: {exc}", file=sys.stderr)
         return 2
-    print(f"wrote {result['out']}: episode {result['episode']}, {result['frames']} frames at {result['fps']:g} fps, {result['size'][0]}x{result['size'][1]}")
+    print(
+        f"wrote {result['out']}: episode {result['episode']}, {result['frames']} frames at {result['fps']:g} fps, {result['size'][0]}x{result['size'][1]}"
+    )
     return 0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("replay", help="render a recorded episode to an MP4", description=__doc__)
     parser.add_argument("dataset", help="path of the dataset (a HoMeR zarr store directory)")
-    parser.add_argument("--episode", type=int, default=0, help="episode index in the dataset's episode list (default 0; negative counts from the end)")
+    parser.add_argument(
+        "--episode",
+        type=int,
+        default=0,
+        help="episode index in the dataset's episode list (default 0; negative counts from the end)",
+    )
     parser.add_argument("--out", required=True, help="output MP4 path")
-    parser.add_argument("--fps", type=float, default=None, help="frames per second (default: the dataset's control rate)")
-    parser.add_argument("--cameras", default=None, help="comma-separated cameras to show, left to right (default: all of the dataset's)")
+    parser.add_argument(
+        "--fps", type=float, default=None, help="frames per second (default: the dataset's control rate)"
+    )
+    parser.add_argument(
+        "--cameras", default=None, help="comma-separated cameras to show, left to right (default: all of the dataset's)"
+    )
     parser.add_argument("--scale", type=int, default=2, help="integer upscaling of the camera images (default 2)")
     parser.set_defaults(func=_run)

@@ -8,8 +8,9 @@ closed, shown as text and a bar.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -78,4 +79,6 @@ def open_video(path: str | Path, fps: float) -> Any:
     import imageio.v2 as imageio
 
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    return imageio.get_writer(str(path), fps=fps, codec="libx264", macro_block_size=MACRO_BLOCK, ffmpeg_log_level="error")
+    return imageio.get_writer(
+        str(path), fps=fps, codec="libx264", macro_block_size=MACRO_BLOCK, ffmpeg_log_level="error"
+    )

@@ -183,7 +183,9 @@ class KeyposeSamples:
         self._clouds: list[dict[int, np.ndarray]] | None = None
         if preload:
             steps = _steps_per_episode(index, len(self._episodes))
-            self._clouds = [_read_steps(arrays.episode, "point_cloud", steps[e]) for e, arrays in enumerate(self._episodes)]
+            self._clouds = [
+                _read_steps(arrays.episode, "point_cloud", steps[e]) for e, arrays in enumerate(self._episodes)
+            ]
 
     def preload_bytes(self) -> int:
         """Bytes of the point clouds of every sample step (what ``preload=True`` holds)."""
@@ -233,7 +235,9 @@ class KeyposeSamples:
         """``array_stats`` over all samples of ``proprio``, ``salient_point``, ``target_position``, ``target_gripper``."""
         if not self._index:
             raise ValueError("no keypose samples: the chosen episodes have no keyposes")
-        rows: dict[str, list[np.ndarray]] = {k: [] for k in ("proprio", "salient_point", "target_position", "target_gripper")}
+        rows: dict[str, list[np.ndarray]] = {
+            k: [] for k in ("proprio", "salient_point", "target_position", "target_gripper")
+        }
         for e, step, k in self._index:
             labels = self._labels(e, k)
             rows["proprio"].append(self._episodes[e].proprio(step))
@@ -282,7 +286,9 @@ class DenseSamples:
         self.cameras = tuple(cameras)
         missing = [c for c in self.cameras if c not in self.dataset.meta.cameras]
         if not self.cameras or missing:
-            raise ValueError(f"cameras {missing or list(self.cameras)} are not in dataset cameras {self.dataset.meta.cameras}")
+            raise ValueError(
+                f"cameras {missing or list(self.cameras)} are not in dataset cameras {self.dataset.meta.cameras}"
+            )
         self.horizon = int(horizon)
         self._episodes = [_EpisodeArrays.load(self.dataset.episode(i)) for i in self.episode_indices]
         self._deltas: list[np.ndarray] = []  # per episode (T, 6): row s = target s relative to target s-1

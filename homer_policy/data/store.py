@@ -374,19 +374,29 @@ class EpisodeRecorder:
                 raise DatasetError(f"obs['depth'][{cam!r}] at {where} must be {(self._H, self._W)}, got {d.shape}")
             big[f"rgb/{cam}"] = image
             big[f"depth/{cam}"] = d
-            small[f"intrinsics/{cam}"] = _vector(_get(intr, cam, f"obs['intrinsics'] at {where}"), (3, 3), f"obs['intrinsics'][{cam!r}] at {where}")
-            small[f"world_from_camera/{cam}"] = _vector(
-                _get(wfc, cam, f"obs['world_from_camera'] at {where}"), (4, 4), f"obs['world_from_camera'][{cam!r}] at {where}"
+            small[f"intrinsics/{cam}"] = _vector(
+                _get(intr, cam, f"obs['intrinsics'] at {where}"), (3, 3), f"obs['intrinsics'][{cam!r}] at {where}"
             )
-        big["point_cloud"] = _vector(_get(obs, "point_cloud", f"obs at {where}"), (self._N, 6), f"obs['point_cloud'] at {where}", np.float32)
+            small[f"world_from_camera/{cam}"] = _vector(
+                _get(wfc, cam, f"obs['world_from_camera'] at {where}"),
+                (4, 4),
+                f"obs['world_from_camera'][{cam!r}] at {where}",
+            )
+        big["point_cloud"] = _vector(
+            _get(obs, "point_cloud", f"obs at {where}"), (self._N, 6), f"obs['point_cloud'] at {where}", np.float32
+        )
         for key, shape in (("ee_pose_world", (7,)), ("ee_pose_base", (7,)), ("base_pose", (3,)), ("q", (10,))):
             small[key] = _vector(_get(obs, key, f"obs at {where}"), shape, f"obs[{key!r}] at {where}")
-        small["gripper_opening"] = np.float64(_scalar(_get(obs, "gripper_opening", f"obs at {where}"), f"obs['gripper_opening'] at {where}"))
+        small["gripper_opening"] = np.float64(
+            _scalar(_get(obs, "gripper_opening", f"obs at {where}"), f"obs['gripper_opening'] at {where}")
+        )
 
         small["action/ee_target_world"] = _vector(
             _get(action, "ee_target_world", f"action at {where}"), (7,), f"action['ee_target_world'] at {where}"
         )
-        small["action/gripper"] = np.float64(_scalar(_get(action, "gripper", f"action at {where}"), f"action['gripper'] at {where}", 0.0, 1.0))
+        small["action/gripper"] = np.float64(
+            _scalar(_get(action, "gripper", f"action at {where}"), f"action['gripper'] at {where}", 0.0, 1.0)
+        )
         mode = _get(action, "mode", f"action at {where}")
         if mode not in MODES:
             raise DatasetError(f"action['mode'] at {where} must be one of {MODES}, got {mode!r}")
@@ -420,7 +430,13 @@ class EpisodeRecorder:
         if np.linalg.norm(pose[3:]) < 1e-9:
             raise DatasetError("keypose target_pose_world has a zero quaternion")
         self._keyposes.append(
-            (start, end, pose, _scalar(gripper, "keypose gripper", 0.0, 1.0), _vector(salient_point_world, (3,), "keypose salient_point_world"))
+            (
+                start,
+                end,
+                pose,
+                _scalar(gripper, "keypose gripper", 0.0, 1.0),
+                _vector(salient_point_world, (3,), "keypose salient_point_world"),
+            )
         )
 
     def set_success(self, success: bool) -> None:
@@ -433,7 +449,9 @@ class EpisodeRecorder:
             block = np.stack(frames)
             arr = self._arrays.get(key)
             if arr is None:
-                arr = self._group.create_array(key, shape=(0, *block.shape[1:]), chunks=(1, *block.shape[1:]), dtype=block.dtype)
+                arr = self._group.create_array(
+                    key, shape=(0, *block.shape[1:]), chunks=(1, *block.shape[1:]), dtype=block.dtype
+                )
                 self._arrays[key] = arr
             arr.append(block, axis=0)
             frames.clear()
@@ -463,7 +481,9 @@ class EpisodeRecorder:
         for name in _KEYPOSE_FIELDS:
             data = table[name]
             if K == 0:  # zarr needs a non-empty chunk shape
-                self._group.create_array(f"keyposes/{name}", shape=data.shape, chunks=(1, *data.shape[1:]), dtype=data.dtype)
+                self._group.create_array(
+                    f"keyposes/{name}", shape=data.shape, chunks=(1, *data.shape[1:]), dtype=data.dtype
+                )
             else:
                 self._group.create_array(f"keyposes/{name}", data=data)
         self._group.attrs.update({**self._attrs, "num_steps": T, "num_keyposes": K})
@@ -593,7 +613,11 @@ class DatasetWriter:
     ) -> None:
         self.path = Path(path)
         cameras = tuple(cameras)
-        if not cameras or len(set(cameras)) != len(cameras) or not all(isinstance(c, str) and re.fullmatch(r"[A-Za-z0-9_]+", c) for c in cameras):
+        if (
+            not cameras
+            or len(set(cameras)) != len(cameras)
+            or not all(isinstance(c, str) and re.fullmatch(r"[A-Za-z0-9_]+", c) for c in cameras)
+        ):
             raise DatasetError(f"cameras must be distinct non-empty names of [A-Za-z0-9_], got {cameras}")
         H, W = (int(v) for v in image_size)
         if H <= 0 or W <= 0:
@@ -635,7 +659,9 @@ class DatasetWriter:
         for name in ("cameras", "image_size", "control_hz", "num_points"):
             have, want = getattr(existing, name), getattr(requested, name)
             if have != want:
-                raise DatasetError(f"dataset at {self.path} has {name}={have}, refusing to append episodes with {name}={want}")
+                raise DatasetError(
+                    f"dataset at {self.path} has {name}={have}, refusing to append episodes with {name}={want}"
+                )
         conflicts = {k for k, v in requested.metadata.items() if k in existing.metadata and existing.metadata[k] != v}
         if conflicts:
             raise DatasetError(f"dataset at {self.path} already has different metadata for {sorted(conflicts)}")

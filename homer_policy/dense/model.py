@@ -20,10 +20,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from homer_policy.config import DenseConfig
-from homer_policy.hue import hue_rotation_matrices
 from homer_policy.dense.resnet import ResNet18Encoder
 from homer_policy.dense.scheduler import DiffusionSchedule
 from homer_policy.dense.unet import ConditionalUnet1D
+from homer_policy.hue import hue_rotation_matrices
 
 NUM_MODES = 3
 
@@ -138,4 +138,3 @@ class DenseDiffusionModel(nn.Module):
         )
         actions = actions.reshape(cond.shape[0], samples, cfg.horizon, cfg.action_dim).mean(dim=1)
         return actions, self.mode_head(cond).reshape(-1, cfg.horizon, NUM_MODES)
-

@@ -66,7 +66,11 @@ class DensePolicy:
 
     def set_inference(self, execute_steps: int | None = None, inference_samples: int | None = None) -> None:
         """Override the checkpoint's inference settings (training never reads them); None keeps one."""
-        changes = {k: v for k, v in (("execute_steps", execute_steps), ("inference_samples", inference_samples)) if v is not None}
+        changes = {
+            k: v
+            for k, v in (("execute_steps", execute_steps), ("inference_samples", inference_samples))
+            if v is not None
+        }
         self.config = replace(self.config, **changes)  # validated like any DenseConfig
         self.model.config = self.config
 
@@ -80,7 +84,9 @@ class DensePolicy:
         state = load_tensors(Path(directory) / MODEL_FILE)
         missing, unexpected = model.load_state_dict(state, strict=False)
         if missing or unexpected:
-            raise CheckpointError(f"{directory}: weights do not match the config (missing {missing}, unexpected {unexpected})")
+            raise CheckpointError(
+                f"{directory}: weights do not match the config (missing {missing}, unexpected {unexpected})"
+            )
         norm = meta["normalization"]
         return cls(
             model,
@@ -91,7 +97,9 @@ class DensePolicy:
             seed=seed,
         )
 
-    def _check_inputs(self, images: NDArray[np.uint8], proprio: NDArray[np.floating]) -> tuple[NDArray[np.uint8], NDArray[np.float32]]:
+    def _check_inputs(
+        self, images: NDArray[np.uint8], proprio: NDArray[np.floating]
+    ) -> tuple[NDArray[np.uint8], NDArray[np.float32]]:
         images = np.asarray(images)
         cams = len(self.config.cameras)
         if images.dtype != np.uint8 or images.ndim != 4 or images.shape[0] != cams or images.shape[-1] != 3:
@@ -101,7 +109,9 @@ class DensePolicy:
             )
         proprio_np = np.asarray(proprio, dtype=np.float32)
         if proprio_np.shape != (8,) or not np.all(np.isfinite(proprio_np)):
-            raise ValueError(f"proprio must be 8 finite values (ee position, quaternion wxyz, gripper), got {proprio_np.shape}")
+            raise ValueError(
+                f"proprio must be 8 finite values (ee position, quaternion wxyz, gripper), got {proprio_np.shape}"
+            )
         return images, proprio_np
 
     @torch.inference_mode()
@@ -151,10 +161,16 @@ class DensePolicy:
         proprio_t = torch.from_numpy(np.stack([self.proprio.normalize(p) for _, p in checked])).to(self.device)
         cond = self.model.condition(image_t, proprio_t, train=False)
         samples = cfg.inference_samples
-        noise = torch.cat([
-            torch.randn((samples, cfg.horizon, cfg.action_dim), generator=self.generator if g is None else g, device=self.device)
-            for g in generators
-        ])
+        noise = torch.cat(
+            [
+                torch.randn(
+                    (samples, cfg.horizon, cfg.action_dim),
+                    generator=self.generator if g is None else g,
+                    device=self.device,
+                )
+                for g in generators
+            ]
+        )
         actions_n = self._denoise(noise, cond.repeat_interleave(samples, dim=0))
         actions_n = actions_n.reshape(len(images), samples, cfg.horizon, cfg.action_dim).mean(dim=1)
         mode_logits = self.model.mode_head(cond).reshape(-1, cfg.horizon, NUM_MODES)

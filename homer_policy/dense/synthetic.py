@@ -11,7 +11,9 @@ from typing import Any
 import numpy as np
 
 
-def dense_sample(rng: np.random.Generator, num_cameras: int = 3, image_hw: tuple[int, int] = (128, 128), horizon: int = 16) -> dict[str, Any]:
+def dense_sample(
+    rng: np.random.Generator, num_cameras: int = 3, image_hw: tuple[int, int] = (128, 128), horizon: int = 16
+) -> dict[str, Any]:
     height, width = image_hw
     angle = rng.uniform(-np.pi, np.pi)
     images = np.full((num_cameras, height, width, 3), 90, dtype=np.uint8)
@@ -27,6 +29,8 @@ def dense_sample(rng: np.random.Generator, num_cameras: int = 3, image_hw: tuple
     return {"images": images, "proprio": proprio, "actions": actions, "modes": modes}
 
 
-def dense_samples(count: int, seed: int = 0, num_cameras: int = 3, image_hw: tuple[int, int] = (128, 128), horizon: int = 16) -> list[dict[str, Any]]:
+def dense_samples(
+    count: int, seed: int = 0, num_cameras: int = 3, image_hw: tuple[int, int] = (128, 128), horizon: int = 16
+) -> list[dict[str, Any]]:
     rng = np.random.default_rng(seed)
     return [dense_sample(rng, num_cameras, image_hw, horizon) for _ in range(count)]

@@ -46,7 +46,11 @@ def check_sample(sample: Mapping[str, Any], config: DenseConfig) -> None:
         raise ValueError(
             f"dense sample 'images' must be uint8 ({len(config.cameras)}, H, W, 3), got {images.dtype} {images.shape}"
         )
-    expected = {"proprio": (config.proprio_dim,), "actions": (config.horizon, config.action_dim), "modes": (config.horizon,)}
+    expected = {
+        "proprio": (config.proprio_dim,),
+        "actions": (config.horizon, config.action_dim),
+        "modes": (config.horizon,),
+    }
     for key, shape in expected.items():
         if np.shape(sample[key]) != shape:
             raise ValueError(f"dense sample {key!r} must have shape {shape}, got {np.shape(sample[key])}")
@@ -61,8 +65,12 @@ def fit_normalizers(
     stats = getattr(dataset, "stats", None)
     if callable(stats):
         values = stats()
-        actions = RangeNormalizer(low=tuple(map(float, values["actions"]["min"])), high=tuple(map(float, values["actions"]["max"])))
-        proprio = RangeNormalizer(low=tuple(map(float, values["proprio"]["min"])), high=tuple(map(float, values["proprio"]["max"])))
+        actions = RangeNormalizer(
+            low=tuple(map(float, values["actions"]["min"])), high=tuple(map(float, values["actions"]["max"]))
+        )
+        proprio = RangeNormalizer(
+            low=tuple(map(float, values["proprio"]["min"])), high=tuple(map(float, values["proprio"]["max"]))
+        )
     else:
         indices = np.unique(np.linspace(0, len(dataset) - 1, num=min(max_samples, len(dataset))).astype(int))
         samples = [dataset[int(i)] for i in indices]

@@ -68,7 +68,9 @@ def keypose_loss(output: KeyposeOutput, batch: KeyposeBatch, radius_n: float) ->
 
     offset_target = batch.target_position[:, None, :] - batch.xyz
     offset_error = F.smooth_l1_loss(output.offsets, offset_target, reduction="none", beta=0.05).mean(dim=-1)
-    offset_weights = target if batch.offset_point is None else soft_saliency_target(batch.xyz, batch.offset_point, radius_n)
+    offset_weights = (
+        target if batch.offset_point is None else soft_saliency_target(batch.xyz, batch.offset_point, radius_n)
+    )
     offset = (offset_weights * offset_error).sum(dim=1).mean()
 
     quaternion_hat = F.normalize(output.quaternion, dim=-1)

@@ -97,9 +97,7 @@ class KeyposeTransformer(nn.Module):
     def forward(self, points: torch.Tensor, proprio: torch.Tensor) -> KeyposeOutput:
         """``points`` (B, N, point_channels) normalised features, ``proprio`` (B, 8) normalised."""
         if points.ndim != 3 or points.shape[-1] != self.config.point_channels:
-            raise ValueError(
-                f"points must be (B, N, {self.config.point_channels}), got {tuple(points.shape)}"
-            )
+            raise ValueError(f"points must be (B, N, {self.config.point_channels}), got {tuple(points.shape)}")
         if proprio.shape != (points.shape[0], PROPRIO_DIM):
             raise ValueError(f"proprio must be (B, {PROPRIO_DIM}), got {tuple(proprio.shape)}")
         batch = points.shape[0]

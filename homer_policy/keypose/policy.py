@@ -79,7 +79,9 @@ class KeyposePolicy:
         state = load_tensors(Path(directory) / MODEL_FILE)
         missing, unexpected = model.load_state_dict(state, strict=False)
         if missing or unexpected:
-            raise CheckpointError(f"{directory}: weights do not match the config (missing {missing}, unexpected {unexpected})")
+            raise CheckpointError(
+                f"{directory}: weights do not match the config (missing {missing}, unexpected {unexpected})"
+            )
         normalizer = PointNormalizer.from_json(meta["normalization"]["points"])
         return cls(model, normalizer, preset=str(meta.get("preset", "")), device=device)
 
@@ -112,14 +114,20 @@ class KeyposePolicy:
         reduce to the same number of points (:meth:`points_used`), so that they stack.
         """
         if not (len(point_clouds) == len(proprios) and len(point_clouds) >= 1):
-            raise ValueError(f"predict_batch needs B >= 1 clouds and as many proprios, got {len(point_clouds)} and {len(proprios)}")
+            raise ValueError(
+                f"predict_batch needs B >= 1 clouds and as many proprios, got {len(point_clouds)} and {len(proprios)}"
+            )
         salients = list(salient_points) if salient_points is not None else [None] * len(point_clouds)
         if len(salients) != len(point_clouds):
-            raise ValueError(f"salient_points: expected {len(point_clouds)} entries (None for none), got {len(salients)}")
+            raise ValueError(
+                f"salient_points: expected {len(point_clouds)} entries (None for none), got {len(salients)}"
+            )
         prepared = [self._prepare(c, p, s) for c, p, s in zip(point_clouds, proprios, salients)]
         sizes = sorted({points.shape[0] for points, *_ in prepared})
         if len(sizes) > 1:
-            raise ValueError(f"predict_batch: the clouds reduce to different numbers of points {sizes}; batch equal sizes")
+            raise ValueError(
+                f"predict_batch: the clouds reduce to different numbers of points {sizes}; batch equal sizes"
+            )
         points = torch.from_numpy(np.stack([points for points, *_ in prepared])).to(self.device)
         proprio_t = torch.from_numpy(np.stack([proprio for _, proprio, *_ in prepared])).to(self.device)
         given = [i for i, (_, _, salient, *_) in enumerate(prepared) if self.config.conditioned and salient is not None]
@@ -129,7 +137,9 @@ class KeyposePolicy:
         if self.config.conditioned:
             cond = torch.zeros(points.shape[:2], device=self.device)
             if given:
-                cond[rows] = conditioning_map(points[rows, :, :3], salient_n, self.config.cond_sigma_m / self.normalizer.scale_m)
+                cond[rows] = conditioning_map(
+                    points[rows, :, :3], salient_n, self.config.cond_sigma_m / self.normalizer.scale_m
+                )
             points = torch.cat([points, cond[..., None]], dim=-1)
         output = self.model(points, proprio_t)
         saliency = torch.softmax(output.saliency_logits.float(), dim=1)
@@ -161,7 +171,10 @@ class KeyposePolicy:
         return predictions
 
     def _prepare(
-        self, point_cloud: NDArray[np.floating], proprio: NDArray[np.floating], salient_point: NDArray[np.floating] | None
+        self,
+        point_cloud: NDArray[np.floating],
+        proprio: NDArray[np.floating],
+        salient_point: NDArray[np.floating] | None,
     ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32] | None, NDArray[np.int64], int]:
         """One request checked and normalised: (points used (n, 6), proprio (8,), salient point
         (3,) or None, the subset's indices into the input cloud, the input's point count)."""
@@ -172,7 +185,9 @@ class KeyposePolicy:
             raise ValueError("point_cloud has non-finite values")
         proprio_np = np.asarray(proprio, dtype=np.float32)
         if proprio_np.shape != (8,):
-            raise ValueError(f"proprio must be (8,) = ee position (3), quaternion wxyz (4), gripper (1); got {proprio_np.shape}")
+            raise ValueError(
+                f"proprio must be (8,) = ee position (3), quaternion wxyz (4), gripper (1); got {proprio_np.shape}"
+            )
         if not np.all(np.isfinite(proprio_np)):
             raise ValueError(f"proprio must be finite in float32, got {proprio_np.tolist()}")
         if salient_point is not None and np.shape(salient_point) != (3,):

@@ -22,7 +22,11 @@ def keypose_sample(rng: np.random.Generator, num_points: int = 1024) -> dict[str
     yaw = rng.uniform(-np.pi / 2, np.pi / 2)
     num_cube = num_points // 4
     table = np.column_stack(
-        [rng.uniform(0.1, 0.9, num_points - num_cube), rng.uniform(-0.4, 0.4, num_points - num_cube), np.full(num_points - num_cube, TABLE_Z_M)]
+        [
+            rng.uniform(0.1, 0.9, num_points - num_cube),
+            rng.uniform(-0.4, 0.4, num_points - num_cube),
+            np.full(num_points - num_cube, TABLE_Z_M),
+        ]
     )
     local = rng.uniform(-0.5, 0.5, size=(num_cube, 3)) * CUBE_SIDE_M
     face = rng.integers(0, 3, num_cube)

@@ -63,7 +63,9 @@ def check_sample(sample: Mapping[str, Any]) -> None:
         raise ValueError(f"keypose sample 'point_cloud' must be (N, 6), got {cloud_shape}")
 
 
-def fit_point_normalizer(dataset: Sequence[Mapping[str, Any]], max_samples: int = 256, seed: int = 0) -> PointNormalizer:
+def fit_point_normalizer(
+    dataset: Sequence[Mapping[str, Any]], max_samples: int = 256, seed: int = 0
+) -> PointNormalizer:
     """Fit on up to ``max_samples`` evenly spaced samples: their clouds (256 random points each),
     salient points, targets and end-effector positions."""
     if len(dataset) == 0:

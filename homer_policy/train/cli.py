@@ -32,6 +32,7 @@ from homer_policy.config import (
     train_preset,
 )
 
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("train", help="train the keypose or the dense policy on a dataset")
     policies = parser.add_subparsers(dest="policy", metavar="POLICY")
@@ -82,16 +83,21 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     parser.add_argument("--num-workers", type=int, help="DataLoader worker processes (default: the preset's)")
     parser.add_argument(
-        "--preload", action=argparse.BooleanOptionalAction, default=None,
+        "--preload",
+        action=argparse.BooleanOptionalAction,
+        default=None,
         help="read all samples' images / point clouds into memory first (default: the preset's)",
     )
     parser.add_argument("--checkpoint-every", type=int, help="steps between checkpoints (default: the preset's)")
     parser.add_argument(
-        "--mixed-precision", choices=("no", "fp16", "bf16"),
+        "--mixed-precision",
+        choices=("no", "fp16", "bf16"),
         help="Accelerate mixed precision (default: the preset's; the cpu dense preset uses bf16 where the CPU has it natively)",
     )
     parser.add_argument(
-        "--channels-last", action=argparse.BooleanOptionalAction, default=None,
+        "--channels-last",
+        action=argparse.BooleanOptionalAction,
+        default=None,
         help="convolutions in channels-last memory layout (default: the preset's)",
     )
     parser.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
@@ -171,7 +177,8 @@ def run(args: argparse.Namespace) -> int:
         model_cfg = config_from_json(type(model_cfg), meta["model_config"])
         saved = config_from_json(TrainConfig, meta["train_config"])
         keep: dict[str, Any] = {
-            "num_workers": train_cfg.num_workers, "num_threads": train_cfg.num_threads,
+            "num_workers": train_cfg.num_workers,
+            "num_threads": train_cfg.num_threads,
             "preload_data": train_cfg.preload_data,
         }
         if args.steps is not None:
@@ -185,7 +192,9 @@ def run(args: argparse.Namespace) -> int:
         from homer_policy.keypose.task import KeyposeTask
 
         dataset: Any = KeyposeSamples(
-            data_path, episodes=episodes, temporal_augmentation=model_cfg.temporal_augmentation,
+            data_path,
+            episodes=episodes,
+            temporal_augmentation=model_cfg.temporal_augmentation,
             preload=train_cfg.preload_data,
         )
         if model_cfg.conditioned and model_cfg.cond_point_prompted:
@@ -205,12 +214,18 @@ def run(args: argparse.Namespace) -> int:
         from homer_policy.dense.task import DenseTask
 
         dataset = DenseSamples(
-            data_path, episodes=episodes, cameras=model_cfg.cameras, horizon=model_cfg.horizon,
-            all_steps=model_cfg.train_on_all_steps, preload=train_cfg.preload_data,
+            data_path,
+            episodes=episodes,
+            cameras=model_cfg.cameras,
+            horizon=model_cfg.horizon,
+            all_steps=model_cfg.train_on_all_steps,
+            preload=train_cfg.preload_data,
         )
         task = DenseTask.from_dataset(model_cfg, dataset)
     held = f", {dataset.preload_bytes() / 2**20:.0f} MiB preloaded" if train_cfg.preload_data else ""
-    print(f"homer train {args.policy}: {len(dataset)} samples from {data_path}{held}, preset {preset}, {train_cfg.steps} steps")
+    print(
+        f"homer train {args.policy}: {len(dataset)} samples from {data_path}{held}, preset {preset}, {train_cfg.steps} steps"
+    )
     result = train(
         task,
         dataset,

@@ -23,7 +23,9 @@ def ema_decay(num_updates: int, power: float = 0.75, inv_gamma: float = 1.0, max
 class EMA:
     """Shadow copy (float32, on the model's device) of a model's state dict."""
 
-    def __init__(self, model: nn.Module, power: float = 0.75, inv_gamma: float = 1.0, max_decay: float = 0.9999) -> None:
+    def __init__(
+        self, model: nn.Module, power: float = 0.75, inv_gamma: float = 1.0, max_decay: float = 0.9999
+    ) -> None:
         self.power = power
         self.inv_gamma = inv_gamma
         self.max_decay = max_decay

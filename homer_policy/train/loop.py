@@ -61,8 +61,9 @@ from homer_policy.train.schedule import cosine_with_warmup
 CHECKPOINTS_DIR = "checkpoints"
 METRICS_FILE = "metrics.jsonl"
 # Train-config fields that may differ when resuming (they change no tensor of the run so far).
-RESUMABLE_CHANGES = frozenset({"steps", "log_every", "checkpoint_every", "keep_checkpoints", "num_workers", "num_threads",
-                               "preload_data"})
+RESUMABLE_CHANGES = frozenset(
+    {"steps", "log_every", "checkpoint_every", "keep_checkpoints", "num_workers", "num_threads", "preload_data"}
+)
 
 
 class Batch(Protocol):
@@ -116,7 +117,9 @@ class _StepBatches(torch.utils.data.Dataset):
     """Item ``s`` is process ``rank``'s collated batch of step ``s`` (so DataLoader workers
     can prefetch it)."""
 
-    def __init__(self, task: PolicyTask, dataset: Sequence[Mapping[str, Any]], cfg: TrainConfig, rank: int, world: int) -> None:
+    def __init__(
+        self, task: PolicyTask, dataset: Sequence[Mapping[str, Any]], cfg: TrainConfig, rank: int, world: int
+    ) -> None:
         self.task, self.dataset, self.cfg, self.rank, self.world = task, dataset, cfg, rank, world
         self.local = cfg.batch_size // world
 
@@ -204,8 +207,16 @@ def train(
     if cfg.num_threads > 0:
         torch.set_num_threads(cfg.num_threads)
     try:
-        return _train(task, dataset, cfg, Path(out_dir), preset=preset, dataset_path=dataset_path, resume=resume,
-                      progress=progress)
+        return _train(
+            task,
+            dataset,
+            cfg,
+            Path(out_dir),
+            preset=preset,
+            dataset_path=dataset_path,
+            resume=resume,
+            progress=progress,
+        )
     finally:
         torch.set_num_threads(threads_before)
 
@@ -255,7 +266,9 @@ def _train(
     start_step = 0
     checkpoint = latest_checkpoint(out_dir)
     if checkpoint is not None and not resume:
-        raise CheckpointError(f"{out_dir} already holds checkpoints ({checkpoint.name}); pass --resume or another --out")
+        raise CheckpointError(
+            f"{out_dir} already holds checkpoints ({checkpoint.name}); pass --resume or another --out"
+        )
     if resume and checkpoint is not None:
         meta = read_config(checkpoint)
         _check_resume(meta, task, cfg)
@@ -289,7 +302,9 @@ def _train(
         accelerator.wait_for_everyone()
         if main:
             raw = accelerator.unwrap_model(model).state_dict()
-            opt_tensors, opt_meta = _optimizer_to_tensors(optimizer.optimizer if hasattr(optimizer, "optimizer") else optimizer)
+            opt_tensors, opt_meta = _optimizer_to_tensors(
+                optimizer.optimizer if hasattr(optimizer, "optimizer") else optimizer
+            )
             meta = {
                 "policy": task.kind,
                 "preset": preset,
@@ -308,16 +323,20 @@ def _train(
             step_dir = out_dir / CHECKPOINTS_DIR / f"step_{step:07d}"
             save_checkpoint(step_dir, ema.state_dict(), meta, training_state)
             save_checkpoint(out_dir, ema.state_dict(), meta)
-            old = sorted(
-                (p for p in (out_dir / CHECKPOINTS_DIR).glob("step_*") if p != step_dir), key=lambda p: p.name
-            )
+            old = sorted((p for p in (out_dir / CHECKPOINTS_DIR).glob("step_*") if p != step_dir), key=lambda p: p.name)
             for stale in old[: max(0, len(old) - (cfg.keep_checkpoints - 1))]:
                 shutil.rmtree(stale, ignore_errors=True)
         accelerator.wait_for_everyone()
 
     result = TrainResult(out_dir=out_dir, start_step=start_step, step=start_step)
     window: list[dict[str, float]] = []
-    bar = tqdm(total=cfg.steps, initial=start_step, desc=f"train {task.kind}", disable=not (progress and main), dynamic_ncols=True)
+    bar = tqdm(
+        total=cfg.steps,
+        initial=start_step,
+        desc=f"train {task.kind}",
+        disable=not (progress and main),
+        dynamic_ncols=True,
+    )
     t0 = time.perf_counter()
     window_t0 = t0
     step = start_step

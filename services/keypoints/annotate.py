@@ -72,8 +72,7 @@ def recorded_observation(episode: Episode, step: int, cameras: Sequence[str]) ->
     missing = [cam for cam in cameras for key in ("rgb", "depth") if episode.get(f"{key}/{cam}") is None]
     if missing:
         raise DatasetError(
-            f"episode {episode.name} has no rgb/depth for camera(s) {sorted(set(missing))}; "
-            f"it has {episode.keys()}"
+            f"episode {episode.name} has no rgb/depth for camera(s) {sorted(set(missing))}; it has {episode.keys()}"
         )
     return {
         "rgb": {cam: np.asarray(episode[f"rgb/{cam}"][step]) for cam in cameras},
@@ -255,8 +254,14 @@ def run(args: argparse.Namespace) -> int:
 
             locate = local_keypoint_locator(args.backend)
         results = annotate_dataset(
-            args.data, locate, args.backend, args.prompt, server=args.server or "",
-            max_distance_m=args.max_distance_m, overwrite=args.overwrite, progress=not args.no_progress,
+            args.data,
+            locate,
+            args.backend,
+            args.prompt,
+            server=args.server or "",
+            max_distance_m=args.max_distance_m,
+            overwrite=args.overwrite,
+            progress=not args.no_progress,
         )
     except (FileNotFoundError, DatasetError, ValueError, grpc.RpcError) as exc:
         print(f"homer keypoints annotate: {exc}", file=sys.stderr)

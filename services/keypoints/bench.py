@@ -95,11 +95,18 @@ def _scene(height: int, width: int) -> tuple[dict[str, Any], str]:
     except Exception as exc:  # noqa: BLE001 -- no GL here: a synthetic scene measures the same code
         rows, columns = np.mgrid[0:height, 0:width]
         rgb = np.full((height, width, 3), (150, 150, 160), np.uint8)
-        for (r, c, half), colour in zip([(200, 220, 30), (260, 420, 22), (330, 300, 26)], [(30, 190, 40), RED, (30, 60, 230)]):
+        for (r, c, half), colour in zip(
+            [(200, 220, 30), (260, 420, 22), (330, 300, 26)], [(30, 190, 40), RED, (30, 60, 230)]
+        ):
             rgb[(abs(rows - r) <= half) & (abs(columns - c) <= half)] = colour
         K = np.array([[width, 0.0, (width - 1) / 2], [0.0, width, (height - 1) / 2], [0.0, 0.0, 1.0]])
-        frame = {"name": "base1", "rgb": rgb, "depth": np.full((height, width), 1.2, np.float32), "intrinsics": K,
-                 "world_from_camera": np.eye(4)}
+        frame = {
+            "name": "base1",
+            "rgb": rgb,
+            "depth": np.full((height, width), 1.2, np.float32),
+            "intrinsics": K,
+            "world_from_camera": np.eye(4),
+        }
         return frame, f"synthetic ({type(exc).__name__}: rendering unavailable)"
 
 
@@ -214,8 +221,13 @@ def _health_under_load(address: str, height: int, width: int, seconds: float) ->
     stop.set()
     for thread in threads:
         thread.join(timeout=120.0)
-    return {"heavy_clients": LOAD_CLIENTS, "heavy_request": "8 noise frames, raw, 3 colours",
-            "health_ms": _summary(latencies), "health_checks": len(latencies), "heavy_outcomes": outcomes}
+    return {
+        "heavy_clients": LOAD_CLIENTS,
+        "heavy_request": "8 noise frames, raw, 3 colours",
+        "health_ms": _summary(latencies),
+        "health_checks": len(latencies),
+        "heavy_outcomes": outcomes,
+    }
 
 
 def run_bench(args: argparse.Namespace) -> int:
@@ -234,12 +246,23 @@ def run_bench(args: argparse.Namespace) -> int:
         load = _health_under_load(running.address, height, width, args.load_s)
     finally:
         running.stop(grace=None)
-    met = all(
-        cost[key]["max"] <= GOAL_MS for cost in costs.values() for key in ("in_process_ms", "server_compute_ms")
+    met = all(cost[key]["max"] <= GOAL_MS for cost in costs.values() for key in ("in_process_ms", "server_compute_ms"))
+    print(
+        json.dumps(
+            {
+                "cpu": _cpu(),
+                "frame": f"{height}x{width}",
+                "scene_source": source,
+                "prompt": "red cube",
+                "repeats": args.repeats,
+                "numeric": "uint8 tables + int32 hue for the mask; float64 blob statistics",
+                "goal_ms": GOAL_MS,
+                "met": met,
+                "frames": costs,
+                "black_4096": large,
+                "health_under_load": load,
+            },
+            indent=1,
+        )
     )
-    print(json.dumps({
-        "cpu": _cpu(), "frame": f"{height}x{width}", "scene_source": source, "prompt": "red cube",
-        "repeats": args.repeats, "numeric": "uint8 tables + int32 hue for the mask; float64 blob statistics",
-        "goal_ms": GOAL_MS, "met": met, "frames": costs, "black_4096": large, "health_under_load": load,
-    }, indent=1))
     return 0

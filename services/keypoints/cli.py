@@ -129,7 +129,9 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
 
 def _add_locate(sub: argparse._SubParsersAction) -> None:
     locate = sub.add_parser("locate", help="ask a keypoint server once and print the answer as JSON")
-    locate.add_argument("--address", default=f"127.0.0.1:{DEFAULT_PORT}", help="server host:port (default: %(default)s)")
+    locate.add_argument(
+        "--address", default=f"127.0.0.1:{DEFAULT_PORT}", help="server host:port (default: %(default)s)"
+    )
     locate.add_argument("--token", default=None, help="bearer token (default: $HOMER_TOKEN if set)")
     locate.add_argument("--tls-ca", default=None, metavar="PEM", help="root certificate to verify a TLS server")
     locate.add_argument("--prompt", required=True, help="what to point at, e.g. 'red cube'")

@@ -141,7 +141,9 @@ def frames_from_request(
         if request.segmentation:
             segmentation = wire.tensor_to_numpy(request.segmentation[index], f"segmentation[{index}]")
             if segmentation.dtype.kind not in "iu":
-                raise ValueError(f"segmentation[{index}]: expected integer object ids (int32), got {segmentation.dtype}")
+                raise ValueError(
+                    f"segmentation[{index}]: expected integer object ids (int32), got {segmentation.dtype}"
+                )
             if segmentation.shape != arrays["rgb"].shape[:2]:
                 raise ValueError(
                     f"segmentation[{index}]: expected frame {wire.preview(name)}'s height x width {arrays['rgb'].shape[:2]}, "

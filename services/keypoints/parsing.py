@@ -46,9 +46,7 @@ from dataclasses import dataclass
 # An opening tag <point ...> / <points ...> (not <pointer>, not </point>).
 _TAG_START = re.compile(r"<\s*(points?)(?![\w-])", re.IGNORECASE)
 # One attribute: name = "value" | 'value' | bare-value.
-_ATTRIBUTE = re.compile(
-    r"""\s*([A-Za-z_][\w-]*)\s*=\s*(?:"([^"]*)"|'([^']*)'|([^\s"'<>/]+))""", re.DOTALL
-)
+_ATTRIBUTE = re.compile(r"""\s*([A-Za-z_][\w-]*)\s*=\s*(?:"([^"]*)"|'([^']*)'|([^\s"'<>/]+))""", re.DOTALL)
 _TAG_END = re.compile(r"\s*/?\s*>")
 _NUMBER = re.compile(r"[+-]?(?:\d+(?:\.\d*)?|\.\d+)")
 _INDEXED_X = re.compile(r"x(\d+)", re.IGNORECASE)

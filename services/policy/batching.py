@@ -199,8 +199,10 @@ class Batcher:
             if len(group) > 1:
                 _LOGGER.exception("%s inference failed on a batch of %d", self.name, len(group))
             for pending in group:
-                pending.error = exc if len(group) == 1 else RuntimeError(
-                    f"{self.name} inference failed on a batch of {len(group)}: {type(exc).__name__}"
+                pending.error = (
+                    exc
+                    if len(group) == 1
+                    else RuntimeError(f"{self.name} inference failed on a batch of {len(group)}: {type(exc).__name__}")
                 )
                 pending.done.set()
             with self._ready:

@@ -109,7 +109,9 @@ def load_checked(path: pathlib.Path, kind: str, flag: str, device: str):  # -> K
         raise CheckpointError(f"{flag}: {exc}") from None
     if found != kind:
         other = "--dense" if found == "dense" else "--keypose"
-        raise CheckpointError(f"{flag}: {path} holds a {found} policy checkpoint, not a {kind} one (pass it to {other})")
+        raise CheckpointError(
+            f"{flag}: {path} holds a {found} policy checkpoint, not a {kind} one (pass it to {other})"
+        )
     return load_policy(path, device=device)
 
 
@@ -141,16 +143,25 @@ def run_serve(args: argparse.Namespace) -> int:
         keypose = load_checked(keypose_dir, "keypose", "--keypose", device)
         dense = load_checked(dense_dir, "dense", "--dense", device) if dense_dir is not None else None
         servicer = PolicyServicer(
-            keypose, dense, str(keypose_dir), str(dense_dir or ""), args.max_sessions,
-            max_batch=args.max_batch, batch_wait_s=args.batch_wait_ms / 1e3,
+            keypose,
+            dense,
+            str(keypose_dir),
+            str(dense_dir or ""),
+            args.max_sessions,
+            max_batch=args.max_batch,
+            batch_wait_s=args.batch_wait_ms / 1e3,
         )
         running = build_server([add_to_server(servicer)], [SERVICE_NAME], **server_kwargs_from_args(args))
     except (ValueError, OSError, RuntimeError) as exc:  # RuntimeError: torch refusing the weights
         print(f"homer policy serve: {exc}", file=sys.stderr)
         return 2
     cond = "HoMeR-Cond" if keypose.config.conditioned else "HoMeR"
-    dense_text = f"dense {dense_dir} (cameras {', '.join(dense.config.cameras)})" if dense is not None else "no dense policy"
-    batching = f"batches of up to {args.max_batch}, {args.batch_wait_ms:g} ms wait" if args.max_batch > 1 else "one at a time"
+    dense_text = (
+        f"dense {dense_dir} (cameras {', '.join(dense.config.cameras)})" if dense is not None else "no dense policy"
+    )
+    batching = (
+        f"batches of up to {args.max_batch}, {args.batch_wait_ms:g} ms wait" if args.max_batch > 1 else "one at a time"
+    )
     print(
         f"policies on {device}: keypose {keypose_dir} ({cond}, {keypose.config.num_points} points); {dense_text}; "
         f"{batching}; {torch.get_num_threads()} torch threads",

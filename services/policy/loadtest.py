@@ -46,7 +46,11 @@ from services.policy.cli import BATCH_SIZES_PREFIX
 
 def _stats_ms(values_ms: list[float]) -> dict[str, float]:
     ms = np.asarray(values_ms, dtype=np.float64)
-    return {"p50": round(float(np.percentile(ms, 50)), 3), "p95": round(float(np.percentile(ms, 95)), 3), "n": int(ms.size)}
+    return {
+        "p50": round(float(np.percentile(ms, 50)), 3),
+        "p95": round(float(np.percentile(ms, 95)), 3),
+        "n": int(ms.size),
+    }
 
 
 def _requests(obs: dict[str, Any], salient: Any, cameras: tuple[str, ...]) -> dict[str, Callable[[str], Any]]:
@@ -67,7 +71,9 @@ def _concurrent_series(address: str, kind: str, obs: dict[str, Any], clients: in
     info = stubs[0].GetInfo(policy_pb2.PolicyInfoRequest(), timeout=30)
     salient = obs["target_point_world"] if info.conditioned else None
     build = _requests(obs, salient, tuple(info.cameras))[kind]
-    prepared = [build(stub.Reset(policy_pb2.ResetRequest(seed=i), timeout=30).session_id) for i, stub in enumerate(stubs)]
+    prepared = [
+        build(stub.Reset(policy_pb2.ResetRequest(seed=i), timeout=30).session_id) for i, stub in enumerate(stubs)
+    ]
     latencies: list[list[float]] = [[] for _ in range(clients)]
     computes: list[list[float]] = [[] for _ in range(clients)]
     errors: list[BaseException] = []
@@ -118,23 +124,40 @@ def _summary(series: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def _server(policy_dir: str, threads: int, max_batch: int, wait_ms: float, workers: int) -> AbstractContextManager[ServiceProcess]:
-    return service_process("policy", [
-        "--policy", policy_dir, "--device", "cpu", "--threads", str(threads), "--max-workers", str(workers),
-        "--max-batch", str(max_batch), "--batch-wait-ms", f"{wait_ms:g}",
-    ])
+def _server(
+    policy_dir: str, threads: int, max_batch: int, wait_ms: float, workers: int
+) -> AbstractContextManager[ServiceProcess]:
+    return service_process(
+        "policy",
+        [
+            "--policy",
+            policy_dir,
+            "--device",
+            "cpu",
+            "--threads",
+            str(threads),
+            "--max-workers",
+            str(workers),
+            "--max-batch",
+            str(max_batch),
+            "--batch-wait-ms",
+            f"{wait_ms:g}",
+        ],
+    )
 
 
 def _batch_sizes(log: list[str]) -> dict[str, Any] | None:
     for _ in range(50):  # the reader thread may still be catching up with the last lines
         for line in reversed(log):
             if line.startswith(BATCH_SIZES_PREFIX):
-                return json.loads(line[len(BATCH_SIZES_PREFIX):])
+                return json.loads(line[len(BATCH_SIZES_PREFIX) :])
         time.sleep(0.1)
     return None
 
 
-def model_forward_ms(policy_dir: str, obs: dict[str, Any], batch: int, threads: int, repeats: int = 5) -> dict[str, Any]:
+def model_forward_ms(
+    policy_dir: str, obs: dict[str, Any], batch: int, threads: int, repeats: int = 5
+) -> dict[str, Any]:
     """In-process ``predict_batch`` at batch 1 and ``batch`` (median of ``repeats``)."""
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
@@ -145,7 +168,9 @@ def model_forward_ms(policy_dir: str, obs: dict[str, Any], batch: int, threads: 
         images = np.stack([obs["rgb"][cam] for cam in dense.config.cameras])
         runs = {
             "keypose": lambda b: keypose.predict_batch([obs["point_cloud"]] * b, [proprio] * b, [salient] * b),
-            "dense": lambda b: dense.predict_batch([images] * b, [proprio] * b, [dense.make_generator(i) for i in range(b)]),
+            "dense": lambda b: dense.predict_batch(
+                [images] * b, [proprio] * b, [dense.make_generator(i) for i in range(b)]
+            ),
         }
         out: dict[str, Any] = {}
         for kind, run in runs.items():
@@ -159,7 +184,8 @@ def model_forward_ms(policy_dir: str, obs: dict[str, Any], batch: int, threads: 
                     samples.append(1e3 * (time.perf_counter() - began))
                 times[size] = float(np.median(samples))
             out[kind] = {
-                "batch_1_ms": round(times[1], 2), f"batch_{batch}_ms": round(times[batch], 2),
+                "batch_1_ms": round(times[1], 2),
+                f"batch_{batch}_ms": round(times[batch], 2),
                 "per_item_speedup": round(batch * times[1] / times[batch], 3),
             }
         return out
@@ -168,8 +194,15 @@ def model_forward_ms(policy_dir: str, obs: dict[str, Any], batch: int, threads: 
 
 
 def measure_concurrent(
-    policy_dir: str, obs: dict[str, Any], clients: int, requests: int, warmup: int, max_batch: int, wait_ms: float,
-    threads: int, rounds: int = 4,
+    policy_dir: str,
+    obs: dict[str, Any],
+    clients: int,
+    requests: int,
+    warmup: int,
+    max_batch: int,
+    wait_ms: float,
+    threads: int,
+    rounds: int = 4,
 ) -> dict[str, Any]:
     """The ``concurrent_clients`` section (see the module docstring). Both servers run at once
     and their series alternate, ``rounds`` times (``requests / rounds`` calls per client each),
@@ -178,26 +211,39 @@ def measure_concurrent(
     kinds = ("keypose", "dense")
     per_round = max(1, requests // rounds)
     out: dict[str, Any] = {
-        "clients": clients, "requests_per_client": per_round * rounds, "rounds": rounds, "server_threads": threads,
-        "max_batch": max_batch, "batch_wait_ms": wait_ms,
+        "clients": clients,
+        "requests_per_client": per_round * rounds,
+        "rounds": rounds,
+        "server_threads": threads,
+        "max_batch": max_batch,
+        "batch_wait_ms": wait_ms,
     }
     workers = max(8, clients + 2)
-    with _server(policy_dir, threads, 1, wait_ms, workers) as one, _server(policy_dir, threads, max_batch, wait_ms, workers) as batched:
+    with (
+        _server(policy_dir, threads, 1, wait_ms, workers) as one,
+        _server(policy_dir, threads, max_batch, wait_ms, workers) as batched,
+    ):
         servers = {"one_at_a_time": one, "batched": batched}
         for label, kind in ((label, kind) for label in settings for kind in kinds):
             if warmup:
                 _concurrent_series(servers[label].address, kind, obs, clients, warmup)
-        series: dict[tuple[str, str], list[dict[str, Any]]] = {(label, kind): [] for label in settings for kind in kinds}
+        series: dict[tuple[str, str], list[dict[str, Any]]] = {
+            (label, kind): [] for label in settings for kind in kinds
+        }
         lone: dict[tuple[str, str], list[dict[str, Any]]] = {key: [] for key in series}
         for index in range(rounds):
             for kind in kinds:
                 for label in settings if index % 2 == 0 else list(settings)[::-1]:
-                    series[label, kind].append(_concurrent_series(servers[label].address, kind, obs, clients, per_round))
+                    series[label, kind].append(
+                        _concurrent_series(servers[label].address, kind, obs, clients, per_round)
+                    )
         time.sleep(ACTIVE_S)  # the robots above no longer count as active: the lone one is alone
         for index in range(rounds):
             for kind in kinds:
                 for label in settings if index % 2 == 0 else list(settings)[::-1]:
-                    lone[label, kind].append(_concurrent_series(servers[label].address, kind, obs, 1, max(2, per_round // 2)))
+                    lone[label, kind].append(
+                        _concurrent_series(servers[label].address, kind, obs, 1, max(2, per_round // 2))
+                    )
     for label in settings:
         out[label] = {kind: _summary(series[label, kind]) for kind in kinds}
         for kind in kinds:

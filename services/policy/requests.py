@@ -97,7 +97,9 @@ def proprio_from_request(proprio: policy_pb2.Proprioception, field: str = "obser
     return proprio_from_obs({"ee_pose_world": np.concatenate([position, quaternion]), "gripper_opening": gripper})
 
 
-def point_cloud_from_request(observation: policy_pb2.Observation, field: str = "observation.point_cloud") -> NDArray[np.float32]:
+def point_cloud_from_request(
+    observation: policy_pb2.Observation, field: str = "observation.point_cloud"
+) -> NDArray[np.float32]:
     """The float32 (N, 6) cloud, checked: shape, dtype, finite, in the workspace, colours in [0, 1]."""
     if not observation.HasField("point_cloud"):
         raise ValueError(f"{field}: missing (keypose mode needs a float32 N x 6 cloud: {POINT_CLOUD_COLUMNS})")
@@ -129,7 +131,9 @@ def point_cloud_from_request(observation: policy_pb2.Observation, field: str = "
     return cloud
 
 
-def salient_point_from_request(values: Sequence[float], field: str = "observation.salient_point_world") -> NDArray[np.float64] | None:
+def salient_point_from_request(
+    values: Sequence[float], field: str = "observation.salient_point_world"
+) -> NDArray[np.float64] | None:
     """``None`` for an empty field, else the (3,) world point, finite and in the workspace."""
     if len(values) == 0:
         return None

@@ -79,7 +79,9 @@ class SessionStore:
         wire.check_text(session_id, "session_id", MAX_SESSION_ID_CHARS)
         wire.check_text(prompt, "prompt", wire.MAX_PROMPT_CHARS)
         if session_id != session_id.strip() or any(not c.isprintable() for c in session_id):
-            raise ValueError(f"session_id: printable characters without surrounding spaces, got {wire.preview(session_id)}")
+            raise ValueError(
+                f"session_id: printable characters without surrounding spaces, got {wire.preview(session_id)}"
+            )
         session = Session(
             session_id=session_id or uuid.uuid4().hex,
             prompt=prompt,

@@ -69,7 +69,6 @@ def load_model(spec: str):  # -> mujoco.MjModel (mujoco imported lazily)
 
 def run_serve(args: argparse.Namespace) -> int:
     from homer_wbc.config import WbcConfig
-
     from services.server import build_server, serve_until_signalled, server_kwargs_from_args
     from services.wbc.server import SERVICE_NAME, WholeBodyControllerServicer, add_to_server, controller_factory
 

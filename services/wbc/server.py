@@ -88,8 +88,7 @@ class WholeBodyControllerServicer(wbc_pb2_grpc.WholeBodyControllerServicer):
         q = np.asarray(values, dtype=np.float64)
         if q.shape != (len(self.joint_names),):
             raise ValueError(
-                f"q: expected {len(self.joint_names)} joint positions ({', '.join(self.joint_names)}), "
-                f"got {q.size}"
+                f"q: expected {len(self.joint_names)} joint positions ({', '.join(self.joint_names)}), got {q.size}"
             )
         bad = np.flatnonzero(~np.isfinite(q))
         if bad.size:

@@ -47,6 +47,16 @@ def make_task(name: str, **options: Any) -> Task:
 
 
 __all__ = [
-    "CabinetTask", "CubeDistractorTask", "CubeLiftTask", "CubeSizeTask", "CubeSpecifiedTask", "CubeTask",
-    "DishwasherTask", "EVALUATION_SEED_START", "HingedDoorTask", "TASK_NAMES", "Task", "make_task",
+    "CabinetTask",
+    "CubeDistractorTask",
+    "CubeLiftTask",
+    "CubeSizeTask",
+    "CubeSpecifiedTask",
+    "CubeTask",
+    "DishwasherTask",
+    "EVALUATION_SEED_START",
+    "HingedDoorTask",
+    "TASK_NAMES",
+    "Task",
+    "make_task",
 ]

@@ -17,7 +17,19 @@ class CabinetTask(HingedDoorTask):
     success_angle_rad = 0.5
     X_OFFSET_RANGE = (0.1, 0.8)
     geometry = DoorGeometry(
-        width=0.5, depth=0.4, height=0.8, door_thickness=0.02, door_bottom=0.06, door_top=0.79,
-        hinge="vertical", handle_pos=(0.25 - 0.005 - 0.06, 0.5), handle_standoff=0.06, handle_length=0.16,
-        door_density=400.0, joint_range=(0.0, 2.0), joint_damping=0.5, joint_frictionloss=0.3, joint_stiffness=0.0,
+        width=0.5,
+        depth=0.4,
+        height=0.8,
+        door_thickness=0.02,
+        door_bottom=0.06,
+        door_top=0.79,
+        hinge="vertical",
+        handle_pos=(0.25 - 0.005 - 0.06, 0.5),
+        handle_standoff=0.06,
+        handle_length=0.16,
+        door_density=400.0,
+        joint_range=(0.0, 2.0),
+        joint_damping=0.5,
+        joint_frictionloss=0.3,
+        joint_stiffness=0.0,
     )

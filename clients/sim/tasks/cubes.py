@@ -82,7 +82,13 @@ class PlacedObject:
         body.add_geom(name=self.geom, type=geom_type, size=size, rgba=list(self.rgba), density=self.density)
 
     def describe(self) -> dict[str, object]:
-        return {"body": self.body, "shape": self.shape, "size": list(self.size), "xy": list(self.xy), "yaw_rad": self.yaw_rad}
+        return {
+            "body": self.body,
+            "shape": self.shape,
+            "size": list(self.size),
+            "xy": list(self.xy),
+            "yaw_rad": self.yaw_rad,
+        }
 
 
 class CubeLiftTask(Task):
@@ -135,8 +141,12 @@ def _yaw(rng: np.random.Generator) -> float:
     return float(rng.uniform(-np.pi / 2, np.pi / 2))
 
 
-def _cube(body: str, colour: str, half_extents: tuple[float, float, float], xy: np.ndarray, yaw_rad: float) -> PlacedObject:
-    return PlacedObject(body, "box", tuple(float(h) for h in half_extents), COLOURS[colour], (float(xy[0]), float(xy[1])), yaw_rad)
+def _cube(
+    body: str, colour: str, half_extents: tuple[float, float, float], xy: np.ndarray, yaw_rad: float
+) -> PlacedObject:
+    return PlacedObject(
+        body, "box", tuple(float(h) for h in half_extents), COLOURS[colour], (float(xy[0]), float(xy[1])), yaw_rad
+    )
 
 
 class CubeTask(CubeLiftTask):

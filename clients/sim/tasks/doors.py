@@ -67,10 +67,22 @@ class DoorGeometry:
     joint_stiffness: float
 
 
-def _box(body: mujoco.MjsBody, name: str, center: list[float], half: list[float], rgba: tuple[float, ...], density: float = 500.0) -> None:
+def _box(
+    body: mujoco.MjsBody,
+    name: str,
+    center: list[float],
+    half: list[float],
+    rgba: tuple[float, ...],
+    density: float = 500.0,
+) -> None:
     body.add_geom(
-        name=name, type=mujoco.mjtGeom.mjGEOM_BOX, pos=center, size=half, rgba=list(rgba),
-        conaffinity=BASE_BUMP_CONAFFINITY, density=density,
+        name=name,
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        pos=center,
+        size=half,
+        rgba=list(rgba),
+        conaffinity=BASE_BUMP_CONAFFINITY,
+        density=density,
     )
 
 
@@ -126,7 +138,9 @@ class HingedDoorTask(Task):
         _box(carcass, f"{self.prefix}_left", [hd, hw - t / 2, hh], [hd, t / 2, hh], CARCASS_RGBA)
         _box(carcass, f"{self.prefix}_right", [hd, -hw + t / 2, hh], [hd, t / 2, hh], CARCASS_RGBA)
         _box(carcass, f"{self.prefix}_top", [hd, 0, g.height - t / 2], [hd, hw - t, t / 2], CARCASS_RGBA)
-        _box(carcass, f"{self.prefix}_bottom", [hd, 0, g.door_bottom / 2], [hd, hw - t, g.door_bottom / 2], CARCASS_RGBA)
+        _box(
+            carcass, f"{self.prefix}_bottom", [hd, 0, g.door_bottom / 2], [hd, hw - t, g.door_bottom / 2], CARCASS_RGBA
+        )
 
         # Door body frame: on the hinge line, at the door's mid-thickness, axes = world axes when closed.
         door_x = -(DOOR_GAP_M + g.door_thickness / 2)
@@ -141,31 +155,58 @@ class HingedDoorTask(Task):
         elif g.hinge == "horizontal":
             hinge_pos, axis = [door_x, 0.0, g.door_bottom], [0.0, -1.0, 0.0]
             slab_center = [0.0, 0.0, door_h / 2]
-            handle_center = [-(g.door_thickness / 2 + g.handle_standoff), g.handle_pos[0], g.handle_pos[1] - g.door_bottom]
+            handle_center = [
+                -(g.door_thickness / 2 + g.handle_standoff),
+                g.handle_pos[0],
+                g.handle_pos[1] - g.door_bottom,
+            ]
             # local x = outward (-x world), local z = bar (+y world): columns (-1,0,0), (0,0,1), (0,1,0)
             handle_quat = [0.0, 0.0, np.sqrt(0.5), np.sqrt(0.5)]
         else:
             raise ValueError(f"hinge must be 'vertical' or 'horizontal', got {g.hinge!r}")
         door = carcass.add_body(name=self.door_body, pos=hinge_pos)
         door.add_joint(
-            name=self.hinge_joint, type=mujoco.mjtJoint.mjJNT_HINGE, axis=axis,
-            limited=mujoco.mjtLimited.mjLIMITED_TRUE, range=list(g.joint_range), damping=g.joint_damping,
-            frictionloss=g.joint_frictionloss, stiffness=g.joint_stiffness, springref=0.0, armature=0.05,
+            name=self.hinge_joint,
+            type=mujoco.mjtJoint.mjJNT_HINGE,
+            axis=axis,
+            limited=mujoco.mjtLimited.mjLIMITED_TRUE,
+            range=list(g.joint_range),
+            damping=g.joint_damping,
+            frictionloss=g.joint_frictionloss,
+            stiffness=g.joint_stiffness,
+            springref=0.0,
+            armature=0.05,
         )
-        _box(door, f"{self.door_body}_geom", slab_center, [g.door_thickness / 2, door_w / 2, door_h / 2], DOOR_RGBA, g.door_density)
+        _box(
+            door,
+            f"{self.door_body}_geom",
+            slab_center,
+            [g.door_thickness / 2, door_w / 2, door_h / 2],
+            DOOR_RGBA,
+            g.door_density,
+        )
 
         handle = door.add_body(name=self.handle_body, pos=handle_center, quat=handle_quat)
         half_len = g.handle_length / 2
         handle.add_geom(
-            name=f"{self.handle_body}_bar", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[HANDLE_RADIUS_M, half_len, 0],
-            rgba=list(HANDLE_RGBA), conaffinity=BASE_BUMP_CONAFFINITY, density=800.0, friction=[1.2, 0.02, 0.002],
+            name=f"{self.handle_body}_bar",
+            type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+            size=[HANDLE_RADIUS_M, half_len, 0],
+            rgba=list(HANDLE_RGBA),
+            conaffinity=BASE_BUMP_CONAFFINITY,
+            density=800.0,
+            friction=[1.2, 0.02, 0.002],
         )
         for side, sign in (("a", 1.0), ("b", -1.0)):
             post_z = sign * (half_len - 0.01)
             handle.add_geom(
-                name=f"{self.handle_body}_post_{side}", type=mujoco.mjtGeom.mjGEOM_BOX,
-                pos=[-g.handle_standoff / 2, 0, post_z], size=[g.handle_standoff / 2, 0.008, 0.008],
-                rgba=list(HANDLE_RGBA), conaffinity=BASE_BUMP_CONAFFINITY, density=800.0,
+                name=f"{self.handle_body}_post_{side}",
+                type=mujoco.mjtGeom.mjGEOM_BOX,
+                pos=[-g.handle_standoff / 2, 0, post_z],
+                size=[g.handle_standoff / 2, 0.008, 0.008],
+                rgba=list(HANDLE_RGBA),
+                conaffinity=BASE_BUMP_CONAFFINITY,
+                density=800.0,
             )
 
     def initialize(self, model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator) -> None:
@@ -192,7 +233,9 @@ class HingedDoorTask(Task):
         jid = model.joint(self.hinge_joint).id
         return data.xanchor[jid].copy(), data.xaxis[jid].copy()
 
-    def handle_frame_world(self, model: mujoco.MjModel, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def handle_frame_world(
+        self, model: mujoco.MjModel, data: mujoco.MjData
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(bar centre (3,), unit bar direction (3,), unit outward door normal (3,)), world."""
         body = data.body(self.handle_body)
         rot = body.xmat.reshape(3, 3)
@@ -208,7 +251,11 @@ class HingedDoorTask(Task):
         return f"{self.prefix} handle"
 
     def segment_names(self) -> dict[str, str]:
-        return {self.carcass_body: self.carcass_body, self.door_body: self.door_body, self.handle_body: self.handle_body}
+        return {
+            self.carcass_body: self.carcass_body,
+            self.door_body: self.door_body,
+            self.handle_body: self.handle_body,
+        }
 
     def describe(self) -> dict[str, object]:
         self._require_built(self.offset_xy)

@@ -163,8 +163,11 @@ def _extents_3d(
     chosen[chosen] = spaced_subset(group[chosen], regions.count, per_blob)
     group = group[chosen]
     points = pixels_to_world(
-        regions.columns[valid][chosen], regions.rows[valid][chosen], depth[valid][chosen],
-        frame.intrinsics, frame.world_from_camera,
+        regions.columns[valid][chosen],
+        regions.rows[valid][chosen],
+        depth[valid][chosen],
+        frame.intrinsics,
+        frame.world_from_camera,
     )
     z_low, z_high = group_percentiles(points[:, 2], group, regions.count, (5.0, 95.0))
     spread = np.maximum(principal_spread(points[:, :2], group, regions.count), 1e-4)

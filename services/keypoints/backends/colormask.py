@@ -84,7 +84,9 @@ def rgb_to_hsv(rgb: NDArray[np.uint8]) -> NDArray[np.float64]:
     return np.stack([_hue_degrees(x, value, chroma), saturation, value], axis=-1)
 
 
-def _hue_degrees(x: NDArray[np.float64], value: NDArray[np.float64], chroma: NDArray[np.float64]) -> NDArray[np.float64]:
+def _hue_degrees(
+    x: NDArray[np.float64], value: NDArray[np.float64], chroma: NDArray[np.float64]
+) -> NDArray[np.float64]:
     """Hue of float RGB in [0, 1]: 60 deg x ((G-B)/C mod 6 | (B-R)/C + 2 | (R-G)/C + 4) by max channel."""
     red, green, blue = x[..., 0], x[..., 1], x[..., 2]
     safe = np.where(chroma > 0, chroma, 1.0)

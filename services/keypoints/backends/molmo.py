@@ -102,7 +102,9 @@ class MolmoBackend:
             import transformers
             from transformers import AutoModelForCausalLM, AutoProcessor, GenerationConfig
         except ImportError as exc:
-            raise BackendUnavailableError(f"the molmo backend cannot import {exc.name or exc}: {INSTALL_HINT}") from None
+            raise BackendUnavailableError(
+                f"the molmo backend cannot import {exc.name or exc}: {INSTALL_HINT}"
+            ) from None
         version = tuple(int(part) for part in transformers.__version__.split(".")[:2] if part.isdigit())
         if version >= (4, 54):
             raise BackendUnavailableError(
@@ -118,7 +120,9 @@ class MolmoBackend:
                 "run the server on a GPU host, or use --device cpu (very slow for a 7B model) or the color backend"
             )
         load_kwargs: dict[str, Any] = (
-            {"torch_dtype": torch.bfloat16, "device_map": "auto"} if device == "cuda" else {"torch_dtype": torch.float32}
+            {"torch_dtype": torch.bfloat16, "device_map": "auto"}
+            if device == "cuda"
+            else {"torch_dtype": torch.float32}
         )
         fix = (
             f"Pass --model with a local copy of {DEFAULT_MODEL} (huggingface-cli download {DEFAULT_MODEL} "
@@ -138,7 +142,9 @@ class MolmoBackend:
             # safetensors only: a folder holding just pytorch_model.bin would be unpickled.
             self.model = AutoModelForCausalLM.from_pretrained(model, use_safetensors=True, **hub, **load_kwargs)
         except Exception as exc:  # noqa: BLE001 -- any load failure (files, remote code, CUDA memory) means "unavailable"
-            raise BackendUnavailableError(f"cannot load MolMo from {model!r} ({type(exc).__name__}: {exc}). {fix}") from None
+            raise BackendUnavailableError(
+                f"cannot load MolMo from {model!r} ({type(exc).__name__}: {exc}). {fix}"
+            ) from None
         self.model.eval()
         self.load_time_s = time.perf_counter() - started
         self.device = device
@@ -165,7 +171,9 @@ class MolmoBackend:
 
     def answer(self, prompt: str, frames: Sequence[Frame], segment_names: Mapping[int, str]) -> list[FrameAnswer]:
         question = molmo_prompt(prompt)
-        return [FrameAnswer(frame.name, self.generate(frame.rgb, question)) for frame in select_frames(frames, self.camera)]
+        return [
+            FrameAnswer(frame.name, self.generate(frame.rgb, question)) for frame in select_frames(frames, self.camera)
+        ]
 
 
 def create(options: BackendOptions) -> MolmoBackend:

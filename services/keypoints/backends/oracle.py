@@ -63,8 +63,7 @@ class OracleBackend:
         missing = [frame.name for frame in frames if frame.segmentation is None]
         if missing:
             raise ValueError(
-                f"segmentation: the oracle backend needs one int32 HxW segmentation per frame; "
-                f"missing for {missing}"
+                f"segmentation: the oracle backend needs one int32 HxW segmentation per frame; missing for {missing}"
             )
         if not segment_names:
             raise ValueError("segment_names: the oracle backend needs the names of the segmentation ids")
@@ -99,7 +98,9 @@ class OracleBackend:
             depth = frame.depth_m[rows, columns]
             valid = valid_depth_mask(depth, self.max_depth_m)
             if valid.any():
-                points = pixels_to_world(columns[valid], rows[valid], depth[valid], frame.intrinsics, frame.world_from_camera)
+                points = pixels_to_world(
+                    columns[valid], rows[valid], depth[valid], frame.intrinsics, frame.world_from_camera
+                )
                 nearest = int(np.argmin(np.linalg.norm(points - points.mean(axis=0), axis=1)))
                 chosen = (float(columns[valid][nearest]), float(rows[valid][nearest]))
         if chosen is None:

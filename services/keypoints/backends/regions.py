@@ -155,9 +155,9 @@ def principal_spread(
 ) -> NDArray[np.float64]:
     """Per region, the ``low``-``high`` percentile spread of its points along their principal axis."""
     sizes = np.maximum(np.bincount(group, minlength=count), 1)
-    centred = xy - np.stack(
-        [np.bincount(group, weights=xy[:, k], minlength=count) / sizes for k in range(2)], axis=1
-    )[group]
+    centred = (
+        xy - np.stack([np.bincount(group, weights=xy[:, k], minlength=count) / sizes for k in range(2)], axis=1)[group]
+    )
     dx, dy = centred[:, 0], centred[:, 1]
     sxx = np.bincount(group, weights=dx * dx, minlength=count)
     syy = np.bincount(group, weights=dy * dy, minlength=count)
