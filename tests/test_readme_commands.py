@@ -1,9 +1,10 @@
-"""Every ``homer`` command the README shows parses with the real command line, and the remote one runs.
+"""Every ``homer`` command the documentation shows parses with the real command line, and the remote one runs.
 
-The commands are read from the README's ``bash`` blocks (line continuations joined, comments
+The commands are read from the ``bash`` blocks of README.md and of every ``docs/*.md`` page (line continuations joined, comments
 dropped, ``VAR=value`` lines of a block and ``$HOMER_TOKEN`` expanded); ``-m homer.cli ...``
 under ``accelerate`` or ``torchrun`` counts as ``homer ...``. So a flag renamed in the code
-fails here until the README says the same.
+fails here until the documentation says the same. The remote evaluation that runs against real
+servers is the README's own ``homer eval --remote`` line.
 """
 
 from __future__ import annotations
@@ -21,15 +22,18 @@ from homer.cli import build_parser, main
 from services.launcher import launch_services
 from tests.tiny_policies import save_tiny_policies
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+PAGES = [README, *sorted((ROOT / "docs").glob("*.md"))]
 TOKEN = "readme-token"
 _ASSIGNMENT = re.compile(r"^([A-Z_][A-Z0-9_]*)=(\S+)$")
 
 
-def readme_commands() -> list[list[str]]:
-    """The argv (after ``homer``) of every ``homer`` command in the README's bash blocks."""
+def readme_commands(pages: list[Path] = PAGES) -> list[list[str]]:
+    """The argv (after ``homer``) of every ``homer`` command in the bash blocks of ``pages``."""
     commands = []
-    for block in re.findall(r"```bash\n(.*?)```", README.read_text(), re.S):
+    blocks = [block for page in pages for block in re.findall(r"```bash\n(.*?)```", page.read_text(), re.S)]
+    for block in blocks:
         variables = {"HOMER_TOKEN": TOKEN}
         for line in block.replace("\\\n", " ").splitlines():
             code = line.split("  #")[0].strip()
@@ -49,11 +53,17 @@ def readme_commands() -> list[list[str]]:
     return commands
 
 
-def test_the_readme_shows_the_commands_users_run() -> None:
-    commands = readme_commands()
-    firsts = {argv[0] for argv in commands}
+def test_the_documentation_shows_the_commands_users_run() -> None:
+    firsts = {argv[0] for argv in readme_commands()}
     assert {"eval", "train", "collect", "wbc", "keypoints", "up", "bench", "benchmark"} <= firsts
-    assert any(argv[:2] == ["eval", "--remote"] for argv in commands)
+    readme_firsts = {argv[0] for argv in readme_commands([README])}
+    assert {"eval", "train", "collect", "wbc", "keypoints", "up", "bench", "benchmark"} <= readme_firsts
+    assert [argv[:2] for argv in readme_commands([README])].count(["eval", "--remote"]) == 1
+
+
+def test_every_docs_page_is_read() -> None:
+    names = {page.name for page in PAGES}
+    assert {"README.md", "services.md", "policies.md", "evaluation.md", "results.md"} <= names
 
 
 @pytest.mark.parametrize("argv", readme_commands(), ids=lambda argv: " ".join(argv)[:60])
@@ -69,7 +79,7 @@ def test_every_readme_command_parses_with_the_real_command_line(argv: list[str])
 @pytest.mark.slow
 def test_the_readme_remote_evaluation_runs_as_written_against_real_servers(tmp_path, capsys) -> None:
     """The README's ``homer eval --remote`` line, with only the hosts (and the episode count) swapped."""
-    (remote,) = [argv for argv in readme_commands() if argv[:2] == ["eval", "--remote"]]
+    (remote,) = [argv for argv in readme_commands([README]) if argv[:2] == ["eval", "--remote"]]
     run = save_tiny_policies(tmp_path / "run")
     with launch_services(["--policy", str(run)], token=TOKEN) as services:
         addresses = {
