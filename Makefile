@@ -17,7 +17,7 @@ setup: $(STAMP)
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	# torch first. The development machines find a local CPU wheel of torch 2.13.0; elsewhere PyPI's
+	# torch first. Where pip finds a local CPU wheel of torch 2.13.0 it takes that; elsewhere PyPI's
 	# build (CUDA on Linux) comes, unless TORCH_PIP_ARGS names another index (see the README).
 	$(BIN)/pip install -q $(TORCH_PIP_ARGS) torch==2.13.0 || $(BIN)/pip install -q $(TORCH_PIP_ARGS) torch
 	$(BIN)/pip install -q -e '.[policy,molmo,dev]'
