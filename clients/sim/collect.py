@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 from typing import Any
 
 from clients.sim.tasks import EVALUATION_SEED_START, TASK_NAMES
@@ -50,8 +51,6 @@ def parse_variant(items: list[str]) -> dict[str, Any]:
 
 def recorded_seeds(path: str, task: str, options: dict[str, Any]) -> set[int]:
     """Seeds of the episodes of ``task`` with ``options`` already in the dataset at ``path`` (none if new)."""
-    from pathlib import Path
-
     from homer_policy.data.store import open_dataset
 
     if not Path(path).exists():

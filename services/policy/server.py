@@ -149,7 +149,7 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
                 return session.last_response  # a retry: answered already, the session stays put
             if request.sequence and request.sequence < session.last_sequence:
                 raise ValueError(
-                    f"sequence: {request.sequence} is older than this session's last answered call "
+                    f"sequence: {request.sequence} is older than the session's last answered call "
                     f"({session.last_sequence}); sequences count the session's Act calls from 1 after Reset"
                 )
             mode = request.mode or session.mode
