@@ -27,7 +27,7 @@ services:
     command: ["homer", "wbc", "serve", "--host", "0.0.0.0", "--port", "50051"]
     ports: ["127.0.0.1:50051:50051"]
     healthcheck:
-      test: ["CMD", "python", "-m", "services.healthcheck", "127.0.0.1:50051"]
+      test: ["CMD", "python", "-m", "homer.services.healthcheck", "127.0.0.1:50051"]
       interval: 10s
       timeout: 5s
       retries: 6
@@ -39,7 +39,7 @@ services:
               "--backend", "color", "--preload"]
     ports: ["127.0.0.1:50052:50052"]
     healthcheck:
-      test: ["CMD", "python", "-m", "services.healthcheck", "127.0.0.1:50052"]
+      test: ["CMD", "python", "-m", "homer.services.healthcheck", "127.0.0.1:50052"]
       interval: 10s
       timeout: 5s
       retries: 6
@@ -56,7 +56,7 @@ services:
     volumes: ["./runs:/checkpoints:ro"]
     ports: ["127.0.0.1:50053:50053"]
     healthcheck:
-      test: ["CMD", "python", "-m", "services.healthcheck", "127.0.0.1:50053"]
+      test: ["CMD", "python", "-m", "homer.services.healthcheck", "127.0.0.1:50053"]
       interval: 10s
       timeout: 5s
       retries: 12

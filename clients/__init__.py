@@ -1,1 +1,1 @@
-"""clients: the simulator, data collection and evaluation drivers, local or remote."""
+"""Client programs: the simulator, data collection, evaluation and the benchmarks, local or remote."""

@@ -38,8 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
-from homer.channel import token_or_env
+from homer_client.channel import token_or_env
 
 DEFAULT_STEPS_PER_TARGET = 80
 
@@ -80,7 +79,7 @@ class TargetReport:
 
 def demo_targets(start_position: np.ndarray, start_quaternion: np.ndarray) -> list[Target]:
     """The four demo targets relative to the start pose (see the module docstring)."""
-    from homer.geometry import quat_from_axis_angle, quat_multiply
+    from homer_client.geometry import quat_from_axis_angle, quat_multiply
 
     ahead = start_position + np.array([1.5, 0.0, 0.0])
     lowered = ahead + np.array([0.0, 0.10, -0.15])
@@ -107,11 +106,11 @@ def drive_to_targets(
 ) -> list[TargetReport]:
     """Connect to the WBC at ``address`` and drive the simulated robot through ``demo_targets``."""
     import mujoco
+    from homer_client.channel import open_channel, wait_for_health
+    from homer_client.geometry import quat_angle_between
+    from homer_client.wbc import WbcClient
     from tqdm import tqdm
 
-    from clients.wbc_client import WbcClient
-    from homer.channel import open_channel, wait_for_health
-    from homer.geometry import quat_angle_between
     from homer_wbc.robot_model import load_robot_model
 
     health_channel = open_channel(address, token=token)
@@ -225,8 +224,7 @@ def run(args: argparse.Namespace) -> int:
         print("homer demo: --steps-per-target must be >= 1", file=sys.stderr)
         return 2
     import grpc
-
-    from services.launcher import ServiceFailed, launch_services, service_process
+    from homer.services.launcher import ServiceFailed, launch_services, service_process
 
     def drive(address: str) -> int:
         reports = drive_to_targets(
@@ -269,7 +267,7 @@ def run(args: argparse.Namespace) -> int:
 
 def evaluate_remotely(services, policy: str, args: argparse.Namespace) -> int:
     """Part 2: ``homer eval --remote`` on ``args.task`` through the running services, with videos."""
-    from clients.evaluate import TABLE_HEADER, add_eval_arguments, evaluate, write_results
+    from homer.clients.evaluate import TABLE_HEADER, add_eval_arguments, evaluate, write_results
 
     parser = argparse.ArgumentParser()
     add_eval_arguments(parser)

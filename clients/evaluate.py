@@ -8,7 +8,7 @@ keypoint server (HoMeR-Cond), end-effector targets to the WBC service — the ag
 the same episodes for the same seeds and checkpoints.
 
 Seeds: episode ``i`` uses seed ``seed_start + i`` with ``seed_start`` defaulting to
-``clients.sim.tasks.EVALUATION_SEED_START`` (100000), a range collection never reaches. The
+``homer.clients.sim.tasks.EVALUATION_SEED_START`` (100000), a range collection never reaches. The
 dense policy's sampling noise is re-seeded with the episode seed, so a run is reproducible.
 
 Salient points for HoMeR-Cond (``--salient-point``): ``keypoints`` asks a keypoint backend
@@ -21,11 +21,11 @@ Output: a success table (successes / episodes with a 95 % Wilson interval, mean 
 
 Failures of the services (``--remote``): a call to a service that is down is retried until
 ``--retry-deadline-s``, then fails with a message naming the service and its address
-(``homer.channel.ServiceError``). Without ``--keep-going`` the command stops and exits with
+(``homer_client.channel.ServiceError``). Without ``--keep-going`` the command stops and exits with
 code 1 and that message; with it the episode is recorded as failed with the message in its
 ``error`` field and the next episode starts. A restarted policy server's lost session is
 started again with the episode's seed (``--lost-session reset``, the default) or ends the
-episode (``--lost-session raise``); see ``clients.remote``.
+episode (``--lost-session raise``); see ``homer.clients.remote``.
 """
 
 from __future__ import annotations
@@ -89,7 +89,7 @@ class EvalSummary:
     mean_steps: float
     mean_step_ms: float
     results: list[EpisodeResult]
-    software: dict = field(default_factory=dict)  # what ran it (``clients.software.software_versions``)
+    software: dict = field(default_factory=dict)  # what ran it (``homer.clients.software.software_versions``)
 
     def table_row(self) -> str:
         lo, hi = self.ci95
@@ -103,7 +103,7 @@ TABLE_HEADER = "| task | policy | successes | rate | 95% CI | mean length |\n|--
 
 
 def summarize(task: str, label: str, results: list[EpisodeResult]) -> EvalSummary:
-    from clients.software import software_versions
+    from homer.clients.software import software_versions
 
     successes = sum(r.success for r in results)
     steps = [r.steps for r in results] or [0]
@@ -132,7 +132,7 @@ def run_episode(
     max_steps: int | None = None,
 ) -> EpisodeResult:
     """One roll-out of ``agent`` in ``env`` from ``seed`` until success, terminate or the step cap."""
-    from clients.sim.video import compose_frame, default_font, open_video
+    from homer.clients.sim.video import compose_frame, default_font, open_video
 
     obs = env.reset(seed)
     agent.reset()
@@ -203,9 +203,10 @@ def keypoint_salient_point(
 
 def local_keypoint_locator(backend_name: str = "color") -> Callable[[str, dict], np.ndarray | None]:
     """In-process keypoint backend on the observation's base cameras (same code as the server)."""
-    from clients.keypoint_client import first_point_world, observation_frames
-    from services.keypoints.backends import BackendOptions, BackendRegistry, Frame
-    from services.keypoints.locate import locate
+    from homer_client.keypoints import first_point_world, observation_frames
+
+    from homer_keypoints.backends import BackendOptions, BackendRegistry, Frame
+    from homer_keypoints.locate import locate
 
     backend = BackendRegistry([backend_name], BackendOptions()).get(backend_name)
 
@@ -263,11 +264,11 @@ def resolve_checkpoints(args: argparse.Namespace) -> tuple[str | None, str | Non
 def evaluate(args: argparse.Namespace, remote: Any = None) -> list[EvalSummary]:
     """Evaluate as ``args`` (the ``homer eval`` flags) say.
 
-    With ``--remote``, ``remote`` may be a connected ``clients.remote.RemoteStack`` to use
+    With ``--remote``, ``remote`` may be a connected ``homer.clients.remote.RemoteStack`` to use
     instead of connecting from the flags (it stays open: the caller closes it). The environment
     and a stack connected here are closed however the evaluation ends.
     """
-    from clients.sim.env import EnvConfig, HomerEnv
+    from homer.clients.sim.env import EnvConfig, HomerEnv
 
     keypose_dir, dense_dir = resolve_checkpoints(args)
     overrides = [
@@ -287,7 +288,7 @@ def evaluate(args: argparse.Namespace, remote: Any = None) -> list[EvalSummary]:
     if not args.remote:
         remote = None
     elif remote is None:
-        from clients.remote import RemoteStack
+        from homer.clients.remote import RemoteStack
 
         remote = RemoteStack.connect(args)
         owns_remote = True
@@ -311,9 +312,9 @@ def _evaluate_in(
     env: Any, remote: Any, keypose_dir: str | None, dense_dir: str | None, args: argparse.Namespace
 ) -> EvalSummary:
     """The episodes of :func:`evaluate` in the environment it made."""
+    from homer.clients.sim.tasks import EVALUATION_SEED_START
     from tqdm import tqdm
 
-    from clients.sim.tasks import EVALUATION_SEED_START
     from homer_policy.agent import AgentConfig, HybridAgent
 
     prompt = args.prompt or env.task.prompt()
@@ -456,7 +457,7 @@ def whole_number_arg(minimum: int) -> Callable[[str], int]:
 
 
 def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
-    from clients.sim.tasks import TASK_NAMES
+    from homer.clients.sim.tasks import TASK_NAMES
 
     parser.add_argument("--task", required=True, choices=TASK_NAMES, help="simulated task to evaluate on")
     parser.add_argument("--target", default=None, help="cube_specified: which cube the episode names (green, red)")
@@ -581,7 +582,7 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from homer.channel import ServiceError
+    from homer_client.channel import ServiceError
 
     try:
         summaries = evaluate(args)

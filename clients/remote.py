@@ -14,12 +14,12 @@ offers exactly the hooks the in-process evaluation uses:
 - ``reset(prompt, seed)``: a fresh policy-server session per episode, seeded like the
   in-process dense policy.
 
-Reliability (``homer.channel.call_with_retry``): every call has a deadline of
+Reliability (``homer_client.channel.call_with_retry``): every call has a deadline of
 ``--timeout-s``; a service that is down or restarting is retried until ``--retry-deadline-s``,
-after which the call raises ``homer.channel.ServiceError`` naming the service and its address
+after which the call raises ``homer_client.channel.ServiceError`` naming the service and its address
 (the evaluation then ends the episode with that error). A policy server that lost the
 episode's session (restarted) is handled as ``--lost-session`` says: ``reset`` (default) starts
-the session again with the same seed and carries on (see ``clients.policy_client``), ``raise``
+the session again with the same seed and carries on (see ``homer_client.policy``), ``raise``
 ends the episode. Images travel as ``--image-format``: ``auto`` (default) is ``raw`` to a
 server on this machine (no encoding: measured by ``homer bench serve``, PNG-encoding the frames
 costs more than sending them raw over loopback) and ``png`` to a remote one; both are
@@ -37,12 +37,11 @@ from typing import Any
 
 import grpc
 import numpy as np
+from homer_client.channel import is_loopback, token_or_env
+from homer_client.keypoints import KeypointClient, first_point_world, observation_frames
+from homer_client.policy import PolicyClient, RemoteDense, RemoteKeypose
+from homer_client.wbc import PendingSolve, WbcClient
 from numpy.typing import NDArray
-
-from clients.keypoint_client import KeypointClient, first_point_world, observation_frames
-from clients.policy_client import PolicyClient, RemoteDense, RemoteKeypose
-from clients.wbc_client import PendingSolve, WbcClient
-from homer.channel import is_loopback, token_or_env
 
 
 def image_format_for(address: str, requested: str) -> str:
@@ -139,7 +138,7 @@ class RemoteStack:
     ) -> RemoteStack:
         """Clients of the services ``args`` names (``homer eval`` flags), checked by a first call each.
 
-        ``interceptors`` (for example a ``homer.channel.CallStats``) see every call of every client.
+        ``interceptors`` (for example a ``homer_client.channel.CallStats``) see every call of every client.
         """
         token = token_or_env(args.token)
         timeout_s = float(getattr(args, "timeout_s", 10.0))

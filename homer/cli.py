@@ -22,27 +22,27 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 # command -> module with register(subparsers)
 COMMANDS: dict[str, str] = {
-    "wbc": "services.wbc.cli",
-    "keypoints": "services.keypoints.cli",
-    "policy": "services.policy.cli",
-    "collect": "clients.sim.collect",
-    "replay": "clients.sim.replay",
-    "info": "clients.sim.info",
+    "wbc": "homer.services.wbc.cli",
+    "keypoints": "homer.services.keypoints.cli",
+    "policy": "homer.services.policy.cli",
+    "collect": "homer.clients.sim.collect",
+    "replay": "homer.clients.sim.replay",
+    "info": "homer.clients.sim.info",
     "train": "homer_policy.train.cli",
-    "eval": "clients.evaluate",
-    "breakdown": "clients.breakdown",
-    "up": "services.launcher",
-    "demo": "clients.demo",
-    "benchmark": "clients.benchmark",
+    "eval": "homer.clients.evaluate",
+    "breakdown": "homer.clients.breakdown",
+    "up": "homer.services.launcher",
+    "demo": "homer.clients.demo",
+    "benchmark": "homer.clients.benchmark",
 }
 
 # homer bench <part> -> module with register_bench(parser)
 BENCHES: dict[str, str] = {
     "wbc": "homer_wbc.bench",
-    "sim": "clients.sim.bench",
+    "sim": "homer.clients.sim.bench",
     "policy": "homer_policy.bench",
-    "serve": "services.bench",
-    "keypoints": "services.keypoints.bench",
+    "serve": "homer.clients.bench.serve",
+    "keypoints": "homer.clients.keypoints.bench",
 }
 
 

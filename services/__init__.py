@@ -1,1 +1,1 @@
-"""services: the gRPC servers (WBC, keypoints, policy), their launcher and Dockerfiles."""
+"""The gRPC servers (WBC, keypoints, policy), their launcher and their Docker images."""

@@ -1,4 +1,4 @@
-"""Container health check: ``python -m services.healthcheck HOST:PORT [SERVICE] [--tls-ca PEM]``.
+"""Container health check: ``python -m homer.services.healthcheck HOST:PORT [SERVICE] [--tls-ca PEM]``.
 
 Exits 0 when the server's standard ``grpc.health.v1`` service answers SERVING within the
 timeout, 1 otherwise, printing ``SERVING`` or ``NOT SERVING: <why>``. A server started with

@@ -26,8 +26,8 @@ from collections.abc import Iterator, Sequence
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 
-from homer.channel import TOKEN_ENV, token_or_env
-from services.healthcheck import check
+from homer.services.healthcheck import check
+from homer_client.channel import TOKEN_ENV, token_or_env
 
 DEFAULT_PORTS = {"wbc": 50051, "keypoints": 50052, "policy": 50053}
 START_TIMEOUT_S = 120.0

@@ -41,9 +41,8 @@ from typing import Any, TypeVar
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
-
-from homer.channel import DEFAULT_MAX_MESSAGE_BYTES, TOKEN_ENV, token_or_env
-from services.tls import server_credentials
+from homer.services.tls import server_credentials
+from homer_client.channel import DEFAULT_MAX_MESSAGE_BYTES, TOKEN_ENV, token_or_env
 
 _LOGGER = logging.getLogger(__name__)
 
@@ -239,7 +238,7 @@ def build_server(
     """Build, bind and start a server.
 
     ``servicers`` are ``(add_XServicer_to_server, servicer)`` pairs from the generated
-    ``homer.v1.*_pb2_grpc`` modules; ``service_names`` their full names
+    ``homer_client.v1.*_pb2_grpc`` modules; ``service_names`` their full names
     (``"homer.v1.WholeBodyController"``) for health and reflection. ``port=0`` picks a free
     port. Raises ``ValueError`` for inconsistent settings and ``OSError`` if binding fails.
     """

@@ -9,8 +9,8 @@ observation whose gap is at least ``GAP`` (relative), far above any rounding (ab
 from __future__ import annotations
 
 import numpy as np
+from homer_client.geometry import quat_from_rotvec
 
-from homer.geometry import quat_from_rotvec
 from homer_policy.keypose.policy import KeyposePolicy
 from tests.tiny_policies import IMAGE_HW
 

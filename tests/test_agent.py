@@ -6,8 +6,8 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from homer_client.geometry import quat_from_axis_angle, quat_multiply, quat_to_matrix, yaw_to_quat
 
-from homer.geometry import quat_from_axis_angle, quat_multiply, quat_to_matrix, yaw_to_quat
 from homer_policy.agent import AgentConfig, HybridAgent, apply_delta, chunk_plan, limit_lead, turn_top_down_jaws
 
 DOWN = np.array([0.0, 1.0, 0.0, 0.0])  # 180 deg about x: tool z pointing down

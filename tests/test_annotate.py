@@ -14,16 +14,16 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np
 import pytest
 import torch
+from homer.clients.keypoints.annotate import annotate_dataset, keypose_steps
+from homer.services.keypoints.server import SERVICE_NAME, KeypointServicer, add_to_server
+from homer.services.server import build_server
 
 from homer.cli import main
+from homer_keypoints.backends import BackendOptions, BackendRegistry
 from homer_policy.config import keypose_preset
 from homer_policy.data.readers import PROMPTED_POINT_KEY, KeyposeSamples
 from homer_policy.data.store import DatasetError, open_dataset, write_annotation
 from homer_policy.keypose.task import KeyposeTask
-from services.keypoints.annotate import annotate_dataset, keypose_steps
-from services.keypoints.backends import BackendOptions, BackendRegistry
-from services.keypoints.server import SERVICE_NAME, KeypointServicer, add_to_server
-from services.server import build_server
 
 CUBE_HALF_EXTENT_M = 0.02
 

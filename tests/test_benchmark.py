@@ -12,13 +12,13 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import homer.clients.evaluate
 import numpy as np
 import pytest
 import torch
+from homer.clients.benchmark import generalization as gen
+from homer.clients.benchmark.report import Table, markdown
 
-import clients.evaluate
-from clients.benchmark import generalization as gen
-from clients.benchmark.report import Table, markdown
 from homer.cli import build_parser, main
 
 TINY = [
@@ -133,13 +133,13 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(
     from PIL import Image
 
     calls: list[tuple[str, str | None, str]] = []
-    real_evaluate = clients.evaluate.evaluate
+    real_evaluate = homer.clients.evaluate.evaluate
 
     def counting_evaluate(args):
         calls.append((args.task, args.target, args.salient_point))
         return real_evaluate(args)
 
-    monkeypatch.setattr(clients.evaluate, "evaluate", counting_evaluate)
+    monkeypatch.setattr(homer.clients.evaluate, "evaluate", counting_evaluate)
 
     # one demonstration first, so that the benchmark has to append the second (seed 1)
     one = build_parser().parse_args(["benchmark", "generalization", *folders(tmp_path), *TINY, "--demos", "1"])
@@ -240,10 +240,11 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(
     # which the closed loop would carry into the later steps and salient points)
     # ... annotating the demonstrations through that keypoint server too (its points are the
     # in-process ones, so the Cond run is reused)
+    from homer.clients.keypoints.annotate import ANNOTATION_GROUP
+    from homer.services.launcher import launch_services
+
     from homer_policy.data.readers import PROMPTED_POINT_KEY
     from homer_policy.data.store import open_dataset
-    from services.keypoints.annotate import ANNOTATION_GROUP
-    from services.launcher import launch_services
 
     in_process = {ep.name: np.asarray(ep[PROMPTED_POINT_KEY][:]) for ep in open_dataset(tmp_path / "data")}
     for name in in_process:
@@ -317,7 +318,7 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(
     assert (keypose_dir / "model.safetensors").stat().st_mtime_ns != before
 
     # data annotated with another keypoint backend than the cells use: refused, points kept
-    from services.keypoints.annotate import annotate_dataset
+    from homer.clients.keypoints.annotate import annotate_dataset
 
     annotate_dataset(str(tmp_path / "data"), lambda prompt, obs: None, "oracle", overwrite=True, progress=False)
     with pytest.raises(gen.BenchmarkError, match="from the 'oracle' keypoint backend"):

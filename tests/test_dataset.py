@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
+from homer_client.geometry import quat_conjugate, quat_multiply, quat_to_rotvec, yaw_to_quat
 from zarr.storage import LocalStore
 
-from homer.geometry import quat_conjugate, quat_multiply, quat_to_rotvec, yaw_to_quat
 from homer_policy.data.readers import DENSE, KEYPOSE, MODES, TERMINATE, DenseSamples, KeyposeSamples
 from homer_policy.data.store import (
     FORMAT_VERSION,
@@ -532,7 +532,7 @@ def test_preloaded_samples_are_the_samples_read_from_zarr(tmp_path: Path, all_st
 
 
 def run_cli(argv: list[str]) -> int:
-    from clients.sim import info, replay
+    from homer.clients.sim import info, replay
 
     parser = argparse.ArgumentParser(prog="homer")
     sub = parser.add_subparsers(dest="command", required=True)

@@ -7,12 +7,12 @@ import re
 
 import numpy as np
 import pytest
+from homer.clients import demo
+from homer.services.server import build_server
+from homer.services.wbc.server import SERVICE_NAME, WholeBodyControllerServicer, add_to_server, controller_factory
 
-from clients import demo
 from homer.cli import main
 from homer_wbc.robot_model import load_robot_model
-from services.server import build_server
-from services.wbc.server import SERVICE_NAME, WholeBodyControllerServicer, add_to_server, controller_factory
 
 LINE = re.compile(
     r"target (\d)/4 (.+?)\s+\((\w+)\s*\) (converged in|NOT converged after) (\d+) steps; "

@@ -10,8 +10,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import dataclasses
 
 import pytest
+from homer.clients.evaluate import add_eval_arguments, evaluate
 
-from clients.evaluate import add_eval_arguments, evaluate
 from homer.cli import main
 from homer_policy.checkpoint import load_policy
 from tests.tiny_policies import save_tiny_policies

@@ -12,11 +12,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from clients.sim import collect as collect_module
-from clients.sim import expert as expert_module
-from clients.sim.env import EnvConfig, HomerEnv
-from clients.sim.expert import (
+from homer.clients.sim import collect as collect_module
+from homer.clients.sim import expert as expert_module
+from homer.clients.sim.env import EnvConfig, HomerEnv
+from homer.clients.sim.expert import (
     DENSE,
     KEYPOSE,
     TERMINATE,
@@ -28,10 +27,11 @@ from clients.sim.expert import (
     pad_clearance_m,
     run_expert_episode,
 )
-from clients.sim.tasks import EVALUATION_SEED_START, TASK_NAMES, CubeLiftTask, HingedDoorTask
-from clients.sim.tasks.cubes import LIFT_HEIGHT_M, PlacedObject
+from homer.clients.sim.tasks import EVALUATION_SEED_START, TASK_NAMES, CubeLiftTask, HingedDoorTask
+from homer.clients.sim.tasks.cubes import LIFT_HEIGHT_M, PlacedObject
+from homer_client.geometry import quat_angle_between, quat_to_matrix
+
 from homer.cli import main as homer_main
-from homer.geometry import quat_angle_between, quat_to_matrix
 from homer_policy.data.store import MODES, open_dataset
 
 PHYSICS_ONLY = EnvConfig(render=False)

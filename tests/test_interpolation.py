@@ -2,8 +2,8 @@
 
 import numpy as np
 import pytest
+from homer_client.geometry import quat_angle_between, quat_from_axis_angle, yaw_to_quat
 
-from homer.geometry import quat_angle_between, quat_from_axis_angle, yaw_to_quat
 from homer_wbc.interpolation import MAX_STEP_M, interpolation_step, keypose_reached
 
 

@@ -9,17 +9,17 @@ import pathlib
 
 import numpy as np
 import pytest
+from homer_client.geometry import invert_transform, pose_to_matrix, quat_from_rotvec, transform_points
 
-from homer.geometry import invert_transform, pose_to_matrix, quat_from_rotvec, transform_points
-from services.keypoints.backends import BackendOptions, BackendRegistry, BackendUnavailableError, Frame
-from services.keypoints.backproject import (
+from homer_keypoints.backends import BackendOptions, BackendRegistry, BackendUnavailableError, Frame
+from homer_keypoints.backproject import (
     NoValidDepthError,
     backproject_pixel,
     check_intrinsics,
     pixels_to_world,
 )
-from services.keypoints.locate import locate
-from services.keypoints.parsing import parse_answer
+from homer_keypoints.locate import locate
+from homer_keypoints.parsing import parse_answer
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 STUB_DIR = pathlib.Path(__file__).resolve().parent / "fixtures" / "molmo_stub"
@@ -259,7 +259,7 @@ def test_oracle_points_at_the_named_segment_nearest_its_3d_centroid() -> None:
 
 
 def _sim_env():
-    from clients.sim.env import EnvConfig, HomerEnv
+    from homer.clients.sim.env import EnvConfig, HomerEnv
 
     return HomerEnv, EnvConfig
 
@@ -344,7 +344,7 @@ def test_molmo_stand_in_end_to_end_pixel_to_3d() -> None:
 
 
 def test_molmo_frame_selection_and_unavailability() -> None:
-    from services.keypoints.backends.molmo import select_frames
+    from homer_keypoints.backends.molmo import select_frames
 
     frames = [Frame(n, np.zeros((4, 4, 3), np.uint8)) for n in ("wrist", "base1", "base2")]
     assert [f.name for f in select_frames(frames, "base")] == ["base1", "base2"]

@@ -18,17 +18,17 @@ import grpc
 import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
+from homer.services.keypoints.server import SERVICE_NAME, KeypointServicer, add_to_server
+from homer.services.server import RunningServer, build_server
+from homer_client import wire
+from homer_client.channel import open_channel
+from homer_client.keypoints import KeypointClient, build_request
+from homer_client.v1 import common_pb2, keypoint_pb2
 from PIL import Image
 
-from clients.keypoint_client import KeypointClient, build_request
-from homer import wire
-from homer.channel import open_channel
 from homer.cli import main as homer_main
-from homer.v1 import common_pb2, keypoint_pb2
-from services.keypoints.backends import BackendOptions, BackendRegistry, FrameAnswer
-from services.keypoints.locate import RequestLimits
-from services.keypoints.server import SERVICE_NAME, KeypointServicer, add_to_server
-from services.server import RunningServer, build_server
+from homer_keypoints.backends import BackendOptions, BackendRegistry, FrameAnswer
+from homer_keypoints.locate import RequestLimits
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 LONG = "x" * 100_000

@@ -1,10 +1,10 @@
-"""services.keypoints.parsing: MolMo's answer formats, on answers seen in the wild and on garbage."""
+"""homer_keypoints.parsing: MolMo's answer formats, on answers seen in the wild and on garbage."""
 
 from __future__ import annotations
 
 import pytest
 
-from services.keypoints.parsing import (
+from homer_keypoints.parsing import (
     AnswerPoint,
     format_point_answer,
     fraction_to_pixel,

@@ -6,18 +6,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from homer.services.keypoints.server import SERVICE_NAME, KeypointServicer, add_to_server
+from homer.services.server import build_server
+from homer_client.geometry import pose_to_matrix, quat_from_rotvec
+from homer_client.keypoints import KeypointClient
 from scipy import ndimage
 
-from clients.keypoint_client import KeypointClient
-from homer.geometry import pose_to_matrix, quat_from_rotvec
-from services.keypoints.backends import BackendRegistry, Frame
-from services.keypoints.backends import regions as regions_module
-from services.keypoints.backends.color import COLORS, MIN_BLOB_PIXELS, find_blobs
-from services.keypoints.backends.colormask import color_mask, rgb_to_hsv
-from services.keypoints.backends.regions import close_3x3
-from services.keypoints.backproject import pixels_to_world, valid_depth_mask
-from services.keypoints.server import SERVICE_NAME, KeypointServicer, add_to_server
-from services.server import build_server
+from homer_keypoints.backends import BackendRegistry, Frame
+from homer_keypoints.backends import regions as regions_module
+from homer_keypoints.backends.color import COLORS, MIN_BLOB_PIXELS, find_blobs
+from homer_keypoints.backends.colormask import color_mask, rgb_to_hsv
+from homer_keypoints.backends.regions import close_3x3
+from homer_keypoints.backproject import pixels_to_world, valid_depth_mask
 
 RED = (220, 20, 20)
 EIGHT = np.ones((3, 3), bool)

@@ -14,15 +14,15 @@ import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
+from homer.services.keypoints.server import SERVICE_NAME, KeypointServicer, add_to_server
+from homer.services.server import build_server
+from homer_client.channel import open_channel, wait_for_health
+from homer_client.geometry import pose_to_matrix, quat_from_rotvec
+from homer_client.keypoints import KeypointClient, build_request
+from homer_client.v1 import common_pb2, keypoint_pb2_grpc
 
-from clients.keypoint_client import KeypointClient, build_request
-from homer.channel import open_channel, wait_for_health
-from homer.geometry import pose_to_matrix, quat_from_rotvec
-from homer.v1 import common_pb2, keypoint_pb2_grpc
-from services.keypoints.backends import BackendOptions, BackendRegistry
-from services.keypoints.backproject import pixels_to_world
-from services.keypoints.server import SERVICE_NAME, KeypointServicer, add_to_server
-from services.server import build_server
+from homer_keypoints.backends import BackendOptions, BackendRegistry
+from homer_keypoints.backproject import pixels_to_world
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 STUB_DIR = REPO / "tests" / "fixtures" / "molmo_stub"

@@ -8,8 +8,8 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from homer_client.geometry import quat_angle_between
 
-from homer.geometry import quat_angle_between
 from homer_policy.config import KeyposeConfig, TrainConfig
 from homer_policy.keypose import augment
 from homer_policy.keypose.loss import KeyposeBatch, keypose_loss

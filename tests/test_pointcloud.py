@@ -10,17 +10,17 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco
 import numpy as np
 import pytest
-
-from clients.sim.cameras import CameraRenderer, backproject_depth, intrinsics_from_fovy, project_points
-from clients.sim.env import EnvConfig, HomerEnv
-from clients.sim.pointcloud import (
+from homer.clients.sim.cameras import CameraRenderer, backproject_depth, intrinsics_from_fovy, project_points
+from homer.clients.sim.env import EnvConfig, HomerEnv
+from homer.clients.sim.pointcloud import (
     WorkspaceCrop,
     farthest_point_indices,
     fuse_frames,
     sample_point_cloud,
     voxel_downsample_indices,
 )
-from homer.geometry import quat_to_matrix
+from homer_client.geometry import quat_to_matrix
+
 from homer_wbc.robot_model import look_at_quat
 
 CUBE_HALF_EXTENT_M = 0.02
@@ -134,7 +134,7 @@ def test_point_cloud_has_no_floor_and_lies_on_surfaces(cube_observations: list[t
 
 
 def test_fusion_keeps_both_cameras_and_crops_to_the_box(cube_observations: list[tuple[dict, dict]]) -> None:
-    from clients.sim.cameras import CameraFrame
+    from homer.clients.sim.cameras import CameraFrame
 
     obs, _ = cube_observations[0]
     frames = [

@@ -19,13 +19,13 @@ import time
 import numpy as np
 import pytest
 import torch
+from homer.clients.bench.loadtest import measure_concurrent
+from homer.services.policy.batching import Batcher, RecentSources
+from homer.services.policy.server import SERVICE_NAME, PolicyServicer, add_to_server
+from homer.services.server import build_server
+from homer_client.policy import PolicyClient
 
-from clients.policy_client import PolicyClient
 from homer_policy.checkpoint import load_policy
-from services.policy.batching import Batcher, RecentSources
-from services.policy.loadtest import measure_concurrent
-from services.policy.server import SERVICE_NAME, PolicyServicer, add_to_server
-from services.server import build_server
 from tests.policy_observations import clear_keypose_obs, make_obs
 from tests.policy_observations import proprio as proprio_of
 from tests.tiny_policies import CAMERAS, save_tiny_policies

@@ -15,15 +15,15 @@ import grpc
 import numpy as np
 import pytest
 import torch
+from homer.services.policy.requests import MAX_FRAMES, MAX_WORKSPACE_M
+from homer.services.policy.server import SERVICE_NAME, PolicyServicer, add_to_server
+from homer.services.server import build_server
+from homer_client import wire
+from homer_client.channel import open_channel
+from homer_client.policy import observation_message
+from homer_client.v1 import policy_pb2, policy_pb2_grpc
 
-from clients.policy_client import observation_message
-from homer import wire
-from homer.channel import open_channel
-from homer.v1 import policy_pb2, policy_pb2_grpc
 from homer_policy.checkpoint import load_policy
-from services.policy.requests import MAX_FRAMES, MAX_WORKSPACE_M
-from services.policy.server import SERVICE_NAME, PolicyServicer, add_to_server
-from services.server import build_server
 from tests.policy_observations import make_obs
 from tests.tiny_policies import CAMERAS, save_tiny_policies
 

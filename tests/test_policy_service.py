@@ -20,8 +20,10 @@ import pytest
 import torch
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
-
-from clients.policy_client import (
+from homer.services.policy.server import SERVICE_NAME, PolicyServicer, add_to_server
+from homer.services.server import build_server
+from homer_client.channel import open_channel, wait_for_health
+from homer_client.policy import (
     DenseChunk,
     KeyposeAction,
     PolicyClient,
@@ -30,12 +32,10 @@ from clients.policy_client import (
     Terminate,
     observation_message,
 )
-from homer.channel import open_channel, wait_for_health
-from homer.v1 import common_pb2, policy_pb2, policy_pb2_grpc
+from homer_client.v1 import common_pb2, policy_pb2, policy_pb2_grpc
+
 from homer_policy.agent import MODES, AgentConfig, HybridAgent, proprio_from_obs
 from homer_policy.checkpoint import load_policy
-from services.policy.server import SERVICE_NAME, PolicyServicer, add_to_server
-from services.server import build_server
 from tests.policy_observations import clear_keypose_obs, make_obs
 from tests.tiny_policies import CAMERAS, DENSE, KEYPOSE, SWITCH_STEP, save_keypose, save_tiny_policies
 
@@ -570,7 +570,7 @@ def test_cli_serve_answers_health_and_refuses_the_wrong_kind(checkpoints) -> Non
 
 def test_client_import_does_not_pull_torch() -> None:
     code = (
-        "import sys, clients.policy_client; "
+        "import sys, homer_client.policy; "
         "heavy = sorted(m for m in ('torch', 'mujoco', 'mink', 'transformers') if m in sys.modules); "
         "print(heavy); sys.exit(1 if heavy else 0)"
     )

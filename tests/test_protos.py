@@ -1,4 +1,4 @@
-"""The generated code in homer/v1 is what protos/generate.py makes from the .proto files."""
+"""The generated code in homer_client.v1 is what protos/generate.py makes from the .proto files."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
+GENERATED = REPO / "packages" / "homer-client" / "src" / "homer_client" / "v1"
 
 
 def test_generated_code_is_up_to_date(tmp_path: pathlib.Path) -> None:
@@ -16,10 +17,10 @@ def test_generated_code_is_up_to_date(tmp_path: pathlib.Path) -> None:
         capture_output=True,
         cwd=REPO,
     )
-    fresh = {p.name: p.read_bytes() for p in (tmp_path / "homer" / "v1").glob("*_pb2*.py*")}
-    committed = {p.name: p.read_bytes() for p in (REPO / "homer" / "v1").glob("*_pb2*.py*")}
+    fresh = {p.name: p.read_bytes() for p in tmp_path.glob("*_pb2*.py*")}
+    committed = {p.name: p.read_bytes() for p in GENERATED.glob("*_pb2*.py*")}
     assert fresh, "protoc produced nothing"
-    assert sorted(fresh) == sorted(committed), "homer/v1 files differ from the .proto set; run `make protos`"
+    assert sorted(fresh) == sorted(committed), "homer_client/v1 files differ from the .proto set; run `make protos`"
     stale = [name for name in fresh if fresh[name] != committed[name]]
     assert not stale, f"stale generated files {stale}; run `make protos`"
     # every proto file has its generated modules

@@ -17,9 +17,9 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest
+from homer.services.launcher import launch_services
 
 from homer.cli import build_parser, main
-from services.launcher import launch_services
 from tests.tiny_policies import save_tiny_policies
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -63,7 +63,7 @@ def test_the_documentation_shows_the_commands_users_run() -> None:
 
 def test_every_docs_page_is_read() -> None:
     names = {page.name for page in PAGES}
-    assert {"README.md", "services.md", "policies.md", "evaluation.md", "results.md"} <= names
+    assert {"README.md", "homer.services.md", "policies.md", "evaluation.md", "results.md"} <= names
 
 
 @pytest.mark.parametrize("argv", readme_commands(), ids=lambda argv: " ".join(argv)[:60])

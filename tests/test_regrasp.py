@@ -11,10 +11,10 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from homer.clients.evaluate import run_episode
+from homer.clients.sim.env import EnvConfig, HomerEnv
+from homer.clients.sim.expert import run_expert_episode
 
-from clients.evaluate import run_episode
-from clients.sim.env import EnvConfig, HomerEnv
-from clients.sim.expert import run_expert_episode
 from homer_policy.agent import AgentConfig, HybridAgent
 
 

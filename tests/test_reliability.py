@@ -23,17 +23,18 @@ import grpc
 import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
+from homer.clients.evaluate import EpisodeResult, EvalSummary, add_eval_arguments, evaluate
+from homer.clients.remote import RemoteController, RemoteStack
+from homer.services.launcher import ServiceFailed, ServiceProcess, launch_services, service_process
+from homer_client import wire
+from homer_client.channel import ServiceError, open_channel
+from homer_client.keypoints import KeypointClient
+from homer_client.policy import DenseChunk, KeyposeAction, PolicyClient
+from homer_client.v1 import common_pb2, keypoint_pb2, policy_pb2, wbc_pb2
+from homer_client.wbc import WbcClient
 
-from clients.evaluate import EpisodeResult, EvalSummary, add_eval_arguments, evaluate
-from clients.keypoint_client import KeypointClient
-from clients.policy_client import DenseChunk, KeyposeAction, PolicyClient
-from clients.remote import RemoteController, RemoteStack
-from clients.wbc_client import WbcClient
-from homer import cli, wire
-from homer.channel import ServiceError, open_channel
-from homer.v1 import common_pb2, keypoint_pb2, policy_pb2, wbc_pb2
+from homer import cli
 from homer_policy.tiny import save_tiny_policies
-from services.launcher import ServiceFailed, ServiceProcess, launch_services, service_process
 
 TOKEN = "reliability-token"
 TASK = "cube"
@@ -74,7 +75,7 @@ def addresses(services) -> dict[str, str]:
 @pytest.fixture(scope="module")
 def scene_obs() -> dict:
     """One observation of a real scene (3 cameras of 128x128 RGB-D, a 1024-point cloud)."""
-    from clients.sim.env import HomerEnv
+    from homer.clients.sim.env import HomerEnv
 
     with HomerEnv(TASK) as env:
         obs = env.reset(SEED)
@@ -579,9 +580,10 @@ def test_killed_policy_server_not_restarted_ends_the_episode_with_a_clear_error(
 @pytest.fixture
 def policy_server_on(run_dir) -> Callable[[int], object]:
     """``start(port)``: an in-process policy server on ``port`` (a fresh one has no sessions)."""
+    from homer.services.policy.server import SERVICE_NAME, PolicyServicer, add_to_server
+    from homer.services.server import build_server
+
     from homer_policy.checkpoint import load_policy
-    from services.policy.server import SERVICE_NAME, PolicyServicer, add_to_server
-    from services.server import build_server
 
     keypose, dense = load_policy(run_dir / "keypose"), load_policy(run_dir / "dense")
     started = []

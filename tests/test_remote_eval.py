@@ -9,10 +9,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest
 import torch
+from homer.clients.evaluate import add_eval_arguments, evaluate
+from homer.clients.remote import RemoteStack
+from homer.services.launcher import launch_services
 
-from clients.evaluate import add_eval_arguments, evaluate
-from clients.remote import RemoteStack
-from services.launcher import launch_services
 from tests.tiny_policies import save_tiny_policies
 
 pytestmark = pytest.mark.slow

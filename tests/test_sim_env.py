@@ -9,11 +9,11 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco
 import numpy as np
 import pytest
+from homer.clients.sim.env import EnvConfig, HomerEnv
+from homer.clients.sim.tasks import CubeTask
+from homer.clients.sim.tasks.base import Task
+from homer_client.geometry import quat_to_matrix
 
-from clients.sim.env import EnvConfig, HomerEnv
-from clients.sim.tasks import CubeTask
-from clients.sim.tasks.base import Task
-from homer.geometry import quat_to_matrix
 from homer_wbc.robot_model import CAMERAS, RETRACT_Q
 
 PHYSICS_ONLY = EnvConfig(render=False)
@@ -54,7 +54,7 @@ def _action(position: np.ndarray, gripper: float = 0.0, **extra: object) -> dict
 def test_reset_and_step_follow_the_contract() -> None:
     env = HomerEnv("cube", EnvConfig(segmentation=True))
     try:
-        assert isinstance(env.task, CubeTask)  # resolved through clients.sim.tasks.make_task
+        assert isinstance(env.task, CubeTask)  # resolved through homer.clients.sim.tasks.make_task
         obs = env.reset(seed=4)
         for when, current in (("reset", obs), ("step", env.step(_action(np.array([0.6, 0.0, 0.3])))[0])):
             assert set(current["rgb"]) == set(CAMERAS), when

@@ -1,4 +1,4 @@
-"""``clients.software``: the record of what produced a result, stored in every results.json."""
+"""``homer.clients.software``: the record of what produced a result, stored in every results.json."""
 
 from __future__ import annotations
 
@@ -8,9 +8,8 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
-
-from clients.evaluate import EpisodeResult, summarize, write_results
-from clients.software import SOURCE_ROOT, git_commit, software_versions
+from homer.clients.evaluate import EpisodeResult, summarize, write_results
+from homer.clients.software import SOURCE_ROOT, git_commit, software_versions
 
 
 def test_versions_are_the_installed_ones() -> None:

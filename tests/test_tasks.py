@@ -9,8 +9,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco
 import numpy as np
 import pytest
-
-from clients.sim.tasks import (
+from homer.clients.sim.tasks import (
     EVALUATION_SEED_START,
     TASK_NAMES,
     CubeLiftTask,
@@ -18,7 +17,8 @@ from clients.sim.tasks import (
     Task,
     make_task,
 )
-from clients.sim.tasks.cubes import LIFT_HEIGHT_M
+from homer.clients.sim.tasks.cubes import LIFT_HEIGHT_M
+
 from homer_wbc import robot_model as rm
 
 CUBE_TASKS = ("cube", "cube_size", "cube_distractor", "cube_specified")

@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from homer_client.geometry import yaw_to_quat
 
 from homer.cli import main as homer_main
-from homer.geometry import yaw_to_quat
 from homer_policy.checkpoint import CheckpointError, load_policy, load_tensors, read_config
 from homer_policy.config import KeyposeConfig, TrainConfig, keypose_preset, train_preset
 from homer_policy.dense.policy import DensePolicy

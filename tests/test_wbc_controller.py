@@ -7,8 +7,8 @@ import mink
 import mujoco
 import numpy as np
 import pytest
+from homer_client.geometry import pose_to_matrix, quat_multiply, yaw_to_quat
 
-from homer.geometry import pose_to_matrix, quat_multiply, yaw_to_quat
 from homer_wbc.config import WbcConfig
 from homer_wbc.controller import WholeBodyController, target_to_wxyz_xyz
 from homer_wbc.frame_error import _native_error_and_jlog, _numpy_error_and_jlog

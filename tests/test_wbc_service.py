@@ -22,15 +22,15 @@ from google.protobuf.descriptor_pool import DescriptorPool
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 from grpc_reflection.v1alpha.proto_reflection_descriptor_database import ProtoReflectionDescriptorDatabase
+from homer.services import healthcheck
+from homer.services.server import RunningServer, build_server
+from homer.services.wbc.server import SERVICE_NAME, WholeBodyControllerServicer, add_to_server, controller_factory
+from homer_client.channel import open_channel, wait_for_health
+from homer_client.v1 import common_pb2, wbc_pb2, wbc_pb2_grpc
+from homer_client.wbc import WbcClient
 
-from clients.wbc_client import WbcClient
-from homer.channel import open_channel, wait_for_health
-from homer.v1 import common_pb2, wbc_pb2, wbc_pb2_grpc
 from homer_wbc.controller import WholeBodyController
 from homer_wbc.robot_model import CONTROLLED_JOINTS, EE_SITE, RETRACT_Q, load_robot_model
-from services import healthcheck
-from services.server import RunningServer, build_server
-from services.wbc.server import SERVICE_NAME, WholeBodyControllerServicer, add_to_server, controller_factory
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 TOKEN = "correct-horse-battery-staple"
@@ -492,7 +492,7 @@ def test_client_retries_while_unavailable(servicer, free_port: int) -> None:
 def test_remote_controller_solves_ahead_with_the_answers_of_plain_calls(server, controller) -> None:
     """A solve sent ahead answers the next step only when that step asks for exactly it; the
     answers equal plain calls', and a step that asks for something else gets a plain call."""
-    from clients.remote import RemoteController
+    from homer.clients.remote import RemoteController
 
     position, quaternion = _ee_start(controller)
     targets = [np.concatenate([position + [0.02 * k, 0.01 * k, 0.0], quaternion]) for k in range(1, 6)]
@@ -520,7 +520,7 @@ def test_remote_controller_solves_ahead_with_the_answers_of_plain_calls(server, 
 def test_remote_controller_solves_ahead_once_the_physics_has_stepped(server, controller) -> None:
     """On a keypose's way the next target depends on the measured pose: the solve goes out when
     ``HomerEnv`` reports it (``after_physics``), and answers the step that asks for it."""
-    from clients.remote import RemoteController
+    from homer.clients.remote import RemoteController
 
     position, quaternion = _ee_start(controller)
     goal = np.concatenate([position + [0.3, 0.0, -0.1], quaternion])
@@ -550,7 +550,7 @@ def test_a_solve_sent_ahead_to_a_server_that_dies_fails_like_a_call(model, free_
     """The answer of a solve that was in flight when the server went away is a plain call with
     its retries: here, with no server coming back, a clear UNAVAILABLE within the retry
     deadline, not a hang."""
-    from clients.remote import RemoteController
+    from homer.clients.remote import RemoteController
 
     slow = threading.Event()
 

@@ -1,4 +1,4 @@
-"""homer.wire: round trips of every dtype, shape and image format, and every rejection."""
+"""homer_client.wire: round trips of every dtype, shape and image format, and every rejection."""
 
 from __future__ import annotations
 
@@ -9,10 +9,9 @@ import sys
 
 import numpy as np
 import pytest
-
-from homer import wire
-from homer.geometry import pose_to_matrix, quat_from_rotvec
-from homer.v1 import common_pb2
+from homer_client import wire
+from homer_client.geometry import pose_to_matrix, quat_from_rotvec
+from homer_client.v1 import common_pb2
 
 RNG = np.random.default_rng(0)
 SHAPES = [(), (0,), (1,), (7,), (3, 4), (2, 0, 5), (2, 3, 4, 5)]
@@ -306,7 +305,7 @@ def test_camera_frame_needs_name_and_rgb() -> None:
 def test_robot_side_modules_stay_light() -> None:
     """The robot imports these; they must not pull in torch, mujoco or transformers."""
     code = (
-        "import sys, clients.wbc_client, clients.keypoint_client, homer.wire, homer.channel\n"
+        "import sys, homer_client.wbc, homer_client.keypoints, homer_client.wire, homer_client.channel\n"
         "heavy = sorted(m for m in ('torch', 'mujoco', 'transformers', 'mink') if m in sys.modules)\n"
         "print(','.join(heavy))\n"
     )

@@ -3,7 +3,7 @@
 Unlike ``homer bench`` (performance micro-benchmarks), each benchmark here reproduces a table of
 the HoMeR paper and writes markdown, JSON and a chart under ``--out``:
 
-- ``generalization`` (:mod:`clients.benchmark.generalization`): DP (WBC), HoMeR,
+- ``generalization`` (:mod:`homer.clients.benchmark.generalization`): DP (WBC), HoMeR,
   HoMeR-Cond-NoAugs and HoMeR-Cond on the four Cube variants.
 """
 
@@ -13,7 +13,7 @@ import argparse
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from clients.benchmark import generalization
+    from homer.clients.benchmark import generalization
 
     parser = subparsers.add_parser(
         "benchmark",

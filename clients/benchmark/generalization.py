@@ -61,8 +61,9 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
-from clients.benchmark.report import Table, bar_chart, markdown
-from clients.evaluate import finite_number_arg, gripper_threshold_arg, target_lead_arg, whole_number_arg
+from homer.clients.benchmark.report import Table, bar_chart, markdown
+from homer.clients.evaluate import finite_number_arg, gripper_threshold_arg, target_lead_arg, whole_number_arg
+
 from homer_policy.agent import AgentConfig
 
 PAPER_EPISODES = 20
@@ -279,7 +280,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def check_arguments(args: argparse.Namespace) -> None:
-    from clients.sim.tasks import EVALUATION_SEED_START
+    from homer.clients.sim.tasks import EVALUATION_SEED_START
 
     if args.seed_start is not None and args.seed_start < EVALUATION_SEED_START:
         raise BenchmarkError(
@@ -322,7 +323,7 @@ def _open_demos(path: Path, demos: int) -> Any:
 
 def ensure_data(args: argparse.Namespace) -> DataInfo:
     """``--demos`` cube demonstrations at ``--data``, collecting the missing ones."""
-    from clients.sim import collect as collect_cli
+    from homer.clients.sim import collect as collect_cli
 
     path = Path(args.data)
     dataset = _open_demos(path, args.demos)
@@ -477,12 +478,12 @@ def runs_on_prompted_points(
 def ensure_prompted_points(args: argparse.Namespace, data: DataInfo) -> str:
     """Annotate ``--data`` with ``--keypoint-backend``'s points unless it already is; the backend."""
     import grpc
+    from homer.clients.evaluate import local_keypoint_locator
+    from homer.clients.keypoints.annotate import ANNOTATION_GROUP, annotate_dataset, server_locator, summary
+    from homer_client.channel import token_or_env
 
-    from clients.evaluate import local_keypoint_locator
-    from homer.channel import token_or_env
     from homer_policy.data.readers import PROMPTED_POINT_KEY
     from homer_policy.data.store import DatasetError, open_dataset
-    from services.keypoints.annotate import ANNOTATION_GROUP, annotate_dataset, server_locator, summary
 
     backend = args.keypoint_backend
     episodes = list(open_dataset(data.path))
@@ -503,7 +504,7 @@ def ensure_prompted_points(args: argparse.Namespace, data: DataInfo) -> str:
     client = None
     try:
         if args.remote:  # the cells' own keypoint server (MolMo's weights need not be here)
-            from clients.keypoint_client import KeypointClient
+            from homer_client.keypoints import KeypointClient
 
             client = KeypointClient(
                 args.keypoints,
@@ -592,8 +593,7 @@ def cell_key(
 ) -> dict[str, Any]:
     """What a cell's episodes depend on; a cached cell is reused only when its key is equal."""
     import torch
-
-    from clients.sim.tasks import EVALUATION_SEED_START
+    from homer.clients.sim.tasks import EVALUATION_SEED_START
 
     m = METHODS[method]
     return {
@@ -634,7 +634,7 @@ def eval_namespace(
     policy_server: str | None,
 ) -> argparse.Namespace:
     """``homer eval`` arguments of one cell, parsed by eval's own parser."""
-    from clients.evaluate import add_eval_arguments
+    from homer.clients.evaluate import add_eval_arguments
 
     argv = [
         "--task",
@@ -697,8 +697,8 @@ def policy_server(method: Method, args: argparse.Namespace, runs: dict[str, dict
     if not args.remote:
         yield None
         return
-    from homer.channel import token_or_env
-    from services.launcher import service_process
+    from homer.services.launcher import service_process
+    from homer_client.channel import token_or_env
 
     keypose, dense = _policy_runs(method, remote=True)
     token = token_or_env(args.token)
@@ -735,10 +735,9 @@ def run_cells(
     results_path: Path,
 ) -> tuple[int, int]:
     """Evaluate every selected cell not cached with an equal key; returns (evaluated, reused)."""
+    from homer.clients.evaluate import evaluate
+    from homer.clients.sim.tasks import make_task
     from tqdm import tqdm
-
-    from clients.evaluate import evaluate
-    from clients.sim.tasks import make_task
 
     cells: dict[str, Any] = document.setdefault("cells", {})
     evaluated = reused = 0
@@ -826,7 +825,7 @@ def describe(args: argparse.Namespace, document: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from clients.sim.tasks import EVALUATION_SEED_START
+    from homer.clients.sim.tasks import EVALUATION_SEED_START
 
     try:
         check_arguments(args)

@@ -53,7 +53,7 @@ def register_bench(bench_subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--image-size", type=_image_size, default=(128, 128), help="camera images, HxW or N (default 128x128)"
     )
-    parser.add_argument("--task", default="cube", help="task name from clients.sim.tasks (default cube)")
+    parser.add_argument("--task", default="cube", help="task name from homer.clients.sim.tasks (default cube)")
     parser.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
     parser.add_argument("--warmup", type=int, default=5, help="untimed control steps first (default 5)")
     parser.add_argument(
@@ -91,8 +91,7 @@ def run(args: argparse.Namespace) -> int:
 
     import mujoco
     import numpy as np
-
-    from clients.sim.env import EnvConfig, HomerEnv
+    from homer.clients.sim.env import EnvConfig, HomerEnv
 
     height, width = args.image_size
     env = HomerEnv(args.task, EnvConfig(image_size=(height, width)))

@@ -1,7 +1,7 @@
 """``homer collect``: record scripted demonstrations with HoMeR annotations into a dataset.
 
 Each attempt resets ``HomerEnv`` with the next scene seed (``--seed-start``, ``--seed-start + 1``,
-...) and runs the task's scripted expert (``clients.sim.expert``), whose own variety comes from
+...) and runs the task's scripted expert (``homer.clients.sim.expert``), whose own variety comes from
 ``np.random.default_rng([seed, EXPERT_STREAM])``. Every step is streamed into
 ``DatasetWriter`` (observation + action with its ``mode`` and ``segment``), the keypose segments
 are added when the episode ends, and only successful episodes are committed; failed attempts
@@ -26,7 +26,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from clients.sim.tasks import EVALUATION_SEED_START, TASK_NAMES
+from homer.clients.sim.tasks import EVALUATION_SEED_START, TASK_NAMES
 
 EXPERT_STREAM = 7  # second entropy word of the expert's generator: independent of the scene's stream
 
@@ -65,10 +65,10 @@ def recorded_seeds(path: str, task: str, options: dict[str, Any]) -> set[int]:
 def collect(args: argparse.Namespace) -> int:
     import mujoco
     import numpy as np
+    from homer.clients.sim.env import EnvConfig, HomerEnv
+    from homer.clients.sim.expert import run_expert_episode
     from tqdm import tqdm
 
-    from clients.sim.env import EnvConfig, HomerEnv
-    from clients.sim.expert import run_expert_episode
     from homer_policy.data.store import DatasetWriter
 
     options = parse_variant(args.variant)

@@ -17,7 +17,7 @@ into the IK:
 
 Frames: the world has z up, the robot starts at the origin facing +x. The base frame is the
 ``base_link`` body (on the floor under the base centre, x forward). Poses are (7,)
-``[x y z qw qx qy qz]``. Camera calibration follows ``clients.sim.cameras`` (OpenCV axes).
+``[x y z qw qx qy qz]``. Camera calibration follows ``homer.clients.sim.cameras`` (OpenCV axes).
 
 Determinism: ``reset(seed)`` rebuilds and recompiles the scene from ``np.random.default_rng(seed)``
 (the task draws every random choice from it), so the same seed and the same actions give the
@@ -38,11 +38,11 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import mujoco  # noqa: E402
 import numpy as np
+from homer.clients.sim.cameras import CameraFrame, CameraRenderer, SegmentLabeler
+from homer.clients.sim.pointcloud import WorkspaceCrop, fuse_frames, sample_point_cloud
+from homer.clients.sim.tasks.base import Task
+from homer_client.geometry import invert_transform, matrix_to_quat, pose_to_matrix
 
-from clients.sim.cameras import CameraFrame, CameraRenderer, SegmentLabeler
-from clients.sim.pointcloud import WorkspaceCrop, fuse_frames, sample_point_cloud
-from clients.sim.tasks.base import Task
-from homer.geometry import invert_transform, matrix_to_quat, pose_to_matrix
 from homer_wbc.config import WbcConfig
 from homer_wbc.controller import MODES, SolveResult, WholeBodyController
 from homer_wbc.robot_model import (
@@ -71,7 +71,7 @@ class EnvConfig:
     keeps points with world ``z`` in ``[min_point_height_m, max_point_height_m]`` and base-frame
     ``x, y`` in the workspace ranges, closer than ``max_depth_m`` to the camera, and samples
     ``num_points`` by farthest-point sampling after a voxel pre-filter to ``fps_max_candidates``
-    (``clients.sim.pointcloud``). ``render=False`` skips cameras and point cloud (physics-only runs).
+    (``homer.clients.sim.pointcloud``). ``render=False`` skips cameras and point cloud (physics-only runs).
     ``wbc`` configures the whole-body controller; its ``dt`` must be ``1 / control_hz``.
     """
 
@@ -138,7 +138,7 @@ def _resolve_task(task: str | Task, options: dict[str, Any]) -> Task:
             raise ValueError(f"task options {sorted(options)} only apply when the task is given by name")
         return task
     if isinstance(task, str):
-        from clients.sim.tasks import make_task
+        from homer.clients.sim.tasks import make_task
 
         return make_task(task, **options)
     raise TypeError(f"task must be a task name or a Task, got {type(task).__name__}")

@@ -42,10 +42,9 @@ from typing import Any, Protocol
 
 import mujoco
 import numpy as np
-
-from clients.sim.tasks import CubeLiftTask, HingedDoorTask, Task
-from clients.sim.tasks.cubes import LIFT_HEIGHT_M, PlacedObject
-from homer.geometry import (
+from homer.clients.sim.tasks import CubeLiftTask, HingedDoorTask, Task
+from homer.clients.sim.tasks.cubes import LIFT_HEIGHT_M, PlacedObject
+from homer_client.geometry import (
     matrix_to_quat,
     quat_angle_between,
     quat_from_axis_angle,
@@ -54,6 +53,7 @@ from homer.geometry import (
     quat_normalize,
     quat_to_matrix,
 )
+
 from homer_wbc.interpolation import interpolation_step, keypose_reached
 from homer_wbc.robot_model import FINGER_OPEN_GAP_M
 
@@ -69,7 +69,7 @@ MIN_PINCH_HEIGHT_M = 0.022  # the pads reach 1.8 cm below the pinch point: stay 
 
 
 class StepEnv(Protocol):
-    """What an expert needs from the environment (``clients.sim.env.HomerEnv`` provides it)."""
+    """What an expert needs from the environment (``homer.clients.sim.env.HomerEnv`` provides it)."""
 
     model: mujoco.MjModel
     data: mujoco.MjData

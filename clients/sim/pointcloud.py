@@ -2,7 +2,7 @@
 
 Pipeline (all vectorised numpy, world frame, metres):
 
-1. back-project each depth image (the formula of ``clients.sim.cameras.backproject_depth``) and
+1. back-project each depth image (the formula of ``homer.clients.sim.cameras.backproject_depth``) and
    keep the pixels with a valid depth (``0 < z < max_depth_m``, which also drops the far-plane
    background);
 2. crop to the workspace (``WorkspaceCrop``): world ``z`` in ``[min_height_m, max_height_m]``
@@ -25,8 +25,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-
-from clients.sim.cameras import CameraFrame
+from homer.clients.sim.cameras import CameraFrame
 
 
 @dataclass(frozen=True)

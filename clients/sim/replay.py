@@ -11,8 +11,8 @@ import argparse
 import sys
 
 import numpy as np
+from homer.clients.sim.video import compose_frame, default_font, open_video
 
-from clients.sim.video import compose_frame, default_font, open_video
 from homer_policy.data.store import MODES, Episode, open_dataset
 
 

@@ -166,7 +166,7 @@ while :; do
 done
 log "healthy after $((SECONDS - start)) s: ${SERVERS[*]}"
 for service in "${SERVERS[@]}"; do
-  compose exec -T "$service" python -m services.healthcheck "127.0.0.1:$(case $service in wbc) echo 50051;; keypoints) echo 50052;; policy) echo 50053;; esac)" \
+  compose exec -T "$service" python -m homer.services.healthcheck "127.0.0.1:$(case $service in wbc) echo 50051;; keypoints) echo 50052;; policy) echo 50053;; esac)" \
     | sed "s/^/  $service: /"
 done
 

@@ -30,18 +30,20 @@ RUN echo "torch==${TORCH_VERSION}" > /etc/homer-constraints.txt \
 # that editing code does not reinstall them. The constraint keeps the CPU torch.
 COPY pyproject.toml ./
 RUN python -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; \
-print('\n'.join(p['dependencies'] + p['optional-dependencies']['policy']))" > /tmp/requirements.txt \
+print('\n'.join(d for d in p['dependencies'] + p['optional-dependencies']['policy'] if not d.startswith('homer-client')))" > /tmp/requirements.txt \
     && pip install --no-cache-dir -c /etc/homer-constraints.txt -r /tmp/requirements.txt \
     && rm /tmp/requirements.txt
 
 COPY README.md ./
+COPY packages ./packages
 COPY homer ./homer
+COPY homer_keypoints ./homer_keypoints
 COPY homer_wbc ./homer_wbc
 COPY homer_policy ./homer_policy
 COPY services ./services
 COPY clients ./clients
 COPY protos ./protos
-RUN pip install --no-cache-dir --no-deps . \
+RUN pip install --no-cache-dir --no-deps ./packages/homer-client . \
     && python -c "import torch; assert torch.version.cuda is None, torch.__version__; print('torch', torch.__version__)" \
     && if pip list 2>/dev/null | grep -i '^nvidia-'; then echo 'CUDA packages in the CPU image' >&2; exit 1; fi
 

@@ -32,13 +32,15 @@ print('\n'.join(p['dependencies'] + e['policy'] + e['molmo']))" > /tmp/requireme
     && rm /tmp/requirements.txt
 
 COPY README.md ./
+COPY packages ./packages
 COPY homer ./homer
+COPY homer_keypoints ./homer_keypoints
 COPY homer_wbc ./homer_wbc
 COPY homer_policy ./homer_policy
 COPY services ./services
 COPY clients ./clients
 COPY protos ./protos
-RUN pip install --no-cache-dir --no-deps . \
+RUN pip install --no-cache-dir --no-deps ./packages/homer-client . \
     && python -c "import torch; assert torch.version.cuda, torch.__version__; print('torch', torch.__version__, 'CUDA', torch.version.cuda)"
 
 USER homer

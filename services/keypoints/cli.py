@@ -37,16 +37,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sub.required = True
     _add_serve(sub)
     _add_locate(sub)
-    from services.keypoints.annotate import add_parser as add_annotate
+    from homer.clients.keypoints.annotate import add_parser as add_annotate
 
     add_annotate(sub)
 
 
 def _add_serve(sub: argparse._SubParsersAction) -> None:
-    from services.keypoints.backproject import DEFAULT_MAX_DEPTH_M, DEFAULT_WINDOW_PX
-    from services.keypoints.locate import DEFAULT_MAX_FRAMES, DEFAULT_MAX_PIXELS
-    from services.keypoints.server import DEFAULT_MAX_CONCURRENT
-    from services.server import add_server_arguments
+    from homer.services.keypoints.server import DEFAULT_MAX_CONCURRENT
+    from homer.services.server import add_server_arguments
+
+    from homer_keypoints.backproject import DEFAULT_MAX_DEPTH_M, DEFAULT_WINDOW_PX
+    from homer_keypoints.locate import DEFAULT_MAX_FRAMES, DEFAULT_MAX_PIXELS
 
     serve = sub.add_parser(
         "serve",
@@ -171,10 +172,11 @@ def _default_backend(requested: str) -> str:
 
 
 def run_serve(args: argparse.Namespace) -> int:
-    from services.keypoints.backends import BackendOptions, BackendRegistry, BackendUnavailableError
-    from services.keypoints.locate import RequestLimits
-    from services.keypoints.server import SERVICE_NAME, KeypointServicer, add_to_server
-    from services.server import build_server, serve_until_signalled, server_kwargs_from_args
+    from homer.services.keypoints.server import SERVICE_NAME, KeypointServicer, add_to_server
+    from homer.services.server import build_server, serve_until_signalled, server_kwargs_from_args
+
+    from homer_keypoints.backends import BackendOptions, BackendRegistry, BackendUnavailableError
+    from homer_keypoints.locate import RequestLimits
 
     if not 1 <= args.max_concurrent < args.max_workers:
         print(
@@ -225,10 +227,9 @@ def _load_intrinsics(text: str):  # -> np.ndarray
 def run_locate(args: argparse.Namespace) -> int:
     import grpc
     import numpy as np
+    from homer_client.channel import token_or_env
+    from homer_client.keypoints import KeypointClient
     from PIL import Image
-
-    from clients.keypoint_client import KeypointClient
-    from homer.channel import token_or_env
 
     try:
         rgb = np.asarray(Image.open(args.image).convert("RGB"), dtype=np.uint8)

@@ -3,20 +3,20 @@
 ``Locate`` checks the request's size (``locate.check_request_size``: frames, total pixels, prompt
 and name lengths, all from lengths and headers, before anything is decoded), picks the request's
 ``backend`` among the enabled ones (``""`` = the server's default), validates the frames, asks
-the backend and back-projects its pixels (``services.keypoints.locate``). Status codes:
+the backend and back-projects its pixels (``homer_keypoints.locate``). Status codes:
 
 - ``INVALID_ARGUMENT``: bad input -- a request over a limit (the message names it and the flag
   that sets it), empty prompt, no frames, undecodable image or tensor bytes, rgb/depth shape
   mismatch, bad K, non-rigid ``world_from_camera``, partial calibration, missing oracle
   segmentation, an unknown or disabled backend (the message lists the enabled ones). Client
-  strings are quoted through ``homer.wire.preview``, so a reply never grows with them;
+  strings are quoted through ``homer_client.wire.preview``, so a reply never grows with them;
 - ``FAILED_PRECONDITION``: the backend cannot run here (e.g. molmo without transformers,
   weights or GPU; the message says how to install or run it), or no valid depth near a pixel
   the backend named;
 - ``RESOURCE_EXHAUSTED`` ("busy: ..."): ``max_concurrent`` calls are being answered already; the
   call is refused at once, before its frames are decoded, so that the server's handler threads
   (gRPC's ``--max-workers``, which must be larger) always keep one free for health checks.
-  ``clients.keypoint_client.KeypointClient`` retries it within its retry deadline;
+  ``homer_client.keypoints.KeypointClient`` retries it within its retry deadline;
 - ``INTERNAL``: a bug, with its message. The server keeps serving after every one of them.
 
 ``inference_time_ms`` is the server-side time of the whole call (decoding, backend, parsing,
@@ -33,16 +33,16 @@ from typing import Any
 
 import grpc
 import numpy as np
+from homer.services.server import status_details, translate_errors
+from homer_client import wire
+from homer_client.v1 import keypoint_pb2, keypoint_pb2_grpc
 
-from homer import wire
-from homer.v1 import keypoint_pb2, keypoint_pb2_grpc
-from services.keypoints.backends import BackendRegistry, BackendUnavailableError
-from services.keypoints.backproject import DEFAULT_MAX_DEPTH_M, DEFAULT_WINDOW_PX, NoValidDepthError
-from services.keypoints.locate import RequestLimits, check_request_size, frames_from_request, locate
-from services.server import status_details, translate_errors
+from homer_keypoints.backends import BackendRegistry, BackendUnavailableError
+from homer_keypoints.backproject import DEFAULT_MAX_DEPTH_M, DEFAULT_WINDOW_PX, NoValidDepthError
+from homer_keypoints.locate import RequestLimits, check_request_size, frames_from_request, locate
 
 SERVICE_NAME = keypoint_pb2.DESCRIPTOR.services_by_name["KeypointService"].full_name
-DEFAULT_MAX_CONCURRENT = 4  # Locate calls answered at once; below services.server's 8 handler threads
+DEFAULT_MAX_CONCURRENT = 4  # Locate calls answered at once; below homer.services.server's 8 handler threads
 
 
 class KeypointServicer(keypoint_pb2_grpc.KeypointServiceServicer):
@@ -125,5 +125,5 @@ class KeypointServicer(keypoint_pb2_grpc.KeypointServiceServicer):
 
 
 def add_to_server(servicer: KeypointServicer) -> tuple[Callable[[Any, grpc.Server], None], KeypointServicer]:
-    """The ``(add_fn, servicer)`` pair ``services.server.build_server`` takes."""
+    """The ``(add_fn, servicer)`` pair ``homer.services.server.build_server`` takes."""
     return keypoint_pb2_grpc.add_KeypointServiceServicer_to_server, servicer

@@ -4,5 +4,5 @@ behind one session-based API.
 Modules: ``sessions`` (per-episode state and the LRU store), ``requests`` (request decoding,
 size limits and range checks), ``batching`` (concurrent requests of one kind in one forward
 pass), ``server`` (the gRPC servicer) and ``cli`` (``homer policy serve``). The robot-side
-client is ``clients.policy_client``.
+client is ``homer_client.policy``.
 """

@@ -9,7 +9,7 @@ kind is refused with the flag it belongs to), then prints
 picks a free port; read it from that line) and stops cleanly on SIGINT/SIGTERM. Without a
 dense checkpoint the server answers keypose decisions only (dense ones get
 FAILED_PRECONDITION). Concurrent ``Act`` calls of one kind (several robots on one host) share
-one forward pass (``--max-batch``, ``--batch-wait-ms``; see :mod:`services.policy.batching`;
+one forward pass (``--max-batch``, ``--batch-wait-ms``; see :mod:`homer.services.policy.batching`;
 ``--max-batch 1`` runs them one at a time); a lone robot's calls run alone, without waiting.
 On shutdown the
 server prints how many forward passes of each size it ran (``batch sizes run: {json}``).
@@ -36,9 +36,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    from services.policy.batching import DEFAULT_BATCH_WAIT_MS, DEFAULT_MAX_BATCH
-    from services.policy.sessions import DEFAULT_MAX_SESSIONS
-    from services.server import add_server_arguments
+    from homer.services.policy.batching import DEFAULT_BATCH_WAIT_MS, DEFAULT_MAX_BATCH
+    from homer.services.policy.sessions import DEFAULT_MAX_SESSIONS
+    from homer.services.server import add_server_arguments
 
     add_server_arguments(serve, default_port=DEFAULT_PORT)
     group = serve.add_argument_group("policies")
@@ -117,9 +117,8 @@ def load_checked(path: pathlib.Path, kind: str, flag: str, device: str):  # -> K
 
 def run_serve(args: argparse.Namespace) -> int:
     import torch
-
-    from services.policy.server import SERVICE_NAME, PolicyServicer, add_to_server
-    from services.server import build_server, serve_until_signalled, server_kwargs_from_args
+    from homer.services.policy.server import SERVICE_NAME, PolicyServicer, add_to_server
+    from homer.services.server import build_server, serve_until_signalled, server_kwargs_from_args
 
     device = args.device
     if device == "auto":

@@ -2,7 +2,7 @@
 naming the field (the server answers ``INVALID_ARGUMENT``).
 
 Sizes first (:func:`check_act_sizes`; ``Reset``'s session id and prompt are checked by
-:class:`services.policy.sessions.SessionStore`): every string and repeated field is bounded
+:class:`homer.services.policy.sessions.SessionStore`): every string and repeated field is bounded
 before anything reads it -- names (session id, mode, camera names) at most
 ``wire.MAX_NAME_CHARS`` characters, a prompt at most ``wire.MAX_PROMPT_CHARS``, at most
 ``MAX_FRAMES`` frames, poses of at most 3 + 4 values, ``salient_point_world`` at most 3
@@ -25,10 +25,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+from homer_client import wire
+from homer_client.v1 import common_pb2, policy_pb2
 from numpy.typing import NDArray
 
-from homer import wire
-from homer.v1 import common_pb2, policy_pb2
 from homer_policy.agent import MODES, proprio_from_obs
 
 POINT_CLOUD_COLUMNS = "x y z (world, m), r g b (in [0, 1])"

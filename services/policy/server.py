@@ -1,6 +1,6 @@
 """``homer.v1.PolicyService`` over a keypose policy and an optional dense policy.
 
-Sessions (:mod:`services.policy.sessions`): ``Reset`` starts one (mode ``keypose``, the
+Sessions (:mod:`homer.services.policy.sessions`): ``Reset`` starts one (mode ``keypose``, the
 diffusion noise stream seeded from ``seed``, the prompt kept); ``Act`` answers one decision of
 it:
 
@@ -25,7 +25,7 @@ answer's ``next_mode``. Because a session's noise stream is its own, session ``s
 seed ``k`` draws the same chunks as an in-process ``DensePolicy`` after ``reseed(k)`` (or
 ``DensePolicy.from_checkpoint(..., seed=k)``) given the same inputs.
 
-Batching (:mod:`services.policy.batching`): concurrent ``Act`` calls of one kind run as one
+Batching (:mod:`homer.services.policy.batching`): concurrent ``Act`` calls of one kind run as one
 forward pass of up to ``max_batch`` requests, collected for at most ``batch_wait_s`` after
 the oldest arrived, and only while some session seen in the last ``batching.ACTIVE_S`` (by
 ``Reset`` or ``Act``) has no request waiting yet, so a lone robot is never delayed. Keypose
@@ -45,7 +45,7 @@ without the time spent waiting for a batch to fill or for the model.
 Status codes (the server keeps serving after each):
 
 - ``INVALID_ARGUMENT``: input that does not match the loaded models, with what was expected
-  (:mod:`services.policy.requests`): strings and repeated fields over their size limits
+  (:mod:`homer.services.policy.requests`): strings and repeated fields over their size limits
   (checked first), a point cloud that is not float32 N x 6 (N >= 1; the keypose policy uses
   every point up to ``num_points`` and a fixed random subset of a larger cloud), non-finite
   values, positions beyond ``MAX_WORKSPACE_M`` of the origin, colours outside [0, 1], a
@@ -67,15 +67,8 @@ from typing import Any
 
 import grpc
 import numpy as np
-from numpy.typing import NDArray
-
-from homer.geometry import quat_from_rotvec
-from homer.v1 import policy_pb2, policy_pb2_grpc
-from homer_policy.agent import MODES, chunk_plan
-from homer_policy.dense.policy import DensePolicy
-from homer_policy.keypose.policy import KeyposePolicy
-from services.policy.batching import DEFAULT_BATCH_WAIT_MS, DEFAULT_MAX_BATCH, Batcher, RecentSources
-from services.policy.requests import (
+from homer.services.policy.batching import DEFAULT_BATCH_WAIT_MS, DEFAULT_MAX_BATCH, Batcher, RecentSources
+from homer.services.policy.requests import (
     check_act_sizes,
     images_from_frames,
     point_cloud_from_request,
@@ -83,8 +76,15 @@ from services.policy.requests import (
     proprio_from_request,
     salient_point_from_request,
 )
-from services.policy.sessions import DEFAULT_MAX_SESSIONS, Session, SessionStore, UnknownSessionError
-from services.server import translate_errors
+from homer.services.policy.sessions import DEFAULT_MAX_SESSIONS, Session, SessionStore, UnknownSessionError
+from homer.services.server import translate_errors
+from homer_client.geometry import quat_from_rotvec
+from homer_client.v1 import policy_pb2, policy_pb2_grpc
+from numpy.typing import NDArray
+
+from homer_policy.agent import MODES, chunk_plan
+from homer_policy.dense.policy import DensePolicy
+from homer_policy.keypose.policy import KeyposePolicy
 
 SERVICE_NAME = policy_pb2.DESCRIPTOR.services_by_name["PolicyService"].full_name
 KeyposeItem = tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float64] | None]
@@ -249,5 +249,5 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
 
 
 def add_to_server(servicer: PolicyServicer) -> tuple[Callable[[Any, grpc.Server], None], PolicyServicer]:
-    """The ``(add_fn, servicer)`` pair ``services.server.build_server`` takes."""
+    """The ``(add_fn, servicer)`` pair ``homer.services.server.build_server`` takes."""
     return policy_pb2_grpc.add_PolicyServiceServicer_to_server, servicer

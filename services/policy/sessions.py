@@ -31,7 +31,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from homer import wire
+from homer_client import wire
 
 DEFAULT_MAX_SESSIONS = 64
 MAX_SESSION_ID_CHARS = wire.MAX_NAME_CHARS

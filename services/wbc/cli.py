@@ -24,7 +24,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    from services.server import add_server_arguments
+    from homer.services.server import add_server_arguments
 
     add_server_arguments(serve, default_port=DEFAULT_PORT)
     wbc = serve.add_argument_group("controller")
@@ -68,9 +68,10 @@ def load_model(spec: str):  # -> mujoco.MjModel (mujoco imported lazily)
 
 
 def run_serve(args: argparse.Namespace) -> int:
+    from homer.services.server import build_server, serve_until_signalled, server_kwargs_from_args
+    from homer.services.wbc.server import SERVICE_NAME, WholeBodyControllerServicer, add_to_server, controller_factory
+
     from homer_wbc.config import WbcConfig
-    from services.server import build_server, serve_until_signalled, server_kwargs_from_args
-    from services.wbc.server import SERVICE_NAME, WholeBodyControllerServicer, add_to_server, controller_factory
 
     try:
         model = load_model(args.model)

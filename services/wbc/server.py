@@ -12,12 +12,12 @@ one small controller per thread. One more controller, built at start-up, answers
 server reports SERVING.
 
 Validation at the service edge (``ValueError`` -> ``INVALID_ARGUMENT``, see
-``services.server.translate_errors``): ``q`` has one finite value per joint, each within its
+``homer.services.server.translate_errors``): ``q`` has one finite value per joint, each within its
 position limits or at most one control step beyond them (``velocity_limit * dt``: the
 controller moves a joint back toward its range no faster than that, so such a ``q`` still gets
 a ``q_command`` inside the limits ``GetInfo`` reports, as the contract promises; a joint
 farther out is a caller's bug, such as degrees or unwrapped angles), the target pose
-passes ``homer.wire.pose_from_proto``, the mode is known, and the target lies within
+passes ``homer_client.wire.pose_from_proto``, the mode is known, and the target lies within
 ``max_target_distance_m`` of the base origin ``(q[0], q[1], 0)`` (world frame) -- a farther
 target is a caller's bug (wrong frame or units), not a reachable goal.
 """
@@ -33,10 +33,9 @@ from typing import TYPE_CHECKING
 
 import grpc
 import numpy as np
-
-from homer import wire
-from homer.v1 import wbc_pb2, wbc_pb2_grpc
-from services.server import translate_errors
+from homer.services.server import translate_errors
+from homer_client import wire
+from homer_client.v1 import wbc_pb2, wbc_pb2_grpc
 
 if TYPE_CHECKING:
     import mujoco
@@ -150,5 +149,5 @@ class WholeBodyControllerServicer(wbc_pb2_grpc.WholeBodyControllerServicer):
 
 
 def add_to_server(servicer: WholeBodyControllerServicer) -> tuple[Callable, WholeBodyControllerServicer]:
-    """The ``(add_fn, servicer)`` pair ``services.server.build_server`` takes."""
+    """The ``(add_fn, servicer)`` pair ``homer.services.server.build_server`` takes."""
     return (wbc_pb2_grpc.add_WholeBodyControllerServicer_to_server, servicer)

@@ -20,11 +20,11 @@ from __future__ import annotations
 
 from typing import Any
 
-from clients.sim.tasks.base import Task
-from clients.sim.tasks.cabinet import CabinetTask
-from clients.sim.tasks.cubes import CubeDistractorTask, CubeLiftTask, CubeSizeTask, CubeSpecifiedTask, CubeTask
-from clients.sim.tasks.dishwasher import DishwasherTask
-from clients.sim.tasks.doors import HingedDoorTask
+from homer.clients.sim.tasks.base import Task
+from homer.clients.sim.tasks.cabinet import CabinetTask
+from homer.clients.sim.tasks.cubes import CubeDistractorTask, CubeLiftTask, CubeSizeTask, CubeSpecifiedTask, CubeTask
+from homer.clients.sim.tasks.dishwasher import DishwasherTask
+from homer.clients.sim.tasks.doors import HingedDoorTask
 
 _TASKS: dict[str, type[Task]] = {
     cls.name: cls

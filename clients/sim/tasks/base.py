@@ -1,6 +1,6 @@
 """The task protocol: what a simulated HoMeR task adds to the robot's scene and how it is scored.
 
-A ``Task`` is a small object the environment (``clients.sim.env.HomerEnv``) drives each reset:
+A ``Task`` is a small object the environment (``homer.clients.sim.env.HomerEnv``) drives each reset:
 
 1. ``build_scene(spec, rng)`` adds the task's named bodies to the robot's ``MjSpec`` (world
    frame: the robot starts at the origin facing +x, z up, metres); every randomised placement

@@ -7,7 +7,7 @@ Placement: front plane at world x = 1.0 + dx, dx in [0.1, 0.8]; centre y = dy in
 
 from __future__ import annotations
 
-from clients.sim.tasks.doors import DoorGeometry, HingedDoorTask
+from homer.clients.sim.tasks.doors import DoorGeometry, HingedDoorTask
 
 
 class CabinetTask(HingedDoorTask):

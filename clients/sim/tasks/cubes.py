@@ -28,10 +28,9 @@ from typing import Literal
 
 import mujoco
 import numpy as np
-
-from clients.sim.tasks.base import Task
-from clients.sim.tasks.placement import sample_separated_xy
-from homer.geometry import yaw_to_quat
+from homer.clients.sim.tasks.base import Task
+from homer.clients.sim.tasks.placement import sample_separated_xy
+from homer_client.geometry import yaw_to_quat
 
 LIFT_HEIGHT_M = 0.10
 CUBE_MAX_STEPS = 325

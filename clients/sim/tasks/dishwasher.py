@@ -10,8 +10,7 @@ x = 1.0 + dx, dx in [0.1, 0.7]; centre y = dy in [-0.5, 0.5].
 from __future__ import annotations
 
 import numpy as np
-
-from clients.sim.tasks.doors import DoorGeometry, HingedDoorTask
+from homer.clients.sim.tasks.doors import DoorGeometry, HingedDoorTask
 
 
 class DishwasherTask(HingedDoorTask):

@@ -23,8 +23,7 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
-
-from clients.sim.tasks.base import Task
+from homer.clients.sim.tasks.base import Task
 
 NOMINAL_FRONT_X_M = 1.0
 PANEL_THICKNESS_M = 0.02

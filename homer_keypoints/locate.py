@@ -4,14 +4,14 @@ Steps (the same for every backend):
 
 0. ``check_request_size`` refuses, before anything is decoded, a request over the server's limits
    (``RequestLimits``): more than ``max_frames`` frames, more than ``max_pixels`` RGB pixels in all
-   (``sum of width x height`` of the frames' ``Image`` headers -- ``homer.wire.image_to_numpy``
+   (``sum of width x height`` of the frames' ``Image`` headers -- ``homer_client.wire.image_to_numpy``
    then checks each PNG/JPEG's declared size against its header before decoding it), a prompt
-   over ``homer.wire.MAX_PROMPT_CHARS`` characters, a backend or camera name over
-   ``homer.wire.MAX_NAME_CHARS``, more segmentations than frames, or more than
+   over ``homer_client.wire.MAX_PROMPT_CHARS`` characters, a backend or camera name over
+   ``homer_client.wire.MAX_NAME_CHARS``, more segmentations than frames, or more than
    ``max_segment_names`` segment names. A request's decoded size is then at most
    ``max_pixels x (3 + 4 + 4)`` bytes (RGB, float32 depth, int32 segmentation) plus its floats.
 1. ``frames_from_request`` validates the request: a prompt, at least one frame, unique
-   camera names, every frame decoded by ``homer.wire.camera_frame_to_dict`` (rgb/depth shape
+   camera names, every frame decoded by ``homer_client.wire.camera_frame_to_dict`` (rgb/depth shape
    match, finite positive-focal K, rigid ``world_from_camera``); a frame carries 3D with *all*
    of depth, intrinsics and world_from_camera, or *none* of them (pixels only) -- a partial set
    is refused. Oracle segmentations (one per frame, integer H x W matching the frame) are
@@ -36,13 +36,13 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from homer_client import wire
+from homer_client.v1 import keypoint_pb2
 from numpy.typing import NDArray
 
-from homer import wire
-from homer.v1 import keypoint_pb2
-from services.keypoints.backends import Backend, Frame
-from services.keypoints.backproject import DEFAULT_MAX_DEPTH_M, DEFAULT_WINDOW_PX, backproject_pixel, check_intrinsics
-from services.keypoints.parsing import parse_answer
+from homer_keypoints.backends import Backend, Frame
+from homer_keypoints.backproject import DEFAULT_MAX_DEPTH_M, DEFAULT_WINDOW_PX, backproject_pixel, check_intrinsics
+from homer_keypoints.parsing import parse_answer
 
 DEFAULT_MAX_FRAMES = 8
 DEFAULT_MAX_PIXELS = 4 * 1280 * 720  # four 1280x720 frames, or twelve 640x480 ones

@@ -38,9 +38,10 @@ import time
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from homer import wire
-from services.keypoints.backends import BackendOptions, BackendUnavailableError, Frame, FrameAnswer
-from services.keypoints.parsing import molmo_prompt
+from homer_client import wire
+
+from homer_keypoints.backends import BackendOptions, BackendUnavailableError, Frame, FrameAnswer
+from homer_keypoints.parsing import molmo_prompt
 
 DEFAULT_MODEL = "allenai/Molmo-7B-D-0924"
 MAX_NEW_TOKENS = 200

@@ -3,7 +3,7 @@
 import grpc
 import warnings
 
-from homer.v1 import wbc_pb2 as homer_dot_v1_dot_wbc__pb2
+from homer_client.v1 import wbc_pb2 as homer_dot_v1_dot_wbc__pb2
 
 GRPC_GENERATED_VERSION = '1.86.0'
 GRPC_VERSION = grpc.__version__

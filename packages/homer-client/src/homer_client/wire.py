@@ -1,9 +1,9 @@
-"""Conversions between numpy arrays and the ``homer.v1`` wire messages, with validation.
+"""Conversions between numpy arrays and the ``homer_client.v1`` wire messages, with validation.
 
 Used by every server and by the robot-side client, so it imports only numpy, protobuf (via
-the generated ``homer.v1`` modules) and pillow. Every conversion checks what it receives and
+the generated ``homer_client.v1`` modules) and pillow. Every conversion checks what it receives and
 raises ``ValueError`` saying which field is wrong and what was expected versus what arrived;
-servers turn that into ``INVALID_ARGUMENT`` (see ``services.server.translate_errors``).
+servers turn that into ``INVALID_ARGUMENT`` (see ``homer.services.server.translate_errors``).
 
 Wire conventions (``protos/homer/v1/common.proto``):
 
@@ -26,8 +26,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from homer.geometry import quat_norm
-from homer.v1 import common_pb2
+from homer_client.geometry import quat_norm
+from homer_client.v1 import common_pb2
 
 # Plain numeric dtypes that may travel in a Tensor, by numpy name.
 TENSOR_DTYPES: frozenset[str] = frozenset(

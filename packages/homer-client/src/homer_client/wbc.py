@@ -12,7 +12,7 @@ Every call has a deadline of ``timeout_s``. A call that finds the server ``UNAVA
 (not up yet, killed, restarting, connection dropped) is retried with exponential back-off until
 ``retry_deadline_s`` has passed since the first attempt (``Solve`` is stateless, so a retried
 solve is the same solve); then, and for every other error at once, it raises
-``homer.channel.ServiceError``, a ``grpc.RpcError`` whose message names the WBC service and its
+``homer_client.channel.ServiceError``, a ``grpc.RpcError`` whose message names the WBC service and its
 address (``INVALID_ARGUMENT`` carries the server's explanation in ``details()``). A call
 therefore returns or fails within ``retry_deadline_s + timeout_s``.
 """
@@ -25,9 +25,9 @@ import grpc
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from homer import wire
-from homer.channel import ServiceClient
-from homer.v1 import wbc_pb2, wbc_pb2_grpc
+from homer_client import wire
+from homer_client.channel import ServiceClient
+from homer_client.v1 import wbc_pb2, wbc_pb2_grpc
 
 
 @dataclass(frozen=True)

@@ -41,15 +41,15 @@ from typing import Any
 import grpc
 import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
+from homer.services.keypoints.server import SERVICE_NAME, KeypointServicer, add_to_server
+from homer.services.server import build_server
+from homer_client.channel import open_channel
+from homer_client.keypoints import KeypointClient, build_request
+from homer_client.v1 import common_pb2, keypoint_pb2
 from PIL import Image
 
-from clients.keypoint_client import KeypointClient, build_request
-from homer.channel import open_channel
-from homer.v1 import common_pb2, keypoint_pb2
-from services.keypoints.backends import BackendRegistry, Frame
-from services.keypoints.locate import locate
-from services.keypoints.server import SERVICE_NAME, KeypointServicer, add_to_server
-from services.server import build_server
+from homer_keypoints.backends import BackendRegistry, Frame
+from homer_keypoints.locate import locate
 
 GOAL_MS = 200.0
 RED = (220, 20, 20)
@@ -83,7 +83,7 @@ def _cpu() -> str:
 def _scene(height: int, width: int) -> tuple[dict[str, Any], str]:
     """A base camera frame of ``cube_distractor`` (or a synthetic table scene) and where it came from."""
     try:
-        from clients.sim.env import EnvConfig, HomerEnv
+        from homer.clients.sim.env import EnvConfig, HomerEnv
 
         env = HomerEnv("cube_distractor", EnvConfig(image_size=(height, width), cameras=("base1",), point_cloud=False))
         try:

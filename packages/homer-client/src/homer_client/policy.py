@@ -5,7 +5,7 @@
         keypose = policy.act_keypose(obs, salient_point=None)     # .position .quaternion .gripper .next_mode
         chunk = policy.act_dense(obs)                              # .actions (H, 7) .modes (H,)
 
-``obs`` is an observation dict as ``clients.sim`` makes it: ``ee_pose_world`` (7,) position
+``obs`` is an observation dict as ``homer.clients.sim`` makes it: ``ee_pose_world`` (7,) position
 (m) + quaternion (w, x, y, z) in the world frame, ``gripper_opening`` (0 open, 1 closed),
 optionally ``ee_pose_base`` (7,), ``base_pose`` (3,) and ``q``; ``point_cloud`` float32
 (N, 6) for keypose decisions; ``rgb`` ``{camera: uint8 H x W x 3}`` for dense ones (only the
@@ -28,7 +28,7 @@ one client, so the same ``HybridAgent`` runs in-process or remote::
 Every call has a deadline of ``timeout_s``. A call that finds the server ``UNAVAILABLE``
 (not up yet, killed, restarting, connection dropped) is retried with exponential back-off until
 ``retry_deadline_s`` has passed since the first attempt; then, and for every other error at
-once, it raises ``homer.channel.ServiceError``, a ``grpc.RpcError`` whose message names the
+once, it raises ``homer_client.channel.ServiceError``, a ``grpc.RpcError`` whose message names the
 policy service and its address: ``INVALID_ARGUMENT`` carries what the model expected in
 ``details()``, ``NOT_FOUND`` means the session is gone, ``FAILED_PRECONDITION`` that the
 server has no dense policy. A call returns or fails within ``retry_deadline_s + timeout_s``.
@@ -58,10 +58,10 @@ import grpc
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from homer import wire
-from homer.channel import ServiceClient, ServiceError
-from homer.geometry import quat_to_rotvec
-from homer.v1 import common_pb2, policy_pb2, policy_pb2_grpc
+from homer_client import wire
+from homer_client.channel import ServiceClient, ServiceError
+from homer_client.geometry import quat_to_rotvec
+from homer_client.v1 import common_pb2, policy_pb2, policy_pb2_grpc
 from homer_policy.agent import MODES
 
 LOST_SESSION_POLICIES: tuple[str, ...] = ("raise", "reset")
@@ -176,7 +176,7 @@ def pose_from_reply(pose: common_pb2.Pose, field: str) -> tuple[NDArray[np.float
     """``(position (3,), quaternion (4,) w x y z)`` of a pose the server sent, checked.
 
     A quaternion that arrives unit (to 1e-12) is kept bit for bit, so remote answers equal the
-    in-process policy's exactly; any other is normalised (``homer.wire.pose_from_proto``).
+    in-process policy's exactly; any other is normalised (``homer_client.wire.pose_from_proto``).
     """
     position, normalised = wire.pose_from_proto(pose, field)
     sent = np.array(pose.quaternion, dtype=np.float64)

@@ -33,15 +33,15 @@ from typing import Any
 
 import numpy as np
 import torch
+from homer.services.launcher import ServiceProcess, service_process
+from homer.services.policy.batching import ACTIVE_S
+from homer.services.policy.cli import BATCH_SIZES_PREFIX
+from homer_client.channel import open_channel
+from homer_client.policy import observation_message
+from homer_client.v1 import policy_pb2, policy_pb2_grpc
 
-from clients.policy_client import observation_message
-from homer.channel import open_channel
-from homer.v1 import policy_pb2, policy_pb2_grpc
 from homer_policy.agent import proprio_from_obs
 from homer_policy.checkpoint import load_policy
-from services.launcher import ServiceProcess, service_process
-from services.policy.batching import ACTIVE_S
-from services.policy.cli import BATCH_SIZES_PREFIX
 
 
 def _stats_ms(values_ms: list[float]) -> dict[str, float]:

@@ -13,7 +13,7 @@ is smaller, ``"raw"`` fastest). Every call has a deadline of ``timeout_s``; ``UN
 (server not up, killed, restarting) and a busy server's ``RESOURCE_EXHAUSTED`` ("busy: ...", every
 handler slot taken; the call was refused before any work) are retried with exponential back-off
 until ``retry_deadline_s`` (``Locate`` is stateless); then, and for other errors at once, it raises
-``homer.channel.ServiceError``, a ``grpc.RpcError`` whose message names the keypoint service
+``homer_client.channel.ServiceError``, a ``grpc.RpcError`` whose message names the keypoint service
 and its address (``INVALID_ARGUMENT`` / ``FAILED_PRECONDITION`` carry the server's explanation
 in ``details()``).
 """
@@ -29,9 +29,9 @@ import grpc
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from homer import wire
-from homer.channel import ServiceClient, ServiceError
-from homer.v1 import keypoint_pb2, keypoint_pb2_grpc
+from homer_client import wire
+from homer_client.channel import ServiceClient, ServiceError
+from homer_client.v1 import keypoint_pb2, keypoint_pb2_grpc
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,7 @@
 
 A backend looks at camera frames and answers a prompt the way MolMo does: per frame, a text
 answer with ``<point .../>``-style tags in normalised image coordinates
-(``services.keypoints.parsing``). Everything after the answer -- parsing, pixels,
+(``homer_keypoints.parsing``). Everything after the answer -- parsing, pixels,
 back-projection -- is shared, so every backend goes through the same pipeline.
 
 - ``color``: HSV colour segmentation (no weights; the default on a CPU machine).
@@ -25,13 +25,13 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+from homer_client import wire
 from numpy.typing import NDArray
 
-from homer import wire
-from services.keypoints.backproject import DEFAULT_MAX_DEPTH_M
+from homer_keypoints.backproject import DEFAULT_MAX_DEPTH_M
 
 BACKEND_NAMES: tuple[str, ...] = ("color", "molmo", "oracle")
-_MODULES: dict[str, str] = {name: f"services.keypoints.backends.{name}" for name in BACKEND_NAMES}
+_MODULES: dict[str, str] = {name: f"homer_keypoints.backends.{name}" for name in BACKEND_NAMES}
 
 
 class BackendUnavailableError(RuntimeError):

@@ -38,12 +38,12 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from homer_client import wire
 from numpy.typing import NDArray
 
-from homer import wire
-from services.keypoints.backends import BackendOptions, Frame, FrameAnswer
-from services.keypoints.backends.colormask import ColorRegion, color_mask
-from services.keypoints.backends.regions import (
+from homer_keypoints.backends import BackendOptions, Frame, FrameAnswer
+from homer_keypoints.backends.colormask import ColorRegion, color_mask
+from homer_keypoints.backends.regions import (
     Regions,
     close_3x3,
     group_percentiles,
@@ -51,8 +51,8 @@ from services.keypoints.backends.regions import (
     principal_spread,
     spaced_subset,
 )
-from services.keypoints.backproject import pixels_to_world, valid_depth_mask
-from services.keypoints.parsing import format_point_answer, object_phrase, pixel_to_percent
+from homer_keypoints.backproject import pixels_to_world, valid_depth_mask
+from homer_keypoints.parsing import format_point_answer, object_phrase, pixel_to_percent
 
 MIN_BLOB_PIXELS = 4
 MIN_BLOB_FRACTION = 1e-4

@@ -31,9 +31,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from homer_client.keypoints import LOCATE_CAMERAS
 from numpy.typing import NDArray
 
-from clients.keypoint_client import LOCATE_CAMERAS
 from homer_policy.data.readers import PROMPTED_POINT_KEY
 from homer_policy.data.store import DatasetError, Episode, open_dataset, write_annotation
 
@@ -182,12 +182,11 @@ def summary(results: Sequence[EpisodeAnnotation]) -> dict[str, Any]:
 
 
 def server_locator(client: Any, backend: str) -> Locator:
-    """A :data:`Locator` asking a keypoint server (``clients.keypoint_client.KeypointClient``)
+    """A :data:`Locator` asking a keypoint server (``homer_client.keypoints.KeypointClient``)
     for ``backend``'s point. The server's "no valid depth" answer (no 3D point at this step)
     is a miss (``LookupError``); every other error ends the run."""
     import grpc
-
-    from clients.keypoint_client import first_point_world, observation_frames
+    from homer_client.keypoints import first_point_world, observation_frames
 
     def locate(prompt: str, obs: dict) -> NDArray[np.float64] | None:
         try:
@@ -207,7 +206,7 @@ def server_locator(client: Any, backend: str) -> Locator:
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from services.keypoints.cli import BACKEND_CHOICES
+    from homer.services.keypoints.cli import BACKEND_CHOICES
 
     parser = sub.add_parser(
         "annotate",
@@ -244,13 +243,13 @@ def run(args: argparse.Namespace) -> int:
     client = None
     try:
         if args.server:
-            from clients.keypoint_client import KeypointClient
-            from homer.channel import token_or_env
+            from homer_client.channel import token_or_env
+            from homer_client.keypoints import KeypointClient
 
             client = KeypointClient(args.server, token=token_or_env(args.token))
             locate = server_locator(client, args.backend)
         else:
-            from clients.evaluate import local_keypoint_locator
+            from homer.clients.evaluate import local_keypoint_locator
 
             locate = local_keypoint_locator(args.backend)
         results = annotate_dataset(

@@ -1,6 +1,6 @@
 """``homer bench serve``: what the gRPC services cost over loopback, per call and per control step.
 
-Starts the three real servers (``services.launcher.launch_services``: one subprocess each, on
+Starts the three real servers (``homer.services.launcher.launch_services``: one subprocess each, on
 free ports of 127.0.0.1) with the checkpoints of ``--policy DIR`` -- by default freshly made
 tiny random ones (``homer_policy.tiny``, dense policy on the three cameras), whose inference
 is cheap, so that the numbers are about the plumbing -- and prints one JSON object:
@@ -32,10 +32,10 @@ is cheap, so that the numbers are about the plumbing -- and prints one JSON obje
   HoMeR-Cond), and where the remote step's call time goes, per step and method:
   ``client_side_ms_per_step`` (the clients' calls as the loop makes them: message building,
   the call, the reply to numpy), ``call_ms_per_step`` (the gRPC calls alone, from a
-  ``homer.channel.CallStats`` interceptor), ``server_compute_ms_per_step`` (what the servers
+  ``homer_client.channel.CallStats`` interceptor), ``server_compute_ms_per_step`` (what the servers
   report -- work the in-process run does too, plus the servers' request decoding) and
   ``transport_and_handling_ms_per_step`` (call - compute). The remote run solves ahead as
-  ``homer eval --remote`` does by default (``clients.remote.RemoteController``: the next
+  ``homer eval --remote`` does by default (``homer.clients.remote.RemoteController``: the next
   ``Solve`` is sent as soon as its target is known -- inside a dense chunk when the current solve
   answers, on a keypose's way when the physics has stepped -- and runs while the simulator
   steps and renders; ``--no-solve-ahead`` measures without it);
@@ -47,14 +47,14 @@ is cheap, so that the numbers are about the plumbing -- and prints one JSON obje
   (expected for the lossless png and raw formats).
 
 ``--image-format auto`` (default) measures what ``homer eval --remote`` sends by default:
-``raw`` frames to servers on this machine (``clients.remote.image_format_for``).
+``raw`` frames to servers on this machine (``homer.clients.remote.image_format_for``).
 
 ``--clients N`` adds ``concurrent_clients``: N robots (one channel and session each) calling
 ``Act`` back to back against a policy server run one request at a time (``--max-batch 1``) and
 one that batches (``--max-batch``, ``--batch-wait-ms``), both with ``--server-threads``,
 their series alternating over ``--client-rounds``, keypose and dense: Acts/s, p50/p95 latency,
 the servers' batch sizes and the in-process forward time at batch 1 vs N
-(:mod:`services.policy.loadtest`). It uses ``--policy`` if given, else the shipped policy
+(:mod:`homer.clients.bench.loadtest`). It uses ``--policy`` if given, else the shipped policy
 (``homer_policy.pretrained``): batching is about the cost of real models, not of tiny ones.
 ``--clients-only`` measures only that section.
 
@@ -77,8 +77,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from services.policy.batching import DEFAULT_BATCH_WAIT_MS, DEFAULT_MAX_BATCH
+from homer.services.policy.batching import DEFAULT_BATCH_WAIT_MS, DEFAULT_MAX_BATCH
 
 GOAL_ADDED_MS = 3.0
 PACED_GAP_S = 0.03  # about the rest of a simulated control step on a CPU (physics, rendering, cloud)
@@ -222,7 +221,7 @@ def _series(
 
 def _scene_observation(task: str, seed: int) -> dict[str, Any]:
     """One observation of a real scene (3 cameras of 128x128 RGB-D, a 1024-point cloud)."""
-    from clients.sim.env import EnvConfig, HomerEnv
+    from homer.clients.sim.env import EnvConfig, HomerEnv
 
     with HomerEnv(task, EnvConfig(image_size=(128, 128))) as env:
         obs = env.reset(seed)
@@ -236,13 +235,12 @@ def measure_rpcs(
 ) -> dict[str, Any]:
     """The ``reference``, ``rpc`` and ``image_formats`` sections (see the module docstring)."""
     from grpc_health.v1 import health_pb2, health_pb2_grpc
-
-    from clients.keypoint_client import KeypointClient, build_request
-    from clients.policy_client import PolicyClient, observation_message
-    from clients.wbc_client import WbcClient
-    from homer import wire
-    from homer.channel import open_channel
-    from homer.v1 import keypoint_pb2_grpc, policy_pb2, policy_pb2_grpc, wbc_pb2, wbc_pb2_grpc
+    from homer_client import wire
+    from homer_client.channel import open_channel
+    from homer_client.keypoints import KeypointClient, build_request
+    from homer_client.policy import PolicyClient, observation_message
+    from homer_client.v1 import keypoint_pb2_grpc, policy_pb2, policy_pb2_grpc, wbc_pb2, wbc_pb2_grpc
+    from homer_client.wbc import WbcClient
 
     channels = {name: open_channel(address) for name, address in addresses.items()}
     wbc = WbcClient(addresses["wbc"])
@@ -397,8 +395,9 @@ def _paced_solve(wbc: Any, q: np.ndarray, position: np.ndarray, quaternion: np.n
     """``Solve`` as the control loop calls it: one call, then ``PACED_GAP_S`` of other work (here
     a sleep), so that the server's threads have gone idle before each call; the in-process
     controller on the same requests, paced the same way, is the reference."""
+    from homer.services.wbc.server import controller_factory
+
     from homer_wbc.robot_model import load_robot_model
-    from services.wbc.server import controller_factory
 
     controller = controller_factory(load_robot_model())()
     remote_ms, server_ms, local_ms = [], [], []
@@ -425,7 +424,7 @@ def _paced_solve(wbc: Any, q: np.ndarray, position: np.ndarray, quaternion: np.n
 def _eval_args(
     policy_dir: str, task: str, episodes: int, max_steps: int, seed_start: int, *extra: str
 ) -> argparse.Namespace:
-    from clients.evaluate import add_eval_arguments
+    from homer.clients.evaluate import add_eval_arguments
 
     parser = argparse.ArgumentParser()
     add_eval_arguments(parser)
@@ -458,10 +457,9 @@ def measure_control_loop(addresses: dict[str, str], policy_dir: str, args: argpa
     which cancels most of a busy machine's drift.
     """
     import torch
-
-    from clients.evaluate import evaluate
-    from clients.remote import RemoteStack, image_format_for
-    from homer.channel import CallStats
+    from homer.clients.evaluate import evaluate
+    from homer.clients.remote import RemoteStack, image_format_for
+    from homer_client.channel import CallStats
 
     torch.set_num_threads(1)  # as the policy server runs (--threads 1): a like-for-like comparison
     stats = CallStats()
@@ -589,8 +587,8 @@ def _per_call_and_loop(
     policy_dir: str, policy_label: str, obs: dict[str, Any], args: argparse.Namespace
 ) -> dict[str, Any]:
     """The ``reference``, ``rpc``, ``image_formats`` and ``control_loop`` sections, on the three servers."""
-    from clients.remote import image_format_for
-    from services.launcher import launch_services
+    from homer.clients.remote import image_format_for
+    from homer.services.launcher import launch_services
 
     with launch_services(
         ["--policy", policy_dir, "--threads", "1"], keypoint_arguments=("--backend", "color")
@@ -609,7 +607,7 @@ def _per_call_and_loop(
 
 
 def run(args: argparse.Namespace) -> int:
-    from services.launcher import ServiceFailed
+    from homer.services.launcher import ServiceFailed
 
     for flag in (
         "requests",
@@ -652,8 +650,9 @@ def run(args: argparse.Namespace) -> int:
             if not args.clients_only:
                 out |= _per_call_and_loop(policy_dir, policy_label, obs, args)
             if args.clients:
+                from homer.clients.bench.loadtest import measure_concurrent
+
                 from homer_policy.pretrained import DEFAULT_POLICY_DIR
-                from services.policy.loadtest import measure_concurrent
 
                 concurrent_dir = args.policy or str(DEFAULT_POLICY_DIR)
                 out["concurrent_clients"] = {"policy": concurrent_dir} | measure_concurrent(

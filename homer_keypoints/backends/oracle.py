@@ -21,11 +21,11 @@ import re
 from collections.abc import Mapping, Sequence
 
 import numpy as np
+from homer_client import wire
 
-from homer import wire
-from services.keypoints.backends import BackendOptions, Frame, FrameAnswer
-from services.keypoints.backproject import pixels_to_world, valid_depth_mask
-from services.keypoints.parsing import format_point_answer, object_phrase, pixel_to_percent
+from homer_keypoints.backends import BackendOptions, Frame, FrameAnswer
+from homer_keypoints.backproject import pixels_to_world, valid_depth_mask
+from homer_keypoints.parsing import format_point_answer, object_phrase, pixel_to_percent
 
 MAX_LISTED_NAMES = 50  # an answer with no match lists at most this many segment names
 SYNONYMS: dict[str, str] = {"box": "cube", "block": "cube", "can": "cylinder", "cubes": "cube", "cylinders": "cylinder"}

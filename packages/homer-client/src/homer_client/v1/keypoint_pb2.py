@@ -22,7 +22,7 @@ _runtime_version.ValidateProtobufRuntimeVersion(
 _sym_db = _symbol_database.Default()
 
 
-from homer.v1 import common_pb2 as homer_dot_v1_dot_common__pb2
+from homer_client.v1 import common_pb2 as homer_dot_v1_dot_common__pb2
 
 
 DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x17homer/v1/keypoint.proto\x12\x08homer.v1\x1a\x15homer/v1/common.proto\"\xf6\x01\n\rLocateRequest\x12\x0e\n\x06prompt\x18\x01 \x01(\t\x12%\n\x06\x66rames\x18\x02 \x03(\x0b\x32\x15.homer.v1.CameraFrame\x12\x0f\n\x07\x62\x61\x63kend\x18\x03 \x01(\t\x12&\n\x0csegmentation\x18\x04 \x03(\x0b\x32\x10.homer.v1.Tensor\x12@\n\rsegment_names\x18\x05 \x03(\x0b\x32).homer.v1.LocateRequest.SegmentNamesEntry\x1a\x33\n\x11SegmentNamesEntry\x12\x0b\n\x03key\x18\x01 \x01(\x05\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\"E\n\x08Keypoint\x12\x0e\n\x06\x63\x61mera\x18\x01 \x01(\t\x12\t\n\x01u\x18\x02 \x01(\x01\x12\t\n\x01v\x18\x03 \x01(\x01\x12\x13\n\x0bpoint_world\x18\x04 \x03(\x01\"t\n\x0eLocateResponse\x12\"\n\x06points\x18\x01 \x03(\x0b\x32\x12.homer.v1.Keypoint\x12\x12\n\nraw_answer\x18\x02 \x01(\t\x12\x0f\n\x07\x62\x61\x63kend\x18\x03 \x01(\t\x12\x19\n\x11inference_time_ms\x18\x04 \x01(\x01\x32N\n\x0fKeypointService\x12;\n\x06Locate\x12\x17.homer.v1.LocateRequest\x1a\x18.homer.v1.LocateResponseb\x06proto3')

@@ -1,0 +1,1 @@
+"""``homer bench serve``: the three servers under load from real clients."""

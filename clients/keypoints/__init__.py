@@ -1,0 +1,1 @@
+"""Client programs for the keypoint service: ``homer keypoints locate`` and ``annotate``, and its benchmark."""
