@@ -44,9 +44,9 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
+from homer_client.geometry import quat_from_rotvec, quat_multiply, quat_normalize, quat_to_matrix, yaw_to_quat
 from numpy.typing import NDArray
 
-from homer.geometry import quat_from_rotvec, quat_multiply, quat_normalize, quat_to_matrix, yaw_to_quat
 from homer_wbc.interpolation import interpolation_step, keypose_reached
 
 MODES: tuple[str, ...] = ("keypose", "dense", "terminate")
@@ -227,7 +227,7 @@ class AgentStep:
 
 
 class HybridAgent:
-    """Runs HoMeR's hybrid policy on observations from ``clients.sim`` (or the real robot)."""
+    """Runs HoMeR's hybrid policy on observations from ``homer.clients.sim`` (or the real robot)."""
 
     def __init__(
         self,

@@ -52,8 +52,8 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+from homer_client.geometry import matrix_to_quat, quat_normalize
 
-from homer.geometry import matrix_to_quat, quat_normalize
 from homer_wbc.config import WbcConfig
 from homer_wbc.frame_error import frame_error_and_jlog
 from homer_wbc.limits import CollisionRows, collision_geom_groups, collision_pairs, joint_position_limits

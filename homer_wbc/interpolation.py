@@ -13,16 +13,15 @@ position and never turns more than ``max_step_rad`` in one step. Re-planning fro
 controller lagging behind. The keypose counts as reached once the measured position is within
 ``tolerance_m`` (and the orientation within ``tolerance_rad``).
 
-Used identically by the scripted experts (``clients.sim``) and the hybrid agent
+Used identically by the scripted experts (``homer.clients.sim``) and the hybrid agent
 (``homer_policy``), so demonstrations and policy roll-outs move the same way.
 """
 
 from __future__ import annotations
 
 import numpy as np
+from homer_client.geometry import quat_angle_between, quat_normalize, quat_slerp
 from numpy.typing import ArrayLike, NDArray
-
-from homer.geometry import quat_angle_between, quat_normalize, quat_slerp
 
 MAX_STEP_M = 0.10
 MAX_STEP_RAD = np.deg2rad(20.0)

@@ -15,7 +15,7 @@ Frames:
 - ``pinch_site``: on the tool z axis, ``PINCH_OFFSET_M`` beyond the flange, between the
   fingertip pads; its frame is the tool frame. This is the end effector every policy and the
   whole-body controller talk about.
-- Cameras use MuJoCo's convention (looking along their -z, y up); ``clients.sim`` converts
+- Cameras use MuJoCo's convention (looking along their -z, y up); ``homer.clients.sim`` converts
   them to the OpenCV convention of the gRPC contracts.
 
 Collision bits: the floor and scene objects use MuJoCo's default ``contype = conaffinity = 1``.
@@ -32,8 +32,7 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
-
-from homer.geometry import matrix_to_quat
+from homer_client.geometry import matrix_to_quat
 
 BASE_JOINTS: tuple[str, ...] = ("joint_x", "joint_y", "joint_th")
 ARM_JOINTS: tuple[str, ...] = tuple(f"joint_{i}" for i in range(1, 8))

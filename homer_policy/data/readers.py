@@ -21,8 +21,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from homer_client.geometry import quat_canonical, quat_conjugate, quat_multiply, quat_normalize, quat_to_rotvec
 
-from homer.geometry import quat_canonical, quat_conjugate, quat_multiply, quat_normalize, quat_to_rotvec
 from homer_policy.data.store import MODES, Dataset, DatasetError, Episode, open_dataset
 
 __all__ = ["MODES", "KEYPOSE", "DENSE", "TERMINATE", "KeyposeSamples", "DenseSamples", "array_stats"]

@@ -28,9 +28,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from homer_client.geometry import quat_canonical, quat_normalize
 from numpy.typing import NDArray
 
-from homer.geometry import quat_canonical, quat_normalize
 from homer_policy.checkpoint import MODEL_FILE, CheckpointError, load_tensors, read_config
 from homer_policy.config import KeyposeConfig, config_from_json
 from homer_policy.keypose.model import KeyposeTransformer, topk_position

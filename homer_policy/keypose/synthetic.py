@@ -9,8 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-
-from homer.geometry import quat_canonical, quat_multiply, yaw_to_quat
+from homer_client.geometry import quat_canonical, quat_multiply, yaw_to_quat
 
 TABLE_Z_M = 0.4
 CUBE_SIDE_M = 0.05
