@@ -1,0 +1,230 @@
+"""Command lines derived from typed configs.
+
+A run's config is a frozen dataclass; each field becomes one option, named after the field
+(``regrasp_turn_deg`` -> ``--regrasp-turn-deg``), typed by its annotation and documented by the
+string literal under it (its attribute docstring). A nested dataclass field contributes its own
+fields as an argument group, without a prefix, so a flag keeps its name wherever its config sits.
+A new option is one edit: the field, its type, its default and its docstring.
+
+Types: ``bool`` (``--x`` when the default is false, ``--x/--no-x`` when true), ``int``, ``float``,
+``str``, ``pathlib.Path``, ``Literal[...]`` and ``enum.Enum`` (choices), ``X | None`` (the type of
+``X``, default ``None``). Anything else needs ``option(parse=...)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import enum
+import inspect
+import pathlib
+import textwrap
+import types
+import typing
+from collections.abc import Callable, Iterator
+from typing import Any, Literal, TypeVar
+
+T = TypeVar("T")
+
+_KEY = "homer.config_cli"
+
+
+def option(
+    *,
+    flag: str | None = None,
+    parse: Callable[[str], Any] | None = None,
+    metavar: str | None = None,
+    positional: bool = False,
+    cli: bool = True,
+) -> dict[str, Any]:
+    """Field metadata that changes how a field appears on the command line.
+
+    ``flag`` renames it, ``parse`` converts the text (and raises ``ValueError`` or
+    ``argparse.ArgumentTypeError`` on bad input), ``positional`` makes it an argument without a
+    flag, ``cli=False`` leaves it off the command line (set by code only).
+    """
+    return {_KEY: {"flag": flag, "parse": parse, "metavar": metavar, "positional": positional, "cli": cli}}
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """One line per option where it fits, so that ``--help`` fits on a screen."""
+
+    def __init__(self, prog: str) -> None:
+        super().__init__(prog, max_help_position=30, width=100)
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """Field name -> the attribute docstring under it, for ``cls`` and its dataclass bases."""
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if not dataclasses.is_dataclass(klass):
+            continue
+        try:
+            source = textwrap.dedent(inspect.getsource(klass))
+        except (OSError, TypeError):
+            continue
+        body = ast.parse(source).body[0].body  # type: ignore[attr-defined]
+        for node, following in zip(body, body[1:]):
+            if (
+                isinstance(node, ast.AnnAssign)
+                and isinstance(node.target, ast.Name)
+                and isinstance(following, ast.Expr)
+                and isinstance(following.value, ast.Constant)
+                and isinstance(following.value.value, str)
+            ):
+                docs[node.target.id] = " ".join(following.value.value.split())
+    return docs
+
+
+def _leaf_fields(cls: type) -> Iterator[tuple[tuple[str, ...], dataclasses.Field, type, type]]:
+    """(path of field names, field, its resolved type, the dataclass declaring it), depth first."""
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        kind = hints[f.name]
+        if dataclasses.is_dataclass(kind):
+            for path, leaf, leaf_type, owner in _leaf_fields(kind):
+                yield (f.name, *path), leaf, leaf_type, owner
+        else:
+            yield (f.name,), f, kind, cls
+
+
+def _unwrap_optional(kind: Any) -> tuple[Any, bool]:
+    if typing.get_origin(kind) in (typing.Union, types.UnionType):
+        members = [a for a in typing.get_args(kind) if a is not type(None)]
+        if len(members) == 1 and len(typing.get_args(kind)) == 2:
+            return members[0], True
+    return kind, False
+
+
+def _default(f: dataclasses.Field) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return dataclasses.MISSING
+
+
+def _enum_parser(kind: type[enum.Enum]) -> Callable[[str], enum.Enum]:
+    def parse(text: str) -> enum.Enum:
+        try:
+            return kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected one of {[m.value for m in kind]}, got {text!r}") from None
+
+    return parse
+
+
+def add_config_arguments(parser: argparse.ArgumentParser, cls: type, **defaults: Any) -> None:
+    """Add one option per leaf field of the dataclass ``cls``; ``defaults`` override its defaults."""
+    groups: dict[type, Any] = {}
+    seen: dict[str, tuple[str, ...]] = {}
+    for path, f, kind, owner in _leaf_fields(cls):
+        meta = f.metadata.get(_KEY, {})
+        if not meta.get("cli", True):
+            continue
+        name = path[-1]
+        if name in seen:
+            raise TypeError(f"{cls.__name__}: field {'.'.join(path)} has the same name as {'.'.join(seen[name])}")
+        seen[name] = path
+        if owner is cls:
+            target = parser
+        else:
+            if owner not in groups:
+                title = (inspect.getdoc(owner) or owner.__name__).splitlines()[0]
+                groups[owner] = parser.add_argument_group(title)
+            target = groups[owner]
+        help_text = field_docs(owner).get(name, "")
+        default = defaults.get(name, _default(f))
+        kind, optional = _unwrap_optional(kind)
+        kwargs: dict[str, Any] = {"help": help_text, "dest": name}
+        if meta.get("metavar"):
+            kwargs["metavar"] = meta["metavar"]
+        if meta.get("parse") is not None:
+            kwargs["type"] = meta["parse"]
+        elif kind is bool:
+            kwargs["action"] = argparse.BooleanOptionalAction if default is True else "store_true"
+        elif typing.get_origin(kind) is Literal:
+            kwargs["choices"] = list(typing.get_args(kind))
+            kwargs["type"] = type(kwargs["choices"][0])
+        elif isinstance(kind, type) and issubclass(kind, enum.Enum):
+            kwargs["type"] = _enum_parser(kind)
+            kwargs["metavar"] = kwargs.get("metavar") or "{" + ",".join(str(m.value) for m in kind) + "}"
+        elif kind in (int, float, str, pathlib.Path):
+            kwargs["type"] = kind
+        else:
+            raise TypeError(
+                f"{cls.__name__}.{'.'.join(path)}: no command-line form for {kind!r}; use option(parse=...)"
+            )
+        if meta.get("positional"):
+            kwargs.pop("dest")
+            if default is not dataclasses.MISSING:
+                kwargs["nargs"] = "?"
+                kwargs["default"] = default
+            target.add_argument(name, **kwargs)
+            continue
+        if default is dataclasses.MISSING:
+            kwargs["required"] = True
+        else:
+            kwargs["default"] = default
+            if default not in (None, False, True, "") and kwargs.get("action") is None:
+                shown = default.value if isinstance(default, enum.Enum) else default
+                kwargs["help"] = f"{help_text} (default: {shown})" if help_text else f"default: {shown}"
+        flag = meta.get("flag") or "--" + name.replace("_", "-")
+        target.add_argument(flag, **kwargs)
+
+
+def config_from_args(cls: type[T], namespace: argparse.Namespace, **overrides: Any) -> T:
+    """The ``cls`` config the parsed ``namespace`` describes (fields not on the command line keep
+    their defaults); ``overrides`` replace leaf fields by name."""
+
+    def build(klass: type) -> Any:
+        values: dict[str, Any] = {}
+        hints = typing.get_type_hints(klass)
+        for f in dataclasses.fields(klass):
+            if dataclasses.is_dataclass(hints[f.name]):
+                values[f.name] = build(hints[f.name])
+            elif f.name in overrides:
+                values[f.name] = overrides[f.name]
+            elif hasattr(namespace, f.name) and f.metadata.get(_KEY, {}).get("cli", True):
+                values[f.name] = getattr(namespace, f.name)
+        return klass(**values)
+
+    return build(cls)
+
+
+def replace_leaves(config: T, **changes: Any) -> T:
+    """``dataclasses.replace`` by leaf field name, through nested configs."""
+    remaining = dict(changes)
+
+    def rebuild(node: Any) -> Any:
+        updates = {}
+        for f in dataclasses.fields(node):
+            value = getattr(node, f.name)
+            if dataclasses.is_dataclass(value):
+                updates[f.name] = rebuild(value)
+            elif f.name in remaining:
+                updates[f.name] = remaining.pop(f.name)
+        return dataclasses.replace(node, **updates)
+
+    result = rebuild(config)
+    if remaining:
+        raise TypeError(f"{type(config).__name__} has no field {sorted(remaining)}")
+    return result
+
+
+def config_key(config: Any) -> dict[str, Any]:
+    """The config as plain JSON values (enums as their values, paths as strings), for cache keys."""
+
+    def plain(value: Any) -> Any:
+        if dataclasses.is_dataclass(value):
+            return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        if isinstance(value, enum.Enum):
+            return value.value
+        if isinstance(value, pathlib.PurePath):
+            return str(value)
+        if isinstance(value, (tuple, list)):
+            return [plain(v) for v in value]
+        return value
+
+    return plain(config)

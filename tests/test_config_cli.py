@@ -1,0 +1,94 @@
+"""The command line derived from typed configs (homer.config_cli)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import enum
+import pathlib
+from typing import Literal
+
+import pytest
+
+from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, config_key, option, replace_leaves
+
+
+class Colour(enum.Enum):
+    RED = "red"
+    GREEN = "green"
+
+
+def _degrees(text: str) -> float:
+    value = float(text)
+    if not 0 <= value <= 180:
+        raise argparse.ArgumentTypeError(f"expected degrees in [0, 180], got {text!r}")
+    return value
+
+
+@dataclasses.dataclass(frozen=True)
+class Inner:
+    """Inner options"""
+
+    retries: int = 2
+    """how many retries"""
+    turn_deg: float = dataclasses.field(default=90.0, metadata=option(parse=_degrees))
+    """jaw turn per retry"""
+
+
+@dataclasses.dataclass(frozen=True)
+class Outer:
+    task: Literal["cube", "cabinet"]
+    """which task"""
+    out: pathlib.Path | None = None
+    """where results go"""
+    colour: Colour = Colour.GREEN
+    """the cube's colour"""
+    video: bool = False
+    """record videos"""
+    latch: bool = True
+    """latch the gripper"""
+    inner: Inner = dataclasses.field(default_factory=Inner)
+    secret: str = dataclasses.field(default="", metadata=option(cli=False))
+
+
+def parse(argv: list[str]) -> Outer:
+    parser = argparse.ArgumentParser(formatter_class=HelpFormatter)
+    add_config_arguments(parser, Outer)
+    return config_from_args(Outer, parser.parse_args(argv))
+
+
+def test_every_field_becomes_a_typed_option_named_after_it() -> None:
+    config = parse(["--task", "cabinet", "--out", "x", "--colour", "red", "--video", "--no-latch", "--retries", "5"])
+    assert config == Outer(
+        task="cabinet", out=pathlib.Path("x"), colour=Colour.RED, video=True, latch=False, inner=Inner(retries=5)
+    )
+
+
+def test_defaults_come_from_the_config_and_a_required_field_is_required() -> None:
+    assert parse(["--task", "cube"]) == Outer(task="cube")
+    with pytest.raises(SystemExit):
+        parse([])
+
+
+def test_bad_values_are_refused_by_the_field_parser() -> None:
+    for argv in (["--task", "sofa"], ["--task", "cube", "--colour", "blue"], ["--task", "cube", "--turn-deg", "400"]):
+        with pytest.raises(SystemExit):
+            parse(argv)
+
+
+def test_help_comes_from_the_attribute_docstrings_and_code_only_fields_stay_off() -> None:
+    parser = argparse.ArgumentParser(formatter_class=HelpFormatter)
+    add_config_arguments(parser, Outer)
+    text = parser.format_help()
+    assert "jaw turn per retry (default: 90.0)" in text
+    assert "Inner options" in text
+    assert "--secret" not in text
+
+
+def test_nested_fields_are_replaced_and_keyed_by_leaf_name() -> None:
+    config = replace_leaves(Outer(task="cube"), retries=0, colour=Colour.RED)
+    assert config.inner.retries == 0 and config.colour is Colour.RED
+    assert config_key(config)["inner"] == {"retries": 0, "turn_deg": 90.0}
+    assert config_key(config)["colour"] == "red"
+    with pytest.raises(TypeError, match="no field"):
+        replace_leaves(config, nonsense=1)
