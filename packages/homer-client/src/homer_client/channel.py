@@ -7,7 +7,8 @@ with and without TLS; without TLS the token is in clear text, acceptable on 127.
 Its reconnect back-off is short (``RECONNECT_OPTIONS``: 0.1 s, growing to at most 1 s), so a
 restarted server is found again within about a second; gRPC's own default grows to 120 s,
 longer than any client's retry deadline.
-``wait_for_health`` blocks until the server's standard health service reports SERVING.
+``wait_for_health`` (from :mod:`homer_client.health`) blocks until the server's standard health
+service reports SERVING.
 
 ``call_with_retry`` is the one call policy of every HoMeR client: each attempt has a deadline
 of ``timeout_s``; ``UNAVAILABLE`` (server not up yet, killed, restarting, connection dropped)
@@ -32,7 +33,8 @@ from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple, TypeVar
 
 import grpc
-from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+from homer_client.health import wait_for_health as wait_for_health  # re-exported: part of the channel API
 
 TOKEN_ENV = "HOMER_TOKEN"
 """The environment variable every HoMeR client and server reads its bearer token from."""
@@ -285,38 +287,6 @@ def call_with_retry(
                 ) from None
             time.sleep(min(delay_s, remaining_s))
             delay_s = min(delay_s * 2, 1.0)
-
-
-def wait_for_health(channel: grpc.Channel, service: str = "", timeout_s: float = 10.0) -> None:
-    """Block until ``grpc.health.v1.Health/Check(service)`` answers SERVING.
-
-    ``service=""`` asks about the server as a whole. Retries while the server is unreachable
-    or not yet serving; raises ``TimeoutError`` (with the last status seen) after
-    ``timeout_s``, and re-raises at once an error that waiting cannot fix (for example
-    ``NOT_FOUND`` for a service the server does not have).
-    """
-    stub = health_pb2_grpc.HealthStub(channel)
-    request = health_pb2.HealthCheckRequest(service=service)
-    deadline = time.monotonic() + timeout_s
-    last = "no answer"
-    delay_s = 0.02
-    while True:
-        remaining = deadline - time.monotonic()
-        if remaining <= 0:
-            raise TimeoutError(f"health of service {service!r} not SERVING after {timeout_s:g} s (last: {last})")
-        try:
-            reply = stub.Check(request, timeout=min(remaining, 2.0), wait_for_ready=True)
-        except grpc.RpcError as exc:
-            code = exc.code()  # type: ignore[attr-defined]
-            if code not in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED):
-                raise
-            last = f"{code.name}: {exc.details()}"  # type: ignore[attr-defined]
-        else:
-            if reply.status == health_pb2.HealthCheckResponse.SERVING:
-                return
-            last = health_pb2.HealthCheckResponse.ServingStatus.Name(reply.status)
-        time.sleep(min(delay_s, max(deadline - time.monotonic(), 0.0)))
-        delay_s = min(delay_s * 2, 0.5)
 
 
 class ServiceClient:

@@ -1,9 +1,11 @@
 """Conversions between numpy arrays and the ``homer_client.v1`` wire messages, with validation.
 
 Used by every server and by the robot-side client, so it imports only numpy, protobuf (via
-the generated ``homer_client.v1`` modules) and pillow. Every conversion checks what it receives and
-raises ``ValueError`` saying which field is wrong and what was expected versus what arrived;
-servers turn that into ``INVALID_ARGUMENT`` (see ``homer.services.server.translate_errors``).
+the generated ``homer_client.v1`` modules) and, for png and jpeg images only, pillow (the
+``images`` extra of homer-client; ``"raw"`` images need nothing more). Every conversion checks
+what it receives and raises ``ValueError`` saying which field is wrong and what was expected
+versus what arrived; servers turn that into ``INVALID_ARGUMENT`` (see
+``homer.services.server.translate_errors``).
 
 Wire conventions (``protos/homer/v1/common.proto``):
 
@@ -126,6 +128,17 @@ def numpy_to_tensor(array: ArrayLike, field: str = "tensor") -> common_pb2.Tenso
 MAX_IMAGE_PIXELS = 4096 * 4096  # a camera frame; far above any the policies or MolMo take
 
 
+def _pillow() -> Any:
+    """``PIL.Image``, imported on first use: pillow is the optional ``images`` extra of homer-client."""
+    try:
+        from PIL import Image as PILImage  # optional extra: only png and jpeg images need it
+    except ImportError as exc:
+        raise ImportError(
+            "png and jpeg images need pillow: pip install 'homer-client[images]' (or send images as 'raw')"
+        ) from exc
+    return PILImage
+
+
 def image_to_numpy(image: common_pb2.Image, field: str = "image") -> NDArray[np.uint8]:
     """The uint8 RGB array (height x width x 3) an ``Image`` message holds.
 
@@ -150,9 +163,7 @@ def image_to_numpy(image: common_pb2.Image, field: str = "image") -> NDArray[np.
             )
         return np.frombuffer(image.data, dtype=np.uint8).reshape(image.height, image.width, 3).copy()
 
-    from PIL import Image as PILImage
-    from PIL import UnidentifiedImageError
-
+    PILImage = _pillow()
     try:
         with PILImage.open(io.BytesIO(image.data)) as decoded:  # reads the header only
             actual_format = (decoded.format or "").lower()
@@ -167,7 +178,7 @@ def image_to_numpy(image: common_pb2.Image, field: str = "image") -> NDArray[np.
                     f"the encoded image is {decoded.size[1]}x{decoded.size[0]}"
                 )
             rgb = np.array(decoded.convert("RGB"), dtype=np.uint8)  # a writable copy
-    except (UnidentifiedImageError, OSError, SyntaxError, PILImage.DecompressionBombError) as exc:
+    except (PILImage.UnidentifiedImageError, OSError, SyntaxError, PILImage.DecompressionBombError) as exc:
         raise ValueError(f"{field}.data: cannot decode as {image.format}: {exc}") from None
     return rgb
 
@@ -190,8 +201,7 @@ def numpy_to_image(
     if format == "raw":
         data = np.ascontiguousarray(rgb).tobytes()
     else:
-        from PIL import Image as PILImage
-
+        PILImage = _pillow()
         buffer = io.BytesIO()
         pil = PILImage.fromarray(np.ascontiguousarray(rgb), mode="RGB")
         if format == "jpeg":
