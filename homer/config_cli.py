@@ -3,7 +3,8 @@
 A run's config is a frozen dataclass; each field becomes one option, named after the field
 (``regrasp_turn_deg`` -> ``--regrasp-turn-deg``), typed by its annotation and documented by the
 string literal under it (its attribute docstring). A nested dataclass field contributes its own
-fields as an argument group, without a prefix, so a flag keeps its name wherever its config sits.
+fields as an argument group, without a prefix, so a flag keeps its name wherever its config sits;
+the nested field's default instance gives those fields' defaults.
 A new option is one edit: the field, its type, its default and its docstring.
 
 Types: ``bool`` (``--x`` when the default is false, ``--x/--no-x`` when true), ``int``, ``float``,
@@ -77,16 +78,20 @@ def field_docs(cls: type) -> dict[str, str]:
     return docs
 
 
-def _leaf_fields(cls: type) -> Iterator[tuple[tuple[str, ...], dataclasses.Field, type, type]]:
-    """(path of field names, field, its resolved type, the dataclass declaring it), depth first."""
+def _leaf_fields(cls: type, base: Any = None) -> Iterator[tuple[tuple[str, ...], dataclasses.Field, type, type, Any]]:
+    """(path of field names, field, its resolved type, the dataclass declaring it, its default), depth
+    first. A nested field's default instance (``field(default_factory=lambda: Server(port=50051))``)
+    gives the defaults of its leaves; ``base`` is that instance for ``cls``."""
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
         kind = hints[f.name]
+        default = _default(f) if base is None else getattr(base, f.name)
         if dataclasses.is_dataclass(kind):
-            for path, leaf, leaf_type, owner in _leaf_fields(kind):
-                yield (f.name, *path), leaf, leaf_type, owner
+            nested_base = None if default is dataclasses.MISSING else default
+            for path, leaf, leaf_type, owner, leaf_default in _leaf_fields(kind, nested_base):
+                yield (f.name, *path), leaf, leaf_type, owner, leaf_default
         else:
-            yield (f.name,), f, kind, cls
+            yield (f.name,), f, kind, cls, default
 
 
 def _unwrap_optional(kind: Any) -> tuple[Any, bool]:
@@ -119,7 +124,7 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls: type, **defaults:
     """Add one option per leaf field of the dataclass ``cls``; ``defaults`` override its defaults."""
     groups: dict[type, Any] = {}
     seen: dict[str, tuple[str, ...]] = {}
-    for path, f, kind, owner in _leaf_fields(cls):
+    for path, f, kind, owner, field_default in _leaf_fields(cls):
         meta = f.metadata.get(_KEY, {})
         if not meta.get("cli", True):
             continue
@@ -135,7 +140,7 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls: type, **defaults:
                 groups[owner] = parser.add_argument_group(title)
             target = groups[owner]
         help_text = field_docs(owner).get(name, "")
-        default = defaults.get(name, _default(f))
+        default = defaults.get(name, field_default)
         kind, optional = _unwrap_optional(kind)
         kwargs: dict[str, Any] = {"help": help_text, "dest": name}
         if meta.get("metavar"):
@@ -178,19 +183,22 @@ def config_from_args(cls: type[T], namespace: argparse.Namespace, **overrides: A
     """The ``cls`` config the parsed ``namespace`` describes (fields not on the command line keep
     their defaults); ``overrides`` replace leaf fields by name."""
 
-    def build(klass: type) -> Any:
+    def build(klass: type, base: Any) -> Any:
         values: dict[str, Any] = {}
         hints = typing.get_type_hints(klass)
         for f in dataclasses.fields(klass):
             if dataclasses.is_dataclass(hints[f.name]):
-                values[f.name] = build(hints[f.name])
+                nested_base = _default(f) if base is None else getattr(base, f.name)
+                values[f.name] = build(hints[f.name], None if nested_base is dataclasses.MISSING else nested_base)
             elif f.name in overrides:
                 values[f.name] = overrides[f.name]
             elif hasattr(namespace, f.name) and f.metadata.get(_KEY, {}).get("cli", True):
                 values[f.name] = getattr(namespace, f.name)
+            elif base is not None:
+                values[f.name] = getattr(base, f.name)
         return klass(**values)
 
-    return build(cls)
+    return build(cls, None)
 
 
 def replace_leaves(config: T, **changes: Any) -> T:

@@ -92,3 +92,19 @@ def test_nested_fields_are_replaced_and_keyed_by_leaf_name() -> None:
     assert config_key(config)["colour"] == "red"
     with pytest.raises(TypeError, match="no field"):
         replace_leaves(config, nonsense=1)
+
+
+@dataclasses.dataclass(frozen=True)
+class Service:
+    inner: Inner = dataclasses.field(default_factory=lambda: Inner(retries=7))
+    name: str = "wbc"
+    """the service's name"""
+
+
+def test_a_nested_fields_default_instance_gives_its_leaves_defaults() -> None:
+    parser = argparse.ArgumentParser(formatter_class=HelpFormatter)
+    add_config_arguments(parser, Service)
+    assert "how many retries (default: 7)" in parser.format_help()
+    assert config_from_args(Service, parser.parse_args([])) == Service()
+    assert config_from_args(Service, parser.parse_args(["--retries", "3"])).inner == Inner(retries=3)
+    assert config_from_args(Service, argparse.Namespace()).inner.retries == 7  # off the command line: the instance's
