@@ -9,9 +9,10 @@ of the remaining path:
     p_step = p_now + s d,  q_step = slerp(q_now, q_goal, min(s, s_rot))
 
 with ``s_rot = min(1, max_step_rad / angle(q_now, q_goal))``: the orientation keeps pace with the
-position and never turns more than ``max_step_rad`` in one step. Re-planning from the measured pose every step makes the path robust to the
-controller lagging behind. The keypose counts as reached once the measured position is within
-``tolerance_m`` (and the orientation within ``tolerance_rad``).
+position and never turns more than ``max_step_rad`` in one step. Re-planning from the measured
+pose every step makes the path robust to the controller lagging behind. The keypose counts as
+reached once the measured position is within ``tolerance_m`` (and the orientation within
+``tolerance_rad``).
 
 Used identically by the scripted experts (``homer.clients.sim``) and the hybrid agent
 (``homer_policy``), so demonstrations and policy roll-outs move the same way.

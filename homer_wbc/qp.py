@@ -15,7 +15,11 @@ from __future__ import annotations
 
 from typing import Protocol
 
+import clarabel
+import daqp
 import numpy as np
+import qpsolvers
+import scipy.sparse
 
 from homer_wbc.config import QPSOLVERS_SOLVERS, SOLVERS
 
@@ -43,8 +47,6 @@ class DaqpBackend:
     name = "daqp"
 
     def __init__(self, settings: dict[str, float]) -> None:
-        import daqp
-
         self._solve = daqp.solve
         self._settings = settings
         self._no_rows: dict[int, np.ndarray] = {}
@@ -85,9 +87,6 @@ class ClarabelBackend:
     name = "clarabel"
 
     def __init__(self, settings: dict[str, float]) -> None:
-        import clarabel
-        import scipy.sparse
-
         self._clarabel = clarabel
         self._sparse = scipy.sparse
         self._settings = clarabel.DefaultSettings()
@@ -147,8 +146,6 @@ class QpsolversBackend:
     """Any other ``qpsolvers`` solver (quadprog, osqp) through ``qpsolvers.solve_qp``."""
 
     def __init__(self, name: str, settings: dict[str, float]) -> None:
-        import qpsolvers
-
         if name not in qpsolvers.available_solvers:
             raise ValueError(
                 f"QP solver {name!r} is not installed (pip install {name}; available: {sorted(qpsolvers.available_solvers)})"
