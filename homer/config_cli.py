@@ -7,9 +7,10 @@ fields as an argument group, without a prefix, so a flag keeps its name wherever
 the nested field's default instance gives those fields' defaults.
 A new option is one edit: the field, its type, its default and its docstring.
 
-Types: ``bool`` (``--x`` when the default is false, ``--x/--no-x`` when true), ``int``, ``float``,
-``str``, ``pathlib.Path``, ``Literal[...]`` and ``enum.Enum`` (choices), ``X | None`` (the type of
-``X``, default ``None``). Anything else needs ``option(parse=...)``.
+Types: ``bool`` (``--x`` when the default is false, ``--x/--no-x`` when true or ``None``), ``int``,
+``float``, ``str``, ``pathlib.Path``, ``Literal[...]`` and ``enum.Enum`` (choices), ``X | None`` (the
+type of ``X``, default ``None``), ``tuple[X, ...]`` (one or more values after the flag, or with
+``option(repeat=True)`` one value per use of the flag). Anything else needs ``option(parse=...)``.
 """
 
 from __future__ import annotations
@@ -37,15 +38,19 @@ def option(
     parse: Callable[[str], Any] | None = None,
     metavar: str | None = None,
     positional: bool = False,
+    repeat: bool = False,
     cli: bool = True,
 ) -> dict[str, Any]:
     """Field metadata that changes how a field appears on the command line.
 
     ``flag`` renames it, ``parse`` converts the text (and raises ``ValueError`` or
     ``argparse.ArgumentTypeError`` on bad input), ``positional`` makes it an argument without a
-    flag, ``cli=False`` leaves it off the command line (set by code only).
+    flag, ``repeat`` makes a ``tuple[X, ...]`` field a flag given once per value (``--x a --x b``),
+    ``cli=False`` leaves it off the command line (set by code only).
     """
-    return {_KEY: {"flag": flag, "parse": parse, "metavar": metavar, "positional": positional, "cli": cli}}
+    return {
+        _KEY: {"flag": flag, "parse": parse, "metavar": metavar, "positional": positional, "repeat": repeat, "cli": cli}
+    }
 
 
 class HelpFormatter(argparse.HelpFormatter):
@@ -120,6 +125,34 @@ def _enum_parser(kind: type[enum.Enum]) -> Callable[[str], enum.Enum]:
     return parse
 
 
+def _sequence_element(kind: Any) -> Any | None:
+    """``X`` for ``tuple[X, ...]``, else None."""
+    args = typing.get_args(kind)
+    if typing.get_origin(kind) is tuple and len(args) == 2 and args[1] is Ellipsis:
+        return args[0]
+    return None
+
+
+def _value_kwargs(kind: Any) -> dict[str, Any] | None:
+    """``type`` / ``choices`` / ``metavar`` of one value of type ``kind``; None if it has no text form."""
+    if typing.get_origin(kind) is Literal:
+        choices = list(typing.get_args(kind))
+        return {"choices": choices, "type": type(choices[0])}
+    if isinstance(kind, type) and issubclass(kind, enum.Enum):
+        return {"type": _enum_parser(kind), "metavar": "{" + ",".join(str(m.value) for m in kind) + "}"}
+    if kind in (int, float, str, pathlib.Path):
+        return {"type": kind}
+    return None
+
+
+def _shown(default: Any) -> str:
+    if isinstance(default, enum.Enum):
+        return str(default.value)
+    if isinstance(default, (tuple, list)):
+        return " ".join(_shown(v) for v in default)
+    return str(default)
+
+
 def add_config_arguments(parser: argparse.ArgumentParser, cls: type, **defaults: Any) -> None:
     """Add one option per leaf field of the dataclass ``cls``; ``defaults`` override its defaults."""
     groups: dict[type, Any] = {}
@@ -145,35 +178,41 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls: type, **defaults:
         kwargs: dict[str, Any] = {"help": help_text, "dest": name}
         if meta.get("metavar"):
             kwargs["metavar"] = meta["metavar"]
+        element = _sequence_element(kind)
         if meta.get("parse") is not None:
             kwargs["type"] = meta["parse"]
+            element = None  # the parser reads the whole value
         elif kind is bool:
-            kwargs["action"] = argparse.BooleanOptionalAction if default is True else "store_true"
-        elif typing.get_origin(kind) is Literal:
-            kwargs["choices"] = list(typing.get_args(kind))
-            kwargs["type"] = type(kwargs["choices"][0])
-        elif isinstance(kind, type) and issubclass(kind, enum.Enum):
-            kwargs["type"] = _enum_parser(kind)
-            kwargs["metavar"] = kwargs.get("metavar") or "{" + ",".join(str(m.value) for m in kind) + "}"
-        elif kind in (int, float, str, pathlib.Path):
-            kwargs["type"] = kind
+            kwargs["action"] = argparse.BooleanOptionalAction if default is True or optional else "store_true"
         else:
-            raise TypeError(
-                f"{cls.__name__}.{'.'.join(path)}: no command-line form for {kind!r}; use option(parse=...)"
-            )
+            value = _value_kwargs(kind if element is None else element)
+            if value is None:
+                raise TypeError(
+                    f"{cls.__name__}.{'.'.join(path)}: no command-line form for {kind!r}; use option(parse=...)"
+                )
+            kwargs.update({k: v for k, v in value.items() if not (k == "metavar" and "metavar" in kwargs)})
         if meta.get("positional"):
             kwargs.pop("dest")
-            if default is not dataclasses.MISSING:
+            if element is not None:
+                kwargs["nargs"] = "+" if default is dataclasses.MISSING else "*"
+            elif default is not dataclasses.MISSING:
                 kwargs["nargs"] = "?"
+            if default is not dataclasses.MISSING:
                 kwargs["default"] = default
             target.add_argument(name, **kwargs)
             continue
+        if element is not None and meta.get("repeat"):
+            kwargs["action"] = "append"  # argparse appends to a copy of the default, so it must be a list
+            default = list(default) if isinstance(default, tuple) else default
+        elif element is not None:
+            kwargs["nargs"] = "+"
         if default is dataclasses.MISSING:
             kwargs["required"] = True
         else:
             kwargs["default"] = default
-            if default not in (None, False, True, "") and kwargs.get("action") is None:
-                shown = default.value if isinstance(default, enum.Enum) else default
+            unset = default is None or isinstance(default, bool) or default in ("", [], ())
+            if not unset and kwargs.get("action") in (None, "append"):
+                shown = _shown(default)
                 kwargs["help"] = f"{help_text} (default: {shown})" if help_text else f"default: {shown}"
         flag = meta.get("flag") or "--" + name.replace("_", "-")
         target.add_argument(flag, **kwargs)
@@ -193,7 +232,8 @@ def config_from_args(cls: type[T], namespace: argparse.Namespace, **overrides: A
             elif f.name in overrides:
                 values[f.name] = overrides[f.name]
             elif hasattr(namespace, f.name) and f.metadata.get(_KEY, {}).get("cli", True):
-                values[f.name] = getattr(namespace, f.name)
+                value = getattr(namespace, f.name)
+                values[f.name] = tuple(value) if isinstance(value, list) else value  # nargs / append
             elif base is not None:
                 values[f.name] = getattr(base, f.name)
         return klass(**values)

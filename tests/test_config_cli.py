@@ -108,3 +108,33 @@ def test_a_nested_fields_default_instance_gives_its_leaves_defaults() -> None:
     assert config_from_args(Service, parser.parse_args([])) == Service()
     assert config_from_args(Service, parser.parse_args(["--retries", "3"])).inner == Inner(retries=3)
     assert config_from_args(Service, argparse.Namespace()).inner.retries == 7  # off the command line: the instance's
+
+
+@dataclasses.dataclass(frozen=True)
+class Lists:
+    files: tuple[pathlib.Path, ...] = dataclasses.field(metadata=option(positional=True))
+    """input files"""
+    presets: tuple[Literal["cpu", "paper"], ...] = ("cpu", "paper")
+    """presets to measure"""
+    variant: tuple[str, ...] = dataclasses.field(default=(), metadata=option(repeat=True, metavar="KEY=VALUE"))
+    """a task option (repeatable)"""
+    preload: bool | None = None
+    """read everything first (default: the preset's)"""
+    cores: int = 1
+    """cores to pin"""
+
+
+def test_tuples_take_several_values_or_a_repeated_flag_and_optional_bools_both_forms() -> None:
+    parser = argparse.ArgumentParser(formatter_class=HelpFormatter)
+    add_config_arguments(parser, Lists)
+    config = config_from_args(Lists, parser.parse_args(["a", "b", "--presets", "cpu", "--variant", "x=1"]))
+    assert config == Lists(files=(pathlib.Path("a"), pathlib.Path("b")), presets=("cpu",), variant=("x=1",))
+    both = config_from_args(Lists, parser.parse_args(["a", "--variant", "x=1", "--variant", "y=2", "--no-preload"]))
+    assert both.variant == ("x=1", "y=2") and both.preload is False and both.presets == ("cpu", "paper")
+    assert config_from_args(Lists, parser.parse_args(["a", "--preload"])).preload is True
+    assert config_from_args(Lists, parser.parse_args(["a"])).variant == ()  # the default list is not appended to
+    text = parser.format_help()
+    assert "presets to measure (default: cpu paper)" in text and "cores to pin (default: 1)" in text
+    for argv in ([], ["a", "--presets", "gpu"]):
+        with pytest.raises(SystemExit):
+            parser.parse_args(argv)
