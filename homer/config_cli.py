@@ -20,6 +20,7 @@ import ast
 import dataclasses
 import enum
 import inspect
+import math
 import pathlib
 import textwrap
 import types
@@ -54,10 +55,42 @@ def option(
 
 
 class HelpFormatter(argparse.HelpFormatter):
-    """One line per option where it fits, so that ``--help`` fits on a screen."""
+    """One line per option where it fits, so that ``--help`` fits on a screen (a ``--x/--no-x``
+    pair is shown as ``--[no-]x``)."""
 
     def __init__(self, prog: str) -> None:
         super().__init__(prog, max_help_position=30, width=100)
+
+    def _format_action_invocation(self, action: argparse.Action) -> str:
+        if isinstance(action, argparse.BooleanOptionalAction) and len(action.option_strings) == 2:
+            return "--[no-]" + action.option_strings[0].removeprefix("--")
+        return super()._format_action_invocation(action)
+
+
+def whole_number(minimum: int) -> Callable[[str], int]:
+    """An ``option(parse=...)`` for a whole number ``>= minimum``."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number >= {minimum}, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"expected a whole number >= {minimum}, got {value}")
+        return value
+
+    return parse
+
+
+def finite_number(text: str) -> float:
+    """An ``option(parse=...)`` for a finite number (``float`` alone takes ``inf`` and ``nan``)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
 
 
 def field_docs(cls: type) -> dict[str, str]:
@@ -242,8 +275,13 @@ def config_from_args(cls: type[T], namespace: argparse.Namespace, **overrides: A
 
 
 def replace_leaves(config: T, **changes: Any) -> T:
-    """``dataclasses.replace`` by leaf field name, through nested configs."""
+    """``dataclasses.replace`` by leaf field name, through nested configs (a name that more than one
+    leaf has is refused: replace the nested config that holds the one meant)."""
     remaining = dict(changes)
+    leaves = [path[-1] for path, *_ in _leaf_fields(type(config))]
+    ambiguous = sorted(name for name in changes if leaves.count(name) > 1)
+    if ambiguous:
+        raise TypeError(f"{type(config).__name__}: more than one field is named {ambiguous}")
 
     def rebuild(node: Any) -> Any:
         updates = {}

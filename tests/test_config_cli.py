@@ -10,7 +10,16 @@ from typing import Literal
 
 import pytest
 
-from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, config_key, option, replace_leaves
+from homer.config_cli import (
+    HelpFormatter,
+    add_config_arguments,
+    config_from_args,
+    config_key,
+    finite_number,
+    option,
+    replace_leaves,
+    whole_number,
+)
 
 
 class Colour(enum.Enum):
@@ -138,3 +147,45 @@ def test_tuples_take_several_values_or_a_repeated_flag_and_optional_bools_both_f
     for argv in ([], ["a", "--presets", "gpu"]):
         with pytest.raises(SystemExit):
             parser.parse_args(argv)
+
+
+@dataclasses.dataclass(frozen=True)
+class Agent:
+    """agent options"""
+
+    retries: int = dataclasses.field(default=1, metadata=option(parse=whole_number(0)))
+    """retries per episode"""
+    turn_deg: float = dataclasses.field(default=90.0, metadata=option(parse=finite_number))
+    """jaw turn"""
+    latch: bool = True
+    """latch the gripper"""
+    steps: int = dataclasses.field(default=8, metadata=option(cli=False))
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    steps: int | None = None
+    """steps override"""
+    agent: Agent = dataclasses.field(default_factory=Agent)
+
+
+def test_number_parsers_say_what_they_expect_and_pairs_show_as_no_prefix(capsys) -> None:
+    parser = argparse.ArgumentParser(formatter_class=HelpFormatter)
+    add_config_arguments(parser, Run)
+    assert config_from_args(Run, parser.parse_args(["--retries", "3", "--turn-deg", "-45"])).agent == Agent(3, -45.0)
+    for argv, message in (
+        (["--retries", "-1"], "expected a whole number >= 0, got -1"),
+        (["--retries", "1.5"], "expected a whole number >= 0, got '1.5'"),
+        (["--turn-deg", "inf"], "expected a finite number, got 'inf'"),
+        (["--turn-deg", "nan"], "expected a finite number, got 'nan'"),
+    ):
+        with pytest.raises(SystemExit):
+            parser.parse_args(argv)
+        assert message in capsys.readouterr().err
+    assert "  --[no-]latch " in parser.format_help()
+
+
+def test_a_name_two_leaves_share_is_not_replaced_by_leaf_name() -> None:
+    with pytest.raises(TypeError, match=r"more than one field is named \['steps'\]"):
+        replace_leaves(Run(), steps=3)
+    assert replace_leaves(Run(), retries=2).agent.retries == 2
