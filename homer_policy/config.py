@@ -16,10 +16,9 @@ Presets (:func:`keypose_preset`, :func:`dense_preset`, :func:`train_preset`):
     dropout 0.1; dense ResNet-18 (width 64) per camera with spatial softmax, UNet down dims
     (256, 512, 1024), 100 DDPM steps; batch 64, lr 1e-4 cosine, EMA to 0.9999.
 ``cpu``
-    Sized by measurement on the 2-core development machine (torch 2.13 CPU, 2 threads, the
-    machine shared with other jobs) so that 20 demonstrations train in the budget
-    (keypose <= 15 min, dense <= 20 min) -- see the docstrings of the preset functions for
-    the numbers measured.
+    Smaller models and fewer steps, so that 20 demonstrations train on a 2-core CPU within
+    about 15 min (keypose) and 20 min (dense); the preset functions say what each setting
+    does, and docs/experiments.md how they were sized.
 """
 
 from __future__ import annotations
@@ -27,6 +26,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from typing import Any, Literal
+
+from homer_policy.train import precision
 
 PRESETS: tuple[str, ...] = ("cpu", "paper")
 PolicyKind = Literal["keypose", "dense"]
@@ -73,17 +74,14 @@ class KeyposeConfig:
     cond_hue_rotation_prob: float = 0.0
     # HoMeR-Cond: standard deviation (m, per axis) of Gaussian noise on the conditioning map's
     # centre in training. At inference the point comes from a keypoint model pointing at the
-    # object's visible surface, not its annotated centre (the colour backend: ~1.5 cm off in x, y
-    # and 2 cm high on the 4 cm cube), so the policy must place the keypose from the object's
-    # points near the given one rather than from the point itself.
+    # object's visible surface, not its annotated centre, so the policy must place the keypose
+    # from the object's points near the given one rather than from the point itself.
     cond_point_noise_m: float = 0.0
     # HoMeR-Cond: with a radius > 0, the conditioning map's centre in training is one of the
     # sample's cloud points within this radius of the annotated salient point (uniformly; the
     # annotated point if there is none), before ``cond_point_noise_m``. A keypoint model points
-    # at a pixel of the object, so the point it gives is on the surface the cameras see (the
-    # colour backend: on average 1.4 cm toward the cameras and 1.9 cm above the 4 cm cube's
-    # centre); trained on centres only, the keypose followed the given point 1.1 cm toward the
-    # cameras. 3 cm takes in the visible faces of the cube and hardly any floor.
+    # at a pixel of the object, so the point it gives is on the surface the cameras see, toward
+    # them and above the object's centre; this trains the policy on such points.
     cond_point_surface_m: float = 0.0
     # HoMeR-Cond: centre the conditioning map in training on the point a keypoint backend gave
     # for the episode's prompt in the sample's own observation (``prompted_point``, written by
@@ -241,41 +239,21 @@ COND_POINT_NOISE_M_CPU = 0.005
 
 def keypose_preset(name: str, conditioned: bool = False, augmentations: bool = True) -> KeyposeConfig:
     """Keypose model preset; ``conditioned`` for HoMeR-Cond, with its augmentations unless
-    ``augmentations`` is False.
+    ``augmentations`` is False (the NoAugs ablation).
 
-    ``cpu``: 512 points (random subset of the stored 1024), 4 layers, 128-dim, 4 heads, no
-    attention-weight dropout. Measured on the 2-core machine, 2 torch threads, forward +
-    backward + Adam: batch 8 0.34 s/step, batch 16 0.7 s/step (with attention dropout 0.1 the
-    Bernoulli masks of the (B, H, N, N) weights were 37% of the step and batch 8 took 0.8 s);
-    the paper size (6 x 512 over 1024 points) takes ~9 s/step at batch 8. Inference 20 ms on
-    one thread (``homer bench policy``).
+    ``paper``: 1024 points, 6 layers, 512-dim, 8 heads, dropout 0.1 on activations and on the
+    attention weights. ``cpu``: 512 points (a random subset of the stored 1024), 4 layers,
+    128-dim, 4 heads, dropout 0.1 on activations only: on a CPU the Bernoulli masks of the
+    (B, H, N, N) attention weights cost a large share of a training step.
 
-    HoMeR-Cond's augmentations: the paper's RGB drop and distractor clusters (each with
-    probability 0.5) in both presets; ``cpu`` adds the hue rotation of conditioned samples
-    (``cond_hue_rotation_prob`` 0.5) and the conditioning point a keypoint model gives: the
+    HoMeR-Cond's augmentations in both presets: the paper's RGB drop and distractor clusters,
+    each with probability 0.5. ``cpu`` adds three that make the keypose follow the object, not
+    its colour or the exact point given: a hue rotation of the cloud in half the samples that
+    get the map (``cond_hue_rotation_prob``); the conditioning point a keypoint model gives, i.e. the
     dataset's prompted point of the sample's step (``cond_point_prompted``, stored by ``homer
     keypoints annotate``), else one of the object's own cloud points within 3 cm of the
-    annotation (``cond_point_surface_m``), plus 5 mm of noise (``cond_point_noise_m``).
-    Measured on 20 held-out scenes each, mean x-y distance of the predicted keypose from the
-    named cube's centre: the first cpu HoMeR-Cond (neither) given the red cube's true centre,
-    4.4 cm (the offsets it predicts from red points it never saw are off); with the hue
-    rotation 3.1 cm. With the hue rotation, on the green cube: 2.1 cm
-    given the true centre, 3.1 cm given the colour backend's surface point, 1.6 cm given no
-    point at all -- the conditioning point's own error carried into the keypose. Weaker paper
-    augmentations were tried for ``cpu`` (RGB drop and distractors at 0.2, no point noise): with
-    the 4000-step dense policy and the colour backend's point, cube 11/20 and red 13/20, against
-    14/20 and 13/20 with 1.5 cm of Gaussian noise around the centre instead of the surface
-    point. With the surface point (this preset), `homer benchmark generalization`: cube 14,
-    size 13, distractors 18, red 18 of 20. The keypose still follows the given point: with the
-    colour backend's point (1.4 cm toward the cameras and 1.9 cm above the cube's centre on
-    average) its x is 3.0 cm short of the centre, with the true centre 1.9 cm (the
-    demonstrations' pre-grasps: 1.9 cm), as for the preset before and for NoAugs. Trained on
-    the colour backend's own points instead (``cond_point_prompted``; the 20 demonstrations'
-    343 keypose steps: 340 located, on average 1.2 cm toward the cameras and 1.9 cm above the
-    annotation), it lands 2.3 cm short given that backend's point. With the same dense policy
-    the benchmark gave cube 19, size 12, distractors 20, red 16 of 20 (two torch threads, no
-    gripper latch; the surface-point preset: 14, 13, 18, 18), and 19, 15, 20, 17 with the
-    agent's gripper latch (``AgentConfig.gripper_latch``, one thread).
+    annotation (``cond_point_surface_m``: the visible faces of a 4 cm cube and hardly any
+    floor); then 5 mm of Gaussian noise on that point (``cond_point_noise_m``).
     """
     _check_preset(name)
     config = (
@@ -302,17 +280,14 @@ def keypose_preset(name: str, conditioned: bool = False, augmentations: bool = T
 def dense_preset(name: str, cameras: tuple[str, ...] = ("base1", "base2", "wrist")) -> DenseConfig:
     """Dense model preset.
 
-    ``cpu``: 128x128 frames resized to 72x72 and cropped to 64x64, ResNet-18 at width 16
-    (channels 16/32/64/128, no stem max-pool so the last feature map is 4x4 rather than 2x2)
-    with a 32-keypoint spatial softmax to 64 features per camera,
-    UNet down dims (64, 128), 10 DDIM steps at inference, one sample per chunk; 4 of the 16
-    predicted actions executed before predicting again (the paper executes 8).
-    Measured with the first cpu checkpoints on 12 held-out ``cube`` seeds (oracle salient
-    point): executing 8 open-loop steps, the chunk's close came while the fingers were still up
-    to 5 cm above the cube centre and 5/12 episodes succeeded; re-planning after 4 closed at the
-    cube's height and 8/12 succeeded. Averaging 8 samples and executing 3 (``inference_samples``,
-    ``execute_steps``) took the shipped checkpoint from 72 to 85 of 100 held-out ``cube_size``
-    episodes but a second training seed's from 58 to 53, so the preset keeps one sample and 4.
+    ``paper``: ``DenseConfig``'s defaults. ``cpu``: frames resized to 72x72 and cropped to
+    64x64; ResNet-18 at width 16 (channels 16/32/64/128) without the stem max-pool, so that the
+    last feature map is 4x4 rather than 2x2, and a 32-keypoint spatial softmax to 64 features
+    per camera; UNet down dims (64, 128), step embedding 64, mode head 128; half the training
+    samples hue-rotated (``hue_rotation_prob``) and no world x, y in the condition
+    (``proprio_world_xy``); 10 DDIM steps and one sample per chunk at inference. 4 of the 16
+    predicted actions are executed before predicting again (the paper executes 8): re-planning
+    sooner lets the grasp close at the object's height rather than on the way down to it.
     """
     _check_preset(name)
     if name == "paper":
@@ -337,36 +312,22 @@ def dense_preset(name: str, cameras: tuple[str, ...] = ("base1", "base2", "wrist
 def train_preset(name: str, policy: PolicyKind) -> TrainConfig:
     """Training preset of ``policy`` ("keypose" or "dense").
 
-    ``paper``: batch 64, 100k (keypose) / 200k (dense) steps on a GPU.
+    ``paper``: batch 64, 500 warmup steps, 4 DataLoader workers, for a GPU; keypose 100k steps,
+    dense 200k steps with weight decay 1e-6.
 
-    ``cpu`` -- measured on the 2-core development machine (torch 2.13 CPU, 2 threads, other
-    jobs sharing it) with ``homer train`` on 20 ``cube`` demonstrations from ``homer collect``
-    (81 keypose samples, 490 dense samples):
+    ``cpu``, sized for 20 demonstrations on a 2-core CPU:
 
-    - keypose: batch 16, 700 steps, point clouds preloaded into memory: 1.49 steps/s on the
-      idle machine (1.37 reading them from zarr in a DataLoader worker) -> 8 min. The loss
-      reaches 0.43 (from 9) by step 60.
-    - dense: batch 32, 6000 steps, images preloaded (69 MiB for 490 samples), no DataLoader
-      worker, so both cores compute; bf16 autocast where the CPU has native bf16 (AVX512-BF16
-      or AMX, :func:`homer_policy.train.precision.native_bf16_cpu`; float32 elsewhere) and
-      channels-last convolutions. A step at batch 32 on 2 threads: 0.22 s in float32, 0.21 s
-      channels-last, 0.16 s both (5.2-5.8 steps/s in ``homer train``, 3.9 before): 6000 steps
-      in 1153 s of training (19.2 min), where 4000 float32 steps took 1037 s. Reading a
-      batch's 96 frames from zarr took 0.23 s, as long as a float32 2-thread step; with the
-      reads in a worker on the other core the step ran on one thread at 2.6 steps/s. Measured
-      with the HoMeR-Cond keypose (evaluated on one thread): on the 20 benchmark seeds per Cube
-      variant (cube / size / distractors / red) 19/15/20/17 with 4000 float32 steps and
-      19/16/19/17 with these 6000; on 100 held-out episodes 87/65/82/74 and 97/75/91/90 (8000
-      float32 steps, 34 min, had given 97 and 71 on the first two). Those are training seed 0's;
-      seeds 1 and 2 of the same 6000 steps give 82/56/84/67 and 81/52/77/65 of 100.
+    - keypose: batch 16, 700 steps, lr 3e-4 after 50 warmup steps, point clouds preloaded into
+      memory (``preload_data``);
+    - dense: batch 32, 6000 steps, lr 3e-4 after 100 warmup steps, weight decay 1e-6, images
+      preloaded and no DataLoader worker, so that both cores compute rather than one decoding
+      zarr chunks; bf16 autocast with channels-last convolutions where the CPU has native bf16
+      (AVX512-BF16 or AMX, :func:`homer_policy.train.precision.native_bf16_cpu`), float32 in
+      the default layout elsewhere (channels-last alone is slower there).
 
-    The budgets (keypose <= 15 min, dense <= 20) hold on that machine (an Intel CPU with AMX),
-    not on every 2-core one. On an AMD EPYC without AVX-512 (``homer bench policy --presets
-    cpu``, 2 threads): keypose 0.71 steps/s (700 steps: 16 min); dense float32 3.08 steps/s in
-    the default layout and 2.63 channels-last, hence channels-last only with bf16; ``homer
-    train dense --preset cpu`` there ran 6000 steps in 2196 s (37 min, 2.73 steps/s). The step
-    counts stay the same everywhere, so that one command trains the same model on every machine
-    (up to its number format).
+    The step counts are the same on every machine, so that one command trains the same model
+    everywhere (up to its number format); where the CPU lacks native bf16 the dense training
+    takes about twice as long (docs/experiments.md has the timings).
     """
     _check_preset(name)
     if policy not in ("keypose", "dense"):
@@ -386,9 +347,7 @@ def train_preset(name: str, policy: PolicyKind) -> TrainConfig:
             num_workers=0,
             preload_data=True,
         )
-    from homer_policy.train.precision import native_bf16_cpu
-
-    bf16 = native_bf16_cpu()
+    bf16 = precision.native_bf16_cpu()
     return TrainConfig(
         steps=6000,
         batch_size=32,

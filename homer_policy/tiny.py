@@ -1,20 +1,14 @@
-"""Tiny random checkpoints for tests and benchmarks.
+"""Tiny random checkpoints for tests and benchmarks, saved with the project's checkpoint code.
 
-Randomly initialised keypose and dense models, a few thousand parameters each, with hand-set
-mode-head biases so that the hybrid agent's mode cycle is deterministic: the keypose model
-always predicts ``dense`` next; the dense model predicts ``keypose`` after action
-``SWITCH_STEP`` of a chunk and ``dense`` after every other one, so an episode alternates
-keypose decision -> dense chunk (one action: ``homer_policy.agent.chunk_plan`` hands over when
-the mode after the first action is not dense) -> keypose decision ... Their gripper is set as
-firmly: both always command it closed (the keypose's gripper logit by its bias, the dense
-action's gripper by a normalisation range of [0.9, 1] that every clipped DDIM sample maps
-into), so the fingers close on nothing and the agent's retry of a missed grasp runs. A random
-model's raw outputs sit near the decision thresholds, where CPUs that round differently
-would decide differently; these never do. They are
-saved through the project's own checkpoint code (safetensors + JSON), so anything that loads
-a trained checkpoint (``homer eval --policy``, ``homer policy serve``) loads these. Their
-actions mean nothing; they exercise the plumbing, and their inference is cheap enough that a
-benchmark built on them measures the plumbing rather than the models.
+Randomly initialised keypose and dense models of a few thousand parameters whose head biases
+are set so that every decision sits far from its threshold (so CPUs that round differently
+decide alike): the keypose model always predicts ``dense`` next; the dense model predicts
+``keypose`` after action ``SWITCH_STEP`` of a chunk and ``dense`` after the others, so an
+episode alternates keypose decisions and one-action dense chunks (``homer_policy.agent``). Both
+always command the gripper closed (the dense one through an action range of [0.9, 1]), so the
+fingers close on nothing and the agent's retry of a missed grasp runs. Anything that loads a
+trained checkpoint loads these; their actions mean nothing and cost little to infer, so a
+benchmark on them measures the plumbing rather than the models.
 """
 
 from __future__ import annotations

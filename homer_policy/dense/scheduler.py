@@ -21,6 +21,7 @@ import torch
 
 
 def make_betas(num_train_timesteps: int, schedule: str) -> torch.Tensor:
+    """The (T,) float64 betas of ``schedule`` (see the module docstring)."""
     if schedule == "squaredcos_cap_v2":
 
         def alpha_bar(u: float) -> float:
@@ -35,6 +36,8 @@ def make_betas(num_train_timesteps: int, schedule: str) -> torch.Tensor:
 
 
 class DiffusionSchedule:
+    """``abar_t`` of one beta schedule, with the forward noising and the DDIM sampler on it."""
+
     def __init__(self, num_train_timesteps: int = 100, beta_schedule: str = "squaredcos_cap_v2") -> None:
         self.num_train_timesteps = num_train_timesteps
         betas = make_betas(num_train_timesteps, beta_schedule)
@@ -46,6 +49,7 @@ class DiffusionSchedule:
         return abar.sqrt() * x0 + (1 - abar).sqrt() * noise
 
     def ddim_timesteps(self, num_inference_steps: int) -> list[int]:
+        """``t_i = i * (T // S)`` for ``i = S-1 .. 0``, the order they are visited in."""
         if not 1 <= num_inference_steps <= self.num_train_timesteps:
             raise ValueError(f"num_inference_steps must be in [1, {self.num_train_timesteps}]")
         ratio = self.num_train_timesteps // num_inference_steps

@@ -1,7 +1,8 @@
-"""Synthetic dense samples with the keys of ``DenseSamples``, for tests and benchmarks: each
-camera sees a grey background with a bright square whose position encodes the direction the
-actions move in (a constant world-frame delta of 1 cm per step along that direction), the
-gripper open, the mode dense for the first half of the horizon and keypose after.
+"""Synthetic dense samples with the keys of ``DenseSamples``, for tests and benchmarks.
+
+Each camera sees a grey background with a yellow square whose position encodes the direction
+the actions move in (a constant world-frame delta of 1 cm per step in x, y along that direction);
+the gripper stays open, and the mode is dense for the first half of the horizon, keypose after.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import numpy as np
 def dense_sample(
     rng: np.random.Generator, num_cameras: int = 3, image_hw: tuple[int, int] = (128, 128), horizon: int = 16
 ) -> dict[str, Any]:
+    """One sample: ``images`` (num_cameras, H, W, 3) uint8, ``proprio`` (8,), ``actions`` (horizon, 7), ``modes``."""
     height, width = image_hw
     angle = rng.uniform(-np.pi, np.pi)
     images = np.full((num_cameras, height, width, 3), 90, dtype=np.uint8)
@@ -32,5 +34,6 @@ def dense_sample(
 def dense_samples(
     count: int, seed: int = 0, num_cameras: int = 3, image_hw: tuple[int, int] = (128, 128), horizon: int = 16
 ) -> list[dict[str, Any]]:
+    """``count`` samples drawn from ``default_rng(seed)``."""
     rng = np.random.default_rng(seed)
     return [dense_sample(rng, num_cameras, image_hw, horizon) for _ in range(count)]

@@ -43,6 +43,8 @@ class Conv1dBlock(nn.Sequential):
 
 
 class FiLMResidualBlock(nn.Module):
+    """Two conv blocks with ``scale * h + bias`` from the condition between them, plus a residual."""
+
     def __init__(self, in_channels: int, out_channels: int, cond_dim: int, kernel_size: int, groups: int) -> None:
         super().__init__()
         self.block1 = Conv1dBlock(in_channels, out_channels, kernel_size, groups)
@@ -59,6 +61,8 @@ class FiLMResidualBlock(nn.Module):
 
 
 class ConditionalUnet1D(nn.Module):
+    """``forward(x (B, T, D), k (B,), c (B, G))`` -> predicted noise (B, T, D); see the module docstring."""
+
     def __init__(
         self,
         action_dim: int,

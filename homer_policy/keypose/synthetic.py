@@ -1,7 +1,8 @@
-"""Synthetic keypose samples with the keys and frames of ``KeyposeSamples``, for tests and
-benchmarks: a grey table-top patch (z = 0.4 m) with a red cube of side 5 cm at a random
-position and yaw. The salient point is the cube's top centre; the target is 5 cm above it,
-gripper pointing down and turned by the cube's yaw, gripper closed, next mode dense.
+"""Synthetic keypose samples with the keys and frames of ``KeyposeSamples``, for tests and benchmarks.
+
+A grey table-top patch (z = 0.4 m, world frame) with a red 5 cm cube at a random position and
+yaw. The salient point is the cube's top centre; the target is 5 cm above it, the gripper
+pointing down and turned by the cube's yaw, closed; the next mode is dense.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ DOWN = np.array([0.0, 1.0, 0.0, 0.0])  # 180 deg about x: gripper z axis pointin
 
 
 def keypose_sample(rng: np.random.Generator, num_points: int = 1024) -> dict[str, Any]:
+    """One sample: a (num_points, 6) cloud (a quarter of it on the cube), its annotation and proprio."""
     centre = np.array([rng.uniform(0.3, 0.7), rng.uniform(-0.2, 0.2), TABLE_Z_M + 0.5 * CUBE_SIDE_M])
     yaw = rng.uniform(-np.pi / 2, np.pi / 2)
     num_cube = num_points // 4
@@ -49,5 +51,6 @@ def keypose_sample(rng: np.random.Generator, num_points: int = 1024) -> dict[str
 
 
 def keypose_samples(count: int, seed: int = 0, num_points: int = 1024) -> list[dict[str, Any]]:
+    """``count`` samples drawn from ``default_rng(seed)``."""
     rng = np.random.default_rng(seed)
     return [keypose_sample(rng, num_points) for _ in range(count)]

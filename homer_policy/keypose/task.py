@@ -1,25 +1,8 @@
 """The keypose policy as a training task: statistics, batches, model, loss, optimiser.
 
 A sample is a dict with the keys of :data:`SAMPLE_KEYS` (see
-``homer_policy.data.readers.KeyposeSamples``). :meth:`KeyposeTask.collate` turns a list of
-samples into a :class:`~homer_policy.keypose.loss.KeyposeBatch`:
-
-1. ``num_points`` random points of the stored cloud;
-2. training only: one random translation (``translate_aug_m`` cube) applied to the cloud, the
-   salient point, the target position and the end-effector position; with ``drop_rgb_prob``
-   the colours are zeroed (else, in a sample that gets the conditioning map, they are
-   hue-rotated with ``cond_hue_rotation_prob``); with ``distractor_prob`` blobs of random
-   points are pasted in;
-3. positions normalised by the checkpoint's :class:`~homer_policy.normalize.PointNormalizer`;
-4. HoMeR-Cond: with ``cond_given_prob`` the sample gets the conditioning map of its
-   annotated salient point (in training replaced by the sample's ``prompted_point`` with
-   ``cond_point_prompted`` where it has one, else by a cloud point within
-   ``cond_point_surface_m`` of it, :func:`~homer_policy.keypose.augment.surface_point_near`;
-   then moved by ``N(0, cond_point_noise_m^2)`` per axis) as the
-   7th channel, its saliency term is masked out and its offsets are regressed around the
-   point it was given (``KeyposeBatch.offset_point``); otherwise
-   the channel is zero and saliency is supervised. At evaluation (``train=False``) the map is
-   always given.
+``homer_policy.data.readers.KeyposeSamples``); :meth:`KeyposeTask.collate` turns a list of them
+into a :class:`~homer_policy.keypose.loss.KeyposeBatch`, augmenting in training.
 """
 
 from __future__ import annotations
@@ -109,6 +92,24 @@ class KeyposeTask:
         return torch.optim.Adam(params, lr=train.lr, weight_decay=train.weight_decay)
 
     def collate(self, samples: Sequence[Mapping[str, Any]], rng: np.random.Generator, train: bool) -> KeyposeBatch:
+        """One batch; per sample, with every random choice drawn from ``rng``:
+
+        1. ``num_points`` random points of the stored cloud;
+        2. training only: one random translation (``translate_aug_m`` cube) applied to the cloud,
+           the salient point, the target position and the end-effector position; with
+           ``drop_rgb_prob`` the colours are zeroed (else, in a sample that gets the conditioning
+           map, hue-rotated with ``cond_hue_rotation_prob``); with ``distractor_prob`` blobs of
+           random points are pasted in;
+        3. positions normalised by the checkpoint's :class:`~homer_policy.normalize.PointNormalizer`;
+        4. HoMeR-Cond: with ``cond_given_prob`` (always at evaluation, ``train=False``) the sample
+           gets the conditioning map as its 7th channel, its saliency term is masked out and its
+           offsets are regressed around the map's centre (``KeyposeBatch.offset_point``); else the
+           channel is zero and saliency is supervised. The centre is the annotated salient point,
+           in training replaced by the sample's ``prompted_point`` (``cond_point_prompted``, where
+           it has one) or else by a cloud point within ``cond_point_surface_m`` of it
+           (:func:`~homer_policy.keypose.augment.surface_point_near`), then moved by
+           ``N(0, cond_point_noise_m^2)`` per axis.
+        """
         cfg = self.config
         clouds, proprios, salients, cond_points, targets, given = [], [], [], [], [], []
         for sample in samples:

@@ -14,6 +14,7 @@ from torch import nn
 
 
 def ema_decay(num_updates: int, power: float = 0.75, inv_gamma: float = 1.0, max_decay: float = 0.9999) -> float:
+    """``d(n)`` of the module docstring, for ``n = num_updates``."""
     if num_updates <= 0:
         return 0.0
     value = 1.0 - (1.0 + num_updates / inv_gamma) ** -power

@@ -43,7 +43,10 @@ from typing import Any, Protocol
 
 import numpy as np
 import torch
+from accelerate import Accelerator
+from accelerate.state import AcceleratorState
 from torch import nn
+from tqdm import tqdm
 
 from homer_policy.checkpoint import (
     CONFIG_FILE,
@@ -232,10 +235,6 @@ def _train(
     resume: bool,
     progress: bool,
 ) -> TrainResult:
-    from accelerate import Accelerator
-    from accelerate.state import AcceleratorState
-    from tqdm import tqdm
-
     if len(dataset) == 0:
         raise ValueError("cannot train on an empty dataset")
     # Accelerate keeps its settings in a process-wide singleton that refuses a second

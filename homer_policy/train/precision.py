@@ -11,7 +11,7 @@ from __future__ import annotations
 
 def native_bf16_cpu() -> bool:
     """True if this CPU executes bfloat16 natively (AVX512-BF16 or AMX), as PyTorch detects it."""
-    import torch
+    import torch  # here, not at the top: homer_policy.config imports this module and must stay torch-free
 
     checks = (getattr(torch.cpu, "_is_avx512_bf16_supported", None), getattr(torch.cpu, "_is_amx_tile_supported", None))
     return any(bool(check()) for check in checks if check is not None)

@@ -13,6 +13,7 @@ import math
 
 
 def cosine_with_warmup(step: int, base_lr: float, warmup_steps: int, total_steps: int) -> float:
+    """The learning rate of the update at ``step`` (see the module docstring)."""
     if step < 0:
         raise ValueError(f"step must be >= 0, got {step}")
     if step < warmup_steps:
