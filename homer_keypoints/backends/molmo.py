@@ -39,6 +39,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from homer_client import wire
+from PIL import Image
 
 from homer_keypoints.backends import BackendOptions, BackendUnavailableError, Frame, FrameAnswer
 from homer_keypoints.parsing import molmo_prompt
@@ -59,7 +60,7 @@ def missing_weights(model: str) -> str | None:
         return None
     looks_like_path = model.startswith((os.sep, ".", "~")) or model.count("/") > 1
     if not looks_like_path:
-        try:
+        try:  # huggingface_hub comes with the optional transformers of the molmo extra
             from huggingface_hub import try_to_load_from_cache
             from huggingface_hub.constants import HF_HUB_CACHE
         except ImportError:
@@ -98,7 +99,7 @@ class MolmoBackend:
     def __init__(
         self, model: str = DEFAULT_MODEL, device: str = "auto", camera: str = "base", allow_download: bool = False
     ) -> None:
-        try:
+        try:  # the molmo extra: imported when the backend is built, so the server starts without it
             import torch
             import transformers
             from transformers import AutoModelForCausalLM, AutoProcessor, GenerationConfig
@@ -156,8 +157,6 @@ class MolmoBackend:
 
     def generate(self, rgb: Any, prompt: str) -> str:
         """MolMo's answer (decoded text) to ``prompt`` about one uint8 RGB image."""
-        from PIL import Image
-
         torch = self._torch
         inputs = self.processor.process(images=[Image.fromarray(rgb)], text=prompt)
         dtype = self.model.dtype

@@ -1,9 +1,10 @@
 """Connected regions of a binary mask and per-region statistics, in time linear in the pixel count.
 
-``close_3x3`` is a 3x3 binary closing by shifted ORs and ANDs (what ``scipy.ndimage.binary_closing``
-computes, at a fraction of its cost). ``measure_regions`` labels the components of a *connectivity* mask once (``scipy.ndimage.label``)
-and keeps, for each component with at least ``min_pixels`` pixels of the *measured* mask, those
-pixels grouped by region (raster order inside a region, regions in label order). Every statistic
+``close_3x3`` is a 3x3 binary closing by shifted ORs and ANDs (what
+``scipy.ndimage.binary_closing`` computes, at a fraction of its cost). ``measure_regions``
+labels the components of a *connectivity* mask once (``scipy.ndimage.label``) and keeps, for
+each component with at least ``min_pixels`` pixels of the *measured* mask, those pixels grouped
+by region (raster order inside a region, regions in label order). Every statistic
 below is then one pass over the grouped pixels (``bincount`` / ``ufunc.reduceat``), never a scan
 of the image per region, so an image of thousands of regions costs what an image of one does:
 O(N) for labelling and the sums, O(M log M) for the percentiles over the M measured pixels.
