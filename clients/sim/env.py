@@ -40,6 +40,7 @@ import mujoco  # noqa: E402
 import numpy as np
 from homer.clients.sim.cameras import CameraFrame, CameraRenderer, SegmentLabeler
 from homer.clients.sim.pointcloud import WorkspaceCrop, fuse_frames, sample_point_cloud
+from homer.clients.sim.tasks import make_task
 from homer.clients.sim.tasks.base import Task
 from homer_client.geometry import invert_transform, matrix_to_quat, pose_to_matrix
 
@@ -138,8 +139,6 @@ def _resolve_task(task: str | Task, options: dict[str, Any]) -> Task:
             raise ValueError(f"task options {sorted(options)} only apply when the task is given by name")
         return task
     if isinstance(task, str):
-        from homer.clients.sim.tasks import make_task
-
         return make_task(task, **options)
     raise TypeError(f"task must be a task name or a Task, got {type(task).__name__}")
 
@@ -315,7 +314,9 @@ class HomerEnv:
     # Observation -----------------------------------------------------------------------------
 
     def observe(self) -> dict[str, Any]:
-        """The observation of the current state (module and ``sim_api`` docs list the keys)."""
+        """The observation of the current state: end-effector poses (world, base), gripper opening,
+        base pose, joints ``q`` and step; when rendering, each camera's images and calibration and
+        the fused point cloud (docs/simulation.md)."""
         return self._observe_timed()[0]
 
     def _observe_timed(self) -> tuple[dict[str, Any], dict[str, float]]:

@@ -19,8 +19,7 @@ and labels every step:
   ``TERMINATE_STEPS`` more steps holding the last target. Plans finish what they are doing
   after the environment first reports success (cubes: the lift to its full height and a short
   hold; doors: a few more pulling steps), so that the terminate label falls on an unambiguous
-  "done" state, well past the success threshold. (Labelling terminate the moment the cube crossed
-  the 10 cm threshold taught policies to terminate mid-lift, a few centimetres short of it.)
+  "done" state well past the success threshold, and a policy does not learn to stop mid-lift.
 
 Variety like a person's, all drawn from the episode's ``rng``: approach height and tilt and the
 pre-grasp yaw (cubes) or stand-off and lateral offset (doors), grasp offsets, wrist roll, speeds,

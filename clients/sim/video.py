@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from PIL import Image, ImageDraw, ImageFont
 
 MODE_COLOURS: dict[str, tuple[int, int, int]] = {
     "keypose": (40, 110, 230),
@@ -25,12 +26,12 @@ MACRO_BLOCK = 16  # H.264 encoders want frame sides divisible by this
 
 
 def caption_height(scale: int) -> int:
+    """Height in pixels of the caption strip at ``scale``."""
     return 20 * scale
 
 
 def default_font(scale: int = 1) -> Any:
-    from PIL import ImageFont
-
+    """PIL's built-in font at 12 px times ``scale``."""
     return ImageFont.load_default(size=12 * scale)
 
 
@@ -43,8 +44,6 @@ def compose_frame(
     font: Any | None = None,
 ) -> NDArray[np.uint8]:
     """(H', W', 3) uint8 frame: ``views`` (same height) in a row, a caption strip below, padded to 16."""
-    from PIL import Image, ImageDraw
-
     font = font if font is not None else default_font(scale)
     row = np.concatenate([np.asarray(v, dtype=np.uint8) for v in views], axis=1)
     if scale > 1:
@@ -76,7 +75,7 @@ def compose_frame(
 
 def open_video(path: str | Path, fps: float) -> Any:
     """An imageio H.264 writer for ``path`` (parent folders created); use as a context manager."""
-    import imageio.v2 as imageio
+    import imageio.v2 as imageio  # here: it takes ~0.15 s to load, and every homer command imports this module
 
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     return imageio.get_writer(
