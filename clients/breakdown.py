@@ -1,28 +1,9 @@
 """``homer breakdown``: where episodes fail, by the target object's shape and pose.
 
-Reads the episodes that ``homer eval`` (``results.json``) or ``homer benchmark generalization``
-(``generalization.json``) wrote, merges files that hold the same (task, policy) -- several
-seed ranges of one policy, say -- and counts successes per bin of each factor. It prints one JSON
-object and, with ``--plot``, draws the success rate per bin (PNG).
-
-Factors, from each episode's ``scene`` (``Task.describe()``) and ``dense_start_offset_m``:
-
-- ``long_side_cm``, ``width_cm``, ``height_cm``: the target box's horizontal extents (long and
-  narrow) and its height, ``2 x`` MuJoCo's half-extents.
-- ``long_axis_to_closing_deg`` (boxes that are not square in plan only): the angle in [0, 90]
-  between the box's long horizontal axis and the gripper's *nominal* closing axis, which is
-  horizontal and perpendicular to the reach direction from the robot's start (the world origin,
-  base yaw 0) to the box. The scripted expert's pre-grasp closes along that axis (give or take
-  15 degrees) and turns to the nearest pair of faces on the way down, which is what a policy
-  learns from cube demonstrations. So near 0 a cube-trained policy closes across the long side,
-  near 90 across the narrow one.
-- ``dense_start_offset_cm``: the horizontal distance from the end effector to the target when the
-  agent first acted in dense mode (the keypose hand-off); episodes that never did are left out.
-
-Beside the factors, ``regrasps`` counts episodes and successes by how many missed grasps the
-agent backed off from (``EpisodeResult.regrasps``; files written before it are left out).
-
-A bin is ``[low, high)``; the last one of each factor also holds ``high``.
+Reads the episodes of ``homer eval``'s ``results.json`` or ``homer benchmark generalization``'s
+``generalization.json``, merges files of the same (task, policy) and counts episodes and successes
+per bin of each factor (the box's extents, its long axis against the gripper's nominal closing
+axis, the keypose hand-off distance, the retried grasps); a bin is ``[low, high)``, the last closed.
 """
 
 from __future__ import annotations
@@ -31,9 +12,12 @@ import argparse
 import json
 import math
 import sys
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
 
 ROBOT_START_XY = (0.0, 0.0)  # the simulator resets the base to the world origin, yaw 0 (RETRACT_Q)
 
@@ -74,7 +58,10 @@ def target_object(scene: dict[str, Any]) -> dict[str, Any] | None:
 def long_axis_to_closing_rad(size: list[float], xy: list[float], yaw_rad: float) -> float | None:
     """Angle in [0, pi/2] between a box's long horizontal axis and the nominal closing axis.
 
-    The box's local x lies at ``yaw_rad`` in the world's horizontal plane, its local y at
+    The nominal closing axis is horizontal and perpendicular to the reach from the robot's start
+    to the box: the scripted expert's pre-grasp closes along it (give or take 15 degrees) and turns
+    to the nearest pair of faces, which is what a policy learns from cube demonstrations; so near 0
+    a cube-trained policy closes across the long side, near pi/2 across the narrow one. The box's local x lies at ``yaw_rad`` in the world's horizontal plane, its local y at
     ``yaw_rad + pi/2``; the long one has the larger half-extent. The nominal closing axis is at
     ``atan2(y - y0, x - x0) + pi/2`` with ``(x0, y0)`` the robot's start. None for a box that is
     square in plan (every horizontal face pair is the same).
@@ -88,7 +75,13 @@ def long_axis_to_closing_rad(size: list[float], xy: list[float], yaw_rad: float)
 
 
 def episode_factors(result: dict[str, Any]) -> dict[str, float | None]:
-    """The factors of one episode record (an ``EpisodeResult`` as JSON)."""
+    """The factors of one episode record (an ``EpisodeResult`` as JSON).
+
+    ``long_side_cm``, ``width_cm``, ``height_cm``: the target box's horizontal extents and height
+    (``2 x`` MuJoCo's half-extents); ``long_axis_to_closing_deg`` (boxes not square in plan):
+    :func:`long_axis_to_closing_rad` in degrees; ``dense_start_offset_cm``: the horizontal distance
+    from the end effector to the target when the agent first acted in dense mode (None if never).
+    """
     factors: dict[str, float | None] = dict.fromkeys(BINS)
     offset_m = result.get("dense_start_offset_m")
     if offset_m is not None:
@@ -104,7 +97,7 @@ def episode_factors(result: dict[str, Any]) -> dict[str, float | None]:
     return factors
 
 
-def load_groups(paths: list[str]) -> dict[tuple[str, str], list[Episode]]:
+def load_groups(paths: Sequence[str | Path]) -> dict[tuple[str, str], list[Episode]]:
     """(task, policy label) -> its episodes, from ``results.json`` and ``generalization.json`` files.
 
     An episode seen twice for one group (the same seed in two files) is an error: merging
@@ -208,7 +201,7 @@ def _seed_ranges(seeds: list[int]) -> list[list[int]]:
 
 def plot(document: dict[str, Any], path: str | Path) -> Path:
     """Success rate per bin, one panel per factor, one bar per (task, policy) group; n above each bar."""
-    import matplotlib
+    import matplotlib  # only --plot needs it; it costs every ``homer`` command about 0.3 s to import
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -244,17 +237,30 @@ def plot(document: dict[str, Any], path: str | Path) -> Path:
     return path
 
 
-def _run(args: argparse.Namespace) -> int:
+@dataclass(frozen=True)
+class BreakdownConfig:
+    """Which results ``homer breakdown`` reads, and what it writes."""
+
+    results: tuple[Path, ...] = field(metadata=option(positional=True))
+    """results.json (homer eval) or generalization.json (homer benchmark) files"""
+    plot: Path | None = None
+    """write the success rates per bin as a PNG here"""
+    compact: bool = False
+    """print the JSON on one line"""
+
+
+def run(config: BreakdownConfig) -> int:
+    """Print the breakdown of ``config.results`` (and plot it); 2 on unreadable input."""
     try:
-        document = breakdown(load_groups(args.results))
-        if args.plot:
-            plot(document, args.plot)
+        document = breakdown(load_groups(config.results))
+        if config.plot:
+            plot(document, config.plot)
     except ValueError as exc:
         print(f"homer breakdown: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps(document, indent=None if args.compact else 2))
-    if args.plot:
-        print(f"homer breakdown: wrote {args.plot}", file=sys.stderr)
+    print(json.dumps(document, indent=None if config.compact else 2))
+    if config.plot:
+        print(f"homer breakdown: wrote {config.plot}", file=sys.stderr)
     return 0
 
 
@@ -262,12 +268,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "breakdown",
         help="success per bin of the target's shape, pose and hand-off distance, from evaluation results",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Count successes per bin of the target box's size and yaw, of the keypose hand-off distance "
+        "and of the retried grasps, from evaluation results; prints JSON (docs/evaluation.md).",
+        formatter_class=HelpFormatter,
     )
-    parser.add_argument(
-        "results", nargs="+", help="results.json (homer eval) or generalization.json (homer benchmark) files"
-    )
-    parser.add_argument("--plot", default=None, help="write the success rates per bin as a PNG here")
-    parser.add_argument("--compact", action="store_true", help="print the JSON on one line")
-    parser.set_defaults(func=_run)
+    add_config_arguments(parser, BreakdownConfig)
+    parser.set_defaults(func=lambda args: run(config_from_args(BreakdownConfig, args)))

@@ -1,21 +1,9 @@
 """``homer collect``: record scripted demonstrations with HoMeR annotations into a dataset.
 
-Each attempt resets ``HomerEnv`` with the next scene seed (``--seed-start``, ``--seed-start + 1``,
-...) and runs the task's scripted expert (``homer.clients.sim.expert``), whose own variety comes from
-``np.random.default_rng([seed, EXPERT_STREAM])``. Every step is streamed into
-``DatasetWriter`` (observation + action with its ``mode`` and ``segment``), the keypose segments
-are added when the episode ends, and only successful episodes are committed; failed attempts
-are discarded and counted. Attempts stop once ``--episodes`` successes are stored or after
-``--max-attempts``.
-
-Seeds: collection uses seeds from ``--seed-start`` (default 0) upward; evaluation uses the
-held-out seeds from ``EVALUATION_SEED_START`` (100000) upward, and collection refuses to reach them.
-
-Resuming: collecting into an existing dataset walks the same seeds, and a seed the dataset
-already holds for this task and these task options is not recorded again; it counts towards
-``--episodes``. So the same command run again after an interruption finishes the set (a kill
-during episode 3 of 6, then a rerun: seeds 0..5, each once), and a finished command run again
-records nothing. ``homer info`` reports any seed a dataset holds twice.
+Attempt ``i`` resets ``HomerEnv`` with scene seed ``seed_start + i`` and runs the task's scripted
+expert; only successful episodes are stored (keypose segments, dense steps, terminate). Collecting
+into an existing dataset resumes: a seed it holds for the task and its options is not recorded
+again and counts towards ``episodes`` (docs/simulation.md).
 """
 
 from __future__ import annotations
@@ -23,19 +11,54 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
+import mujoco
+import numpy as np
+from homer.clients.sim import expert
 from homer.clients.sim.tasks import EVALUATION_SEED_START, TASK_NAMES
+from tqdm import tqdm
+
+from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
+from homer_policy.data.store import DatasetWriter, open_dataset
 
 EXPERT_STREAM = 7  # second entropy word of the expert's generator: independent of the scene's stream
+
+TaskName = Literal[TASK_NAMES]  # type: ignore[valid-type]
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """What ``homer collect`` records, and where."""
+
+    task: TaskName
+    """which simulated task to demonstrate"""
+    out: Path
+    """dataset directory (created, or resumed: seeds it holds are skipped)"""
+    episodes: int = 20
+    """successful episodes to store"""
+    seed_start: int = 0
+    """first scene seed; attempts use consecutive seeds"""
+    image_size: int = 128
+    """square camera image side in pixels"""
+    num_points: int = 1024
+    """points per fused point cloud"""
+    target: Literal["green", "red"] | None = None
+    """cube_specified: which cube to lift (default green)"""
+    variant: tuple[str, ...] = field(default=(), metadata=option(repeat=True, metavar="KEY=VALUE"))
+    """a task option for make_task (repeatable), e.g. target=red"""
+    max_attempts: int | None = None
+    """give up after this many attempts (default 3 x episodes + 10)"""
 
 
 class _DiscardEpisode(Exception):
     """Raised inside the writer's episode block to drop a failed attempt."""
 
 
-def parse_variant(items: list[str]) -> dict[str, Any]:
+def parse_variant(items: Sequence[str]) -> dict[str, Any]:
     """``["key=value", ...]`` -> task options; values are parsed as JSON when they can be (numbers, booleans)."""
     options: dict[str, Any] = {}
     for item in items:
@@ -49,10 +72,8 @@ def parse_variant(items: list[str]) -> dict[str, Any]:
     return options
 
 
-def recorded_seeds(path: str, task: str, options: dict[str, Any]) -> set[int]:
+def recorded_seeds(path: str | Path, task: str, options: dict[str, Any]) -> set[int]:
     """Seeds of the episodes of ``task`` with ``options`` already in the dataset at ``path`` (none if new)."""
-    from homer_policy.data.store import open_dataset
-
     if not Path(path).exists():
         return set()
     return {
@@ -62,38 +83,36 @@ def recorded_seeds(path: str, task: str, options: dict[str, Any]) -> set[int]:
     }
 
 
-def collect(args: argparse.Namespace) -> int:
-    import mujoco
-    import numpy as np
+def collect(config: CollectConfig) -> int:
+    """Record ``config``'s demonstrations; 0 when ``episodes`` successes are stored, 1 if not, 2 on bad options."""
+    # The simulator (WBC with mink's QP solvers, cameras) costs every ``homer`` command about 0.5 s to import.
     from homer.clients.sim.env import EnvConfig, HomerEnv
-    from homer.clients.sim.expert import run_expert_episode
-    from tqdm import tqdm
 
-    from homer_policy.data.store import DatasetWriter
-
-    options = parse_variant(args.variant)
-    if args.target is not None:
-        options["target"] = args.target
-    max_attempts = args.max_attempts if args.max_attempts is not None else 3 * args.episodes + 10
-    if args.episodes < 1 or max_attempts < 1 or args.seed_start < 0:
+    options = parse_variant(config.variant)
+    if config.target is not None:
+        options["target"] = config.target
+    max_attempts = config.max_attempts if config.max_attempts is not None else 3 * config.episodes + 10
+    if config.episodes < 1 or max_attempts < 1 or config.seed_start < 0:
         print("error: --episodes and --max-attempts must be >= 1 and --seed-start >= 0", file=sys.stderr)
         return 2
-    if args.seed_start + max_attempts > EVALUATION_SEED_START:
+    if config.seed_start + max_attempts > EVALUATION_SEED_START:
         print(
-            f"error: seeds {args.seed_start}..{args.seed_start + max_attempts - 1} reach the held-out evaluation "
+            f"error: seeds {config.seed_start}..{config.seed_start + max_attempts - 1} reach the held-out evaluation "
             f"seeds (>= {EVALUATION_SEED_START}); choose a lower --seed-start or fewer --max-attempts",
             file=sys.stderr,
         )
         return 2
     try:
         env = HomerEnv(
-            args.task, EnvConfig(image_size=(args.image_size, args.image_size), num_points=args.num_points), **options
+            config.task,
+            EnvConfig(image_size=(config.image_size, config.image_size), num_points=config.num_points),
+            **options,
         )
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     writer = DatasetWriter(
-        args.out,
+        config.out,
         cameras=env.config.cameras,
         image_size=env.config.image_size,
         control_hz=env.config.control_hz,
@@ -101,14 +120,14 @@ def collect(args: argparse.Namespace) -> int:
         metadata={"source": "homer collect (scripted experts)", "mujoco_version": mujoco.__version__},
     )
     task = env.task
-    already = recorded_seeds(args.out, task.name, options)
+    already = recorded_seeds(config.out, task.name, options)
     successes = attempts = 0
     skipped: list[int] = []
     failures: list[dict[str, Any]] = []
-    progress = tqdm(total=args.episodes, desc=f"collect {task.name}", unit="episode")
+    progress = tqdm(total=config.episodes, desc=f"collect {task.name}", unit="episode")
     try:
-        while successes < args.episodes and attempts < max_attempts:
-            seed = args.seed_start + attempts
+        while successes < config.episodes and attempts < max_attempts:
+            seed = config.seed_start + attempts
             attempts += 1
             if seed in already:
                 skipped.append(seed)
@@ -119,7 +138,7 @@ def collect(args: argparse.Namespace) -> int:
             attrs = {"prompt": task.prompt(), "target_object": task.target_body, "task_options": options}
             try:
                 with writer.episode(task=task.name, seed=seed, attrs=attrs) as recorder:
-                    episode = run_expert_episode(env, seed, rng, on_step=recorder.add_step)
+                    episode = expert.run_expert_episode(env, seed, rng, on_step=recorder.add_step)
                     if not episode.success:
                         raise _DiscardEpisode(episode.failure)
                     for k in episode.keyposes:
@@ -140,13 +159,13 @@ def collect(args: argparse.Namespace) -> int:
     failure_share = len(failures) / attempts if attempts else 0.0
     print(
         f"{task.name}: {successes}/{attempts} attempts succeeded (failure share {failure_share:.3f}); "
-        f"seeds {args.seed_start}..{args.seed_start + attempts - 1}; dataset {args.out}"
+        f"seeds {config.seed_start}..{config.seed_start + attempts - 1}; dataset {config.out}"
     )
     if skipped:
         print(f"  {len(skipped)} seeds already in the dataset, not recorded again: {_ranges(skipped)}")
     for failure in failures:
         print(f"  failed seed {failure['seed']}: {failure['reason']}")
-    return 0 if successes >= args.episodes else 1
+    return 0 if successes >= config.episodes else 1
 
 
 def _ranges(seeds: list[int]) -> str:
@@ -164,35 +183,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "collect",
         help="record scripted demonstrations (keypose/dense/terminate annotations) into a dataset",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Record scripted demonstrations of a simulated task into a dataset. "
+        "Run it again after an interruption to finish the set: seeds already recorded are skipped.",
+        formatter_class=HelpFormatter,
     )
-    parser.add_argument("--task", required=True, choices=TASK_NAMES, help="which simulated task to demonstrate")
-    parser.add_argument("--episodes", type=int, default=20, help="successful episodes to store (default 20)")
-    parser.add_argument(
-        "--out",
-        required=True,
-        help="dataset directory (created, or resumed if it is a dataset: seeds it holds are skipped)",
-    )
-    parser.add_argument(
-        "--seed-start", type=int, default=0, help="first scene seed; attempts use consecutive seeds (default 0)"
-    )
-    parser.add_argument("--image-size", type=int, default=128, help="square camera image side in pixels (default 128)")
-    parser.add_argument("--num-points", type=int, default=1024, help="points per fused point cloud (default 1024)")
-    parser.add_argument(
-        "--target", choices=("green", "red"), default=None, help="cube_specified: which cube to lift (default green)"
-    )
-    parser.add_argument(
-        "--variant",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="a task option passed to make_task (repeatable), e.g. target=red",
-    )
-    parser.add_argument(
-        "--max-attempts",
-        type=int,
-        default=None,
-        help="give up after this many attempts (default 3 x episodes + 10)",
-    )
-    parser.set_defaults(func=collect)
+    add_config_arguments(parser, CollectConfig)
+    parser.set_defaults(func=lambda args: collect(config_from_args(CollectConfig, args)))

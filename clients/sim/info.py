@@ -9,11 +9,24 @@ import argparse
 import json
 import sys
 from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
 from homer_policy.data.store import MODES, Dataset, open_dataset
+
+
+@dataclass(frozen=True)
+class InfoConfig:
+    """Which dataset ``homer info`` summarises, and in which form."""
+
+    dataset: Path = field(metadata=option(positional=True))
+    """path of the dataset (a HoMeR zarr store directory)"""
+    json: bool = False
+    """print one JSON object instead of text"""
 
 
 def summarize(dataset: Dataset) -> dict[str, Any]:
@@ -91,18 +104,24 @@ def format_summary(summary: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _run(args: argparse.Namespace) -> int:
+def info(config: InfoConfig) -> int:
+    """Print the summary of ``config.dataset``; 2 if it is not a dataset."""
     try:
-        summary = summarize(open_dataset(args.dataset))
+        summary = summarize(open_dataset(config.dataset))
     except (FileNotFoundError, ValueError) as exc:  # DatasetError is a ValueError
         print(f"homer info: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps(summary) if args.json else format_summary(summary))
+    print(json.dumps(summary) if config.json else format_summary(summary))
     return 0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser("info", help="summarise a recorded dataset", description=__doc__)
-    parser.add_argument("dataset", help="path of the dataset (a HoMeR zarr store directory)")
-    parser.add_argument("--json", action="store_true", help="print one JSON object instead of text")
-    parser.set_defaults(func=_run)
+    parser = subparsers.add_parser(
+        "info",
+        help="summarise a recorded dataset",
+        description="Summarise a dataset: format, cameras, episodes, steps, tasks, modes, keyposes and any seed "
+        "recorded twice. Reads no images.",
+        formatter_class=HelpFormatter,
+    )
+    add_config_arguments(parser, InfoConfig)
+    parser.set_defaults(func=lambda args: info(config_from_args(InfoConfig, args)))

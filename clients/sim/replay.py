@@ -1,19 +1,46 @@
 """``homer replay``: render a recorded episode to an MP4 for inspection.
 
-Each frame shows the chosen camera views side by side (scaled by an integer factor) above a
-caption strip with the step, the step's mode (colour-coded: keypose blue, dense green,
-terminate red) and the measured gripper opening (0 open ... 1 closed) as text and a bar.
+Each frame shows the chosen camera views side by side above a caption strip with the step, the
+step's mode (keypose blue, dense green, terminate red) and the measured gripper opening
+(0 open ... 1 closed) as text and a bar.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from homer.clients.sim.video import compose_frame, default_font, open_video
+from tqdm import tqdm
 
+from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
 from homer_policy.data.store import MODES, Episode, open_dataset
+
+
+def _camera_list(text: str) -> tuple[str, ...]:
+    """``"wrist,base1"`` -> ``("wrist", "base1")``."""
+    return tuple(c.strip() for c in text.split(",") if c.strip())
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    """Which episode ``homer replay`` renders, and how."""
+
+    dataset: Path = field(metadata=option(positional=True))
+    """path of the dataset (a HoMeR zarr store directory)"""
+    out: Path
+    """output MP4 path"""
+    episode: int = 0
+    """episode index in the dataset's episode list (negative counts from the end)"""
+    fps: float | None = None
+    """frames per second (default: the dataset's control rate)"""
+    cameras: tuple[str, ...] | None = field(default=None, metadata=option(parse=_camera_list, metavar="A,B"))
+    """comma-separated cameras to show, left to right (default: all of the dataset's)"""
+    scale: int = 2
+    """integer upscaling of the camera images"""
 
 
 def render_frame(
@@ -31,15 +58,12 @@ def render_frame(
     return compose_frame(views, caption, MODES[int(modes[step])], float(gripper_opening[step]), scale, font)
 
 
-def replay(
-    path: str, episode_index: int, out: str, fps: float | None, cameras: tuple[str, ...] | None, scale: int
-) -> dict[str, object]:
-    """Write episode ``episode_index`` of the dataset at ``path`` to ``out``; returns what was written."""
-    from tqdm import tqdm
-
-    dataset = open_dataset(path)
-    episode = dataset.episode(episode_index)
-    cameras = cameras or dataset.meta.cameras
+def replay(config: ReplayConfig) -> dict[str, object]:
+    """Write the episode ``config`` names to ``config.out``; returns what was written."""
+    dataset = open_dataset(config.dataset)
+    episode = dataset.episode(config.episode)
+    cameras = config.cameras or dataset.meta.cameras
+    scale, fps, out = config.scale, config.fps, config.out
     unknown = [c for c in cameras if c not in dataset.meta.cameras]
     if unknown:
         raise ValueError(f"cameras {unknown} are not in the dataset (it has {list(dataset.meta.cameras)})")
@@ -66,34 +90,27 @@ def replay(
     }
 
 
-def _run(args: argparse.Namespace) -> int:
-    cameras = tuple(c.strip() for c in args.cameras.split(",") if c.strip()) if args.cameras else None
+def _run(config: ReplayConfig) -> int:
     try:
-        result = replay(args.dataset, args.episode, args.out, args.fps, cameras, args.scale)
+        result = replay(config)
     except (FileNotFoundError, ValueError, IndexError) as exc:  # DatasetError is a ValueError
         print(f"homer replay: {exc}", file=sys.stderr)
         return 2
+    width, height = result["size"]  # type: ignore[misc]
     print(
-        f"wrote {result['out']}: episode {result['episode']}, {result['frames']} frames at {result['fps']:g} fps, {result['size'][0]}x{result['size'][1]}"
+        f"wrote {result['out']}: episode {result['episode']}, {result['frames']} frames at {result['fps']:g} fps, "
+        f"{width}x{height}"
     )
     return 0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser("replay", help="render a recorded episode to an MP4", description=__doc__)
-    parser.add_argument("dataset", help="path of the dataset (a HoMeR zarr store directory)")
-    parser.add_argument(
-        "--episode",
-        type=int,
-        default=0,
-        help="episode index in the dataset's episode list (default 0; negative counts from the end)",
+    parser = subparsers.add_parser(
+        "replay",
+        help="render a recorded episode to an MP4",
+        description="Render one recorded episode to an MP4: the camera views side by side, the step's mode and "
+        "the gripper opening below.",
+        formatter_class=HelpFormatter,
     )
-    parser.add_argument("--out", required=True, help="output MP4 path")
-    parser.add_argument(
-        "--fps", type=float, default=None, help="frames per second (default: the dataset's control rate)"
-    )
-    parser.add_argument(
-        "--cameras", default=None, help="comma-separated cameras to show, left to right (default: all of the dataset's)"
-    )
-    parser.add_argument("--scale", type=int, default=2, help="integer upscaling of the camera images (default 2)")
-    parser.set_defaults(func=_run)
+    add_config_arguments(parser, ReplayConfig)
+    parser.set_defaults(func=lambda args: _run(config_from_args(ReplayConfig, args)))
