@@ -534,7 +534,7 @@ def test_killed_policy_server_restarted_the_session_is_reset_and_the_episode_con
     assert stack.policy.session_restarts == 1
     # The session was lost just before its first dense draw, and the recreated session's noise
     # starts from the same seed, so here the episode equals the uninterrupted one. (Lost after a
-    # dense draw, the remaining chunks would differ: see clients/policy_client.py.)
+    # dense draw, the remaining chunks would differ: see homer_client.policy.)
     assert (result.steps, result.decisions, result.salient_points) == (
         expected.steps,
         expected.decisions,
