@@ -63,7 +63,7 @@ def test_the_documentation_shows_the_commands_users_run() -> None:
 
 def test_every_docs_page_is_read() -> None:
     names = {page.name for page in PAGES}
-    assert {"README.md", "homer.services.md", "policies.md", "evaluation.md", "results.md"} <= names
+    assert {"README.md", "services.md", "policies.md", "evaluation.md", "results.md"} <= names
 
 
 @pytest.mark.parametrize("argv", readme_commands(), ids=lambda argv: " ".join(argv)[:60])
