@@ -26,11 +26,15 @@ WORKDIR /app
 RUN echo "torch==${TORCH_VERSION}" > /etc/homer-constraints.txt \
     && pip install --no-cache-dir --extra-index-url "${TORCH_INDEX_URL}" -c /etc/homer-constraints.txt "torch==${TORCH_VERSION}"
 
-# The project's dependencies (runtime + policy extra) from pyproject.toml, before the source, so
-# that editing code does not reinstall them. The constraint keeps the CPU torch.
+# The project's dependencies (runtime + policy extra) and homer-client's (numpy, grpcio, protobuf)
+# from the two pyproject.toml files, before the source, so that editing code does not reinstall
+# them; homer-client itself is not on PyPI and comes from packages/ below. The constraint keeps
+# the CPU torch.
 COPY pyproject.toml ./
-RUN python -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; \
-print('\n'.join(d for d in p['dependencies'] + p['optional-dependencies']['policy'] if not d.startswith('homer-client')))" > /tmp/requirements.txt \
+COPY packages/homer-client/pyproject.toml ./packages/homer-client/
+RUN python -c "import tomllib; load = lambda f: tomllib.load(open(f, 'rb'))['project']; \
+p = load('pyproject.toml'); c = load('packages/homer-client/pyproject.toml'); \
+print('\n'.join(d for d in c['dependencies'] + p['dependencies'] + p['optional-dependencies']['policy'] if not d.startswith('homer-client')))" > /tmp/requirements.txt \
     && pip install --no-cache-dir -c /etc/homer-constraints.txt -r /tmp/requirements.txt \
     && rm /tmp/requirements.txt
 

@@ -24,10 +24,13 @@ RUN echo "torch==${TORCH_VERSION}" > /etc/homer-constraints.txt \
     && pip install --no-cache-dir --extra-index-url "${TORCH_INDEX_URL}" -c /etc/homer-constraints.txt "torch==${TORCH_VERSION}"
 
 # Dependencies (runtime + policy + molmo extras; molmo pins a transformers release its remote
-# code supports) before the source, so that editing code does not reinstall them.
+# code supports) and homer-client's (numpy, grpcio, protobuf) before the source, so that editing
+# code does not reinstall them; homer-client itself is not on PyPI and comes from packages/ below.
 COPY pyproject.toml ./
-RUN python -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; e = p['optional-dependencies']; \
-print('\n'.join(p['dependencies'] + e['policy'] + e['molmo']))" > /tmp/requirements.txt \
+COPY packages/homer-client/pyproject.toml ./packages/homer-client/
+RUN python -c "import tomllib; load = lambda f: tomllib.load(open(f, 'rb'))['project']; \
+p = load('pyproject.toml'); c = load('packages/homer-client/pyproject.toml'); e = p['optional-dependencies']; \
+print('\n'.join(d for d in c['dependencies'] + p['dependencies'] + e['policy'] + e['molmo'] if not d.startswith('homer-client')))" > /tmp/requirements.txt \
     && pip install --no-cache-dir -c /etc/homer-constraints.txt -r /tmp/requirements.txt \
     && rm /tmp/requirements.txt
 
