@@ -3,8 +3,10 @@ end to end on a real (tiny) dataset store."""
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
+import logging
 import math
 import shutil
 from pathlib import Path
@@ -21,6 +23,8 @@ from homer_policy.dense.policy import DensePolicy
 from homer_policy.keypose.policy import KeyposePolicy
 from homer_policy.keypose.synthetic import keypose_samples
 from homer_policy.keypose.task import KeyposeTask
+from homer_policy.train import cli as train_cli
+from homer_policy.train.cli import DenseTrainConfig, KeyposeTrainConfig, TrainRunConfig
 from homer_policy.train.ema import EMA, ema_decay
 from homer_policy.train.loop import batch_indices, latest_checkpoint, train
 from homer_policy.train.schedule import cosine_with_warmup
@@ -222,7 +226,10 @@ def write_tiny_store(path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_homer_train_cli_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_homer_train_cli_end_to_end(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.INFO, logger="homer_policy.train.cli")
     store = tmp_path / "store"
     write_tiny_store(store)
     common = ["--data", str(store), "--preset", "cpu", "--batch-size", "2", "--threads", "1", "--no-progress"]
@@ -262,4 +269,27 @@ def test_homer_train_cli_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert chunk.actions.shape == (16, 7)
     meta = read_config(out_dense)
     assert meta["dataset"] == str(store) and meta["preset"] == "cpu" and meta["num_samples"] == 12
-    assert "samples from" in capsys.readouterr().out
+    assert "homer train dense: 12 samples from" in caplog.text
+    assert "homer train dense: step 2," in capsys.readouterr().out
+
+
+def test_homer_train_options_are_the_fields_of_its_typed_config() -> None:
+    parser = argparse.ArgumentParser(prog="homer")
+    train_cli.register(parser.add_subparsers(dest="command"))
+    common = ["--data", "d", "--out", "o"]
+    args = parser.parse_args(
+        ["train", "keypose", *common, "--cond", "--no-augs", "--episodes", "0-2,5", "--steps", "7", "--no-preload"]
+    )
+    config = train_cli.config_from_namespace(args)
+    run = TrainRunConfig(data=Path("d"), out=Path("o"), episodes=(0, 1, 2, 5), steps=7, preload=False)
+    assert config == KeyposeTrainConfig(run=run, cond=True, augmentations=False)
+    model, train_cfg = train_cli.build_configs(config)
+    assert model == keypose_preset("cpu", conditioned=True, augmentations=False)
+    assert train_cfg == dataclasses.replace(train_preset("cpu", "keypose"), steps=7, preload_data=False)
+    assert train_cli.build_configs(args) == (model, train_cfg)  # parsed arguments read as their config
+    dense = train_cli.config_from_namespace(parser.parse_args(["train", "dense", *common, "--cameras", "wrist"]))
+    assert dense == DenseTrainConfig(run=TrainRunConfig(data=Path("d"), out=Path("o")), cameras=("wrist",))
+    assert train_cli.build_configs(dense)[0].cameras == ("wrist",)
+    for bad in (["--episodes", "3-1"], ["--episodes", "x"], ["--preset", "gpu"]):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["train", "dense", *common, *bad])

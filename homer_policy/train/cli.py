@@ -1,26 +1,22 @@
 """``homer train keypose|dense``: train a policy on a dataset store.
 
-Examples::
-
-    homer train keypose --data data/cube --preset cpu --out runs/cube/keypose
-    homer keypoints annotate --data data/cube --backend color   # the points the cpu HoMeR-Cond trains on
-    homer train keypose --data data/cube --preset cpu --out runs/cube/keypose-cond --cond
-    homer train dense --data data/cube --preset cpu --out runs/cube/dense --steps 500
-    accelerate launch -m homer.cli train dense --data data/cube --preset paper --out runs/dense
-
-``--resume`` continues from the newest checkpoint in ``--out`` with that checkpoint's model
-and training settings (``--steps`` may extend the run); without it an ``--out`` that already
-holds checkpoints is refused.
+The preset gives the model and training settings and the options override them. ``--resume``
+continues from the newest checkpoint in ``--out`` with that checkpoint's settings (``--steps``
+may extend the run); without it an ``--out`` that already holds checkpoints is refused.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import logging
 import sys
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
+from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
+from homer_policy.checkpoint import read_config
 from homer_policy.config import (
     PRESETS,
     DenseConfig,
@@ -31,83 +27,15 @@ from homer_policy.config import (
     keypose_preset,
     train_preset,
 )
+from homer_policy.data.readers import DenseSamples, KeyposeSamples
+
+_LOGGER = logging.getLogger(__name__)
+
+PresetName = Literal[PRESETS]  # type: ignore[valid-type]
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser("train", help="train the keypose or the dense policy on a dataset")
-    policies = parser.add_subparsers(dest="policy", metavar="POLICY")
-    policies.required = True
-    keypose = policies.add_parser("keypose", help="the point-cloud keypose Transformer (HoMeR / HoMeR-Cond)")
-    _common(keypose)
-    keypose.add_argument(
-        "--cond",
-        action="store_true",
-        help="HoMeR-Cond: condition on a given salient point (in training the annotated one, or with "
-        "the cpu preset the keypoint backend's point stored by 'homer keypoints annotate')",
-    )
-    keypose.add_argument(
-        "--no-augs",
-        action="store_true",
-        help="HoMeR-Cond-NoAugs: turn off RGB dropout, distractor clusters and (cpu preset) the hue rotation "
-        "and the conditioning point's prompted/surface point and noise; spatial translation stays",
-    )
-    keypose.add_argument("--num-points", type=int, help="points per cloud fed to the model (default: the preset's)")
-    keypose.add_argument(
-        "--prompted-points",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="HoMeR-Cond: condition training samples on the keypoint backend's points stored by "
-        "'homer keypoints annotate' (default: the preset's; the cpu preset does)",
-    )
-    keypose.set_defaults(func=run)
-    dense = policies.add_parser("dense", help="the Diffusion-Policy dense policy on RGB images")
-    _common(dense)
-    dense.add_argument("--cameras", nargs="+", help="camera names, in order (default: base1 base2 wrist)")
-    dense.add_argument(
-        "--all-steps",
-        action="store_true",
-        help="the DP (WBC) baseline: learn every step of the demonstrations, not only the dense segments",
-    )
-    dense.set_defaults(func=run)
-
-
-def _common(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", required=True, help="dataset store directory (zarr, written by homer collect)")
-    parser.add_argument("--out", required=True, help="run directory for checkpoints and metrics.jsonl")
-    parser.add_argument("--preset", choices=PRESETS, default="cpu", help="model and training sizes (default: cpu)")
-    parser.add_argument("--episodes", help="episodes to train on, e.g. '0-19' or '0,2,5' (default: all)")
-    parser.add_argument("--steps", type=int, help="total optimisation steps (default: the preset's)")
-    parser.add_argument("--batch-size", type=int, help="global batch size over all processes (default: the preset's)")
-    parser.add_argument("--lr", type=float, help="base learning rate (default: the preset's)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of initialisation, data order and augmentation")
-    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
-    parser.add_argument("--num-workers", type=int, help="DataLoader worker processes (default: the preset's)")
-    parser.add_argument(
-        "--preload",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="read all samples' images / point clouds into memory first (default: the preset's)",
-    )
-    parser.add_argument("--checkpoint-every", type=int, help="steps between checkpoints (default: the preset's)")
-    parser.add_argument(
-        "--mixed-precision",
-        choices=("no", "fp16", "bf16"),
-        help="Accelerate mixed precision (default: the preset's; the cpu dense preset uses bf16 where the CPU has it natively)",
-    )
-    parser.add_argument(
-        "--channels-last",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="convolutions in channels-last memory layout (default: the preset's)",
-    )
-    parser.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-
-
-def parse_episodes(text: str | None) -> list[int] | None:
-    """'0-3,7' -> [0, 1, 2, 3, 7]; None -> None (all episodes)."""
-    if text is None:
-        return None
+def parse_episodes(text: str) -> tuple[int, ...]:
+    """'0-3,7' -> (0, 1, 2, 3, 7)."""
     episodes: list[int] = []
     for part in text.split(","):
         part = part.strip()
@@ -120,58 +48,163 @@ def parse_episodes(text: str | None) -> list[int] | None:
             else:
                 episodes.append(int(part))
         except ValueError:
-            raise SystemExit(f"--episodes: cannot read {part!r}; use e.g. '0-19' or '0,2,5'") from None
-    return episodes
+            raise argparse.ArgumentTypeError(f"cannot read {part!r}; use e.g. '0-19' or '0,2,5'") from None
+    return tuple(episodes)
 
 
-def build_configs(args: argparse.Namespace) -> tuple[KeyposeConfig | DenseConfig, TrainConfig]:
-    """Model and train configs from the preset and the flags."""
+@dataclass(frozen=True)
+class TrainRunConfig:
+    """Data, run directory and training (unset: the preset's)"""
+
+    data: Path
+    """dataset store directory (zarr, written by homer collect)"""
+    out: Path
+    """run directory for checkpoints and metrics.jsonl"""
+    preset: PresetName = "cpu"
+    """model and training sizes"""
+    episodes: tuple[int, ...] | None = field(default=None, metadata=option(parse=parse_episodes, metavar="LIST"))
+    """episodes to train on, e.g. '0-19' or '0,2,5' (default: all)"""
+    steps: int | None = None
+    """total optimisation steps"""
+    batch_size: int | None = None
+    """global batch size over all processes"""
+    lr: float | None = None
+    """base learning rate"""
+    seed: int = 0
+    """seed of initialisation, data order and augmentation"""
+    threads: int = 0
+    """torch CPU threads (0: torch's default)"""
+    num_workers: int | None = None
+    """DataLoader worker processes"""
+    preload: bool | None = None
+    """read all samples' images / point clouds into memory first"""
+    checkpoint_every: int | None = None
+    """steps between checkpoints"""
+    mixed_precision: Literal["no", "fp16", "bf16"] | None = None
+    """Accelerate mixed precision (the cpu dense preset: bf16 where the CPU has it natively)"""
+    channels_last: bool | None = None
+    """convolutions in channels-last memory layout"""
+    resume: bool = False
+    """continue from the newest checkpoint in --out"""
+    progress: bool = True
+    """show a progress bar"""
+
+
+@dataclass(frozen=True)
+class KeyposeTrainConfig:
+    """``homer train keypose``: the point-cloud keypose Transformer (HoMeR / HoMeR-Cond)."""
+
+    run: TrainRunConfig
+    cond: bool = False
+    """HoMeR-Cond: condition on a given salient point (docs/policies.md)"""
+    augmentations: bool = field(default=True, metadata=option(flag="--augs"))
+    """HoMeR-Cond's augmentations (--no-augs: HoMeR-Cond-NoAugs; spatial translation stays)"""
+    num_points: int | None = None
+    """points per cloud fed to the model (default: the preset's)"""
+    prompted_points: bool | None = None
+    """HoMeR-Cond: train on the points 'homer keypoints annotate' stored (default: the preset's)"""
+
+
+@dataclass(frozen=True)
+class DenseTrainConfig:
+    """``homer train dense``: the Diffusion-Policy dense policy on RGB images."""
+
+    run: TrainRunConfig
+    cameras: tuple[str, ...] = ("base1", "base2", "wrist")
+    """camera names, in order"""
+    all_steps: bool = False
+    """the DP (WBC) baseline: learn every step of the demonstrations, not only the dense segments"""
+
+
+PolicyTrainConfig = KeyposeTrainConfig | DenseTrainConfig
+_CONFIGS: dict[str, type[KeyposeTrainConfig] | type[DenseTrainConfig]] = {
+    "keypose": KeyposeTrainConfig,
+    "dense": DenseTrainConfig,
+}
+
+
+_DESCRIPTIONS = {
+    "keypose": "Train the point-cloud keypose Transformer (HoMeR, or HoMeR-Cond with --cond) on a dataset.",
+    "dense": "Train the Diffusion-Policy dense policy on a dataset's RGB images.",
+}
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("train", help="train the keypose or the dense policy on a dataset")
+    policies = parser.add_subparsers(dest="policy", metavar="POLICY")
+    policies.required = True
+    for name, cls in _CONFIGS.items():
+        sub = policies.add_parser(
+            name,
+            help=(cls.__doc__ or "").split(": ", 1)[-1].rstrip("."),
+            description=_DESCRIPTIONS[name] + " The preset's settings apply where an option is not given; "
+            "--resume continues from the newest checkpoint in --out.",
+            formatter_class=HelpFormatter,
+        )
+        add_config_arguments(sub, cls)
+        sub.set_defaults(func=lambda args: train(config_from_namespace(args)))
+
+
+def config_from_namespace(args: argparse.Namespace) -> KeyposeTrainConfig | DenseTrainConfig:
+    """The config of parsed ``homer train keypose|dense`` arguments."""
+    return config_from_args(_CONFIGS[args.policy], args)
+
+
+def build_configs(
+    config: KeyposeTrainConfig | DenseTrainConfig | argparse.Namespace,
+) -> tuple[KeyposeConfig | DenseConfig, TrainConfig]:
+    """Model and train configs from the preset and the options (parsed arguments are read as their config)."""
+    if isinstance(config, argparse.Namespace):
+        config = config_from_namespace(config)
+    run = config.run
     model: KeyposeConfig | DenseConfig
-    if args.policy == "keypose":
-        model = keypose_preset(args.preset, conditioned=args.cond, augmentations=not args.no_augs)
-        if args.num_points is not None:
-            model = dataclasses.replace(model, num_points=args.num_points)
-        if args.prompted_points is not None:
-            model = dataclasses.replace(model, cond_point_prompted=args.prompted_points and model.conditioned)
+    if isinstance(config, KeyposeTrainConfig):
+        model = keypose_preset(run.preset, conditioned=config.cond, augmentations=config.augmentations)
+        if config.num_points is not None:
+            model = dataclasses.replace(model, num_points=config.num_points)
+        if config.prompted_points is not None:
+            model = dataclasses.replace(model, cond_point_prompted=config.prompted_points and model.conditioned)
+        policy = "keypose"
     else:
-        model = dense_preset(args.preset, tuple(args.cameras) if args.cameras else ("base1", "base2", "wrist"))
-        if args.all_steps:
+        model = dense_preset(run.preset, tuple(config.cameras))
+        if config.all_steps:
             model = dataclasses.replace(model, train_on_all_steps=True)
-    train = train_preset(args.preset, args.policy)
-    return model, _override_train(train, args)
+        policy = "dense"
+    return model, _override_train(train_preset(run.preset, policy), run)
 
 
-def _override_train(train: TrainConfig, args: argparse.Namespace) -> TrainConfig:
-    overrides: dict[str, Any] = {"seed": args.seed, "num_threads": args.threads}
-    for flag, name in (
-        ("steps", "steps"),
-        ("batch_size", "batch_size"),
-        ("lr", "lr"),
-        ("num_workers", "num_workers"),
-        ("preload", "preload_data"),
-        ("checkpoint_every", "checkpoint_every"),
-        ("mixed_precision", "mixed_precision"),
-        ("channels_last", "channels_last"),
+def _override_train(train: TrainConfig, run: TrainRunConfig) -> TrainConfig:
+    overrides: dict[str, Any] = {"seed": run.seed, "num_threads": run.threads}
+    for name, value in (
+        ("steps", run.steps),
+        ("batch_size", run.batch_size),
+        ("lr", run.lr),
+        ("num_workers", run.num_workers),
+        ("preload_data", run.preload),
+        ("checkpoint_every", run.checkpoint_every),
+        ("mixed_precision", run.mixed_precision),
+        ("channels_last", run.channels_last),
     ):
-        value = getattr(args, flag)
         if value is not None:
             overrides[name] = value
     return dataclasses.replace(train, **overrides)
 
 
-def run(args: argparse.Namespace) -> int:
-    from homer_policy.checkpoint import read_config
-    from homer_policy.train.loop import latest_checkpoint, train
+def train(config: KeyposeTrainConfig | DenseTrainConfig) -> int:
+    """Train the policy ``config`` names; 0 when done, 2 on a missing dataset or missing prompted points."""
+    # torch: ``homer --help`` and the light commands import this module.
+    from homer_policy.train import loop
 
-    data_path = Path(args.data)
-    if not data_path.exists():
-        print(f"homer train: dataset {data_path} does not exist", file=sys.stderr)
+    run = config.run
+    policy = "keypose" if isinstance(config, KeyposeTrainConfig) else "dense"
+    if not run.data.exists():
+        print(f"homer train: dataset {run.data} does not exist", file=sys.stderr)
         return 2
-    model_cfg, train_cfg = build_configs(args)
-    preset = args.preset
-    checkpoint = latest_checkpoint(args.out) if args.resume else None
-    if args.resume and checkpoint is None:
-        print(f"homer train: no checkpoint in {args.out}; starting from scratch", file=sys.stderr)
+    model_cfg, train_cfg = build_configs(config)
+    preset = run.preset
+    checkpoint = loop.latest_checkpoint(run.out) if run.resume else None
+    if run.resume and checkpoint is None:
+        print(f"homer train: no checkpoint in {run.out}; starting from scratch", file=sys.stderr)
     if checkpoint is not None:
         meta = read_config(checkpoint)
         model_cfg = config_from_json(type(model_cfg), meta["model_config"])
@@ -181,18 +214,17 @@ def run(args: argparse.Namespace) -> int:
             "num_threads": train_cfg.num_threads,
             "preload_data": train_cfg.preload_data,
         }
-        if args.steps is not None:
-            keep["steps"] = args.steps
+        if run.steps is not None:
+            keep["steps"] = run.steps
         train_cfg = dataclasses.replace(saved, **keep)
         preset = str(meta.get("preset", preset))
 
-    episodes = parse_episodes(args.episodes)
+    episodes = list(run.episodes) if run.episodes is not None else None
     if isinstance(model_cfg, KeyposeConfig):
-        from homer_policy.data.readers import KeyposeSamples
-        from homer_policy.keypose.task import KeyposeTask
+        from homer_policy.keypose.task import KeyposeTask  # torch, as above
 
         dataset: Any = KeyposeSamples(
-            data_path,
+            run.data,
             episodes=episodes,
             temporal_augmentation=model_cfg.temporal_augmentation,
             preload=train_cfg.preload_data,
@@ -202,19 +234,18 @@ def run(args: argparse.Namespace) -> int:
             if share == 0.0:
                 print(
                     f"homer train: the {preset} HoMeR-Cond preset trains on the points a keypoint backend gives "
-                    f"for the prompt, and {data_path} has none; run `homer keypoints annotate --data {data_path} --backend color` "
-                    "first (or pass --no-prompted-points to condition on the annotated salient points)",
+                    f"for the prompt, and {run.data} has none; run `homer keypoints annotate --data {run.data} "
+                    "--backend color` first (or pass --no-prompted-points to condition on the annotated salient points)",
                     file=sys.stderr,
                 )
                 return 2
-            print(f"homer train keypose: {share:.0%} of the samples have a prompted point")
+            _LOGGER.info("homer train keypose: %.0f%% of the samples have a prompted point", 100 * share)
         task: Any = KeyposeTask.from_dataset(model_cfg, dataset)
     else:
-        from homer_policy.data.readers import DenseSamples
-        from homer_policy.dense.task import DenseTask
+        from homer_policy.dense.task import DenseTask  # torch, as above
 
         dataset = DenseSamples(
-            data_path,
+            run.data,
             episodes=episodes,
             cameras=model_cfg.cameras,
             horizon=model_cfg.horizon,
@@ -223,21 +254,27 @@ def run(args: argparse.Namespace) -> int:
         )
         task = DenseTask.from_dataset(model_cfg, dataset)
     held = f", {dataset.preload_bytes() / 2**20:.0f} MiB preloaded" if train_cfg.preload_data else ""
-    print(
-        f"homer train {args.policy}: {len(dataset)} samples from {data_path}{held}, preset {preset}, {train_cfg.steps} steps"
+    _LOGGER.info(
+        "homer train %s: %d samples from %s%s, preset %s, %d steps",
+        policy,
+        len(dataset),
+        run.data,
+        held,
+        preset,
+        train_cfg.steps,
     )
-    result = train(
+    result = loop.train(
         task,
         dataset,
         train_cfg,
-        args.out,
+        run.out,
         preset=preset,
-        dataset_path=str(data_path),
-        resume=args.resume,
-        progress=not args.no_progress,
+        dataset_path=str(run.data),
+        resume=run.resume,
+        progress=run.progress,
     )
     print(
-        f"homer train {args.policy}: step {result.step}, {result.steps_per_s:.2f} steps/s, "
+        f"homer train {policy}: step {result.step}, {result.steps_per_s:.2f} steps/s, "
         f"{result.wall_s:.0f} s; checkpoint in {result.out_dir}"
     )
     return 0
