@@ -1,39 +1,30 @@
 """``homer keypoints annotate``: label a dataset's keypose steps with the point a keypoint backend
 names for the episode's prompt.
 
-HoMeR-Cond runs conditioned on the point the keypoint server gives for "point to the <object>".
-That point lies where the backend looks: on the object's surface the cameras see, not at the
-centre a demonstration annotates (the colour backend on the 4 cm cube: on average 1.4 cm toward
-the cameras and 1.9 cm above the centre). A keypose policy conditioned in training on the
-annotated centre follows the point it is given, so at run time its keypose moved 1.1 cm toward
-the cameras. Annotating the demonstrations with the backend the policy will run with lets
-training condition on exactly the points it will see (``KeyposeConfig.cond_point_prompted``).
-
-For every complete episode and every step of its keypose segments, the recorded observation of
-the base cameras (rgb, depth, intrinsics, pose) goes to the backend with the prompt
-(``--prompt``, else the episode's ``prompt`` attr, which ``homer collect`` records), in-process
-(``--backend``) or through a keypoint server (``--server HOST:PORT``, e.g. MolMo on a GPU host).
-The best located 3D point is kept if it lies within ``max_distance_m`` of the segment's
-annotated salient point; a point farther away names another object (one the prompt also fits,
-or a miss) and is stored as NaN, like steps outside keypose segments and steps where the backend
-found nothing or pointed at a pixel without valid depth. Each episode gets
-``keypoints/prompted_point_world`` (T, 3) float64, world (m), with the attrs ``prompt``,
-``backend``, ``server`` (its address, or "" in-process), ``cameras``, ``max_distance_m``,
-``located`` and ``annotated``, written atomically (``homer_policy.data.store.write_annotation``).
+HoMeR-Cond trained on these points conditions on what the backend it runs with really gives (a
+point on the surface the cameras see, not the annotated centre; docs/policies.md). Each episode gets
+``keypoints/prompted_point_world`` (T, 3), world (m), NaN where there is none.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from pathlib import Path
+from typing import Any, Literal
 
+import grpc
 import numpy as np
-from homer_client.keypoints import LOCATE_CAMERAS
+from homer.clients.evaluate import local_keypoint_locator
+from homer_client.channel import token_or_env
+from homer_client.keypoints import LOCATE_CAMERAS, KeypointClient, first_point_world, observation_frames
 from numpy.typing import NDArray
+from tqdm import tqdm
 
+from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
 from homer_policy.data.readers import PROMPTED_POINT_KEY
 from homer_policy.data.store import DatasetError, Episode, open_dataset, write_annotation
 
@@ -42,6 +33,28 @@ Locator = Callable[[str, dict], "NDArray[np.float64] | None"]
 
 DEFAULT_MAX_DISTANCE_M = 0.10
 ANNOTATION_GROUP, POINT_ARRAY = PROMPTED_POINT_KEY.split("/")
+
+
+@dataclass(frozen=True)
+class AnnotateConfig:
+    """Which dataset ``homer keypoints annotate`` labels, and with which backend."""
+
+    data: Path
+    """dataset store directory (written by homer collect)"""
+    backend: Literal["color", "molmo"] = "color"  # not oracle: datasets store no segmentation
+    """backend: in-process, or the one the --server should use"""
+    server: str | None = field(default=None, metadata=option(metavar="HOST:PORT"))
+    """ask this keypoint server instead"""
+    token: str | None = None
+    """the server's bearer token (default: $HOMER_TOKEN if set)"""
+    prompt: str | None = None
+    """object prompt for every episode (default: each episode's)"""
+    max_distance_m: float = DEFAULT_MAX_DISTANCE_M
+    """points farther from the annotated salient point are stored as missing"""
+    overwrite: bool = False
+    """replace existing prompted points"""
+    progress: bool = True
+    """show a progress bar"""
 
 
 @dataclass
@@ -89,7 +102,14 @@ def annotate_episode(
     cameras: Sequence[str] = LOCATE_CAMERAS,
     max_distance_m: float = DEFAULT_MAX_DISTANCE_M,
 ) -> EpisodeAnnotation:
-    """Ask ``locate`` at every keypose step of ``episode`` (see the module docstring)."""
+    """Ask ``locate`` at every keypose step of ``episode``, with the recorded base camera frames and
+    ``prompt`` (else the episode's ``prompt`` attr, which ``homer collect`` records).
+
+    The best located point is kept if it lies within ``max_distance_m`` of the segment's annotated
+    salient point; a point farther away names another object (one the prompt also fits, or a
+    miss) and stays NaN, like steps outside keypose segments and steps where the backend found
+    nothing or pointed at a pixel without valid depth.
+    """
     prompt = prompt or str(episode.attrs.get("prompt") or "")
     if not prompt:
         raise DatasetError(f"episode {episode.name} records no prompt; pass one (--prompt 'green cube')")
@@ -130,8 +150,10 @@ def annotate_dataset(
 ) -> list[EpisodeAnnotation]:
     """Annotate every complete episode of the dataset at ``path`` and store the points.
 
-    Episodes that already have prompted points are refused unless ``overwrite`` (before any is
-    written). Returns one :class:`EpisodeAnnotation` per episode.
+    Each episode's points are written atomically (``write_annotation``) with the attrs ``prompt``,
+    ``backend``, ``server`` (its address, or "" in-process), ``cameras``, ``max_distance_m``,
+    ``annotated`` and ``located``. Episodes that already have prompted points are refused unless
+    ``overwrite`` (before any is written). Returns one :class:`EpisodeAnnotation` per episode.
     """
     if not max_distance_m > 0:
         raise ValueError(f"max_distance_m must be positive, got {max_distance_m}")
@@ -143,8 +165,6 @@ def annotate_dataset(
                 f"{len(done)} episode(s) of {path} already have prompted points ({done[0]}, ...); "
                 "pass --overwrite to replace them"
             )
-    from tqdm import tqdm
-
     results = []
     for episode in tqdm(list(dataset), desc="annotate", unit="episode", disable=not progress):
         result = annotate_episode(episode, locate, prompt, cameras, max_distance_m)
@@ -185,8 +205,6 @@ def server_locator(client: Any, backend: str) -> Locator:
     """A :data:`Locator` asking a keypoint server (``homer_client.keypoints.KeypointClient``)
     for ``backend``'s point. The server's "no valid depth" answer (no 3D point at this step)
     is a miss (``LookupError``); every other error ends the run."""
-    import grpc
-    from homer_client.keypoints import first_point_world, observation_frames
 
     def locate(prompt: str, obs: dict) -> NDArray[np.float64] | None:
         try:
@@ -206,61 +224,36 @@ def server_locator(client: Any, backend: str) -> Locator:
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from homer.services.keypoints.cli import BACKEND_CHOICES
-
+    """Add the ``annotate`` subcommand to ``homer keypoints``."""
     parser = sub.add_parser(
         "annotate",
         help="store the keypoint backend's point for every keypose step of a dataset (HoMeR-Cond training)",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Store the point a keypoint backend (in-process or on a --server) names for each episode's "
+        "prompt at every keypose step of a dataset, for HoMeR-Cond training (docs/policies.md).",
+        formatter_class=HelpFormatter,
     )
-    parser.add_argument("--data", required=True, help="dataset store directory (written by homer collect)")
-    parser.add_argument(
-        "--backend",
-        choices=[b for b in BACKEND_CHOICES if b not in ("auto", "oracle")],  # datasets store no segmentation
-        default="color",
-        help="backend: in-process, or the one the --server should use (default: %(default)s)",
-    )
-    parser.add_argument("--server", default=None, metavar="HOST:PORT", help="ask this keypoint server instead")
-    parser.add_argument("--token", default=None, help="the server's bearer token (default: $HOMER_TOKEN if set)")
-    parser.add_argument("--prompt", default=None, help="object prompt for every episode (default: each episode's)")
-    parser.add_argument(
-        "--max-distance-m",
-        type=float,
-        default=DEFAULT_MAX_DISTANCE_M,
-        help="points farther from the annotated salient point are stored as missing (default: %(default)s)",
-    )
-    parser.add_argument("--overwrite", action="store_true", help="replace existing prompted points")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.set_defaults(func=run)
+    add_config_arguments(parser, AnnotateConfig)
+    parser.set_defaults(func=lambda args: annotate(config_from_args(AnnotateConfig, args)))
 
 
-def run(args: argparse.Namespace) -> int:
-    import json
-
-    import grpc
-
+def annotate(config: AnnotateConfig) -> int:
+    """Annotate ``config.data`` and print the summary as one JSON object; 2 on a bad dataset or server error."""
     client = None
     try:
-        if args.server:
-            from homer_client.channel import token_or_env
-            from homer_client.keypoints import KeypointClient
-
-            client = KeypointClient(args.server, token=token_or_env(args.token))
-            locate = server_locator(client, args.backend)
+        if config.server:
+            client = KeypointClient(config.server, token=token_or_env(config.token))
+            locate = server_locator(client, config.backend)
         else:
-            from homer.clients.evaluate import local_keypoint_locator
-
-            locate = local_keypoint_locator(args.backend)
+            locate = local_keypoint_locator(config.backend)
         results = annotate_dataset(
-            args.data,
+            str(config.data),
             locate,
-            args.backend,
-            args.prompt,
-            server=args.server or "",
-            max_distance_m=args.max_distance_m,
-            overwrite=args.overwrite,
-            progress=not args.no_progress,
+            config.backend,
+            config.prompt,
+            server=config.server or "",
+            max_distance_m=config.max_distance_m,
+            overwrite=config.overwrite,
+            progress=config.progress,
         )
     except (FileNotFoundError, DatasetError, ValueError, grpc.RpcError) as exc:
         print(f"homer keypoints annotate: {exc}", file=sys.stderr)
@@ -268,5 +261,9 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if client is not None:
             client.close()
-    print(json.dumps({"data": args.data, "backend": args.backend, "server": args.server or "", **summary(results)}))
+    print(
+        json.dumps(
+            {"data": str(config.data), "backend": config.backend, "server": config.server or "", **summary(results)}
+        )
+    )
     return 0
