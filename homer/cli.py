@@ -1,13 +1,12 @@
 """The ``homer`` command line.
 
-Each top-level command lives in the module that owns it; this file only knows where. A
-command module exposes ``register(subparsers)``, which adds its parser and sets
-``func=<callable(args) -> int>`` as the parser default. Command modules keep heavy imports
-(torch, mujoco rendering) inside their functions so that ``homer --help`` and the robot-side
-commands stay light.
-
-``homer bench <part>`` is shared: each part names a module exposing ``register_bench(parser)``
-with the same contract.
+Each command lives in the module that owns it; this file only knows where. A command module
+exposes ``register(subparsers)``, which adds its parser and sets ``func=<callable(args) -> int>``
+as the parser default. A command group (``homer keypoints serve|locate|annotate``) may gather
+subcommands from several modules, each exposing ``add_subcommands(subparsers)`` with the same
+contract, so that a server's subcommands and a client's live in their own layers. ``homer bench
+<part>`` names modules exposing ``register_bench(parser)``. Command modules import torch and
+mujoco only where a command runs, so that ``homer --help`` and the robot-side commands stay light.
 """
 
 from __future__ import annotations
@@ -16,15 +15,29 @@ import argparse
 import importlib
 import os
 import sys
+from typing import NamedTuple
+
+from homer.config_cli import HelpFormatter
 
 # MuJoCo picks its GL backend at first import; offscreen EGL is the only one on headless hosts.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-# command -> module with register(subparsers)
-COMMANDS: dict[str, str] = {
-    "wbc": "homer.services.wbc.cli",
-    "keypoints": "homer.services.keypoints.cli",
-    "policy": "homer.services.policy.cli",
+
+class Group(NamedTuple):
+    """A command whose subcommands come from ``modules`` (each with ``add_subcommands(subparsers)``)."""
+
+    help: str
+    modules: tuple[str, ...]
+
+
+# command -> module with register(subparsers), or a Group
+COMMANDS: dict[str, str | Group] = {
+    "wbc": Group("the whole-body controller service", ("homer.services.wbc.cli",)),
+    "keypoints": Group(
+        "the keypoint service (prompted pixel -> 3D point) and its clients",
+        ("homer.services.keypoints.cli", "homer.clients.keypoints.cli"),
+    ),
+    "policy": Group("the policy service (keypose + dense sub-policies)", ("homer.services.policy.cli",)),
     "collect": "homer.clients.sim.collect",
     "replay": "homer.clients.sim.replay",
     "info": "homer.clients.sim.info",
@@ -46,26 +59,36 @@ BENCHES: dict[str, str] = {
 }
 
 
-def _modules(table: dict[str, str]) -> dict[str, object]:
-    """Import every module of ``table`` (a missing one is a packaging bug, so it raises)."""
-    return {name: importlib.import_module(module_name) for name, module_name in table.items()}
+def _add_group(sub: argparse._SubParsersAction, name: str, group: Group) -> None:
+    """``homer <name> SUBCOMMAND``, its subcommands added by each module of ``group``."""
+    parser = sub.add_parser(name, help=group.help, description=group.help, formatter_class=HelpFormatter)
+    group_sub = parser.add_subparsers(dest=f"{name}_command", metavar="SUBCOMMAND")
+    group_sub.required = True
+    for module_name in group.modules:  # a missing module is a packaging bug, so it raises
+        importlib.import_module(module_name).add_subcommands(group_sub)
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="homer",
         description="HoMeR: hybrid whole-body policies for mobile robots.",
+        formatter_class=HelpFormatter,
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for module in _modules(COMMANDS).values():
-        module.register(sub)  # type: ignore[attr-defined]
+    for name, entry in COMMANDS.items():
+        if isinstance(entry, Group):
+            _add_group(sub, name, entry)
+        else:
+            importlib.import_module(entry).register(sub)
 
-    bench = sub.add_parser("bench", help="performance benchmarks; each prints one JSON object")
+    bench = sub.add_parser(
+        "bench", help="performance benchmarks; each prints one JSON object", formatter_class=HelpFormatter
+    )
     bench_sub = bench.add_subparsers(dest="part", metavar="PART")
     bench_sub.required = True
-    for module in _modules(BENCHES).values():
-        module.register_bench(bench_sub)  # type: ignore[attr-defined]
+    for module_name in BENCHES.values():
+        importlib.import_module(module_name).register_bench(bench_sub)
     return parser
 
 

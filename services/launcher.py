@@ -1,20 +1,16 @@
 """``homer up``: the three HoMeR services as local processes, for machines without Docker.
 
-Each service is ``homer <part> serve`` in a subprocess of its own (``python -m homer.cli``),
-bound to 127.0.0.1 unless ``--host`` says otherwise, on its fixed port (``--port 0`` picks a free
-one; the bound port is read from the server's ``serving ... on HOST:PORT`` line). ``homer up``
-waits until every server answers its ``grpc.health.v1`` check, prints the addresses, and then
-waits: Ctrl-C (SIGINT) or SIGTERM stops the services (SIGTERM, then SIGKILL after a grace
-period). If one service dies, the others are stopped and the exit code is non-zero.
-
-The same :func:`launch_services` context manager backs ``homer demo``, ``homer bench serve``
-and the end-to-end tests. A token is passed to the servers through ``HOMER_TOKEN`` in their
-environment, never on the command line where ``ps`` would show it.
+Each service is ``homer <part> serve`` in a subprocess (``python -m homer.cli``), on its fixed
+port or a free one (``--port 0``, read from the server's ``serving ... on HOST:PORT`` stdout line).
+:func:`launch_services` waits until every server passes its health check; ``homer up`` then waits
+for Ctrl-C or SIGTERM and stops them, and stops all if one dies (exit status 1). A token reaches
+the servers through ``HOMER_TOKEN`` in their environment, never their command line (``ps``).
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import queue
 import signal
@@ -27,7 +23,13 @@ from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 
 from homer.services.healthcheck import check
+from homer.services.server import LogLevel, configure_logging
 from homer_client.channel import TOKEN_ENV, token_or_env
+
+from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
+from homer_policy.pretrained import DEFAULT_POLICY_DIR
+
+_LOGGER = logging.getLogger(__name__)
 
 DEFAULT_PORTS = {"wbc": 50051, "keypoints": 50052, "policy": 50053}
 START_TIMEOUT_S = 120.0
@@ -125,7 +127,7 @@ def service_process(
 
 
 @dataclass
-class Services:
+class RunningServices:
     """The addresses of the running services (``None`` where one was not started)."""
 
     processes: dict[str, ServiceProcess]
@@ -145,7 +147,7 @@ def launch_services(
     token: str | None = None,
     host: str = "127.0.0.1",
     ports: dict[str, int] | None = None,
-) -> Iterator[Services]:
+) -> Iterator[RunningServices]:
     """WBC, keypoint and (if ``policy_arguments`` is not None) policy servers, healthy, in parallel."""
     ports = {name: 0 for name in DEFAULT_PORTS} if ports is None else ports
     wanted = {"wbc": wbc_arguments, "keypoints": keypoint_arguments}
@@ -156,51 +158,82 @@ def launch_services(
             name: stack.enter_context(service_process(name, args, token=token, host=host, port=ports.get(name, 0)))
             for name, args in wanted.items()
         }
-        yield Services(processes)
+        yield RunningServices(processes)
 
 
-def policy_arguments_from(args: argparse.Namespace) -> list[str]:
+@dataclass(frozen=True)
+class UpConfig:
+    """``homer up``: the policy checkpoints, the keypoint backend, ports, token and logs."""
+
+    policy: str | None = field(default=None, metadata=option(metavar="DIR"))
+    """run folder with keypose/ and dense/ (default: the shipped cpu policy)"""
+    keypose: str | None = field(default=None, metadata=option(metavar="CKPT_DIR"))
+    """keypose checkpoint folder for the policy server"""
+    dense: str | None = field(default=None, metadata=option(metavar="CKPT_DIR"))
+    """dense checkpoint folder for the policy server"""
+    keypoint_backend: str = field(default="color", metadata=option(metavar="NAME"))
+    """keypoint server backend: color, molmo or oracle"""
+    molmo_model: str | None = field(default=None, metadata=option(metavar="PATH_OR_ID"))
+    """MolMo weights (with --keypoint-backend molmo)"""
+    host: str = "127.0.0.1"
+    """interface the servers bind"""
+    wbc_port: int = field(default=DEFAULT_PORTS["wbc"], metadata=option(metavar="PORT"))
+    """WBC server port, 0 = any free one"""
+    keypoints_port: int = field(default=DEFAULT_PORTS["keypoints"], metadata=option(metavar="PORT"))
+    """keypoint server port, 0 = any free one"""
+    policy_port: int = field(default=DEFAULT_PORTS["policy"], metadata=option(metavar="PORT"))
+    """policy server port, 0 = any free one"""
+    token: str | None = None
+    """token of all services (default: $HOMER_TOKEN if set)"""
+    log_level: LogLevel = field(default="INFO", metadata=option(metavar="LEVEL"))
+    """least severe records logged, here and by the servers"""
+
+
+def policy_arguments(config: UpConfig) -> list[str]:
     """``homer policy serve`` flags from ``--policy`` / ``--keypose`` / ``--dense`` (default: the shipped policy)."""
-    from homer_policy.pretrained import DEFAULT_POLICY_DIR
-
     out: list[str] = []
-    if args.policy:
-        out += ["--policy", args.policy]
-    if args.keypose:
-        out += ["--keypose", args.keypose]
-    if args.dense:
-        out += ["--dense", args.dense]
+    if config.policy:
+        out += ["--policy", config.policy]
+    if config.keypose:
+        out += ["--keypose", config.keypose]
+    if config.dense:
+        out += ["--dense", config.dense]
     return out or ["--policy", str(DEFAULT_POLICY_DIR)]
 
 
-def _run(args: argparse.Namespace) -> int:
-    token = token_or_env(args.token)
-    ports = {name: getattr(args, f"{name}_port") for name in DEFAULT_PORTS}
+def run_up(config: UpConfig) -> int:
+    """Start the services, report their addresses, wait for a signal or a death; 0 after a clean stop."""
+    configure_logging(config.log_level)
+    logs = ["--log-level", config.log_level]
+    keypoint_arguments = ["--backend", config.keypoint_backend]
+    if config.molmo_model:
+        keypoint_arguments += ["--model", config.molmo_model]
+    ports = {name: getattr(config, f"{name}_port") for name in DEFAULT_PORTS}
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     try:
         with launch_services(
-            policy_arguments_from(args),
-            keypoint_arguments=["--backend", args.keypoint_backend]
-            + (["--model", args.molmo_model] if args.molmo_model else []),
-            token=token,
-            host=args.host,
+            policy_arguments(config) + logs,
+            keypoint_arguments=keypoint_arguments + logs,
+            wbc_arguments=logs,
+            token=token_or_env(config.token),
+            host=config.host,
             ports=ports,
         ) as services:
             for name, process in services.processes.items():
-                print(f"{name:<9} serving on {process.address} (pid {process.process.pid})", flush=True)
-            print("all services healthy; Ctrl-C stops them", flush=True)
+                _LOGGER.info("%-9s serving on %s (pid %d)", name, process.address, process.process.pid)
+            _LOGGER.info("all services healthy; Ctrl-C stops them")
             while not stop.wait(0.5):
                 dead = services.dead()
                 if dead:
-                    print(f"homer up: {', '.join(dead)} died; stopping the others", file=sys.stderr)
+                    _LOGGER.error("%s died; stopping the others", ", ".join(dead))
                     return 1
-            print("stopping the services", flush=True)
+            _LOGGER.info("stopping the services")
     except ServiceFailed as exc:
-        print(f"homer up: {exc}", file=sys.stderr)
+        _LOGGER.error("%s", exc)
         return 1
-    print("stopped", flush=True)
+    _LOGGER.info("stopped")
     return 0
 
 
@@ -208,26 +241,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "up",
         help="start the WBC, keypoint and policy services as local processes",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Start the WBC, keypoint and policy servers as local processes; Ctrl-C stops them.",
+        usage="%(prog)s [options]",
+        formatter_class=HelpFormatter,
     )
-    parser.add_argument(
-        "--policy",
-        default=None,
-        help="run folder with keypose/ and dense/ checkpoints (default: the shipped cpu policy)",
-    )
-    parser.add_argument("--keypose", default=None, help="keypose checkpoint folder for the policy server")
-    parser.add_argument("--dense", default=None, help="dense checkpoint folder for the policy server")
-    parser.add_argument(
-        "--keypoint-backend", default="color", help="keypoint server backend: color (default), molmo, oracle"
-    )
-    parser.add_argument(
-        "--molmo-model", default=None, help="MolMo weights folder or hub id (with --keypoint-backend molmo)"
-    )
-    parser.add_argument("--host", default="127.0.0.1", help="interface the servers bind (default 127.0.0.1)")
-    for name, port in DEFAULT_PORTS.items():
-        parser.add_argument(
-            f"--{name}-port", type=int, default=port, help=f"{name} server port (default {port}; 0 = any free)"
-        )
-    parser.add_argument("--token", default=None, help="shared-secret token for all services (or HOMER_TOKEN)")
-    parser.set_defaults(func=_run)
+    add_config_arguments(parser, UpConfig)
+    parser.set_defaults(func=lambda args: run_up(config_from_args(UpConfig, args)))

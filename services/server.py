@@ -1,59 +1,50 @@
 """One way to build and run every HoMeR gRPC server.
 
-``build_server`` assembles a ``grpc.server`` the same way for the WBC, keypoint and policy
-services:
-
-- a thread pool of ``max_workers`` handlers;
-- the standard ``grpc.health.v1.Health`` service: every named service and ``""`` (the
-  server as a whole) report ``SERVING`` once started, ``NOT_SERVING`` during shutdown;
-- server reflection listing the HoMeR services, health and reflection itself (so
-  ``grpcurl 127.0.0.1:PORT list`` works);
-- send and receive limits of ``max_message_bytes`` (64 MiB by default; gRPC's own default is 4);
-- optional bearer-token authentication: with a token configured, a call whose metadata lacks
-  ``authorization: Bearer <token>`` is refused with ``UNAUTHENTICATED``. **Health checks stay
-  open** (``/grpc.health.v1.Health/*``) so that container and orchestrator probes work without
-  the secret; they reveal only whether the server is up. Reflection needs the token;
-- optional TLS from PEM files (``tls_cert_path`` + ``tls_key_path``); without TLS the token
-  travels in clear text, which is fine on 127.0.0.1 (the default bind address) only.
-
-``translate_errors`` wraps a handler so that ``ValueError`` becomes ``INVALID_ARGUMENT`` and any
-other exception ``INTERNAL``, both with a message, and the server keeps serving; bytes that do
-not parse as the method's request message are ``INVALID_ARGUMENT`` too
-(:class:`RequestDecodingInterceptor`), not gRPC's bare ``INTERNAL``.
-``add_server_arguments`` / ``server_kwargs_from_args`` / ``serve_until_signalled`` give every
-``homer <service> serve`` command the same flags and the same SIGINT/SIGTERM shutdown.
+``build_server`` starts a ``grpc.server`` the same way for the WBC, keypoint and policy services:
+a thread pool, the standard ``grpc.health.v1`` service (open without a token, for probes), server
+reflection, raised message limits, an optional bearer token and optional TLS (docs/services.md).
+``translate_errors`` turns a handler's ``ValueError`` into ``INVALID_ARGUMENT`` and anything else
+into ``INTERNAL``, and the server keeps serving. ``ServerConfig``, ``start_server``,
+``configure_logging`` and ``serve_until_signalled`` give every ``homer <service> serve`` the same
+options, logs and SIGINT/SIGTERM shutdown.
 """
 
 from __future__ import annotations
 
-import argparse
 import functools
 import hmac
 import logging
 import os
+import pathlib
 import signal
+import sys
 import threading
 from collections.abc import Callable, Sequence
 from concurrent import futures
-from dataclasses import dataclass
-from typing import Any, TypeVar
+from dataclasses import dataclass, field
+from typing import Any, Literal, TypeVar
 
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 from homer.services.tls import server_credentials
-from homer_client.channel import DEFAULT_MAX_MESSAGE_BYTES, TOKEN_ENV, token_or_env
+from homer_client.channel import DEFAULT_MAX_MESSAGE_BYTES, token_or_env
+
+from homer.config_cli import option
 
 _LOGGER = logging.getLogger(__name__)
 
 # Status details travel in HTTP/2 trailers (about 8 KiB by default); a longer message would turn
 # the status into RESOURCE_EXHAUSTED "Stream removed", so details are cut to this length.
 MAX_STATUS_DETAILS_CHARS = 1000
-# Methods that answer without a token (see the module docstring).
+# Methods that answer without a token: probes need no secret and learn only whether the server is up.
 OPEN_METHOD_PREFIXES: tuple[str, ...] = (f"/{health.SERVICE_NAME}/",)
 
 AddServicerFn = Callable[[Any, grpc.Server], None]
 Handler = TypeVar("Handler", bound=Callable[..., Any])
+LogLevel = Literal["DEBUG", "INFO", "WARNING", "ERROR"]
+# Log records go to stderr; stdout carries only the lines programs read (see serve_until_signalled).
+LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
 
 # --------------------------------------------------------------------------- errors
@@ -297,50 +288,64 @@ def build_server(
     )
 
 
-# --------------------------------------------------------------------------- command-line helpers
+# --------------------------------------------------------------------------- serve commands
 
 
-def add_server_arguments(parser: argparse.ArgumentParser, default_port: int) -> None:
-    """The flags every ``homer <service> serve`` command shares."""
-    group = parser.add_argument_group("server")
-    group.add_argument("--host", default="127.0.0.1", help="address to bind (default: 127.0.0.1, local only)")
-    group.add_argument(
-        "--port", type=int, default=default_port, help=f"port to bind, 0 = any free one (default: {default_port})"
+@dataclass(frozen=True)
+class ServerConfig:
+    """server"""
+
+    host: str = "127.0.0.1"
+    """address to bind; 127.0.0.1 = this machine only"""
+    port: int = 0
+    """port to bind, 0 = any free one"""
+    token: str | None = None
+    """bearer token every call but health checks needs (default: $HOMER_TOKEN)"""
+    tls_cert: pathlib.Path | None = field(default=None, metadata=option(metavar="PEM"))
+    """TLS certificate chain (PEM); needs --tls-key"""
+    tls_key: pathlib.Path | None = field(default=None, metadata=option(metavar="PEM"))
+    """TLS private key (PEM); needs --tls-cert"""
+    max_message_mb: float = field(default=DEFAULT_MAX_MESSAGE_BYTES / 2**20, metadata=option(metavar="MIB"))
+    """largest request or response in MiB"""
+    max_workers: int = field(default=8, metadata=option(metavar="N"))
+    """handler threads"""
+    log_level: LogLevel = field(default="INFO", metadata=option(metavar="LEVEL"))
+    """least severe level logged: DEBUG, INFO, WARNING, ERROR"""
+
+
+def start_server(
+    servicers: Sequence[tuple[AddServicerFn, Any]], service_names: Sequence[str], config: ServerConfig
+) -> RunningServer:
+    """``build_server`` with the settings of ``config``; no token in it means ``$HOMER_TOKEN``, if set."""
+    return build_server(
+        servicers,
+        service_names,
+        host=config.host,
+        port=config.port,
+        token=token_or_env(config.token),
+        tls_cert_path=config.tls_cert,
+        tls_key_path=config.tls_key,
+        max_message_bytes=int(config.max_message_mb * 2**20),
+        max_workers=config.max_workers,
     )
-    group.add_argument(
-        "--token",
-        default=token_or_env(None),
-        help=f"require 'authorization: Bearer TOKEN' on every call except health checks "
-        f"(default: ${TOKEN_ENV} if set, else no authentication)",
-    )
-    group.add_argument("--tls-cert", default=None, metavar="PEM", help="TLS certificate chain (PEM); needs --tls-key")
-    group.add_argument("--tls-key", default=None, metavar="PEM", help="TLS private key (PEM); needs --tls-cert")
-    group.add_argument(
-        "--max-message-mb",
-        type=float,
-        default=DEFAULT_MAX_MESSAGE_BYTES / 2**20,
-        help="largest request/response in MiB (default: %(default)g)",
-    )
-    group.add_argument("--max-workers", type=int, default=8, help="handler threads (default: %(default)d)")
 
 
-def server_kwargs_from_args(args: argparse.Namespace) -> dict[str, Any]:
-    """``build_server`` keyword arguments from the flags of ``add_server_arguments``."""
-    return {
-        "host": args.host,
-        "port": args.port,
-        "token": args.token,
-        "tls_cert_path": args.tls_cert,
-        "tls_key_path": args.tls_key,
-        "max_message_bytes": int(args.max_message_mb * 2**20),
-        "max_workers": args.max_workers,
-    }
+def configure_logging(level: LogLevel) -> None:
+    """Log records of ``level`` and above to stderr, one line each (time, level, logger, message).
+
+    Called once by a command's entry point; a process that configured logging already keeps its
+    handlers and gets only the level.
+    """
+    logging.basicConfig(format=LOG_FORMAT, stream=sys.stderr)
+    logging.getLogger().setLevel(level)
 
 
 def serve_until_signalled(running: RunningServer, grace_s: float = 2.0) -> int:
     """Print ``serving <services> on HOST:PORT``, then block until SIGINT/SIGTERM and stop.
 
-    Must run on the main thread (signal handlers). Returns 0 after a clean shutdown.
+    The ``serving`` line goes to stdout, not to the log: ``homer.services.launcher`` and the tests
+    read the bound port from it (``--port 0``). Must run on the main thread (signal handlers).
+    Returns 0 after a clean shutdown.
     """
     stop_requested = threading.Event()
     previous = {}
@@ -356,7 +361,7 @@ def serve_until_signalled(running: RunningServer, grace_s: float = 2.0) -> int:
         while not stop_requested.wait(timeout=0.5):
             if running.wait(timeout=0):  # stopped from elsewhere
                 return 0
-        print("shutting down", flush=True)
+        _LOGGER.info("shutting down")
         running.stop(grace_s)
         return 0
     finally:

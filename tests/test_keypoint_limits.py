@@ -286,7 +286,11 @@ def test_molmo_is_offered_only_when_asked_for() -> None:
             lines.append(line)
             if line.startswith("serving "):
                 break
-        assert "keypoint backends: color, oracle (default: color)\n" in lines, lines
+        # a log line (time, level, logger: message) on stderr, merged into stdout here
+        assert any(
+            line.endswith(" INFO homer.services.keypoints.cli: keypoint backends: color, oracle (default: color)\n")
+            for line in lines
+        ), lines
         address = lines[-1].split(" on ")[1].split()[0]
         code, details = _refusal(address, build_request("red", [_frame()], backend="molmo"))
         assert code == grpc.StatusCode.INVALID_ARGUMENT and "available: color, oracle" in details

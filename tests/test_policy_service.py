@@ -2,12 +2,14 @@
 checkpoint code, talked to through real channels: health, reflection, GetInfo, keypose and
 dense decisions equal to the in-process policies, session independence (interleaved and
 8 concurrent clients; batching itself: tests/test_policy_batching.py; size and range limits:
-tests/test_policy_limits.py), the mode bookkeeping, bad requests (and that the server keeps serving),
-the token, the CLI, the remote HybridAgent, and a torch-free client import."""
+tests/test_policy_limits.py), the mode contract (every Act names its mode; an old client's
+string mode is refused, never misread), bad requests (and that the server keeps serving), the
+token, the CLI, the remote HybridAgent, and a torch-free client import."""
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import pathlib
 import subprocess
@@ -20,21 +22,23 @@ import pytest
 import torch
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
+from homer.services.policy.cli import BATCH_SIZES_PREFIX
 from homer.services.policy.server import SERVICE_NAME, PolicyServicer, add_to_server
 from homer.services.server import build_server
 from homer_client.channel import open_channel, wait_for_health
+from homer_client import wire
 from homer_client.policy import (
     DenseChunk,
     KeyposeAction,
     PolicyClient,
     RemoteDense,
     RemoteKeypose,
-    Terminate,
     observation_message,
 )
 from homer_client.v1 import common_pb2, policy_pb2, policy_pb2_grpc
+from homer_client.vocabulary import PolicyMode, proprio_from_obs
 
-from homer_policy.agent import MODES, AgentConfig, HybridAgent, proprio_from_obs
+from homer_policy.agent import AgentConfig, HybridAgent
 from homer_policy.checkpoint import load_policy
 from tests.policy_observations import clear_keypose_obs, make_obs
 from tests.tiny_policies import CAMERAS, DENSE, KEYPOSE, SWITCH_STEP, save_keypose, save_tiny_policies
@@ -65,7 +69,7 @@ def server(checkpoints):
         str(checkpoints / "dense"),
     )
     running = build_server([add_to_server(servicer)], [SERVICE_NAME], port=0, token=TOKEN)
-    running.servicer = servicer  # type: ignore[attr-defined]  # for the session counters
+    running.servicer = servicer  # type: ignore[attr-defined]  # for the sessions' state
     yield running
     running.stop(grace=None)
     servicer.close()
@@ -141,7 +145,7 @@ def test_keypose_equals_in_process(client, local) -> None:
         np.testing.assert_array_equal(remote.position, expected.position)
         np.testing.assert_array_equal(remote.quaternion, expected.quaternion)
         assert remote.gripper == expected.gripper
-        assert remote.next_mode == MODES[expected.next_mode] == "dense"
+        assert remote.next_mode is PolicyMode.from_label(expected.next_mode) is PolicyMode.DENSE
         assert remote.inference_time_ms > 0
     # the conditioning point changes the answer (HoMeR-Cond)
     obs = make_obs(5)
@@ -160,8 +164,10 @@ def test_dense_equals_in_process_with_the_same_seed(client, local) -> None:
         _assert_chunk_equals(remote, local_chunk.actions, local_chunk.modes)
         assert remote.mode == "dense" and remote.inference_time_ms > 0
     # keypose after the first action (SWITCH_STEP = 0): chunk_plan hands over to it
-    assert [MODES[m] for m in first.modes] == ["dense"] * SWITCH_STEP + ["keypose"] + ["dense"] * (7 - SWITCH_STEP)
-    assert first.next_mode == "keypose"
+    assert [PolicyMode.from_label(m) for m in first.modes] == ["dense"] * SWITCH_STEP + ["keypose"] + ["dense"] * (
+        7 - SWITCH_STEP
+    )
+    assert first.next_mode is PolicyMode.KEYPOSE
     np.testing.assert_allclose(np.linalg.norm(first.delta_quaternions, axis=1), 1.0, atol=1e-12)
     # the same seed again reproduces the stream; another seed does not
     client.reset(seed=42)
@@ -236,28 +242,71 @@ def test_eight_concurrent_clients_equal_sequential_runs(server, local) -> None:
 # --------------------------------------------------------------------------- modes and sessions
 
 
-def test_session_mode_follows_the_predictions(server, client) -> None:
+def test_every_act_names_its_mode_and_the_session_keeps_none(server, client) -> None:
+    """The client (the agent) owns the mode: each Act is answered in the mode it asks for,
+    whatever the previous answer predicted, and a session holds only its noise stream and the
+    retry cache of its last answer."""
     obs = make_obs(40)
     session = client.reset(prompt="open the cabinet", seed=0)
     assert len(session) == 32  # a server-picked uuid
-    first = client.act(obs)  # a new session starts in keypose mode
-    assert isinstance(first, KeyposeAction) and first.next_mode == "dense"
-    second = client.act(obs)  # "" = the session's mode, now dense
-    assert isinstance(second, DenseChunk) and second.next_mode == "keypose"
-    assert isinstance(client.act(obs), KeyposeAction)
-    assert isinstance(client.act(obs, mode="terminate"), Terminate)
-    assert isinstance(client.act(obs), Terminate)  # stays terminated ...
-    assert isinstance(client.act(obs, mode="keypose"), KeyposeAction)  # ... unless a mode is asked for
+    first = client.act(obs, PolicyMode.KEYPOSE)
+    assert isinstance(first, KeyposeAction) and first.next_mode is PolicyMode.DENSE
+    # asked for keypose again although the last answer predicted dense, and dense twice
+    # although the chunk hands back to keypose: the request decides
+    assert isinstance(client.act(obs, "keypose"), KeyposeAction)
+    for _ in range(2):
+        chunk = client.act(obs, PolicyMode.DENSE)
+        assert isinstance(chunk, DenseChunk) and chunk.next_mode is PolicyMode.KEYPOSE
+    with pytest.raises(ValueError, match="keypose or dense"):
+        client.act(obs, PolicyMode.TERMINATE)  # refused before sending: the agent ends episodes itself
     state = server.servicer.sessions.get(session)
-    assert (state.prompt, state.seed, state.mode) == ("open the cabinet", 0, "dense")
-    assert (state.acts, state.keypose_decisions, state.dense_chunks) == (6, 3, 1)
+    assert {f.name for f in dataclasses.fields(state)} == {
+        "session_id",
+        "generator",
+        "last_sequence",
+        "last_response",
+        "lock",
+    }
+    assert state.last_sequence == 4
     assert client.reset(session_id="robot-7", seed=1) == "robot-7"
-    assert isinstance(client.act(obs), KeyposeAction)  # a restarted session is in keypose mode again
+    assert server.servicer.sessions.get("robot-7").last_sequence == 0
+
+
+def test_an_act_without_a_mode_is_refused_naming_the_field(server, client) -> None:
+    """MODE_UNSPECIFIED -- what a client from before the Mode enum sends, its string ``mode``
+    being the reserved field 3 now -- and MODE_TERMINATE are INVALID_ARGUMENT, never a decision."""
+    session = client.reset(seed=3)
+    observation = observation_message(make_obs(41), point_cloud=True)
+    with open_channel(server.address, token=TOKEN) as channel:
+        stub = policy_pb2_grpc.PolicyServiceStub(channel)
+        unset = policy_pb2.ActRequest(session_id=session, observation=observation, sequence=1)
+        code, details = _code_and_details(lambda: stub.Act(unset, timeout=10))
+        assert code == grpc.StatusCode.INVALID_ARGUMENT and details.startswith("policy_mode is required"), details
+        # an old client's bytes: the same request with field 3 = "keypose" (a string, wire type 2)
+        act_bytes = channel.unary_unary(
+            "/homer.v1.PolicyService/Act",
+            request_serializer=lambda raw: raw,
+            response_deserializer=policy_pb2.ActResponse.FromString,
+        )
+        old = unset.SerializeToString() + b"\x1a\x07keypose"
+        code, details = _code_and_details(lambda: act_bytes(old, timeout=10))
+        assert code == grpc.StatusCode.INVALID_ARGUMENT and "policy_mode is required" in details, details
+        assert "homer-client 0.2.0" in details and "'mode'" in details, details
+        terminate = policy_pb2.ActRequest(
+            session_id=session, observation=observation, policy_mode=policy_pb2.MODE_TERMINATE, sequence=1
+        )
+        code, details = _code_and_details(lambda: stub.Act(terminate, timeout=10))
+        assert code == grpc.StatusCode.INVALID_ARGUMENT and "MODE_TERMINATE asks for no decision" in details, details
+        # none of them was answered: sequence 1 is still free, and the session's first keypose follows
+        assert server.servicer.sessions.get(session).last_sequence == 0
+        unset.policy_mode = policy_pb2.MODE_KEYPOSE
+        reply = stub.Act(unset, timeout=10)
+        assert reply.policy_mode == policy_pb2.MODE_KEYPOSE and reply.next_policy_mode == policy_pb2.MODE_DENSE
 
 
 def test_a_retried_act_is_answered_again_without_advancing_the_session(server, client) -> None:
     """A repeat of the last sequence (a retry after a lost reply) gets the same reply; the session's
-    noise stream, mode and counters move once; an older sequence is refused."""
+    noise stream moves once; an older sequence is refused."""
     obs = make_obs(45)
     session = client.reset(seed=5)
     observation = observation_message(obs, point_cloud=False, cameras=CAMERAS)
@@ -266,14 +315,13 @@ def test_a_retried_act_is_answered_again_without_advancing_the_session(server, c
 
         def act(sequence: int) -> policy_pb2.ActResponse:
             request = policy_pb2.ActRequest(
-                session_id=session, observation=observation, mode="dense", sequence=sequence
+                session_id=session, observation=observation, policy_mode=policy_pb2.MODE_DENSE, sequence=sequence
             )
             return stub.Act(request, timeout=30)
 
         first, repeated, second = act(1), act(1), act(2)
         assert repeated == first
-        state = server.servicer.sessions.get(session)
-        assert (state.acts, state.dense_chunks, state.last_sequence) == (2, 2, 2)
+        assert server.servicer.sessions.get(session).last_sequence == 2
         code, details = _code_and_details(lambda: act(1))
         assert code == grpc.StatusCode.INVALID_ARGUMENT and "older than" in details
     # the same seed without the repeat: the second chunk is the one after a single noise draw
@@ -319,10 +367,10 @@ def test_keypose_only_server_refuses_dense_with_failed_precondition(checkpoints)
             policy.reset()
             obs = make_obs(1)
             keypose = policy.act_keypose(obs)
-            assert keypose.next_mode == "dense"
+            assert keypose.next_mode is PolicyMode.DENSE
             # an unconditioned model ignores the salient point
             np.testing.assert_array_equal(policy.act_keypose(obs, [0.1, 0.2, 0.3]).position, keypose.position)
-            for call in (lambda: policy.act_dense(obs), lambda: policy.act(obs)):  # explicit, then the session's mode
+            for call in (lambda: policy.act_dense(obs), lambda: policy.act(obs, "dense")):
                 code, details = _code_and_details(call)
                 assert code == grpc.StatusCode.FAILED_PRECONDITION and "--dense" in details, details
             assert isinstance(policy.act_keypose(obs), KeyposeAction)
@@ -351,14 +399,15 @@ def test_bad_requests_get_clear_errors_and_the_server_keeps_serving(server, clie
         observation = observation_message(
             obs, point_cloud=mode == "keypose", cameras=CAMERAS if mode == "dense" else ()
         )
-        return policy_pb2.ActRequest(session_id=session, observation=observation, mode=mode, **overrides)
+        fields = {"session_id": session, "observation": observation, "policy_mode": wire.policy_mode_to_proto(mode)}
+        return policy_pb2.ActRequest(**(fields | overrides))
 
     def expect(bad: policy_pb2.ActRequest, code: grpc.StatusCode, *fragments: str) -> None:
         got, details = _code_and_details(lambda: stub.Act(bad, timeout=10))
         assert got == code, details
         for fragment in fragments:
             assert fragment in details, details
-        assert stub.Act(request("keypose"), timeout=10).mode == "keypose", "the server stopped answering"
+        assert stub.Act(request("keypose"), timeout=10).policy_mode == policy_pb2.MODE_KEYPOSE, "not answering"
 
     invalid = grpc.StatusCode.INVALID_ARGUMENT
     # cameras
@@ -427,9 +476,11 @@ def test_bad_requests_get_clear_errors_and_the_server_keeps_serving(server, clie
     no_cloud = request()
     no_cloud.observation.ClearField("point_cloud")
     expect(no_cloud, invalid, "observation.point_cloud: missing")
-    expect(request(mode="teleport"), invalid, "mode", "'teleport'")
-    expect(policy_pb2.ActRequest(session_id=session, mode="keypose"), invalid, "observation: missing")
-    expect(policy_pb2.ActRequest(mode="keypose", observation=request().observation), invalid, "call Reset first")
+    expect(request(policy_mode=7), invalid, "policy_mode: unknown homer.v1.Mode value 7")
+    expect(request(policy_mode=policy_pb2.MODE_UNSPECIFIED), invalid, "policy_mode is required")
+    keypose = policy_pb2.MODE_KEYPOSE
+    expect(policy_pb2.ActRequest(session_id=session, policy_mode=keypose), invalid, "observation: missing")
+    expect(policy_pb2.ActRequest(policy_mode=keypose, observation=request().observation), invalid, "call Reset first")
     bad_id = policy_pb2.ResetRequest(session_id=" padded ")
     code, details = _code_and_details(lambda: stub.Reset(bad_id, timeout=10))
     assert code == invalid and "session_id" in details, details
@@ -500,7 +551,7 @@ def test_client_image_formats_errors_and_unreachable_server(server, free_port) -
             policy.act_dense({**obs, "rgb": {"base1": obs["rgb"]["base1"]}})
         with pytest.raises(ValueError, match="gripper_opening"):
             policy.act_keypose({k: v for k, v in obs.items() if k != "gripper_opening"})
-        with pytest.raises(ValueError, match="mode"):
+        with pytest.raises(ValueError, match="unknown mode 'teleport'"):
             policy.act(obs, mode="teleport")
     with pytest.raises(ValueError, match="image_format"):
         PolicyClient(server.address, image_format="bmp")
@@ -566,6 +617,10 @@ def test_cli_serve_answers_health_and_refuses_the_wrong_kind(checkpoints) -> Non
         serve.terminate()
         serve.wait(timeout=10)
     assert serve.returncode == 0
+    # the shutdown line clients/bench/loadtest.py reads (stdout; log lines carry a time first)
+    rest = serve.stdout.read().splitlines()  # type: ignore[union-attr]
+    sizes = [json.loads(line[len(BATCH_SIZES_PREFIX) :]) for line in rest if line.startswith(BATCH_SIZES_PREFIX)]
+    assert sizes == [{"dense": {"1": 1}, "keypose": {}}], rest
 
 
 def test_client_import_does_not_pull_torch() -> None:

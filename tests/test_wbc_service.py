@@ -611,7 +611,9 @@ def test_homer_wbc_serve_subprocess(controller) -> None:
             assert error.value.code() == grpc.StatusCode.UNAUTHENTICATED
         process.send_signal(signal.SIGTERM)
         assert process.wait(timeout=20) == 0
-        assert "shutting down" in process.stdout.read()
+        assert process.stdout.read() == ""  # stdout carries the serving line only
+        log = process.stderr.read()
+        assert "INFO homer.services.server: shutting down" in log, log
     finally:
         if process.poll() is None:
             process.kill()

@@ -1,7 +1,7 @@
 """``homer wbc serve``: the whole-body controller as a gRPC service.
 
-Prints ``serving homer.v1.WholeBodyController on HOST:PORT`` once it answers health checks
-(``--port 0`` picks a free port; read it from that line) and stops cleanly on SIGINT/SIGTERM.
+Prints ``serving homer.v1.WholeBodyController on HOST:PORT`` to stdout once it answers health
+checks (``--port 0`` picks a free port; read it from that line) and stops on SIGINT/SIGTERM.
 """
 
 from __future__ import annotations
@@ -10,83 +10,82 @@ import argparse
 import os
 import pathlib
 import sys
+from dataclasses import dataclass, field
+from typing import Literal
+
+import mujoco
+from homer.services.server import ServerConfig, configure_logging, serve_until_signalled, start_server
+from homer.services.wbc.server import (
+    DEFAULT_MAX_TARGET_DISTANCE_M,
+    SERVICE_NAME,
+    WholeBodyControllerServicer,
+    add_to_server,
+    controller_factory,
+)
+
+from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
+from homer_wbc.config import WbcConfig
+from homer_wbc.robot_model import load_robot_model
 
 DEFAULT_PORT = 50051
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser("wbc", help="the whole-body controller service")
-    sub = parser.add_subparsers(dest="wbc_command", metavar="SUBCOMMAND")
-    sub.required = True
+@dataclass(frozen=True)
+class WbcServeConfig:
+    """``homer wbc serve``: the controller's model and settings, and the server's."""
+
+    model: str = field(default="project", metadata=option(metavar="project|MJCF"))
+    """'project' or an MJCF file of the same robot"""
+    solver: Literal["daqp", "clarabel"] | None = None
+    """QP solver (default: the controller's)"""
+    collision_avoidance: bool = False
+    """keep arm geoms away from the base geoms (slower solves)"""
+    max_target_distance_m: float = field(default=DEFAULT_MAX_TARGET_DISTANCE_M, metadata=option(metavar="M"))
+    """refuse targets farther than this from the base origin"""
+    server: ServerConfig = field(default_factory=lambda: ServerConfig(port=DEFAULT_PORT))
+
+
+def add_subcommands(sub: argparse._SubParsersAction) -> None:
+    """``homer wbc serve``."""
     serve = sub.add_parser(
         "serve",
         help="serve homer.v1.WholeBodyController over gRPC",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Serve the whole-body controller; prints 'serving ... on HOST:PORT' once healthy.",
+        usage="%(prog)s [options]",
+        formatter_class=HelpFormatter,
     )
-    from homer.services.server import add_server_arguments
-
-    add_server_arguments(serve, default_port=DEFAULT_PORT)
-    wbc = serve.add_argument_group("controller")
-    wbc.add_argument(
-        "--model",
-        default="project",
-        metavar="project|MJCF",
-        help="robot model: 'project' (homer_wbc.robot_model.load_robot_model()) or the path of an MJCF "
-        "file with the same joint names and pinch_site, e.g. $MENAGERIE_ROOT/stanford_tidybot/tidybot.xml "
-        "(default: project)",
-    )
-    wbc.add_argument(
-        "--solver", choices=("daqp", "clarabel"), default=None, help="QP solver (default: the controller's)"
-    )
-    wbc.add_argument(
-        "--collision-avoidance",
-        action="store_true",
-        help="keep arm geoms away from the base geoms (slower solves)",
-    )
-    wbc.add_argument(
-        "--max-target-distance-m",
-        type=float,
-        default=3.0,
-        help="refuse targets farther than this from the base origin (default: %(default)g m)",
-    )
-    serve.set_defaults(func=run_serve)
+    add_config_arguments(serve, WbcServeConfig)
+    serve.set_defaults(func=lambda args: run_serve(config_from_args(WbcServeConfig, args)))
 
 
-def load_model(spec: str):  # -> mujoco.MjModel (mujoco imported lazily)
+def load_model(spec: str) -> mujoco.MjModel:
     """The project model for ``"project"``, else the MJCF at path ``spec``."""
     if spec == "project":
-        from homer_wbc.robot_model import load_robot_model
-
         return load_robot_model()
-    import mujoco
-
     path = pathlib.Path(os.path.expandvars(os.path.expanduser(spec)))
     if not path.is_file():
         raise FileNotFoundError(f"--model: no MJCF file at {path} (use 'project' or a path to an .xml)")
     return mujoco.MjModel.from_xml_path(str(path))
 
 
-def run_serve(args: argparse.Namespace) -> int:
-    from homer.services.server import build_server, serve_until_signalled, server_kwargs_from_args
-    from homer.services.wbc.server import SERVICE_NAME, WholeBodyControllerServicer, add_to_server, controller_factory
-
-    from homer_wbc.config import WbcConfig
-
+def run_serve(config: WbcServeConfig) -> int:
+    """Serve until SIGINT/SIGTERM; 2 when the model, the settings or the port are refused."""
+    configure_logging(config.server.log_level)
     try:
-        model = load_model(args.model)
+        model = load_model(config.model)
     except (FileNotFoundError, ValueError) as exc:
         print(f"homer wbc serve: {exc}", file=sys.stderr)
         return 2
     overrides: dict[str, object] = {}
-    if args.solver is not None:
-        overrides["solver"] = args.solver
-    if args.collision_avoidance:
+    if config.solver is not None:
+        overrides["solver"] = config.solver
+    if config.collision_avoidance:
         overrides["collision_avoidance"] = True
-    config = WbcConfig(**overrides)
     try:
-        servicer = WholeBodyControllerServicer(controller_factory(model, config), args.max_target_distance_m)
-        running = build_server([add_to_server(servicer)], [SERVICE_NAME], **server_kwargs_from_args(args))
+        servicer = WholeBodyControllerServicer(
+            controller_factory(model, WbcConfig(**overrides)), config.max_target_distance_m
+        )
+        running = start_server([add_to_server(servicer)], [SERVICE_NAME], config.server)
     except (ValueError, OSError) as exc:
         print(f"homer wbc serve: {exc}", file=sys.stderr)
         return 2
