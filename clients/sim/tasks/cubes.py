@@ -1,4 +1,4 @@
-"""Tabletop-free pick tasks: lift the named cube off the floor.
+"""Pick tasks on the floor: lift the named cube (or box) above ``LIFT_HEIGHT_M``.
 
 World frame: the robot starts at the origin facing +x; every object rests on the floor
 (z = its half-height) with a free joint, a yaw uniform in [-pi/2, pi/2) and its own colour.
