@@ -244,7 +244,8 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls: type, **defaults:
         else:
             kwargs["default"] = default
             unset = default is None or isinstance(default, bool) or default in ("", [], ())
-            if not unset and kwargs.get("action") in (None, "append"):
+            said = "(default" in help_text  # the docstring names its default itself (e.g. "(default 480x640)")
+            if not unset and not said and kwargs.get("action") in (None, "append"):
                 shown = _shown(default)
                 kwargs["help"] = f"{help_text} (default: {shown})" if help_text else f"default: {shown}"
         flag = meta.get("flag") or "--" + name.replace("_", "-")

@@ -131,6 +131,10 @@ class Lists:
     """read everything first (default: the preset's)"""
     cores: int = 1
     """cores to pin"""
+    size: tuple[int, int] = dataclasses.field(
+        default=(480, 640), metadata=option(parse=lambda text: tuple(map(int, text.split("x"))), metavar="HxW")
+    )
+    """frame size (default 480x640)"""
 
 
 def test_tuples_take_several_values_or_a_repeated_flag_and_optional_bools_both_forms() -> None:
@@ -144,6 +148,8 @@ def test_tuples_take_several_values_or_a_repeated_flag_and_optional_bools_both_f
     assert config_from_args(Lists, parser.parse_args(["a"])).variant == ()  # the default list is not appended to
     text = parser.format_help()
     assert "presets to measure (default: cpu paper)" in text and "cores to pin (default: 1)" in text
+    assert "frame size (default 480x640)\n" in text  # a docstring that names its default gets no second one
+    assert config_from_args(Lists, parser.parse_args(["a", "--size", "4x8"])).size == (4, 8)
     for argv in ([], ["a", "--presets", "gpu"]):
         with pytest.raises(SystemExit):
             parser.parse_args(argv)
