@@ -154,7 +154,7 @@ def test_eval_needs_no_local_checkpoint_and_writes_as_the_host_user(compose: dic
     for flag in ("--policy", "--keypose", "--dense"):
         assert flag not in command, f"the eval service must use the policy server, not {flag}"
     args = build_parser().parse_args(command[1:])
-    assert args.remote and args.out == "/out" and args.episodes == 20
+    assert args.remote and str(args.out) == "/out" and args.episodes == 20
     assert (args.wbc, args.policy_server, args.keypoints) == ("wbc:50051", "policy:50053", "keypoints:50052")
     assert not args.prompt, "an empty prompt means the task's own"
 
