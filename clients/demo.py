@@ -1,48 +1,62 @@
-"""``homer demo``: the README's main job — the three services end to end on the simulated robot.
+"""``homer demo``: the three services end to end on the simulated robot.
 
-What it does:
-
-1. starts the WBC, keypoint (``color`` backend) and policy servers as local processes on free
-   127.0.0.1 ports (``homer up``'s launcher) with the embedded default policy, a HoMeR-Cond
-   keypose + dense checkpoint this project trained itself with its ``cpu`` preset
-   (``homer_policy/pretrained/cube_cond_cpu``, whose README has the commands that made it);
-2. part 1, the controller: loads the robot model in MuJoCo and, for each of four targets, runs
-   the 10 Hz loop — read ``q`` -> ``Solve`` over gRPC -> set the joint actuators -> 0.1 s of 2 ms
-   physics steps — until the end-effector error *measured in the simulation* is within the
-   tolerances or the step cap; prints steps, errors, base displacement;
-3. part 2, the policy: ``homer eval --remote`` on ``--task`` (``cube_distractor``): the keypoint
-   server points at "green cube", the policy server answers keyposes and dense chunks, the WBC
-   service turns targets into joint commands; prints the success table and writes a video per
-   episode and ``results.json`` under ``--out``;
-4. stops the services (SIGTERM) and checks they exited cleanly.
-
-``--wbc-only`` runs part 1 alone (only the WBC server); ``--no-server ADDRESS`` runs part 1
-against a WBC server that is already running.
-
-Targets (world frame, relative to the start pose ``p0, R0`` of ``pinch_site``):
-``ahead``: ``p0 + (1.5, 0, 0)`` -- beyond the arm's reach, so the base must drive;
-``arm only``: 10 cm left and 15 cm lower than ``ahead``, with the base held still;
-``rotated``: at the same place, turned 45 deg about world z and tilted 20 deg about world y;
-``home``: back to ``p0, R0`` (the base drives back).
-
-Exit code: 0 when every target converged and the evaluation ran, 1 when a server failed (did
-not start, died, or did not stop cleanly), 2 when a target was not reached within
-``--steps-per-target``.
+Starts the WBC, keypoint (``color``) and policy servers on free 127.0.0.1 ports with the shipped
+policy (``homer_policy/pretrained/cube_cond_cpu``), drives the robot to four end-effector targets
+through the WBC service (measured in MuJoCo), runs a short ``homer eval --remote`` with videos,
+and stops the services (targets: :func:`demo_targets`, exit codes: :func:`run`).
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import grpc
+import mujoco
 import numpy as np
-from homer_client.channel import token_or_env
+from homer.clients.evaluate import TABLE_HEADER, EvalConfig, evaluate, write_results
+from homer.clients.remote import RemoteConfig
+from homer.services.launcher import RunningServices, ServiceFailed, launch_services, service_process
+from homer_client.channel import open_channel, token_or_env, wait_for_health
+from homer_client.geometry import quat_angle_between, quat_from_axis_angle, quat_multiply
+from homer_client.wbc import WbcClient
+from tqdm import tqdm
 
-DEFAULT_STEPS_PER_TARGET = 80
+from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
+from homer_policy.pretrained import DEFAULT_POLICY_DIR
+from homer_wbc.robot_model import load_robot_model
 
 SERVER_START_TIMEOUT_S = 90.0
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """What ``homer demo`` runs: part 1 (WBC targets) and part 2 (a remote evaluation)."""
+
+    steps_per_target: int = field(default=80, metadata=option(metavar="N"))
+    """control steps (0.1 s each) allowed per target"""
+    no_server: str | None = field(default=None, metadata=option(metavar="ADDRESS"))
+    """part 1 only, against the WBC server already running at HOST:PORT"""
+    token: str | None = field(default=None, metadata=option(metavar="TOKEN"))
+    """bearer token for the servers (default: $HOMER_TOKEN if set)"""
+    position_tolerance_m: float = field(default=0.002, metadata=option(metavar="M"))
+    """a target is reached within this distance, in simulation"""
+    orientation_tolerance_rad: float = field(default=0.02, metadata=option(metavar="RAD"))
+    """... and within this rotation angle"""
+    wbc_only: bool = False
+    """only part 1: the WBC service and the four targets"""
+    policy: Path | None = field(default=None, metadata=option(metavar="DIR"))
+    """run folder with keypose/ and dense/ (default: the shipped one)"""
+    task: str = field(default="cube_distractor", metadata=option(metavar="TASK"))
+    """task of part 2"""
+    episodes: int = field(default=3, metadata=option(metavar="N"))
+    """episodes of part 2"""
+    max_steps: int | None = field(default=None, metadata=option(metavar="N"))
+    """cap each episode at N steps"""
+    out: Path = field(default=Path("out/demo"), metadata=option(metavar="DIR"))
+    """folder for results.json and the videos"""
 
 
 @dataclass(frozen=True)
@@ -78,9 +92,12 @@ class TargetReport:
 
 
 def demo_targets(start_position: np.ndarray, start_quaternion: np.ndarray) -> list[Target]:
-    """The four demo targets relative to the start pose (see the module docstring)."""
-    from homer_client.geometry import quat_from_axis_angle, quat_multiply
+    """The four demo targets relative to the start pose ``p0, R0`` of ``pinch_site`` (world frame).
 
+    ``ahead``: ``p0 + (1.5, 0, 0)``, beyond the arm's reach, so the base must drive; ``arm only``:
+    10 cm left and 15 cm lower, with the base held still; ``rotated``: there, turned 45 deg about
+    world z and tilted 20 deg about world y; ``home``: back to ``p0, R0``.
+    """
     ahead = start_position + np.array([1.5, 0.0, 0.0])
     lowered = ahead + np.array([0.0, 0.10, -0.15])
     turn = quat_multiply(
@@ -105,14 +122,6 @@ def drive_to_targets(
     orientation_tolerance_rad: float,
 ) -> list[TargetReport]:
     """Connect to the WBC at ``address`` and drive the simulated robot through ``demo_targets``."""
-    import mujoco
-    from homer_client.channel import open_channel, wait_for_health
-    from homer_client.geometry import quat_angle_between
-    from homer_client.wbc import WbcClient
-    from tqdm import tqdm
-
-    from homer_wbc.robot_model import load_robot_model
-
     health_channel = open_channel(address, token=token)
     try:
         wait_for_health(health_channel, timeout_s=SERVER_START_TIMEOUT_S)
@@ -169,66 +178,30 @@ def drive_to_targets(
     return reports
 
 
-# --------------------------------------------------------------------------- command line
-
-
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "demo",
         help="the services end to end: WBC targets, then a short remote evaluation with videos",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Start the three services, drive the simulated robot to four targets through the WBC "
+        "service, then evaluate the shipped policy through all three.",
+        usage="homer demo [options]",
+        formatter_class=HelpFormatter,
     )
-    parser.add_argument(
-        "--steps-per-target",
-        type=int,
-        default=DEFAULT_STEPS_PER_TARGET,
-        help="control steps (0.1 s each) allowed per target (default: %(default)d)",
-    )
-    parser.add_argument(
-        "--no-server",
-        metavar="ADDRESS",
-        default=None,
-        help="part 1 only, against the WBC server already running at HOST:PORT",
-    )
-    parser.add_argument(
-        "--token",
-        default=token_or_env(None),
-        help="bearer token for the server (default: $HOMER_TOKEN if set)",
-    )
-    parser.add_argument(
-        "--position-tolerance-m",
-        type=float,
-        default=0.002,
-        help="a target counts as reached within this distance, in simulation (default: %(default)g m)",
-    )
-    parser.add_argument(
-        "--orientation-tolerance-rad",
-        type=float,
-        default=0.02,
-        help="... and within this rotation angle (default: %(default)g rad)",
-    )
-    parser.add_argument("--wbc-only", action="store_true", help="only part 1: the WBC service and the four targets")
-    parser.add_argument(
-        "--policy", default=None, help="run folder with keypose/ and dense/ (default: the embedded cpu checkpoint)"
-    )
-    parser.add_argument("--task", default="cube_distractor", help="task of part 2 (default: cube_distractor)")
-    parser.add_argument("--episodes", type=int, default=3, help="episodes of part 2 (default: 3)")
-    parser.add_argument("--max-steps", type=int, default=None, help="cap each episode at N steps")
-    parser.add_argument("--out", default="out/demo", help="folder for results.json and the videos (default: out/demo)")
-    parser.set_defaults(func=run)
+    add_config_arguments(parser, DemoConfig)
+    parser.set_defaults(func=lambda args: run(config_from_args(DemoConfig, args)))
 
 
-def run(args: argparse.Namespace) -> int:
-    if args.steps_per_target < 1:
+def run(config: DemoConfig) -> int:
+    """0 when every target converged and the evaluation ran, 1 when a server failed (did not start,
+    died, or did not stop cleanly), 2 when a target was not reached within ``steps_per_target``."""
+    if config.steps_per_target < 1:
         print("homer demo: --steps-per-target must be >= 1", file=sys.stderr)
         return 2
-    import grpc
-    from homer.services.launcher import ServiceFailed, launch_services, service_process
+    token = token_or_env(config.token)
 
     def drive(address: str) -> int:
         reports = drive_to_targets(
-            address, args.token, args.steps_per_target, args.position_tolerance_m, args.orientation_tolerance_rad
+            address, token, config.steps_per_target, config.position_tolerance_m, config.orientation_tolerance_rad
         )
         for index, report in enumerate(reports, start=1):
             print(f"target {index}/{len(reports)} {report.line()}", flush=True)
@@ -237,23 +210,21 @@ def run(args: argparse.Namespace) -> int:
         return 0 if reached == len(reports) else 2
 
     try:
-        if args.no_server:
-            print(f"using the WBC server at {args.no_server}", flush=True)
-            return drive(args.no_server)
-        if args.wbc_only:
-            with service_process("wbc", (), token=args.token) as wbc:
+        if config.no_server:
+            print(f"using the WBC server at {config.no_server}", flush=True)
+            return drive(config.no_server)
+        if config.wbc_only:
+            with service_process("wbc", (), token=token) as wbc:
                 print(f"started the WBC server on {wbc.address}", flush=True)
                 code = drive(wbc.address)
             print("stopped the WBC server", flush=True)
             return code
-        from homer_policy.pretrained import DEFAULT_POLICY_DIR
-
-        policy = args.policy or str(DEFAULT_POLICY_DIR)
-        with launch_services(["--policy", policy], ["--backend", "color"], token=args.token) as services:
+        policy = str(config.policy or DEFAULT_POLICY_DIR)
+        with launch_services(["--policy", policy], ["--backend", "color"], token=token) as services:
             for name, process in services.processes.items():
                 print(f"started the {name} server on {process.address}", flush=True)
             code = drive(services.address("wbc"))
-            code = max(code, evaluate_remotely(services, policy, args))
+            code = max(code, evaluate_remotely(services, replace(config, token=token)))
         print("stopped the services", flush=True)
         return code
     except ServiceFailed as exc:
@@ -265,33 +236,27 @@ def run(args: argparse.Namespace) -> int:
         return 1
 
 
-def evaluate_remotely(services, policy: str, args: argparse.Namespace) -> int:
-    """Part 2: ``homer eval --remote`` on ``args.task`` through the running services, with videos."""
-    from homer.clients.evaluate import TABLE_HEADER, add_eval_arguments, evaluate, write_results
+def remote_eval_config(services: RunningServices, config: DemoConfig) -> EvalConfig:
+    """Part 2 as an evaluation: ``config.task`` through the running services, a video per episode."""
+    return EvalConfig(
+        task=config.task,
+        episodes=config.episodes,
+        max_steps=config.max_steps or None,
+        video_dir=Path(config.out) / "videos",
+        remote=RemoteConfig(
+            remote=True,
+            wbc=services.address("wbc"),
+            policy_server=services.address("policy"),
+            keypoints=services.address("keypoints"),
+            token=config.token,
+        ),
+    )
 
-    parser = argparse.ArgumentParser()
-    add_eval_arguments(parser)
-    argv = [
-        "--task",
-        args.task,
-        "--episodes",
-        str(args.episodes),
-        "--remote",
-        "--wbc",
-        services.address("wbc"),
-        "--policy-server",
-        services.address("policy"),
-        "--keypoints",
-        services.address("keypoints"),
-        "--video-dir",
-        str(Path(args.out) / "videos"),
-    ]
-    if args.token:
-        argv += ["--token", args.token]
-    if args.max_steps:
-        argv += ["--max-steps", str(args.max_steps)]
-    summaries = evaluate(parser.parse_args(argv))
-    results = write_results(summaries, args.out)
+
+def evaluate_remotely(services: RunningServices, config: DemoConfig) -> int:
+    """Part 2: ``homer eval --remote`` on ``config.task`` through the running services, with videos."""
+    summaries = evaluate(remote_eval_config(services, config))
+    results = write_results(summaries, config.out)
     print(TABLE_HEADER)
     for summary in summaries:
         print(summary.table_row())

@@ -1,50 +1,102 @@
-"""``homer eval``: run the hybrid agent in the simulator on held-out seeds and report success.
+"""``homer eval``: the hybrid agent in the simulator on held-out seeds, in-process or ``--remote``.
 
-In-process (default) the keypose and dense checkpoints are loaded here and every end-effector
-target goes to the in-process whole-body controller. With ``--remote`` the same loop runs
-through the three services: observations to the policy server, prompt + frames to the
-keypoint server (HoMeR-Cond), end-effector targets to the WBC service — the agent logic
-(:class:`homer_policy.agent.HybridAgent`) is the same object either way, so both modes give
-the same episodes for the same seeds and checkpoints.
-
-Seeds: episode ``i`` uses seed ``seed_start + i`` with ``seed_start`` defaulting to
-``homer.clients.sim.tasks.EVALUATION_SEED_START`` (100000), a range collection never reaches. The
-dense policy's sampling noise is re-seeded with the episode seed, so a run is reproducible.
-
-Salient points for HoMeR-Cond (``--salient-point``): ``keypoints`` asks a keypoint backend
-("point to the <prompt>"; in-process ``color`` by default, or the keypoint server with
-``--remote``), ``oracle`` uses the true centre of the object the task names, ``none`` gives no
-point (the conditioned model then predicts saliency itself).
-
-Output: a success table (successes / episodes with a 95 % Wilson interval, mean episode length),
-``results.json`` under ``--out``, and one MP4 per episode with ``--video-dir``.
-
-Failures of the services (``--remote``): a call to a service that is down is retried until
-``--retry-deadline-s``, then fails with a message naming the service and its address
-(``homer_client.channel.ServiceError``). Without ``--keep-going`` the command stops and exits with
-code 1 and that message; with it the episode is recorded as failed with the message in its
-``error`` field and the next episode starts. A restarted policy server's lost session is
-started again with the episode's seed (``--lost-session reset``, the default) or ends the
-episode (``--lost-session raise``); see ``homer.clients.remote``.
+In-process the checkpoints are loaded here and every target goes to the in-process whole-body
+controller; with ``--remote`` the same agent (:class:`homer_policy.agent.HybridAgent`) runs
+through the three services, so both give the same episodes for the same seeds. Episode ``i``
+runs seed ``seed_start + i``. Seeds, salient points, outputs and failures: docs/evaluation.md.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
+from homer.clients.remote import RemoteConfig, RemoteStack
+from homer.clients.sim.tasks import EVALUATION_SEED_START, TASK_NAMES
+from homer.clients.sim.video import compose_frame, default_font, open_video
+from homer.clients.software import software_versions
+from homer_client.channel import ServiceError
+from homer_client.keypoints import first_point_world, observation_frames
+from tqdm import tqdm
 
-from homer_policy.agent import AgentConfig  # numpy only
+from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
+from homer_keypoints.backends import BackendOptions, BackendRegistry, Frame
+from homer_keypoints.locate import locate
+from homer_policy.agent import AgentConfig, HybridAgent
 
-SALIENT_SOURCES = ("auto", "none", "oracle", "keypoints")
+SalientSource = Literal["auto", "none", "oracle", "keypoints"]
+
+
+def _task_name(text: str) -> str:
+    if text not in TASK_NAMES:
+        raise argparse.ArgumentTypeError(f"expected one of {', '.join(TASK_NAMES)}, got {text!r}")
+    return text
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """What ``homer eval`` runs: episodes, checkpoints, salient points, the agent, the services."""
+
+    task: str = field(metadata=option(parse=_task_name, metavar="TASK"))
+    """simulated task: cube, cube_size, cube_distractor, cube_specified, ..."""
+    target: str | None = field(default=None, metadata=option(metavar="COLOUR"))
+    """cube_specified: the cube the episode names (green, red)"""
+    episodes: int = field(default=20, metadata=option(metavar="N"))
+    """number of episodes"""
+    seed_start: int | None = field(default=None, metadata=option(metavar="SEED"))
+    """first seed (default: the held-out range, 100000)"""
+    max_steps: int | None = field(default=None, metadata=option(metavar="N"))
+    """cap episodes at N steps (default: the task's limit)"""
+    image_size: int = field(default=128, metadata=option(metavar="PX"))
+    """camera image side in pixels"""
+    policy: Path | None = field(default=None, metadata=option(metavar="DIR"))
+    """run folder holding keypose/ and dense/ checkpoints"""
+    keypose: Path | None = field(default=None, metadata=option(metavar="DIR"))
+    """keypose checkpoint folder (overrides --policy)"""
+    dense: Path | None = field(default=None, metadata=option(metavar="DIR"))
+    """dense checkpoint folder (overrides --policy)"""
+    dense_only: bool = False
+    """the DP (WBC) baseline: the dense policy alone"""
+    execute_steps: int | None = field(default=None, metadata=option(metavar="N"))
+    """dense actions per chunk (default: the checkpoint's; in-process)"""
+    inference_samples: int | None = field(default=None, metadata=option(metavar="N"))
+    """DDIM samples per dense chunk (default: the checkpoint's; in-process)"""
+    salient_point: SalientSource = field(default="auto", metadata=option(metavar="SOURCE"))
+    """keypoints, oracle or none; auto: keypoints for Cond"""
+    keypoint_backend: str = field(default="color", metadata=option(metavar="NAME"))
+    """in-process keypoint backend"""
+    prompt: str | None = field(default=None, metadata=option(metavar="TEXT"))
+    """object prompt for the keypoints (default: the task's)"""
+    video_dir: Path | None = field(default=None, metadata=option(metavar="DIR"))
+    """write an MP4 per episode into this folder"""
+    video_episodes: int = field(default=1_000_000, metadata=option(metavar="N"))
+    """only the first N episodes get videos"""
+    out: Path | None = field(default=None, metadata=option(metavar="DIR"))
+    """folder for results.json"""
+    label: str | None = field(default=None, metadata=option(metavar="TEXT"))
+    """name of the policy in the table"""
+    keep_going: bool = False
+    """count a crashing episode as a failure and go on"""
+    json: bool = False
+    """print the summary as JSON instead of a table"""
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    remote: RemoteConfig = field(default_factory=RemoteConfig)
+
+
+def parse_config(argv: Sequence[str]) -> EvalConfig:
+    """The config ``homer eval <argv>`` runs (bad flags exit as the command does)."""
+    parser = argparse.ArgumentParser(prog="homer eval")
+    add_config_arguments(parser, EvalConfig)
+    return config_from_args(EvalConfig, parser.parse_args(list(argv)))
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
@@ -103,8 +155,6 @@ TABLE_HEADER = "| task | policy | successes | rate | 95% CI | mean length |\n|--
 
 
 def summarize(task: str, label: str, results: list[EpisodeResult]) -> EvalSummary:
-    from homer.clients.software import software_versions
-
     successes = sum(r.success for r in results)
     steps = [r.steps for r in results] or [0]
     total_steps = max(1, sum(r.steps for r in results))
@@ -132,8 +182,6 @@ def run_episode(
     max_steps: int | None = None,
 ) -> EpisodeResult:
     """One roll-out of ``agent`` in ``env`` from ``seed`` until success, terminate or the step cap."""
-    from homer.clients.sim.video import compose_frame, default_font, open_video
-
     obs = env.reset(seed)
     agent.reset()
     if on_reset is not None:
@@ -195,19 +243,14 @@ def oracle_salient_point(env: Any) -> Callable[[dict], np.ndarray]:
 
 
 def keypoint_salient_point(
-    locate: Callable[[str, dict], np.ndarray | None], prompt: str
+    locator: Callable[[str, dict], np.ndarray | None], prompt: str
 ) -> Callable[[dict], np.ndarray | None]:
     """Ask a keypoint backend for the prompt's object; ``None`` (no conditioning) if it finds nothing."""
-    return lambda obs: locate(prompt, obs)
+    return lambda obs: locator(prompt, obs)
 
 
 def local_keypoint_locator(backend_name: str = "color") -> Callable[[str, dict], np.ndarray | None]:
     """In-process keypoint backend on the observation's base cameras (same code as the server)."""
-    from homer_client.keypoints import first_point_world, observation_frames
-
-    from homer_keypoints.backends import BackendOptions, BackendRegistry, Frame
-    from homer_keypoints.locate import locate
-
     backend = BackendRegistry([backend_name], BackendOptions()).get(backend_name)
 
     def _locate(prompt: str, obs: dict) -> np.ndarray | None:
@@ -230,27 +273,28 @@ def local_keypoint_locator(backend_name: str = "color") -> Callable[[str, dict],
 LOCAL_CHECKPOINT_FLAGS = (("--policy", "policy"), ("--keypose", "keypose"), ("--dense", "dense"))
 
 
-def resolve_checkpoints(args: argparse.Namespace) -> tuple[str | None, str | None]:
+def resolve_checkpoints(config: EvalConfig) -> tuple[str | None, str | None]:
     """(keypose dir, dense dir) from ``--policy DIR`` (DIR/keypose, DIR/dense) and the explicit flags.
 
     With ``--remote`` there are none: the policy server's checkpoints decide, and what the
     robot side needs of them (conditioned or not, cameras, execute steps) comes from its
     ``GetInfo``; a local checkpoint flag is refused rather than silently ignored.
     """
-    if args.remote:
-        given = [flag for flag, name in LOCAL_CHECKPOINT_FLAGS if getattr(args, name)]
+    if config.remote.remote:
+        given = [flag for flag, name in LOCAL_CHECKPOINT_FLAGS if getattr(config, name) is not None]
         if given:
             raise ValueError(
                 f"{', '.join(given)}: with --remote the policy server's checkpoints decide "
                 "(homer policy serve --keypose/--dense); drop the local checkpoint flags"
             )
         return None, None
-    keypose, dense = args.keypose, args.dense
-    if args.policy:
-        root = Path(args.policy)
+    keypose = str(config.keypose) if config.keypose is not None else None
+    dense = str(config.dense) if config.dense is not None else None
+    if config.policy is not None:
+        root = Path(config.policy)
         keypose = keypose or (str(root / "keypose") if (root / "keypose").is_dir() else None)
         dense = dense or (str(root / "dense") if (root / "dense").is_dir() else None)
-    if args.dense_only:
+    if config.dense_only:
         if dense is None:
             raise ValueError("--dense-only needs a dense checkpoint (--dense DIR, or --policy DIR with DIR/dense)")
         return None, dense
@@ -261,47 +305,49 @@ def resolve_checkpoints(args: argparse.Namespace) -> tuple[str | None, str | Non
     return keypose, dense
 
 
-def evaluate(args: argparse.Namespace, remote: Any = None) -> list[EvalSummary]:
-    """Evaluate as ``args`` (the ``homer eval`` flags) say.
+def evaluate(config: EvalConfig, remote: RemoteStack | None = None) -> list[EvalSummary]:
+    """Evaluate as ``config`` says.
 
-    With ``--remote``, ``remote`` may be a connected ``homer.clients.remote.RemoteStack`` to use
-    instead of connecting from the flags (it stays open: the caller closes it). The environment
-    and a stack connected here are closed however the evaluation ends.
+    With ``config.remote.remote``, ``remote`` may be a connected :class:`RemoteStack` to use
+    instead of connecting from ``config.remote`` (it stays open: the caller closes it). The
+    environment and a stack connected here are closed however the evaluation ends.
     """
+    # the simulator (MuJoCo rendering) loads where an evaluation runs, not with `homer --help`
     from homer.clients.sim.env import EnvConfig, HomerEnv
 
-    keypose_dir, dense_dir = resolve_checkpoints(args)
+    keypose_dir, dense_dir = resolve_checkpoints(config)
     overrides = [
         flag
-        for flag, value in (("--execute-steps", args.execute_steps), ("--inference-samples", args.inference_samples))
+        for flag, value in (
+            ("--execute-steps", config.execute_steps),
+            ("--inference-samples", config.inference_samples),
+        )
         if value is not None
     ]
-    if args.remote and overrides:
+    if config.remote.remote and overrides:
         raise ValueError(
             f"{', '.join(overrides)}: in-process only; with --remote the policy server's dense checkpoint "
             "decides (its config.json's model_config)"
         )
-    task_options = {"target": args.target} if args.target else {}
-    size = (args.image_size, args.image_size)
+    task_options = {"target": config.target} if config.target else {}
+    size = (config.image_size, config.image_size)
     env_kwargs: dict[str, Any] = {}
     owns_remote = False
-    if not args.remote:
+    if not config.remote.remote:
         remote = None
     elif remote is None:
-        from homer.clients.remote import RemoteStack
-
-        remote = RemoteStack.connect(args)
+        remote = RemoteStack.connect(config.remote, keypoints=config.salient_point in ("auto", "keypoints"))
         owns_remote = True
     if remote is not None:
         env_kwargs["wbc_factory"] = remote.wbc_factory
     try:
-        env = HomerEnv(args.task, EnvConfig(image_size=size), **env_kwargs, **task_options)
+        env = HomerEnv(config.task, EnvConfig(image_size=size), **env_kwargs, **task_options)
     except BaseException:
         if owns_remote:
             remote.close()
         raise
     try:
-        return [_evaluate_in(env, remote, keypose_dir, dense_dir, args)]
+        return [_evaluate_in(env, remote, keypose_dir, dense_dir, config)]
     finally:
         env.close()
         if owns_remote:
@@ -309,27 +355,23 @@ def evaluate(args: argparse.Namespace, remote: Any = None) -> list[EvalSummary]:
 
 
 def _evaluate_in(
-    env: Any, remote: Any, keypose_dir: str | None, dense_dir: str | None, args: argparse.Namespace
+    env: Any, remote: RemoteStack | None, keypose_dir: str | None, dense_dir: str | None, config: EvalConfig
 ) -> EvalSummary:
     """The episodes of :func:`evaluate` in the environment it made."""
-    from homer.clients.sim.tasks import EVALUATION_SEED_START
-    from tqdm import tqdm
-
-    from homer_policy.agent import AgentConfig, HybridAgent
-
-    prompt = args.prompt or env.task.prompt()
+    prompt = config.prompt or env.task.prompt()
 
     if remote is not None:
-        keypose, dense = (None if args.dense_only else remote.keypose), remote.dense
+        keypose, dense = (None if config.dense_only else remote.keypose), remote.dense
         conditioned, cameras, execute_steps = remote.conditioned, remote.cameras, remote.execute_steps
         on_reset = lambda seed: remote.reset(prompt, seed)  # noqa: E731
     else:
+        # torch is the optional policy extra: a --remote evaluation runs without it
         from homer_policy.checkpoint import load_policy
 
         keypose = load_policy(keypose_dir) if keypose_dir else None
         dense = load_policy(dense_dir) if dense_dir else None
         if dense is not None:
-            dense.set_inference(args.execute_steps, args.inference_samples)
+            dense.set_inference(config.execute_steps, config.inference_samples)
         conditioned = bool(keypose is not None and keypose.config.conditioned)
         cameras = tuple(dense.config.cameras) if dense is not None else ("base1", "base2", "wrist")
         execute_steps = dense.config.execute_steps if dense is not None else AgentConfig.execute_steps
@@ -338,47 +380,38 @@ def _evaluate_in(
             if dense is not None:
                 dense.generator.manual_seed(seed)
 
-    source = args.salient_point
+    source = config.salient_point
     if source == "auto":
         source = "keypoints" if conditioned else "none"
     salient_fn = None
     if source == "oracle":
         salient_fn = oracle_salient_point(env)
     elif source == "keypoints":
-        locator = remote.locate if remote is not None else local_keypoint_locator(args.keypoint_backend)
+        locator = remote.locate if remote is not None else local_keypoint_locator(config.keypoint_backend)
         salient_fn = keypoint_salient_point(locator, prompt)
 
-    agent = HybridAgent(
-        keypose,
-        dense,
-        AgentConfig(
-            cameras=cameras,
-            execute_steps=execute_steps,
-            start_mode="dense" if args.dense_only else "keypose",
-            gripper_threshold=args.gripper_threshold,
-            gripper_latch=args.gripper_latch,
-            regrasps=args.regrasps,
-            regrasp_from_start=args.regrasp_from_start,
-            regrasp_turn_rad=math.radians(args.regrasp_turn_deg),
-            max_target_lead_m=args.max_target_lead_m,
-        ),
-        salient_point_fn=salient_fn,
+    agent_config = dataclasses.replace(
+        config.agent,
+        cameras=tuple(cameras),
+        execute_steps=execute_steps,
+        start_mode="dense" if config.dense_only else "keypose",
     )
+    agent = HybridAgent(keypose, dense, agent_config, salient_point_fn=salient_fn)
     if remote is not None:
-        remote.solve_ahead_with(agent.upcoming_target if args.solve_ahead else None)
-    seed_start = EVALUATION_SEED_START if args.seed_start is None else args.seed_start
-    label = args.label or _default_label(keypose_dir, dense_dir, conditioned, source, args)
+        remote.solve_ahead_with(agent.upcoming_target if config.remote.solve_ahead else None)
+    seed_start = EVALUATION_SEED_START if config.seed_start is None else config.seed_start
+    label = config.label or _default_label(conditioned, source, config.dense_only)
     results: list[EpisodeResult] = []
-    bar = tqdm(range(args.episodes), desc=f"eval {args.task}", unit="episode", file=sys.stderr)
+    bar = tqdm(range(config.episodes), desc=f"eval {config.task}", unit="episode", file=sys.stderr)
     for i in bar:
         seed = seed_start + i
         video = None
-        if args.video_dir and i < args.video_episodes:
-            video = str(Path(args.video_dir) / f"{args.task}_seed{seed}.mp4")
+        if config.video_dir is not None and i < config.video_episodes:
+            video = str(Path(config.video_dir) / f"{config.task}_seed{seed}.mp4")
         try:
-            result = run_episode(env, agent, seed, on_reset, video, max_steps=args.max_steps)
+            result = run_episode(env, agent, seed, on_reset, video, max_steps=config.max_steps)
         except Exception as exc:  # an episode that crashes is a failure with its reason, not a lost run
-            if not args.keep_going:
+            if not config.keep_going:
                 raise
             result = EpisodeResult(
                 seed=seed,
@@ -390,13 +423,11 @@ def _evaluate_in(
             )
         results.append(result)
         bar.set_postfix(success=f"{sum(r.success for r in results)}/{len(results)}")
-    return summarize(args.task + (f"[{args.target}]" if args.target else ""), label, results)
+    return summarize(config.task + (f"[{config.target}]" if config.target else ""), label, results)
 
 
-def _default_label(
-    keypose_dir: str | None, dense_dir: str | None, conditioned: bool, source: str, args: argparse.Namespace
-) -> str:
-    if args.dense_only:
+def _default_label(conditioned: bool, source: str, dense_only: bool) -> str:
+    if dense_only:
         return "DP (WBC)"
     name = "HoMeR-Cond" if conditioned else "HoMeR"
     return f"{name} ({source})" if conditioned else name
@@ -409,192 +440,19 @@ def write_results(summaries: list[EvalSummary], out: str) -> Path:
     return path
 
 
-def _finite_float(text: str, expected: str) -> float:
-    """``text`` as a finite float, else an argparse error: "expected <expected>, got <text>"."""
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
-    return value
-
-
-def gripper_threshold_arg(text: str) -> float | None:
-    """``--gripper-threshold``: a number, or ``none`` for continuous gripper commands."""
-    return None if text.lower() == "none" else _finite_float(text, "a finite number or 'none'")
-
-
-def finite_number_arg(text: str) -> float:
-    """An argparse ``type``: a finite number, else a message saying so."""
-    return _finite_float(text, "a finite number")
-
-
-def target_lead_arg(text: str) -> float | None:
-    """``--max-target-lead-m``: a distance in metres > 0, or ``none`` for no limit."""
-    if text.lower() == "none":
-        return None
-    expected = "a finite distance in metres > 0 or 'none'"
-    value = _finite_float(text, expected)
-    if value <= 0.0:
-        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
-    return value
-
-
-def whole_number_arg(minimum: int) -> Callable[[str], int]:
-    """An argparse ``type``: a whole number ``>= minimum``, else a message saying so."""
-
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a whole number >= {minimum}, got {text!r}") from None
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"expected a whole number >= {minimum}, got {value}")
-        return value
-
-    return parse
-
-
-def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
-    from homer.clients.sim.tasks import TASK_NAMES
-
-    parser.add_argument("--task", required=True, choices=TASK_NAMES, help="simulated task to evaluate on")
-    parser.add_argument("--target", default=None, help="cube_specified: which cube the episode names (green, red)")
-    parser.add_argument("--episodes", type=int, default=20, help="number of episodes (default 20)")
-    parser.add_argument("--seed-start", type=int, default=None, help="first seed (default: the held-out range, 100000)")
-    parser.add_argument("--policy", default=None, help="run folder holding keypose/ and dense/ checkpoints")
-    parser.add_argument("--keypose", default=None, help="keypose checkpoint folder (overrides --policy)")
-    parser.add_argument("--dense", default=None, help="dense checkpoint folder (overrides --policy)")
-    parser.add_argument("--dense-only", action="store_true", help="the DP (WBC) baseline: the dense policy alone")
-    parser.add_argument(
-        "--execute-steps",
-        type=int,
-        default=None,
-        help="dense actions executed per chunk (default: the checkpoint's; in-process only)",
-    )
-    parser.add_argument(
-        "--inference-samples",
-        type=int,
-        default=None,
-        help="DDIM samples averaged into each dense chunk (default: the checkpoint's; in-process only)",
-    )
-    parser.add_argument(
-        "--salient-point",
-        choices=SALIENT_SOURCES,
-        default="auto",
-        help="HoMeR-Cond's conditioning point: keypoints (default for Cond), oracle, or none",
-    )
-    parser.add_argument("--keypoint-backend", default="color", help="in-process keypoint backend (default: color)")
-    parser.add_argument("--prompt", default=None, help="object prompt for the keypoint backend (default: the task's)")
-    parser.add_argument(
-        "--max-steps", type=int, default=None, help="cap episodes at N steps (default: the task's limit)"
-    )
-    parser.add_argument("--image-size", type=int, default=128, help="camera image side in pixels (default 128)")
-    parser.add_argument("--video-dir", default=None, help="write an MP4 per episode into this folder")
-    parser.add_argument("--video-episodes", type=int, default=1_000_000, help="only the first N episodes get videos")
-    parser.add_argument("--out", default=None, help="folder for results.json")
-    parser.add_argument("--label", default=None, help="name of the policy in the table")
-    parser.add_argument("--keep-going", action="store_true", help="count a crashing episode as a failure and go on")
-    parser.add_argument(
-        "--gripper-threshold",
-        type=gripper_threshold_arg,
-        default=AgentConfig.gripper_threshold,
-        help="gripper commands are closed (1) above this predicted value, open (0) below "
-        f"(default {AgentConfig.gripper_threshold}); 'none' sends the predicted value itself",
-    )
-    parser.add_argument(
-        "--gripper-latch",
-        action=argparse.BooleanOptionalAction,
-        default=AgentConfig.gripper_latch,
-        help="a closed gripper stays closed through dense chunks that end closed "
-        "(default: %(default)s; see AgentConfig.gripper_latch)",
-    )
-    parser.add_argument(
-        "--regrasps",
-        type=whole_number_arg(0),
-        default=AgentConfig.regrasps,
-        help="missed grasps (the fingers closed on nothing) the agent backs off from and retries per "
-        "episode (default %(default)s; 0: none, as in the paper's agent; see AgentConfig.regrasps)",
-    )
-    parser.add_argument(
-        "--regrasp-from-start",
-        action=argparse.BooleanOptionalAction,
-        default=AgentConfig.regrasp_from_start,
-        help="a back-off returns to the episode's start pose before the next decision "
-        "(default: %(default)s; --no-regrasp-from-start: it stops 5 cm above the miss)",
-    )
-    parser.add_argument(
-        "--regrasp-turn-deg",
-        type=finite_number_arg,
-        default=math.degrees(AgentConfig.regrasp_turn_rad),
-        help="every second retry turns a top-down grasp's jaws by this many degrees about the vertical "
-        "(default %(default)s; 0: every retry repeats the approach; see AgentConfig.regrasp_turn_rad)",
-    )
-    parser.add_argument(
-        "--max-target-lead-m",
-        type=target_lead_arg,
-        default=AgentConfig.max_target_lead_m,
-        help="dense targets are kept within this distance (m) of the measured end effector "
-        "(default %(default)s; 'none': no limit; see AgentConfig.max_target_lead_m)",
-    )
-    parser.add_argument("--json", action="store_true", help="print the summary as JSON instead of a table")
-    remote = parser.add_argument_group("remote evaluation through the services")
-    remote.add_argument("--remote", action="store_true", help="use the WBC, policy and keypoint servers")
-    remote.add_argument("--wbc", default="127.0.0.1:50051", help="WBC service address")
-    remote.add_argument("--policy-server", default="127.0.0.1:50053", help="policy server address")
-    remote.add_argument("--keypoints", default="127.0.0.1:50052", help="keypoint server address")
-    remote.add_argument(
-        "--keypoint-server-backend", default="", help="backend the keypoint server should use ('' = its default)"
-    )
-    remote.add_argument("--token", default=None, help="shared-secret token for the services (or HOMER_TOKEN)")
-    remote.add_argument(
-        "--timeout-s", type=float, default=10.0, help="deadline of each remote call attempt, s (default 10)"
-    )
-    remote.add_argument(
-        "--retry-deadline-s",
-        type=float,
-        default=10.0,
-        help="keep retrying a service that is down for this long before the episode fails, s (default 10)",
-    )
-    remote.add_argument(
-        "--solve-ahead",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="send the next step's Solve as soon as its target is known (inside a dense chunk, "
-        "and on a keypose's way once the physics has stepped) while the simulation runs "
-        "(same answers, the round trip hidden behind it; default on)",
-    )
-    remote.add_argument(
-        "--lost-session",
-        choices=("reset", "raise"),
-        default="reset",
-        help="a restarted policy server lost the episode's session: reset it with the same seed "
-        "and carry on (default), or end the episode with the error",
-    )
-    remote.add_argument(
-        "--image-format",
-        choices=("auto", "png", "raw", "jpeg"),
-        default="auto",
-        help="how camera frames travel to the servers: auto (default: raw to a server on this "
-        "machine, png to others), png or raw (both lossless), jpeg (smallest, lossy)",
-    )
-
-
 def _run(args: argparse.Namespace) -> int:
-    from homer_client.channel import ServiceError
-
     try:
-        summaries = evaluate(args)
+        config = config_from_args(EvalConfig, args)
+        summaries = evaluate(config)
     except ValueError as exc:
         print(f"homer eval: {exc}", file=sys.stderr)
         return 2
     except ServiceError as exc:  # a service down past the retry deadline, or refusing a call
         print(f"homer eval: {exc}", file=sys.stderr)
         return 1
-    if args.out:
-        write_results(summaries, args.out)
-    if args.json:
+    if config.out is not None:
+        write_results(summaries, config.out)
+    if config.json:
         print(json.dumps([{k: v for k, v in asdict(s).items() if k != "results"} for s in summaries], indent=2))
     else:
         print(TABLE_HEADER)
@@ -607,8 +465,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "eval",
         help="evaluate a policy in simulation (in-process or --remote)",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Run the hybrid agent in the simulator on held-out seeds and report its success rate.",
+        usage="homer eval --task TASK [options]",
+        formatter_class=HelpFormatter,
     )
-    add_eval_arguments(parser)
+    add_config_arguments(parser, EvalConfig)
     parser.set_defaults(func=_run)

@@ -1,39 +1,18 @@
 """The three services seen from the robot side, bundled for ``homer eval --remote``.
 
-``RemoteStack.connect(args)`` opens clients of the WBC service, the policy server and (when
-the evaluation needs a salient point) the keypoint server, checks that they are healthy, and
-offers exactly the hooks the in-process evaluation uses:
-
-- ``wbc_factory(model, wbc_config)``: a controller for ``HomerEnv`` whose ``solve`` is a
-  ``Solve`` call, so the simulator's joint commands come from the WBC service; with
-  ``solve_ahead_with(agent.upcoming_target)`` it sends the next ``Solve`` before the step that
-  needs it, whenever its target is already known: inside a dense chunk, and on a keypose's way
-  once the physics has stepped (:class:`RemoteController`, ``homer eval --solve-ahead``);
-- ``keypose`` / ``dense``: the agent's sub-policies as policy-server calls;
-- ``locate(prompt, obs)``: a salient point from the keypoint server;
-- ``reset(prompt, seed)``: a fresh policy-server session per episode, seeded like the
-  in-process dense policy.
-
-Reliability (``homer_client.channel.call_with_retry``): every call has a deadline of
-``--timeout-s``; a service that is down or restarting is retried until ``--retry-deadline-s``,
-after which the call raises ``homer_client.channel.ServiceError`` naming the service and its address
-(the evaluation then ends the episode with that error). A policy server that lost the
-episode's session (restarted) is handled as ``--lost-session`` says: ``reset`` (default) starts
-the session again with the same seed and carries on (see ``homer_client.policy``), ``raise``
-ends the episode. Images travel as ``--image-format``: ``auto`` (default) is ``raw`` to a
-server on this machine (no encoding: measured by ``homer bench serve``, PNG-encoding the frames
-costs more than sending them raw over loopback) and ``png`` to a remote one; both are
-lossless, so the decisions are the same. ``jpeg`` is smallest but lossy.
-
-Imports stay light (numpy, grpcio, protobuf): this is what runs on the robot's laptop.
+``RemoteStack.connect(RemoteConfig)`` opens clients of the WBC service, the policy server and
+(when the evaluation needs a salient point) the keypoint server, checks that they answer, and
+offers the hooks the in-process evaluation uses: a WBC controller factory for ``HomerEnv``, the
+sub-policies, ``locate`` and a per-episode ``reset``. Retries, lost sessions and image formats:
+docs/services.md and docs/evaluation.md. Imports stay light (numpy, grpcio, protobuf): this is
+what runs on the robot's laptop.
 """
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, field
+from typing import Any, Literal
 
 import grpc
 import numpy as np
@@ -42,6 +21,36 @@ from homer_client.keypoints import KeypointClient, first_point_world, observatio
 from homer_client.policy import PolicyClient, RemoteDense, RemoteKeypose
 from homer_client.wbc import PendingSolve, WbcClient
 from numpy.typing import NDArray
+
+from homer.config_cli import option
+
+
+@dataclass(frozen=True)
+class RemoteConfig:
+    """remote evaluation through the services"""
+
+    remote: bool = False
+    """use the WBC, policy and keypoint servers"""
+    wbc: str = field(default="127.0.0.1:50051", metadata=option(metavar="ADDR"))
+    """WBC service address"""
+    policy_server: str = field(default="127.0.0.1:50053", metadata=option(metavar="ADDR"))
+    """policy server address"""
+    keypoints: str = field(default="127.0.0.1:50052", metadata=option(metavar="ADDR"))
+    """keypoint server address"""
+    keypoint_server_backend: str = field(default="", metadata=option(metavar="NAME"))
+    """backend the keypoint server uses ('': its default)"""
+    token: str | None = field(default=None, metadata=option(metavar="TOKEN"))
+    """shared-secret token for the services (or HOMER_TOKEN)"""
+    timeout_s: float = field(default=10.0, metadata=option(metavar="S"))
+    """deadline of each call attempt, s"""
+    retry_deadline_s: float = field(default=10.0, metadata=option(metavar="S"))
+    """retry a service that is down this long, s"""
+    solve_ahead: bool = True
+    """send the next Solve as soon as its target is known (same answers)"""
+    lost_session: Literal["reset", "raise"] = field(default="reset", metadata=option(metavar="ACTION"))
+    """policy server lost the session: reset it, or raise"""
+    image_format: Literal["auto", "png", "raw", "jpeg"] = field(default="auto", metadata=option(metavar="FMT"))
+    """frame encoding: png, raw, jpeg; auto: raw on loopback"""
 
 
 def image_format_for(address: str, requested: str) -> str:
@@ -134,34 +143,32 @@ class RemoteStack:
 
     @classmethod
     def connect(
-        cls, args: argparse.Namespace, interceptors: Sequence[grpc.UnaryUnaryClientInterceptor] = ()
+        cls,
+        config: RemoteConfig,
+        keypoints: bool = True,
+        interceptors: Sequence[grpc.UnaryUnaryClientInterceptor] = (),
     ) -> RemoteStack:
-        """Clients of the services ``args`` names (``homer eval`` flags), checked by a first call each.
+        """Clients of the services ``config`` names, checked by a first call each; the keypoint
+        server only with ``keypoints`` (the evaluation asks it for salient points).
 
         ``interceptors`` (for example a ``homer_client.channel.CallStats``) see every call of every client.
         """
-        token = token_or_env(args.token)
-        timeout_s = float(getattr(args, "timeout_s", 10.0))
-        retry_deadline_s = float(getattr(args, "retry_deadline_s", 10.0))
-        requested_format = getattr(args, "image_format", "auto")
         common = {
-            "token": token,
-            "timeout_s": timeout_s,
-            "retry_deadline_s": retry_deadline_s,
+            "token": token_or_env(config.token),
+            "timeout_s": float(config.timeout_s),
+            "retry_deadline_s": float(config.retry_deadline_s),
             "interceptors": interceptors,
         }
-        wbc = WbcClient(args.wbc, **common)
+        wbc = WbcClient(config.wbc, **common)
         policy = PolicyClient(
-            args.policy_server,
-            image_format=image_format_for(args.policy_server, requested_format),
-            on_lost_session=getattr(args, "lost_session", "reset"),
+            config.policy_server,
+            image_format=image_format_for(config.policy_server, config.image_format),
+            on_lost_session=config.lost_session,
             **common,
         )
-        keypoints = None
-        if getattr(args, "salient_point", "auto") in ("auto", "keypoints"):
-            keypoints = KeypointClient(args.keypoints, **common)
-        keypoint_format = image_format_for(args.keypoints, requested_format)
-        stack = cls(wbc, policy, keypoints, getattr(args, "keypoint_server_backend", ""), keypoint_format)
+        keypoint_client = KeypointClient(config.keypoints, **common) if keypoints else None
+        keypoint_format = image_format_for(config.keypoints, config.image_format)
+        stack = cls(wbc, policy, keypoint_client, config.keypoint_server_backend, keypoint_format)
         try:
             stack._info = policy.info()
             stack._wbc_info = wbc.info()

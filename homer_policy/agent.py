@@ -26,7 +26,7 @@ Control flow (one call of :meth:`HybridAgent.act` per 10 Hz control step):
   ``empty_grasp_steps`` steps in a row, the agent opens the gripper, backs the end effector
   ``regrasp_lift_m`` straight up, returns it to the episode's start pose (``regrasp_from_start``)
   and asks the keypose policy again (the dense policy, without one), at most ``regrasps`` times
-  an episode; the 2nd and 4th retries turn a top-down grasp's jaws (``regrasp_turn_rad``). A
+  an episode; the 2nd and 4th retries turn a top-down grasp's jaws (``regrasp_turn_deg``). A
   ``terminate`` while the fingers read so (after one step) is a miss too: the policies learnt to
   stop after a lift, not to check it. They never see a miss in 20 successful demonstrations, so
   without this a miss ends in a closed gripper hovering until the step limit.
@@ -38,6 +38,7 @@ The agent itself is numpy-only: the sub-policies are any objects with the ``pred
 
 from __future__ import annotations
 
+import argparse
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -47,6 +48,7 @@ import numpy as np
 from homer_client.geometry import quat_from_rotvec, quat_multiply, quat_normalize, quat_to_matrix, yaw_to_quat
 from numpy.typing import NDArray
 
+from homer.config_cli import finite_number, option, whole_number
 from homer_wbc.interpolation import interpolation_step, keypose_reached
 
 MODES: tuple[str, ...] = ("keypose", "dense", "terminate")
@@ -144,58 +146,76 @@ def turn_top_down_jaws(quaternion_world: NDArray, angle_rad: float, max_tilt_rad
     return quat_normalize(quat_multiply(yaw_to_quat(angle_rad), q))
 
 
-@dataclass
+def _threshold_or_none(text: str) -> float | None:
+    """``--gripper-threshold``: a finite number, or ``none``."""
+    if text.lower() == "none":
+        return None
+    try:
+        return finite_number(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected a finite number or 'none', got {text!r}") from None
+
+
+def _lead_m_or_none(text: str) -> float | None:
+    """``--max-target-lead-m``: a distance in metres > 0, or ``none``."""
+    if text.lower() == "none":
+        return None
+    try:
+        value = finite_number(text)
+    except argparse.ArgumentTypeError:
+        value = 0.0
+    if value <= 0.0:
+        raise argparse.ArgumentTypeError(f"expected a finite distance in metres > 0 or 'none', got {text!r}")
+    return value
+
+
+@dataclass(frozen=True)
 class AgentConfig:
-    execute_steps: int = 8  # dense actions executed per chunk
-    max_keypose_steps: int = 40  # interpolation steps before a keypose is given up as reached
-    cameras: Sequence[str] = ("base1", "base2", "wrist")  # the dense policy's image order
-    start_mode: str = "keypose"  # "dense" runs the dense policy alone (the DP (WBC) baseline)
-    # Gripper commands: the sub-policies predict a value in about [0, 1] (the keypose policy the
-    # probability of closed, the dense policy a denoised absolute command). With a threshold the
-    # command is binary, 1.0 (closed) above it and 0.0 below, as in demonstrations whose gripper
-    # is open or closed; None sends the value itself, clipped to [0, 1]. Measured on 20 held-out
-    # cube episodes with the cpu preset: a denoised 0.3-0.5 half-closed the fingers above the
-    # cube; thresholding at 0.5 took the success from 14 to 17 of 20.
-    gripper_threshold: float | None = 0.5
-    # With a threshold: once closed, the gripper stays closed through every dense chunk whose
-    # last executed step predicts "closed"; a chunk that ends open is executed as predicted (a
-    # release). A chunk predicted while the fingers are still closing sees them open and starts
-    # again from an open command before ramping to closed (0.0, 0.7, 0.8, 0.9): thresholded step
-    # by step, the fingers chattered open and closed on the cube and never held it.
+    """hybrid agent (homer_policy.agent; why these defaults: docs/policies.md)
+
+    Every field with a command-line form is an option of ``homer eval`` and of ``homer benchmark
+    generalization`` under the same flag. The ``cli=False`` ones are set by code: the policies'
+    (cameras, execute steps, start mode) or constants measured once (closures, step budgets).
+    """
+
+    execute_steps: int = field(default=8, metadata=option(cli=False))
+    """dense actions executed per chunk (the evaluation takes the dense checkpoint's)"""
+    max_keypose_steps: int = field(default=40, metadata=option(cli=False))
+    """interpolation steps before a keypose is given up as reached"""
+    cameras: tuple[str, ...] = field(default=("base1", "base2", "wrist"), metadata=option(cli=False))
+    """the dense policy's image order"""
+    start_mode: str = field(default="keypose", metadata=option(cli=False))
+    """"dense" runs the dense policy alone (the DP (WBC) baseline)"""
+    gripper_threshold: float | None = field(default=0.5, metadata=option(parse=_threshold_or_none, metavar="T"))
+    """closed above this prediction, open below (none: as is)"""
+    # A chunk predicted while the fingers still close starts from "open" again; thresholded step
+    # by step, the fingers chattered on the cube. The latch holds them closed (a chunk that ends
+    # open is a release and runs as predicted).
     gripper_latch: bool = True
-    # Missed-grasp recovery (see the module doc); 0 turns it off, as in the HoMeR paper's agent.
-    # Closure is the observation's ``gripper_opening``: 0 open ... 1 fully closed. Measured with
-    # the scripted experts: holding a 4 cm cube 0.56, the resized boxes 0.40-0.71, the door
-    # handles 0.76; closed on nothing 1.0 one control step after the close command.
-    # The limit was chosen on validation seeds, not the evaluation ones: on 50 ``cube_size``
-    # episodes from seed 200000 with up to 8 regrasps, the shipped HoMeR-Cond policy lifted 35,
-    # 39, 43, 43, 44 and 45 boxes allowing 0-5 of them, and a dense policy trained with
-    # ``--seed 1`` 34, 37, 37, 38 and 40 (4 or more); 4 takes 84 of the 85.
-    regrasps: int = 4
-    empty_grasp_closure: float = 0.95
-    empty_grasp_steps: int = 2
-    regrasp_lift_m: float = 0.05
-    # After the lift, the back-off returns to the end-effector pose the episode started from, so
-    # the next decision sees what the demonstrations start from: the base cameras' view of the
-    # object no longer blocked by the arm, and the keypose policy's usual start. Chosen on
-    # validation seeds 200000-200049 (cube_size, with the turn below): 46 -> 49 of 50 boxes for
-    # one checkpoint, 45 -> 45 for the shipped one.
+    """a closed gripper stays closed through chunks that end closed"""
+    regrasps: int = field(default=4, metadata=option(parse=whole_number(0), metavar="N"))
+    """missed grasps retried per episode (0: none)"""
+    # Closure is the observation's ``gripper_opening`` (0 open ... 1 closed); holding an object
+    # the fingers read at most 0.77 (tests/test_regrasp.py), closed on nothing 1.0.
+    empty_grasp_closure: float = field(default=0.95, metadata=option(cli=False))
+    """fingers closed at least this far hold nothing"""
+    empty_grasp_steps: int = field(default=2, metadata=option(cli=False))
+    """steps closed on nothing that make a missed grasp"""
+    regrasp_lift_m: float = field(default=0.05, metadata=option(cli=False))
+    """a back-off first lifts the end effector this far straight up, m"""
     regrasp_from_start: bool = True
-    # Every second retry (the 2nd, the 4th) turns a top-down grasp's jaws by regrasp_turn_rad
-    # about the vertical (turn_top_down_jaws) before the dense policy takes over: a policy that
-    # learnt a cube's four faces closes across whichever pair its first look favours, and on a
-    # long box that pair can be wider than the open jaws, miss after miss. Grasps tilted more
-    # than regrasp_turn_max_tilt_rad from straight down (door handles) are not turned; 0 turns
-    # none. The first retry repeats the approach, so what it recovers stays as it was.
-    regrasp_turn_rad: float = math.pi / 2
-    regrasp_turn_max_tilt_rad: float = math.radians(30.0)
-    # Anti-windup of dense targets (see limit_lead): the largest distance, in metres, that a
-    # commanded position may lead the measured one; None (the default) for no limit. On a flat
-    # box the policy's descent pressed the fingertips on the table while its target wound 11 cm
-    # below them. At 0.05 m (the scripted expert led by at most 4.5 cm in the demonstrations)
-    # one checkpoint lifted 85 of 100 boxes instead of 83, the shipped one 86 instead of 91: the
-    # limited target then hovered below the fingers and the policy's lift did not clear it.
-    max_target_lead_m: float | None = None
+    """a back-off returns to the episode's start pose"""
+    regrasp_turn_deg: float = field(default=90.0, metadata=option(parse=finite_number, metavar="DEG"))
+    """the 2nd and 4th retries turn top-down jaws by this"""
+    regrasp_turn_max_tilt_rad: float = field(default=math.radians(30.0), metadata=option(cli=False))
+    """grasps tilted more than this from straight down (door handles) are not turned"""
+    max_target_lead_m: float | None = field(default=None, metadata=option(parse=_lead_m_or_none, metavar="M"))
+    """dense targets stay within this of the arm, m (anti-windup)"""
+
+    @property
+    def regrasp_turn_rad(self) -> float:
+        """``regrasp_turn_deg`` in radians, as the agent turns the jaws."""
+        return math.radians(self.regrasp_turn_deg)
 
     def __post_init__(self) -> None:
         if self.regrasps < 0 or self.empty_grasp_steps < 1:
@@ -204,10 +224,10 @@ class AgentConfig:
             )
         if not 0.0 < self.empty_grasp_closure <= 1.0:
             raise ValueError(f"empty_grasp_closure is a closure in (0, 1], got {self.empty_grasp_closure}")
-        if not (math.isfinite(self.regrasp_turn_rad) and 0.0 <= self.regrasp_turn_max_tilt_rad < math.pi / 2):
+        if not (math.isfinite(self.regrasp_turn_deg) and 0.0 <= self.regrasp_turn_max_tilt_rad < math.pi / 2):
             raise ValueError(
-                f"regrasp_turn_rad must be finite and regrasp_turn_max_tilt_rad in [0, pi/2), got "
-                f"{self.regrasp_turn_rad}, {self.regrasp_turn_max_tilt_rad}"
+                f"regrasp_turn_deg must be finite and regrasp_turn_max_tilt_rad in [0, pi/2), got "
+                f"{self.regrasp_turn_deg}, {self.regrasp_turn_max_tilt_rad}"
             )
         if not (math.isfinite(self.regrasp_lift_m) and self.regrasp_lift_m >= 0.0):
             raise ValueError(f"regrasp_lift_m must be a finite distance >= 0, got {self.regrasp_lift_m}")

@@ -412,21 +412,21 @@ def test_a_back_off_lifts_then_returns_to_the_start_pose_before_the_next_decisio
         np.testing.assert_allclose(poses[1], [0.6, 0.0, 0.15])
 
 
-@pytest.mark.parametrize("turn_rad", [np.pi / 2, 0.0])
-def test_every_second_retry_turns_a_top_down_grasp(turn_rad) -> None:
+@pytest.mark.parametrize("turn_deg", [90.0, 0.0])
+def test_every_second_retry_turns_a_top_down_grasp(turn_deg) -> None:
     """Misses 1..3: the keypose after the 1st back-off repeats the approach, the one after the 2nd
-    turns the jaws 90 degrees about the vertical, the 3rd repeats again (``regrasp_turn_rad=0``:
+    turns the jaws 90 degrees about the vertical, the 3rd repeats again (``regrasp_turn_deg=0``:
     none turns)."""
     start = np.concatenate([[0.5, 0.0, 0.2], DOWN])
     pre_grasp = SimpleNamespace(position=[0.5, 0.0, 0.2], quaternion=DOWN, gripper=0.0, next_mode="dense")
     keypose = ScriptedKeypose([pre_grasp] * 4)
     dense = ScriptedDense([closing_chunk() for _ in range(10)])
-    agent = HybridAgent(keypose, dense, AgentConfig(execute_steps=4, regrasps=3, regrasp_turn_rad=turn_rad))
+    agent = HybridAgent(keypose, dense, AgentConfig(execute_steps=4, regrasps=3, regrasp_turn_deg=turn_deg))
     run_gripper(agent, start, 40, closure_when_closed=1.0)
     keyposes = [d for d in agent.decisions if d["mode"] == "keypose"]
     assert len(keyposes) == 4 and agent.regrasps == 3
-    assert [d["turned_rad"] for d in keyposes] == [0.0, 0.0, turn_rad, 0.0]
-    expected = turn_top_down_jaws(DOWN, np.pi / 2, np.radians(30)) if turn_rad else DOWN
+    assert [d["turned_rad"] for d in keyposes] == [0.0, 0.0, np.radians(turn_deg), 0.0]
+    expected = turn_top_down_jaws(DOWN, np.pi / 2, np.radians(30)) if turn_deg else DOWN
     np.testing.assert_allclose(keyposes[2]["target"][3:], expected)
     np.testing.assert_allclose(keyposes[3]["target"][3:], DOWN)
 
@@ -471,7 +471,7 @@ def test_the_dense_policy_alone_backs_off_into_dense_mode() -> None:
         ("max_target_lead_m", 0.0),
         ("max_target_lead_m", -0.05),
         ("max_target_lead_m", float("inf")),
-        ("regrasp_turn_rad", float("nan")),
+        ("regrasp_turn_deg", float("nan")),
         ("regrasp_turn_max_tilt_rad", np.pi / 2),
     ],
 )

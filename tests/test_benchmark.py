@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import re
@@ -12,7 +13,6 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import homer.clients.evaluate
 import numpy as np
 import pytest
 import torch
@@ -133,16 +133,19 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(
     from PIL import Image
 
     calls: list[tuple[str, str | None, str]] = []
-    real_evaluate = homer.clients.evaluate.evaluate
+    real_evaluate = gen.evaluate
 
-    def counting_evaluate(args):
-        calls.append((args.task, args.target, args.salient_point))
-        return real_evaluate(args)
+    def counting_evaluate(config):
+        calls.append((config.task, config.target, config.salient_point))
+        return real_evaluate(config)
 
-    monkeypatch.setattr(homer.clients.evaluate, "evaluate", counting_evaluate)
+    monkeypatch.setattr(gen, "evaluate", counting_evaluate)
+
+    def parse(argv: list[str]) -> gen.GeneralizationConfig:
+        return gen.config_from_namespace(build_parser().parse_args(argv))
 
     # one demonstration first, so that the benchmark has to append the second (seed 1)
-    one = build_parser().parse_args(["benchmark", "generalization", *folders(tmp_path), *TINY, "--demos", "1"])
+    one = parse(["benchmark", "generalization", *folders(tmp_path), *TINY, "--demos", "1"])
     assert gen.ensure_data(one).seeds == [0]
 
     argv = ["benchmark", "generalization", *folders(tmp_path), *TINY]
@@ -278,7 +281,7 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(
     assert (tmp_path / "runs" / "keypose_cond" / "model.safetensors").stat().st_mtime_ns == weights["keypose_cond"]
     remote = json.loads((tmp_path / "out_remote" / "generalization.json").read_text())["cells"]
     here = json.loads((out / "generalization.json").read_text())["cells"]["homer_cond/cube_specified_red"]
-    assert remote["homer_cond/cube_specified_red"]["key"]["remote"] is True
+    assert remote["homer_cond/cube_specified_red"]["key"]["eval"]["remote"]["remote"] is True
     for field in ("steps", "success", "decisions", "salient_points"):
         assert remote["homer_cond/cube_specified_red"]["results"][0][field] == here["results"][0][field]
 
@@ -301,7 +304,7 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(
     assert "trained with other settings" in capsys.readouterr().err
 
     # an interrupted training run is resumed; --retrain trains it from scratch
-    longer = build_parser().parse_args([*argv, "--steps", "4"])
+    longer = parse([*argv, "--steps", "4"])
     data = gen.ensure_data(longer)
     keypose_dir = tmp_path / "runs" / "keypose"
     stamp = json.loads((keypose_dir / gen.STAMP_FILE).read_text())
@@ -312,7 +315,7 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(
     (keypose_dir / "config.json").write_text(json.dumps(meta))
     assert gen.ensure_runs(longer, data, ["keypose"])["keypose"]["step"] == 4
     assert json.loads((keypose_dir / "metrics.jsonl").read_text().splitlines()[-1])["step"] == 4
-    longer.reuse = False
+    longer = dataclasses.replace(longer, reuse=False)
     before = (keypose_dir / "model.safetensors").stat().st_mtime_ns
     assert gen.ensure_runs(longer, data, ["keypose"])["keypose"]["step"] == 4
     assert (keypose_dir / "model.safetensors").stat().st_mtime_ns != before

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -10,32 +9,31 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import dataclasses
 
 import pytest
-from homer.clients.evaluate import add_eval_arguments, evaluate
+from homer.clients.evaluate import EvalConfig, evaluate, parse_config
 
 from homer.cli import main
 from homer_policy.checkpoint import load_policy
 from tests.tiny_policies import save_tiny_policies
 
 
-def eval_args(*argv: str) -> argparse.Namespace:
-    parser = argparse.ArgumentParser()
-    add_eval_arguments(parser)
-    return parser.parse_args(list(argv))
+def eval_args(*argv: str) -> EvalConfig:
+    """The config ``homer eval <argv>`` runs."""
+    return parse_config(argv)
 
 
 @pytest.fixture
 def agent_configs(monkeypatch) -> list:
     """The ``AgentConfig`` of every agent ``evaluate`` builds, in order."""
-    import homer_policy.agent
+    import homer.clients.evaluate
 
     configs = []
 
-    class Recording(homer_policy.agent.HybridAgent):
+    class Recording(homer.clients.evaluate.HybridAgent):
         def __init__(self, *args, **kwargs) -> None:
             super().__init__(*args, **kwargs)
             configs.append(self.config)
 
-    monkeypatch.setattr(homer_policy.agent, "HybridAgent", Recording)
+    monkeypatch.setattr(homer.clients.evaluate, "HybridAgent", Recording)
     return configs
 
 
@@ -121,15 +119,16 @@ def test_agent_flags_are_checked_and_reach_the_agent(tmp_path, capsys, agent_con
     run = save_tiny_policies(tmp_path / "run")
     default = homer_policy.agent.AgentConfig()
     for flag, lead, turn in (
-        ([], default.max_target_lead_m, default.regrasp_turn_rad),
-        (["--max-target-lead-m", "none"], None, default.regrasp_turn_rad),
+        ([], default.max_target_lead_m, default.regrasp_turn_deg),
+        (["--max-target-lead-m", "none"], None, default.regrasp_turn_deg),
         (["--max-target-lead-m", "0.03", "--regrasp-turn-deg", "0"], 0.03, 0.0),
-        (["--regrasp-turn-deg", "45", "--no-regrasp-from-start"], default.max_target_lead_m, math.pi / 4),
+        (["--regrasp-turn-deg", "45", "--no-regrasp-from-start"], default.max_target_lead_m, 45.0),
     ):
         evaluate(
             eval_args(
                 "--task", "cube", "--episodes", "1", "--max-steps", "2", "--policy", str(run), "--dense-only", *flag
             )
         )
-        assert agent_configs[-1].max_target_lead_m == lead and agent_configs[-1].regrasp_turn_rad == pytest.approx(turn)
+        assert agent_configs[-1].max_target_lead_m == lead and agent_configs[-1].regrasp_turn_deg == turn
+        assert agent_configs[-1].regrasp_turn_rad == pytest.approx(math.radians(turn))  # what the agent turns
         assert agent_configs[-1].regrasp_from_start == ("--no-regrasp-from-start" not in flag)

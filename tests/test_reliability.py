@@ -8,7 +8,6 @@ killed with SIGKILL *between* two calls of the episode (``kill_at_call``), deter
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import os
 import threading
@@ -23,7 +22,7 @@ import grpc
 import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
-from homer.clients.evaluate import EpisodeResult, EvalSummary, add_eval_arguments, evaluate
+from homer.clients.evaluate import EpisodeResult, EvalConfig, EvalSummary, evaluate, parse_config
 from homer.clients.remote import RemoteController, RemoteStack
 from homer.services.launcher import ServiceFailed, ServiceProcess, launch_services, service_process
 from homer_client import wire
@@ -83,12 +82,10 @@ def scene_obs() -> dict:
     return obs
 
 
-def eval_args(run_dir, *argv: str) -> argparse.Namespace:
+def eval_args(run_dir, *argv: str) -> EvalConfig:
     """``homer eval`` flags: in-process on ``run_dir``'s checkpoints, or with ``--remote`` on the servers' alone."""
-    parser = argparse.ArgumentParser()
-    add_eval_arguments(parser)
     checkpoints = [] if "--remote" in argv else ["--policy", str(run_dir)]
-    return parser.parse_args(["--task", TASK, *checkpoints, *argv])
+    return parse_config(["--task", TASK, *checkpoints, *argv])
 
 
 def remote_flags(addresses: dict[str, str], **override: str) -> list[str]:
@@ -119,11 +116,11 @@ def episode_key(result: EpisodeResult) -> tuple:
     )
 
 
-def run_remote(args: argparse.Namespace) -> tuple[EvalSummary, RemoteStack]:
+def run_remote(config: EvalConfig) -> tuple[EvalSummary, RemoteStack]:
     """``evaluate`` through a stack the test can inspect afterwards (closed already)."""
-    stack = RemoteStack.connect(args)
+    stack = RemoteStack.connect(config.remote)
     try:
-        return evaluate(args, remote=stack)[0], stack
+        return evaluate(config, remote=stack)[0], stack
     finally:
         stack.close()
 

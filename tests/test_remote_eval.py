@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import argparse
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest
 import torch
-from homer.clients.evaluate import add_eval_arguments, evaluate
+from homer.clients.evaluate import EvalConfig, evaluate, parse_config
 from homer.clients.remote import RemoteStack
 from homer.services.launcher import launch_services
 
@@ -18,20 +17,19 @@ from tests.tiny_policies import save_tiny_policies
 pytestmark = pytest.mark.slow
 
 
-def eval_args(*argv: str) -> argparse.Namespace:
-    parser = argparse.ArgumentParser()
-    add_eval_arguments(parser)
-    return parser.parse_args(list(argv))
+def eval_args(*argv: str) -> EvalConfig:
+    """The config ``homer eval <argv>`` runs."""
+    return parse_config(argv)
 
 
-def _remote(args: argparse.Namespace) -> tuple[object, int]:
+def _remote(config: EvalConfig) -> tuple[object, int]:
     """The remote evaluation's summary and how many solves were answered by a call sent ahead."""
-    stack = RemoteStack.connect(args)
+    stack = RemoteStack.connect(config.remote)
     controllers = []  # one per episode's scene
     factory = stack.wbc_factory
     stack.wbc_factory = lambda model, config: controllers.append(factory(model, config)) or controllers[-1]
     try:
-        summary = evaluate(args, remote=stack)[0]
+        summary = evaluate(config, remote=stack)[0]
     finally:
         stack.close()
     return summary, sum(c.solved_ahead for c in controllers)

@@ -1,67 +1,11 @@
 """``homer bench serve``: what the gRPC services cost over loopback, per call and per control step.
 
-Starts the three real servers (``homer.services.launcher.launch_services``: one subprocess each, on
-free ports of 127.0.0.1) with the checkpoints of ``--policy DIR`` -- by default freshly made
-tiny random ones (``homer_policy.tiny``, dense policy on the three cameras), whose inference
-is cheap, so that the numbers are about the plumbing -- and prints one JSON object:
-
-- ``reference``: the round trip of a ``grpc.health.v1`` check, the cheapest call a server
-  answers, measured in the same run; every ``round_trip_ms`` p50 is also given as a ratio of it.
-- ``rpc``: for ``Locate`` (color backend, 3 frames of 128x128 RGB-D), ``Act`` keypose (a
-  1024 x 6 cloud, with a salient point), ``Act`` dense (one frame per camera of the dense policy)
-  and ``Solve``, on observations of a real ``cube`` scene, ``--requests`` timed calls each:
-  ``client_call_ms`` (the public client's call, what the control loop pays), ``encode_ms``
-  (building the request message: image encoding, tensor packing), ``round_trip_ms`` (a prepared
-  request through a plain stub: serialisation, loopback transport, the server's decoding and
-  compute), ``compute_ms`` (what the server reports: ``solve_time_ms`` / ``inference_time_ms``,
-  which include its request decoding), ``transport_ms`` = round trip - compute per call, and
-  ``transport_share`` = transport p50 / round-trip p50; ``client_decode_ms_p50`` = client call
-  - encode - round trip (p50s; reply to numpy, retry wrapper). These calls run back to back;
-  ``Solve.paced`` is the same call paced like the control loop (``PACED_GAP_S`` of other work
-  before each call, so the server's threads are idle when it arrives) next to the in-process
-  controller paced the same way, and their difference ``added_ms``: on a busy machine, waking
-  an idle server costs more than a back-to-back round trip suggests.
-- ``image_formats``: the same for ``Act`` dense and ``Locate`` with frames as png, raw and jpeg
-  (p50s and request sizes), to choose ``--image-format``.
-- ``control_loop``: ``homer eval`` of the same episodes in-process and ``--remote``
-  (``--episodes`` seeds of ``--task`` capped at ``--max-steps``, ``--rounds`` times; each
-  episode runs in both modes back to back, the order flipping every round): ms per control step
-  of each mode, ``added_ms_per_step`` = the median over these pairs of (remote - in-process) ms
-  per step, against the goal of at most ``GOAL_ADDED_MS`` ms; the RPCs a step makes on average (Solve
-  every step, Act per keypose decision or dense chunk, Locate per keypose decision of
-  HoMeR-Cond), and where the remote step's call time goes, per step and method:
-  ``client_side_ms_per_step`` (the clients' calls as the loop makes them: message building,
-  the call, the reply to numpy), ``call_ms_per_step`` (the gRPC calls alone, from a
-  ``homer_client.channel.CallStats`` interceptor), ``server_compute_ms_per_step`` (what the servers
-  report -- work the in-process run does too, plus the servers' request decoding) and
-  ``transport_and_handling_ms_per_step`` (call - compute). The remote run solves ahead as
-  ``homer eval --remote`` does by default (``homer.clients.remote.RemoteController``: the next
-  ``Solve`` is sent as soon as its target is known -- inside a dense chunk when the current solve
-  answers, on a keypose's way when the physics has stepped -- and runs while the simulator
-  steps and renders; ``--no-solve-ahead`` measures without it);
-  ``solved_ahead_per_step`` is the share of steps whose solve was answered that way, and their
-  client-side time is the wait for it. ``estimated_added_ms_per_step`` =
-  client side - server compute, an estimate of the added time that does not depend on the
-  noise of the simulator's own step time (it leaves out the servers' request decoding, so it
-  errs low by that much), with ``goal_met_by_estimate``. ``same_results`` says whether both modes gave the same episodes
-  (expected for the lossless png and raw formats).
-
-``--image-format auto`` (default) measures what ``homer eval --remote`` sends by default:
-``raw`` frames to servers on this machine (``homer.clients.remote.image_format_for``).
-
-``--clients N`` adds ``concurrent_clients``: N robots (one channel and session each) calling
-``Act`` back to back against a policy server run one request at a time (``--max-batch 1``) and
-one that batches (``--max-batch``, ``--batch-wait-ms``), both with ``--server-threads``,
-their series alternating over ``--client-rounds``, keypose and dense: Acts/s, p50/p95 latency,
-the servers' batch sizes and the in-process forward time at batch 1 vs N
-(:mod:`homer.clients.bench.loadtest`). It uses ``--policy`` if given, else the shipped policy
-(``homer_policy.pretrained``): batching is about the cost of real models, not of tiny ones.
-``--clients-only`` measures only that section.
-
-The control-step times include rendering and physics, which dominate; on a busy machine the
-difference of two such numbers is noisy (see ``added_ms_per_step_pairs``), which is why the
-per-step decomposition is given as well. Both modes run torch with one thread (the policy server
-with ``--threads 1``), so they compute the same floats and the comparison is like for like.
+Starts the three real servers (``homer.services.launcher.launch_services``) with the checkpoints
+of ``--policy DIR`` (by default tiny random ones, so that the numbers are about the plumbing),
+times ``Locate``, ``Act`` and ``Solve`` (transport against server compute, per image format),
+runs the same episodes in-process and ``--remote`` (``homer eval``'s code), and with
+``--clients N`` several robots against a one-at-a-time and a batching policy server. Prints one
+JSON object; its fields: docs/benchmarks.md.
 """
 
 from __future__ import annotations
@@ -73,83 +17,95 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from homer.clients.evaluate import EvalConfig, evaluate
+from homer.clients.remote import RemoteConfig, RemoteStack, image_format_for
+from homer.services.launcher import ServiceFailed, launch_services
 from homer.services.policy.batching import DEFAULT_BATCH_WAIT_MS, DEFAULT_MAX_BATCH
+from homer.services.wbc.server import controller_factory
+from homer_client import wire
+from homer_client.channel import CallStats, open_channel
+from homer_client.keypoints import KeypointClient, build_request
+from homer_client.policy import PolicyClient, observation_message
+from homer_client.v1 import keypoint_pb2_grpc, policy_pb2, policy_pb2_grpc, wbc_pb2, wbc_pb2_grpc
+from homer_client.wbc import WbcClient
+
+from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
+from homer_policy.pretrained import DEFAULT_POLICY_DIR
+from homer_wbc.robot_model import load_robot_model
 
 GOAL_ADDED_MS = 3.0
 PACED_GAP_S = 0.03  # about the rest of a simulated control step on a CPU (physics, rendering, cloud)
 BENCH_CAMERAS: tuple[str, ...] = ("base1", "base2", "wrist")
 
 
+@dataclass(frozen=True)
+class ConcurrentConfig:
+    """several robots against one policy server (concurrent_clients)"""
+
+    clients: int = field(default=0, metadata=option(metavar="N"))
+    """concurrent clients; 0 skips the section"""
+    clients_only: bool = False
+    """measure only the concurrent_clients section"""
+    client_requests: int = field(default=16, metadata=option(metavar="N"))
+    """timed Act calls per client, kind and server"""
+    client_rounds: int = field(default=4, metadata=option(metavar="N"))
+    """rounds the two servers' series alternate in"""
+    max_batch: int = field(default=DEFAULT_MAX_BATCH, metadata=option(metavar="N"))
+    """the batching server's --max-batch"""
+    batch_wait_ms: float = field(default=DEFAULT_BATCH_WAIT_MS, metadata=option(metavar="MS"))
+    """the batching server's --batch-wait-ms"""
+    server_threads: int = field(default=1, metadata=option(metavar="N"))
+    """torch threads of both policy servers"""
+
+
+@dataclass(frozen=True)
+class ServeBenchConfig:
+    """What ``homer bench serve`` measures."""
+
+    requests: int = field(default=50, metadata=option(metavar="N"))
+    """timed calls per RPC kind and format"""
+    warmup: int = field(default=5, metadata=option(metavar="N"))
+    """untimed calls before each timed series"""
+    episodes: int = field(default=2, metadata=option(metavar="N"))
+    """episodes (seeds) of the control loop"""
+    # 60: with the tiny checkpoints a keypose runs its 40-step budget, so a dense chunk and a
+    # second keypose decision come after step 40
+    max_steps: int = field(default=60, metadata=option(metavar="N"))
+    """control steps per episode at most"""
+    rounds: int = field(default=3, metadata=option(metavar="N"))
+    """times each episode runs in each mode"""
+    task: str = field(default="cube", metadata=option(metavar="TASK"))
+    """simulated task of the control loop"""
+    seed_start: int = field(default=100000, metadata=option(metavar="SEED"))
+    """first episode seed"""
+    policy: Path | None = field(default=None, metadata=option(metavar="DIR"))
+    """run folder with keypose/ and dense/ (default: tiny random ones)"""
+    image_format: Literal["auto", "png", "jpeg", "raw"] = field(default="auto", metadata=option(metavar="FMT"))
+    """frame encoding; auto: what homer eval --remote sends"""
+    solve_ahead: bool = True
+    """the remote loop sends each next Solve early, as homer eval does"""
+    skip_loop: bool = False
+    """only the per-call measurements"""
+    concurrent: ConcurrentConfig = field(default_factory=ConcurrentConfig)
+
+
 def register_bench(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "serve",
         help="gRPC services: per-call latency (transport vs compute) and remote vs in-process control loop",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Time the three services over loopback: per call (transport against compute) and per "
+        "control step (remote against in-process); prints one JSON object.",
+        usage="homer bench serve [options]",
+        formatter_class=HelpFormatter,
     )
-    parser.add_argument("--requests", type=int, default=50, help="timed calls per RPC kind and format (default 50)")
-    parser.add_argument("--warmup", type=int, default=5, help="untimed calls before each timed series (default 5)")
-    parser.add_argument("--episodes", type=int, default=2, help="episodes (seeds) of the control loop (default 2)")
-    parser.add_argument(
-        "--max-steps",
-        type=int,
-        default=60,
-        help="control steps per episode at most (default 60: with the tiny checkpoints a keypose runs its 40-step "
-        "budget, so a dense chunk and a second keypose decision come after step 40)",
-    )
-    parser.add_argument("--rounds", type=int, default=3, help="times each episode runs in each mode (default 3)")
-    parser.add_argument("--task", default="cube", help="simulated task of the control loop (default cube)")
-    parser.add_argument("--seed-start", type=int, default=100000, help="first episode seed (default 100000)")
-    parser.add_argument(
-        "--policy",
-        default=None,
-        metavar="DIR",
-        help="run folder with keypose/ and dense/ checkpoints (default: tiny random ones in a temporary folder)",
-    )
-    parser.add_argument(
-        "--image-format",
-        choices=("auto", "png", "jpeg", "raw"),
-        default="auto",
-        help="how frames travel in the rpc section and the remote control loop; auto (default) = what "
-        "homer eval --remote picks: raw on loopback",
-    )
-    parser.add_argument(
-        "--solve-ahead",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="the remote control loop sends each next Solve as soon as its target is known, as homer eval "
-        "--remote does (default on; --no-solve-ahead measures one call per step on the critical path)",
-    )
-    parser.add_argument("--skip-loop", action="store_true", help="only the per-call measurements")
-    concurrent = parser.add_argument_group("several robots against one policy server (concurrent_clients)")
-    concurrent.add_argument("--clients", type=int, default=0, help="concurrent clients; 0 (default) skips the section")
-    concurrent.add_argument("--clients-only", action="store_true", help="measure only the concurrent_clients section")
-    concurrent.add_argument(
-        "--client-requests", type=int, default=16, help="timed Act calls per client, kind and server (default 16)"
-    )
-    concurrent.add_argument(
-        "--client-rounds", type=int, default=4, help="rounds the two servers' series alternate in (default 4)"
-    )
-    concurrent.add_argument(
-        "--max-batch",
-        type=int,
-        default=DEFAULT_MAX_BATCH,
-        help="the batching server's --max-batch (default %(default)d)",
-    )
-    concurrent.add_argument(
-        "--batch-wait-ms",
-        type=float,
-        default=DEFAULT_BATCH_WAIT_MS,
-        help="the batching server's --batch-wait-ms (default %(default)g)",
-    )
-    concurrent.add_argument(
-        "--server-threads", type=int, default=1, help="torch threads of both policy servers (default 1)"
-    )
-    parser.set_defaults(func=run)
+    add_config_arguments(parser, ServeBenchConfig)
+    parser.set_defaults(func=lambda args: run(config_from_args(ServeBenchConfig, args)))
 
 
 # --------------------------------------------------------------------------- statistics
@@ -185,7 +141,7 @@ def _series(
     repeats: int,
     warmup: int,
 ) -> dict[str, Any]:
-    """The measurements of one RPC kind (see the module docstring).
+    """The measurements of one RPC kind (docs/benchmarks.md).
 
     The three timings are interleaved (one of each per iteration), so that the load of a busy
     machine affects them alike and their differences stay meaningful.
@@ -221,7 +177,7 @@ def _series(
 
 def _scene_observation(task: str, seed: int) -> dict[str, Any]:
     """One observation of a real scene (3 cameras of 128x128 RGB-D, a 1024-point cloud)."""
-    from homer.clients.sim.env import EnvConfig, HomerEnv
+    from homer.clients.sim.env import EnvConfig, HomerEnv  # the simulator (MuJoCo rendering): where it runs
 
     with HomerEnv(task, EnvConfig(image_size=(128, 128))) as env:
         obs = env.reset(seed)
@@ -233,15 +189,7 @@ def _scene_observation(task: str, seed: int) -> dict[str, Any]:
 def measure_rpcs(
     addresses: dict[str, str], obs: dict[str, Any], image_format: str, repeats: int, warmup: int
 ) -> dict[str, Any]:
-    """The ``reference``, ``rpc`` and ``image_formats`` sections (see the module docstring)."""
-    from grpc_health.v1 import health_pb2, health_pb2_grpc
-    from homer_client import wire
-    from homer_client.channel import open_channel
-    from homer_client.keypoints import KeypointClient, build_request
-    from homer_client.policy import PolicyClient, observation_message
-    from homer_client.v1 import keypoint_pb2_grpc, policy_pb2, policy_pb2_grpc, wbc_pb2, wbc_pb2_grpc
-    from homer_client.wbc import WbcClient
-
+    """The ``reference``, ``rpc`` and ``image_formats`` sections (docs/benchmarks.md)."""
     channels = {name: open_channel(address) for name, address in addresses.items()}
     wbc = WbcClient(addresses["wbc"])
     keypoints = KeypointClient(addresses["keypoints"])
@@ -395,10 +343,6 @@ def _paced_solve(wbc: Any, q: np.ndarray, position: np.ndarray, quaternion: np.n
     """``Solve`` as the control loop calls it: one call, then ``PACED_GAP_S`` of other work (here
     a sleep), so that the server's threads have gone idle before each call; the in-process
     controller on the same requests, paced the same way, is the reference."""
-    from homer.services.wbc.server import controller_factory
-
-    from homer_wbc.robot_model import load_robot_model
-
     controller = controller_factory(load_robot_model())()
     remote_ms, server_ms, local_ms = [], [], []
     for _ in range(repeats):
@@ -421,83 +365,61 @@ def _paced_solve(wbc: Any, q: np.ndarray, position: np.ndarray, quaternion: np.n
 # --------------------------------------------------------------------------- the control loop
 
 
-def _eval_args(
-    policy_dir: str, task: str, episodes: int, max_steps: int, seed_start: int, *extra: str
-) -> argparse.Namespace:
-    from homer.clients.evaluate import add_eval_arguments
-
-    parser = argparse.ArgumentParser()
-    add_eval_arguments(parser)
-    return parser.parse_args(
-        [
-            "--task",
-            task,
-            "--episodes",
-            str(episodes),
-            "--max-steps",
-            str(max_steps),
-            "--seed-start",
-            str(seed_start),
-            *(() if "--remote" in extra else ("--policy", policy_dir)),
-            *extra,  # remote: the server's checkpoints
-        ]
+def loop_config(config: ServeBenchConfig, seed: int, policy_dir: str, addresses: dict[str, str] | None) -> EvalConfig:
+    """One control-loop episode as ``homer eval`` runs it: in-process on ``policy_dir``, or
+    through the servers at ``addresses`` (their checkpoints)."""
+    episode = EvalConfig(task=config.task, episodes=1, max_steps=config.max_steps, seed_start=seed)
+    if addresses is None:
+        return replace(episode, policy=Path(policy_dir))
+    remote = RemoteConfig(
+        remote=True,
+        wbc=addresses["wbc"],
+        policy_server=addresses["policy"],
+        keypoints=addresses["keypoints"],
+        keypoint_server_backend="color",
+        image_format=config.image_format,
+        solve_ahead=config.solve_ahead,
     )
+    return replace(episode, remote=remote)
 
 
 def _episode_key(result: Any) -> tuple:
     return (result.seed, result.steps, result.success, result.decisions, tuple(np.round(result.final_ee_pose_world, 9)))
 
 
-def measure_control_loop(addresses: dict[str, str], policy_dir: str, args: argparse.Namespace) -> dict[str, Any]:
-    """The ``control_loop`` section (see the module docstring).
+def measure_control_loop(addresses: dict[str, str], policy_dir: str, config: ServeBenchConfig) -> dict[str, Any]:
+    """The ``control_loop`` section (docs/benchmarks.md).
 
     Each episode runs in-process and remote back to back (the order flips every round), and the
     added time is the median over these pairs of (remote - in-process) ms per step: the two
     runs of a pair are the same episode (same seed, same decisions) at nearly the same moment,
     which cancels most of a busy machine's drift.
     """
-    import torch
-    from homer.clients.evaluate import evaluate
-    from homer.clients.remote import RemoteStack, image_format_for
-    from homer_client.channel import CallStats
+    import torch  # the policy extra, for the in-process episodes
 
     torch.set_num_threads(1)  # as the policy server runs (--threads 1): a like-for-like comparison
     stats = CallStats()
     client_s: dict[str, float] = {}
     controllers: list[Any] = []
-    seeds = [args.seed_start + i for i in range(args.episodes)]
+    seeds = [config.seed_start + i for i in range(config.episodes)]
     per_step_ms: dict[str, list[float]] = {"in_process": [], "remote": []}
     totals = {"in_process": [0.0, 0], "remote": [0.0, 0]}  # wall s, steps
     pairs_ms: list[float] = []
     same_results = True
 
     def episode(mode: str, seed: int) -> Any:
-        common = (policy_dir, args.task, 1, args.max_steps, seed)
         if mode == "in_process":
-            return evaluate(_eval_args(*common))[0].results[0]
-        remote_args = _eval_args(
-            *common,
-            "--remote",
-            "--wbc",
-            addresses["wbc"],
-            "--policy-server",
-            addresses["policy"],
-            "--keypoints",
-            addresses["keypoints"],
-            "--keypoint-server-backend",
-            "color",
-            "--image-format",
-            args.image_format,
-            "--solve-ahead" if args.solve_ahead else "--no-solve-ahead",
-        )
-        stack = RemoteStack.connect(remote_args, interceptors=[stats])  # its GetInfo calls are not counted below
+            return evaluate(loop_config(config, seed, policy_dir, None))[0].results[0]
+        remote_config = loop_config(config, seed, policy_dir, addresses)
+        # its GetInfo calls are not counted below
+        stack = RemoteStack.connect(remote_config.remote, interceptors=[stats])
         _time_client_calls(stack, client_s, controllers)
         try:
-            return evaluate(remote_args, remote=stack)[0].results[0]
+            return evaluate(remote_config, remote=stack)[0].results[0]
         finally:
             stack.close()
 
-    for round_index in range(args.rounds):
+    for round_index in range(config.rounds):
         for seed in seeds:
             order = ("in_process", "remote") if round_index % 2 == 0 else ("remote", "in_process")
             results = {mode: episode(mode, seed) for mode in order}
@@ -520,12 +442,12 @@ def measure_control_loop(addresses: dict[str, str], policy_dir: str, args: argpa
     client_ms = {name: round(1e3 * client_s.get(name, 0.0) / steps, 4) for name in methods}
     estimated_added_ms = sum(client_ms.values()) - sum(compute_ms.values())
     return {
-        "task": args.task,
+        "task": config.task,
         "seeds": seeds,
-        "max_steps": args.max_steps,
-        "rounds": args.rounds,
-        "image_format": image_format_for(addresses["policy"], args.image_format),
-        "solve_ahead": bool(args.solve_ahead),
+        "max_steps": config.max_steps,
+        "rounds": config.rounds,
+        "image_format": image_format_for(addresses["policy"], config.image_format),
+        "solve_ahead": bool(config.solve_ahead),
         "steps": {mode: int(total[1]) for mode, total in totals.items()},
         "episode_ms_per_step": {mode: [round(v, 2) for v in values] for mode, values in per_step_ms.items()},
         "in_process_ms_per_step": round(in_process_ms, 3),
@@ -584,87 +506,89 @@ def _time_client_calls(stack: Any, seconds: dict[str, float], controllers: list[
 
 
 def _per_call_and_loop(
-    policy_dir: str, policy_label: str, obs: dict[str, Any], args: argparse.Namespace
+    policy_dir: str, policy_label: str, obs: dict[str, Any], config: ServeBenchConfig
 ) -> dict[str, Any]:
     """The ``reference``, ``rpc``, ``image_formats`` and ``control_loop`` sections, on the three servers."""
-    from homer.clients.remote import image_format_for
-    from homer.services.launcher import launch_services
-
     with launch_services(
         ["--policy", policy_dir, "--threads", "1"], keypoint_arguments=("--backend", "color")
     ) as services:
         addresses = {name: services.address(name) for name in ("wbc", "keypoints", "policy")}
-        image_format = image_format_for(addresses["policy"], args.image_format)
+        image_format = image_format_for(addresses["policy"], config.image_format)
         out: dict[str, Any] = {
             "policy": policy_label,
-            "requests": args.requests,
-            "image_format": image_format + (" (auto)" if args.image_format == "auto" else ""),
+            "requests": config.requests,
+            "image_format": image_format + (" (auto)" if config.image_format == "auto" else ""),
         }
-        out |= measure_rpcs(addresses, obs, image_format, args.requests, args.warmup)
-        if not args.skip_loop:
-            out["control_loop"] = measure_control_loop(addresses, policy_dir, args)
+        out |= measure_rpcs(addresses, obs, image_format, config.requests, config.warmup)
+        if not config.skip_loop:
+            out["control_loop"] = measure_control_loop(addresses, policy_dir, config)
     return out
 
 
-def run(args: argparse.Namespace) -> int:
-    from homer.services.launcher import ServiceFailed
+def _config_error(config: ServeBenchConfig) -> str | None:
+    """What is wrong with ``config``, if anything."""
+    concurrent = config.concurrent
+    counts = {
+        "requests": config.requests,
+        "episodes": config.episodes,
+        "max_steps": config.max_steps,
+        "rounds": config.rounds,
+        "client_requests": concurrent.client_requests,
+        "client_rounds": concurrent.client_rounds,
+        "max_batch": concurrent.max_batch,
+        "server_threads": concurrent.server_threads,
+    }
+    for name, value in counts.items():
+        if value < 1:
+            return f"--{name.replace('_', '-')} must be >= 1"
+    if config.warmup < 0 or concurrent.clients < 0 or not 0 <= concurrent.batch_wait_ms <= 1000:
+        return "--warmup and --clients must be >= 0, --batch-wait-ms in [0, 1000]"
+    if concurrent.clients_only and concurrent.clients < 1:
+        return "--clients-only needs --clients N (N >= 1)"
+    return None
 
-    for flag in (
-        "requests",
-        "episodes",
-        "max_steps",
-        "rounds",
-        "client_requests",
-        "client_rounds",
-        "max_batch",
-        "server_threads",
-    ):
-        if getattr(args, flag) < 1:
-            print(f"homer bench serve: --{flag.replace('_', '-')} must be >= 1", file=sys.stderr)
-            return 2
-    if args.warmup < 0 or args.clients < 0 or not 0 <= args.batch_wait_ms <= 1000:
-        print("homer bench serve: --warmup and --clients must be >= 0, --batch-wait-ms in [0, 1000]", file=sys.stderr)
+
+def run(config: ServeBenchConfig) -> int:
+    error = _config_error(config)
+    if error is not None:
+        print(f"homer bench serve: {error}", file=sys.stderr)
         return 2
-    if args.clients_only and args.clients < 1:
-        print("homer bench serve: --clients-only needs --clients N (N >= 1)", file=sys.stderr)
-        return 2
+    concurrent = config.concurrent
     with tempfile.TemporaryDirectory(prefix="homer-bench-serve-") as scratch:
-        if args.policy:
-            if not Path(args.policy, "keypose").is_dir():
-                print(f"homer bench serve: --policy {args.policy} has no keypose/ checkpoint folder", file=sys.stderr)
+        if config.policy is not None:
+            if not Path(config.policy, "keypose").is_dir():
+                print(f"homer bench serve: --policy {config.policy} has no keypose/ checkpoint folder", file=sys.stderr)
                 return 2
-            policy_dir, policy_label = args.policy, args.policy
+            policy_dir, policy_label = str(config.policy), str(config.policy)
         else:
-            from homer_policy.tiny import save_tiny_policies
+            from homer_policy.tiny import save_tiny_policies  # torch: the policy extra
 
             policy_dir = str(save_tiny_policies(Path(scratch) / "tiny", cameras=BENCH_CAMERAS))
             policy_label = "tiny random checkpoints (homer_policy.tiny, 3 cameras)"
         started = time.perf_counter()
-        obs = _scene_observation(args.task, args.seed_start)
+        obs = _scene_observation(config.task, config.seed_start)
         out: dict[str, Any] = {
             "bench": "serve",
             "cpu_count": os.cpu_count(),
             "load_average_1m_start": round(os.getloadavg()[0], 2),
         }
         try:
-            if not args.clients_only:
-                out |= _per_call_and_loop(policy_dir, policy_label, obs, args)
-            if args.clients:
-                from homer.clients.bench.loadtest import measure_concurrent
+            if not concurrent.clients_only:
+                out |= _per_call_and_loop(policy_dir, policy_label, obs, config)
+            if concurrent.clients:
+                from homer.clients.bench.loadtest import measure_concurrent  # torch: the policy extra
 
-                from homer_policy.pretrained import DEFAULT_POLICY_DIR
-
-                concurrent_dir = args.policy or str(DEFAULT_POLICY_DIR)
+                concurrent_dir = str(config.policy or DEFAULT_POLICY_DIR)
                 out["concurrent_clients"] = {"policy": concurrent_dir} | measure_concurrent(
                     concurrent_dir,
                     obs,
-                    args.clients,
-                    args.client_requests,
-                    args.warmup,
-                    args.max_batch,
-                    args.batch_wait_ms,
-                    args.server_threads,
-                    args.client_rounds,
+                    concurrent.clients,
+                    concurrent.client_requests,
+                    config.warmup,
+                    concurrent.max_batch,
+                    concurrent.batch_wait_ms,
+                    concurrent.server_threads,
+                    concurrent.client_rounds,
                 )
         except ServiceFailed as exc:
             print(f"homer bench serve: {exc}", file=sys.stderr)

@@ -1,48 +1,9 @@
 """``homer benchmark generalization``: the paper's Cube generalization table, end to end.
 
-Four methods, all trained on the same ``--demos`` scripted ``cube`` demonstrations (one green
-cube), evaluated on four Cube variants:
-
-- **DP (WBC)**: the dense policy alone (``homer eval --dense-only``), trained on every step of
-  the demonstrations (``homer train dense --all-steps``); run folder ``dense_all_steps``;
-- **HoMeR**: keypose + dense; ``keypose`` and ``dense``;
-- **HoMeR-Cond-NoAugs**: keypose trained ``--cond --no-augs`` + dense; ``keypose_cond_noaugs``, ``dense``;
-- **HoMeR-Cond**: keypose trained ``--cond`` + dense; ``keypose_cond``, ``dense``.
-
-Variants: ``cube``, ``cube_size`` (random box sizes), ``cube_distractor`` (three distractor
-objects) and ``cube_specified_red`` (task ``cube_specified`` with ``target=red``: a green and a
-red cube, the prompt names the red one -- a colour never seen in training). The Cond methods get
-their salient point from a keypoint backend (``color`` by default) asked for the task's prompt
-("green cube", "red cube").
-
-Pipeline:
-
-1. **Data**: ``--data`` must hold at least ``--demos`` ``cube`` demonstrations; missing ones are
-   collected with ``homer collect``'s code (seeds after the existing ones).
-2. **Prompted points**: if a run trains HoMeR-Cond on a keypoint backend's points (the ``cpu``
-   preset's ``cond_point_prompted``), the dataset is annotated first with ``homer keypoints
-   annotate``'s code and the ``--keypoint-backend`` the cells are evaluated with (kept if it
-   already is; one annotated with another backend is refused), in-process, or with
-   ``--remote`` through the cells' keypoint server (``--keypoints``).
-3. **Training**: each run folder is trained with ``homer train``'s code on episodes
-   ``0..demos-1``. A folder whose finished checkpoint has the same settings is reused; an
-   interrupted one is resumed; one with other settings is refused (``--retrain`` replaces it).
-   ``benchmark_run.json`` in each folder records the settings it was trained with.
-4. **Evaluation**: ``--episodes`` episodes per (method, variant) cell with ``homer eval``'s code
-   on the held-out seeds (``--seed-start``, default 100000). A crashing episode counts as a
-   failure and its error is kept. Each finished cell is saved to ``generalization.json`` at
-   once; with ``--reuse`` (default) a rerun skips cells whose settings and checkpoints are
-   unchanged (in-process, torch's thread count too: it changes close episodes), so an
-   interrupted benchmark continues where it stopped.
-5. **Report**: ``generalization.md`` (this run, the paper's figures, and whether HoMeR-Cond
-   reached the goal: at least 19, 17, 16, 17 of 20, one above the best paper figure per
-   column), ``generalization.json`` (every episode) and ``generalization.png`` (bar chart).
-
-``--remote``: episodes go through the WBC and keypoint servers at ``--wbc`` / ``--keypoints``
-(``homer up``'s, or ``homer wbc serve`` + ``homer keypoints serve``); a policy server serves one
-pair of checkpoints, so the benchmark starts its own ``homer policy serve`` per method on a free
-port (DP (WBC) gets HoMeR's keypose checkpoint there, as the server requires one) and leaves any
-other policy server alone. Remote cells are cached apart from in-process ones.
+DP (WBC), HoMeR, HoMeR-Cond-NoAugs and HoMeR-Cond, all trained on the same scripted ``cube``
+demonstrations, evaluated on four Cube variants: collect what is missing, annotate prompted
+points, train or reuse each run folder, evaluate every (method, variant) cell that is not cached
+with equal settings, and write the report. The pipeline and its caches: docs/benchmarks.md.
 """
 
 from __future__ import annotations
@@ -51,20 +12,35 @@ import argparse
 import datetime
 import hashlib
 import json
-import math
 import os
 import shutil
 import sys
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
+import grpc
 from homer.clients.benchmark.report import Table, bar_chart, markdown
-from homer.clients.evaluate import finite_number_arg, gripper_threshold_arg, target_lead_arg, whole_number_arg
+from homer.clients.evaluate import EvalConfig, evaluate, local_keypoint_locator
+from homer.clients.keypoints.annotate import ANNOTATION_GROUP, annotate_dataset, server_locator, summary
+from homer.clients.remote import RemoteConfig
+from homer.clients.sim.collect import CollectConfig, collect
+from homer.clients.sim.tasks import EVALUATION_SEED_START, make_task
+from homer.services.launcher import service_process
+from homer_client.channel import token_or_env
+from homer_client.keypoints import KeypointClient
+from tqdm import tqdm
 
+from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, config_key, option, whole_number
 from homer_policy.agent import AgentConfig
+from homer_policy.checkpoint import CONFIG_FILE, MODEL_FILE, read_config
+from homer_policy.config import PRESETS, KeyposeConfig, TrainConfig, config_from_json
+from homer_policy.data.readers import PROMPTED_POINT_KEY
+from homer_policy.data.store import DatasetError, open_dataset
+from homer_policy.train import cli as train_cli
+from homer_policy.train.cli import build_configs
 
 PAPER_EPISODES = 20
 STAMP_FILE = "benchmark_run.json"
@@ -127,170 +103,130 @@ class BenchmarkError(Exception):
     """Input or on-disk state the user has to change (exit code 2)."""
 
 
-# -- arguments -------------------------------------------------------------------------------------
-def _names(kind: str, table: dict[str, Any]) -> Callable[[str], list[str]]:
-    """An argparse type for a comma-separated list of names from ``table``."""
+# -- configuration ---------------------------------------------------------------------------------
+def _names(kind: str, table: dict[str, Any]) -> Callable[[str], tuple[str, ...]]:
+    """An ``option(parse=...)`` for a comma-separated list of names from ``table``."""
 
-    def parse(text: str) -> list[str]:
+    def parse(text: str) -> tuple[str, ...]:
         names = [n.strip() for n in text.split(",") if n.strip()]
         unknown = [n for n in names if n not in table]
         if unknown or not names:
             raise argparse.ArgumentTypeError(
                 f"unknown {kind} {', '.join(map(repr, unknown)) or '(none given)'}; choose from {','.join(table)}"
             )
-        return list(dict.fromkeys(names))
+        return tuple(dict.fromkeys(names))
 
     return parse
 
 
-_positive = whole_number_arg(1)
+_positive = whole_number(1)
+PresetName = Literal[PRESETS]  # type: ignore[valid-type]
+
+
+@dataclass(frozen=True)
+class TrainingConfig:
+    """small runs (quick checks; unset: the preset's)"""
+
+    steps: int | None = field(default=None, metadata=option(parse=_positive, metavar="N"))
+    """training steps of every policy"""
+    train_batch_size: int | None = field(default=None, metadata=option(parse=_positive, metavar="N"))
+    """training batch size"""
+    train_workers: int | None = field(default=None, metadata=option(metavar="N"))
+    """DataLoader workers while training"""
+    threads: int = field(default=0, metadata=option(metavar="N"))
+    """torch CPU threads for training; 0: torch's choice"""
+    image_size: int = field(default=128, metadata=option(parse=_positive, metavar="PX"))
+    """image side of newly collected data, px"""
+
+
+@dataclass(frozen=True)
+class ServicesConfig:
+    """remote evaluation through the services"""
+
+    remote: bool = False
+    """through the services, a policy server per method"""
+    wbc: str = field(default=RemoteConfig.wbc, metadata=option(metavar="ADDR"))
+    """WBC service address"""
+    keypoints: str = field(default=RemoteConfig.keypoints, metadata=option(metavar="ADDR"))
+    """keypoint server address"""
+    token: str | None = field(default=None, metadata=option(metavar="TOKEN"))
+    """shared-secret token for the services (or HOMER_TOKEN)"""
+    timeout_s: float = field(default=RemoteConfig.timeout_s, metadata=option(metavar="S"))
+    """deadline of each remote call, s"""
+
+
+@dataclass(frozen=True)
+class GeneralizationConfig:
+    """What ``homer benchmark generalization`` trains, evaluates and reports."""
+
+    data: Path = field(default=Path("data/cube"), metadata=option(metavar="DIR"))
+    """cube demonstrations (collected if missing)"""
+    runs: Path = field(default=Path("runs/generalization"), metadata=option(metavar="DIR"))
+    """folder of the five run folders"""
+    out: Path = field(default=Path("out/generalization"), metadata=option(metavar="DIR"))
+    """folder for generalization.md/.json/.png"""
+    demos: int = field(default=20, metadata=option(parse=_positive, metavar="N"))
+    """cube demonstrations to train on"""
+    episodes: int = field(default=20, metadata=option(parse=_positive, metavar="N"))
+    """evaluation episodes per (method, variant) cell"""
+    preset: PresetName = "cpu"
+    """model and training sizes of every policy"""
+    methods: tuple[str, ...] = field(
+        default=tuple(METHODS), metadata=option(parse=_names("method", METHODS), metavar="A,B")
+    )
+    """methods to run"""
+    variants: tuple[str, ...] = field(
+        default=tuple(VARIANTS), metadata=option(parse=_names("variant", VARIANTS), metavar="A,B")
+    )
+    """variants"""
+    seed_start: int | None = field(default=None, metadata=option(metavar="SEED"))
+    """first evaluation seed (default: the held-out range, 100000)"""
+    max_steps: int | None = field(default=None, metadata=option(parse=_positive, metavar="N"))
+    """cap episodes at N steps (default: the task's limit)"""
+    reuse: bool = field(default=True, metadata=option(cli=False))
+    """reuse finished checkpoints and cached cells with the same settings (--reuse, --retrain)"""
+    no_collect: bool = False
+    """fail (exit 2) instead of collecting missing demonstrations"""
+    salient_point: Literal["keypoints", "oracle"] = field(default="keypoints", metadata=option(metavar="SOURCE"))
+    """the Cond methods' point: keypoints or oracle"""
+    keypoint_backend: str = field(default="color", metadata=option(metavar="NAME"))
+    """keypoint backend of the salient points"""
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    training: TrainingConfig = field(default_factory=TrainingConfig)
+    services: ServicesConfig = field(default_factory=ServicesConfig)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from homer_policy.config import PRESETS
-
-    parser.add_argument(
-        "--data", default="data/cube", help="dataset of cube demonstrations (collected if missing; default data/cube)"
-    )
-    parser.add_argument(
-        "--runs",
-        default="runs/generalization",
-        help="folder of the run folders dense/, dense_all_steps/, keypose/, keypose_cond_noaugs/, keypose_cond/",
-    )
-    parser.add_argument("--out", default="out/generalization", help="folder for generalization.md/.json/.png")
-    parser.add_argument("--demos", type=_positive, default=20, help="cube demonstrations to train on (default 20)")
-    parser.add_argument(
-        "--episodes", type=_positive, default=20, help="evaluation episodes per (method, variant) cell (default 20)"
-    )
-    parser.add_argument(
-        "--preset", choices=PRESETS, default="cpu", help="model and training sizes for every policy (default cpu)"
-    )
-    parser.add_argument(
-        "--methods",
-        type=_names("method", METHODS),
-        default=list(METHODS),
-        help=f"comma-separated methods (default {','.join(METHODS)})",
-    )
-    parser.add_argument(
-        "--variants",
-        type=_names("variant", VARIANTS),
-        default=list(VARIANTS),
-        help=f"comma-separated variants (default {','.join(VARIANTS)})",
-    )
-    parser.add_argument(
-        "--seed-start",
-        type=int,
-        default=None,
-        help="first evaluation seed (default: the held-out range, 100000); must not reach training seeds",
-    )
-    parser.add_argument(
-        "--max-steps", type=_positive, default=None, help="cap episodes at N steps (default: the task's limit)"
-    )
-    parser.add_argument(
-        "--gripper-threshold",
-        type=gripper_threshold_arg,
-        default=AgentConfig.gripper_threshold,
-        help="homer eval's --gripper-threshold for every cell (default "
-        f"{AgentConfig.gripper_threshold}; 'none': continuous gripper commands)",
-    )
-    parser.add_argument(
-        "--gripper-latch",
-        action=argparse.BooleanOptionalAction,
-        default=AgentConfig.gripper_latch,
-        help="homer eval's --gripper-latch for every cell (default: %(default)s)",
-    )
-    parser.add_argument(
-        "--regrasps",
-        type=whole_number_arg(0),
-        default=AgentConfig.regrasps,
-        help="homer eval's --regrasps for every cell: missed grasps retried per episode "
-        "(default %(default)s; 0: none, as in the paper)",
-    )
-    parser.add_argument(
-        "--regrasp-from-start",
-        action=argparse.BooleanOptionalAction,
-        default=AgentConfig.regrasp_from_start,
-        help="homer eval's --regrasp-from-start for every cell (default: %(default)s)",
-    )
-    parser.add_argument(
-        "--regrasp-turn-deg",
-        type=finite_number_arg,
-        default=math.degrees(AgentConfig.regrasp_turn_rad),
-        help="homer eval's --regrasp-turn-deg for every cell (default %(default)s; 0: no turn)",
-    )
-    parser.add_argument(
-        "--max-target-lead-m",
-        type=target_lead_arg,
-        default=AgentConfig.max_target_lead_m,
-        help="homer eval's --max-target-lead-m for every cell (default %(default)s; 'none': no limit)",
-    )
-    reuse = parser.add_mutually_exclusive_group()
+    """The benchmark's options: :class:`GeneralizationConfig`'s, and the --reuse/--retrain pair."""
+    add_config_arguments(parser, GeneralizationConfig)
+    reuse = parser.add_mutually_exclusive_group()  # a pair of flags on one field: config_cli has no form for it
     reuse.add_argument(
         "--reuse",
         dest="reuse",
         action="store_true",
         default=True,
-        help="reuse finished checkpoints and cached cells with the same settings, resume interrupted training (default)",
+        help="reuse runs and cells of equal settings (default)",
     )
     reuse.add_argument(
-        "--retrain",
-        dest="reuse",
-        action="store_false",
-        help="delete this benchmark's run folders and cached cells, then train and evaluate everything again",
+        "--retrain", dest="reuse", action="store_false", help="delete the run folders and cells, then do all again"
     )
-    parser.add_argument(
-        "--no-collect", action="store_true", help="fail (exit 2) instead of collecting missing demonstrations"
-    )
-    parser.add_argument(
-        "--salient-point",
-        choices=("keypoints", "oracle"),
-        default="keypoints",
-        help="the Cond methods' conditioning point: a keypoint backend (default) or the true object centre",
-    )
-    parser.add_argument(
-        "--keypoint-backend", default="color", help="keypoint backend for the salient point (default color)"
-    )
-    small = parser.add_argument_group("small runs (quick checks; defaults are the presets')")
-    small.add_argument(
-        "--steps", type=_positive, default=None, help="training steps of every policy (default: the preset's)"
-    )
-    small.add_argument(
-        "--train-batch-size", type=_positive, default=None, help="training batch size (default: the preset's)"
-    )
-    small.add_argument(
-        "--train-workers", type=int, default=None, help="DataLoader workers while training (default: the preset's)"
-    )
-    small.add_argument("--threads", type=int, default=0, help="torch CPU threads for training (0: torch's default)")
-    small.add_argument(
-        "--image-size",
-        type=_positive,
-        default=128,
-        help="camera image side when collecting new data (default 128; evaluation uses the dataset's)",
-    )
-    remote = parser.add_argument_group("remote evaluation through the services")
-    remote.add_argument(
-        "--remote",
-        action="store_true",
-        help="evaluate through the WBC and keypoint servers (e.g. from `homer up`) and a policy server per method",
-    )
-    remote.add_argument("--wbc", default="127.0.0.1:50051", help="WBC service address")
-    remote.add_argument("--keypoints", default="127.0.0.1:50052", help="keypoint server address")
-    remote.add_argument("--token", default=None, help="shared-secret token for the services (or HOMER_TOKEN)")
-    remote.add_argument("--timeout-s", type=float, default=10.0, help="deadline of each remote call")
 
 
-def check_arguments(args: argparse.Namespace) -> None:
-    from homer.clients.sim.tasks import EVALUATION_SEED_START
+def config_from_namespace(args: argparse.Namespace) -> GeneralizationConfig:
+    """The config of parsed ``homer benchmark generalization`` arguments."""
+    return config_from_args(GeneralizationConfig, args, reuse=args.reuse)
 
-    if args.seed_start is not None and args.seed_start < EVALUATION_SEED_START:
+
+def check_config(config: GeneralizationConfig) -> None:
+    if config.seed_start is not None and config.seed_start < EVALUATION_SEED_START:
         raise BenchmarkError(
-            f"--seed-start {args.seed_start} is below the held-out evaluation seeds (>= {EVALUATION_SEED_START}); "
+            f"--seed-start {config.seed_start} is below the held-out evaluation seeds (>= {EVALUATION_SEED_START}); "
             "lower seeds are the training scenes"
         )
-    if args.train_workers is not None and args.train_workers < 0:
-        raise BenchmarkError(f"--train-workers must be >= 0, got {args.train_workers}")
-    if args.timeout_s <= 0:
-        raise BenchmarkError(f"--timeout-s must be positive, got {args.timeout_s}")
+    if config.training.train_workers is not None and config.training.train_workers < 0:
+        raise BenchmarkError(f"--train-workers must be >= 0, got {config.training.train_workers}")
+    if config.services.timeout_s <= 0:
+        raise BenchmarkError(f"--timeout-s must be positive, got {config.services.timeout_s}")
 
 
 # -- 1. data ---------------------------------------------------------------------------------------
@@ -304,8 +240,6 @@ class DataInfo:
 
 def _open_demos(path: Path, demos: int) -> Any:
     """The dataset at ``path`` (None if absent), checked to start with ``demos`` cube episodes."""
-    from homer_policy.data.store import DatasetError, open_dataset
-
     if not path.exists():
         return None
     try:
@@ -321,59 +255,50 @@ def _open_demos(path: Path, demos: int) -> Any:
     return dataset
 
 
-def ensure_data(args: argparse.Namespace) -> DataInfo:
+def ensure_data(config: GeneralizationConfig) -> DataInfo:
     """``--demos`` cube demonstrations at ``--data``, collecting the missing ones."""
-    from homer.clients.sim import collect as collect_cli
-
-    path = Path(args.data)
-    dataset = _open_demos(path, args.demos)
+    path = Path(config.data)
+    dataset = _open_demos(path, config.demos)
     have = len(dataset) if dataset is not None else 0
     next_seed = max(e.seed for e in dataset) + 1 if have else 0
-    if have < args.demos:
-        if args.no_collect:
+    if have < config.demos:
+        if config.no_collect:
             raise BenchmarkError(
-                f"--data {path} holds {have} demonstrations, {args.demos} needed, and --no-collect forbids collecting "
-                f"(run `homer collect --task {TRAIN_TASK} --episodes {args.demos - have} --seed-start {next_seed} --out {path}` "
+                f"--data {path} holds {have} demonstrations, {config.demos} needed, and --no-collect forbids collecting "
+                f"(run `homer collect --task {TRAIN_TASK} --episodes {config.demos - have} --seed-start {next_seed} --out {path}` "
                 "or drop --no-collect)"
             )
-        argv = [
-            "collect",
-            "--task",
-            TRAIN_TASK,
-            "--episodes",
-            str(args.demos - have),
-            "--out",
-            str(path),
-            "--seed-start",
-            str(next_seed),
-        ]
-        if dataset is not None:
-            argv += ["--image-size", str(dataset.meta.image_size[0]), "--num-points", str(dataset.meta.num_points)]
-        else:
-            argv += ["--image-size", str(args.image_size)]
-        parser = argparse.ArgumentParser(prog="homer")
-        collect_cli.register(parser.add_subparsers(dest="command"))
-        collect_args = parser.parse_args(argv)
-        code = collect_args.func(collect_args)
-        dataset = _open_demos(path, args.demos)
-        if code != 0 or dataset is None or len(dataset) < args.demos:
+        collection = CollectConfig(
+            task=TRAIN_TASK,
+            out=path,
+            episodes=config.demos - have,
+            seed_start=next_seed,
+            image_size=config.training.image_size,
+        )
+        if dataset is not None:  # more of the same: the store's image size and cloud size
+            collection = replace(
+                collection, image_size=int(dataset.meta.image_size[0]), num_points=int(dataset.meta.num_points)
+            )
+        code = collect(collection)
+        dataset = _open_demos(path, config.demos)
+        if code != 0 or dataset is None or len(dataset) < config.demos:
             raise RuntimeError(
-                f"collecting {args.demos - have} cube demonstrations into {path} failed (exit code {code})"
+                f"collecting {config.demos - have} cube demonstrations into {path} failed (exit code {code})"
             )
     assert dataset is not None
-    return DataInfo(path, len(dataset), int(dataset.meta.image_size[0]), [e.seed for e in list(dataset)[: args.demos]])
+    return DataInfo(
+        path, len(dataset), int(dataset.meta.image_size[0]), [e.seed for e in list(dataset)[: config.demos]]
+    )
 
 
 # -- 2. training -----------------------------------------------------------------------------------
 def _train_parser() -> argparse.ArgumentParser:
-    from homer_policy.train import cli as train_cli
-
     parser = argparse.ArgumentParser(prog="homer")
     train_cli.register(parser.add_subparsers(dest="command"))
     return parser
 
 
-def train_argv(run: str, args: argparse.Namespace, data: DataInfo) -> list[str]:
+def train_argv(run: str, config: GeneralizationConfig, data: DataInfo) -> list[str]:
     """The ``homer train`` arguments of run folder ``run`` (what defines its weights)."""
     argv = [
         "train",
@@ -381,16 +306,16 @@ def train_argv(run: str, args: argparse.Namespace, data: DataInfo) -> list[str]:
         "--data",
         str(data.path),
         "--out",
-        str(Path(args.runs) / run),
+        str(Path(config.runs) / run),
         "--preset",
-        args.preset,
+        config.preset,
         "--episodes",
-        f"0-{args.demos - 1}",
+        f"0-{config.demos - 1}",
     ]
-    if args.steps is not None:
-        argv += ["--steps", str(args.steps)]
-    if args.train_batch_size is not None:
-        argv += ["--batch-size", str(args.train_batch_size)]
+    if config.training.steps is not None:
+        argv += ["--steps", str(config.training.steps)]
+    if config.training.train_batch_size is not None:
+        argv += ["--batch-size", str(config.training.train_batch_size)]
     return argv
 
 
@@ -400,9 +325,7 @@ def _json_equal(a: Any, b: Any) -> bool:
 
 def run_state(run_dir: Path, stamp: dict[str, Any], train_args: argparse.Namespace) -> tuple[str, str]:
     """(``"reuse"`` | ``"resume"`` | ``"train"`` | ``"other"``, why) for a run folder."""
-    from homer_policy.checkpoint import CONFIG_FILE, read_config
-    from homer_policy.train.cli import build_configs
-    from homer_policy.train.loop import latest_checkpoint
+    from homer_policy.train.loop import latest_checkpoint  # torch and accelerate: where a run is checked
 
     if not run_dir.exists() or not any(run_dir.iterdir()):
         return "train", "no run yet"
@@ -436,8 +359,7 @@ def run_state(run_dir: Path, stamp: dict[str, Any], train_args: argparse.Namespa
 def _changed_training(saved_json: dict[str, Any], now: Any) -> list[str]:
     """Train-config fields (a preset's step count, precision, layout...) in which a checkpoint's
     run differs from the code's now; how it was executed (threads, workers, logging) does not count."""
-    from homer_policy.config import TrainConfig
-    from homer_policy.train.loop import RESUMABLE_CHANGES
+    from homer_policy.train.loop import RESUMABLE_CHANGES  # torch and accelerate: where a run is checked
 
     saved = _stored_config(TrainConfig, saved_json)
     if saved is None:
@@ -452,8 +374,6 @@ def _changed_training(saved_json: dict[str, Any], now: Any) -> list[str]:
 
 def _stored_config(cls: type, values: dict[str, Any]) -> Any:
     """The checkpoint's model config, or None if the code no longer has one of its fields."""
-    from homer_policy.config import config_from_json
-
     try:
         return config_from_json(cls, values)
     except (TypeError, ValueError):
@@ -465,27 +385,17 @@ def _looks_like_run(run_dir: Path) -> bool:
 
 
 def runs_on_prompted_points(
-    parser: argparse.ArgumentParser, args: argparse.Namespace, data: DataInfo, runs: Sequence[str]
+    parser: argparse.ArgumentParser, config: GeneralizationConfig, data: DataInfo, runs: Sequence[str]
 ) -> list[str]:
     """The runs whose keypose config trains on the dataset's prompted points."""
-    from homer_policy.config import KeyposeConfig
-    from homer_policy.train.cli import build_configs
-
-    configs = {run: build_configs(parser.parse_args(train_argv(run, args, data)))[0] for run in runs}
+    configs = {run: build_configs(parser.parse_args(train_argv(run, config, data)))[0] for run in runs}
     return [run for run, cfg in configs.items() if isinstance(cfg, KeyposeConfig) and cfg.cond_point_prompted]
 
 
-def ensure_prompted_points(args: argparse.Namespace, data: DataInfo) -> str:
+def ensure_prompted_points(config: GeneralizationConfig, data: DataInfo) -> str:
     """Annotate ``--data`` with ``--keypoint-backend``'s points unless it already is; the backend."""
-    import grpc
-    from homer.clients.evaluate import local_keypoint_locator
-    from homer.clients.keypoints.annotate import ANNOTATION_GROUP, annotate_dataset, server_locator, summary
-    from homer_client.channel import token_or_env
-
-    from homer_policy.data.readers import PROMPTED_POINT_KEY
-    from homer_policy.data.store import DatasetError, open_dataset
-
-    backend = args.keypoint_backend
+    backend = config.keypoint_backend
+    services = config.services
     episodes = list(open_dataset(data.path))
     have = {
         ep.group_attrs(ANNOTATION_GROUP).get("backend") if ep.get(PROMPTED_POINT_KEY) is not None else None
@@ -499,20 +409,18 @@ def ensure_prompted_points(args: argparse.Namespace, data: DataInfo) -> str:
             f"--data {data.path} has prompted points from the {others[0]!r} keypoint backend, and the cells use "
             f"{backend!r}; run `homer keypoints annotate --data {data.path} --backend {backend} --overwrite`"
         )
-    where = f"the keypoint server at {args.keypoints}" if args.remote else "in-process"
+    where = f"the keypoint server at {services.keypoints}" if services.remote else "in-process"
     print(f"homer benchmark: annotating {data.path} with the {backend!r} keypoint backend ({where})", file=sys.stderr)
     client = None
     try:
-        if args.remote:  # the cells' own keypoint server (MolMo's weights need not be here)
-            from homer_client.keypoints import KeypointClient
-
+        if services.remote:  # the cells' own keypoint server (MolMo's weights need not be here)
             client = KeypointClient(
-                args.keypoints,
-                token=token_or_env(args.token),
-                timeout_s=max(args.timeout_s, KeypointClient.default_timeout_s),
+                services.keypoints,
+                token=token_or_env(services.token),
+                timeout_s=max(services.timeout_s, KeypointClient.default_timeout_s),
             )
             results = annotate_dataset(
-                str(data.path), server_locator(client, backend), backend, server=args.keypoints, overwrite=True
+                str(data.path), server_locator(client, backend), backend, server=services.keypoints, overwrite=True
             )
         else:
             results = annotate_dataset(str(data.path), local_keypoint_locator(backend), backend, overwrite=True)
@@ -527,26 +435,33 @@ def ensure_prompted_points(args: argparse.Namespace, data: DataInfo) -> str:
     return backend
 
 
-def ensure_runs(args: argparse.Namespace, data: DataInfo, runs: Sequence[str]) -> dict[str, dict[str, Any]]:
-    """Train, resume or reuse each run folder; returns ``{run: {path, step, fingerprint, ...}}``."""
+def ensure_runs(config: GeneralizationConfig, data: DataInfo, runs: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """Train, resume or reuse each run folder; returns ``{run: {path, step, fingerprint, ...}}``.
+
+    Each run trains through ``homer train``'s command line: its arguments (``train_argv``) are
+    the identity ``benchmark_run.json`` records, so run folders trained before stay reusable."""
     parser = _train_parser()
-    prompted = runs_on_prompted_points(parser, args, data, runs)
-    backend = ensure_prompted_points(args, data) if prompted else None
+    prompted = runs_on_prompted_points(parser, config, data, runs)
+    backend = ensure_prompted_points(config, data) if prompted else None
     out: dict[str, dict[str, Any]] = {}
     for run in runs:
-        run_dir = Path(args.runs) / run
-        argv = train_argv(run, args, data)
+        run_dir = Path(config.runs) / run
+        argv = train_argv(run, config, data)
         stamp = {"train_argv": argv[1:], "data": str(data.path.resolve()), "seeds": data.seeds}
         if run in prompted:
             stamp["prompted_points"] = backend
         execution = [
             "--threads",
-            str(args.threads),
-            *(["--num-workers", str(args.train_workers)] if args.train_workers is not None else []),
+            str(config.training.threads),
+            *(
+                ["--num-workers", str(config.training.train_workers)]
+                if config.training.train_workers is not None
+                else []
+            ),
         ]
         train_args = parser.parse_args(argv + execution)
         state, why = run_state(run_dir, stamp, train_args)
-        if not args.reuse and state != "train":
+        if not config.reuse and state != "train":
             if run_dir.exists() and not _looks_like_run(run_dir):
                 raise BenchmarkError(f"--retrain: {run_dir} does not look like a training run; refusing to delete it")
             shutil.rmtree(run_dir, ignore_errors=False)
@@ -567,8 +482,6 @@ def ensure_runs(args: argparse.Namespace, data: DataInfo, runs: Sequence[str]) -
 
 def run_record(run_dir: Path) -> dict[str, Any]:
     """Identity of a finished run folder: its step, preset and the SHA-256 of its weights."""
-    from homer_policy.checkpoint import MODEL_FILE, read_config
-
     meta = read_config(run_dir)
     digest = hashlib.sha256((run_dir / MODEL_FILE).read_bytes()).hexdigest()
     return {"path": str(run_dir), "step": int(meta["step"]), "preset": meta.get("preset", ""), "sha256": digest}
@@ -588,120 +501,91 @@ def cell_name(method: str, variant: str) -> str:
     return f"{method}/{variant}"
 
 
-def cell_key(
-    method: str, variant: str, args: argparse.Namespace, data: DataInfo, runs: dict[str, dict[str, Any]]
-) -> dict[str, Any]:
-    """What a cell's episodes depend on; a cached cell is reused only when its key is equal."""
-    import torch
-    from homer.clients.sim.tasks import EVALUATION_SEED_START
-
-    m = METHODS[method]
-    return {
-        "method": method,
-        "variant": variant,
-        "episodes": args.episodes,
-        "seed_start": EVALUATION_SEED_START if args.seed_start is None else args.seed_start,
-        "max_steps": args.max_steps,
-        "image_size": data.image_size,
-        "salient_point": args.salient_point if m.conditioned else "none",
-        "keypoint_backend": args.keypoint_backend if m.conditioned and args.salient_point == "keypoints" else "",
-        "remote": bool(args.remote),
-        "gripper_threshold": args.gripper_threshold,
-        "gripper_latch": args.gripper_latch,
-        "regrasps": args.regrasps,
-        "regrasp_from_start": args.regrasp_from_start,
-        "regrasp_turn_deg": args.regrasp_turn_deg,
-        "max_target_lead_m": args.max_target_lead_m,
-        "checkpoints": {run: runs[run]["sha256"] for run in _policy_runs(m, args.remote)},
-        # in-process, torch's thread count rounds the policies' arithmetic differently, and
-        # close episodes go the other way: a cell is reused only at the same count
-        "inference_threads": 0 if args.remote else torch.get_num_threads(),
-    }
-
-
 def _policy_runs(method: Method, remote: bool) -> list[str]:
     # the policy server needs a keypose checkpoint even for DP (WBC), which never asks it
     keypose = method.keypose_run or (METHODS["homer"].keypose_run if remote else None)
     return [r for r in (keypose, method.dense_run) if r is not None]
 
 
-def eval_namespace(
+def cell_config(
     method: Method,
     variant: Variant,
-    args: argparse.Namespace,
+    config: GeneralizationConfig,
     data: DataInfo,
     runs: dict[str, dict[str, Any]],
     policy_server: str | None,
-) -> argparse.Namespace:
-    """``homer eval`` arguments of one cell, parsed by eval's own parser."""
-    from homer.clients.evaluate import add_eval_arguments
-
-    argv = [
-        "--task",
-        variant.task,
-        "--episodes",
-        str(args.episodes),
-        "--image-size",
-        str(data.image_size),
-        "--label",
-        method.label,
-        "--keep-going",
-    ]
-    if not args.remote:  # remote: the cell's policy server holds the checkpoints
-        argv += ["--dense", runs[method.dense_run]["path"]]
-    if variant.target is not None:
-        argv += ["--target", variant.target]
-    if args.seed_start is not None:
-        argv += ["--seed-start", str(args.seed_start)]
-    if args.max_steps is not None:
-        argv += ["--max-steps", str(args.max_steps)]
-    argv += ["--gripper-threshold", "none" if args.gripper_threshold is None else repr(args.gripper_threshold)]
-    argv += ["--gripper-latch" if args.gripper_latch else "--no-gripper-latch"]
-    argv += ["--regrasps", str(args.regrasps)]
-    argv += ["--regrasp-from-start" if args.regrasp_from_start else "--no-regrasp-from-start"]
-    argv += ["--regrasp-turn-deg", repr(args.regrasp_turn_deg)]
-    argv += ["--max-target-lead-m", "none" if args.max_target_lead_m is None else repr(args.max_target_lead_m)]
-    if method.keypose_run is None:
-        argv += ["--dense-only"]
-    elif not args.remote:
-        argv += ["--keypose", runs[method.keypose_run]["path"]]
-    if method.conditioned:
-        argv += ["--salient-point", args.salient_point, "--keypoint-backend", args.keypoint_backend]
-    else:
-        argv += ["--salient-point", "none"]
-    if args.remote:
+) -> EvalConfig:
+    """The evaluation of one (method, variant) cell: ``homer eval`` with the benchmark's settings."""
+    services = config.services
+    points = method.conditioned and config.salient_point == "keypoints"  # asks a keypoint backend
+    remote = RemoteConfig()
+    if services.remote:  # the cell's policy server holds the checkpoints
         assert policy_server is not None
-        argv += [
-            "--remote",
-            "--wbc",
-            args.wbc,
-            "--keypoints",
-            args.keypoints,
-            "--policy-server",
-            policy_server,
-            "--keypoint-server-backend",
-            args.keypoint_backend,
-            "--timeout-s",
-            str(args.timeout_s),
-        ]
-        if args.token:
-            argv += ["--token", args.token]
-    parser = argparse.ArgumentParser(prog="homer eval")
-    add_eval_arguments(parser)
-    return parser.parse_args(argv)
+        remote = RemoteConfig(
+            remote=True,
+            wbc=services.wbc,
+            policy_server=policy_server,
+            keypoints=services.keypoints,
+            keypoint_server_backend=config.keypoint_backend if points else "",
+            token=services.token,
+            timeout_s=services.timeout_s,
+        )
+    local = not services.remote
+    return EvalConfig(
+        task=variant.task,
+        target=variant.target,
+        episodes=config.episodes,
+        seed_start=EVALUATION_SEED_START if config.seed_start is None else config.seed_start,
+        max_steps=config.max_steps,
+        image_size=data.image_size,
+        keypose=Path(runs[method.keypose_run]["path"]) if local and method.keypose_run is not None else None,
+        dense=Path(runs[method.dense_run]["path"]) if local else None,
+        dense_only=method.keypose_run is None,
+        salient_point=config.salient_point if method.conditioned else "none",
+        keypoint_backend=config.keypoint_backend if points else EvalConfig.keypoint_backend,
+        label=method.label,
+        keep_going=True,
+        agent=config.agent,
+        remote=remote,
+    )
+
+
+# Where a cell's services are, its secret and how long it waits for them do not change its episodes.
+_CONNECTION_FIELDS = ("wbc", "policy_server", "keypoints", "token", "timeout_s", "retry_deadline_s")
+
+
+def cell_key(method: str, variant: str, cell: EvalConfig, runs: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """What a cell's episodes depend on; a cached cell is reused only when its key is equal.
+
+    The cell's evaluation config (every agent option included) without the connection details,
+    its checkpoints by the SHA-256 of their weights, and, in-process, torch's thread count: it
+    rounds the policies' arithmetic differently, and close episodes go the other way."""
+    import torch  # the policy extra; `homer --help` stays without it
+
+    settings = config_key(cell)
+    del settings["keypose"], settings["dense"]  # the checkpoints count by their weights, below
+    for name in _CONNECTION_FIELDS:
+        del settings["remote"][name]
+    remote = cell.remote.remote
+    return {
+        "method": method,
+        "variant": variant,
+        "eval": settings,
+        "checkpoints": {run: runs[run]["sha256"] for run in _policy_runs(METHODS[method], remote)},
+        "inference_threads": 0 if remote else torch.get_num_threads(),
+    }
 
 
 @contextmanager
-def policy_server(method: Method, args: argparse.Namespace, runs: dict[str, dict[str, Any]]) -> Iterator[str | None]:
+def policy_server(
+    method: Method, config: GeneralizationConfig, runs: dict[str, dict[str, Any]]
+) -> Iterator[str | None]:
     """A ``homer policy serve`` for ``method``'s checkpoints with ``--remote``; None in-process."""
-    if not args.remote:
+    if not config.services.remote:
         yield None
         return
-    from homer.services.launcher import service_process
-    from homer_client.channel import token_or_env
-
     keypose, dense = _policy_runs(method, remote=True)
-    token = token_or_env(args.token)
+    token = token_or_env(config.services.token)
     arguments = ["--keypose", runs[keypose]["path"], "--dense", runs[dense]["path"], "--device", "cpu"]
     with service_process("policy", arguments, token=token) as service:
         yield service.address
@@ -728,37 +612,35 @@ def write_json(path: Path, document: dict[str, Any]) -> None:
 
 
 def run_cells(
-    args: argparse.Namespace,
+    config: GeneralizationConfig,
     data: DataInfo,
     runs: dict[str, dict[str, Any]],
     document: dict[str, Any],
     results_path: Path,
 ) -> tuple[int, int]:
     """Evaluate every selected cell not cached with an equal key; returns (evaluated, reused)."""
-    from homer.clients.evaluate import evaluate
-    from homer.clients.sim.tasks import make_task
-    from tqdm import tqdm
-
     cells: dict[str, Any] = document.setdefault("cells", {})
     evaluated = reused = 0
-    bar = tqdm(total=len(args.methods) * len(args.variants), desc="generalization", unit="cell", file=sys.stderr)
-    for method_name in args.methods:
+    bar = tqdm(total=len(config.methods) * len(config.variants), desc="generalization", unit="cell", file=sys.stderr)
+    for method_name in config.methods:
         method = METHODS[method_name]
         todo = []
-        for variant_name in args.variants:
-            key = cell_key(method_name, variant_name, args, data, runs)
+        for variant_name in config.variants:
+            variant = VARIANTS[variant_name]
+            # the key does not depend on the policy server's address, so any stands in for it here
+            key = cell_key(method_name, variant_name, cell_config(method, variant, config, data, runs, ""), runs)
             cached = cells.get(cell_name(method_name, variant_name))
-            if args.reuse and cached is not None and _json_equal(cached.get("key"), key):
+            if config.reuse and cached is not None and _json_equal(cached.get("key"), key):
                 reused += 1
                 bar.update(1)
             else:
-                todo.append((VARIANTS[variant_name], key))
+                todo.append((variant, key))
         if not todo:
             continue
-        with policy_server(method, args, runs) as address:
+        with policy_server(method, config, runs) as address:
             for variant, key in todo:
                 bar.set_description(f"generalization {method.label} / {variant.label}")
-                summary = evaluate(eval_namespace(method, variant, args, data, runs, address))[0]
+                summary = evaluate(cell_config(method, variant, config, data, runs, address))[0]
                 options = {"target": variant.target} if variant.target else {}
                 cells[cell_name(method.name, variant.name)] = {
                     "key": key,
@@ -787,15 +669,15 @@ def run_cells(
 
 
 # -- 4. report -------------------------------------------------------------------------------------
-def build_table(args: argparse.Namespace, document: dict[str, Any]) -> Table:
+def build_table(config: GeneralizationConfig, document: dict[str, Any]) -> Table:
     cells = document["cells"]
-    methods = [(m, METHODS[m].label) for m in args.methods]
-    variants = [(v, VARIANTS[v].label) for v in args.variants]
-    successes = {m: {v: cells[cell_name(m, v)]["successes"] for v in args.variants} for m in args.methods}
-    errors = {m: {v: cells[cell_name(m, v)]["errors"] for v in args.variants} for m in args.methods}
-    paper = {m: dict(zip(VARIANTS, METHODS[m].paper)) for m in args.methods}
+    methods = [(m, METHODS[m].label) for m in config.methods]
+    variants = [(v, VARIANTS[v].label) for v in config.variants]
+    successes = {m: {v: cells[cell_name(m, v)]["successes"] for v in config.variants} for m in config.methods}
+    errors = {m: {v: cells[cell_name(m, v)]["errors"] for v in config.variants} for m in config.methods}
+    paper = {m: dict(zip(VARIANTS, METHODS[m].paper)) for m in config.methods}
     notes = []
-    crashed = [(m, v) for m in args.methods for v in args.variants if errors[m][v]]
+    crashed = [(m, v) for m in config.methods for v in config.variants if errors[m][v]]
     if crashed:
         m, v = crashed[0]
         first = next(r["error"] for r in cells[cell_name(m, v)]["results"] if r["error"])
@@ -803,37 +685,35 @@ def build_table(args: argparse.Namespace, document: dict[str, Any]) -> Table:
             f"{sum(errors[m][v] for m, v in crashed)} episode(s) crashed and count as failures "
             f"(first: {METHODS[m].label} on {VARIANTS[v].label}: `{first[:160]}`); see {RESULTS_FILE}."
         )
-    return Table(methods, variants, args.episodes, successes, paper, PAPER_EPISODES, GOAL_METHOD, GOAL, errors, notes)
+    return Table(methods, variants, config.episodes, successes, paper, PAPER_EPISODES, GOAL_METHOD, GOAL, errors, notes)
 
 
-def describe(args: argparse.Namespace, document: dict[str, Any]) -> str:
+def describe(config: GeneralizationConfig, document: dict[str, Any]) -> str:
     settings = document["settings"]
     seed_start = settings["seed_start"]
-    where = "through the services (`--remote`)" if args.remote else "in-process"
+    where = "through the services (`--remote`)" if config.services.remote else "in-process"
     point = (
-        f"the `{args.keypoint_backend}` keypoint backend"
-        if args.salient_point == "keypoints"
+        f"the `{config.keypoint_backend}` keypoint backend"
+        if config.salient_point == "keypoints"
         else "the true object centre (oracle)"
     )
     return (
-        f"{args.episodes} episode{'s' if args.episodes != 1 else ''} per cell on the held-out seeds {seed_start}..{seed_start + args.episodes - 1}"
-        + (f", at most {args.max_steps} steps each" if args.max_steps else "")
-        + f"; every policy trained with preset `{args.preset}` on {args.demos} scripted `cube` demonstrations "
-        f"(green cube only) from `{args.data}`; evaluation {where}; the Cond methods' salient point from {point}, "
+        f"{config.episodes} episode{'s' if config.episodes != 1 else ''} per cell on the held-out seeds {seed_start}..{seed_start + config.episodes - 1}"
+        + (f", at most {config.max_steps} steps each" if config.max_steps else "")
+        + f"; every policy trained with preset `{config.preset}` on {config.demos} scripted `cube` demonstrations "
+        f"(green cube only) from `{config.data}`; evaluation {where}; the Cond methods' salient point from {point}, "
         'prompted with the task\'s object ("green cube", "red cube").'
     )
 
 
-def run(args: argparse.Namespace) -> int:
-    from homer.clients.sim.tasks import EVALUATION_SEED_START
-
+def run(config: GeneralizationConfig) -> int:
     try:
-        check_arguments(args)
-        out = Path(args.out)
+        check_config(config)
+        out = Path(config.out)
         results_path = out / RESULTS_FILE
-        document = load_results(results_path) if args.reuse else {}
-        data = ensure_data(args)
-        runs = ensure_runs(args, data, runs_needed(args.methods, args.remote))
+        document = load_results(results_path) if config.reuse else {}
+        data = ensure_data(config)
+        runs = ensure_runs(config, data, runs_needed(config.methods, config.services.remote))
     except BenchmarkError as exc:
         print(f"homer benchmark generalization: {exc}", file=sys.stderr)
         return 2
@@ -842,17 +722,17 @@ def run(args: argparse.Namespace) -> int:
         settings={
             "data": str(data.path),
             "episodes_in_data": data.episodes,
-            "demos": args.demos,
+            "demos": config.demos,
             "train_seeds": data.seeds,
-            "preset": args.preset,
-            "episodes": args.episodes,
-            "max_steps": args.max_steps,
-            "seed_start": EVALUATION_SEED_START if args.seed_start is None else args.seed_start,
-            "salient_point": args.salient_point,
-            "keypoint_backend": args.keypoint_backend,
-            "remote": bool(args.remote),
-            "methods": args.methods,
-            "variants": args.variants,
+            "preset": config.preset,
+            "episodes": config.episodes,
+            "max_steps": config.max_steps,
+            "seed_start": EVALUATION_SEED_START if config.seed_start is None else config.seed_start,
+            "salient_point": config.salient_point,
+            "keypoint_backend": config.keypoint_backend,
+            "remote": bool(config.services.remote),
+            "methods": list(config.methods),
+            "variants": list(config.variants),
         },
         runs=runs,
         paper={
@@ -862,14 +742,14 @@ def run(args: argparse.Namespace) -> int:
         goal={"method": GOAL_METHOD, "successes_of_20": GOAL},
     )
     document.setdefault("cells", {})
-    evaluated, reused = run_cells(args, data, runs, document, results_path)
-    table = build_table(args, document)
-    document["goal"]["met"] = {v: table.goal_met(v) for v in args.variants}
+    evaluated, reused = run_cells(config, data, runs, document, results_path)
+    table = build_table(config, document)
+    document["goal"]["met"] = {v: table.goal_met(v) for v in config.variants}
     write_json(results_path, document)
     title = "HoMeR generalization on the Cube variants"
-    text = markdown(table, title, describe(args, document))
+    text = markdown(table, title, describe(config, document))
     (out / TABLE_FILE).write_text(text)
-    bar_chart(table, out / CHART_FILE, f"{title} ({args.episodes} episodes per cell, preset {args.preset})")
+    bar_chart(table, out / CHART_FILE, f"{title} ({config.episodes} episodes per cell, preset {config.preset})")
     print(text)
     print(
         f"homer benchmark generalization: {evaluated} cell(s) evaluated, {reused} reused; "
@@ -883,8 +763,10 @@ def register_benchmark(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "generalization",
         help="train DP (WBC), HoMeR, HoMeR-Cond-NoAugs, HoMeR-Cond on cube demos and evaluate them on 4 Cube variants",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Train four methods on scripted cube demonstrations and evaluate them on four Cube variants "
+        "(the paper's generalization table).",
+        usage="homer benchmark generalization [options]",
+        formatter_class=HelpFormatter,
     )
     add_arguments(parser)
-    parser.set_defaults(func=run)
+    parser.set_defaults(func=lambda args: run(config_from_namespace(args)))
