@@ -241,9 +241,9 @@ def plot(document: dict[str, Any], path: str | Path) -> Path:
 class BreakdownConfig:
     """Which results ``homer breakdown`` reads, and what it writes."""
 
-    results: tuple[Path, ...] = field(metadata=option(positional=True))
+    results: tuple[Path, ...] = field(metadata=option(positional=True, metavar="RESULTS"))
     """results.json (homer eval) or generalization.json (homer benchmark) files"""
-    plot: Path | None = None
+    plot: Path | None = field(default=None, metadata=option(metavar="PNG"))
     """write the success rates per bin as a PNG here"""
     compact: bool = False
     """print the JSON on one line"""
@@ -270,6 +270,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="success per bin of the target's shape, pose and hand-off distance, from evaluation results",
         description="Count successes per bin of the target box's size and yaw, of the keypose hand-off distance "
         "and of the retried grasps, from evaluation results; prints JSON (docs/evaluation.md).",
+        usage="%(prog)s RESULTS [RESULTS ...] [--plot PNG] [--compact]",
         formatter_class=HelpFormatter,
     )
     add_config_arguments(parser, BreakdownConfig)

@@ -1,22 +1,9 @@
 """``homer bench policy``: inference latency and training throughput of both policies.
 
-Prints one JSON object. For each preset (randomly initialised models; latency does not depend
-on the weights):
-
-- ``keypose_predict_ms``: p50/p95 of one :meth:`KeyposePolicy.predict` on a 1024-point cloud;
-- ``dense_chunk_ms``: p50/p95 of one :meth:`DensePolicy.predict` (a full DDIM chunk), 3 cameras
-  of 128x128;
-- ``*_train_steps_per_s``: optimisation steps per second (collate + forward + backward + clip
-  + optimiser step) on synthetic batches, with the batch size and step count used (the
-  ``paper`` preset uses a small batch and few steps on a CPU, reported as such), in the
-  preset's number format and memory layout (``mixed_precision``, ``channels_last`` of its
-  :class:`~homer_policy.config.TrainConfig`; the ``cpu`` dense preset trains in bf16 autocast
-  where the CPU has it natively, channels-last). Where that is not plain float32 the same
-  steps are timed in float32 too, and ``speedup_over_float32`` is the ratio of the two.
-
-Inference runs with ``torch.set_num_threads(1)``; training with ``--train-threads``. The
-``reference`` is a plain float32 matmul timed in the same run, and ``ratios`` divide the
-latencies by it so that numbers from runs on a noisy shared machine can be compared.
+Prints one JSON object: per preset (randomly initialised models), p50/p95 of one keypose
+prediction and of one dense DDIM chunk at one thread, and training steps per second on synthetic
+batches in the preset's number format and layout (and in float32 where that differs). A float32
+matmul timed in the same run is the reference the ratios divide by (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -25,31 +12,49 @@ import argparse
 import json
 import os
 import time
-from typing import Any
+from dataclasses import dataclass, field
+from typing import Any, Literal
 
 import numpy as np
+
+from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args
+from homer_policy.config import PRESETS, dense_preset, keypose_preset, train_preset
 
 KEYPOSE_GOAL_MS = 50.0
 DENSE_GOAL_MS = 150.0
 
+PresetName = Literal[PRESETS]  # type: ignore[valid-type]
+
+
+@dataclass(frozen=True)
+class PolicyBenchConfig:
+    """What ``homer bench policy`` measures."""
+
+    presets: tuple[PresetName, ...] = PRESETS
+    """presets to measure"""
+    repeats: int = 30
+    """timed predictions per policy for the cpu preset"""
+    paper_repeats: int = 5
+    """timed predictions per policy for the paper preset"""
+    train_steps: int = 5
+    """timed training steps (cpu preset; paper uses 2)"""
+    paper_train_batch: int = 4
+    """training batch size for the paper preset on CPU"""
+    train_threads: int = field(default_factory=lambda: min(2, os.cpu_count() or 1))
+    """torch threads for training steps"""
+
 
 def register_bench(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser("policy", help="keypose/dense inference latency and training steps/s per preset")
-    parser.add_argument(
-        "--presets", nargs="+", default=["cpu", "paper"], choices=["cpu", "paper"], help="presets to measure"
+    parser = subparsers.add_parser(
+        "policy",
+        help="keypose/dense inference latency and training steps/s per preset",
+        description="Time keypose and dense inference and training steps per preset, against a float32 matmul "
+        "timed in the same run; prints one JSON object.",
+        usage="%(prog)s [options]",
+        formatter_class=HelpFormatter,
     )
-    parser.add_argument("--repeats", type=int, default=30, help="timed predictions per policy for the cpu preset")
-    parser.add_argument(
-        "--paper-repeats", type=int, default=5, help="timed predictions per policy for the paper preset"
-    )
-    parser.add_argument("--train-steps", type=int, default=5, help="timed training steps (cpu preset; paper uses 2)")
-    parser.add_argument(
-        "--paper-train-batch", type=int, default=4, help="training batch size for the paper preset on CPU"
-    )
-    parser.add_argument(
-        "--train-threads", type=int, default=min(2, os.cpu_count() or 1), help="torch threads for training steps"
-    )
-    parser.set_defaults(func=run)
+    add_config_arguments(parser, PolicyBenchConfig)
+    parser.set_defaults(func=lambda args: run(config_from_args(PolicyBenchConfig, args)))
 
 
 def _percentiles(times_s: list[float]) -> dict[str, float]:
@@ -69,7 +74,7 @@ def _time(fn: Any, repeats: int, warmup: int = 2) -> list[float]:
 
 
 def _matmul_reference(repeats: int = 50) -> dict[str, float]:
-    import torch
+    import torch  # ``homer --help`` imports this module: torch only where a bench runs
 
     a, b = torch.randn(256, 256), torch.randn(256, 256)
     stats = _percentiles(_time(lambda: a @ b, repeats, warmup=5))
@@ -86,7 +91,7 @@ def _train_rate(
     mixed_precision: str = "no",
     channels_last: bool = False,
 ) -> dict[str, Any]:
-    import torch
+    import torch  # as in _matmul_reference
 
     model = task.build_model()
     if channels_last:
@@ -128,10 +133,10 @@ def _preset_train_rate(
     return rate
 
 
-def _measure_preset(name: str, args: argparse.Namespace) -> dict[str, Any]:
+def _measure_preset(name: str, config: PolicyBenchConfig) -> dict[str, Any]:
+    # torch, as in _matmul_reference (the policies and tasks import it)
     import torch
 
-    from homer_policy.config import dense_preset, keypose_preset, train_preset
     from homer_policy.dense.policy import DensePolicy
     from homer_policy.dense.synthetic import dense_samples
     from homer_policy.dense.task import DenseTask
@@ -140,7 +145,7 @@ def _measure_preset(name: str, args: argparse.Namespace) -> dict[str, Any]:
     from homer_policy.keypose.task import KeyposeTask
 
     paper = name == "paper"
-    repeats = args.paper_repeats if paper else args.repeats
+    repeats = config.paper_repeats if paper else config.repeats
     keypose_data = keypose_samples(8, seed=1)
     dense_data = dense_samples(8, seed=1)
     keypose_task = KeyposeTask.from_dataset(keypose_preset(name), keypose_data)
@@ -158,26 +163,27 @@ def _measure_preset(name: str, args: argparse.Namespace) -> dict[str, Any]:
     result["dense_chunk_ms"]["ddim_steps"] = dense.config.num_inference_steps
     result["inference_threads"] = 1
 
-    torch.set_num_threads(args.train_threads)
-    batch_k = args.paper_train_batch if paper else 16
-    batch_d = args.paper_train_batch if paper else 32
-    steps = 2 if paper else args.train_steps
+    torch.set_num_threads(config.train_threads)
+    batch_k = config.paper_train_batch if paper else 16
+    batch_d = config.paper_train_batch if paper else 32
+    steps = 2 if paper else config.train_steps
     result["keypose_train"] = _preset_train_rate(
         keypose_task, keypose_data, batch_k, steps, train_preset(name, "keypose")
     )
     result["dense_train"] = _preset_train_rate(dense_task, dense_data, batch_d, steps, train_preset(name, "dense"))
-    result["train_threads"] = args.train_threads
+    result["train_threads"] = config.train_threads
     if paper:
-        result["note"] = f"paper preset trained on CPU with batch {args.paper_train_batch} (not 64) for {steps} steps"
+        result["note"] = f"paper preset trained on CPU with batch {config.paper_train_batch} (not 64) for {steps} steps"
     return result
 
 
-def run(args: argparse.Namespace) -> int:
-    import torch
+def run(config: PolicyBenchConfig) -> int:
+    """Measure ``config.presets`` and print the JSON result."""
+    import torch  # as in _matmul_reference
 
     torch.set_num_threads(1)
     reference_before = _matmul_reference()
-    presets = {name: _measure_preset(name, args) for name in args.presets}
+    presets = {name: _measure_preset(name, config) for name in config.presets}
     torch.set_num_threads(1)
     reference_after = _matmul_reference()
     reference_ms = 0.5 * (reference_before["p50"] + reference_after["p50"])

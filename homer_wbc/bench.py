@@ -1,14 +1,9 @@
 """``homer bench wbc``: the controller's fast path against the plain ``mink.solve_ik`` loop.
 
-Both solve the same seeded problems in one run, timed alternately target by target so that
-they share the machine's load: a random start configuration (the retract pose plus noise, a
-random base pose), and a target that is the ``pinch_site`` pose of a random nearby
-configuration (each joint moved by up to its velocity limit times ``dt``), hence reachable.
-For every solver and with / without collision avoidance it prints, in one JSON object, the p50
-/ p95 microseconds per full solve (up to ``max_iterations`` QP solves) of both, their ratio
-(reference / project) and the largest differences between the two solutions (over the
-problems where the controller did not halve a sub-step to keep the collision margin, a check
-mink's loop does not make; their count is reported).
+Both solve the same seeded, reachable problems, timed alternately target by target so that they
+share the machine's load; one JSON object gives per solver, with and without collision avoidance,
+the p50 / p95 microseconds per full solve of both, their ratio and the largest differences between
+their solutions (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -18,8 +13,16 @@ import json
 import pathlib
 import sys
 import time
+from dataclasses import dataclass
+from typing import Literal
 
+import mujoco
 import numpy as np
+from tqdm import tqdm
+
+from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args
+from homer_wbc.config import WbcConfig
+from homer_wbc.robot_model import load_robot_model
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 REFERENCE_MODEL_XML = REPO_ROOT.parent / "shared" / "models" / "stanford_tidybot" / "tidybot.xml"
@@ -32,42 +35,38 @@ SAME_SOLUTION_TOLERANCE = 1e-6
 PROFILE_ROWS = 8
 
 
+@dataclass(frozen=True)
+class WbcBenchConfig:
+    """What ``homer bench wbc`` solves, and with which solvers."""
+
+    targets: int = 200
+    """number of random reachable targets"""
+    seed: int = 0
+    """random seed of the start configurations and targets"""
+    solver: Literal["daqp", "clarabel", "quadprog", "osqp"] | None = None
+    """QP solver to time (default: daqp and clarabel)"""
+    model: Literal["project", "reference"] = "project"
+    """'project': homer_wbc.robot_model; 'reference': the TidyBot++ MJCF in ../shared/models"""
+    profile: bool = False
+    """also profile the project's solves (cProfile) and report where the time goes"""
+
+
 def register_bench(bench_subparsers: argparse._SubParsersAction) -> None:
     parser = bench_subparsers.add_parser(
         "wbc",
         help="time the whole-body controller against a plain mink.solve_ik loop (prints JSON)",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Time the whole-body controller's solves against a plain mink.solve_ik loop on the same "
+        "random reachable targets, with and without collision avoidance; prints one JSON object.",
+        usage="%(prog)s [options]",
+        formatter_class=HelpFormatter,
     )
-    parser.add_argument("--targets", type=int, default=200, help="number of random reachable targets (default 200)")
-    parser.add_argument("--seed", type=int, default=0, help="random seed of the start configurations and targets")
-    parser.add_argument(
-        "--solver",
-        choices=("daqp", "clarabel", "quadprog", "osqp"),
-        default=None,
-        help="QP solver to time (default: daqp and clarabel)",
-    )
-    parser.add_argument(
-        "--model",
-        choices=("project", "reference"),
-        default="project",
-        help="'project': homer_wbc.robot_model; 'reference': the published TidyBot++ MJCF in "
-        "../shared/models/stanford_tidybot",
-    )
-    parser.add_argument(
-        "--profile",
-        action="store_true",
-        help="also profile the project's solves (cProfile) and report where the time goes",
-    )
-    parser.set_defaults(func=run_bench)
+    add_config_arguments(parser, WbcBenchConfig)
+    parser.set_defaults(func=lambda args: run_bench(config_from_args(WbcBenchConfig, args)))
 
 
-def _load_model(name: str):
-    import mujoco
-
+def _load_model(name: str) -> mujoco.MjModel:
+    """The robot model to solve on: the project's or the published reference MJCF."""
     if name == "project":
-        from homer_wbc.robot_model import load_robot_model
-
         return load_robot_model()
     if not REFERENCE_MODEL_XML.is_file():
         raise FileNotFoundError(f"the reference model is not at {REFERENCE_MODEL_XML}")
@@ -119,6 +118,7 @@ def _profile(controller, problems) -> list[dict[str, object]]:
 
 def bench_entry(model, config, problems, progress, profile: bool) -> dict[str, object]:
     """Time the controller and the reference loop on ``problems`` with one config."""
+    # mink and its QP solvers cost every ``homer`` command about 0.4 s to import.
     from mink.exceptions import NoSolutionFound
 
     from homer_wbc.controller import WholeBodyController
@@ -191,42 +191,40 @@ def bench_entry(model, config, problems, progress, profile: bool) -> dict[str, o
     return entry
 
 
-def run_bench(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
+def run_bench(config: WbcBenchConfig) -> int:
+    """Run the bench ``config`` describes and print its JSON result; 2 on a missing model or solver."""
+    from homer_wbc.controller import WholeBodyController  # mink, as in bench_entry
 
-    from homer_wbc.config import WbcConfig
-    from homer_wbc.controller import WholeBodyController
-
-    if args.targets < 1:
+    if config.targets < 1:
         print("homer bench wbc: --targets must be at least 1", file=sys.stderr)
         return 2
     try:
-        model = _load_model(args.model)
+        model = _load_model(config.model)
     except FileNotFoundError as exc:
         print(f"homer bench wbc: {exc}", file=sys.stderr)
         return 2
-    solvers = [args.solver] if args.solver else ["daqp", "clarabel"]
-    problems = make_problems(WholeBodyController(model), args.targets, args.seed)
+    solvers = [config.solver] if config.solver else ["daqp", "clarabel"]
+    problems = make_problems(WholeBodyController(model), config.targets, config.seed)
     entries = []
     with tqdm(total=len(solvers) * 2 * len(problems), desc="wbc bench", unit="target", file=sys.stderr) as progress:
         for collision in (False, True):
             for solver in solvers:
                 try:
-                    config = WbcConfig(solver=solver, collision_avoidance=collision)
-                    entries.append(bench_entry(model, config, problems, progress, args.profile))
+                    wbc = WbcConfig(solver=solver, collision_avoidance=collision)
+                    entries.append(bench_entry(model, wbc, problems, progress, config.profile))
                 except ValueError as exc:  # e.g. an optional solver that is not installed
                     print(f"homer bench wbc: {exc}", file=sys.stderr)
                     return 2
-    config = WbcConfig()
+    defaults = WbcConfig()
     print(
         json.dumps(
             {
                 "bench": "wbc",
-                "model": args.model,
+                "model": config.model,
                 "targets": len(problems),
-                "seed": args.seed,
-                "dt_s": config.dt,
-                "max_iterations": config.max_iterations,
+                "seed": config.seed,
+                "dt_s": defaults.dt,
+                "max_iterations": defaults.max_iterations,
                 "goal": f"p50 <= {GOAL_P50_US[False]:.0f} us without / {GOAL_P50_US[True]:.0f} us with collision avoidance, "
                 f"ratio >= {GOAL_RATIO}, same solution (joints within {SAME_SOLUTION_TOLERANCE} rad or pose errors within "
                 f"{SAME_SOLUTION_TOLERANCE} m / rad)",

@@ -39,7 +39,7 @@ ANNOTATION_GROUP, POINT_ARRAY = PROMPTED_POINT_KEY.split("/")
 class AnnotateConfig:
     """Which dataset ``homer keypoints annotate`` labels, and with which backend."""
 
-    data: Path
+    data: Path = field(metadata=option(metavar="DIR"))
     """dataset store directory (written by homer collect)"""
     backend: Literal["color", "molmo"] = "color"  # not oracle: datasets store no segmentation
     """backend: in-process, or the one the --server should use"""
@@ -230,6 +230,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="store the keypoint backend's point for every keypose step of a dataset (HoMeR-Cond training)",
         description="Store the point a keypoint backend (in-process or on a --server) names for each episode's "
         "prompt at every keypose step of a dataset, for HoMeR-Cond training (docs/policies.md).",
+        usage="%(prog)s --data DIR [options]",
         formatter_class=HelpFormatter,
     )
     add_config_arguments(parser, AnnotateConfig)

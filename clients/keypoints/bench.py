@@ -1,29 +1,9 @@
 """``homer bench keypoints``: what one ``Locate`` frame costs with the color backend, for a normal
 scene and for adversarial images, in-process and through a real server on loopback.
 
-Prints one JSON object:
-
-- ``frames``: for each 640x480 frame (``--size``), all with the scene's depth, intrinsics and pose
-  so that the 3D blob measurements run too: ``scene`` (a render of ``cube_distractor``'s base1
-  camera, or a synthetic table scene where rendering is unavailable), ``red_checkerboard`` (every
-  other pixel red), ``red_dots`` (1-px red dots every 4 px: tens of thousands of components),
-  ``red_squares`` (thousands of 11x11 squares, each a blob), ``noise`` (uniform random RGB),
-  ``black`` and ``red``. Per frame, over ``--repeats`` calls (p50 and max, ms):
-  ``in_process_ms`` (``locate``: backend, parsing, back-projection, on decoded arrays),
-  ``round_trip_ms`` (a prepared PNG request through ``KeypointClient``: transport, decoding,
-  compute) and ``server_compute_ms`` (what the server reports: decoding and compute).
-- ``goal_ms`` (200) and ``met``: whether every frame's max stayed within it, in-process and on
-  the server (``server_compute_ms``; the round trip adds the PNG transport).
-- ``black_4096``: a 4096x4096 black frame in-process, asked for ``red`` (empty mask) and for
-  ``black`` (one blob of every pixel), and the server's refusal of it as a PNG (over
-  ``--max-pixels``) with the time that took.
-- ``health_under_load``: health checks (``grpc.health.v1``) sent every 50 ms while 8 clients keep
-  sending heavy requests (8 noise frames each, three colours): their latency p50/max and the
-  heavy calls' outcomes (``RESOURCE_EXHAUSTED`` = refused by ``--max-concurrent``; a refused client
-  waits ``REFUSED_BACKOFF_S`` before trying again).
-
-The colour mask runs on uint8 lookup tables and integer hue arithmetic; blob statistics in
-float64 (numpy); ``cpu`` names the processor the numbers came from.
+Prints one JSON object: per frame the in-process, round-trip and server-compute times (p50, max)
+against the 200 ms goal, a 4096x4096 frame in-process and the server's refusal of it, and health
+check latency while eight clients keep sending heavy requests (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -36,6 +16,7 @@ import platform
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
 import grpc
@@ -48,6 +29,7 @@ from homer_client.keypoints import KeypointClient, build_request
 from homer_client.v1 import common_pb2, keypoint_pb2
 from PIL import Image
 
+from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
 from homer_keypoints.backends import BackendRegistry, Frame
 from homer_keypoints.locate import locate
 
@@ -57,17 +39,38 @@ LOAD_CLIENTS = 8
 REFUSED_BACKOFF_S = 0.1
 
 
+def _frame_size(text: str) -> tuple[int, int]:
+    """``HxW`` -> ``(H, W)``."""
+    try:
+        height, width = (int(part) for part in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"frame size must be HxW, e.g. 480x640, got {text!r}") from None
+    return height, width
+
+
+@dataclass(frozen=True)
+class KeypointBenchConfig:
+    """What ``homer bench keypoints`` measures."""
+
+    repeats: int = 10
+    """timed calls per frame and mode"""
+    size: tuple[int, int] = field(default=(480, 640), metadata=option(parse=_frame_size, metavar="HxW"))
+    """frame size (default 480x640)"""
+    load_s: float = 5.0
+    """seconds of health checks under load"""
+
+
 def register_bench(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "keypoints",
         help="keypoint service: per-frame Locate cost (color backend) on normal and adversarial frames",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Time one Locate frame of the color backend on a rendered scene and on adversarial images, "
+        "in-process and through a loopback server, and health checks under load; prints one JSON object.",
+        usage="%(prog)s [options]",
+        formatter_class=HelpFormatter,
     )
-    parser.add_argument("--repeats", type=int, default=10, help="timed calls per frame and mode (default 10)")
-    parser.add_argument("--size", default="480x640", metavar="HxW", help="frame size (default 480x640)")
-    parser.add_argument("--load-s", type=float, default=5.0, help="seconds of health checks under load (default 5)")
-    parser.set_defaults(func=run_bench)
+    add_config_arguments(parser, KeypointBenchConfig)
+    parser.set_defaults(func=lambda args: run_bench(config_from_args(KeypointBenchConfig, args)))
 
 
 def _cpu() -> str:
@@ -83,6 +86,7 @@ def _cpu() -> str:
 def _scene(height: int, width: int) -> tuple[dict[str, Any], str]:
     """A base camera frame of ``cube_distractor`` (or a synthetic table scene) and where it came from."""
     try:
+        # The simulator only for this frame: mink and rendering cost every ``homer`` command ~0.5 s to import.
         from homer.clients.sim.env import EnvConfig, HomerEnv
 
         env = HomerEnv("cube_distractor", EnvConfig(image_size=(height, width), cameras=("base1",), point_cloud=False))
@@ -230,8 +234,9 @@ def _health_under_load(address: str, height: int, width: int, seconds: float) ->
     }
 
 
-def run_bench(args: argparse.Namespace) -> int:
-    height, width = (int(part) for part in args.size.lower().split("x"))
+def run_bench(config: KeypointBenchConfig) -> int:
+    """Run the bench ``config`` describes and print its JSON result."""
+    height, width = config.size
     scene, source = _scene(height, width)
     frames = {"scene": scene}
     for name, rgb in adversarial_images(height, width).items():
@@ -241,9 +246,9 @@ def run_bench(args: argparse.Namespace) -> int:
     running = build_server([add_to_server(servicer)], [SERVICE_NAME], port=0)
     try:
         with KeypointClient(running.address, timeout_s=120.0) as client:
-            costs = {name: _frame_costs(frame, backend, client, args.repeats) for name, frame in frames.items()}
+            costs = {name: _frame_costs(frame, backend, client, config.repeats) for name, frame in frames.items()}
             large = _black_4096(backend, client)
-        load = _health_under_load(running.address, height, width, args.load_s)
+        load = _health_under_load(running.address, height, width, config.load_s)
     finally:
         running.stop(grace=None)
     met = all(cost[key]["max"] <= GOAL_MS for cost in costs.values() for key in ("in_process_ms", "server_compute_ms"))
@@ -254,7 +259,7 @@ def run_bench(args: argparse.Namespace) -> int:
                 "frame": f"{height}x{width}",
                 "scene_source": source,
                 "prompt": "red cube",
-                "repeats": args.repeats,
+                "repeats": config.repeats,
                 "numeric": "uint8 tables + int32 hue for the mask; float64 blob statistics",
                 "goal_ms": GOAL_MS,
                 "met": met,

@@ -47,7 +47,7 @@ class SimBenchConfig:
     steps: int = 200
     """timed control steps"""
     image_size: tuple[int, int] = field(default=(128, 128), metadata=option(parse=_image_size, metavar="HxW"))
-    """camera images, HxW or N"""
+    """camera images, HxW or N (default 128x128)"""
     task: str = "cube"
     """task name from homer.clients.sim.tasks"""
     seed: int = 0
@@ -64,6 +64,7 @@ def register_bench(bench_subparsers: argparse._SubParsersAction) -> None:
         help="control steps per second of the simulated env (physics + WBC + cameras + point cloud; prints JSON)",
         description="Time the full simulated control step (WBC, physics, three cameras, point cloud) and its "
         "parts against physics alone and one camera render; prints one JSON object.",
+        usage="%(prog)s [options]",
         formatter_class=HelpFormatter,
     )
     add_config_arguments(parser, SimBenchConfig)

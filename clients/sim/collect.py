@@ -36,7 +36,7 @@ class CollectConfig:
 
     task: TaskName
     """which simulated task to demonstrate"""
-    out: Path
+    out: Path = field(metadata=option(metavar="DIR"))
     """dataset directory (created, or resumed: seeds it holds are skipped)"""
     episodes: int = 20
     """successful episodes to store"""
@@ -185,6 +185,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="record scripted demonstrations (keypose/dense/terminate annotations) into a dataset",
         description="Record scripted demonstrations of a simulated task into a dataset. "
         "Run it again after an interruption to finish the set: seeds already recorded are skipped.",
+        usage="%(prog)s --task TASK --out DIR [options]",
         formatter_class=HelpFormatter,
     )
     add_config_arguments(parser, CollectConfig)

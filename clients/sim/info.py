@@ -23,7 +23,7 @@ from homer_policy.data.store import MODES, Dataset, open_dataset
 class InfoConfig:
     """Which dataset ``homer info`` summarises, and in which form."""
 
-    dataset: Path = field(metadata=option(positional=True))
+    dataset: Path = field(metadata=option(positional=True, metavar="DATASET"))
     """path of the dataset (a HoMeR zarr store directory)"""
     json: bool = False
     """print one JSON object instead of text"""
@@ -121,6 +121,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="summarise a recorded dataset",
         description="Summarise a dataset: format, cameras, episodes, steps, tasks, modes, keyposes and any seed "
         "recorded twice. Reads no images.",
+        usage="%(prog)s DATASET [--json]",
         formatter_class=HelpFormatter,
     )
     add_config_arguments(parser, InfoConfig)

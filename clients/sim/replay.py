@@ -29,9 +29,9 @@ def _camera_list(text: str) -> tuple[str, ...]:
 class ReplayConfig:
     """Which episode ``homer replay`` renders, and how."""
 
-    dataset: Path = field(metadata=option(positional=True))
+    dataset: Path = field(metadata=option(positional=True, metavar="DATASET"))
     """path of the dataset (a HoMeR zarr store directory)"""
-    out: Path
+    out: Path = field(metadata=option(metavar="MP4"))
     """output MP4 path"""
     episode: int = 0
     """episode index in the dataset's episode list (negative counts from the end)"""
@@ -110,6 +110,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="render a recorded episode to an MP4",
         description="Render one recorded episode to an MP4: the camera views side by side, the step's mode and "
         "the gripper opening below.",
+        usage="%(prog)s DATASET --out MP4 [options]",
         formatter_class=HelpFormatter,
     )
     add_config_arguments(parser, ReplayConfig)

@@ -56,9 +56,9 @@ def parse_episodes(text: str) -> tuple[int, ...]:
 class TrainRunConfig:
     """Data, run directory and training (unset: the preset's)"""
 
-    data: Path
+    data: Path = field(metadata=option(metavar="DIR"))
     """dataset store directory (zarr, written by homer collect)"""
-    out: Path
+    out: Path = field(metadata=option(metavar="DIR"))
     """run directory for checkpoints and metrics.jsonl"""
     preset: PresetName = "cpu"
     """model and training sizes"""
@@ -139,10 +139,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             help=(cls.__doc__ or "").split(": ", 1)[-1].rstrip("."),
             description=_DESCRIPTIONS[name] + " The preset's settings apply where an option is not given; "
             "--resume continues from the newest checkpoint in --out.",
+            usage="%(prog)s --data DIR --out DIR [options]",
             formatter_class=HelpFormatter,
         )
         add_config_arguments(sub, cls)
-        sub.set_defaults(func=lambda args: train(config_from_namespace(args)))
+        sub.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    # The command's progress lines on stderr (a process that configured logging keeps its handlers).
+    logging.basicConfig(format="%(message)s", stream=sys.stderr)
+    logging.getLogger("homer_policy").setLevel(logging.INFO)
+    return train(config_from_namespace(args))
 
 
 def config_from_namespace(args: argparse.Namespace) -> KeyposeTrainConfig | DenseTrainConfig:
