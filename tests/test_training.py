@@ -229,7 +229,7 @@ def write_tiny_store(path: Path) -> None:
 def test_homer_train_cli_end_to_end(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], caplog: pytest.LogCaptureFixture
 ) -> None:
-    caplog.set_level(logging.INFO, logger="homer_policy.train.cli")
+    caplog.set_level(logging.INFO, logger="homer_policy")
     store = tmp_path / "store"
     write_tiny_store(store)
     common = ["--data", str(store), "--preset", "cpu", "--batch-size", "2", "--threads", "1", "--no-progress"]
@@ -260,6 +260,7 @@ def test_homer_train_cli_end_to_end(
     assert prediction.position.shape == (3,) and 0 <= prediction.next_mode <= 2
     assert homer_main(["train", "keypose", *common, "--out", str(out), "--steps", "3", "--resume"]) == 0
     assert read_config(out)["step"] == 3
+    assert f"resuming {out} from step 2" in caplog.text
 
     out_dense = tmp_path / "dense"
     assert homer_main(["train", "dense", *common, "--out", str(out_dense), "--steps", "2"]) == 0

@@ -32,6 +32,7 @@ Output directory ``out``:
 from __future__ import annotations
 
 import json
+import logging
 import os
 import random
 import shutil
@@ -60,6 +61,8 @@ from homer_policy.checkpoint import (
 from homer_policy.config import TrainConfig, config_to_json
 from homer_policy.train.ema import EMA
 from homer_policy.train.schedule import cosine_with_warmup
+
+_LOGGER = logging.getLogger(__name__)
 
 CHECKPOINTS_DIR = "checkpoints"
 METRICS_FILE = "metrics.jsonl"
@@ -276,7 +279,8 @@ def _train(
         optimizer.load_state_dict(_optimizer_from_tensors(state, meta["optimizer"]))
         ema.load_state_dict(load_tensors(checkpoint / MODEL_FILE), meta["ema_updates"])
         start_step = int(meta["step"])
-        accelerator.print(f"resuming {out_dir} from step {start_step}")
+        if accelerator.is_local_main_process:
+            _LOGGER.info("resuming %s from step %d", out_dir, start_step)
     if start_step >= cfg.steps:
         return TrainResult(out_dir=out_dir, start_step=start_step, step=start_step)
 
