@@ -6,8 +6,8 @@ Steps (the same for every backend):
    (``RequestLimits``): more than ``max_frames`` frames, more than ``max_pixels`` RGB pixels in all
    (``sum of width x height`` of the frames' ``Image`` headers -- ``homer_client.wire.image_to_numpy``
    then checks each PNG/JPEG's declared size against its header before decoding it), a prompt
-   over ``homer_client.wire.MAX_PROMPT_CHARS`` characters, a backend or camera name over
-   ``homer_client.wire.MAX_NAME_CHARS``, more segmentations than frames, or more than
+   over ``homer_client.vocabulary.MAX_PROMPT_CHARS`` characters, a backend or camera name over
+   ``homer_client.vocabulary.MAX_NAME_CHARS``, more segmentations than frames, or more than
    ``max_segment_names`` segment names. A request's decoded size is then at most
    ``max_pixels x (3 + 4 + 4)`` bytes (RGB, float32 depth, int32 segmentation) plus its floats.
 1. ``frames_from_request`` validates the request: a prompt, at least one frame, unique
@@ -27,18 +27,20 @@ Steps (the same for every backend):
    a failure from the caller.
 
 ``raw_answer`` is the answer verbatim when one frame answered, else one line per frame,
-``[camera] answer``, in rank order.
+``[camera] answer``, in rank order. The result is the client's type
+(``homer_client.vocabulary.LocateResult``), with the backend's name and the call's compute time.
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from homer_client import wire
 from homer_client.v1 import keypoint_pb2
-from numpy.typing import NDArray
+from homer_client.vocabulary import Keypoint, LocateResult
 
 from homer_keypoints.backends import Backend, Frame
 from homer_keypoints.backproject import DEFAULT_MAX_DEPTH_M, DEFAULT_WINDOW_PX, backproject_pixel, check_intrinsics
@@ -47,22 +49,6 @@ from homer_keypoints.parsing import parse_answer
 DEFAULT_MAX_FRAMES = 8
 DEFAULT_MAX_PIXELS = 4 * 1280 * 720  # four 1280x720 frames, or twelve 640x480 ones
 DEFAULT_MAX_SEGMENT_NAMES = 1024  # a simulated scene names tens of objects
-
-
-@dataclass(frozen=True)
-class Keypoint:
-    """A located point: camera, pixel (u column, v row; OpenCV centres) and world point or None."""
-
-    camera: str
-    u: float
-    v: float
-    point_world: NDArray[np.float64] | None
-
-
-@dataclass(frozen=True)
-class LocateResult:
-    points: list[Keypoint]
-    raw_answer: str
 
 
 @dataclass(frozen=True)
@@ -81,7 +67,7 @@ class RequestLimits:
 
 def check_request_size(request: keypoint_pb2.LocateRequest, limits: RequestLimits) -> None:
     """``ValueError`` naming the limit a request exceeds; reads only lengths and headers."""
-    wire.check_text(request.prompt, "prompt", wire.MAX_PROMPT_CHARS)
+    wire.check_prompt(request.prompt)
     wire.check_text(request.backend, "backend")
     count = len(request.frames)
     if count > limits.max_frames:
@@ -165,6 +151,7 @@ def locate(
     max_depth_m: float = DEFAULT_MAX_DEPTH_M,
 ) -> LocateResult:
     """Ask ``backend``, parse its answers and back-project (see the module docstring)."""
+    started = time.perf_counter()
     by_name = {frame.name: frame for frame in frames}
     answers = backend.answer(prompt, frames, segment_names or {})
     ranked = sorted(answers, key=lambda answer: -answer.score)
@@ -184,4 +171,4 @@ def locate(
         raw = ranked[0].text
     else:
         raw = "\n".join(f"[{answer.camera}] {answer.text}" for answer in ranked)
-    return LocateResult(points, raw)
+    return LocateResult(tuple(points), raw, backend.name, 1e3 * (time.perf_counter() - started))

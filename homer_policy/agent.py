@@ -46,45 +46,27 @@ from typing import Any, Protocol
 
 import numpy as np
 from homer_client.geometry import quat_from_rotvec, quat_multiply, quat_normalize, quat_to_matrix, yaw_to_quat
+from homer_client.vocabulary import NUM_POLICY_MODES, ObsKey, PolicyMode, proprio_from_obs
 from numpy.typing import NDArray
 
 from homer.config_cli import finite_number, option, whole_number
 from homer_wbc.interpolation import interpolation_step, keypose_reached
 
-MODES: tuple[str, ...] = ("keypose", "dense", "terminate")
-
-
-def mode_name(mode: int | str | np.integer) -> str:
-    """A mode given as an index into ``MODES`` or as its name, as its name."""
-    if isinstance(mode, str):
-        if mode not in MODES:
-            raise ValueError(f"unknown mode {mode!r}; expected one of {MODES}")
-        return mode
-    index = int(mode)
-    if not 0 <= index < len(MODES):
-        raise ValueError(f"mode index {index} out of range for {MODES}")
-    return MODES[index]
-
 
 class KeyposePredictor(Protocol):
     def predict(self, point_cloud: NDArray, proprio: NDArray, salient_point: NDArray | None = None) -> Any:
-        """Returns an object with ``position`` (3,), ``quaternion`` (4,), ``gripper``, ``next_mode``."""
+        """Returns an object with ``position`` (3,), ``quaternion`` (4,), ``gripper`` and
+        ``next_mode`` (a ``PolicyMode``, its name or its label)."""
 
 
 class DensePredictor(Protocol):
     def predict(self, images: NDArray, proprio: NDArray) -> Any:
-        """Returns an object with ``actions`` (H, 7) and ``modes`` (H,), and optionally
-        ``delta_quaternions`` (H, 4): the rotations of the deltas as quaternions (see ``apply_delta``)."""
+        """Returns an object with ``actions`` (H, 7) and ``modes`` (H,) (``PolicyMode`` labels or
+        names), and optionally ``delta_quaternions`` (H, 4): the rotations of the deltas as
+        quaternions (see ``apply_delta``)."""
 
 
-def proprio_from_obs(obs: dict) -> NDArray[np.float32]:
-    """The policies' proprioception (8,): ee position world (3), ee quaternion wxyz (4), gripper (1)."""
-    return np.concatenate([np.asarray(obs["ee_pose_world"], np.float64), [float(obs["gripper_opening"])]]).astype(
-        np.float32
-    )
-
-
-def chunk_plan(modes: Sequence[str], execute_steps: int) -> tuple[int, str]:
+def chunk_plan(modes: Sequence[PolicyMode | str], execute_steps: int) -> tuple[int, PolicyMode]:
     """(actions of a dense chunk to execute, the mode after them) for the chunk's per-action modes.
 
     If the mode after the first action is not ``dense``, execute that action and switch to it;
@@ -92,10 +74,10 @@ def chunk_plan(modes: Sequence[str], execute_steps: int) -> tuple[int, str]:
     """
     if not modes:
         raise ValueError("a dense chunk needs at least one action")
-    first = modes[0]
-    if first != "dense":
+    first = PolicyMode.parse(modes[0])
+    if first is not PolicyMode.DENSE:
         return 1, first
-    return min(execute_steps, len(modes)), "dense"
+    return min(execute_steps, len(modes)), PolicyMode.DENSE
 
 
 def apply_delta(target_world: NDArray, delta: NDArray, delta_quaternion: NDArray | None = None) -> NDArray[np.float64]:
@@ -241,7 +223,7 @@ class AgentConfig:
 class AgentStep:
     """What the agent did this step, for logs and videos."""
 
-    mode: str  # one of MODES, or "regrasp" on a back-off's way
+    mode: str  # a PolicyMode, or "regrasp" on a back-off's way
     decision: bool  # a policy was queried this step
     action: dict = field(default_factory=dict)
 
@@ -260,21 +242,21 @@ class HybridAgent:
         self.dense = dense
         self.config = config or AgentConfig()
         self.salient_point_fn = salient_point_fn
-        if keypose is None and mode_name(self.config.start_mode) == "keypose":
+        if keypose is None and PolicyMode.parse(self.config.start_mode) is PolicyMode.KEYPOSE:
             raise ValueError(
                 "an agent without a keypose policy must start in dense mode (AgentConfig(start_mode='dense'))"
             )
         self.reset()
 
     def reset(self) -> None:
-        self.mode = mode_name(self.config.start_mode)
+        self.mode = PolicyMode.parse(self.config.start_mode)
         self.done = False
         self._goal: NDArray | None = None
         self._goal_gripper = 0.0
-        self._goal_next_mode = "dense"
+        self._goal_next_mode = PolicyMode.DENSE
         self._goal_steps = 0
         # (delta (7,), its rotation as a quaternion, the mode after it, the gripper command)
-        self._chunk: list[tuple[NDArray, NDArray, str, float]] = []
+        self._chunk: list[tuple[NDArray, NDArray, PolicyMode, float]] = []
         self._commanded: NDArray | None = None
         self._gripper = 0.0
         self._empty_grasp_steps = 0
@@ -289,7 +271,7 @@ class HybridAgent:
     def _decide_keypose(self, obs: dict) -> None:
         assert self.keypose is not None
         salient = self.salient_point_fn(obs) if self.salient_point_fn is not None else None
-        pred = self.keypose.predict(np.asarray(obs["point_cloud"]), proprio_from_obs(obs), salient)
+        pred = self.keypose.predict(np.asarray(obs[ObsKey.POINT_CLOUD]), proprio_from_obs(obs), salient)
         self._goal = np.concatenate([np.asarray(pred.position, np.float64), quat_normalize(pred.quaternion)])
         turned_rad = 0.0
         if self._turn_next_keypose:
@@ -300,11 +282,11 @@ class HybridAgent:
             if turned is not None:
                 self._goal[3:], turned_rad = turned, self.config.regrasp_turn_rad
         self._goal_gripper = self._gripper_command(float(pred.gripper))
-        self._goal_next_mode = mode_name(pred.next_mode)
+        self._goal_next_mode = PolicyMode.parse(pred.next_mode)
         self._goal_steps = 0
         self.decisions.append(
             {
-                "mode": "keypose",
+                "mode": PolicyMode.KEYPOSE,
                 "target": self._goal.copy(),
                 "next_mode": self._goal_next_mode,
                 "salient_point": None if salient is None else np.asarray(salient).copy(),
@@ -315,11 +297,11 @@ class HybridAgent:
     def _decide_dense(self, obs: dict) -> None:
         if self.dense is None:
             raise RuntimeError("the keypose policy asked for dense mode but the agent has no dense policy")
-        images = np.stack([obs["rgb"][cam] for cam in self.config.cameras])
+        images = np.stack([obs[ObsKey.RGB][cam] for cam in self.config.cameras])
         pred = self.dense.predict(images, proprio_from_obs(obs))
-        modes = [mode_name(m) for m in np.asarray(pred.modes)]
+        modes = [PolicyMode.parse(m) for m in np.asarray(pred.modes)]
         if self.keypose is None:  # the dense policy alone (DP (WBC)): nothing to hand a keypose to
-            modes = ["dense" if m == "keypose" else m for m in modes]
+            modes = [PolicyMode.DENSE if m is PolicyMode.KEYPOSE else m for m in modes]
         count, after = chunk_plan(modes, self.config.execute_steps)
         actions = np.asarray(pred.actions, np.float64)[:count]
         sent = getattr(pred, "delta_quaternions", None)  # a remote chunk's rotations, as the server made them
@@ -327,9 +309,9 @@ class HybridAgent:
             np.asarray(sent, np.float64)[:count] if sent is not None else [quat_from_rotvec(a[3:6]) for a in actions]
         )
         grippers = self._chunk_gripper_commands(actions[:, 6])
-        next_modes = ["dense"] * (count - 1) + [after]
+        next_modes = [PolicyMode.DENSE] * (count - 1) + [after]
         self._chunk = list(zip(actions, rotations, next_modes, grippers))
-        self.decisions.append({"mode": "dense", "actions": actions.copy(), "modes": modes})
+        self.decisions.append({"mode": PolicyMode.DENSE, "actions": actions.copy(), "modes": modes})
 
     def _chunk_gripper_commands(self, values: NDArray) -> list[float]:
         """The gripper command of each executed step of a chunk (see ``AgentConfig.gripper_latch``)."""
@@ -342,16 +324,16 @@ class HybridAgent:
     # -- control step --------------------------------------------------------------------------
     def act(self, obs: dict) -> tuple[dict | None, AgentStep]:
         """The next action ``{"ee_target_world", "gripper"}``, or ``None`` once terminated."""
-        measured = np.asarray(obs["ee_pose_world"], np.float64)
+        measured = np.asarray(obs[ObsKey.EE_POSE_WORLD], np.float64)
         if self._start_pose is None:
             self._start_pose = measured.copy()
         if self._missed_grasp(obs):
             self.done = False  # a "terminate" with the fingers closed on nothing is a miss too
             self._back_off(measured)
-        for _ in range(len(MODES) + 1):  # a mode switch may need another decision this step
+        for _ in range(NUM_POLICY_MODES + 1):  # a mode switch may need another decision this step
             if self.done:
-                return None, AgentStep(mode="terminate", decision=False)
-            if self.mode == "keypose":
+                return None, AgentStep(mode=PolicyMode.TERMINATE, decision=False)
+            if self.mode is PolicyMode.KEYPOSE:
                 decision = self._goal is None
                 if decision:
                     self._decide_keypose(obs)
@@ -370,9 +352,9 @@ class HybridAgent:
                 self._commanded = target
                 action = {"ee_target_world": target, "gripper": self._gripper}
                 return action, AgentStep(
-                    mode="regrasp" if self._backing_off else "keypose", decision=decision, action=action
+                    mode="regrasp" if self._backing_off else PolicyMode.KEYPOSE, decision=decision, action=action
                 )
-            if self.mode == "dense":
+            if self.mode is PolicyMode.DENSE:
                 decision = not self._chunk
                 if decision:
                     self._decide_dense(obs)
@@ -382,10 +364,10 @@ class HybridAgent:
                 self._commanded = target
                 self._gripper = gripper
                 action = {"ee_target_world": target, "gripper": self._gripper}
-                if next_mode != "dense":
+                if next_mode is not PolicyMode.DENSE:
                     self._chunk = []
                     self._switch(next_mode, None)
-                return action, AgentStep(mode="dense", decision=decision, action=action)
+                return action, AgentStep(mode=PolicyMode.DENSE, decision=decision, action=action)
             self.done = True
         raise RuntimeError("agent mode switching did not settle")  # pragma: no cover
 
@@ -411,14 +393,14 @@ class HybridAgent:
         """
         if self.done:
             return None
-        if self.mode == "dense":
+        if self.mode is PolicyMode.DENSE:
             if not self._chunk or self._commanded is None:
                 return None
             target = apply_delta(self._commanded, self._chunk[0][0], self._chunk[0][1])
             if measured_pose is None:
                 return target
             return limit_lead(target, np.asarray(measured_pose, np.float64), self.config.max_target_lead_m)
-        if self.mode == "keypose" and self._goal is not None and measured_pose is not None:
+        if self.mode is PolicyMode.KEYPOSE and self._goal is not None and measured_pose is not None:
             measured = np.asarray(measured_pose, np.float64)
             if keypose_reached(measured, self._goal) or self._goal_steps >= self.config.max_keypose_steps:
                 return None
@@ -432,7 +414,7 @@ class HybridAgent:
         if (
             self.regrasps >= cfg.regrasps
             or self._gripper < 0.5
-            or float(obs["gripper_opening"]) < cfg.empty_grasp_closure
+            or float(obs[ObsKey.GRIPPER_OPENING]) < cfg.empty_grasp_closure
         ):
             self._empty_grasp_steps = 0
             return False
@@ -445,11 +427,11 @@ class HybridAgent:
         self.regrasps += 1
         self._empty_grasp_steps = 0
         self._chunk = []
-        self.mode = "keypose"
+        self.mode = PolicyMode.KEYPOSE
         self._goal = measured.copy()
         self._goal[2] += self.config.regrasp_lift_m
         self._goal_gripper = 0.0
-        self._goal_next_mode = "keypose" if self.keypose is not None else "dense"
+        self._goal_next_mode = PolicyMode.KEYPOSE if self.keypose is not None else PolicyMode.DENSE
         self._goal_steps = 0
         self._backing_off = True
         from_start = self.config.regrasp_from_start and self._start_pose is not None
@@ -465,13 +447,13 @@ class HybridAgent:
             return float(np.clip(value, 0.0, 1.0))
         return 1.0 if value > threshold else 0.0
 
-    def _switch(self, mode: str, measured: NDArray | None) -> None:
+    def _switch(self, mode: PolicyMode, measured: NDArray | None) -> None:
         self.mode = mode
         self._goal = None
         self._backing_off = False
         self._back_off_waypoints = []
         self._chunk = []
-        if mode == "dense" and measured is not None:
+        if mode is PolicyMode.DENSE and measured is not None:
             self._commanded = measured.copy()  # dense deltas start from where the arm really is
-        if mode == "terminate":
+        if mode is PolicyMode.TERMINATE:
             self.done = True

@@ -13,7 +13,12 @@ A checkpoint is a directory:
 Files are written under temporary names and renamed, ``config.json`` last, so a directory
 with a ``config.json`` is complete. Loading checks that every weight file really is
 safetensors (a pickle or a ``torch.save`` zip renamed to ``.safetensors`` is refused) before
-handing it to the safetensors reader.
+handing it to the safetensors reader. :func:`load_model` is the loading both policies'
+``from_checkpoint`` share: the config rebuilt as its typed class, the network built from it,
+and every weight matched to a parameter (a missing or unexpected name is refused).
+
+Torch and safetensors are imported inside the functions that need them: reading a
+``config.json`` (the benchmark, ``homer train --resume``) stays light.
 """
 
 from __future__ import annotations
@@ -21,14 +26,20 @@ from __future__ import annotations
 import json
 import os
 import struct
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
+
+from homer_policy.config import config_from_json
 
 if TYPE_CHECKING:
     import torch
 
     from homer_policy.dense.policy import DensePolicy
     from homer_policy.keypose.policy import KeyposePolicy
+
+ConfigT = TypeVar("ConfigT")
+ModelT = TypeVar("ModelT", bound="torch.nn.Module")
 
 FORMAT = "homer-policy-checkpoint"
 FORMAT_VERSION = 1
@@ -50,7 +61,7 @@ def save_checkpoint(
     training_state: dict[str, torch.Tensor] | None = None,
 ) -> Path:
     """Write a checkpoint into ``directory`` (created); ``config`` gets ``format`` fields added."""
-    from safetensors.torch import save_file
+    from safetensors.torch import save_file  # torch: see the module docstring
 
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
@@ -94,7 +105,7 @@ def check_safetensors_file(path: str | Path) -> None:
 
 def load_tensors(path: str | Path) -> dict[str, torch.Tensor]:
     """The tensors of a checked safetensors file, on the CPU."""
-    from safetensors.torch import load_file
+    from safetensors.torch import load_file  # torch: see the module docstring
 
     check_safetensors_file(path)
     return load_file(str(path))
@@ -128,9 +139,32 @@ def read_config(directory: str | Path) -> dict[str, Any]:
     return config
 
 
+def load_model(
+    directory: str | Path, policy: str, config_class: type[ConfigT], build: Callable[[ConfigT], ModelT]
+) -> tuple[ModelT, dict[str, Any]]:
+    """``(model, config.json)`` of a ``policy`` ("keypose" or "dense") checkpoint: the model is
+    ``build(config)`` for its ``model_config`` rebuilt as ``config_class``, with the saved weights.
+
+    A checkpoint of the other policy, or weights that do not match the config's parameters
+    (missing or unexpected names), raise :class:`CheckpointError`.
+    """
+    meta = read_config(directory)
+    if meta["policy"] != policy:
+        raise CheckpointError(f"{directory} holds a {meta['policy']} policy, not a {policy} policy")
+    model = build(config_from_json(config_class, meta["model_config"]))
+    state = load_tensors(Path(directory) / MODEL_FILE)
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    if missing or unexpected:
+        raise CheckpointError(
+            f"{directory}: weights do not match the config (missing {missing}, unexpected {unexpected})"
+        )
+    return model, meta
+
+
 def load_policy(path: str | Path, device: str = "cpu") -> KeyposePolicy | DensePolicy:
     """The policy saved in checkpoint directory ``path`` (keypose or dense, from its config)."""
     config = read_config(path)
+    # The policy modules import torch and this module: imported here, the one that is needed.
     if config["policy"] == "keypose":
         from homer_policy.keypose.policy import KeyposePolicy
 

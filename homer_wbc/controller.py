@@ -53,6 +53,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 from homer_client.geometry import matrix_to_quat, quat_normalize
+from homer_client.vocabulary import CONTROL_MODE_NAMES, ControlMode
 
 from homer_wbc.config import WbcConfig
 from homer_wbc.frame_error import frame_error_and_jlog
@@ -60,7 +61,6 @@ from homer_wbc.limits import CollisionRows, collision_geom_groups, collision_pai
 from homer_wbc.qp import make_qp_backend
 from homer_wbc.robot_model import BASE_JOINTS, CONTROLLED_JOINTS, EE_SITE
 
-MODES: tuple[str, ...] = ("whole_body", "arm_only")
 MAX_COLLISION_HALVINGS = 10
 _ROTATION_TOLERANCE = 1e-6  # how far a 4x4 target's rotation block may be from a rotation matrix
 
@@ -201,7 +201,7 @@ class WholeBodyController:
         step_bound = self.velocity_limit * cfg.substep_dt
         gain = cfg.configuration_limit_gain
         self._modes: dict[str, _ModeData] = {}
-        for mode, active in (("whole_body", slice(0, 10)), ("arm_only", slice(n_base, 10))):
+        for mode, active in ((ControlMode.WHOLE_BODY, slice(0, 10)), (ControlMode.ARM_ONLY, slice(n_base, 10))):
             self._modes[mode] = _ModeData(
                 active=active,
                 dofs=_as_slice(dof_adr[active]),
@@ -254,12 +254,12 @@ class WholeBodyController:
 
     # Solve -------------------------------------------------------------------------------
 
-    def solve(self, q: object, target_pose: object, mode: str = "whole_body") -> SolveResult:
+    def solve(self, q: object, target_pose: object, mode: str = ControlMode.WHOLE_BODY) -> SolveResult:
         """One control step from the current joint positions ``q`` (10,) toward ``target_pose``
         (world frame; see ``target_to_wxyz_xyz``). ``mode``: ``"whole_body"`` or ``"arm_only"``."""
         mode_data = self._modes.get(mode) if isinstance(mode, str) else None
         if mode_data is None:
-            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+            raise ValueError(f"mode must be one of {list(CONTROL_MODE_NAMES)}, got {mode!r}")
         q_input = self._check_q(q)
         target = target_to_wxyz_xyz(target_pose)
         cfg = self.config

@@ -20,9 +20,10 @@ import copy
 import mink
 import mujoco
 import numpy as np
+from homer_client.vocabulary import ControlMode
 
 from homer_wbc.config import WbcConfig
-from homer_wbc.controller import MODES, SolveResult, converged, target_to_wxyz_xyz
+from homer_wbc.controller import SolveResult, converged, target_to_wxyz_xyz
 from homer_wbc.limits import collision_geom_groups
 from homer_wbc.robot_model import ARM_JOINTS, BASE_JOINTS, CONTROLLED_JOINTS, EE_SITE
 
@@ -85,9 +86,8 @@ class MinkReferenceLoop:
         self.model = model
         self.configuration = mink.Configuration(model)
 
-    def solve(self, q: np.ndarray, target_pose: object, mode: str = "whole_body") -> SolveResult:
-        if mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    def solve(self, q: np.ndarray, target_pose: object, mode: str = ControlMode.WHOLE_BODY) -> SolveResult:
+        ControlMode.parse(mode)
         cfg = self.config
         q_full = self.model.qpos0.copy()
         q_full[self._qpos_adr] = np.asarray(q, dtype=np.float64)

@@ -29,6 +29,7 @@ from grpc_health.v1 import health_pb2
 from homer.services.launcher import launch_services
 from homer_client import health, wire
 from homer_client.channel import TOKEN_ENV
+from homer_client.vocabulary import POLICY_MODE_NAMES
 
 from tests.tiny_policies import save_tiny_policies
 
@@ -40,7 +41,6 @@ TOKEN = "distribution-token"
 HEAVY = ("torch", "mujoco", "transformers", "mink", "scipy", "zarr")
 # Nor anything of the server side, grpcio-health-checking or (without the images extra) pillow.
 NOT_INSTALLED = ("homer", "homer_policy", "homer_wbc", "homer_keypoints", "grpc_health", "PIL")
-MODES = ("keypose", "dense", "terminate")
 PIP_TIMEOUT_S = 600
 
 # --------------------------------------------------------------------------- health messages
@@ -375,15 +375,15 @@ def test_the_installed_client_calls_solve_locate_reset_and_act_on_real_servers(
     policy = answers["policy"]
     assert policy["session"]
     keypose = policy["keypose"]
-    assert keypose["mode"] == "keypose" and keypose["next_mode"] in MODES
+    assert keypose["mode"] == "keypose" and keypose["next_mode"] in POLICY_MODE_NAMES
     assert np.all(np.isfinite(keypose["position"])) and len(keypose["position"]) == 3
     assert math.isclose(np.linalg.norm(keypose["quaternion"]), 1.0, abs_tol=1e-9)
     assert 0.0 <= keypose["gripper"] <= 1.0
     dense = policy["dense"]
     actions = np.array(dense["actions"])
-    assert dense["mode"] == "dense" and dense["next_mode"] in MODES
+    assert dense["mode"] == "dense" and dense["next_mode"] in POLICY_MODE_NAMES
     assert actions.shape == (policy["chunk_execute_steps"], 7) and np.all(np.isfinite(actions))
-    assert len(dense["modes"]) == len(actions) and set(dense["modes"]) <= set(range(len(MODES)))
+    assert len(dense["modes"]) == len(actions) and set(dense["modes"]) <= set(range(len(POLICY_MODE_NAMES)))
 
     assert answers["readme"]["q_command"] == len(wbc["joint_names"])
-    assert answers["readme"]["mode"] == "keypose" and answers["readme"]["next_mode"] in MODES
+    assert answers["readme"]["mode"] == "keypose" and answers["readme"]["next_mode"] in POLICY_MODE_NAMES

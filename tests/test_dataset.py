@@ -15,9 +15,10 @@ import numpy as np
 import pytest
 import zarr
 from homer_client.geometry import quat_conjugate, quat_multiply, quat_to_rotvec, yaw_to_quat
+from homer_client.vocabulary import POLICY_MODE_NAMES, PolicyMode
 from zarr.storage import LocalStore
 
-from homer_policy.data.readers import DENSE, KEYPOSE, MODES, TERMINATE, DenseSamples, KeyposeSamples
+from homer_policy.data.readers import DENSE, KEYPOSE, TERMINATE, DenseSamples, KeyposeSamples
 from homer_policy.data.store import (
     FORMAT_VERSION,
     INCOMPLETE_PREFIX,
@@ -75,7 +76,7 @@ def write_random_dataset(path: Path, seed: int = 0) -> list[list[tuple[dict, dic
     recorded = []
     for e, (task, T) in enumerate((("cube", 7), ("drawer", 5))):
         steps = [
-            random_step(rng, t, mode=MODES[t % 3], segment=t // 2, fx=50.0 + (t if e == 1 else 0)) for t in range(T)
+            random_step(rng, t, mode=POLICY_MODE_NAMES[t % 3], segment=t // 2, fx=50.0 + (t if e == 1 else 0)) for t in range(T)
         ]
         with writer.episode(task=task, seed=e, attrs={"target_object": f"obj{e}", "tags": ["a", "b"]}) as ep:
             for obs, action in steps:
@@ -122,7 +123,7 @@ def test_round_trip_every_array(tmp_path: Path) -> None:
             ep["action/ee_target_world"][:], np.stack([a["ee_target_world"] for _, a in steps])
         )
         np.testing.assert_array_equal(ep["action/gripper"][:], [a["gripper"] for _, a in steps])
-        np.testing.assert_array_equal(ep["action/mode"][:], [MODES.index(a["mode"]) for _, a in steps])
+        np.testing.assert_array_equal(ep["action/mode"][:], [PolicyMode(a["mode"]).label for _, a in steps])
         assert ep["action/mode"].dtype == np.int8
         np.testing.assert_array_equal(ep["action/segment"][:], [a["segment"] for _, a in steps])
         kp = ep.keyposes()
@@ -586,7 +587,7 @@ def test_info_reports_a_seed_recorded_twice(tmp_path: Path, capsys: pytest.Captu
     rng = np.random.default_rng(1)
     with make_writer(path).episode(task="cube", seed=0) as ep:  # cube seed 0 again, as an appending rerun did
         for t in range(3):
-            ep.add_step(*random_step(rng, t, mode=MODES[0], segment=0, fx=50.0))
+            ep.add_step(*random_step(rng, t, mode=POLICY_MODE_NAMES[0], segment=0, fx=50.0))
     assert run_cli(["info", str(path), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["repeated_seeds"] == {"cube": [0]}
     assert run_cli(["info", str(path)]) == 0

@@ -30,9 +30,10 @@ from homer.clients.sim.expert import (
 from homer.clients.sim.tasks import EVALUATION_SEED_START, TASK_NAMES, CubeLiftTask, HingedDoorTask
 from homer.clients.sim.tasks.cubes import LIFT_HEIGHT_M, PlacedObject
 from homer_client.geometry import quat_angle_between, quat_to_matrix
+from homer_client.vocabulary import POLICY_MODE_NAMES, PolicyMode
 
 from homer.cli import main as homer_main
-from homer_policy.data.store import MODES, open_dataset
+from homer_policy.data.store import open_dataset
 
 PHYSICS_ONLY = EnvConfig(render=False)
 EXPERT_SEEDS = range(20)
@@ -106,7 +107,7 @@ def test_episode_annotations(name: str) -> None:
     first_dense = modes.index(DENSE)
     assert set(modes[:first_dense]) == {KEYPOSE} and set(modes[first_dense:-TERMINATE_STEPS]) == {DENSE}
     assert segments == sorted(segments) and segments[0] == 0 and segments[-1] == 2
-    assert all(m in MODES for m in modes)
+    assert all(m in POLICY_MODE_NAMES for m in modes)
 
     (keypose,) = episode.keyposes
     assert (keypose.start_step, keypose.end_step) == (0, first_dense)
@@ -242,7 +243,8 @@ def test_collect_writes_annotated_episodes(tmp_path: Path, capsys: pytest.Captur
         assert episode.attrs["prompt"] == "red cube" and episode.attrs["target_object"] == "red_cube"
         assert episode.attrs["task_options"] == {"target": "red"}
         modes = episode.modes()
-        assert MODES[modes[0]] == KEYPOSE and [MODES[m] for m in modes[-3:]] == [TERMINATE] * 3
+        assert PolicyMode.from_label(modes[0]) == KEYPOSE
+        assert [PolicyMode.from_label(m) for m in modes[-3:]] == [TERMINATE] * 3
         keyposes = episode.keyposes()
         assert keyposes["start_step"].tolist() == [0] and keyposes["end_step"][0] == int(np.argmax(modes == 1))
         assert episode["rgb/wrist"].shape == (episode.num_steps, 48, 48, 3)

@@ -205,7 +205,7 @@ def test_color_backend_on_a_photo_like_image() -> None:
 
 def test_color_backend_unknown_colour_explains() -> None:
     result = locate(_color_backend(), "the shiny thing", [Frame("base1", _sim_like_scene()[0])])
-    assert result.points == []
+    assert result.points == ()
     assert "names no colour" in result.raw_answer and "red" in result.raw_answer
 
 
@@ -250,7 +250,7 @@ def test_oracle_points_at_the_named_segment_nearest_its_3d_centroid() -> None:
     assert "small_red_cube" in result.raw_answer
     assert locate(backend, "blue can", [frame], names).points[0].camera == "base1"
     missing = locate(backend, "cabinet handle", [frame], names)
-    assert missing.points == [] and "matches no segment name" in missing.raw_answer
+    assert missing.points == () and "matches no segment name" in missing.raw_answer
     with pytest.raises(ValueError, match="needs one int32"):
         locate(backend, "green cube", [Frame("base1", image)], names)
 
@@ -340,7 +340,7 @@ def test_molmo_stand_in_end_to_end_pixel_to_3d() -> None:
     expected = pixels_to_world([100.0], [60.0], [0.8], K, WORLD_FROM_CAMERA)[0]
     np.testing.assert_allclose(point.point_world, expected, atol=0.002)
     nothing = locate(backend, "red cube", [Frame("base1", np.full((H, W, 3), 90, np.uint8))])
-    assert nothing.points == [] and nothing.raw_answer.strip() == "There are none."
+    assert nothing.points == () and nothing.raw_answer.strip() == "There are none."
 
 
 def test_molmo_frame_selection_and_unavailability() -> None:

@@ -1,8 +1,8 @@
 """Size limits and input ranges of the policy server, each against a real server: oversized
 strings and repeated fields get INVALID_ARGUMENT with a short message (never the string
-echoed, never RESOURCE_EXHAUSTED), out-of-range proprioception, salient points and clouds get
-INVALID_ARGUMENT naming the field, evicted sessions are freed, and INTERNAL is left for faults
-of the server itself."""
+echoed, never RESOURCE_EXHAUSTED), a missing or unknown mode too, out-of-range proprioception,
+salient points and clouds get INVALID_ARGUMENT naming the field, evicted sessions are freed, and
+INTERNAL is left for faults of the server itself."""
 
 from __future__ import annotations
 
@@ -65,7 +65,9 @@ def _act(session: str, mode: str = "keypose", obs: dict | None = None, salient=N
     observation = observation_message(
         obs, point_cloud=mode == "keypose", cameras=CAMERAS if mode == "dense" else (), salient_point=salient
     )
-    return policy_pb2.ActRequest(session_id=session, observation=observation, mode=mode)
+    return policy_pb2.ActRequest(
+        session_id=session, observation=observation, policy_mode=wire.policy_mode_to_proto(mode)
+    )
 
 
 def _refused(call, code: grpc.StatusCode = INVALID, *fragments: str) -> str:
@@ -95,7 +97,7 @@ def test_oversized_reset_strings_are_refused_briefly(stub) -> None:
     assert longest.session_id == "r" * wire.MAX_NAME_CHARS
 
 
-def test_oversized_act_strings_and_unknown_sessions(stub, session) -> None:
+def test_oversized_act_strings_unknown_sessions_and_modes(stub, session) -> None:
     huge_id = _act(session)
     huge_id.session_id = HUGE
     assert len(_refused(lambda: stub.Act(huge_id, timeout=10), INVALID, "session_id", "at most 128")) < SHORT_DETAILS
@@ -103,10 +105,14 @@ def test_oversized_act_strings_and_unknown_sessions(stub, session) -> None:
     unknown.session_id = "u" * wire.MAX_NAME_CHARS  # a valid id that no session has
     details = _refused(lambda: stub.Act(unknown, timeout=10), grpc.StatusCode.NOT_FOUND, "call Reset")
     assert len(details) < SHORT_DETAILS and "u" * 50 not in details, details
-    for mode in (HUGE, "d" * 100):
+    for number, fragment in (
+        (policy_pb2.MODE_UNSPECIFIED, "policy_mode is required"),
+        (2**31 - 1, "policy_mode: unknown homer.v1.Mode value 2147483647"),
+        (policy_pb2.MODE_TERMINATE, "MODE_TERMINATE asks for no decision"),
+    ):
         request = _act(session)
-        request.mode = mode
-        assert len(_refused(lambda: stub.Act(request, timeout=10), INVALID, "mode")) < SHORT_DETAILS
+        request.policy_mode = number
+        assert len(_refused(lambda: stub.Act(request, timeout=10), INVALID, fragment)) < SHORT_DETAILS
 
 
 def test_oversized_repeated_fields_are_refused_first(stub, session) -> None:
@@ -143,10 +149,10 @@ def test_oversized_repeated_fields_are_refused_first(stub, session) -> None:
     unknown_camera = with_change(lambda o: setattr(o.frames[1], "name", "c" * wire.MAX_NAME_CHARS), "dense")
     details = _refused(lambda: stub.Act(unknown_camera, timeout=10), INVALID, "unknown", "missing ['wrist']")
     assert "c" * 50 not in details, details  # quoted as a short prefix
-    assert stub.Act(_act(session), timeout=10).mode == "keypose"  # still serving
+    assert stub.Act(_act(session), timeout=10).policy_mode == policy_pb2.MODE_KEYPOSE  # still serving
 
 
-def test_sessions_keep_bounded_prompts_and_evicted_ones_are_freed(served, stub) -> None:
+def test_bounded_prompts_are_accepted_and_evicted_sessions_freed(served, stub) -> None:
     servicer, _ = served
     first = stub.Reset(policy_pb2.ResetRequest(prompt="p" * wire.MAX_PROMPT_CHARS, seed=0), timeout=10).session_id
     stub.Act(_act(first, "dense"), timeout=30)  # the session now holds a reply and an advanced generator
@@ -194,7 +200,7 @@ def test_extreme_proprioception_is_refused_naming_the_field(stub, session, mode)
     near_edges = _with_proprio(
         _act(session, mode), position=[10.0, -5.0, 0.5], quaternion=[1.001, 0.0, 0.0, 0.0], gripper=1.0005
     )
-    assert stub.Act(near_edges, timeout=30).mode == mode
+    assert stub.Act(near_edges, timeout=30).policy_mode == wire.policy_mode_to_proto(mode)
 
 
 def test_salient_point_and_cloud_must_lie_in_the_workspace(stub, session) -> None:
@@ -214,7 +220,7 @@ def test_salient_point_and_cloud_must_lie_in_the_workspace(stub, session) -> Non
         "1 points farther than",
         "point 3",
     )
-    assert stub.Act(_act(session, salient=[0.5, 0.0, 0.4]), timeout=10).mode == "keypose"
+    assert stub.Act(_act(session, salient=[0.5, 0.0, 0.4]), timeout=10).policy_mode == policy_pb2.MODE_KEYPOSE
 
 
 def test_a_model_fault_is_internal(checkpoints, monkeypatch) -> None:

@@ -606,12 +606,11 @@ def test_a_lost_session_is_reset_with_its_seed_or_raised(policy_server_on, free_
         session = recovering.reset(prompt="cube", seed=7)
         strict.reset(seed=7)
         first_chunk = recovering.act_dense(scene_obs).actions
-        assert isinstance(recovering.act(scene_obs), KeyposeAction)  # the tiny dense chunk hands back to keypose
+        assert isinstance(recovering.act_keypose(scene_obs), KeyposeAction)
         server.stop(grace=None)
         server = policy_server_on(free_port)  # a restarted server: no sessions
-        # mode "" continues in the mode the lost session was in (dense after that keypose), not
-        # in the fresh session's keypose mode
-        chunk = recovering.act(scene_obs)
+        # the failed Act is sent again as it was, in the mode it asked for
+        chunk = recovering.act_dense(scene_obs)
         assert isinstance(chunk, DenseChunk)
         assert recovering.session_restarts == 1 and recovering.session_id == session
         # the noise restarted from the seed: the first chunk of a fresh session, same observation

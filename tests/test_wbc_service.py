@@ -25,6 +25,7 @@ from grpc_reflection.v1alpha.proto_reflection_descriptor_database import ProtoRe
 from homer.services import healthcheck
 from homer.services.server import RunningServer, build_server
 from homer.services.wbc.server import SERVICE_NAME, WholeBodyControllerServicer, add_to_server, controller_factory
+from homer_client import wire
 from homer_client.channel import open_channel, wait_for_health
 from homer_client.v1 import common_pb2, wbc_pb2, wbc_pb2_grpc
 from homer_client.wbc import WbcClient
@@ -75,12 +76,14 @@ def _ee_start(controller: WholeBodyController) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(position, dtype=float), np.asarray(quaternion, dtype=float)
 
 
-def _valid_request(controller: WholeBodyController, offset=(0.3, 0.0, 0.0), mode: str = "") -> wbc_pb2.SolveRequest:
+def _valid_request(
+    controller: WholeBodyController, offset=(0.3, 0.0, 0.0), mode: str = "whole_body"
+) -> wbc_pb2.SolveRequest:
     position, quaternion = _ee_start(controller)
     return wbc_pb2.SolveRequest(
         q=list(controller.retract_q),
         target=common_pb2.Pose(position=list(position + np.asarray(offset)), quaternion=list(quaternion)),
-        mode=mode,
+        control_mode=wire.control_mode_to_proto(mode),
     )
 
 
@@ -112,7 +115,7 @@ def test_reflection_lists_the_services(server) -> None:
         assert {SERVICE_NAME, "grpc.health.v1.Health", "grpc.reflection.v1alpha.ServerReflection"} <= services
         solve = DescriptorPool(database).FindServiceByName(SERVICE_NAME).FindMethodByName("Solve")
         assert solve.input_type.full_name == "homer.v1.SolveRequest"
-        assert [f.name for f in solve.input_type.fields] == ["q", "target", "mode"]
+        assert [f.name for f in solve.input_type.fields] == ["q", "target", "control_mode"]
     finally:
         channel.close()
 
@@ -149,7 +152,8 @@ def test_solve_moves_toward_the_target_within_limits(stub, controller) -> None:
     q = np.asarray(controller.retract_q, dtype=float)
     errors = []
     for _ in range(40):
-        reply = stub.Solve(wbc_pb2.SolveRequest(q=list(q), target=target), timeout=10)
+        request = wbc_pb2.SolveRequest(q=list(q), target=target, control_mode=wbc_pb2.CONTROL_MODE_WHOLE_BODY)
+        reply = stub.Solve(request, timeout=10)
         q_command = np.array(reply.q_command)
         assert q_command.shape == (10,)
         assert np.all(q_command >= lower - 1e-9) and np.all(q_command <= upper + 1e-9)
@@ -196,8 +200,8 @@ def _bad_requests(controller: WholeBodyController) -> list[tuple[str, wbc_pb2.So
             if field == "q":
                 del request.q[:]
                 request.q.extend(value)
-            elif field == "mode":
-                request.mode = value
+            elif field == "control_mode":
+                request.control_mode = value
             else:
                 getattr(request.target, field)[:] = value
         return request
@@ -221,8 +225,12 @@ def _bad_requests(controller: WholeBodyController) -> list[tuple[str, wbc_pb2.So
         ("tiny quaternion", edited(quaternion=[1e-12, 0, 0, 1e-12]), ["target.quaternion", "to be normalised"]),
         ("3-value quaternion", edited(quaternion=[0, 0, 1]), ["target.quaternion: expected 4 values, got 3"]),
         ("2-value position", edited(position=[0.5, 0.5]), ["target.position: expected 3 values, got 2"]),
-        ("unknown mode", edited(mode="base_only"), ["mode: expected one of", "arm_only", "got 'base_only'"]),
-        ("100 KB mode", edited(mode="m" * 100_000), ["mode: expected one of", "(100000 characters)"]),
+        (
+            "no control mode (an old client's string mode arrives so)",
+            edited(control_mode=wbc_pb2.CONTROL_MODE_UNSPECIFIED),
+            ["control_mode is required", "CONTROL_MODE_ARM_ONLY", "homer-client 0.2.0"],
+        ),
+        ("unknown control mode", edited(control_mode=7), ["control_mode: unknown homer.v1.ControlMode value 7"]),
         ("joint far outside its limits", edited(q=q_far), ["q[4] (joint_2) = 100 is outside its limits [-2.25, 2.25]"]),
         ("far target", edited(position=[100.0, 0.0, 0.5]), ["target:", "m from the base", "limit is 3 m"]),
     ]
@@ -239,11 +247,22 @@ def test_bad_inputs_are_invalid_argument_and_the_server_keeps_serving(stub, cont
         assert len(stub.Solve(good, timeout=10).q_command) == 10, f"server stopped serving after {name}"
 
 
-def test_error_messages_quote_only_a_prefix_of_a_long_string(stub, controller) -> None:
-    request = _valid_request(controller, mode="x" * 100_000)
-    with pytest.raises(grpc.RpcError) as info:
-        stub.Solve(request, timeout=10)
+def test_an_old_clients_arm_only_request_is_refused_not_run_whole_body(server, controller) -> None:
+    """Before the ControlMode enum, field 3 was the mode as a string; it is reserved now, so an old
+    client's ``arm_only`` request arrives without control_mode and is refused, never solved as
+    another mode."""
+    request = _valid_request(controller)
+    request.ClearField("control_mode")
+    with open_channel(server.address) as channel:
+        solve_bytes = channel.unary_unary(  # sends the bytes an old client sends
+            "/homer.v1.WholeBodyController/Solve",
+            request_serializer=lambda raw: raw,
+            response_deserializer=wbc_pb2.SolveResponse.FromString,
+        )
+        with pytest.raises(grpc.RpcError) as info:
+            solve_bytes(request.SerializeToString() + b"\x1a\x08arm_only", timeout=10)
     assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert info.value.details().startswith("control_mode is required"), info.value.details()
     assert len(info.value.details()) < 300
 
 

@@ -1,4 +1,4 @@
-"""homer_client.wire: round trips of every dtype, shape and image format, and every rejection."""
+"""homer_client.wire: round trips of every dtype, shape, image format and mode, and every rejection."""
 
 from __future__ import annotations
 
@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 from homer_client import wire
 from homer_client.geometry import pose_to_matrix, quat_from_rotvec
-from homer_client.v1 import common_pb2
+from homer_client.v1 import common_pb2, policy_pb2, wbc_pb2
+from homer_client.vocabulary import ControlMode, PolicyMode
 
 RNG = np.random.default_rng(0)
 SHAPES = [(), (0,), (1,), (7,), (3, 4), (2, 0, 5), (2, 3, 4, 5)]
@@ -326,3 +327,51 @@ def test_a_small_file_claiming_a_huge_image_is_refused_before_decoding() -> None
     honest_header = common_pb2.Image(format="png", width=6000, height=5000, data=buffer.getvalue())
     with pytest.raises(ValueError, match="more than the"):
         wire.image_to_numpy(honest_header)
+
+
+# --------------------------------------------------------------------------- modes
+
+
+def test_modes_map_to_their_enum_values_and_back() -> None:
+    assert [wire.policy_mode_to_proto(mode) for mode in PolicyMode] == [
+        policy_pb2.MODE_KEYPOSE,
+        policy_pb2.MODE_DENSE,
+        policy_pb2.MODE_TERMINATE,
+    ]
+    for mode in PolicyMode:
+        assert wire.policy_mode_from_proto(wire.policy_mode_to_proto(mode.value)) is mode
+        # the enum's numbers follow the labels the models' mode heads use, one apart
+        assert wire.policy_mode_to_proto(mode) == mode.label + 1
+    for mode in ControlMode:
+        assert wire.control_mode_from_proto(wire.control_mode_to_proto(mode.value)) is mode
+    assert wire.control_mode_to_proto("arm_only") == wbc_pb2.CONTROL_MODE_ARM_ONLY
+    with pytest.raises(ValueError, match="unknown mode 'teleport'"):
+        wire.policy_mode_to_proto("teleport")
+    with pytest.raises(ValueError, match="must be one of"):
+        wire.control_mode_to_proto("legs_only")
+
+
+def test_a_missing_or_unknown_mode_is_refused_naming_the_field() -> None:
+    with pytest.raises(ValueError, match="^policy_mode is required: MODE_KEYPOSE or MODE_DENSE or MODE_TERMINATE"):
+        wire.policy_mode_from_proto(policy_pb2.MODE_UNSPECIFIED)
+    with pytest.raises(ValueError, match="^chunk\\[2\\].next_policy_mode: unknown homer.v1.Mode value 9"):
+        wire.policy_mode_from_proto(9, "chunk[2].next_policy_mode")
+    with pytest.raises(ValueError, match="^control_mode is required: CONTROL_MODE_WHOLE_BODY or CONTROL_MODE_ARM_ONLY"):
+        wire.control_mode_from_proto(wbc_pb2.CONTROL_MODE_UNSPECIFIED)
+    with pytest.raises(ValueError, match="^control_mode: unknown homer.v1.ControlMode value 3"):
+        wire.control_mode_from_proto(3)
+
+
+def test_an_old_peers_string_mode_reads_as_unspecified_never_as_a_mode() -> None:
+    """Before the enums, field 3 of ActRequest and SolveRequest was the mode as a string; it is
+    reserved now, so such a request parses with the enum unset (and is refused), whatever it said."""
+    for old_mode in (b"dense", b"keypose", b"terminate"):
+        old_act = b"\x0a\x01s" + b"\x1a" + bytes([len(old_mode)]) + old_mode  # session_id = "s", field 3 = mode
+        request = policy_pb2.ActRequest.FromString(old_act)
+        assert request.session_id == "s" and request.policy_mode == policy_pb2.MODE_UNSPECIFIED
+        with pytest.raises(ValueError, match="policy_mode is required"):
+            wire.policy_mode_from_proto(request.policy_mode)
+    old_solve = b"\x1a\x08arm_only"  # field 3 = "arm_only"
+    assert wbc_pb2.SolveRequest.FromString(old_solve).control_mode == wbc_pb2.CONTROL_MODE_UNSPECIFIED
+    fields = set(policy_pb2.DESCRIPTOR.message_types_by_name["ActRequest"].fields_by_name)
+    assert "mode" not in fields and "policy_mode" in fields

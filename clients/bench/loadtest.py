@@ -58,8 +58,12 @@ def _requests(obs: dict[str, Any], salient: Any, cameras: tuple[str, ...]) -> di
     keypose = observation_message(obs, point_cloud=True, salient_point=salient)
     dense = observation_message(obs, cameras=cameras, image_format="raw")
     return {
-        "keypose": lambda session: policy_pb2.ActRequest(session_id=session, observation=keypose, mode="keypose"),
-        "dense": lambda session: policy_pb2.ActRequest(session_id=session, observation=dense, mode="dense"),
+        "keypose": lambda session: policy_pb2.ActRequest(
+            session_id=session, observation=keypose, policy_mode=policy_pb2.MODE_KEYPOSE
+        ),
+        "dense": lambda session: policy_pb2.ActRequest(
+            session_id=session, observation=dense, policy_mode=policy_pb2.MODE_DENSE
+        ),
     }
 
 

@@ -210,7 +210,7 @@ def measure_rpcs(
             return wbc_pb2.SolveRequest(
                 q=q.tolist(),
                 target=wire.pose_to_proto(position, quaternion, "target", normalize=False),
-                mode="whole_body",
+                control_mode=wbc_pb2.CONTROL_MODE_WHOLE_BODY,
             )
 
         prepared_solve = solve_request()
@@ -258,7 +258,9 @@ def measure_rpcs(
         def keypose_request() -> policy_pb2.ActRequest:
             observation = observation_message(obs, point_cloud=True, salient_point=salient)
             return policy_pb2.ActRequest(
-                session_id=policies[image_format].session_id, observation=observation, mode="keypose"
+                session_id=policies[image_format].session_id,
+                observation=observation,
+                policy_mode=policy_pb2.MODE_KEYPOSE,
             )
 
         prepared_keypose = keypose_request()
@@ -279,7 +281,9 @@ def measure_rpcs(
 
             def request() -> policy_pb2.ActRequest:
                 observation = observation_message(obs, cameras=info.cameras, image_format=fmt)
-                return policy_pb2.ActRequest(session_id=client.session_id, observation=observation, mode="dense")
+                return policy_pb2.ActRequest(
+                    session_id=client.session_id, observation=observation, policy_mode=policy_pb2.MODE_DENSE
+                )
 
             prepared = request()
             out = _series(

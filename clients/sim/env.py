@@ -13,7 +13,8 @@ into the IK:
    gripper command (0 open ... 1 closed);
 3. physics: ``mj_step`` for one control period (``physics_dt`` 2 ms, 50 steps at 10 Hz), then
    ``mj_forward`` so that poses and images are of the final state;
-4. observation (``observe``): cameras, fused point cloud, proprioception.
+4. observation (``observe``): cameras, fused point cloud, proprioception -- an
+   ``homer_client.vocabulary.Observation`` dict, keyed by ``ObsKey``.
 
 Frames: the world has z up, the robot starts at the origin facing +x. The base frame is the
 ``base_link`` body (on the floor under the base centre, x forward). Poses are (7,)
@@ -43,9 +44,10 @@ from homer.clients.sim.pointcloud import WorkspaceCrop, fuse_frames, sample_poin
 from homer.clients.sim.tasks import make_task
 from homer.clients.sim.tasks.base import Task
 from homer_client.geometry import invert_transform, matrix_to_quat, pose_to_matrix
+from homer_client.vocabulary import ControlMode, Observation, ObsKey
 
 from homer_wbc.config import WbcConfig
-from homer_wbc.controller import MODES, SolveResult, WholeBodyController
+from homer_wbc.controller import SolveResult, WholeBodyController
 from homer_wbc.robot_model import (
     CAMERAS,
     EE_SITE,
@@ -196,7 +198,7 @@ class HomerEnv:
 
     # Episode ---------------------------------------------------------------------------------
 
-    def reset(self, seed: int) -> dict[str, Any]:
+    def reset(self, seed: int) -> Observation:
         """Rebuild the scene from ``seed``, put the robot in ``RETRACT_Q`` (gripper open), observe."""
         if int(seed) != seed:
             raise ValueError(f"seed must be an integer, got {seed!r}")
@@ -224,7 +226,7 @@ class HomerEnv:
         self.step_count = 0
         return self.observe()
 
-    def step(self, action: dict[str, Any]) -> tuple[dict[str, Any], bool, bool, dict[str, Any]]:
+    def step(self, action: dict[str, Any]) -> tuple[Observation, bool, bool, dict[str, Any]]:
         """One control step (module doc); returns ``(obs, success, done, info)``."""
         model, data = self._require_reset()
         start = time.perf_counter()
@@ -291,7 +293,7 @@ class HomerEnv:
         if not 0.0 <= gripper <= 1.0:
             raise ValueError(f"action['gripper'] must be in [0, 1] (0 open, 1 closed), got {action['gripper']!r}")
         base_target = None
-        mode = "arm_only"
+        mode = ControlMode.ARM_ONLY.value
         if decoupled:
             base_target = np.asarray(action["base_target"], dtype=np.float64)
             if base_target.shape != (3,) or not np.all(np.isfinite(base_target)):
@@ -299,9 +301,8 @@ class HomerEnv:
                     f"action['base_target'] must be 3 finite numbers (x, y, theta), got {action['base_target']!r}"
                 )
         else:
-            mode = action.get("wbc_mode", "whole_body")
-            if mode not in MODES:
-                raise ValueError(f"action['wbc_mode'] must be one of {MODES}, got {mode!r}")
+            mode = action.get("wbc_mode", ControlMode.WHOLE_BODY.value)
+            ControlMode.parse(mode, "action['wbc_mode']")
         return ee_target, gripper, mode, base_target
 
     def _base_step_toward(self, base_now: np.ndarray, base_target: np.ndarray) -> np.ndarray:
@@ -313,25 +314,25 @@ class HomerEnv:
 
     # Observation -----------------------------------------------------------------------------
 
-    def observe(self) -> dict[str, Any]:
+    def observe(self) -> Observation:
         """The observation of the current state: end-effector poses (world, base), gripper opening,
         base pose, joints ``q`` and step; when rendering, each camera's images and calibration and
         the fused point cloud (docs/simulation.md)."""
         return self._observe_timed()[0]
 
-    def _observe_timed(self) -> tuple[dict[str, Any], dict[str, float]]:
+    def _observe_timed(self) -> tuple[Observation, dict[str, float]]:
         model, data = self._require_reset()
         cfg = self.config
         q = data.qpos[self._qpos_index].copy()
         world_from_base = self.world_from_base()
         world_from_ee = self._world_from_ee()
-        obs: dict[str, Any] = {
-            "ee_pose_world": _pose_array(world_from_ee),
-            "ee_pose_base": _pose_array(invert_transform(world_from_base) @ world_from_ee),
-            "gripper_opening": gripper_opening(model, data),
-            "base_pose": q[:3].copy(),
-            "q": q,
-            "step": self.step_count,
+        obs: Observation = {
+            ObsKey.EE_POSE_WORLD: _pose_array(world_from_ee),
+            ObsKey.EE_POSE_BASE: _pose_array(invert_transform(world_from_base) @ world_from_ee),
+            ObsKey.GRIPPER_OPENING: gripper_opening(model, data),
+            ObsKey.BASE_POSE: q[:3].copy(),
+            ObsKey.Q: q,
+            ObsKey.STEP: self.step_count,
         }
         timing = {"render_s": 0.0, "point_cloud_s": 0.0}
         if not cfg.render:
@@ -343,16 +344,16 @@ class HomerEnv:
             for cam in cfg.cameras
         }
         after_render = time.perf_counter()
-        obs["rgb"] = {cam: frame.rgb for cam, frame in frames.items()}
+        obs[ObsKey.RGB] = {cam: frame.rgb for cam, frame in frames.items()}
         if cfg.depth:
-            obs["depth"] = {cam: frame.depth_m for cam, frame in frames.items()}
-        obs["intrinsics"] = {cam: frame.intrinsics for cam, frame in frames.items()}
-        obs["world_from_camera"] = {cam: frame.world_from_camera for cam, frame in frames.items()}
+            obs[ObsKey.DEPTH] = {cam: frame.depth_m for cam, frame in frames.items()}
+        obs[ObsKey.INTRINSICS] = {cam: frame.intrinsics for cam, frame in frames.items()}
+        obs[ObsKey.WORLD_FROM_CAMERA] = {cam: frame.world_from_camera for cam, frame in frames.items()}
         if cfg.segmentation:
-            obs["segmentation"] = {cam: frame.segmentation for cam, frame in frames.items()}
-            obs["segment_names"] = dict(self._labeler.id_to_name)  # type: ignore[union-attr]
+            obs[ObsKey.SEGMENTATION] = {cam: frame.segmentation for cam, frame in frames.items()}
+            obs[ObsKey.SEGMENT_NAMES] = dict(self._labeler.id_to_name)  # type: ignore[union-attr]
         if cfg.point_cloud:
-            obs["point_cloud"] = self._point_cloud([frames[cam] for cam in POINT_CLOUD_CAMERAS], world_from_base)
+            obs[ObsKey.POINT_CLOUD] = self._point_cloud([frames[cam] for cam in POINT_CLOUD_CAMERAS], world_from_base)
         timing["render_s"] = after_render - start
         timing["point_cloud_s"] = time.perf_counter() - after_render
         return obs, timing

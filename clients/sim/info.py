@@ -14,9 +14,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from homer_client.vocabulary import NUM_POLICY_MODES, POLICY_MODE_NAMES
 
 from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
-from homer_policy.data.store import MODES, Dataset, open_dataset
+from homer_policy.data.store import Dataset, open_dataset
 
 
 @dataclass(frozen=True)
@@ -40,7 +41,7 @@ def summarize(dataset: Dataset) -> dict[str, Any]:
     keyposes: list[int] = []
     tasks: Counter[str] = Counter()
     successes: list[bool] = []
-    mode_counts = np.zeros(len(MODES), dtype=np.int64)
+    mode_counts = np.zeros(NUM_POLICY_MODES, dtype=np.int64)
     seeds: Counter[tuple[str, int]] = Counter()
     for episode in dataset:
         seeds[(episode.task, episode.seed)] += 1
@@ -49,7 +50,7 @@ def summarize(dataset: Dataset) -> dict[str, Any]:
         tasks[episode.task] += 1
         if episode.success is not None:
             successes.append(bool(episode.success))
-        mode_counts += np.bincount(episode.modes().astype(np.int64), minlength=len(MODES))
+        mode_counts += np.bincount(episode.modes().astype(np.int64), minlength=NUM_POLICY_MODES)
     total = int(sum(steps))
     return {
         "path": str(dataset.path),
@@ -64,7 +65,7 @@ def summarize(dataset: Dataset) -> dict[str, Any]:
         "tasks": dict(sorted(tasks.items())),
         "success_share": sum(successes) / len(successes) if successes else None,
         "success_recorded": len(successes),
-        "mode_shares": {m: (int(c) / total if total else 0.0) for m, c in zip(MODES, mode_counts)},
+        "mode_shares": {m: (int(c) / total if total else 0.0) for m, c in zip(POLICY_MODE_NAMES, mode_counts)},
         "keyposes_per_episode": {
             "mean": float(np.mean(keyposes)) if keyposes else 0.0,
             "min": int(min(keyposes)) if keyposes else 0,

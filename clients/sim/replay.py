@@ -14,10 +14,11 @@ from pathlib import Path
 
 import numpy as np
 from homer.clients.sim.video import compose_frame, default_font, open_video
+from homer_client.vocabulary import PolicyMode
 from tqdm import tqdm
 
 from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
-from homer_policy.data.store import MODES, Episode, open_dataset
+from homer_policy.data.store import Episode, open_dataset
 
 
 def _camera_list(text: str) -> tuple[str, ...]:
@@ -55,7 +56,8 @@ def render_frame(
     """(H', W', 3) uint8 frame of ``step``: camera views in a row, caption strip below, padded to 16."""
     views = [np.asarray(episode[f"rgb/{cam}"][step]) for cam in cameras]
     caption = f"step {step:4d}/{len(modes) - 1}"
-    return compose_frame(views, caption, MODES[int(modes[step])], float(gripper_opening[step]), scale, font)
+    mode = PolicyMode.from_label(modes[step]).value
+    return compose_frame(views, caption, mode, float(gripper_opening[step]), scale, font)
 
 
 def replay(config: ReplayConfig) -> dict[str, object]:

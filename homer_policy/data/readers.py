@@ -22,18 +22,19 @@ from typing import Any
 
 import numpy as np
 from homer_client.geometry import quat_canonical, quat_conjugate, quat_multiply, quat_normalize, quat_to_rotvec
+from homer_client.vocabulary import ObsKey, PolicyMode, proprio_vector
 
-from homer_policy.data.store import MODES, Dataset, DatasetError, Episode, open_dataset
+from homer_policy.data.store import Dataset, DatasetError, Episode, open_dataset
 
-__all__ = ["MODES", "KEYPOSE", "DENSE", "TERMINATE", "KeyposeSamples", "DenseSamples", "array_stats"]
+__all__ = ["KEYPOSE", "DENSE", "TERMINATE", "KeyposeSamples", "DenseSamples", "array_stats"]
 
-KEYPOSE, DENSE, TERMINATE = (MODES.index(m) for m in ("keypose", "dense", "terminate"))
+# The modes' labels, as the dataset stores them (``action/mode``) and the models' mode heads predict them.
+KEYPOSE, DENSE, TERMINATE = PolicyMode.KEYPOSE.label, PolicyMode.DENSE.label, PolicyMode.TERMINATE.label
 
 PROMPTED_POINT_KEY = "keypoints/prompted_point_world"
 """Optional (T, 3) array written by ``homer keypoints annotate``: the point a keypoint backend
 gave for the episode's prompt at each keypose step, world (m); NaN where it gave none."""
 
-PROPRIO_DIM = 8  # ee position world (3) + ee quaternion wxyz world (4) + gripper opening (1)
 ACTION_DIM = 7  # delta position world (3) + delta rotation vector world (3) + absolute gripper (1)
 
 
@@ -78,8 +79,8 @@ class _EpisodeArrays:
             )
         return cls(
             episode=episode,
-            ee_pose_world=np.asarray(episode["ee_pose_world"][:], dtype=np.float64),
-            gripper_opening=np.asarray(episode["gripper_opening"][:], dtype=np.float64),
+            ee_pose_world=np.asarray(episode[ObsKey.EE_POSE_WORLD][:], dtype=np.float64),
+            gripper_opening=np.asarray(episode[ObsKey.GRIPPER_OPENING][:], dtype=np.float64),
             ee_target_world=np.asarray(episode["action/ee_target_world"][:], dtype=np.float64),
             action_gripper=np.asarray(episode["action/gripper"][:], dtype=np.float64),
             mode=np.asarray(episode["action/mode"][:], dtype=np.int64),
@@ -95,8 +96,8 @@ class _EpisodeArrays:
         return int(self.mode.shape[0])
 
     def proprio(self, step: int) -> np.ndarray:
-        """(8,) float32: measured ee position + quaternion (world) and gripper opening at ``step``."""
-        return np.concatenate([self.ee_pose_world[step], [self.gripper_opening[step]]]).astype(np.float32)
+        """(8,) float32 proprioception (``vocabulary.PROPRIO_NAMES``) measured at ``step``."""
+        return proprio_vector(self.ee_pose_world[step], self.gripper_opening[step])
 
     def mode_after(self, step: int) -> int:
         """Mode label of ``step`` (``TERMINATE`` at or past the end of the episode)."""
@@ -184,7 +185,7 @@ class KeyposeSamples:
         if preload:
             steps = _steps_per_episode(index, len(self._episodes))
             self._clouds = [
-                _read_steps(arrays.episode, "point_cloud", steps[e]) for e, arrays in enumerate(self._episodes)
+                _read_steps(arrays.episode, ObsKey.POINT_CLOUD, steps[e]) for e, arrays in enumerate(self._episodes)
             ]
 
     def preload_bytes(self) -> int:
@@ -193,7 +194,7 @@ class KeyposeSamples:
         if not steps:
             return 0
         e, t, _ = self._index[0]
-        shape = self._episodes[e].episode["point_cloud"].shape[1:]
+        shape = self._episodes[e].episode[ObsKey.POINT_CLOUD].shape[1:]
         return steps * int(np.prod(shape)) * 4
 
     def __len__(self) -> int:
@@ -223,7 +224,7 @@ class KeyposeSamples:
             raise IndexError(f"sample {i} out of range ({len(self)} keypose samples)")
         e, step, k = self._index[i]
         arrays = self._episodes[e]
-        cloud = self._clouds[e][step] if self._clouds is not None else arrays.episode["point_cloud"][step]
+        cloud = self._clouds[e][step] if self._clouds is not None else arrays.episode[ObsKey.POINT_CLOUD][step]
         return {
             "point_cloud": np.asarray(cloud, dtype=np.float32),
             "proprio": arrays.proprio(step),

@@ -35,13 +35,11 @@ from typing import Any
 
 import numpy as np
 import zarr
+from homer_client.vocabulary import POLICY_MODE_NAMES, ObsKey, PolicyMode
 from zarr.storage import LocalStore
 
 FORMAT_VERSION = 1
 """Version of the layout in SCHEMA.md; readers refuse any other (older or newer)."""
-
-MODES: tuple[str, ...] = ("keypose", "dense", "terminate")
-"""Mode labels; a step's ``action/mode`` stores the index into this tuple (int8)."""
 
 CREATED_BY = "homer_policy.data.store"
 EPISODES_GROUP = "episodes"
@@ -229,7 +227,7 @@ class Episode:
         return {name: np.asarray(self[f"keyposes/{name}"][:]) for name in _KEYPOSE_FIELDS}
 
     def modes(self) -> np.ndarray:
-        """(T,) int8 mode index per step (see ``MODES``)."""
+        """(T,) int8 mode per step: its ``PolicyMode.label``."""
         return np.asarray(self["action/mode"][:])
 
 
@@ -339,13 +337,13 @@ class EpisodeRecorder:
         self._arrays: dict[str, zarr.Array] = {}
 
     def _big_keys(self) -> list[str]:
-        return [f"rgb/{c}" for c in self._cameras] + [f"depth/{c}" for c in self._cameras] + ["point_cloud"]
+        return [f"rgb/{c}" for c in self._cameras] + [f"depth/{c}" for c in self._cameras] + [ObsKey.POINT_CLOUD]
 
     def _small_keys(self) -> list[str]:
         return (
             [f"world_from_camera/{c}" for c in self._cameras]
             + [f"intrinsics/{c}" for c in self._cameras]
-            + ["ee_pose_world", "ee_pose_base", "gripper_opening", "base_pose", "q"]
+            + [ObsKey.EE_POSE_WORLD, ObsKey.EE_POSE_BASE, ObsKey.GRIPPER_OPENING, ObsKey.BASE_POSE, ObsKey.Q]
             + ["action/ee_target_world", "action/gripper", "action/mode", "action/segment"]
         )
 
@@ -359,10 +357,10 @@ class EpisodeRecorder:
         where = f"step {t}"
         big: dict[str, np.ndarray] = {}
         small: dict[str, np.ndarray] = {}
-        rgb = _get(obs, "rgb", f"obs at {where}")
-        depth = _get(obs, "depth", f"obs at {where}")
-        intr = _get(obs, "intrinsics", f"obs at {where}")
-        wfc = _get(obs, "world_from_camera", f"obs at {where}")
+        rgb = _get(obs, ObsKey.RGB, f"obs at {where}")
+        depth = _get(obs, ObsKey.DEPTH, f"obs at {where}")
+        intr = _get(obs, ObsKey.INTRINSICS, f"obs at {where}")
+        wfc = _get(obs, ObsKey.WORLD_FROM_CAMERA, f"obs at {where}")
         for cam in self._cameras:
             image = np.asarray(_get(rgb, cam, f"obs['rgb'] at {where}"))
             if image.dtype != np.uint8 or image.shape != (self._H, self._W, 3):
@@ -382,13 +380,14 @@ class EpisodeRecorder:
                 (4, 4),
                 f"obs['world_from_camera'][{cam!r}] at {where}",
             )
-        big["point_cloud"] = _vector(
-            _get(obs, "point_cloud", f"obs at {where}"), (self._N, 6), f"obs['point_cloud'] at {where}", np.float32
+        big[ObsKey.POINT_CLOUD] = _vector(
+            _get(obs, ObsKey.POINT_CLOUD, f"obs at {where}"), (self._N, 6), f"obs['point_cloud'] at {where}", np.float32
         )
-        for key, shape in (("ee_pose_world", (7,)), ("ee_pose_base", (7,)), ("base_pose", (3,)), ("q", (10,))):
+        poses = ((ObsKey.EE_POSE_WORLD, (7,)), (ObsKey.EE_POSE_BASE, (7,)), (ObsKey.BASE_POSE, (3,)), (ObsKey.Q, (10,)))
+        for key, shape in poses:
             small[key] = _vector(_get(obs, key, f"obs at {where}"), shape, f"obs[{key!r}] at {where}")
-        small["gripper_opening"] = np.float64(
-            _scalar(_get(obs, "gripper_opening", f"obs at {where}"), f"obs['gripper_opening'] at {where}")
+        small[ObsKey.GRIPPER_OPENING] = np.float64(
+            _scalar(_get(obs, ObsKey.GRIPPER_OPENING, f"obs at {where}"), f"obs['gripper_opening'] at {where}")
         )
 
         small["action/ee_target_world"] = _vector(
@@ -398,9 +397,9 @@ class EpisodeRecorder:
             _scalar(_get(action, "gripper", f"action at {where}"), f"action['gripper'] at {where}", 0.0, 1.0)
         )
         mode = _get(action, "mode", f"action at {where}")
-        if mode not in MODES:
-            raise DatasetError(f"action['mode'] at {where} must be one of {MODES}, got {mode!r}")
-        small["action/mode"] = np.int8(MODES.index(mode))
+        if not isinstance(mode, str) or mode not in POLICY_MODE_NAMES:
+            raise DatasetError(f"action['mode'] at {where} must be one of {list(POLICY_MODE_NAMES)}, got {mode!r}")
+        small["action/mode"] = np.int8(PolicyMode(mode).label)
         segment = _get(action, "segment", f"action at {where}")
         if isinstance(segment, bool) or not isinstance(segment, (int, np.integer)) or segment < 0:
             raise DatasetError(f"action['segment'] at {where} must be a non-negative int, got {segment!r}")
@@ -411,7 +410,7 @@ class EpisodeRecorder:
         for key, value in small.items():
             self._small[key].append(value)
         self._num_steps += 1
-        if len(self._big["point_cloud"]) >= self._writer.flush_every:
+        if len(self._big[ObsKey.POINT_CLOUD]) >= self._writer.flush_every:
             self._flush()
 
     def add_keypose(

@@ -9,14 +9,16 @@ With ``proprio_world_xy`` off, the normalised end-effector x, y entries of the c
 ``forward`` is the training loss (so data-parallel wrappers see it) =
 ``mean((eps_hat(x_k, k, c) - eps)^2)`` (DDPM noise prediction on the normalised
 action sequence, ``k ~ U{0..T-1}``) ``+ CE(mode_head(c), modes)`` (mean over the horizon).
-The mode head predicts the mode after each of the ``horizon`` actions from the condition only:
-the mode is a discrete label, not worth diffusing.
+The mode head predicts the mode after each of the ``horizon`` actions from the condition only
+(``NUM_POLICY_MODES`` logits per action, in ``PolicyMode.label`` order): the mode is a discrete
+label, not worth diffusing.
 """
 
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+from homer_client.vocabulary import NUM_POLICY_MODES
 from torch import nn
 
 from homer_policy.config import DenseConfig
@@ -24,8 +26,6 @@ from homer_policy.dense.resnet import ResNet18Encoder
 from homer_policy.dense.scheduler import DiffusionSchedule
 from homer_policy.dense.unet import ConditionalUnet1D
 from homer_policy.hue import hue_rotation_matrices
-
-NUM_MODES = 3
 
 
 def rotate_hue(images: torch.Tensor, prob: float) -> torch.Tensor:
@@ -66,7 +66,7 @@ class DenseDiffusionModel(nn.Module):
         self.mode_head = nn.Sequential(
             nn.Linear(cond_dim, config.mode_head_hidden),
             nn.Mish(),
-            nn.Linear(config.mode_head_hidden, config.horizon * NUM_MODES),
+            nn.Linear(config.mode_head_hidden, config.horizon * NUM_POLICY_MODES),
         )
         self.schedule = DiffusionSchedule(config.num_train_timesteps, config.beta_schedule)
 
@@ -109,8 +109,8 @@ class DenseDiffusionModel(nn.Module):
         steps = torch.randint(0, self.config.num_train_timesteps, (actions_n.shape[0],), device=actions_n.device)
         noisy = self.schedule.add_noise(actions_n, noise, steps)
         diffusion = F.mse_loss(self.unet(noisy, steps, cond), noise)
-        mode_logits = self.mode_head(cond).reshape(-1, self.config.horizon, NUM_MODES)
-        mode = F.cross_entropy(mode_logits.reshape(-1, NUM_MODES), modes.reshape(-1))
+        mode_logits = self.mode_head(cond).reshape(-1, self.config.horizon, NUM_POLICY_MODES)
+        mode = F.cross_entropy(mode_logits.reshape(-1, NUM_POLICY_MODES), modes.reshape(-1))
         return diffusion + mode, {"diffusion": float(diffusion.detach()), "mode": float(mode.detach())}
 
     def sample(
@@ -137,4 +137,4 @@ class DenseDiffusionModel(nn.Module):
             device=cond.device,
         )
         actions = actions.reshape(cond.shape[0], samples, cfg.horizon, cfg.action_dim).mean(dim=1)
-        return actions, self.mode_head(cond).reshape(-1, cfg.horizon, NUM_MODES)
+        return actions, self.mode_head(cond).reshape(-1, cfg.horizon, NUM_POLICY_MODES)

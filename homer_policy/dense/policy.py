@@ -4,7 +4,7 @@
 ``config.cameras`` and proprioception (8,), samples a normalised action chunk with
 ``num_inference_steps`` DDIM steps, and returns it unnormalised: ``actions`` (horizon, 7) =
 delta position world (m), delta rotation vector world (rad), absolute gripper; ``modes``
-(horizon,) the argmax of the mode head after each action. The caller executes the first
+(horizon,) the argmax of the mode head after each action (a ``PolicyMode.label``). The caller executes the first
 ``config.execute_steps`` actions. The sampling noise comes from the policy's own generator,
 seeded at construction (``seed``) and by :meth:`DensePolicy.reseed`, so a fresh or reseeded
 policy is reproducible; a caller that keeps several independent noise streams over one model
@@ -22,22 +22,26 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from homer_client.vocabulary import NUM_POLICY_MODES, PROPRIO_DIM
 from numpy.typing import NDArray
 
-from homer_policy.checkpoint import MODEL_FILE, CheckpointError, load_tensors, read_config
-from homer_policy.config import DenseConfig, config_from_json
-from homer_policy.dense.model import NUM_MODES, DenseDiffusionModel
+from homer_policy.checkpoint import load_model
+from homer_policy.config import DenseConfig
+from homer_policy.dense.model import DenseDiffusionModel
 from homer_policy.normalize import RangeNormalizer
 
 
 @dataclass(frozen=True)
 class DensePrediction:
     actions: NDArray[np.float64]  # (horizon, 7)
-    modes: NDArray[np.int64]  # (horizon,)
-    mode_probs: NDArray[np.float64]  # (horizon, 3)
+    modes: NDArray[np.int64]  # (horizon,) PolicyMode.label of the mode after each action
+    mode_probs: NDArray[np.float64]  # (horizon, NUM_POLICY_MODES), in label order
 
 
 class DensePolicy:
+    """A dense diffusion model with its action and proprioception normalisers, ready for numpy
+    inference (see the module docstring)."""
+
     def __init__(
         self,
         model: DenseDiffusionModel,
@@ -76,17 +80,9 @@ class DensePolicy:
 
     @classmethod
     def from_checkpoint(cls, directory: str | Path, device: str = "cpu", seed: int = 0) -> DensePolicy:
-        meta = read_config(directory)
-        if meta["policy"] != "dense":
-            raise CheckpointError(f"{directory} holds a {meta['policy']} policy, not a dense policy")
-        config = config_from_json(DenseConfig, meta["model_config"])
-        model = DenseDiffusionModel(config)
-        state = load_tensors(Path(directory) / MODEL_FILE)
-        missing, unexpected = model.load_state_dict(state, strict=False)
-        if missing or unexpected:
-            raise CheckpointError(
-                f"{directory}: weights do not match the config (missing {missing}, unexpected {unexpected})"
-            )
+        """The policy of a dense checkpoint directory (:func:`homer_policy.checkpoint.load_model`),
+        its noise seeded with ``seed``."""
+        model, meta = load_model(directory, "dense", DenseConfig, DenseDiffusionModel)
         norm = meta["normalization"]
         return cls(
             model,
@@ -108,7 +104,7 @@ class DensePolicy:
                 f"got {images.dtype} {images.shape}"
             )
         proprio_np = np.asarray(proprio, dtype=np.float32)
-        if proprio_np.shape != (8,) or not np.all(np.isfinite(proprio_np)):
+        if proprio_np.shape != (PROPRIO_DIM,) or not np.all(np.isfinite(proprio_np)):
             raise ValueError(
                 f"proprio must be 8 finite values (ee position, quaternion wxyz, gripper), got {proprio_np.shape}"
             )
@@ -173,7 +169,7 @@ class DensePolicy:
         )
         actions_n = self._denoise(noise, cond.repeat_interleave(samples, dim=0))
         actions_n = actions_n.reshape(len(images), samples, cfg.horizon, cfg.action_dim).mean(dim=1)
-        mode_logits = self.model.mode_head(cond).reshape(-1, cfg.horizon, NUM_MODES)
+        mode_logits = self.model.mode_head(cond).reshape(-1, cfg.horizon, NUM_POLICY_MODES)
         return [self._prediction(a, m) for a, m in zip(actions_n, mode_logits)]
 
     def _denoise(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
@@ -182,7 +178,7 @@ class DensePolicy:
         return self.model.schedule.ddim_denoise(lambda x_t, t: unet(x_t, t, cond), x, self.config.num_inference_steps)
 
     def _prediction(self, actions_n: torch.Tensor, mode_logits: torch.Tensor) -> DensePrediction:
-        """One chunk from its normalised actions (horizon, 7) and mode logits (horizon, 3)."""
+        """One chunk from its normalised actions (horizon, 7) and mode logits (horizon, NUM_POLICY_MODES)."""
         mode_probs = torch.softmax(mode_logits.float(), dim=-1).cpu().numpy().astype(np.float64)
         return DensePrediction(
             actions=self.actions.denormalize(actions_n.float().cpu().numpy()),

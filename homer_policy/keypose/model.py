@@ -5,7 +5,8 @@ Tokens (no positional encoding; the points are a set):
 - one token per point: ``MLP([xyz_n, rgb(, cond)])`` with ``xyz_n`` the normalised position
   (see :class:`homer_policy.normalize.PointNormalizer`), ``rgb`` in [0, 1] and, for HoMeR-Cond,
   the conditioning saliency map value;
-- one proprioception token: ``MLP([ee_position_n (3), ee_quaternion wxyz (4), gripper (1)])``;
+- one proprioception token: ``MLP([ee_position_n (3), ee_quaternion wxyz (4), gripper (1)])``
+  (``homer_client.vocabulary.PROPRIO_NAMES``);
 - three learnable query tokens: orientation, gripper, next mode.
 
 A pre-norm Transformer encoder (:class:`EncoderLayer`) mixes all tokens. Heads:
@@ -15,7 +16,7 @@ A pre-norm Transformer encoder (:class:`EncoderLayer`) mixes all tokens. Heads:
   (``target_n = xyz_n_i + o_i``), the convention used by the loss and by inference;
 - orientation token -> raw quaternion (4, normalised by the consumer);
 - gripper token -> logit of "closed";
-- mode token -> 3 logits (keypose, dense, terminate).
+- mode token -> ``NUM_POLICY_MODES`` logits, in ``PolicyMode.label`` order (keypose, dense, terminate).
 """
 
 from __future__ import annotations
@@ -24,12 +25,10 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
+from homer_client.vocabulary import NUM_POLICY_MODES, PROPRIO_DIM
 from torch import nn
 
 from homer_policy.config import KeyposeConfig
-
-PROPRIO_DIM = 8
-NUM_MODES = 3
 
 
 @dataclass
@@ -40,7 +39,7 @@ class KeyposeOutput:
     offsets: torch.Tensor  # (B, N, 3), target_n - xyz_n
     quaternion: torch.Tensor  # (B, 4), unnormalised (w, x, y, z)
     gripper_logit: torch.Tensor  # (B,)
-    mode_logits: torch.Tensor  # (B, 3)
+    mode_logits: torch.Tensor  # (B, NUM_POLICY_MODES)
 
 
 def _mlp(in_dim: int, hidden_dim: int) -> nn.Sequential:
@@ -92,7 +91,7 @@ class KeyposeTransformer(nn.Module):
         self.offset_head = nn.Linear(d, 3)
         self.quaternion_head = nn.Linear(d, 4)
         self.gripper_head = nn.Linear(d, 1)
-        self.mode_head = nn.Linear(d, NUM_MODES)
+        self.mode_head = nn.Linear(d, NUM_POLICY_MODES)
 
     def forward(self, points: torch.Tensor, proprio: torch.Tensor) -> KeyposeOutput:
         """``points`` (B, N, point_channels) normalised features, ``proprio`` (B, 8) normalised."""

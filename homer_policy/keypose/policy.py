@@ -11,7 +11,8 @@ for HoMeR-Cond, an optional salient point (3,), and returns a :class:`KeyposePre
   supervises the logits, so the given point decides which points vote;
 - position = mean of ``point_i + offset_i`` over the ``top_k`` most salient points, back in
   world metres; quaternion = normalised orientation head, ``w >= 0``; gripper = sigmoid of
-  the gripper logit (probability of closed); mode = argmax of the mode head.
+  the gripper logit (probability of closed); mode = argmax of the mode head (a
+  ``PolicyMode.label``).
 
 An unconditioned model ignores ``salient_point``. ``saliency`` in the result has one value
 per *input* point (0 for points left out by the subset).
@@ -29,15 +30,14 @@ from pathlib import Path
 import numpy as np
 import torch
 from homer_client.geometry import quat_canonical, quat_normalize
+from homer_client.vocabulary import PROPRIO_DIM, PROPRIO_EE_POSITION_WORLD
 from numpy.typing import NDArray
 
-from homer_policy.checkpoint import MODEL_FILE, CheckpointError, load_tensors, read_config
-from homer_policy.config import KeyposeConfig, config_from_json
+from homer_policy.checkpoint import load_model
+from homer_policy.config import KeyposeConfig
 from homer_policy.keypose.model import KeyposeTransformer, topk_position
 from homer_policy.keypose.saliency import conditioning_map, soft_saliency_target
 from homer_policy.normalize import PointNormalizer
-
-MODES: tuple[str, ...] = ("keypose", "dense", "terminate")
 
 
 @dataclass(frozen=True)
@@ -45,8 +45,8 @@ class KeyposePrediction:
     position: NDArray[np.float64]  # (3,) end-effector target, world frame, m
     quaternion: NDArray[np.float64]  # (4,) wxyz, w >= 0, world frame
     gripper: float  # probability that the gripper is closed at the target, in [0, 1]
-    next_mode: int  # 0 keypose, 1 dense, 2 terminate
-    mode_probs: NDArray[np.float64]  # (3,)
+    next_mode: int  # the PolicyMode.label of the mode after the keypose
+    mode_probs: NDArray[np.float64]  # (NUM_POLICY_MODES,), in label order
     saliency: NDArray[np.float64]  # (N,) per input point, sums to 1
 
 
@@ -71,17 +71,8 @@ class KeyposePolicy:
 
     @classmethod
     def from_checkpoint(cls, directory: str | Path, device: str = "cpu") -> KeyposePolicy:
-        meta = read_config(directory)
-        if meta["policy"] != "keypose":
-            raise CheckpointError(f"{directory} holds a {meta['policy']} policy, not a keypose policy")
-        config = config_from_json(KeyposeConfig, meta["model_config"])
-        model = KeyposeTransformer(config)
-        state = load_tensors(Path(directory) / MODEL_FILE)
-        missing, unexpected = model.load_state_dict(state, strict=False)
-        if missing or unexpected:
-            raise CheckpointError(
-                f"{directory}: weights do not match the config (missing {missing}, unexpected {unexpected})"
-            )
+        """The policy of a keypose checkpoint directory (:func:`homer_policy.checkpoint.load_model`)."""
+        model, meta = load_model(directory, "keypose", KeyposeConfig, KeyposeTransformer)
         normalizer = PointNormalizer.from_json(meta["normalization"]["points"])
         return cls(model, normalizer, preset=str(meta.get("preset", "")), device=device)
 
@@ -184,7 +175,7 @@ class KeyposePolicy:
         if not np.all(np.isfinite(cloud)):
             raise ValueError("point_cloud has non-finite values")
         proprio_np = np.asarray(proprio, dtype=np.float32)
-        if proprio_np.shape != (8,):
+        if proprio_np.shape != (PROPRIO_DIM,):
             raise ValueError(
                 f"proprio must be (8,) = ee position (3), quaternion wxyz (4), gripper (1); got {proprio_np.shape}"
             )
@@ -202,6 +193,7 @@ class KeyposePolicy:
         used = cloud[subset].copy()
         used[:, :3] = self.normalizer.normalize(used[:, :3])
         proprio_n = proprio_np.copy()
-        proprio_n[:3] = self.normalizer.normalize(proprio_n[:3])
+        position = PROPRIO_EE_POSITION_WORLD
+        proprio_n[position] = self.normalizer.normalize(proprio_n[position])
         salient_n = self.normalizer.normalize(np.asarray(salient_point)) if salient_point is not None else None
         return used, proprio_n, salient_n, subset, n_input

@@ -3,11 +3,15 @@ naming the field (the server answers ``INVALID_ARGUMENT``).
 
 Sizes first (:func:`check_act_sizes`; ``Reset``'s session id and prompt are checked by
 :class:`homer.services.policy.sessions.SessionStore`): every string and repeated field is bounded
-before anything reads it -- names (session id, mode, camera names) at most
-``wire.MAX_NAME_CHARS`` characters, a prompt at most ``wire.MAX_PROMPT_CHARS``, at most
+before anything reads it -- names (session id, camera names) at most
+``vocabulary.MAX_NAME_CHARS`` characters, a prompt at most ``vocabulary.MAX_PROMPT_CHARS``, at most
 ``MAX_FRAMES`` frames, poses of at most 3 + 4 values, ``salient_point_world`` at most 3
 values, ``base_pose`` at most 3 and ``q`` at most ``MAX_JOINT_VALUES``; error messages quote
 at most a short prefix of a bad string (``wire.preview``).
+
+Mode (:func:`mode_from_request`): every ``Act`` names its decision, ``MODE_KEYPOSE`` or
+``MODE_DENSE``; the client owns the mode, and a request without one (``MODE_UNSPECIFIED``, as
+from a client older than the ``Mode`` enum) is refused naming ``policy_mode``.
 
 Ranges: the models were trained on a robot in a room, so inputs that no robot measures are
 refused rather than passed to a model that would turn them into non-finite outputs:
@@ -27,9 +31,8 @@ from collections.abc import Sequence
 import numpy as np
 from homer_client import wire
 from homer_client.v1 import common_pb2, policy_pb2
+from homer_client.vocabulary import PolicyMode, proprio_vector
 from numpy.typing import NDArray
-
-from homer_policy.agent import MODES, proprio_from_obs
 
 POINT_CLOUD_COLUMNS = "x y z (world, m), r g b (in [0, 1])"
 MAX_WORKSPACE_M = 100.0  # largest distance of a world-frame position from the world origin
@@ -46,8 +49,6 @@ _COLOR_SLACK = 1e-3  # colours a little outside [0, 1] (rounding) are accepted
 def check_act_sizes(request: policy_pb2.ActRequest) -> None:
     """Bounds on every string and repeated field of an ``ActRequest`` (see the module docstring)."""
     wire.check_text(request.session_id, "session_id")
-    wire.check_text(request.mode, "mode")
-    wire.check_choice(request.mode, ("", *MODES), "mode")
     observation = request.observation
     _check_count(observation.salient_point_world, 3, "observation.salient_point_world")
     if len(observation.frames) > MAX_FRAMES:
@@ -72,6 +73,20 @@ def _check_count(values: Sequence[object], most: int, field: str) -> None:
         raise ValueError(f"{field}: at most {most} values, got {len(values)}")
 
 
+# --------------------------------------------------------------------------- mode
+
+
+def mode_from_request(request: policy_pb2.ActRequest) -> PolicyMode:
+    """The decision the request asks for: ``keypose`` or ``dense`` (see the module docstring)."""
+    mode = wire.policy_mode_from_proto(request.policy_mode, "policy_mode")
+    if mode is PolicyMode.TERMINATE:
+        raise ValueError(
+            "policy_mode: MODE_TERMINATE asks for no decision (the client ends its episode itself); "
+            "ask for MODE_KEYPOSE or MODE_DENSE"
+        )
+    return mode
+
+
 # --------------------------------------------------------------------------- contents
 
 
@@ -94,7 +109,7 @@ def proprio_from_request(proprio: policy_pb2.Proprioception, field: str = "obser
         raise ValueError(f"{field}.gripper_opening: must be finite (0 = open, 1 = closed), got {gripper}")
     if not -GRIPPER_SLACK <= gripper <= 1.0 + GRIPPER_SLACK:
         raise ValueError(f"{field}.gripper_opening: must be in [0, 1] (0 = open, 1 = closed), got {gripper:g}")
-    return proprio_from_obs({"ee_pose_world": np.concatenate([position, quaternion]), "gripper_opening": gripper})
+    return proprio_vector(np.concatenate([position, quaternion]), gripper)
 
 
 def point_cloud_from_request(

@@ -1,28 +1,27 @@
 """``homer.v1.PolicyService`` over a keypose policy and an optional dense policy.
 
-Sessions (:mod:`homer.services.policy.sessions`): ``Reset`` starts one (mode ``keypose``, the
-diffusion noise stream seeded from ``seed``, the prompt kept); ``Act`` answers one decision of
-it:
+Sessions (:mod:`homer.services.policy.sessions`): ``Reset`` starts one (its diffusion noise
+stream seeded from ``seed``); ``Act`` answers one decision of it, in the mode the request names
+(``policy_mode``, required: the client -- :class:`homer_policy.agent.HybridAgent` -- owns the
+mode, the server keeps none):
 
 - ``keypose``: :meth:`KeyposePolicy.predict_batch` on ``observation.point_cloud`` (float32
   N x 6, world frame) and the proprioception (8,) = ee position world (3), ee quaternion wxyz
   (4), gripper opening (1) -- exactly :func:`homer_policy.agent.proprio_from_obs` of
   ``{ee_pose_world, gripper_opening}`` -- and, for HoMeR-Cond, ``salient_point_world`` (3)
   if given (without it the model's own saliency decides; an unconditioned model ignores it).
-  Returns ``target_pose_world``, ``gripper`` (probability closed) and ``next_mode``.
+  Returns ``target_pose_world``, ``gripper`` (probability closed) and ``next_policy_mode``.
 - ``dense``: :meth:`DensePolicy.predict_batch` on one RGB frame per camera of the dense
   config, stacked in the config's camera order (frames may arrive in any order), with the
   session's own ``torch.Generator``; returns the first ``execute_steps`` actions of the chunk
   as ``DeltaAction`` (world-frame delta position, delta rotation ``quat_from_rotvec(dr)``,
-  absolute gripper, the mode after that action). The response's ``next_mode`` is the mode of
-  the next decision when the chunk is executed as :class:`homer_policy.agent.HybridAgent`
+  absolute gripper, the mode after that action). The response's ``next_policy_mode`` is the
+  mode of the next decision when the chunk is executed as :class:`homer_policy.agent.HybridAgent`
   does (:func:`homer_policy.agent.chunk_plan`: only the first action when the mode after it is
   not ``dense``, then that mode; else all of them, then ``dense``).
-- ``terminate``: no inference; the answer's mode is ``terminate``.
 
-``mode = ""`` runs the session's current mode; after each answer the session's mode is the
-answer's ``next_mode``. Because a session's noise stream is its own, session ``s`` reset with
-seed ``k`` draws the same chunks as an in-process ``DensePolicy`` after ``reseed(k)`` (or
+Because a session's noise stream is its own, session ``s`` reset with seed ``k`` draws the same
+chunks as an in-process ``DensePolicy`` after ``reseed(k)`` (or
 ``DensePolicy.from_checkpoint(..., seed=k)``) given the same inputs.
 
 Batching (:mod:`homer.services.policy.batching`): concurrent ``Act`` calls of one kind run as one
@@ -53,7 +52,7 @@ Status codes (the server keeps serving after each):
   that is not 3 finite values, missing / unknown / repeated cameras, frames of different sizes
   (the dense policy accepts any H x W, the same for every camera, and resizes to its
   ``resize_hw``, reported by ``GetInfo``), undecodable image or tensor bytes, a missing pose,
-  an unknown mode or bad session id;
+  a missing (``MODE_UNSPECIFIED``), unknown or ``MODE_TERMINATE`` mode, a bad session id;
 - ``NOT_FOUND``: an unknown (or pushed out) session: call ``Reset``;
 - ``FAILED_PRECONDITION``: a dense decision on a server without a dense checkpoint;
 - ``INTERNAL``: a fault of the server itself (e.g. a model producing non-finite values).
@@ -71,6 +70,7 @@ from homer.services.policy.batching import DEFAULT_BATCH_WAIT_MS, DEFAULT_MAX_BA
 from homer.services.policy.requests import (
     check_act_sizes,
     images_from_frames,
+    mode_from_request,
     point_cloud_from_request,
     pose_message,
     proprio_from_request,
@@ -78,11 +78,13 @@ from homer.services.policy.requests import (
 )
 from homer.services.policy.sessions import DEFAULT_MAX_SESSIONS, Session, SessionStore, UnknownSessionError
 from homer.services.server import translate_errors
+from homer_client import wire
 from homer_client.geometry import quat_from_rotvec
 from homer_client.v1 import policy_pb2, policy_pb2_grpc
+from homer_client.vocabulary import PolicyMode
 from numpy.typing import NDArray
 
-from homer_policy.agent import MODES, chunk_plan
+from homer_policy.agent import chunk_plan
 from homer_policy.dense.policy import DensePolicy
 from homer_policy.keypose.policy import KeyposePolicy
 
@@ -129,7 +131,8 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
     # -- Reset ---------------------------------------------------------------------------------
     @translate_errors
     def Reset(self, request: policy_pb2.ResetRequest, context: grpc.ServicerContext) -> policy_pb2.ResetResponse:
-        session = self.sessions.reset(request.session_id, request.prompt, request.seed)
+        wire.check_prompt(request.prompt)  # bounded like every string; the policies read no prompt
+        session = self.sessions.reset(request.session_id, request.seed)
         self._recent.touch(session.session_id)
         return policy_pb2.ResetResponse(session_id=session.session_id)
 
@@ -137,6 +140,7 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
     @translate_errors
     def Act(self, request: policy_pb2.ActRequest, context: grpc.ServicerContext) -> policy_pb2.ActResponse:
         check_act_sizes(request)
+        mode = mode_from_request(request)
         if not request.session_id:
             raise ValueError("session_id: empty; call Reset first and send the session_id it returns")
         try:
@@ -152,26 +156,18 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
                     f"sequence: {request.sequence} is older than the session's last answered call "
                     f"({session.last_sequence}); sequences count the session's Act calls from 1 after Reset"
                 )
-            mode = request.mode or session.mode
-            if mode == "terminate":
-                response = policy_pb2.ActResponse(mode="terminate", next_mode="terminate")
+            if mode is PolicyMode.DENSE and self.dense is None:
+                context.abort(
+                    grpc.StatusCode.FAILED_PRECONDITION,
+                    "dense mode: this server has no dense policy (start it with --dense CKPT_DIR or "
+                    "--policy DIR holding DIR/dense)",
+                )
+            if not request.HasField("observation"):
+                raise ValueError(f"observation: missing ({mode.value} mode needs one)")
+            if mode is PolicyMode.KEYPOSE:
+                response = self._act_keypose(request.observation, session)
             else:
-                if mode == "dense" and self.dense is None:
-                    context.abort(
-                        grpc.StatusCode.FAILED_PRECONDITION,
-                        "dense mode: this server has no dense policy (start it with --dense CKPT_DIR or "
-                        "--policy DIR holding DIR/dense)",
-                    )
-                if not request.HasField("observation"):
-                    raise ValueError(f"observation: missing ({mode} mode needs one)")
-                if mode == "keypose":
-                    response = self._act_keypose(request.observation, session)
-                    session.keypose_decisions += 1
-                else:
-                    response = self._act_dense(request.observation, session)
-                    session.dense_chunks += 1
-            session.mode = response.next_mode
-            session.acts += 1
+                response = self._act_dense(request.observation, session)
             if request.sequence:
                 session.last_sequence, session.last_response = int(request.sequence), response
         return response
@@ -188,10 +184,10 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
         answered = time.perf_counter()
         prediction = done.value
         response = policy_pb2.ActResponse(
-            mode="keypose",
+            policy_mode=policy_pb2.MODE_KEYPOSE,
             target_pose_world=pose_message(prediction.position, prediction.quaternion, "target_pose_world"),
             gripper=float(prediction.gripper),
-            next_mode=MODES[int(prediction.next_mode)],
+            next_policy_mode=wire.policy_mode_to_proto(PolicyMode.from_label(prediction.next_mode)),
         )
         response.inference_time_ms = 1e3 * ((decoded - started) + done.compute_s + (time.perf_counter() - answered))
         return response
@@ -208,14 +204,16 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
         answered = time.perf_counter()
         prediction = done.value
         steps = self.dense.config.execute_steps
-        response = policy_pb2.ActResponse(mode="dense")
-        for index, (action, mode_index) in enumerate(zip(prediction.actions[:steps], prediction.modes[:steps])):
+        response = policy_pb2.ActResponse(policy_mode=policy_pb2.MODE_DENSE)
+        modes = [PolicyMode.from_label(label) for label in prediction.modes[:steps]]
+        for index, (action, mode) in enumerate(zip(prediction.actions[:steps], modes)):
             response.chunk.add(
                 delta=pose_message(action[:3], quat_from_rotvec(action[3:6]), f"chunk[{index}].delta"),
                 gripper=float(action[6]),
-                next_mode=MODES[int(mode_index)],
+                next_policy_mode=wire.policy_mode_to_proto(mode),
             )
-        _, response.next_mode = chunk_plan([MODES[int(m)] for m in prediction.modes[:steps]], steps)
+        _, next_mode = chunk_plan(modes, steps)
+        response.next_policy_mode = wire.policy_mode_to_proto(next_mode)
         response.inference_time_ms = 1e3 * ((decoded - started) + done.compute_s + (time.perf_counter() - answered))
         return response
 

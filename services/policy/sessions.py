@@ -1,4 +1,6 @@
-"""Policy-server sessions: one robot episode's mode, prompt, noise stream and counters.
+"""Policy-server sessions: what only the server can keep of one robot episode -- its diffusion
+noise stream and the retry cache of its last answer. The mode is the client's (the agent's):
+every ``Act`` names it.
 
 A :class:`Session` belongs to one client episode. Its ``lock`` serialises the calls of that
 session (two ``Act`` calls of one session run one after the other, in arrival order); calls of
@@ -8,16 +10,15 @@ of them, least recently used first out: a session that a new ``Reset`` pushes ou
 
 Retries: a session remembers its last answered ``ActRequest.sequence`` and reply; the server
 answers a repeat of that sequence from it without running the policy, so a client that retries
-after a lost reply cannot draw the session's noise, or switch its mode, twice.
+after a lost reply cannot draw the session's noise twice.
 
-Memory: a session holds its prompt (at most ``wire.MAX_PROMPT_CHARS`` characters), its
-generator and its last reply (one chunk), so ``max_sessions`` of them hold a few MB at most;
-the store holds the only lasting reference to a session, so one that is pushed out is freed
-once a call still running on it returns.
+Memory: a session holds its generator and its last reply (one chunk), so ``max_sessions`` of
+them hold a few MB at most; the store holds the only lasting reference to a session, so one
+that is pushed out is freed once a call still running on it returns.
 
-``Reset`` of an existing id replaces the session with a fresh one (mode ``keypose``, counters
-zero, noise restarted from the new seed). A call already running on the old one finishes on
-the old object and does not touch the new one.
+``Reset`` of an existing id replaces the session with a fresh one (noise restarted from the new
+seed, no cached reply). A call already running on the old one finishes on the old object and
+does not touch the new one.
 
 This module is torch-free: the noise generator is built by the caller's ``make_generator``.
 """
@@ -32,9 +33,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from homer_client import wire
+from homer_client.vocabulary import MAX_NAME_CHARS
 
 DEFAULT_MAX_SESSIONS = 64
-MAX_SESSION_ID_CHARS = wire.MAX_NAME_CHARS
+MAX_SESSION_ID_CHARS = MAX_NAME_CHARS
 
 
 class UnknownSessionError(KeyError):
@@ -49,13 +51,7 @@ class Session:
     """The state of one episode. Mutate it only while holding ``lock``."""
 
     session_id: str
-    prompt: str
-    seed: int
     generator: Any  # the session's diffusion noise stream (torch.Generator), None without a dense policy
-    mode: str = "keypose"
-    acts: int = 0  # Act calls answered
-    keypose_decisions: int = 0
-    dense_chunks: int = 0
     last_sequence: int = 0  # ``ActRequest.sequence`` of the last answered call (0: none)
     last_response: Any = None  # its reply, answered again to a retry of the same sequence
     lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
@@ -72,22 +68,16 @@ class SessionStore:
         self._sessions: OrderedDict[str, Session] = OrderedDict()
         self._lock = threading.Lock()
 
-    def reset(self, session_id: str, prompt: str, seed: int) -> Session:
-        """Start (or restart) a session; ``""`` picks a new random id. The id and the prompt are
-        checked first: at most ``MAX_SESSION_ID_CHARS`` printable characters without surrounding
-        spaces, and at most ``wire.MAX_PROMPT_CHARS``."""
+    def reset(self, session_id: str, seed: int) -> Session:
+        """Start (or restart) a session with its noise seeded by ``seed``; ``""`` picks a new random
+        id. The id is checked first: at most ``MAX_SESSION_ID_CHARS`` printable characters without
+        surrounding spaces."""
         wire.check_text(session_id, "session_id", MAX_SESSION_ID_CHARS)
-        wire.check_text(prompt, "prompt", wire.MAX_PROMPT_CHARS)
         if session_id != session_id.strip() or any(not c.isprintable() for c in session_id):
             raise ValueError(
                 f"session_id: printable characters without surrounding spaces, got {wire.preview(session_id)}"
             )
-        session = Session(
-            session_id=session_id or uuid.uuid4().hex,
-            prompt=prompt,
-            seed=int(seed),
-            generator=self._make_generator(int(seed)),
-        )
+        session = Session(session_id=session_id or uuid.uuid4().hex, generator=self._make_generator(int(seed)))
         with self._lock:
             self._sessions.pop(session.session_id, None)
             self._sessions[session.session_id] = session

@@ -17,7 +17,8 @@ position limits or at most one control step beyond them (``velocity_limit * dt``
 controller moves a joint back toward its range no faster than that, so such a ``q`` still gets
 a ``q_command`` inside the limits ``GetInfo`` reports, as the contract promises; a joint
 farther out is a caller's bug, such as degrees or unwrapped angles), the target pose
-passes ``homer_client.wire.pose_from_proto``, the mode is known, and the target lies within
+passes ``homer_client.wire.pose_from_proto``, ``control_mode`` is set (``CONTROL_MODE_UNSPECIFIED``,
+as from a client older than the enum, is refused naming the field), and the target lies within
 ``max_target_distance_m`` of the base origin ``(q[0], q[1], 0)`` (world frame) -- a farther
 target is a caller's bug (wrong frame or units), not a reachable goal.
 """
@@ -43,7 +44,6 @@ if TYPE_CHECKING:
     from homer_wbc.controller import WbcConfig, WholeBodyController
 
 SERVICE_NAME = wbc_pb2.DESCRIPTOR.services_by_name["WholeBodyController"].full_name
-MODES: tuple[str, ...] = ("whole_body", "arm_only")  # "" on the wire means "whole_body"
 DEFAULT_MAX_TARGET_DISTANCE_M = 3.0
 
 
@@ -112,7 +112,7 @@ class WholeBodyControllerServicer(wbc_pb2_grpc.WholeBodyControllerServicer):
             raise ValueError("target: missing (the desired end-effector pose in the world frame)")
         # Checked here, normalised by the controller itself: the same arithmetic as in-process.
         position, quaternion = wire.pose_from_proto(request.target, "target", normalize=False)
-        mode = wire.check_choice(request.mode or "whole_body", MODES, "mode")  # '' means whole_body
+        mode = wire.control_mode_from_proto(request.control_mode, "control_mode")
         base_origin = np.array([q[0], q[1], 0.0])
         distance_m = float(np.linalg.norm(position - base_origin))
         if distance_m > self.max_target_distance_m:

@@ -2,4 +2,4 @@
 conversions, the channel, and the WBC, keypoint and policy clients. Needs numpy, grpcio and
 protobuf only."""
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"

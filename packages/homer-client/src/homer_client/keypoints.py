@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import grpc
@@ -32,43 +31,7 @@ from numpy.typing import ArrayLike, NDArray
 from homer_client import wire
 from homer_client.channel import ServiceClient, ServiceError
 from homer_client.v1 import keypoint_pb2, keypoint_pb2_grpc
-
-
-@dataclass(frozen=True)
-class Keypoint:
-    """A located point: the camera, the pixel (u column, v row) and its world point (or None)."""
-
-    camera: str
-    u: float
-    v: float
-    point_world: NDArray[np.float64] | None
-
-
-@dataclass(frozen=True)
-class LocateResult:
-    """``points`` best first (empty when the backend pointed at nothing) and the raw answer."""
-
-    points: tuple[Keypoint, ...]
-    raw_answer: str
-    backend: str
-    inference_time_ms: float
-
-    def to_json(self) -> dict[str, Any]:
-        return {
-            "points": [
-                {
-                    "camera": p.camera,
-                    "u": p.u,
-                    "v": p.v,
-                    "point_world": None if p.point_world is None else p.point_world.tolist(),
-                }
-                for p in self.points
-            ],
-            "raw_answer": self.raw_answer,
-            "backend": self.backend,
-            "inference_time_ms": self.inference_time_ms,
-        }
-
+from homer_client.vocabulary import Keypoint, LocateResult, ObsKey
 
 BUSY_PREFIX = "busy:"  # how a keypoint server's RESOURCE_EXHAUSTED for a full house begins
 LOCATE_CAMERAS: tuple[str, ...] = ("base1", "base2")
@@ -82,10 +45,10 @@ def observation_frames(obs: Mapping[str, Any], cameras: Sequence[str] = LOCATE_C
     return [
         {
             "name": cam,
-            "rgb": obs["rgb"][cam],
-            "depth": obs["depth"][cam],
-            "intrinsics": obs["intrinsics"][cam],
-            "world_from_camera": obs["world_from_camera"][cam],
+            "rgb": obs[ObsKey.RGB][cam],
+            "depth": obs[ObsKey.DEPTH][cam],
+            "intrinsics": obs[ObsKey.INTRINSICS][cam],
+            "world_from_camera": obs[ObsKey.WORLD_FROM_CAMERA][cam],
         }
         for cam in cameras
     ]

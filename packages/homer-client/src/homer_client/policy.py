@@ -12,10 +12,12 @@ optionally ``ee_pose_base`` (7,), ``base_pose`` (3,) and ``q``; ``point_cloud`` 
 cameras the server's dense policy reads are sent, as ``image_format``: PNG by default,
 lossless; ``"jpeg"`` is smaller, ``"raw"`` is fastest).
 
-Dense chunks come back as the in-process ``DensePolicy`` gives them: ``actions`` (H, 7) =
-delta position (world, m), delta rotation vector (world, rad; ``quat_to_rotvec`` of the
-wire's quaternion), absolute gripper; ``modes`` (H,) the index in ``MODES`` of the mode after
-each action. ``H`` is the server's ``chunk_execute_steps``.
+Every ``Act`` names its mode (``PolicyMode.KEYPOSE`` or ``DENSE``): the caller -- the agent --
+owns the mode; the server's session keeps only the episode's noise stream. Dense chunks come
+back as the in-process ``DensePolicy`` gives them: ``actions`` (H, 7) = delta position (world,
+m), delta rotation vector (world, rad; ``quat_to_rotvec`` of the wire's quaternion), absolute
+gripper; ``modes`` (H,) the ``PolicyMode.label`` of the mode after each action. ``H`` is the
+server's ``chunk_execute_steps``.
 
 :class:`RemoteKeypose` and :class:`RemoteDense` are ``homer_policy.agent`` predictors over
 one client, so the same ``HybridAgent`` runs in-process or remote::
@@ -38,8 +40,7 @@ restarted server (or one that pushed the session out for newer ones) answers ``A
 ``NOT_FOUND``. With ``on_lost_session="raise"`` (the default) that error is raised. With
 ``"reset"`` (what ``homer eval --remote`` uses) the client starts the session again itself --
 ``Reset`` with the **same session id, prompt and seed** it last reset with -- and sends the
-failed ``Act`` once more, in the mode the lost session was in (the last answer's
-``next_mode`` when the call asked for ``""``); a second ``NOT_FOUND`` is raised.
+failed ``Act`` once more; a second ``NOT_FOUND`` is raised.
 ``session_restarts`` counts these recoveries. The episode carries on with correct decisions,
 but the session's diffusion noise restarts from the seed: the dense chunks after a recovery
 are those a fresh session would draw, not those the lost one would have drawn, so the episode
@@ -62,7 +63,13 @@ from homer_client import wire
 from homer_client.channel import ServiceClient, ServiceError
 from homer_client.geometry import quat_to_rotvec
 from homer_client.v1 import common_pb2, policy_pb2, policy_pb2_grpc
-from homer_policy.agent import MODES
+from homer_client.vocabulary import (
+    PROPRIO_DIM,
+    PROPRIO_EE_POSE_WORLD,
+    PROPRIO_GRIPPER_OPENING,
+    ObsKey,
+    PolicyMode,
+)
 
 LOST_SESSION_POLICIES: tuple[str, ...] = ("raise", "reset")
 
@@ -93,9 +100,9 @@ class KeyposeAction:
     position: NDArray[np.float64]  # (3,) m
     quaternion: NDArray[np.float64]  # (4,) w x y z
     gripper: float  # probability that the gripper is closed at the target
-    next_mode: str
+    next_mode: PolicyMode
     inference_time_ms: float
-    mode: str = "keypose"
+    mode: PolicyMode = PolicyMode.KEYPOSE
 
 
 @dataclass(frozen=True)
@@ -103,38 +110,32 @@ class DenseChunk:
     """A dense decision: the chunk of world-frame delta actions to execute, in order."""
 
     actions: NDArray[np.float64]  # (H, 7): delta position (m), delta rotation vector (rad), gripper
-    modes: NDArray[np.int64]  # (H,) index in MODES of the mode after each action
+    modes: NDArray[np.int64]  # (H,) PolicyMode.label of the mode after each action
     delta_quaternions: NDArray[np.float64]  # (H, 4) the deltas' rotations as sent (w x y z)
-    next_mode: str  # the mode of the next decision (chunk_plan: the first action's mode if not dense, else dense)
+    next_mode: PolicyMode  # the next decision's mode (chunk_plan: the first action's if not dense, else dense)
     inference_time_ms: float
-    mode: str = "dense"
-
-
-@dataclass(frozen=True)
-class Terminate:
-    """The session is in (or was asked for) the terminate mode: nothing to execute."""
-
-    inference_time_ms: float
-    mode: str = "terminate"
-    next_mode: str = "terminate"
+    mode: PolicyMode = PolicyMode.DENSE
 
 
 def proprio_message(obs: Mapping[str, Any]) -> policy_pb2.Proprioception:
     """The ``Proprioception`` of an observation dict (``ee_pose_world`` and ``gripper_opening`` needed)."""
-    for key in ("ee_pose_world", "gripper_opening"):
+    for key in (ObsKey.EE_POSE_WORLD, ObsKey.GRIPPER_OPENING):
         if key not in obs:
             raise ValueError(f"obs[{key!r}]: missing (have {sorted(obs)})")
-    message = policy_pb2.Proprioception(gripper_opening=float(obs["gripper_opening"]))
-    for key in ("ee_pose_world", "ee_pose_base"):
+    message = policy_pb2.Proprioception(gripper_opening=float(obs[ObsKey.GRIPPER_OPENING]))
+    for key, pose_message in (
+        (ObsKey.EE_POSE_WORLD, message.ee_pose_world),
+        (ObsKey.EE_POSE_BASE, message.ee_pose_base),
+    ):
         if key in obs:
             pose = np.asarray(obs[key], dtype=np.float64)
             if pose.shape != (7,):
                 raise ValueError(f"obs[{key!r}]: expected (7,) position + quaternion wxyz, got shape {pose.shape}")
-            getattr(message, key).CopyFrom(wire.pose_to_proto(pose[:3], pose[3:], key, normalize=False))
-    if "base_pose" in obs:
-        message.base_pose.extend(np.asarray(obs["base_pose"], dtype=np.float64).reshape(-1).tolist())
-    if "q" in obs:
-        message.q.extend(np.asarray(obs["q"], dtype=np.float64).reshape(-1).tolist())
+            pose_message.CopyFrom(wire.pose_to_proto(pose[:3], pose[3:], key, normalize=False))
+    if ObsKey.BASE_POSE in obs:
+        message.base_pose.extend(np.asarray(obs[ObsKey.BASE_POSE], dtype=np.float64).reshape(-1).tolist())
+    if ObsKey.Q in obs:
+        message.q.extend(np.asarray(obs[ObsKey.Q], dtype=np.float64).reshape(-1).tolist())
     return message
 
 
@@ -148,14 +149,14 @@ def observation_message(
     """An ``Observation`` with the proprioception, and the cloud and/or the frames of ``cameras``."""
     message = policy_pb2.Observation(proprio=proprio_message(obs))
     if point_cloud:
-        if "point_cloud" not in obs:
+        if ObsKey.POINT_CLOUD not in obs:
             raise ValueError("obs['point_cloud']: missing (a keypose decision needs the (N, 6) cloud)")
-        cloud = np.asarray(obs["point_cloud"])
+        cloud = np.asarray(obs[ObsKey.POINT_CLOUD])
         if cloud.dtype.kind != "f" or cloud.ndim != 2 or cloud.shape[1] != 6:
             raise ValueError(f"obs['point_cloud']: expected float (N, 6) xyz + rgb, got {cloud.dtype} {cloud.shape}")
         message.point_cloud.CopyFrom(wire.numpy_to_tensor(cloud.astype(np.float32, copy=False), "point_cloud"))
     if cameras:
-        rgb = obs.get("rgb")
+        rgb = obs.get(ObsKey.RGB)
         if not isinstance(rgb, Mapping):
             raise ValueError(f"obs['rgb']: missing (a dense decision needs frames of {list(cameras)})")
         for camera in cameras:
@@ -210,7 +211,6 @@ class PolicyClient(ServiceClient):
         self.session_id = ""  # set by reset()
         self.session_restarts = 0  # lost sessions started again (on_lost_session="reset")
         self._started: tuple[str, str, int] | None = None  # (session id, prompt, seed) of the last reset()
-        self._session_mode = "keypose"  # the mode the server's session is in, as its last answer said
         self._sequence = 0  # Act calls of the current session (ActRequest.sequence)
         self._info: PolicyInfo | None = None
 
@@ -242,50 +242,45 @@ class PolicyClient(ServiceClient):
         )
         self.session_id = reply.session_id
         self._started = (reply.session_id, prompt, int(seed))
-        self._session_mode = "keypose"
         self._sequence = 0
         return self.session_id
 
     def act(
-        self, obs: Mapping[str, Any], mode: str = "", salient_point: ArrayLike | None = None
-    ) -> KeyposeAction | DenseChunk | Terminate:
-        """One decision of the current session in ``mode`` (``""``: the session's current mode).
-
-        Sends the point cloud unless ``mode`` is ``"dense"`` and the frames unless it is
-        ``"keypose"`` (with ``""`` the client cannot know which the server will use).
-        """
-        if mode not in ("", *MODES):
-            raise ValueError(f"mode: expected one of {list(MODES)} or '', got {mode!r}")
+        self, obs: Mapping[str, Any], mode: PolicyMode | str, salient_point: ArrayLike | None = None
+    ) -> KeyposeAction | DenseChunk:
+        """One decision of the current session in ``mode``, ``keypose`` or ``dense``: sends the
+        point cloud (and ``salient_point``) for a keypose, the server's cameras' frames for a chunk."""
+        mode = PolicyMode.parse(mode)
+        if mode not in (PolicyMode.KEYPOSE, PolicyMode.DENSE):
+            raise ValueError(f"mode: a decision is asked in keypose or dense mode, got {mode.value!r}")
         if not self.session_id:
             raise RuntimeError("no session: call reset() first")
-        observation = policy_pb2.Observation()
-        if mode != "terminate":
-            point_cloud = mode == "keypose" or (mode == "" and "point_cloud" in obs)
-            with_frames = mode == "dense" or (mode == "" and "rgb" in obs)
-            observation = observation_message(
-                obs,
-                point_cloud=point_cloud,
-                cameras=self.info().cameras if with_frames else (),
-                salient_point=salient_point if point_cloud else None,
-                image_format=self.image_format,
-            )
+        keypose = mode is PolicyMode.KEYPOSE
+        observation = observation_message(
+            obs,
+            point_cloud=keypose,
+            cameras=() if keypose else self.info().cameras,
+            salient_point=salient_point if keypose else None,
+            image_format=self.image_format,
+        )
         # Retries inside ``_call`` resend this very request, sequence included: the server answers a
         # repeated sequence from its cache, so a retry never advances the session twice.
         self._sequence += 1
         request = policy_pb2.ActRequest(
-            session_id=self.session_id, observation=observation, mode=mode, sequence=self._sequence
+            session_id=self.session_id,
+            observation=observation,
+            policy_mode=wire.policy_mode_to_proto(mode),
+            sequence=self._sequence,
         )
         try:
             reply: policy_pb2.ActResponse = self._call(self._stub.Act, request, "Act")
         except ServiceError as exc:
             if not self._recoverable(exc):
                 raise
-            request.mode = mode or self._session_mode  # the fresh session starts in keypose mode
             self._restart_session()
             self._sequence += 1
             request.sequence = self._sequence
             reply = self._call(self._stub.Act, request, "Act")
-        self._session_mode = reply.next_mode
         return self._result(reply)
 
     def _recoverable(self, exc: ServiceError) -> bool:
@@ -306,22 +301,24 @@ class PolicyClient(ServiceClient):
 
     def act_keypose(self, obs: Mapping[str, Any], salient_point: ArrayLike | None = None) -> KeyposeAction:
         """A keypose decision on ``obs['point_cloud']`` (+ the salient point for HoMeR-Cond)."""
-        result = self.act(obs, "keypose", salient_point)
+        result = self.act(obs, PolicyMode.KEYPOSE, salient_point)
         assert isinstance(result, KeyposeAction)
         return result
 
     def act_dense(self, obs: Mapping[str, Any]) -> DenseChunk:
         """A dense chunk on the frames of ``obs['rgb']`` the server's dense policy reads."""
-        result = self.act(obs, "dense")
+        result = self.act(obs, PolicyMode.DENSE)
         assert isinstance(result, DenseChunk)
         return result
 
     @staticmethod
-    def _result(reply: policy_pb2.ActResponse) -> KeyposeAction | DenseChunk | Terminate:
-        if reply.mode == "keypose":
+    def _result(reply: policy_pb2.ActResponse) -> KeyposeAction | DenseChunk:
+        mode = wire.policy_mode_from_proto(reply.policy_mode, "the server's answer: policy_mode")
+        next_mode = wire.policy_mode_from_proto(reply.next_policy_mode, "the server's answer: next_policy_mode")
+        if mode is PolicyMode.KEYPOSE:
             position, quaternion = pose_from_reply(reply.target_pose_world, "target_pose_world")
-            return KeyposeAction(position, quaternion, reply.gripper, reply.next_mode, reply.inference_time_ms)
-        if reply.mode == "dense":
+            return KeyposeAction(position, quaternion, reply.gripper, next_mode, reply.inference_time_ms)
+        if mode is PolicyMode.DENSE:
             actions = np.empty((len(reply.chunk), 7))
             quaternions = np.empty((len(reply.chunk), 4))
             modes = np.empty(len(reply.chunk), dtype=np.int64)
@@ -330,11 +327,9 @@ class PolicyClient(ServiceClient):
                 actions[i, :3] = delta_position
                 actions[i, 3:6] = quat_to_rotvec(quaternions[i])
                 actions[i, 6] = step.gripper
-                modes[i] = MODES.index(step.next_mode)
-            return DenseChunk(actions, modes, quaternions, reply.next_mode, reply.inference_time_ms)
-        if reply.mode == "terminate":
-            return Terminate(reply.inference_time_ms)
-        raise ValueError(f"the server answered an unknown mode {reply.mode!r}")
+                modes[i] = wire.policy_mode_from_proto(step.next_policy_mode, f"chunk[{i}].next_policy_mode").label
+            return DenseChunk(actions, modes, quaternions, next_mode, reply.inference_time_ms)
+        raise ValueError(f"the server answered a decision in mode {mode.value!r}; a decision is keypose or dense")
 
 
 # --------------------------------------------------------------------------- agent adapters
@@ -343,9 +338,12 @@ class PolicyClient(ServiceClient):
 def _obs_from_proprio(proprio: ArrayLike) -> dict[str, Any]:
     """``{ee_pose_world, gripper_opening}`` of the policies' (8,) proprioception."""
     values = np.asarray(proprio, dtype=np.float64)
-    if values.shape != (8,):
+    if values.shape != (PROPRIO_DIM,):
         raise ValueError(f"proprio: expected (8,) ee position, quaternion wxyz, gripper; got shape {values.shape}")
-    return {"ee_pose_world": values[:7], "gripper_opening": float(values[7])}
+    return {
+        ObsKey.EE_POSE_WORLD: values[PROPRIO_EE_POSE_WORLD],
+        ObsKey.GRIPPER_OPENING: float(values[PROPRIO_GRIPPER_OPENING]),
+    }
 
 
 class RemoteKeypose:
@@ -357,7 +355,7 @@ class RemoteKeypose:
     def predict(
         self, point_cloud: ArrayLike, proprio: ArrayLike, salient_point: ArrayLike | None = None
     ) -> KeyposeAction:
-        obs = _obs_from_proprio(proprio) | {"point_cloud": np.asarray(point_cloud)}
+        obs = _obs_from_proprio(proprio) | {ObsKey.POINT_CLOUD: np.asarray(point_cloud)}
         return self.client.act_keypose(obs, salient_point)
 
 
@@ -385,5 +383,5 @@ class RemoteDense:
             raise ValueError(
                 f"images: expected ({len(self.cameras)}, H, W, 3) for cameras {list(self.cameras)}, got shape {stacked.shape}"
             )
-        obs = _obs_from_proprio(proprio) | {"rgb": dict(zip(self.cameras, stacked))}
+        obs = _obs_from_proprio(proprio) | {ObsKey.RGB: dict(zip(self.cameras, stacked))}
         return self.client.act_dense(obs)

@@ -2,7 +2,7 @@
 
     with WbcClient("127.0.0.1:50051") as wbc:
         info = wbc.info()
-        step = wbc.solve(q, position, quaternion, mode="whole_body")
+        step = wbc.solve(q, position, quaternion, mode=ControlMode.WHOLE_BODY)
         send_to_robot(step.q_command)
         pending = wbc.solve_ahead(step.q_command, next_position, next_quaternion)  # in flight ...
         ...                                                                      # ... while the robot moves
@@ -28,6 +28,7 @@ from numpy.typing import ArrayLike, NDArray
 from homer_client import wire
 from homer_client.channel import ServiceClient
 from homer_client.v1 import wbc_pb2, wbc_pb2_grpc
+from homer_client.vocabulary import ControlMode
 
 
 @dataclass(frozen=True)
@@ -75,7 +76,9 @@ class WbcClient(ServiceClient):
             dt=reply.dt,
         )
 
-    def solve(self, q: ArrayLike, position: ArrayLike, quaternion: ArrayLike, mode: str = "whole_body") -> WbcSolution:
+    def solve(
+        self, q: ArrayLike, position: ArrayLike, quaternion: ArrayLike, mode: ControlMode | str = ControlMode.WHOLE_BODY
+    ) -> WbcSolution:
         """Joint command toward the end-effector target (world frame; quaternion w, x, y, z).
 
         ``q`` is in ``info().joint_names`` order. ``mode``: ``"whole_body"`` or ``"arm_only"``.
@@ -83,7 +86,7 @@ class WbcClient(ServiceClient):
         return self._solve_prepared(self._solve_request(q, position, quaternion, mode))
 
     def solve_ahead(
-        self, q: ArrayLike, position: ArrayLike, quaternion: ArrayLike, mode: str = "whole_body"
+        self, q: ArrayLike, position: ArrayLike, quaternion: ArrayLike, mode: ControlMode | str = ControlMode.WHOLE_BODY
     ) -> PendingSolve:
         """Send the same ``Solve`` without waiting for it: one attempt, with the deadline
         ``timeout_s``. :meth:`PendingSolve.result` returns its answer, or, if that attempt
@@ -98,12 +101,16 @@ class WbcClient(ServiceClient):
         return _solution(self._call(self._stub.Solve, request, "Solve"))
 
     @staticmethod
-    def _solve_request(q: ArrayLike, position: ArrayLike, quaternion: ArrayLike, mode: str) -> wbc_pb2.SolveRequest:
+    def _solve_request(
+        q: ArrayLike, position: ArrayLike, quaternion: ArrayLike, mode: ControlMode | str
+    ) -> wbc_pb2.SolveRequest:
         q = np.asarray(q, dtype=np.float64)
         if q.ndim != 1:
             raise ValueError(f"q: expected a 1-D array of joint positions, got shape {q.shape}")
         return wbc_pb2.SolveRequest(
-            q=q.tolist(), target=wire.pose_to_proto(position, quaternion, "target", normalize=False), mode=mode
+            q=q.tolist(),
+            target=wire.pose_to_proto(position, quaternion, "target", normalize=False),
+            control_mode=wire.control_mode_to_proto(mode),
         )
 
 

@@ -16,6 +16,10 @@ Wire conventions (``protos/homer/v1/common.proto``):
   not arrive normalised; they are normalised here and a zero or non-finite one is refused.
 - ``CameraFrame``: an RGB image plus optional depth (float32 H x W, metres), intrinsics
   (3 x 3 pinhole K) and ``world_from_camera`` (4 x 4, OpenCV camera axes).
+- ``Mode`` / ``ControlMode``: the ``homer.v1`` enums of ``homer_client.vocabulary.PolicyMode``
+  and ``ControlMode``, mapped here and nowhere else. ``*_UNSPECIFIED`` (0) is what a message
+  without the field holds: a request of a peer from before these enums (its string field is
+  reserved now) arrives so, and is refused naming the field.
 """
 
 from __future__ import annotations
@@ -29,7 +33,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from homer_client.geometry import quat_norm
-from homer_client.v1 import common_pb2
+from homer_client.v1 import common_pb2, policy_pb2, wbc_pb2
+from homer_client.vocabulary import MAX_NAME_CHARS, MAX_PROMPT_CHARS, ControlMode, PolicyMode
 
 # Plain numeric dtypes that may travel in a Tensor, by numpy name.
 TENSOR_DTYPES: frozenset[str] = frozenset(
@@ -51,9 +56,8 @@ TENSOR_DTYPES: frozenset[str] = frozenset(
     }
 )
 IMAGE_FORMATS: tuple[str, ...] = ("png", "jpeg", "raw")
-# Size limits of the strings a request may carry, checked before anything else reads them.
-MAX_NAME_CHARS = 128  # an identifier: a mode, a backend, a camera or session name
-MAX_PROMPT_CHARS = 2048  # a prompt ("point to the red cube"); MolMo's context is far smaller
+# The size limits of a request's strings (MAX_NAME_CHARS, MAX_PROMPT_CHARS) are the vocabulary's,
+# checked before anything else reads them.
 PREVIEW_CHARS = 40  # how much of a bad string an error message quotes
 # A quaternion whose norm is below this (or not finite) has no direction to normalise to.
 _MIN_QUATERNION_NORM = 1e-9
@@ -78,6 +82,11 @@ def check_text(value: str, field: str, max_chars: int = MAX_NAME_CHARS) -> str:
     if len(value) > max_chars:
         raise ValueError(f"{field}: at most {max_chars} characters, got {len(value)} ({preview(value)})")
     return value
+
+
+def check_prompt(value: str, field: str = "prompt") -> str:
+    """``value`` if it has at most ``MAX_PROMPT_CHARS`` characters, else a ``ValueError`` naming ``field``."""
+    return check_text(value, field, MAX_PROMPT_CHARS)
 
 
 def check_choice(value: str, choices: Sequence[str], field: str) -> str:
@@ -359,3 +368,56 @@ def camera_frame_from_arrays(
         checked = _check_transform(np.asarray(world_from_camera, dtype=np.float64), f"{field}.world_from_camera")
         frame.world_from_camera.CopyFrom(numpy_to_tensor(checked))
     return frame
+
+
+# --------------------------------------------------------------------------- modes
+
+_POLICY_MODE_TO_PROTO: dict[PolicyMode, int] = {
+    PolicyMode.KEYPOSE: policy_pb2.MODE_KEYPOSE,
+    PolicyMode.DENSE: policy_pb2.MODE_DENSE,
+    PolicyMode.TERMINATE: policy_pb2.MODE_TERMINATE,
+}
+_POLICY_MODE_FROM_PROTO: dict[int, PolicyMode] = {number: mode for mode, number in _POLICY_MODE_TO_PROTO.items()}
+_CONTROL_MODE_TO_PROTO: dict[ControlMode, int] = {
+    ControlMode.WHOLE_BODY: wbc_pb2.CONTROL_MODE_WHOLE_BODY,
+    ControlMode.ARM_ONLY: wbc_pb2.CONTROL_MODE_ARM_ONLY,
+}
+_CONTROL_MODE_FROM_PROTO: dict[int, ControlMode] = {number: mode for mode, number in _CONTROL_MODE_TO_PROTO.items()}
+
+
+def policy_mode_to_proto(mode: PolicyMode | str) -> int:
+    """The ``homer.v1.Mode`` number of a policy mode (or of its name)."""
+    return _POLICY_MODE_TO_PROTO[PolicyMode.parse(mode)]
+
+
+def policy_mode_from_proto(number: int, field: str = "policy_mode") -> PolicyMode:
+    """The policy mode of a ``homer.v1.Mode`` number; ``ValueError`` naming ``field`` for
+    ``MODE_UNSPECIFIED`` (the field was not set) or a number this version does not know."""
+    if number == policy_pb2.MODE_UNSPECIFIED:
+        raise ValueError(
+            f"{field} is required: {' or '.join(policy_pb2.Mode.Name(n) for n in _POLICY_MODE_FROM_PROTO)} "
+            f"(got MODE_UNSPECIFIED; a peer older than homer-client 0.2.0 sends the mode as the string field 'mode', "
+            f"which is no longer read)"
+        )
+    if number not in _POLICY_MODE_FROM_PROTO:
+        raise ValueError(f"{field}: unknown homer.v1.Mode value {number}")
+    return _POLICY_MODE_FROM_PROTO[number]
+
+
+def control_mode_to_proto(mode: ControlMode | str) -> int:
+    """The ``homer.v1.ControlMode`` number of a control mode (or of its name)."""
+    return _CONTROL_MODE_TO_PROTO[ControlMode.parse(mode)]
+
+
+def control_mode_from_proto(number: int, field: str = "control_mode") -> ControlMode:
+    """The control mode of a ``homer.v1.ControlMode`` number; ``ValueError`` naming ``field`` for
+    ``CONTROL_MODE_UNSPECIFIED`` (the field was not set) or an unknown number."""
+    if number == wbc_pb2.CONTROL_MODE_UNSPECIFIED:
+        raise ValueError(
+            f"{field} is required: {' or '.join(wbc_pb2.ControlMode.Name(n) for n in _CONTROL_MODE_FROM_PROTO)} "
+            f"(got CONTROL_MODE_UNSPECIFIED; a peer older than homer-client 0.2.0 sends the mode as the string field "
+            f"'mode', which is no longer read)"
+        )
+    if number not in _CONTROL_MODE_FROM_PROTO:
+        raise ValueError(f"{field}: unknown homer.v1.ControlMode value {number}")
+    return _CONTROL_MODE_FROM_PROTO[number]

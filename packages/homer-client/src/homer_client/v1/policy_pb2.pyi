@@ -1,11 +1,23 @@
 from homer_client.v1 import common_pb2 as _common_pb2
 from google.protobuf.internal import containers as _containers
+from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
 from google.protobuf import descriptor as _descriptor
 from google.protobuf import message as _message
 from collections.abc import Iterable as _Iterable, Mapping as _Mapping
 from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 
 DESCRIPTOR: _descriptor.FileDescriptor
+
+class Mode(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    MODE_UNSPECIFIED: _ClassVar[Mode]
+    MODE_KEYPOSE: _ClassVar[Mode]
+    MODE_DENSE: _ClassVar[Mode]
+    MODE_TERMINATE: _ClassVar[Mode]
+MODE_UNSPECIFIED: Mode
+MODE_KEYPOSE: Mode
+MODE_DENSE: Mode
+MODE_TERMINATE: Mode
 
 class ResetRequest(_message.Message):
     __slots__ = ("session_id", "prompt", "seed")
@@ -50,42 +62,42 @@ class Observation(_message.Message):
     def __init__(self, point_cloud: _Optional[_Union[_common_pb2.Tensor, _Mapping]] = ..., frames: _Optional[_Iterable[_Union[_common_pb2.CameraFrame, _Mapping]]] = ..., proprio: _Optional[_Union[Proprioception, _Mapping]] = ..., salient_point_world: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class ActRequest(_message.Message):
-    __slots__ = ("session_id", "observation", "mode", "sequence")
+    __slots__ = ("session_id", "observation", "policy_mode", "sequence")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     OBSERVATION_FIELD_NUMBER: _ClassVar[int]
-    MODE_FIELD_NUMBER: _ClassVar[int]
+    POLICY_MODE_FIELD_NUMBER: _ClassVar[int]
     SEQUENCE_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     observation: Observation
-    mode: str
+    policy_mode: Mode
     sequence: int
-    def __init__(self, session_id: _Optional[str] = ..., observation: _Optional[_Union[Observation, _Mapping]] = ..., mode: _Optional[str] = ..., sequence: _Optional[int] = ...) -> None: ...
+    def __init__(self, session_id: _Optional[str] = ..., observation: _Optional[_Union[Observation, _Mapping]] = ..., policy_mode: _Optional[_Union[Mode, str]] = ..., sequence: _Optional[int] = ...) -> None: ...
 
 class DeltaAction(_message.Message):
-    __slots__ = ("delta", "gripper", "next_mode")
+    __slots__ = ("delta", "gripper", "next_policy_mode")
     DELTA_FIELD_NUMBER: _ClassVar[int]
     GRIPPER_FIELD_NUMBER: _ClassVar[int]
-    NEXT_MODE_FIELD_NUMBER: _ClassVar[int]
+    NEXT_POLICY_MODE_FIELD_NUMBER: _ClassVar[int]
     delta: _common_pb2.Pose
     gripper: float
-    next_mode: str
-    def __init__(self, delta: _Optional[_Union[_common_pb2.Pose, _Mapping]] = ..., gripper: _Optional[float] = ..., next_mode: _Optional[str] = ...) -> None: ...
+    next_policy_mode: Mode
+    def __init__(self, delta: _Optional[_Union[_common_pb2.Pose, _Mapping]] = ..., gripper: _Optional[float] = ..., next_policy_mode: _Optional[_Union[Mode, str]] = ...) -> None: ...
 
 class ActResponse(_message.Message):
-    __slots__ = ("mode", "target_pose_world", "gripper", "chunk", "next_mode", "inference_time_ms")
-    MODE_FIELD_NUMBER: _ClassVar[int]
+    __slots__ = ("policy_mode", "target_pose_world", "gripper", "chunk", "next_policy_mode", "inference_time_ms")
+    POLICY_MODE_FIELD_NUMBER: _ClassVar[int]
     TARGET_POSE_WORLD_FIELD_NUMBER: _ClassVar[int]
     GRIPPER_FIELD_NUMBER: _ClassVar[int]
     CHUNK_FIELD_NUMBER: _ClassVar[int]
-    NEXT_MODE_FIELD_NUMBER: _ClassVar[int]
+    NEXT_POLICY_MODE_FIELD_NUMBER: _ClassVar[int]
     INFERENCE_TIME_MS_FIELD_NUMBER: _ClassVar[int]
-    mode: str
+    policy_mode: Mode
     target_pose_world: _common_pb2.Pose
     gripper: float
     chunk: _containers.RepeatedCompositeFieldContainer[DeltaAction]
-    next_mode: str
+    next_policy_mode: Mode
     inference_time_ms: float
-    def __init__(self, mode: _Optional[str] = ..., target_pose_world: _Optional[_Union[_common_pb2.Pose, _Mapping]] = ..., gripper: _Optional[float] = ..., chunk: _Optional[_Iterable[_Union[DeltaAction, _Mapping]]] = ..., next_mode: _Optional[str] = ..., inference_time_ms: _Optional[float] = ...) -> None: ...
+    def __init__(self, policy_mode: _Optional[_Union[Mode, str]] = ..., target_pose_world: _Optional[_Union[_common_pb2.Pose, _Mapping]] = ..., gripper: _Optional[float] = ..., chunk: _Optional[_Iterable[_Union[DeltaAction, _Mapping]]] = ..., next_policy_mode: _Optional[_Union[Mode, str]] = ..., inference_time_ms: _Optional[float] = ...) -> None: ...
 
 class PolicyInfoRequest(_message.Message):
     __slots__ = ()

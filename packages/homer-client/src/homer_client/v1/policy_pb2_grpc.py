@@ -55,14 +55,15 @@ class PolicyServiceServicer:
     """Missing associated documentation comment in .proto file."""
 
     def Reset(self, request, context):
-        """Starts (or restarts) a session; each session has its own mode and observation history.
+        """Starts (or restarts) a session: one episode's diffusion noise stream, seeded.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
     def Act(self, request, context):
-        """One decision: a keypose (absolute target) or a dense chunk (delta poses), or terminate.
+        """One decision in the mode the client asks for: a keypose (absolute target) or a dense chunk
+        (delta poses). The client (homer_policy.agent.HybridAgent) owns the mode: the server keeps none.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')

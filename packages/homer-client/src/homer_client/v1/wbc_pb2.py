@@ -25,21 +25,23 @@ _sym_db = _symbol_database.Default()
 from homer_client.v1 import common_pb2 as homer_dot_v1_dot_common__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x12homer/v1/wbc.proto\x12\x08homer.v1\x1a\x15homer/v1/common.proto\"G\n\x0cSolveRequest\x12\t\n\x01q\x18\x01 \x03(\x01\x12\x1e\n\x06target\x18\x02 \x01(\x0b\x32\x0e.homer.v1.Pose\x12\x0c\n\x04mode\x18\x03 \x01(\t\"\x99\x01\n\rSolveResponse\x12\x11\n\tq_command\x18\x01 \x03(\x01\x12\x11\n\tconverged\x18\x02 \x01(\x08\x12\x18\n\x10position_error_m\x18\x03 \x01(\x01\x12\x1d\n\x15orientation_error_rad\x18\x04 \x01(\x01\x12\x12\n\niterations\x18\x05 \x01(\x05\x12\x15\n\rsolve_time_ms\x18\x06 \x01(\x01\"\x10\n\x0eGetInfoRequest\"\x86\x01\n\tRobotInfo\x12\x13\n\x0bjoint_names\x18\x01 \x03(\t\x12\r\n\x05lower\x18\x02 \x03(\x01\x12\r\n\x05upper\x18\x03 \x03(\x01\x12\x11\n\tretract_q\x18\x04 \x03(\x01\x12\x0f\n\x07\x65\x65_site\x18\x05 \x01(\t\x12\x16\n\x0evelocity_limit\x18\x06 \x03(\x01\x12\n\n\x02\x64t\x18\x07 \x01(\x01\x32\x89\x01\n\x13WholeBodyController\x12\x38\n\x05Solve\x12\x16.homer.v1.SolveRequest\x1a\x17.homer.v1.SolveResponse\x12\x38\n\x07GetInfo\x12\x18.homer.v1.GetInfoRequest\x1a\x13.homer.v1.RobotInfob\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x12homer/v1/wbc.proto\x12\x08homer.v1\x1a\x15homer/v1/common.proto\"r\n\x0cSolveRequest\x12\t\n\x01q\x18\x01 \x03(\x01\x12\x1e\n\x06target\x18\x02 \x01(\x0b\x32\x0e.homer.v1.Pose\x12+\n\x0c\x63ontrol_mode\x18\x04 \x01(\x0e\x32\x15.homer.v1.ControlModeJ\x04\x08\x03\x10\x04R\x04mode\"\x99\x01\n\rSolveResponse\x12\x11\n\tq_command\x18\x01 \x03(\x01\x12\x11\n\tconverged\x18\x02 \x01(\x08\x12\x18\n\x10position_error_m\x18\x03 \x01(\x01\x12\x1d\n\x15orientation_error_rad\x18\x04 \x01(\x01\x12\x12\n\niterations\x18\x05 \x01(\x05\x12\x15\n\rsolve_time_ms\x18\x06 \x01(\x01\"\x10\n\x0eGetInfoRequest\"\x86\x01\n\tRobotInfo\x12\x13\n\x0bjoint_names\x18\x01 \x03(\t\x12\r\n\x05lower\x18\x02 \x03(\x01\x12\r\n\x05upper\x18\x03 \x03(\x01\x12\x11\n\tretract_q\x18\x04 \x03(\x01\x12\x0f\n\x07\x65\x65_site\x18\x05 \x01(\t\x12\x16\n\x0evelocity_limit\x18\x06 \x03(\x01\x12\n\n\x02\x64t\x18\x07 \x01(\x01*c\n\x0b\x43ontrolMode\x12\x1c\n\x18\x43ONTROL_MODE_UNSPECIFIED\x10\x00\x12\x1b\n\x17\x43ONTROL_MODE_WHOLE_BODY\x10\x01\x12\x19\n\x15\x43ONTROL_MODE_ARM_ONLY\x10\x02\x32\x89\x01\n\x13WholeBodyController\x12\x38\n\x05Solve\x12\x16.homer.v1.SolveRequest\x1a\x17.homer.v1.SolveResponse\x12\x38\n\x07GetInfo\x12\x18.homer.v1.GetInfoRequest\x1a\x13.homer.v1.RobotInfob\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'homer.v1.wbc_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
+  _globals['_CONTROLMODE']._serialized_start=482
+  _globals['_CONTROLMODE']._serialized_end=581
   _globals['_SOLVEREQUEST']._serialized_start=55
-  _globals['_SOLVEREQUEST']._serialized_end=126
-  _globals['_SOLVERESPONSE']._serialized_start=129
-  _globals['_SOLVERESPONSE']._serialized_end=282
-  _globals['_GETINFOREQUEST']._serialized_start=284
-  _globals['_GETINFOREQUEST']._serialized_end=300
-  _globals['_ROBOTINFO']._serialized_start=303
-  _globals['_ROBOTINFO']._serialized_end=437
-  _globals['_WHOLEBODYCONTROLLER']._serialized_start=440
-  _globals['_WHOLEBODYCONTROLLER']._serialized_end=577
+  _globals['_SOLVEREQUEST']._serialized_end=169
+  _globals['_SOLVERESPONSE']._serialized_start=172
+  _globals['_SOLVERESPONSE']._serialized_end=325
+  _globals['_GETINFOREQUEST']._serialized_start=327
+  _globals['_GETINFOREQUEST']._serialized_end=343
+  _globals['_ROBOTINFO']._serialized_start=346
+  _globals['_ROBOTINFO']._serialized_end=480
+  _globals['_WHOLEBODYCONTROLLER']._serialized_start=584
+  _globals['_WHOLEBODYCONTROLLER']._serialized_end=721
 # @@protoc_insertion_point(module_scope)

@@ -1,5 +1,6 @@
 from homer_client.v1 import common_pb2 as _common_pb2
 from google.protobuf.internal import containers as _containers
+from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
 from google.protobuf import descriptor as _descriptor
 from google.protobuf import message as _message
 from collections.abc import Iterable as _Iterable, Mapping as _Mapping
@@ -7,15 +8,24 @@ from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 
 DESCRIPTOR: _descriptor.FileDescriptor
 
+class ControlMode(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    CONTROL_MODE_UNSPECIFIED: _ClassVar[ControlMode]
+    CONTROL_MODE_WHOLE_BODY: _ClassVar[ControlMode]
+    CONTROL_MODE_ARM_ONLY: _ClassVar[ControlMode]
+CONTROL_MODE_UNSPECIFIED: ControlMode
+CONTROL_MODE_WHOLE_BODY: ControlMode
+CONTROL_MODE_ARM_ONLY: ControlMode
+
 class SolveRequest(_message.Message):
-    __slots__ = ("q", "target", "mode")
+    __slots__ = ("q", "target", "control_mode")
     Q_FIELD_NUMBER: _ClassVar[int]
     TARGET_FIELD_NUMBER: _ClassVar[int]
-    MODE_FIELD_NUMBER: _ClassVar[int]
+    CONTROL_MODE_FIELD_NUMBER: _ClassVar[int]
     q: _containers.RepeatedScalarFieldContainer[float]
     target: _common_pb2.Pose
-    mode: str
-    def __init__(self, q: _Optional[_Iterable[float]] = ..., target: _Optional[_Union[_common_pb2.Pose, _Mapping]] = ..., mode: _Optional[str] = ...) -> None: ...
+    control_mode: ControlMode
+    def __init__(self, q: _Optional[_Iterable[float]] = ..., target: _Optional[_Union[_common_pb2.Pose, _Mapping]] = ..., control_mode: _Optional[_Union[ControlMode, str]] = ...) -> None: ...
 
 class SolveResponse(_message.Message):
     __slots__ = ("q_command", "converged", "position_error_m", "orientation_error_rad", "iterations", "solve_time_ms")
