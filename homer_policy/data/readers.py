@@ -8,10 +8,9 @@ commanded end-effector targets. Frames and formulas are in the class docstrings 
 
 The small per-episode arrays (poses, actions, keyposes) are loaded once at construction.
 Images and point clouds are read from zarr per sample, or with ``preload=True`` once, at
-construction, for exactly the steps that are samples (the same arrays either way). Reading a
-batch of 32 three-camera dense samples from zarr took 0.23 s on the 2-core machine, as long
-as the training step itself, so small datasets (20 demonstrations: 490 dense samples, 72 MB of
-images) train faster from memory; each reader's ``preload_bytes()`` says how much that takes.
+construction, for exactly the steps that are samples (the same arrays either way). Decoding a
+batch of images from zarr costs about as much as a CPU training step, so a small dataset
+trains faster from memory; each reader's ``preload_bytes()`` says how much that takes.
 """
 
 from __future__ import annotations

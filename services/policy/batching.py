@@ -44,10 +44,9 @@ from typing import Any
 # request in the last bits, so with max_batch > 1 concurrent sessions' answers equal their
 # answers alone only to float rounding; max_batch = 1 makes them equal bit for bit.
 DEFAULT_MAX_BATCH = 8
-# Answered clients take a while to send their next requests: with 8 robots (Python gRPC clients)
-# and the server on 2 CPU cores the 8th came back 14-19 ms after the batch's answers; with 3 ms
-# the batches split up, with 10 ms they stayed at 8. The wait ends as soon as every recently
-# active session has a request queued, so it costs latency only while one is missing.
+# Answered clients take a while to send their next requests (the slowest of 8 closed-loop robots
+# 10-20 ms on a 2-core server), and a shorter wait splits their batches. The wait ends as soon as
+# every recently active session has a request queued, so it costs latency only while one is missing.
 DEFAULT_BATCH_WAIT_MS = 10.0
 ACTIVE_S = 1.0  # a source counts as active (its next request expected) this long after it was seen
 _LOGGER = logging.getLogger(__name__)

@@ -30,18 +30,16 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING
 
 import grpc
+import mujoco
 import numpy as np
 from homer.services.server import translate_errors
 from homer_client import wire
 from homer_client.v1 import wbc_pb2, wbc_pb2_grpc
 
-if TYPE_CHECKING:
-    import mujoco
-
-    from homer_wbc.controller import WbcConfig, WholeBodyController
+from homer_wbc.config import WbcConfig
+from homer_wbc.controller import WholeBodyController
 
 SERVICE_NAME = wbc_pb2.DESCRIPTOR.services_by_name["WholeBodyController"].full_name
 DEFAULT_MAX_TARGET_DISTANCE_M = 3.0
@@ -49,7 +47,6 @@ DEFAULT_MAX_TARGET_DISTANCE_M = 3.0
 
 def controller_factory(model: mujoco.MjModel, config: WbcConfig | None = None) -> Callable[[], WholeBodyController]:
     """A function that builds a fresh controller on a private copy of ``model``."""
-    from homer_wbc.controller import WholeBodyController
 
     def build() -> WholeBodyController:
         return WholeBodyController(copy.copy(model), config)
