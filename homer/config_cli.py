@@ -19,6 +19,7 @@ import argparse
 import ast
 import dataclasses
 import enum
+import functools
 import inspect
 import math
 import pathlib
@@ -93,8 +94,10 @@ def finite_number(text: str) -> float:
     return value
 
 
+@functools.cache
 def field_docs(cls: type) -> dict[str, str]:
-    """Field name -> the attribute docstring under it, for ``cls`` and its dataclass bases."""
+    """Field name -> the attribute docstring under it, for ``cls`` and its dataclass bases (read
+    once per class: finding a class's source scans its module)."""
     docs: dict[str, str] = {}
     for klass in reversed(cls.__mro__):
         if not dataclasses.is_dataclass(klass):
