@@ -9,8 +9,10 @@ their solutions (docs/benchmarks.md).
 from __future__ import annotations
 
 import argparse
+import cProfile
 import json
 import pathlib
+import pstats
 import sys
 import time
 from dataclasses import dataclass
@@ -18,10 +20,13 @@ from typing import Literal
 
 import mujoco
 import numpy as np
+from mink.exceptions import NoSolutionFound
 from tqdm import tqdm
 
 from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args
 from homer_wbc.config import WbcConfig
+from homer_wbc.controller import WholeBodyController
+from homer_wbc.reference import MinkReferenceLoop
 from homer_wbc.robot_model import load_robot_model
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -73,7 +78,11 @@ def _load_model(name: str) -> mujoco.MjModel:
     return mujoco.MjModel.from_xml_path(str(REFERENCE_MODEL_XML))
 
 
-def make_problems(controller, count: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
+Problems = list[tuple[np.ndarray, np.ndarray]]
+"""``(q_start (10,), target [x y z qw qx qy qz])`` pairs."""
+
+
+def make_problems(controller: WholeBodyController, count: int, seed: int) -> Problems:
     """``count`` pairs ``(q_start (10,), target [x y z qw qx qy qz])``, reachable by construction."""
     rng = np.random.default_rng(seed)
     lower, upper = controller.lower + 0.02, controller.upper - 0.02
@@ -93,10 +102,7 @@ def _percentiles_us(seconds: list[float]) -> tuple[float, float]:
     return round(float(p50), 1), round(float(p95), 1)
 
 
-def _profile(controller, problems) -> list[dict[str, object]]:
-    import cProfile
-    import pstats
-
+def _profile(controller: WholeBodyController, problems: Problems) -> list[dict[str, object]]:
     profiler = cProfile.Profile()
     profiler.enable()
     for q_start, target in problems:
@@ -116,14 +122,10 @@ def _profile(controller, problems) -> list[dict[str, object]]:
     ]
 
 
-def bench_entry(model, config, problems, progress, profile: bool) -> dict[str, object]:
+def bench_entry(
+    model: mujoco.MjModel, config: WbcConfig, problems: Problems, progress: tqdm, profile: bool
+) -> dict[str, object]:
     """Time the controller and the reference loop on ``problems`` with one config."""
-    # mink and its QP solvers cost every ``homer`` command about 0.4 s to import.
-    from mink.exceptions import NoSolutionFound
-
-    from homer_wbc.controller import WholeBodyController
-    from homer_wbc.reference import MinkReferenceLoop
-
     project, reference = WholeBodyController(model, config), MinkReferenceLoop(model, config)
     for q_start, target in problems[:5]:  # warm up caches and lazy imports
         project.solve(q_start, target)
@@ -193,8 +195,6 @@ def bench_entry(model, config, problems, progress, profile: bool) -> dict[str, o
 
 def run_bench(config: WbcBenchConfig) -> int:
     """Run the bench ``config`` describes and print its JSON result; 2 on a missing model or solver."""
-    from homer_wbc.controller import WholeBodyController  # mink, as in bench_entry
-
     if config.targets < 1:
         print("homer bench wbc: --targets must be at least 1", file=sys.stderr)
         return 2
