@@ -121,23 +121,34 @@ _CONFIGS: dict[str, type[KeyposeTrainConfig] | type[DenseTrainConfig]] = {
     "keypose": KeyposeTrainConfig,
     "dense": DenseTrainConfig,
 }
-
-
-_DESCRIPTIONS = {
-    "keypose": "Train the point-cloud keypose Transformer (HoMeR, or HoMeR-Cond with --cond) on a dataset.",
-    "dense": "Train the Diffusion-Policy dense policy on a dataset's RGB images.",
+# policy -> (one-line help, description)
+_HELP: dict[str, tuple[str, str]] = {
+    "keypose": (
+        "the point-cloud keypose Transformer (HoMeR / HoMeR-Cond)",
+        "Train the point-cloud keypose Transformer (HoMeR, or HoMeR-Cond with --cond) on a dataset.",
+    ),
+    "dense": (
+        "the Diffusion-Policy dense policy on RGB images",
+        "Train the Diffusion-Policy dense policy on a dataset's RGB images.",
+    ),
 }
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser("train", help="train the keypose or the dense policy on a dataset")
+    parser = subparsers.add_parser(
+        "train",
+        help="train the keypose or the dense policy on a dataset",
+        description="Train the keypose or the dense policy on a dataset store.",
+        formatter_class=HelpFormatter,
+    )
     policies = parser.add_subparsers(dest="policy", metavar="POLICY")
     policies.required = True
     for name, cls in _CONFIGS.items():
+        help_line, description = _HELP[name]
         sub = policies.add_parser(
             name,
-            help=(cls.__doc__ or "").split(": ", 1)[-1].rstrip("."),
-            description=_DESCRIPTIONS[name] + " The preset's settings apply where an option is not given; "
+            help=help_line,
+            description=description + " The preset's settings apply where an option is not given; "
             "--resume continues from the newest checkpoint in --out.",
             usage="%(prog)s --data DIR --out DIR [options]",
             formatter_class=HelpFormatter,
@@ -153,13 +164,13 @@ def _run(args: argparse.Namespace) -> int:
     return train(config_from_namespace(args))
 
 
-def config_from_namespace(args: argparse.Namespace) -> KeyposeTrainConfig | DenseTrainConfig:
+def config_from_namespace(args: argparse.Namespace) -> PolicyTrainConfig:
     """The config of parsed ``homer train keypose|dense`` arguments."""
     return config_from_args(_CONFIGS[args.policy], args)
 
 
 def build_configs(
-    config: KeyposeTrainConfig | DenseTrainConfig | argparse.Namespace,
+    config: PolicyTrainConfig | argparse.Namespace,
 ) -> tuple[KeyposeConfig | DenseConfig, TrainConfig]:
     """Model and train configs from the preset and the options (parsed arguments are read as their config)."""
     if isinstance(config, argparse.Namespace):
@@ -198,7 +209,7 @@ def _override_train(train: TrainConfig, run: TrainRunConfig) -> TrainConfig:
     return dataclasses.replace(train, **overrides)
 
 
-def train(config: KeyposeTrainConfig | DenseTrainConfig) -> int:
+def train(config: PolicyTrainConfig) -> int:
     """Train the policy ``config`` names; 0 when done, 2 on a missing dataset or missing prompted points."""
     # torch: ``homer --help`` and the light commands import this module.
     from homer_policy.train import loop
