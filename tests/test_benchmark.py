@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import torch
 from homer.clients.benchmark import generalization as gen
+from homer.clients.benchmark import settings, training
 from homer.clients.benchmark.report import Table, markdown
 
 from homer.cli import build_parser, main
@@ -81,21 +82,21 @@ def test_data_that_is_not_a_dataset_exits_2(tmp_path, capsys) -> None:
 
 
 def test_goal_is_one_above_the_best_paper_figure_and_scales_with_episodes() -> None:
-    paper = {m.name: dict(zip(gen.VARIANTS, m.paper)) for m in gen.METHODS.values()}
-    for variant in gen.VARIANTS:
-        assert gen.GOAL[variant] == max(row[variant] for row in paper.values()) + 1
-    methods = [(m.name, m.label) for m in gen.METHODS.values()]
-    variants = [(v.name, v.label) for v in gen.VARIANTS.values()]
+    paper = {m.name: dict(zip(settings.VARIANTS, m.paper)) for m in settings.METHODS.values()}
+    for variant in settings.VARIANTS:
+        assert settings.GOAL[variant] == max(row[variant] for row in paper.values()) + 1
+    methods = [(m.name, m.label) for m in settings.METHODS.values()]
+    variants = [(v.name, v.label) for v in settings.VARIANTS.values()]
     measured = {"homer_cond": {"cube": 19, "cube_size": 16, "cube_distractor": 20, "cube_specified_red": 17}}
-    table = Table(methods, variants, 20, measured, paper, 20, "homer_cond", gen.GOAL)
-    assert [table.goal_met(v) for v in gen.VARIANTS] == [True, False, True, True]
-    assert [table.needed(v) for v in gen.VARIANTS] == [19, 17, 16, 17]
+    table = Table(methods, variants, 20, measured, paper, 20, "homer_cond", settings.GOAL)
+    assert [table.goal_met(v) for v in settings.VARIANTS] == [True, False, True, True]
+    assert [table.needed(v) for v in settings.VARIANTS] == [19, 17, 16, 17]
     assert (
         table.goal_met("cube") is True
-        and Table(methods, variants, 20, {}, paper, 20, "homer_cond", gen.GOAL).goal_met("cube") is None
+        and Table(methods, variants, 20, {}, paper, 20, "homer_cond", settings.GOAL).goal_met("cube") is None
     )
-    ten = Table(methods, variants, 10, {}, paper, 20, "homer_cond", gen.GOAL)
-    assert [ten.needed(v) for v in gen.VARIANTS] == [10, 9, 8, 9]  # k/10 >= g/20
+    ten = Table(methods, variants, 10, {}, paper, 20, "homer_cond", settings.GOAL)
+    assert [ten.needed(v) for v in settings.VARIANTS] == [10, 9, 8, 9]  # k/10 >= g/20
     text = markdown(table, "t", "d")
     assert "| met? | **met** | not met | **met** | **met** |" in text
     assert "| HoMeR-Cond (paper) | 16/20 | 14/20 | 15/20 | 16/20 |" in text
@@ -141,12 +142,12 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(
 
     monkeypatch.setattr(gen, "evaluate", counting_evaluate)
 
-    def parse(argv: list[str]) -> gen.GeneralizationConfig:
-        return gen.config_from_namespace(build_parser().parse_args(argv))
+    def parse(argv: list[str]) -> settings.GeneralizationConfig:
+        return settings.config_from_namespace(build_parser().parse_args(argv))
 
     # one demonstration first, so that the benchmark has to append the second (seed 1)
     one = parse(["benchmark", "generalization", *folders(tmp_path), *TINY, "--demos", "1"])
-    assert gen.ensure_data(one).seeds == [0]
+    assert training.ensure_data(one).seeds == [0]
 
     argv = ["benchmark", "generalization", *folders(tmp_path), *TINY]
     assert main(argv) == 0
@@ -159,9 +160,9 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(
     text = (out / "generalization.md").read_text()
     assert text.strip() in printed
     rows = _table_rows(text, "This run")
-    labels = [v.label for v in gen.VARIANTS.values()]
+    labels = [v.label for v in settings.VARIANTS.values()]
     assert rows[0] == ["method", *labels]
-    assert [r[0] for r in rows[2:]] == [m.label for m in gen.METHODS.values()]
+    assert [r[0] for r in rows[2:]] == [m.label for m in settings.METHODS.values()]
     assert all(re.fullmatch(r"[01]/1", cell) for r in rows[2:] for cell in r[1:])
     paper_rows = _table_rows(text, "Paper")
     assert paper_rows[2] == ["DP (WBC) (paper)", "9/20", "6/20", "9/20", "6/20"]
@@ -175,7 +176,7 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(
     assert set(document["runs"]) == {"dense", "dense_all_steps", "keypose", "keypose_cond_noaugs", "keypose_cond"}
     assert all(run["step"] == 2 for run in document["runs"].values())
     cells = document["cells"]
-    assert set(cells) == {f"{m}/{v}" for m in gen.METHODS for v in gen.VARIANTS}
+    assert set(cells) == {f"{m}/{v}" for m in settings.METHODS for v in settings.VARIANTS}
     for cell in cells.values():
         assert cell["episodes"] == 1 and len(cell["results"]) == 1
         result = cell["results"][0]
@@ -193,9 +194,9 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(
     # HoMeR-Cond trained on the colour backend's points, which the benchmark stored in the data first
     from homer_policy.data.store import open_dataset
 
-    stamp = json.loads((tmp_path / "runs" / "keypose_cond" / gen.STAMP_FILE).read_text())
+    stamp = json.loads((tmp_path / "runs" / "keypose_cond" / settings.STAMP_FILE).read_text())
     assert stamp["prompted_points"] == "color"
-    assert "prompted_points" not in json.loads((tmp_path / "runs" / "keypose" / gen.STAMP_FILE).read_text())
+    assert "prompted_points" not in json.loads((tmp_path / "runs" / "keypose" / settings.STAMP_FILE).read_text())
     assert {ep.group_attrs("keypoints")["backend"] for ep in open_dataset(tmp_path / "data")} == {"color"}
 
     # PNG: a real, non-blank image
@@ -305,25 +306,25 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(
 
     # an interrupted training run is resumed; --retrain trains it from scratch
     longer = parse([*argv, "--steps", "4"])
-    data = gen.ensure_data(longer)
+    data = training.ensure_data(longer)
     keypose_dir = tmp_path / "runs" / "keypose"
-    stamp = json.loads((keypose_dir / gen.STAMP_FILE).read_text())
+    stamp = json.loads((keypose_dir / settings.STAMP_FILE).read_text())
     stamp["train_argv"][stamp["train_argv"].index("--steps") + 1] = "4"  # as if a 4-step run stopped at step 2
-    (keypose_dir / gen.STAMP_FILE).write_text(json.dumps(stamp))
+    (keypose_dir / settings.STAMP_FILE).write_text(json.dumps(stamp))
     meta = json.loads((keypose_dir / "config.json").read_text())
     meta["train_config"]["steps"] = 4
     (keypose_dir / "config.json").write_text(json.dumps(meta))
-    assert gen.ensure_runs(longer, data, ["keypose"])["keypose"]["step"] == 4
+    assert training.ensure_runs(longer, data, ["keypose"])["keypose"]["step"] == 4
     assert json.loads((keypose_dir / "metrics.jsonl").read_text().splitlines()[-1])["step"] == 4
     longer = dataclasses.replace(longer, reuse=False)
     before = (keypose_dir / "model.safetensors").stat().st_mtime_ns
-    assert gen.ensure_runs(longer, data, ["keypose"])["keypose"]["step"] == 4
+    assert training.ensure_runs(longer, data, ["keypose"])["keypose"]["step"] == 4
     assert (keypose_dir / "model.safetensors").stat().st_mtime_ns != before
 
     # data annotated with another keypoint backend than the cells use: refused, points kept
     from homer.clients.keypoints.annotate import annotate_dataset
 
     annotate_dataset(str(tmp_path / "data"), lambda prompt, obs: None, "oracle", overwrite=True, progress=False)
-    with pytest.raises(gen.BenchmarkError, match="from the 'oracle' keypoint backend"):
-        gen.ensure_runs(longer, data, ["keypose_cond"])
+    with pytest.raises(settings.BenchmarkError, match="from the 'oracle' keypoint backend"):
+        training.ensure_runs(longer, data, ["keypose_cond"])
     assert {ep.group_attrs("keypoints")["backend"] for ep in open_dataset(tmp_path / "data")} == {"oracle"}

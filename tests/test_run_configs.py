@@ -15,6 +15,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest
 from homer.clients.benchmark import generalization as gen
+from homer.clients.benchmark import settings, training
 from homer.clients.evaluate import EvalConfig, parse_config
 
 from homer.cli import build_parser
@@ -46,9 +47,9 @@ def homer_parser() -> argparse.ArgumentParser:
     return build_parser()
 
 
-def benchmark_config(*argv: str) -> gen.GeneralizationConfig:
+def benchmark_config(*argv: str) -> settings.GeneralizationConfig:
     """The config ``homer benchmark generalization <argv>`` runs."""
-    return gen.config_from_namespace(homer_parser().parse_args(["benchmark", "generalization", *argv]))
+    return settings.config_from_namespace(homer_parser().parse_args(["benchmark", "generalization", *argv]))
 
 
 def eval_config(*argv: str) -> EvalConfig:
@@ -72,19 +73,19 @@ def test_every_agent_option_is_an_eval_and_a_benchmark_option_under_the_same_fla
 
 
 def fake_runs(tmp_path: Path) -> dict[str, dict[str, Any]]:
-    return {run: {"path": str(tmp_path / run), "sha256": f"sha-{run}", "step": 2} for run in gen.RUNS}
+    return {run: {"path": str(tmp_path / run), "sha256": f"sha-{run}", "step": 2} for run in settings.RUNS}
 
 
 @pytest.mark.parametrize("remote", [False, True])
 def test_the_benchmark_cache_key_follows_every_agent_option_and_ignores_where_the_services_are(
     tmp_path, remote
 ) -> None:
-    data = gen.DataInfo(tmp_path / "data", 2, 64, [0, 1])
+    data = training.DataInfo(tmp_path / "data", 2, 64, [0, 1])
     runs = fake_runs(tmp_path)
     services = ["--remote"] if remote else []
-    method, variant = gen.METHODS["homer_cond"], gen.VARIANTS["cube_specified_red"]
+    method, variant = settings.METHODS["homer_cond"], settings.VARIANTS["cube_specified_red"]
 
-    def key(config: gen.GeneralizationConfig, policy_server: str = "127.0.0.1:1") -> dict[str, Any]:
+    def key(config: settings.GeneralizationConfig, policy_server: str = "127.0.0.1:1") -> dict[str, Any]:
         cell = gen.cell_config(method, variant, config, data, runs, policy_server if remote else None)
         return gen.cell_key(method.name, variant.name, cell, runs)
 
@@ -101,10 +102,10 @@ def test_the_benchmark_cache_key_follows_every_agent_option_and_ignores_where_th
 
 
 def test_a_cell_is_the_evaluation_the_method_needs(tmp_path) -> None:
-    data = gen.DataInfo(tmp_path / "data", 2, 64, [0, 1])
+    data = training.DataInfo(tmp_path / "data", 2, 64, [0, 1])
     runs = fake_runs(tmp_path)
     config = benchmark_config("--regrasps", "0", "--max-steps", "20")
-    dp = gen.cell_config(gen.METHODS["dp"], gen.VARIANTS["cube"], config, data, runs, None)
+    dp = gen.cell_config(settings.METHODS["dp"], settings.VARIANTS["cube"], config, data, runs, None)
     assert dp == EvalConfig(
         task="cube",
         episodes=20,
@@ -119,7 +120,9 @@ def test_a_cell_is_the_evaluation_the_method_needs(tmp_path) -> None:
         agent=AgentConfig(regrasps=0),
     )
     remote = dataclasses.replace(config, services=dataclasses.replace(config.services, remote=True, token="t"))
-    cond = gen.cell_config(gen.METHODS["homer_cond"], gen.VARIANTS["cube_specified_red"], remote, data, runs, "h:1")
+    cond = gen.cell_config(
+        settings.METHODS["homer_cond"], settings.VARIANTS["cube_specified_red"], remote, data, runs, "h:1"
+    )
     assert (cond.task, cond.target, cond.keypose, cond.dense, cond.salient_point) == (
         "cube_specified",
         "red",

@@ -1,0 +1,222 @@
+"""What the generalization benchmark compares, and how a run of it is configured.
+
+The methods (with the run folders they train and the paper's figures), the Cube variants, the
+goal, and :class:`GeneralizationConfig`, from which ``homer benchmark generalization``'s options
+are derived.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from homer.clients.remote import RemoteConfig
+from homer.clients.sim.tasks import EVALUATION_SEED_START
+
+from homer.config_cli import add_config_arguments, config_from_args, option, whole_number
+from homer_policy.agent import AgentConfig
+from homer_policy.config import PRESETS
+
+PAPER_EPISODES = 20
+STAMP_FILE = "benchmark_run.json"
+RESULTS_FILE = "generalization.json"
+TABLE_FILE = "generalization.md"
+CHART_FILE = "generalization.png"
+TRAIN_TASK = "cube"
+
+
+@dataclass(frozen=True)
+class Variant:
+    name: str
+    task: str
+    target: str | None  # cube_specified's named cube
+    label: str
+
+
+@dataclass(frozen=True)
+class Method:
+    name: str
+    label: str
+    keypose_run: str | None  # None: the dense policy alone (DP (WBC))
+    dense_run: str  # DP (WBC) learns every step of the demonstrations; HoMeR only the dense segments
+    conditioned: bool
+    paper: tuple[int, ...]  # the paper's successes out of 20, in VARIANTS order
+
+
+VARIANTS: dict[str, Variant] = {
+    v.name: v
+    for v in (
+        Variant("cube", "cube", None, "Cube"),
+        Variant("cube_size", "cube_size", None, "Cube (size)"),
+        Variant("cube_distractor", "cube_distractor", None, "Cube (distractor)"),
+        Variant("cube_specified_red", "cube_specified", "red", "Cube (red, novel colour)"),
+    )
+}
+METHODS: dict[str, Method] = {
+    m.name: m
+    for m in (
+        Method("dp", "DP (WBC)", None, "dense_all_steps", False, (9, 6, 9, 6)),
+        Method("homer", "HoMeR", "keypose", "dense", False, (18, 16, 4, 2)),
+        Method("homer_cond_noaugs", "HoMeR-Cond-NoAugs", "keypose_cond_noaugs", "dense", True, (18, 12, 2, 2)),
+        Method("homer_cond", "HoMeR-Cond", "keypose_cond", "dense", True, (16, 14, 15, 16)),
+    )
+}
+GOAL_METHOD = "homer_cond"
+GOAL = dict(zip(VARIANTS, (19, 17, 16, 17)))  # of 20: one above the best paper figure per column
+
+# run folder -> ``homer train`` policy and flags
+RUNS: dict[str, tuple[str, ...]] = {
+    "dense": ("dense",),
+    "dense_all_steps": ("dense", "--all-steps"),
+    "keypose": ("keypose",),
+    "keypose_cond_noaugs": ("keypose", "--cond", "--no-augs"),
+    "keypose_cond": ("keypose", "--cond"),
+}
+
+
+class BenchmarkError(Exception):
+    """Input or on-disk state the user has to change (exit code 2)."""
+
+
+# -- configuration ---------------------------------------------------------------------------------
+def _names(kind: str, table: dict[str, Any]) -> Callable[[str], tuple[str, ...]]:
+    """An ``option(parse=...)`` for a comma-separated list of names from ``table``."""
+
+    def parse(text: str) -> tuple[str, ...]:
+        names = [n.strip() for n in text.split(",") if n.strip()]
+        unknown = [n for n in names if n not in table]
+        if unknown or not names:
+            raise argparse.ArgumentTypeError(
+                f"unknown {kind} {', '.join(map(repr, unknown)) or '(none given)'}; choose from {','.join(table)}"
+            )
+        return tuple(dict.fromkeys(names))
+
+    return parse
+
+
+_positive = whole_number(1)
+PresetName = Literal[PRESETS]  # type: ignore[valid-type]
+
+
+@dataclass(frozen=True)
+class TrainingConfig:
+    """small runs (quick checks; unset: the preset's)"""
+
+    steps: int | None = field(default=None, metadata=option(parse=_positive, metavar="N"))
+    """training steps of every policy"""
+    train_batch_size: int | None = field(default=None, metadata=option(parse=_positive, metavar="N"))
+    """training batch size"""
+    train_workers: int | None = field(default=None, metadata=option(metavar="N"))
+    """DataLoader workers while training"""
+    threads: int = field(default=0, metadata=option(metavar="N"))
+    """torch CPU threads for training; 0: torch's choice"""
+    image_size: int = field(default=128, metadata=option(parse=_positive, metavar="PX"))
+    """image side of newly collected data, px"""
+
+
+@dataclass(frozen=True)
+class ServicesConfig:
+    """remote evaluation through the services"""
+
+    remote: bool = False
+    """through the services, a policy server per method"""
+    wbc: str = field(default=RemoteConfig.wbc, metadata=option(metavar="ADDR"))
+    """WBC service address"""
+    keypoints: str = field(default=RemoteConfig.keypoints, metadata=option(metavar="ADDR"))
+    """keypoint server address"""
+    token: str | None = field(default=None, metadata=option(metavar="TOKEN"))
+    """shared-secret token for the services (or HOMER_TOKEN)"""
+    timeout_s: float = field(default=RemoteConfig.timeout_s, metadata=option(metavar="S"))
+    """deadline of each remote call, s"""
+
+
+@dataclass(frozen=True)
+class GeneralizationConfig:
+    """What ``homer benchmark generalization`` trains, evaluates and reports."""
+
+    data: Path = field(default=Path("data/cube"), metadata=option(metavar="DIR"))
+    """cube demonstrations (collected if missing)"""
+    runs: Path = field(default=Path("runs/generalization"), metadata=option(metavar="DIR"))
+    """folder of the five run folders"""
+    out: Path = field(default=Path("out/generalization"), metadata=option(metavar="DIR"))
+    """folder for generalization.md/.json/.png"""
+    demos: int = field(default=20, metadata=option(parse=_positive, metavar="N"))
+    """cube demonstrations to train on"""
+    episodes: int = field(default=20, metadata=option(parse=_positive, metavar="N"))
+    """evaluation episodes per (method, variant) cell"""
+    preset: PresetName = "cpu"
+    """model and training sizes of every policy"""
+    methods: tuple[str, ...] = field(
+        default=tuple(METHODS), metadata=option(parse=_names("method", METHODS), metavar="A,B")
+    )
+    """methods to run"""
+    variants: tuple[str, ...] = field(
+        default=tuple(VARIANTS), metadata=option(parse=_names("variant", VARIANTS), metavar="A,B")
+    )
+    """variants"""
+    seed_start: int | None = field(default=None, metadata=option(metavar="SEED"))
+    """first evaluation seed (default: the held-out range, 100000)"""
+    max_steps: int | None = field(default=None, metadata=option(parse=_positive, metavar="N"))
+    """cap episodes at N steps (default: the task's limit)"""
+    reuse: bool = field(default=True, metadata=option(cli=False))
+    """reuse finished checkpoints and cached cells with the same settings (--reuse, --retrain)"""
+    no_collect: bool = False
+    """fail (exit 2) instead of collecting missing demonstrations"""
+    salient_point: Literal["keypoints", "oracle"] = field(default="keypoints", metadata=option(metavar="SOURCE"))
+    """the Cond methods' point: keypoints or oracle"""
+    keypoint_backend: str = field(default="color", metadata=option(metavar="NAME"))
+    """keypoint backend of the salient points"""
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    training: TrainingConfig = field(default_factory=TrainingConfig)
+    services: ServicesConfig = field(default_factory=ServicesConfig)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The benchmark's options: :class:`GeneralizationConfig`'s, and the --reuse/--retrain pair."""
+    add_config_arguments(parser, GeneralizationConfig)
+    reuse = parser.add_mutually_exclusive_group()  # a pair of flags on one field: config_cli has no form for it
+    reuse.add_argument(
+        "--reuse",
+        dest="reuse",
+        action="store_true",
+        default=True,
+        help="reuse runs and cells of equal settings (default)",
+    )
+    reuse.add_argument(
+        "--retrain", dest="reuse", action="store_false", help="delete the run folders and cells, then do all again"
+    )
+
+
+def config_from_namespace(args: argparse.Namespace) -> GeneralizationConfig:
+    """The config of parsed ``homer benchmark generalization`` arguments."""
+    return config_from_args(GeneralizationConfig, args, reuse=args.reuse)
+
+
+def check_config(config: GeneralizationConfig) -> None:
+    if config.seed_start is not None and config.seed_start < EVALUATION_SEED_START:
+        raise BenchmarkError(
+            f"--seed-start {config.seed_start} is below the held-out evaluation seeds (>= {EVALUATION_SEED_START}); "
+            "lower seeds are the training scenes"
+        )
+    if config.training.train_workers is not None and config.training.train_workers < 0:
+        raise BenchmarkError(f"--train-workers must be >= 0, got {config.training.train_workers}")
+    if config.services.timeout_s <= 0:
+        raise BenchmarkError(f"--timeout-s must be positive, got {config.services.timeout_s}")
+
+
+def policy_runs(method: Method, remote: bool) -> list[str]:
+    # the policy server needs a keypose checkpoint even for DP (WBC), which never asks it
+    keypose = method.keypose_run or (METHODS["homer"].keypose_run if remote else None)
+    return [r for r in (keypose, method.dense_run) if r is not None]
+
+
+def runs_needed(methods: Sequence[str], remote: bool) -> list[str]:
+    runs: list[str] = []
+    for name in methods:
+        for run in policy_runs(METHODS[name], remote):
+            if run not in runs:
+                runs.append(run)
+    return runs

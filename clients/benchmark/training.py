@@ -1,0 +1,291 @@
+"""The generalization benchmark's data and run folders.
+
+The demonstrations are collected where missing, annotated with a keypoint backend's points where a
+run trains on them, and each run folder is trained, resumed or reused (``benchmark_run.json``
+records what it was trained with).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import shutil
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+from typing import Any
+
+import grpc
+from homer.clients.benchmark.settings import RUNS, STAMP_FILE, TRAIN_TASK, BenchmarkError, GeneralizationConfig
+from homer.clients.evaluate import local_keypoint_locator
+from homer.clients.keypoints.annotate import ANNOTATION_GROUP, annotate_dataset, server_locator, summary
+from homer.clients.sim.collect import CollectConfig, collect
+from homer_client.channel import token_or_env
+from homer_client.keypoints import KeypointClient
+
+from homer_policy.checkpoint import CONFIG_FILE, MODEL_FILE, read_config
+from homer_policy.config import KeyposeConfig, TrainConfig, config_from_json
+from homer_policy.data.readers import PROMPTED_POINT_KEY
+from homer_policy.data.store import DatasetError, open_dataset
+from homer_policy.train import cli as train_cli
+from homer_policy.train.cli import build_configs
+
+
+# -- 1. data ---------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class DataInfo:
+    path: Path
+    episodes: int  # complete episodes in the store (training uses the first ``demos``)
+    image_size: int
+    seeds: list[int]
+
+
+def _open_demos(path: Path, demos: int) -> Any:
+    """The dataset at ``path`` (None if absent), checked to start with ``demos`` cube episodes."""
+    if not path.exists():
+        return None
+    try:
+        dataset = open_dataset(path)
+    except DatasetError as exc:
+        raise BenchmarkError(f"--data {path}: {exc}") from None
+    for episode in list(dataset)[:demos]:
+        if episode.task != TRAIN_TASK:
+            raise BenchmarkError(
+                f"--data {path}: episode {episode.name} is a {episode.task!r} demonstration; the benchmark trains on "
+                f"{TRAIN_TASK!r} demonstrations only (choose another --data)"
+            )
+    return dataset
+
+
+def ensure_data(config: GeneralizationConfig) -> DataInfo:
+    """``--demos`` cube demonstrations at ``--data``, collecting the missing ones."""
+    path = Path(config.data)
+    dataset = _open_demos(path, config.demos)
+    have = len(dataset) if dataset is not None else 0
+    next_seed = max(e.seed for e in dataset) + 1 if have else 0
+    if have < config.demos:
+        if config.no_collect:
+            raise BenchmarkError(
+                f"--data {path} holds {have} demonstrations, {config.demos} needed, and --no-collect forbids collecting "
+                f"(run `homer collect --task {TRAIN_TASK} --episodes {config.demos - have} --seed-start {next_seed} --out {path}` "
+                "or drop --no-collect)"
+            )
+        collection = CollectConfig(
+            task=TRAIN_TASK,
+            out=path,
+            episodes=config.demos - have,
+            seed_start=next_seed,
+            image_size=config.training.image_size,
+        )
+        if dataset is not None:  # more of the same: the store's image size and cloud size
+            collection = replace(
+                collection, image_size=int(dataset.meta.image_size[0]), num_points=int(dataset.meta.num_points)
+            )
+        code = collect(collection)
+        dataset = _open_demos(path, config.demos)
+        if code != 0 or dataset is None or len(dataset) < config.demos:
+            raise RuntimeError(
+                f"collecting {config.demos - have} cube demonstrations into {path} failed (exit code {code})"
+            )
+    assert dataset is not None
+    return DataInfo(
+        path, len(dataset), int(dataset.meta.image_size[0]), [e.seed for e in list(dataset)[: config.demos]]
+    )
+
+
+# -- 2. training -----------------------------------------------------------------------------------
+def _train_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="homer")
+    train_cli.register(parser.add_subparsers(dest="command"))
+    return parser
+
+
+def train_argv(run: str, config: GeneralizationConfig, data: DataInfo) -> list[str]:
+    """The ``homer train`` arguments of run folder ``run`` (what defines its weights)."""
+    argv = [
+        "train",
+        *RUNS[run],
+        "--data",
+        str(data.path),
+        "--out",
+        str(Path(config.runs) / run),
+        "--preset",
+        config.preset,
+        "--episodes",
+        f"0-{config.demos - 1}",
+    ]
+    if config.training.steps is not None:
+        argv += ["--steps", str(config.training.steps)]
+    if config.training.train_batch_size is not None:
+        argv += ["--batch-size", str(config.training.train_batch_size)]
+    return argv
+
+
+def json_equal(a: Any, b: Any) -> bool:
+    return json.loads(json.dumps(a)) == json.loads(json.dumps(b))
+
+
+def run_state(run_dir: Path, stamp: dict[str, Any], train_args: argparse.Namespace) -> tuple[str, str]:
+    """(``"reuse"`` | ``"resume"`` | ``"train"`` | ``"other"``, why) for a run folder."""
+    from homer_policy.train.loop import latest_checkpoint  # torch and accelerate: where a run is checked
+
+    if not run_dir.exists() or not any(run_dir.iterdir()):
+        return "train", "no run yet"
+    if not (run_dir / STAMP_FILE).is_file():
+        return "other", f"{run_dir} holds files but no {STAMP_FILE}: it was not made by this benchmark"
+    saved = json.loads((run_dir / STAMP_FILE).read_text())
+    if not json_equal(saved, stamp):
+        changed = sorted(k for k in set(saved) | set(stamp) if not json_equal(saved.get(k), stamp.get(k)))
+        detail = "; ".join(f"{k}: {json.dumps(saved.get(k))} then, {json.dumps(stamp.get(k))} now" for k in changed)
+        return "other", f"{run_dir} was trained with other settings ({detail})"
+    model_cfg, train_cfg = build_configs(train_args)
+    if (run_dir / CONFIG_FILE).is_file():
+        meta = read_config(run_dir)
+        # Compared as configs, not as JSON: a field added to the code since (at its default,
+        # which is the behaviour before it existed) does not make a finished run "other".
+        if (
+            meta.get("preset") != train_args.preset
+            or _stored_config(type(model_cfg), meta["model_config"]) != model_cfg
+        ):
+            return "other", f"{run_dir}'s checkpoint has another preset or model configuration than the code's now"
+        changed = _changed_training(meta["train_config"], train_cfg)
+        if changed:
+            return "other", f"{run_dir} was trained with other settings than the preset's now ({', '.join(changed)})"
+        if int(meta["step"]) >= train_cfg.steps:
+            return "reuse", f"finished at step {meta['step']}"
+    if latest_checkpoint(run_dir) is not None:
+        return "resume", "interrupted"
+    return "train", "interrupted before its first checkpoint"
+
+
+def _changed_training(saved_json: dict[str, Any], now: Any) -> list[str]:
+    """Train-config fields (a preset's step count, precision, layout...) in which a checkpoint's
+    run differs from the code's now; how it was executed (threads, workers, logging) does not count."""
+    from homer_policy.train.loop import RESUMABLE_CHANGES  # torch and accelerate: where a run is checked
+
+    saved = _stored_config(TrainConfig, saved_json)
+    if saved is None:
+        return ["a field the code no longer has"]
+    execution = RESUMABLE_CHANGES - {"steps"}
+    return [
+        f.name
+        for f in fields(TrainConfig)
+        if f.name not in execution and getattr(saved, f.name) != getattr(now, f.name)
+    ]
+
+
+def _stored_config(cls: type, values: dict[str, Any]) -> Any:
+    """The checkpoint's model config, or None if the code no longer has one of its fields."""
+    try:
+        return config_from_json(cls, values)
+    except (TypeError, ValueError):
+        return None
+
+
+def _looks_like_run(run_dir: Path) -> bool:
+    return any((run_dir / name).exists() for name in (STAMP_FILE, "config.json", "checkpoints", "metrics.jsonl"))
+
+
+def runs_on_prompted_points(
+    parser: argparse.ArgumentParser, config: GeneralizationConfig, data: DataInfo, runs: Sequence[str]
+) -> list[str]:
+    """The runs whose keypose config trains on the dataset's prompted points."""
+    configs = {run: build_configs(parser.parse_args(train_argv(run, config, data)))[0] for run in runs}
+    return [run for run, cfg in configs.items() if isinstance(cfg, KeyposeConfig) and cfg.cond_point_prompted]
+
+
+def ensure_prompted_points(config: GeneralizationConfig, data: DataInfo) -> str:
+    """Annotate ``--data`` with ``--keypoint-backend``'s points unless it already is; the backend."""
+    backend = config.keypoint_backend
+    services = config.services
+    episodes = list(open_dataset(data.path))
+    have = {
+        ep.group_attrs(ANNOTATION_GROUP).get("backend") if ep.get(PROMPTED_POINT_KEY) is not None else None
+        for ep in episodes
+    }
+    if have == {backend}:
+        return backend
+    others = sorted(b for b in have if b not in (None, backend))
+    if others:
+        raise BenchmarkError(
+            f"--data {data.path} has prompted points from the {others[0]!r} keypoint backend, and the cells use "
+            f"{backend!r}; run `homer keypoints annotate --data {data.path} --backend {backend} --overwrite`"
+        )
+    where = f"the keypoint server at {services.keypoints}" if services.remote else "in-process"
+    print(f"homer benchmark: annotating {data.path} with the {backend!r} keypoint backend ({where})", file=sys.stderr)
+    client = None
+    try:
+        if services.remote:  # the cells' own keypoint server (MolMo's weights need not be here)
+            client = KeypointClient(
+                services.keypoints,
+                token=token_or_env(services.token),
+                timeout_s=max(services.timeout_s, KeypointClient.default_timeout_s),
+            )
+            results = annotate_dataset(
+                str(data.path), server_locator(client, backend), backend, server=services.keypoints, overwrite=True
+            )
+        else:
+            results = annotate_dataset(str(data.path), local_keypoint_locator(backend), backend, overwrite=True)
+    except (DatasetError, grpc.RpcError) as exc:
+        raise BenchmarkError(
+            f"annotating --data {data.path} with the {backend!r} keypoint backend ({where}): {exc}"
+        ) from None
+    finally:
+        if client is not None:
+            client.close()
+    print(f"homer benchmark: prompted points {json.dumps(summary(results))}", file=sys.stderr)
+    return backend
+
+
+def ensure_runs(config: GeneralizationConfig, data: DataInfo, runs: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """Train, resume or reuse each run folder; returns ``{run: {path, step, fingerprint, ...}}``.
+
+    Each run trains through ``homer train``'s command line: its arguments (``train_argv``) are
+    the identity ``benchmark_run.json`` records, so run folders trained before stay reusable."""
+    parser = _train_parser()
+    prompted = runs_on_prompted_points(parser, config, data, runs)
+    backend = ensure_prompted_points(config, data) if prompted else None
+    out: dict[str, dict[str, Any]] = {}
+    for run in runs:
+        run_dir = Path(config.runs) / run
+        argv = train_argv(run, config, data)
+        stamp = {"train_argv": argv[1:], "data": str(data.path.resolve()), "seeds": data.seeds}
+        if run in prompted:
+            stamp["prompted_points"] = backend
+        execution = [
+            "--threads",
+            str(config.training.threads),
+            *(
+                ["--num-workers", str(config.training.train_workers)]
+                if config.training.train_workers is not None
+                else []
+            ),
+        ]
+        train_args = parser.parse_args(argv + execution)
+        state, why = run_state(run_dir, stamp, train_args)
+        if not config.reuse and state != "train":
+            if run_dir.exists() and not _looks_like_run(run_dir):
+                raise BenchmarkError(f"--retrain: {run_dir} does not look like a training run; refusing to delete it")
+            shutil.rmtree(run_dir, ignore_errors=False)
+            state, why = "train", "--retrain"
+        if state == "other":
+            raise BenchmarkError(f"{why}; pass --retrain to replace it, or choose another --runs")
+        print(f"homer benchmark: {run}: {state} ({why})", file=sys.stderr)
+        if state in ("train", "resume"):
+            run_dir.mkdir(parents=True, exist_ok=True)
+            (run_dir / STAMP_FILE).write_text(json.dumps(stamp, indent=2) + "\n")
+            train_args = parser.parse_args(argv + execution + (["--resume"] if state == "resume" else []))
+            code = train_args.func(train_args)
+            if code != 0:
+                raise RuntimeError(f"homer {' '.join(argv)} failed with exit code {code}")
+        out[run] = run_record(run_dir)
+    return out
+
+
+def run_record(run_dir: Path) -> dict[str, Any]:
+    """Identity of a finished run folder: its step, preset and the SHA-256 of its weights."""
+    meta = read_config(run_dir)
+    digest = hashlib.sha256((run_dir / MODEL_FILE).read_bytes()).hexdigest()
+    return {"path": str(run_dir), "step": int(meta["step"]), "preset": meta.get("preset", ""), "sha256": digest}
