@@ -1,25 +1,25 @@
 """``homer benchmark <name>``: whole experiments of the paper (data, training, evaluation, report).
 
-Unlike ``homer bench`` (performance micro-benchmarks), each benchmark here reproduces a table of
-the HoMeR paper and writes markdown, JSON and a chart under ``--out``:
-
-- ``generalization`` (:mod:`homer.clients.benchmark.generalization`): DP (WBC), HoMeR,
-  HoMeR-Cond-NoAugs and HoMeR-Cond on the four Cube variants.
+Unlike ``homer bench`` (performance micro-benchmarks), each benchmark reproduces a table of the
+HoMeR paper and writes markdown, JSON and a chart: ``generalization`` (:mod:`.generalization`).
 """
 
 from __future__ import annotations
 
 import argparse
 
+from homer.clients.benchmark import generalization
+
+from homer.config_cli import HelpFormatter
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from homer.clients.benchmark import generalization
-
     parser = subparsers.add_parser(
         "benchmark",
         help="reproduce the paper's experiments (train, evaluate, report)",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Reproduce a table of the HoMeR paper: train, evaluate and report.",
+        usage="homer benchmark BENCHMARK [options]",
+        formatter_class=HelpFormatter,
     )
     benchmarks = parser.add_subparsers(dest="benchmark", metavar="BENCHMARK")
     benchmarks.required = True

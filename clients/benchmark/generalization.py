@@ -310,7 +310,7 @@ def run(config: GeneralizationConfig) -> int:
 def register_benchmark(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "generalization",
-        help="train DP (WBC), HoMeR, HoMeR-Cond-NoAugs, HoMeR-Cond on cube demos and evaluate them on 4 Cube variants",
+        help="the paper's Cube generalization table (4 methods x 4 variants)",
         description="Train four methods on scripted cube demonstrations and evaluate them on four Cube variants "
         "(the paper's generalization table).",
         usage="homer benchmark generalization [options]",

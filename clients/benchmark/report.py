@@ -101,7 +101,7 @@ def markdown(table: Table, title: str, description: str) -> str:
 def bar_chart(table: Table, path: str | Path, title: str) -> Path:
     """Grouped bars (x = variants, one bar per method, y = successes out of N) with the paper's
     figures as hollow diamonds on each bar and the goal as a dashed tick on the goal method's bar."""
-    import matplotlib
+    import matplotlib  # only where a chart is drawn: it takes a second to import
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
