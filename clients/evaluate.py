@@ -32,6 +32,7 @@ from homer.config_cli import HelpFormatter, add_config_arguments, config_from_ar
 from homer_keypoints.backends import BackendOptions, BackendRegistry, Frame
 from homer_keypoints.locate import locate
 from homer_policy.agent import AgentConfig, HybridAgent
+from homer_policy.checkpoint import load_policy  # torch loads with a checkpoint, not with this module
 
 SalientSource = Literal["auto", "none", "oracle", "keypoints"]
 
@@ -365,9 +366,6 @@ def _evaluate_in(
         conditioned, cameras, execute_steps = remote.conditioned, remote.cameras, remote.execute_steps
         on_reset = lambda seed: remote.reset(prompt, seed)  # noqa: E731
     else:
-        # torch is the optional policy extra: a --remote evaluation runs without it
-        from homer_policy.checkpoint import load_policy
-
         keypose = load_policy(keypose_dir) if keypose_dir else None
         dense = load_policy(dense_dir) if dense_dir else None
         if dense is not None:
