@@ -98,13 +98,12 @@ DEFERRED_IMPORTS: dict[tuple[str, str], str] = {
     ("homer.services.policy.cli", "torch"): TORCH,
     ("homer.services.policy.cli", "homer.services.policy.server"): TORCH_CARRIER,
     ("homer.clients.evaluate", "homer.clients.sim.env"): SIMULATOR,
-    ("homer.clients.evaluate", "homer_policy.checkpoint"): TORCH,  # load_policy: in-process only
     ("homer.clients.bench.serve", "homer.clients.sim.env"): SIMULATOR,
     ("homer.clients.bench.serve", "torch"): TORCH,
     ("homer.clients.bench.serve", "homer_policy.tiny"): TORCH_CARRIER,
     ("homer.clients.bench.serve", "homer.clients.bench.loadtest"): TORCH_CARRIER,
     ("homer.clients.benchmark.generalization", "torch"): TORCH,
-    ("homer.clients.benchmark.generalization", "homer_policy.train.loop"): TORCH_CARRIER,
+    ("homer.clients.benchmark.training", "homer_policy.train.loop"): TORCH_CARRIER,
     ("homer.clients.keypoints.bench", "homer.clients.sim.env"): SIMULATOR,
     # Also after the cores are pinned: llvmpipe reads LP_NUM_THREADS at its first GL context.
     ("homer.clients.sim.bench", "homer.clients.sim.env"): SIMULATOR,
