@@ -81,6 +81,26 @@ def test_data_that_is_not_a_dataset_exits_2(tmp_path, capsys) -> None:
     assert "is not a HoMeR dataset" in capsys.readouterr().err
 
 
+def test_a_run_folder_is_identified_by_its_train_config_without_how_it_runs(tmp_path) -> None:
+    config = settings.config_from_namespace(
+        build_parser().parse_args(["benchmark", "generalization", *folders(tmp_path)])
+    )
+    data = training.DataInfo(path=tmp_path / "data", episodes=20, image_size=64, seeds=list(range(20)))
+    train = training.train_config("keypose_cond_noaugs", config, data)
+    assert train.cond and not train.augmentations and train.run.episodes == tuple(range(config.demos))
+    identity = training.train_identity(train)
+    faster = dataclasses.replace(train, run=dataclasses.replace(train.run, threads=7, num_workers=3, resume=True))
+    assert training.train_identity(faster) == identity
+    longer = dataclasses.replace(train, run=dataclasses.replace(train.run, steps=99))
+    assert training.train_identity(longer) != identity
+
+    run_dir = tmp_path / "runs" / "keypose_cond_noaugs"
+    run_dir.mkdir(parents=True)
+    (run_dir / settings.STAMP_FILE).write_text(json.dumps({"train_argv": ["keypose"], "data": "d", "seeds": []}))
+    state, why = training.run_state(run_dir, {"train": identity}, train)
+    assert state == "other" and "homer train arguments" in why
+
+
 def test_goal_is_one_above_the_best_paper_figure_and_scales_with_episodes() -> None:
     paper = {m.name: dict(zip(settings.VARIANTS, m.paper)) for m in settings.METHODS.values()}
     for variant in settings.VARIANTS:
@@ -309,7 +329,7 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(
     data = training.ensure_data(longer)
     keypose_dir = tmp_path / "runs" / "keypose"
     stamp = json.loads((keypose_dir / settings.STAMP_FILE).read_text())
-    stamp["train_argv"][stamp["train_argv"].index("--steps") + 1] = "4"  # as if a 4-step run stopped at step 2
+    stamp["train"]["run"]["steps"] = 4  # as if a 4-step run stopped at step 2
     (keypose_dir / settings.STAMP_FILE).write_text(json.dumps(stamp))
     meta = json.loads((keypose_dir / "config.json").read_text())
     meta["train_config"]["steps"] = 4

@@ -76,7 +76,8 @@ def write_random_dataset(path: Path, seed: int = 0) -> list[list[tuple[dict, dic
     recorded = []
     for e, (task, T) in enumerate((("cube", 7), ("drawer", 5))):
         steps = [
-            random_step(rng, t, mode=POLICY_MODE_NAMES[t % 3], segment=t // 2, fx=50.0 + (t if e == 1 else 0)) for t in range(T)
+            random_step(rng, t, mode=POLICY_MODE_NAMES[t % 3], segment=t // 2, fx=50.0 + (t if e == 1 else 0))
+            for t in range(T)
         ]
         with writer.episode(task=task, seed=e, attrs={"target_object": f"obj{e}", "tags": ["a", "b"]}) as ep:
             for obs, action in steps:

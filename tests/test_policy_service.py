@@ -25,8 +25,8 @@ from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 from homer.services.policy.cli import BATCH_SIZES_PREFIX
 from homer.services.policy.server import SERVICE_NAME, PolicyServicer, add_to_server
 from homer.services.server import build_server
-from homer_client.channel import open_channel, wait_for_health
 from homer_client import wire
+from homer_client.channel import open_channel, wait_for_health
 from homer_client.policy import (
     DenseChunk,
     KeyposeAction,

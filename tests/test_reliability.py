@@ -311,8 +311,14 @@ def _wrong_shape_requests(name: str, scene_obs: dict, session_id: str) -> list[t
     small_frames.frames.add(name="base1", rgb=wire.numpy_to_image(np.zeros((32, 32, 3), np.uint8), "raw"))
     small_frames.frames.add(name="wrist", rgb=wire.numpy_to_image(np.zeros((16, 16, 3), np.uint8), "raw"))
     return [
-        (policy_pb2.ActRequest(session_id=session_id, observation=five_columns, mode="keypose"), "N x 6"),
-        (policy_pb2.ActRequest(session_id=session_id, observation=small_frames, mode="dense"), "same height x width"),
+        (
+            policy_pb2.ActRequest(session_id=session_id, observation=five_columns, policy_mode=policy_pb2.MODE_KEYPOSE),
+            "N x 6",
+        ),
+        (
+            policy_pb2.ActRequest(session_id=session_id, observation=small_frames, policy_mode=policy_pb2.MODE_DENSE),
+            "same height x width",
+        ),
     ]
 
 

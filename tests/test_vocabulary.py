@@ -49,7 +49,9 @@ def test_policy_modes_parse_from_names_and_labels_and_refuse_anything_else() -> 
 def test_control_modes() -> None:
     assert CONTROL_MODE_NAMES == ("whole_body", "arm_only")
     assert ControlMode.parse("arm_only") is ControlMode.ARM_ONLY
-    with pytest.raises(ValueError, match=r"action\['wbc_mode'\] must be one of \['whole_body', 'arm_only'\], got 'legs'"):
+    with pytest.raises(
+        ValueError, match=r"action\['wbc_mode'\] must be one of \['whole_body', 'arm_only'\], got 'legs'"
+    ):
         ControlMode.parse("legs", "action['wbc_mode']")
     with pytest.raises(ValueError, match="must be one of"):
         ControlMode.parse(1)  # type: ignore[arg-type]

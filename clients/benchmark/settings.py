@@ -68,12 +68,13 @@ GOAL_METHOD = "homer_cond"
 GOAL = dict(zip(VARIANTS, (19, 17, 16, 17)))  # of 20: one above the best paper figure per column
 
 # run folder -> ``homer train`` policy and flags
-RUNS: dict[str, tuple[str, ...]] = {
-    "dense": ("dense",),
-    "dense_all_steps": ("dense", "--all-steps"),
-    "keypose": ("keypose",),
-    "keypose_cond_noaugs": ("keypose", "--cond", "--no-augs"),
-    "keypose_cond": ("keypose", "--cond"),
+# run folder -> (policy, its train config's options beyond the shared data, preset and steps)
+RUNS: dict[str, tuple[str, dict[str, Any]]] = {
+    "dense": ("dense", {}),
+    "dense_all_steps": ("dense", {"all_steps": True}),
+    "keypose": ("keypose", {}),
+    "keypose_cond_noaugs": ("keypose", {"cond": True, "augmentations": False}),
+    "keypose_cond": ("keypose", {"cond": True}),
 }
 
 

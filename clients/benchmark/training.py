@@ -7,7 +7,6 @@ records what it was trained with).
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import shutil
@@ -25,12 +24,13 @@ from homer.clients.sim.collect import CollectConfig, collect
 from homer_client.channel import token_or_env
 from homer_client.keypoints import KeypointClient
 
+from homer.config_cli import config_key
 from homer_policy.checkpoint import CONFIG_FILE, MODEL_FILE, read_config
 from homer_policy.config import KeyposeConfig, TrainConfig, config_from_json
 from homer_policy.data.readers import PROMPTED_POINT_KEY
 from homer_policy.data.store import DatasetError, open_dataset
-from homer_policy.train import cli as train_cli
-from homer_policy.train.cli import build_configs
+from homer_policy.train.cli import DenseTrainConfig, KeyposeTrainConfig, TrainRunConfig, build_configs
+from homer_policy.train.cli import train as train_policy
 
 
 # -- 1. data ---------------------------------------------------------------------------------------
@@ -96,38 +96,46 @@ def ensure_data(config: GeneralizationConfig) -> DataInfo:
 
 
 # -- 2. training -----------------------------------------------------------------------------------
-def _train_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="homer")
-    train_cli.register(parser.add_subparsers(dest="command"))
-    return parser
+def train_config(
+    run: str, config: GeneralizationConfig, data: DataInfo, resume: bool = False
+) -> KeyposeTrainConfig | DenseTrainConfig:
+    """The ``homer train`` config of run folder ``run``: what defines its weights (data, preset,
+    episodes, steps, batch size, the run's own options) and how this machine runs it."""
+    policy, options = RUNS[run]
+    training = config.training
+    run_config = TrainRunConfig(
+        data=data.path,
+        out=Path(config.runs) / run,
+        preset=config.preset,
+        episodes=tuple(range(config.demos)),
+        steps=training.steps,
+        batch_size=training.train_batch_size,
+        threads=training.threads,
+        num_workers=training.train_workers,
+        resume=resume,
+    )
+    cls = KeyposeTrainConfig if policy == "keypose" else DenseTrainConfig
+    return cls(run=run_config, **options)
 
 
-def train_argv(run: str, config: GeneralizationConfig, data: DataInfo) -> list[str]:
-    """The ``homer train`` arguments of run folder ``run`` (what defines its weights)."""
-    argv = [
-        "train",
-        *RUNS[run],
-        "--data",
-        str(data.path),
-        "--out",
-        str(Path(config.runs) / run),
-        "--preset",
-        config.preset,
-        "--episodes",
-        f"0-{config.demos - 1}",
-    ]
-    if config.training.steps is not None:
-        argv += ["--steps", str(config.training.steps)]
-    if config.training.train_batch_size is not None:
-        argv += ["--batch-size", str(config.training.train_batch_size)]
-    return argv
+# How a run is executed, not what it learns: left out of its identity.
+_EXECUTION_FIELDS = ("threads", "num_workers", "resume", "progress")
+
+
+def train_identity(train: KeyposeTrainConfig | DenseTrainConfig) -> dict[str, Any]:
+    """The train config as ``benchmark_run.json`` records it, without the execution fields."""
+    key = config_key(train)
+    key["policy"] = "keypose" if isinstance(train, KeyposeTrainConfig) else "dense"
+    for name in _EXECUTION_FIELDS:
+        key["run"].pop(name)
+    return key
 
 
 def json_equal(a: Any, b: Any) -> bool:
     return json.loads(json.dumps(a)) == json.loads(json.dumps(b))
 
 
-def run_state(run_dir: Path, stamp: dict[str, Any], train_args: argparse.Namespace) -> tuple[str, str]:
+def run_state(run_dir: Path, stamp: dict[str, Any], train: KeyposeTrainConfig | DenseTrainConfig) -> tuple[str, str]:
     """(``"reuse"`` | ``"resume"`` | ``"train"`` | ``"other"``, why) for a run folder."""
     from homer_policy.train.loop import latest_checkpoint  # torch and accelerate: where a run is checked
 
@@ -136,19 +144,18 @@ def run_state(run_dir: Path, stamp: dict[str, Any], train_args: argparse.Namespa
     if not (run_dir / STAMP_FILE).is_file():
         return "other", f"{run_dir} holds files but no {STAMP_FILE}: it was not made by this benchmark"
     saved = json.loads((run_dir / STAMP_FILE).read_text())
+    if "train_argv" in saved:
+        return "other", f"{run_dir}'s {STAMP_FILE} records homer train arguments (homer before 0.2.0), not its config"
     if not json_equal(saved, stamp):
         changed = sorted(k for k in set(saved) | set(stamp) if not json_equal(saved.get(k), stamp.get(k)))
         detail = "; ".join(f"{k}: {json.dumps(saved.get(k))} then, {json.dumps(stamp.get(k))} now" for k in changed)
         return "other", f"{run_dir} was trained with other settings ({detail})"
-    model_cfg, train_cfg = build_configs(train_args)
+    model_cfg, train_cfg = build_configs(train)
     if (run_dir / CONFIG_FILE).is_file():
         meta = read_config(run_dir)
         # Compared as configs, not as JSON: a field added to the code since (at its default,
         # which is the behaviour before it existed) does not make a finished run "other".
-        if (
-            meta.get("preset") != train_args.preset
-            or _stored_config(type(model_cfg), meta["model_config"]) != model_cfg
-        ):
+        if meta.get("preset") != train.run.preset or _stored_config(type(model_cfg), meta["model_config"]) != model_cfg:
             return "other", f"{run_dir}'s checkpoint has another preset or model configuration than the code's now"
         changed = _changed_training(meta["train_config"], train_cfg)
         if changed:
@@ -188,12 +195,10 @@ def _looks_like_run(run_dir: Path) -> bool:
     return any((run_dir / name).exists() for name in (STAMP_FILE, "config.json", "checkpoints", "metrics.jsonl"))
 
 
-def runs_on_prompted_points(
-    parser: argparse.ArgumentParser, config: GeneralizationConfig, data: DataInfo, runs: Sequence[str]
-) -> list[str]:
+def runs_on_prompted_points(config: GeneralizationConfig, data: DataInfo, runs: Sequence[str]) -> list[str]:
     """The runs whose keypose config trains on the dataset's prompted points."""
-    configs = {run: build_configs(parser.parse_args(train_argv(run, config, data)))[0] for run in runs}
-    return [run for run, cfg in configs.items() if isinstance(cfg, KeyposeConfig) and cfg.cond_point_prompted]
+    models = {run: build_configs(train_config(run, config, data))[0] for run in runs}
+    return [run for run, model in models.items() if isinstance(model, KeyposeConfig) and model.cond_point_prompted]
 
 
 def ensure_prompted_points(config: GeneralizationConfig, data: DataInfo) -> str:
@@ -242,29 +247,18 @@ def ensure_prompted_points(config: GeneralizationConfig, data: DataInfo) -> str:
 def ensure_runs(config: GeneralizationConfig, data: DataInfo, runs: Sequence[str]) -> dict[str, dict[str, Any]]:
     """Train, resume or reuse each run folder; returns ``{run: {path, step, fingerprint, ...}}``.
 
-    Each run trains through ``homer train``'s command line: its arguments (``train_argv``) are
-    the identity ``benchmark_run.json`` records, so run folders trained before stay reusable."""
-    parser = _train_parser()
-    prompted = runs_on_prompted_points(parser, config, data, runs)
+    A run folder's identity, which ``benchmark_run.json`` records, is its train config
+    (``train_identity``), the dataset and its seeds, and the prompted points' backend."""
+    prompted = runs_on_prompted_points(config, data, runs)
     backend = ensure_prompted_points(config, data) if prompted else None
     out: dict[str, dict[str, Any]] = {}
     for run in runs:
         run_dir = Path(config.runs) / run
-        argv = train_argv(run, config, data)
-        stamp = {"train_argv": argv[1:], "data": str(data.path.resolve()), "seeds": data.seeds}
+        train = train_config(run, config, data)
+        stamp = {"train": train_identity(train), "data": str(data.path.resolve()), "seeds": data.seeds}
         if run in prompted:
             stamp["prompted_points"] = backend
-        execution = [
-            "--threads",
-            str(config.training.threads),
-            *(
-                ["--num-workers", str(config.training.train_workers)]
-                if config.training.train_workers is not None
-                else []
-            ),
-        ]
-        train_args = parser.parse_args(argv + execution)
-        state, why = run_state(run_dir, stamp, train_args)
+        state, why = run_state(run_dir, stamp, train)
         if not config.reuse and state != "train":
             if run_dir.exists() and not _looks_like_run(run_dir):
                 raise BenchmarkError(f"--retrain: {run_dir} does not look like a training run; refusing to delete it")
@@ -276,10 +270,9 @@ def ensure_runs(config: GeneralizationConfig, data: DataInfo, runs: Sequence[str
         if state in ("train", "resume"):
             run_dir.mkdir(parents=True, exist_ok=True)
             (run_dir / STAMP_FILE).write_text(json.dumps(stamp, indent=2) + "\n")
-            train_args = parser.parse_args(argv + execution + (["--resume"] if state == "resume" else []))
-            code = train_args.func(train_args)
+            code = train_policy(train_config(run, config, data, resume=state == "resume"))
             if code != 0:
-                raise RuntimeError(f"homer {' '.join(argv)} failed with exit code {code}")
+                raise RuntimeError(f"training {run} in {run_dir} failed with exit code {code}")
         out[run] = run_record(run_dir)
     return out
 

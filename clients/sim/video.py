@@ -12,6 +12,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import imageio.v2 as imageio
 import numpy as np
 from numpy.typing import NDArray
 from PIL import Image, ImageDraw, ImageFont
@@ -75,8 +76,6 @@ def compose_frame(
 
 def open_video(path: str | Path, fps: float) -> Any:
     """An imageio H.264 writer for ``path`` (parent folders created); use as a context manager."""
-    import imageio.v2 as imageio  # here: it takes ~0.15 s to load, and every homer command imports this module
-
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     return imageio.get_writer(
         str(path), fps=fps, codec="libx264", macro_block_size=MACRO_BLOCK, ffmpeg_log_level="error"

@@ -158,9 +158,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    # The command's progress lines on stderr (a process that configured logging keeps its handlers).
-    logging.basicConfig(format="%(message)s", stream=sys.stderr)
-    logging.getLogger("homer_policy").setLevel(logging.INFO)
     return train(config_from_namespace(args))
 
 
@@ -214,6 +211,9 @@ def train(config: PolicyTrainConfig) -> int:
     # torch: ``homer --help`` and the light commands import this module.
     from homer_policy.train import loop
 
+    # The progress lines on stderr (a process that configured logging keeps its handlers).
+    logging.basicConfig(format="%(message)s", stream=sys.stderr)
+    logging.getLogger("homer_policy").setLevel(logging.INFO)
     run = config.run
     policy = "keypose" if isinstance(config, KeyposeTrainConfig) else "dense"
     if not run.data.exists():
