@@ -26,6 +26,7 @@ from homer.clients.sim.video import compose_frame, default_font, open_video
 from homer.clients.software import software_versions
 from homer_client.channel import ServiceError
 from homer_client.keypoints import first_point_world, observation_frames
+from homer_client.vocabulary import ObsKey
 from tqdm import tqdm
 
 from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
@@ -208,7 +209,7 @@ def run_episode(
                 break
             if dense_start_offset_m is None and info.mode == "dense":
                 target_xy = env.task.target_point_world(env.model, env.data)[:2]
-                dense_start_offset_m = float(np.hypot(*(np.asarray(obs["ee_pose_world"][:2]) - target_xy)))
+                dense_start_offset_m = float(np.hypot(*(np.asarray(obs[ObsKey.EE_POSE_WORLD][:2]) - target_xy)))
             action = dict(action, gripper=float(np.clip(action["gripper"], 0.0, 1.0)))
             obs, success, done, _ = env.step(action)
             steps += 1
@@ -228,7 +229,7 @@ def run_episode(
             [float(x) for x in d["salient_point"]] for d in agent.decisions if d.get("salient_point") is not None
         ],
         target_point_world=[float(x) for x in target],
-        final_ee_pose_world=[float(x) for x in obs["ee_pose_world"]],
+        final_ee_pose_world=[float(x) for x in obs[ObsKey.EE_POSE_WORLD]],
         dense_start_offset_m=dense_start_offset_m,
         regrasps=int(getattr(agent, "regrasps", 0)),
         scene=env.task.describe(),

@@ -33,6 +33,7 @@ from homer_client.channel import CallStats, open_channel
 from homer_client.keypoints import KeypointClient, build_request
 from homer_client.policy import PolicyClient, observation_message
 from homer_client.v1 import keypoint_pb2_grpc, policy_pb2, policy_pb2_grpc, wbc_pb2, wbc_pb2_grpc
+from homer_client.vocabulary import ObsKey
 from homer_client.wbc import WbcClient
 
 from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
@@ -202,7 +203,7 @@ def measure_rpcs(
 
         # Solve: toward a target 5 cm in front of the current end effector.
         q = np.asarray(obs["q"], dtype=np.float64)
-        ee = np.asarray(obs["ee_pose_world"], dtype=np.float64)
+        ee = np.asarray(obs[ObsKey.EE_POSE_WORLD], dtype=np.float64)
         position, quaternion = ee[:3] + np.array([0.05, 0.0, 0.0]), ee[3:]
         wbc_stub = wbc_pb2_grpc.WholeBodyControllerStub(channels["wbc"])
 

@@ -52,6 +52,7 @@ from homer_client.geometry import (
     quat_normalize,
     quat_to_matrix,
 )
+from homer_client.vocabulary import ObsKey
 
 from homer_wbc.interpolation import interpolation_step, keypose_reached
 from homer_wbc.robot_model import FINGER_OPEN_GAP_M
@@ -187,11 +188,11 @@ class DenseCommander:
 def execute_keypose(obs: dict[str, Any], goal: KeyposeGoal) -> Generator[PlannedAction, dict[str, Any], dict[str, Any]]:
     """Keypose segment: interpolate from the measured pose until ``keypose_reached``; returns the last obs."""
     steps = 0
-    while not keypose_reached(obs["ee_pose_world"], goal.target_pose_world):
+    while not keypose_reached(obs[ObsKey.EE_POSE_WORLD], goal.target_pose_world):
         if steps >= KEYPOSE_STEP_LIMIT:
-            error_m = float(np.linalg.norm(obs["ee_pose_world"][:3] - goal.target_pose_world[:3]))
+            error_m = float(np.linalg.norm(obs[ObsKey.EE_POSE_WORLD][:3] - goal.target_pose_world[:3]))
             raise ExpertFailure(f"keypose not reached in {KEYPOSE_STEP_LIMIT} steps ({error_m:.3f} m away)")
-        target = interpolation_step(obs["ee_pose_world"], goal.target_pose_world, max_step_m=goal.max_step_m)
+        target = interpolation_step(obs[ObsKey.EE_POSE_WORLD], goal.target_pose_world, max_step_m=goal.max_step_m)
         obs = yield PlannedAction(target, goal.gripper, KEYPOSE, goal)
         steps += 1
     return obs
@@ -294,7 +295,7 @@ def cube_plan(env: StepEnv, task: CubeLiftTask, obs: dict[str, Any], rng: np.ran
     goal = KeyposeGoal(pre_grasp, 0.0, center.copy(), max_step_m=rng.uniform(0.06, 0.10))
     obs = yield from execute_keypose(obs, goal)
 
-    dense = DenseCommander(obs["ee_pose_world"], rng, noise_m=0.0012, noise_rad=0.004)
+    dense = DenseCommander(obs[ObsKey.EE_POSE_WORLD], rng, noise_m=0.0012, noise_rad=0.004)
     descend_speed = rng.uniform(0.015, 0.03)
     while (
         np.linalg.norm(dense.pose[:3] - grasp_position) > 0.003
@@ -352,7 +353,7 @@ def door_plan(env: StepEnv, task: HingedDoorTask, obs: dict[str, Any], rng: np.r
     goal = KeyposeGoal(_pose(pre_position, grasp_quat), 0.0, grasp_position.copy(), max_step_m=rng.uniform(0.06, 0.10))
     obs = yield from execute_keypose(obs, goal)
 
-    dense = DenseCommander(obs["ee_pose_world"], rng, noise_m=0.001, noise_rad=0.003)
+    dense = DenseCommander(obs[ObsKey.EE_POSE_WORLD], rng, noise_m=0.001, noise_rad=0.003)
     approach_speed = rng.uniform(0.015, 0.03)
     while np.linalg.norm(dense.pose[:3] - grasp_position) > 0.003:
         obs = yield PlannedAction(dense.toward(grasp_pose, approach_speed), 0.0, DENSE)
