@@ -1,9 +1,8 @@
 """``homer bench wbc``: the controller's fast path against the plain ``mink.solve_ik`` loop.
 
-Both solve the same seeded, reachable problems, timed alternately target by target so that they
-share the machine's load; one JSON object gives per solver, with and without collision avoidance,
-the p50 / p95 microseconds per full solve of both, their ratio and the largest differences between
-their solutions (docs/benchmarks.md).
+Both solve the same seeded, reachable problems, timed alternately target by target; the JSON gives
+per solver, with and without collision avoidance, p50 / p95 µs per solve, their ratio and the
+largest difference between solutions (docs/benchmarks.md).
 """
 
 from __future__ import annotations

@@ -1,8 +1,6 @@
-"""Every weight, limit and tolerance of the whole-body controller, in one typed dataclass.
+"""Every weight, limit and tolerance of the whole-body controller (the paper's values), in one dataclass.
 
-The values are the paper's (HoMeR's mink set-up for TidyBot++). The fast controller
-(``homer_wbc.controller``) and the mink reference loop (``homer_wbc.reference``) read the same
-``WbcConfig``, so the two solve the same problem by construction.
+The controller and the mink reference loop read the same ``WbcConfig``, so they solve one problem.
 """
 
 from __future__ import annotations

@@ -1,49 +1,17 @@
-"""The whole-body controller: one differential-IK solve per control step, mink's problem on a
-fast path.
+"""The whole-body controller: one differential-IK control step, mink's QP assembled directly.
 
-Problem (the paper's, see ``WbcConfig``): per QP solve, with ``dq`` the displacement of the
-controlled joints over one sub-step,
+Per QP solve, with ``dq`` the displacement of the controlled joints over one sub-step:
 
     minimize   ||W_f (J_e dq + e)||² + sum_arm (c_p (q + dq - q_retract))²
                + sum_base (c_d dq)² + (qp_damping + lm_damping ||W_f e||²) ||dq||²
     subject to the velocity, position and (optional) collision limits of ``homer_wbc.limits``
 
-where ``e`` and ``J_e`` are mink's frame-task error and jacobian on ``pinch_site``
-(``homer_wbc.frame_error``) and ``W_f = diag(position_cost, orientation_cost)``. This is the QP
-``mink.solve_ik`` builds from a ``FrameTask``, ``PostureTask`` and ``DampingTask``, assembled here
-directly on the controlled degrees of freedom with MuJoCo's site jacobian and sent straight to
-the QP solver. ``homer_wbc.reference.MinkReferenceLoop`` is the same loop through mink.
-
-Iteration and the safety guarantee: one control step of ``dt`` seconds runs up to
-``max_iterations`` solves, and each solve integrates its joint velocity over
-``substep_dt = dt / max_iterations`` (Euler: ``q += v * substep_dt``). Each solve's velocity box is
-therefore ``v_max * substep_dt``, and however many solves run, the total motion of every joint
-stays within ``v_max * dt`` of the input ``q``. The alternative (every solve may use the budget
-left relative to the input ``q``) converges in fewer solves, but lets the first solve jump the
-whole budget on a linearisation: the collision distance and the SE(3) error are then
-extrapolated over up to ``v_max * dt`` of motion, farther than the collision detection distance.
-Small sub-steps keep every linearisation local, and the reference loop is plain
-``mink.solve_ik`` with mink's stock limits at ``dt = substep_dt``. The joint position limit
-(mink's ``ConfigurationLimit``, gain 0.95) keeps every sub-step inside the joint range. A final
-clip to ``[q - v_max dt, q + v_max dt]`` intersected with the joint range removes what solver
-round-off could leave (it never moves a joint toward or past a limit).
-
-Collision avoidance: mink's limit bounds the approach of each geom pair's two nearest points,
-which lets flat faces (the gripper palm over the base top) turn into the margin at first order
-and end centimetres inside it. The controller adds one check mink's loop does not have: after a
-sub-step, a pair that has crossed into ``d_min`` (from at least ``d_min`` before the step) halves
-that sub-step (up to ``MAX_COLLISION_HALVINGS`` times, then the sub-step is dropped). Pairs that start
-at least ``d_min`` apart therefore stay at least ``d_min`` apart, measured with
-``mj_geomDistance``. Where no halving happens, the two loops are the same computation.
-
-Joints: the controller moves only ``CONTROLLED_JOINTS`` (3 base + 7 arm, found by name, so the
-project's model and the published TidyBot++ model both work). Every other joint of the model
-(the gripper's) stays at the model's ``qpos0``; they do not move ``pinch_site``. In
-``arm_only`` mode the base joints are not QP variables at all, so they do not move.
-
-A ``WholeBodyController`` is stateless between calls (the caller sends the current ``q``) and can
-be reused for any number of solves, but it owns one ``MjData`` and solver scratch buffers: it is
-not thread-safe; use one controller per thread.
+with ``e``, ``J_e`` mink's frame-task error and jacobian on ``pinch_site`` (``homer_wbc.frame_error``,
+world frame target) and ``W_f = diag(position_cost, orientation_cost)``: the QP ``mink.solve_ik``
+builds from a ``FrameTask``, ``PostureTask`` and ``DampingTask`` (``homer_wbc.reference`` runs it
+through mink), here on the controlled joints with MuJoCo's site jacobian. A control step of ``dt``
+seconds runs up to ``max_iterations`` solves of ``substep_dt = dt / max_iterations`` each, so no
+joint moves more than ``v_max * dt`` in a step nor leaves its range.
 """
 
 from __future__ import annotations
@@ -161,7 +129,14 @@ class _ModeData:
 
 
 class WholeBodyController:
-    """Whole-body IK for TidyBot++ on a MuJoCo model with the robot's joint and site names."""
+    """Whole-body IK for TidyBot++ on a MuJoCo model with the robot's joint and site names.
+
+    Moves only ``CONTROLLED_JOINTS`` (3 base + 7 arm, found by name, so the project's model and the
+    published TidyBot++ model both work); every other joint (the gripper's) stays at ``qpos0`` and
+    does not move ``pinch_site``. In ``arm_only`` mode the base joints are not QP variables. Stateless
+    between calls (the caller sends ``q``), but it owns one ``MjData`` and solver scratch buffers:
+    not thread-safe, use one controller per thread.
+    """
 
     def __init__(self, model: mujoco.MjModel, config: WbcConfig | None = None):
         self.config = config if config is not None else WbcConfig()
@@ -256,7 +231,16 @@ class WholeBodyController:
 
     def solve(self, q: object, target_pose: object, mode: str = ControlMode.WHOLE_BODY) -> SolveResult:
         """One control step from the current joint positions ``q`` (10,) toward ``target_pose``
-        (world frame; see ``target_to_wxyz_xyz``). ``mode``: ``"whole_body"`` or ``"arm_only"``."""
+        (world frame; see ``target_to_wxyz_xyz``). ``mode``: ``"whole_body"`` or ``"arm_only"``.
+
+        Each solve integrates its velocity over ``substep_dt`` (Euler), so its velocity box is
+        ``v_max * substep_dt`` and the step's total motion stays within ``v_max * dt`` of ``q``
+        however many solves run. Small sub-steps keep every linearisation (collision distance,
+        SE(3) error) local; letting the first solve use the whole budget converges in fewer solves
+        but extrapolates past the collision detection distance. The configuration limit (gain 0.95)
+        keeps each sub-step in the joint range; a final clip to ``[q - v_max dt, q + v_max dt]``
+        intersected with the range removes solver round-off (it never moves a joint toward a limit).
+        """
         mode_data = self._modes.get(mode) if isinstance(mode, str) else None
         if mode_data is None:
             raise ValueError(f"mode must be one of {list(CONTROL_MODE_NAMES)}, got {mode!r}")
@@ -329,7 +313,13 @@ class WholeBodyController:
     def _step_keeping_distance(self, q_now: np.ndarray, active: slice, dq: np.ndarray) -> int:
         """Move ``q_now[active]`` by ``dq``, halving ``dq`` while the step would bring a geom pair
         from at least ``d_min`` apart to less (at most ``MAX_COLLISION_HALVINGS``
-        times, then no motion). Returns the number of halvings."""
+        times, then no motion). Returns the number of halvings.
+
+        mink's collision limit bounds only each pair's two nearest points, so flat faces (the palm
+        over the base top) can turn into the margin at first order; this check, which mink's loop
+        lacks, keeps pairs that start at least ``d_min`` apart (``mj_geomDistance``) at least that
+        far. Without a halving the two loops compute the same step.
+        """
         collision = self._collision
         assert collision is not None
         before = collision.snapshot()

@@ -1,18 +1,10 @@
 """The frame-task error of ``mink.FrameTask`` on raw MuJoCo arrays.
 
-For a frame ``b`` (the end-effector site) at world pose ``T_wb`` and a target ``T_wt``, mink's
-frame task uses
-
-- the error ``e = log(T_bt) = log(T_wb^-1 T_wt)``, a body twist ``(v, w)`` in se(3) with the
-  translation part first (mink's ``SE3.minus``), and
-- the jacobian ``J_e = -jlog(T_tb) @ J_b``, where ``J_b`` is the body jacobian of the frame
-  (the world-aligned MuJoCo jacobian rotated into the frame: ``blockdiag(R_wb^T, R_wb^T) J``)
-  and ``jlog`` is the right-jacobian inverse of SE(3) evaluated at ``log(T_tb)``.
-
-``frame_error_and_jlog`` returns ``(e, jlog(T_tb))`` with the same kernels ``mink.FrameTask``
-runs: mink's compiled Lie-group ops when mink has them (as ``mink.tasks.frame_task`` decides),
-otherwise mink's pure-numpy ``SE3``. Poses are ``wxyz_xyz`` arrays (quaternion w x y z, then
-position), mink's layout.
+For the end-effector frame ``b`` at world pose ``T_wb`` and a target ``T_wt``, mink's frame task
+uses the error ``e = log(T_wb^-1 T_wt)`` (a body twist, translation first: ``SE3.minus``) and the
+jacobian ``J_e = -jlog(T_tb) @ blockdiag(R_wb^T, R_wb^T) J`` with ``J`` MuJoCo's world-aligned
+jacobian. ``frame_error_and_jlog`` returns ``(e, jlog(T_tb))`` with mink's own kernels (compiled
+when mink has them, else its numpy ``SE3``); poses are ``wxyz_xyz`` (quaternion w x y z, position).
 """
 
 from __future__ import annotations

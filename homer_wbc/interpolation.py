@@ -1,21 +1,13 @@
-"""Keypose execution: the straight-line, slerped path from the current end-effector pose to a keypose.
+"""Keypose execution: the straight-line, slerped path from the measured end-effector pose to a keypose.
 
-A keypose is an absolute end-effector target (world frame). It is reached over several 10 Hz
-control steps; each step's target moves at most ``max_step_m`` along the straight line from the
-*measured* pose toward the keypose, and the orientation follows by slerp with the same fraction
-of the remaining path:
+A keypose is an absolute end-effector target (world frame), reached over several control steps.
+Re-planned from the *measured* pose every step (so a lagging controller does not matter):
 
-    d = p_goal - p_now,   s = min(1, max_step_m / |d|)   (s = 1 when |d| = 0)
+    d = p_goal - p_now,   s = min(1, max_step_m / |d|),   s_rot = min(1, max_step_rad / angle(q_now, q_goal))
     p_step = p_now + s d,  q_step = slerp(q_now, q_goal, min(s, s_rot))
 
-with ``s_rot = min(1, max_step_rad / angle(q_now, q_goal))``: the orientation keeps pace with the
-position and never turns more than ``max_step_rad`` in one step. Re-planning from the measured
-pose every step makes the path robust to the controller lagging behind. The keypose counts as
-reached once the measured position is within ``tolerance_m`` (and the orientation within
-``tolerance_rad``).
-
-Used identically by the scripted experts (``homer.clients.sim``) and the hybrid agent
-(``homer_policy``), so demonstrations and policy roll-outs move the same way.
+The scripted experts (``homer.clients.sim``) and the hybrid agent both use it, so demonstrations
+and roll-outs move alike.
 """
 
 from __future__ import annotations
@@ -36,7 +28,10 @@ def interpolation_step(
     max_step_m: float = MAX_STEP_M,
     max_step_rad: float = MAX_STEP_RAD,
 ) -> NDArray[np.float64]:
-    """Next control-step target (7,) = position + quaternion (w x y z) toward ``keypose_world``."""
+    """Next control-step target (7,) = position + quaternion (w x y z) toward ``keypose_world``.
+
+    The orientation keeps pace with the position and turns at most ``max_step_rad`` a step.
+    """
     now = np.asarray(ee_pose_world, dtype=np.float64)
     goal = np.asarray(keypose_world, dtype=np.float64)
     if now.shape != (7,) or goal.shape != (7,):

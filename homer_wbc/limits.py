@@ -1,29 +1,18 @@
 """Joint limits and arm-versus-base collision avoidance as linear constraints on one IK step.
 
-One QP solve moves the joints by ``dq`` (a displacement over ``substep_dt`` seconds). Its limits,
-with mink's semantics:
+One QP solve moves the joints by ``dq`` (a displacement over ``substep_dt`` seconds); with mink's
+semantics:
 
-- joint velocity (``mink.VelocityLimit``): ``|dq| <= v_max * substep_dt``;
+- joint velocity (``mink.VelocityLimit``): ``|dq| <= b``, ``b = v_max * substep_dt``;
 - joint position (``mink.ConfigurationLimit``): ``gain (q_min - q) <= dq <= gain (q_max - q)``;
+  the two combine into the box ``[clip(gain (q_min - q), -b, b), clip(gain (q_max - q), -b, b)]``,
+  their intersection inside the range, a return toward it no faster than ``b`` outside;
 - collision avoidance (``mink.CollisionAvoidanceLimit``): for every arm/base geom pair closer
-  than the detection distance ``d_det``, with ``d`` their distance and ``n`` the unit normal from
-  the nearest point on geom 1 to the one on geom 2, ``-n^T (J_2 - J_1) dq <= gain (d - d_min)``
-  (``<= 0`` once ``d <= d_min``), ``J_i`` the translational jacobian at each nearest point.
-
-The position and velocity limits of one joint combine into one box
-``[clip(gain (q_min - q), -b, b), clip(gain (q_max - q), -b, b)]`` with ``b = v_max * substep_dt``:
-inside the joint range this is exactly the intersection of the two mink limits, and outside it
-the box moves the joint back toward its range no faster than the velocity limit.
-
-The collision bound is mink's ``gain (d - d_min) / dt`` written for a displacement: mink's
-formula is a velocity bound while its QP variable is a displacement, so the reference loop
-(``homer_wbc.reference``) passes ``gain * substep_dt`` as mink's gain to get the same rows.
-
-One row per pair bounds the approach of the two nearest points only. Where two flat faces meet
-(the gripper palm over the base top, a link along a camera mount) a step can turn another
-point of the face in, past ``d_min``, at first order; mink's loop then ends centimetres inside
-the margin. ``CollisionRows.step_is_safe`` lets the controller catch such a step after the
-fact (see ``homer_wbc.controller``).
+  than ``d_det``, with ``d`` their distance, ``n`` the unit normal from the nearest point on geom 1
+  to the one on geom 2 and ``J_i`` the translational jacobian there,
+  ``-n^T (J_2 - J_1) dq <= gain (d - d_min)`` (``<= 0`` once ``d <= d_min``). This is mink's
+  velocity bound ``gain (d - d_min) / dt`` for a displacement, so ``homer_wbc.reference`` passes
+  ``gain * substep_dt`` as mink's gain.
 """
 
 from __future__ import annotations
@@ -244,7 +233,12 @@ class CollisionRows:
 
     def step_is_safe(self, before: tuple[np.ndarray, np.ndarray]) -> bool:
         """Whether no pair measured now has crossed into ``d_min`` (from at least ``d_min``
-        before the step to less now). Pairs already inside are left to their QP rows."""
+        before the step to less now). Pairs already inside are left to their QP rows.
+
+        One row per pair bounds the approach of its two nearest points only: where flat faces meet
+        (the palm over the base top, a link along a camera mount) a step can turn another point of
+        the face past ``d_min`` at first order. The controller rejects such a step with this check.
+        """
         distances_before = before[1]
         floor = self._min_distance
         for index in self._measured:

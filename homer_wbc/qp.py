@@ -1,14 +1,9 @@
-"""Small dense QP back-ends for one IK step.
+"""Small dense QP back-ends for one IK step: ``min 1/2 x^T H x + c^T x`` subject to
+``lower <= x <= upper`` and optionally ``G x <= h``.
 
-Every back-end solves
-
-    minimize    1/2 x^T H x + c^T x
-    subject to  lower <= x <= upper,   G x <= h   (G, h optional)
-
-and returns ``x``, or ``None`` when the solver reports no solution. daqp and clarabel are called
-directly (what ``qpsolvers`` would do, without its per-call conversions); quadprog and osqp go
-through ``qpsolvers`` when installed. Back-ends keep scratch state: one per controller, not
-thread-safe.
+``solve`` returns ``x``, or ``None`` when the solver reports no solution. daqp and clarabel are
+called directly (``qpsolvers`` without its per-call conversions); quadprog and osqp go through
+``qpsolvers``. Back-ends keep scratch state: one per controller, not thread-safe.
 """
 
 from __future__ import annotations

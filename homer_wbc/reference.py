@@ -1,16 +1,8 @@
 """The controller's problem solved the plain way: ``mink.solve_ik`` in a loop.
 
-This is the yardstick of ``homer bench wbc`` and of the controller's equivalence tests: the
-same ``WbcConfig``, as mink objects -- ``FrameTask`` (``lm_damping``), ``PostureTask`` toward the
-retract pose, ``DampingTask`` on the base, ``ConfigurationLimit``, ``VelocityLimit`` (zero for
-every joint that must not move: the gripper's, and the base's in ``arm_only`` mode) and
-optionally ``CollisionAvoidanceLimit`` -- then up to ``max_iterations`` rounds of
-``solve_ik(dt=substep_dt)`` + ``integrate_inplace`` with the same early stop.
-
-Two adaptations keep mink's objects on the controller's exact problem (see
-``homer_wbc.limits``): the collision limit gets ``gain * substep_dt`` as its gain (mink divides
-its bound by ``dt``), and it runs on a copy of the model whose arm/base collision geoms share
-an extra contype/conaffinity bit, so that mink keeps the same geom pairs as the controller.
+The yardstick of ``homer bench wbc`` and of the controller's equivalence tests: the same
+``WbcConfig`` as mink tasks and limits, then up to ``max_iterations`` rounds of
+``solve_ik(dt=substep_dt)`` + ``integrate_inplace`` with the controller's early stop.
 """
 
 from __future__ import annotations
@@ -31,7 +23,15 @@ _PAIRING_BIT = 1 << 30  # a contype/conaffinity bit the models here leave unused
 
 
 class MinkReferenceLoop:
-    """``solve(q, target_pose, mode)`` with the controller's contract, through ``mink.solve_ik``."""
+    """``solve(q, target_pose, mode)`` with the controller's contract, through ``mink.solve_ik``.
+
+    ``FrameTask`` (``lm_damping``), ``PostureTask`` toward the retract pose, ``DampingTask`` on the
+    base, ``ConfigurationLimit``, ``VelocityLimit`` (zero for the gripper's joints, and the base's in
+    ``arm_only`` mode), optionally ``CollisionAvoidanceLimit``. Two adaptations keep mink on the
+    controller's exact problem (``homer_wbc.limits``): the collision limit's gain is
+    ``gain * substep_dt`` (mink divides its bound by ``dt``), and it runs on a copy of the model whose
+    arm/base collision geoms share an extra contype/conaffinity bit, so mink keeps the same pairs.
+    """
 
     def __init__(self, model: mujoco.MjModel, config: WbcConfig | None = None):
         self.config = config if config is not None else WbcConfig()

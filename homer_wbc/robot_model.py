@@ -1,29 +1,13 @@
 """The project's own MuJoCo model of TidyBot++, built with ``mujoco.MjSpec`` from a table.
 
-Robot: a holonomic base (``joint_x``, ``joint_y``: slides along the *world* x and y axes;
-``joint_th``: a hinge about z), a Kinova Gen3 7-DoF arm (``joint_1`` … ``joint_7``) mounted on
-top of the base, and a parallel-jaw gripper with two coupled prismatic fingers driven by one
-actuator. All geometry is primitive (boxes, capsules, cylinders): fast to collide and render.
-
-Frames:
-- ``base_link``: x forward, y left, z up, on the floor at the base centre.
-- Arm links follow Kinova's published Gen3 kinematics (the link offsets and the ±90° / 180°
-  twists between consecutive joint frames, all joints rotating about their local +z), see
-  ``ARM_LINKS``.
-- Tool frame (body ``tool``): the arm's flange turned by 180° about x, so that tool +z points
-  out of the flange along the approach direction. The fingers close along tool ±x.
-- ``pinch_site``: on the tool z axis, ``PINCH_OFFSET_M`` beyond the flange, between the
-  fingertip pads; its frame is the tool frame. This is the end effector every policy and the
-  whole-body controller talk about.
-- Cameras use MuJoCo's convention (looking along their -z, y up); ``homer.clients.sim`` converts
-  them to the OpenCV convention of the gRPC contracts.
-
-Collision bits: the floor and scene objects use MuJoCo's default ``contype = conaffinity = 1``.
-Arm and gripper geoms use bit 1 (they touch the floor and objects). Base geoms use
-``contype = 2, conaffinity = 2`` only, so the base slides without floor friction; an object
-the base must bump into sets bit 2 in its ``conaffinity``. Arm-versus-base contact is left to
-the whole-body controller's collision avoidance (``ARM_COLLISION_GEOMS`` against
-``BASE_COLLISION_GEOMS``).
+A holonomic base (``joint_x``, ``joint_y`` slide along the *world* x, y; ``joint_th`` turns about
+z), a Kinova Gen3 arm (``joint_1`` … ``joint_7``, Kinova's published link offsets and twists, see
+``ARM_LINKS``) and a parallel-jaw gripper (two coupled fingers, one actuator); primitive geoms only.
+Frames: ``base_link`` x forward, y left, z up, on the floor at the base centre; body ``tool`` is
+the flange turned 180° about x (tool +z the approach direction, fingers closing along tool ±x);
+``pinch_site``, the end effector of every policy and of the controller, has the tool frame,
+``PINCH_OFFSET_M`` along tool +z. Cameras look along their -z, y up (MuJoCo's convention;
+``homer.clients.sim`` converts them to the OpenCV convention of the gRPC contracts).
 """
 
 from __future__ import annotations
@@ -318,6 +302,12 @@ def build_robot_spec(floor: bool = True, keyframes: bool = True) -> mujoco.MjSpe
     Scenes add their objects to ``spec.worldbody`` before compiling. Keyframes ``retract`` and
     ``home`` assume the robot's joints are the only ones; pass ``keyframes=False`` when the scene
     adds joints of its own (and set ``qpos`` from ``RETRACT_Q`` instead).
+
+    Collision bits: floor and scene objects keep MuJoCo's default ``contype = conaffinity = 1``,
+    which the arm and gripper geoms share; base geoms use bit 2 only, so the base slides without
+    floor friction, and an object the base must bump into sets bit 2 in its ``conaffinity``.
+    Arm-versus-base contact is left to the controller's collision avoidance
+    (``ARM_COLLISION_GEOMS`` against ``BASE_COLLISION_GEOMS``).
     """
     spec = mujoco.MjSpec()
     spec.modelname = "homer_tidybot"
