@@ -5,14 +5,6 @@ With ``K`` the 3x3 intrinsics and ``d`` the depth along the optical axis (metres
 
     x_camera = d * K^-1 [u, v, 1]^T          (camera frame: x right, y down, z forward)
     x_world  = world_from_camera @ [x_camera, 1]
-
-**Which depth.** The depth of the *nearest* pixel (``round(u), round(v)``), not a bilinear
-blend: at an object's edge a blend of foreground and background depths is a point floating in
-between that lies on neither surface. Where that pixel has no valid depth (0, negative, NaN,
-inf, or beyond ``max_depth_m``) the valid pixel nearest to it (Euclidean pixel distance; ties
-go to the smaller depth, i.e. the nearer surface) within a ``window_px`` x ``window_px``
-window centred on it is used instead, and the point is placed on the ray through ``(u, v)``
-at that depth. With no valid depth in the window, ``NoValidDepthError``.
 """
 
 from __future__ import annotations
@@ -100,7 +92,13 @@ def backproject_pixel(
     max_depth_m: float = DEFAULT_MAX_DEPTH_M,
     camera: str = "camera",
 ) -> BackProjection:
-    """The world point of pixel ``(u, v)`` (see the module docstring for the depth rule).
+    """The world point of pixel ``(u, v)``.
+
+    The depth is the *nearest* pixel's (``round(u), round(v)``), not a bilinear blend: at an edge a
+    blend of foreground and background is a point on neither surface. Where that pixel has no valid
+    depth (0, negative, NaN, inf or beyond ``max_depth_m``), the nearest valid pixel in the
+    ``window_px`` square around it is used (ties to the smaller depth, the nearer surface), the
+    point placed on the ray through ``(u, v)`` at that depth.
 
     Raises ``ValueError`` for a pixel outside the image or an even/non-positive window, and
     ``NoValidDepthError`` (naming ``camera``) when no valid depth lies in the window.

@@ -1,34 +1,8 @@
 """``Locate`` end to end: request frames -> backend answers -> pixels -> world points.
 
-Steps (the same for every backend):
-
-0. ``check_request_size`` refuses, before anything is decoded, a request over the server's limits
-   (``RequestLimits``): more than ``max_frames`` frames, more than ``max_pixels`` RGB pixels in all
-   (``sum of width x height`` of the frames' ``Image`` headers -- ``homer_client.wire.image_to_numpy``
-   then checks each PNG/JPEG's declared size against its header before decoding it), a prompt
-   over ``homer_client.vocabulary.MAX_PROMPT_CHARS`` characters, a backend or camera name over
-   ``homer_client.vocabulary.MAX_NAME_CHARS``, more segmentations than frames, or more than
-   ``max_segment_names`` segment names. A request's decoded size is then at most
-   ``max_pixels x (3 + 4 + 4)`` bytes (RGB, float32 depth, int32 segmentation) plus its floats.
-1. ``frames_from_request`` validates the request: a prompt, at least one frame, unique
-   camera names, every frame decoded by ``homer_client.wire.camera_frame_to_dict`` (rgb/depth shape
-   match, finite positive-focal K, rigid ``world_from_camera``); a frame carries 3D with *all*
-   of depth, intrinsics and world_from_camera, or *none* of them (pixels only) -- a partial set
-   is refused. Oracle segmentations (one per frame, integer H x W matching the frame) are
-   attached when given. Every problem is a ``ValueError`` naming the field.
-2. The backend answers per frame in MolMo's text format; answers are ranked by score (stable,
-   so equal scores keep the backend's order).
-3. ``parsing.parse_answer`` turns each answer into pixels of *that* frame (a Molmo2 answer's
-   image index is ignored: one image is asked at a time).
-4. ``backproject.backproject_pixel`` gives each pixel's world point in frames with 3D. A frame
-   without 3D yields the pixel with no world point. A pixel with no valid depth near it raises
-   ``NoValidDepthError`` for the whole request (``FAILED_PRECONDITION``): silently dropping the
-   model's best point, or returning a pixel-only point from a frame that has depth, would hide
-   a failure from the caller.
-
-``raw_answer`` is the answer verbatim when one frame answered, else one line per frame,
-``[camera] answer``, in rank order. The result is the client's type
-(``homer_client.vocabulary.LocateResult``), with the backend's name and the call's compute time.
+``check_request_size`` and ``frames_from_request`` validate a request (every problem a
+``ValueError`` naming the field), ``locate`` asks the backend, parses its MolMo-format answers
+(``parsing``) and back-projects each pixel (``backproject``); the same for every backend.
 """
 
 from __future__ import annotations
@@ -66,7 +40,14 @@ class RequestLimits:
 
 
 def check_request_size(request: keypoint_pb2.LocateRequest, limits: RequestLimits) -> None:
-    """``ValueError`` naming the limit a request exceeds; reads only lengths and headers."""
+    """``ValueError`` naming the limit a request exceeds; reads only lengths and headers.
+
+    Limits: ``max_frames`` frames, ``max_pixels`` RGB pixels in all (from the ``Image`` headers;
+    ``wire.image_to_numpy`` then checks each PNG/JPEG against its header before decoding), the
+    prompt and name lengths of ``homer_client.vocabulary``, at most one segmentation per frame and
+    ``max_segment_names`` names. A request then decodes to at most ``max_pixels x (3 + 4 + 4)``
+    bytes (RGB, float32 depth, int32 segmentation) plus its floats.
+    """
     wire.check_prompt(request.prompt)
     wire.check_text(request.backend, "backend")
     count = len(request.frames)
@@ -94,7 +75,13 @@ def check_request_size(request: keypoint_pb2.LocateRequest, limits: RequestLimit
 def frames_from_request(
     request: keypoint_pb2.LocateRequest, limits: RequestLimits | None = None
 ) -> tuple[list[Frame], dict[int, str]]:
-    """Validated frames and segment names of a request (``ValueError`` naming what is wrong)."""
+    """Validated frames and segment names of a request (``ValueError`` naming what is wrong).
+
+    A prompt, at least one frame, unique camera names, each frame decoded by
+    ``wire.camera_frame_to_dict``; a frame carries 3D with *all* of depth, intrinsics and
+    world_from_camera or *none* (pixels only). Oracle segmentations (integer H x W, one per frame)
+    are attached when given.
+    """
     check_request_size(request, limits or RequestLimits())
     if not request.prompt.strip():
         raise ValueError("prompt: must name what to point at, e.g. 'red cube'")
@@ -150,7 +137,14 @@ def locate(
     window_px: int = DEFAULT_WINDOW_PX,
     max_depth_m: float = DEFAULT_MAX_DEPTH_M,
 ) -> LocateResult:
-    """Ask ``backend``, parse its answers and back-project (see the module docstring)."""
+    """Ask ``backend``, parse its answers and back-project.
+
+    Answers rank by score (stable); each is parsed into pixels of *its* frame (a Molmo2 image index
+    is ignored: one image is asked at a time). A frame without 3D yields pixels with no world point;
+    a pixel with no valid depth near it raises ``NoValidDepthError`` for the whole request rather
+    than hide the model's best point. ``raw_answer`` is the answer verbatim for one frame, else one
+    ``[camera] answer`` line per frame in rank order.
+    """
     started = time.perf_counter()
     by_name = {frame.name: frame for frame in frames}
     answers = backend.answer(prompt, frames, segment_names or {})

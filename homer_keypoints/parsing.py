@@ -1,40 +1,9 @@
-"""MolMo's pointing answers, parsed; and the prompts MolMo expects.
+"""MolMo's pointing answers parsed into normalised image points, and the prompts MolMo expects.
 
-MolMo writes points inline in its text answer, as HTML-like tags with coordinates normalised
-to the image size. Two generations of the format exist:
-
-**Molmo (2024, e.g. Molmo-7B-D-0924)** -- percent of the image width / height (0-100)::
-
-    <point x="61.5" y="40.3" alt="red cube">red cube</point>
-    <points x1="14.0" y1="73.2" x2="16.7" y2="63.6" alt="cups">cups</points>
-
-("The points are returned in plain text image coordinates, normalized to between 0 and 100",
-C. Clark (Ai2), https://huggingface.co/allenai/Molmo-7B-O-0924/discussions/1, whose reference
-parser also drops any point with a coordinate above 100, as we do.)
-
-**Molmo2** -- a ``coords`` attribute holding, per image, the 1-based image index followed by
-``point-index x y`` triplets; images are separated by a tab (``html-v1``) or ``;``
-(``html-v2``); coordinates are integers in thousandths of the image size (0-1000, printed
-``%03d``), or, in the ``"100.0"`` scale variant, percent with one decimal::
-
-    <points alt="red cube" coords="1 1 523 412">red cube</points>
-    <points coords="1 1 120 340 2 610 300;2 1 480 512">cups</points>
-    Counting the <points coords="1 1 120 340 2 610 300">cups</points> shows a total of 2.
-
-(``UnifiedPointFormatter`` in allenai/molmo2, ``olmo/preprocessing/point_formatter.py``:
-``coord_regex = <(?:points|tracks).*? coords="([0-9\\t:;, .]+)"/?>``, the frame regex
-``(?:^|\\t|:|,|;)([0-9\\.]+) ([0-9\\. ]+)`` and ``x/1000*image_w``.) Both generations say
-"There are none." when nothing matches, which parses to no points.
-
-Tolerated: whitespace around ``=`` and inside tags, single or no quotes, any attribute order,
-upper-case tag names, text around the tags, a missing closing tag. A point whose coordinates
-are missing, not numbers, or out of range is dropped; an answer with no usable point parses
-to an empty list -- never an exception.
-
-Pixels: a normalised coordinate ``f`` in [0, 1] is a position across the image, 0 the left
-(top) *edge*, 1 the right (bottom) edge. Keypoints use OpenCV's pixel convention (integer
-``u`` = the centre of column ``u``), so ``u = f * width - 0.5``, clamped to
-``[0, width - 1]``; the inverse is ``f = (u + 0.5) / width``.
+MolMo writes points inline in its text answer as HTML-like tags, coordinates normalised to the
+image size (``parse_answer`` reads both generations of the format). Pixels follow OpenCV's
+convention (integer ``u`` = the centre of column ``u``): ``u = f * width - 0.5`` for a fraction
+``f`` in [0, 1] (0 the left edge, 1 the right edge), and ``f = (u + 0.5) / width``.
 """
 
 from __future__ import annotations
@@ -78,7 +47,7 @@ class AnswerPoint:
 
 
 def fraction_to_pixel(fraction: float, size: int) -> float:
-    """``fraction * size - 0.5`` clamped to ``[0, size - 1]`` (see the module docstring)."""
+    """``fraction * size - 0.5`` clamped to ``[0, size - 1]``: OpenCV pixel coordinates."""
     return min(max(fraction * size - 0.5, 0.0), float(size - 1))
 
 
@@ -94,7 +63,25 @@ def format_point_answer(x_percent: float, y_percent: float, label: str) -> str:
 
 
 def parse_answer(answer: str) -> list[AnswerPoint]:
-    """Every usable point in ``answer``, in the order written (see the module docstring)."""
+    """Every usable point in ``answer``, in the order written; never raises.
+
+    Molmo (2024, e.g. Molmo-7B-D-0924): percent of the image width / height (0-100); a point with a
+    coordinate above 100 is dropped, as Ai2's reference parser does::
+
+        <point x="61.5" y="40.3" alt="red cube">red cube</point>
+        <points x1="14.0" y1="73.2" x2="16.7" y2="63.6" alt="cups">cups</points>
+
+    Molmo2 (``UnifiedPointFormatter`` in allenai/molmo2): ``coords`` holds, per image, the 1-based
+    image index then ``point-index x y`` triplets; images are separated by a tab or ``;``;
+    integers are thousandths of the image size, decimals percent::
+
+        <points alt="red cube" coords="1 1 523 412">red cube</points>
+        <points coords="1 1 120 340 2 610 300;2 1 480 512">cups</points>
+
+    Tolerated: whitespace around ``=`` and inside tags, single or no quotes, any attribute order,
+    upper-case tags, text around them, a missing closing tag. A point with coordinates missing,
+    not numbers or out of range is dropped; "There are none." parses to no points.
+    """
     points: list[AnswerPoint] = []
     for match in _TAG_START.finditer(answer):
         tag_name = match.group(1).lower()

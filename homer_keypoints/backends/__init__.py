@@ -1,19 +1,9 @@
 """Pointing backends and their registry.
 
-A backend looks at camera frames and answers a prompt the way MolMo does: per frame, a text
-answer with ``<point .../>``-style tags in normalised image coordinates
-(``homer_keypoints.parsing``). Everything after the answer -- parsing, pixels,
-back-projection -- is shared, so every backend goes through the same pipeline.
-
-- ``color``: HSV colour segmentation (no weights; the default on a CPU machine).
-- ``molmo``: Molmo-7B-D through Hugging Face transformers (optional extra ``molmo``).
-- ``oracle``: the simulator's segmentation (an upper bound for simulation).
-
-``BackendRegistry`` builds each enabled backend lazily, once, on first use; a backend that
-cannot be built raises ``BackendUnavailableError`` (the server answers ``FAILED_PRECONDITION``
-with how to install or run it), and the registry remembers that failure. Building never
-downloads anything unless ``BackendOptions.allow_download`` (``--allow-download``) says so: a
-missing model fails at once rather than after the hub's retries.
+A backend answers a prompt about camera frames as MolMo does, with ``<point .../>`` tags in
+normalised image coordinates per frame; parsing and back-projection are shared (``locate``).
+``color`` segments by HSV colour (no weights), ``molmo`` runs Molmo-7B-D (optional extra
+``molmo``), ``oracle`` reads the simulator's segmentation (an upper bound).
 """
 
 from __future__ import annotations
@@ -104,7 +94,13 @@ def build_backend(name: str, options: BackendOptions) -> Backend:
 
 
 class BackendRegistry:
-    """The enabled backends, each built once on first use (thread-safe)."""
+    """The enabled backends, each built once on first use (thread-safe).
+
+    A backend that cannot be built raises ``BackendUnavailableError`` (the server answers
+    ``FAILED_PRECONDITION`` with how to install or run it), now and on every later call. Building
+    downloads nothing unless ``BackendOptions.allow_download``: a missing model fails at once
+    rather than after the hub's retries.
+    """
 
     def __init__(self, enabled: Sequence[str], options: BackendOptions | None = None) -> None:
         unknown = [name for name in enabled if name not in BACKEND_NAMES]

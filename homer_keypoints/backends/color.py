@@ -1,33 +1,10 @@
 """The ``color`` backend: point at the best blob of the colour a prompt names (no weights).
 
-Per frame:
-
-1. **Colour words** in the prompt pick an HSV region (hue in degrees, saturation and value in
-   [0, 1]): chromatic colours by hue with a minimum saturation and value, so that shading
-   (which scales value) and mild highlights keep an object's pixels; white / grey / black by
-   saturation and value alone. Several colour words ("red or orange") take the union.
-2. **Mask clean-up**: a 3x3 binary closing bridges highlight and JPEG speckle gaps, then
-   8-connected components; blobs under ``MIN_BLOB_PIXELS`` (and 0.01 % of the image) are noise.
-   The components are labelled once and measured in one pass (``regions``), so the cost is
-   linear in the pixel count whatever the image holds (a frame of thousands of dots included).
-3. **Blob choice**: the largest blob, weighted by the shape and size words when present:
-   - shape ("cube/box/block" vs "cylinder/can/disc") from the blob's 3D extent when the frame
-     has depth: height (z range) over horizontal width (robust 5-95 % spread along the principal
-     axis of its x-y points). A cube is ~1; the project's cylinders are flat discs (0.5) and
-     cans are tall (> 1.5), so "cylinder" prefers a ratio away from 1. Without depth the image
-     bounding box's aspect stands in. **Limits:** this is a tie-breaker among blobs of the
-     requested colour, not a shape classifier -- a cylinder as tall as it is wide reads as a
-     cube, and partial occlusion changes the ratio.
-   - size ("small/little/tiny" vs "big/large") ranks by 3D width (else pixel area) instead.
-4. **Pixel**: the blob's centroid, or the blob pixel nearest it when the centroid falls
-   outside a non-convex blob.
-
-The mask is computed without a float image (``colormask``).
-
-The answer is written as MolMo would (``<point x=".." y=".." alt="..">..</point>``, percent
-of the image size) so the rest of the pipeline is the same for every backend; frames rank by
-blob score. A prompt with no known colour word, or a colour found nowhere, answers with no
-point and says why.
+Per frame: the prompt's colour words pick HSV regions (``COLORS``, ``colormask``), the mask's
+connected components are the blobs (``find_blobs``), shape and size words weight the choice among
+them (``blob_score``), and the chosen blob's centroid is answered as MolMo would, so the rest of
+the pipeline is every backend's. Frames rank by blob score; no colour word, or none found, answers
+with no point and says why.
 """
 
 from __future__ import annotations
@@ -89,7 +66,12 @@ LARGE_WORDS = frozenset({"big", "bigger", "biggest", "large", "larger", "largest
 
 @dataclass(frozen=True)
 class ColorQuery:
-    """What a prompt asks for: colours, and optional shape ("cube"/"cylinder") and size words."""
+    """What a prompt asks for: colours, and optional shape ("cube"/"cylinder") and size words.
+
+    Chromatic colours are hue intervals with a minimum saturation and value, so that shading and
+    mild highlights keep an object's pixels; white / grey / black go by saturation and value alone.
+    Several colour words ("red or orange") take the union.
+    """
 
     phrase: str
     colors: tuple[str, ...]
@@ -122,7 +104,13 @@ class Blob:
 
 def find_blobs(mask: NDArray[np.bool_], frame: Frame, max_depth_m: float) -> list[Blob]:
     """Connected components of ``mask`` (after a 3x3 closing) big enough not to be noise, in label
-    (raster) order; each measured on its true colour pixels, all in one pass (``regions``)."""
+    (raster) order; each measured on its true colour pixels, all in one pass (``regions``).
+
+    The closing bridges highlight and JPEG speckle gaps; components are 8-connected, and under
+    ``MIN_BLOB_PIXELS`` (and ``MIN_BLOB_FRACTION`` of the image) noise. The cost is linear in the
+    pixel count whatever the image holds. A blob's pixel is its centroid, or the blob pixel nearest
+    it when the centroid falls outside a non-convex blob.
+    """
     if not mask.any():
         return []
     closed = close_3x3(mask) | mask
@@ -176,7 +164,14 @@ def _extents_3d(
 
 
 def blob_score(blob: Blob, query: ColorQuery) -> float:
-    """Higher is better: pixel area (or size rank), times a shape factor in [0.5, 1]."""
+    """Higher is better: pixel area (or size rank), times a shape factor in [0.5, 1].
+
+    Shape uses the blob's height over width (3D when the frame has depth, else the image bounding
+    box): a cube is ~1, the project's cylinders are flat discs (0.5) or tall cans (> 1.5), so
+    "cylinder" prefers a ratio away from 1. A tie-breaker among blobs of the colour, not a shape
+    classifier: a cylinder as tall as it is wide reads as a cube, and occlusion changes the ratio.
+    Size words ("small", "large") rank by width (metres with depth, else sqrt of pixel area).
+    """
     if query.size == "small":
         score = 1.0 / blob.width
     elif query.size == "large":
@@ -190,7 +185,7 @@ def blob_score(blob: Blob, query: ColorQuery) -> float:
 
 
 class ColorBackend:
-    """HSV colour segmentation; see the module docstring."""
+    """HSV colour segmentation, answering in MolMo's ``<point x=".." y="..">`` percent format."""
 
     name = "color"
 

@@ -1,18 +1,9 @@
 """A pixel's colour test against an HSV region, without a float image.
 
 A region is hue intervals in degrees (empty = any hue) and saturation and value bounds in [0, 1],
-as ``rgb_to_hsv`` defines them in float64 for a pixel of channels R, G, B with largest M and
-smallest m: ``V = M/255``, ``S = (M/255 - m/255) / (M/255)`` (0 for M = 0), hue by the largest
-channel. ``ColorRegion.contains(rgb_to_hsv(rgb))`` is the definition; ``color_mask`` computes
-it without a float image, in row blocks of ``CHUNK_PIXELS`` pixels, linear in the pixel count:
-
-Saturation and value depend only on ``(M, m)``, so each region's bounds are a 256 x 256 table
-built once with that float64 formula. Hue is the
-ratio of two integers, ``hue = 60 (k C + d) / C`` with ``C = M - m`` and ``(k, d)`` = ``(0, G - B)``
-(``(6, G - B)`` when G < B), ``(2, B - R)`` or ``(4, R - G)`` for a red, green or blue maximum, so
-``low <= hue <= high`` is tested as ``low C <= 60 (k C + d) <= high C`` in integers. The mask is
-the one ``ColorRegion.contains(rgb_to_hsv(rgb))`` gives, except where float64 rounding of a hue
-lying exactly on an interval's end tips it across (exact arithmetic keeps both ends inclusive).
+as ``rgb_to_hsv`` defines them (``V = M/255``, ``S = (M - m) / M`` for channel max M and min m).
+``ColorRegion.contains(rgb_to_hsv(rgb))`` is the definition; ``color_mask`` computes the same mask
+in integers, linear in the pixel count.
 """
 
 from __future__ import annotations
@@ -100,8 +91,15 @@ def _hue_degrees(
 
 def color_mask(rgb: NDArray[np.uint8], color_regions: Sequence[ColorRegion]) -> NDArray[np.bool_]:
     """Pixels of ``rgb`` inside any of ``color_regions``, as ``ColorRegion.contains(rgb_to_hsv(rgb))``
-    defines them, without a float image (see the module docstring); row blocks of at most
-    ``CHUNK_PIXELS`` bound the temporaries."""
+    defines them, without a float image; row blocks of at most ``CHUNK_PIXELS`` bound the temporaries.
+
+    Saturation and value depend only on ``(M, m)``: each region's bounds are a 256 x 256 table built
+    once with the float64 formula. Hue is ``60 (k C + d) / C`` with ``C = M - m`` and ``(k, d)`` =
+    ``(0, G - B)`` (``(6, G - B)`` when G < B), ``(2, B - R)`` or ``(4, R - G)`` for a red, green or
+    blue maximum, so ``low <= hue <= high`` is tested as ``low C <= 60 (k C + d) <= high C`` exactly.
+    The mask differs from the definition only where float64 rounding tips a hue lying exactly on an
+    interval's end across it (exact arithmetic keeps both ends inclusive).
+    """
     height, width = rgb.shape[:2]
     mask = np.zeros((height, width), dtype=bool)
     rows_per_chunk = max(1, CHUNK_PIXELS // max(width, 1))

@@ -1,33 +1,10 @@
 """The ``molmo`` backend: Molmo-7B-D (``allenai/Molmo-7B-D-0924``) through Hugging Face transformers.
 
-Loading and generation follow the model card exactly (remote code, ``trust_remote_code=True``)::
-
-    processor = AutoProcessor.from_pretrained(model, trust_remote_code=True)
-    model = AutoModelForCausalLM.from_pretrained(model, trust_remote_code=True,
-                                                 torch_dtype=torch.bfloat16, device_map="auto")
-    inputs = processor.process(images=[pil_image], text="point to the red cube")
-    inputs = {k: v.to(model.device).unsqueeze(0) for k, v in inputs.items()}
-    output = model.generate_from_batch(
-        inputs, GenerationConfig(max_new_tokens=200, stop_strings="<|endoftext|>"),
-        tokenizer=processor.tokenizer)
-    answer = processor.tokenizer.decode(output[0, inputs["input_ids"].size(1):], skip_special_tokens=True)
-
-On a GPU the weights are bf16 with ``device_map="auto"`` and floating inputs (the image crops)
-are cast to bf16 as the card says; on the CPU (``--device cpu``; very slow for 7B) float32.
-``--model`` is a local directory or a hub id already in the Hugging Face cache. Nothing is
-downloaded unless ``allow_download`` (``--allow-download``): weights load with
-``local_files_only=True``, and a ``--model`` that is neither an existing folder nor a hub id in
-the cache is refused before transformers is asked -- at once, never after the hub's retries.
-
-Molmo's remote code breaks on transformers releases after 4.53, hence the optional extra
-``molmo`` (``transformers>=4.45,<4.54``); transformers and torch are imported only when the
-backend is built. Any failure to build it is a ``BackendUnavailableError`` saying how to fix it.
-
-**Which frames.** ``camera="base"`` (default): every frame whose name starts with ``base``
-(``base1``, ``base2``), or every frame if none does; ``"all"``: every frame; otherwise the one
-frame of that name. Each asked frame is one generation (one image per prompt, as the model
-was trained); answers keep the frames' order (MolMo gives no confidence to rank by).
-Generation is serialised by a lock: one model, one request at a time.
+Loading and generation follow the model card (remote code): bf16 with ``device_map="auto"`` on a
+GPU, float32 on the CPU (very slow for 7B). Weights load with ``local_files_only`` unless
+``allow_download``. Molmo's remote code needs transformers < 4.54, hence the optional extra
+``molmo``, imported only when the backend is built; any failure to build is a
+``BackendUnavailableError`` saying how to fix it.
 """
 
 from __future__ import annotations
@@ -76,7 +53,11 @@ def missing_weights(model: str) -> str | None:
 
 
 def select_frames(frames: Sequence[Frame], camera: str) -> list[Frame]:
-    """The frames MolMo is asked about (see the module docstring); ``ValueError`` for an absent name."""
+    """The frames MolMo is asked about; ``ValueError`` for an absent name.
+
+    ``"base"``: every frame whose name starts with ``base`` (every frame if none does); ``"all"``:
+    every frame; otherwise the one frame of that name.
+    """
     if camera == "all":
         return list(frames)
     if camera == "base":
@@ -92,7 +73,13 @@ def select_frames(frames: Sequence[Frame], camera: str) -> list[Frame]:
 
 
 class MolmoBackend:
-    """A loaded MolMo model and processor; see the module docstring."""
+    """A loaded MolMo model and processor.
+
+    ``model`` is a local folder or a hub id already in the Hugging Face cache; anything else is
+    refused before transformers is asked. Each asked frame is one generation (one image per prompt,
+    as the model was trained), answers in frame order (MolMo gives no confidence to rank by);
+    generation is serialised by a lock.
+    """
 
     name = "molmo"
 
@@ -156,7 +143,8 @@ class MolmoBackend:
         self._lock = threading.Lock()
 
     def generate(self, rgb: Any, prompt: str) -> str:
-        """MolMo's answer (decoded text) to ``prompt`` about one uint8 RGB image."""
+        """MolMo's answer (decoded text) to ``prompt`` about one uint8 RGB image; floating inputs
+        (the image crops) are cast to the model's dtype, as the model card does."""
         torch = self._torch
         inputs = self.processor.process(images=[Image.fromarray(rgb)], text=prompt)
         dtype = self.model.dtype

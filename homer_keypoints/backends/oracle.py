@@ -1,18 +1,8 @@
 """The ``oracle`` backend: point at the object the prompt names using the simulator's segmentation.
 
-An upper bound for the pointing stage in simulation. The request carries one int32 H x W
-segmentation per frame (object ids) and ``segment_names`` ``{id: name}`` ("green_cube",
-"cabinet_handle", ...).
-
-**Which segment.** The prompt's object phrase and every segment name are split into words
-(``_`` and spaces; "box"/"block" count as "cube", "can" as "cylinder"); the name sharing the
-most words with the phrase wins (ties: more words of the name matched, then more visible
-pixels), e.g. "red cube" -> ``red_cube`` over ``small_red_cube``, "handle" -> ``cabinet_handle``.
-A phrase sharing no word with any name answers with no point and lists the names.
-
-**Which pixel.** In each frame where the segment is visible: with depth, the segment pixel
-whose 3D point is nearest the 3D centroid of all its pixels' points (robust to perspective);
-without depth, the pixel nearest the pixel centroid. Frames rank by visible pixel count.
+An upper bound for the pointing stage in simulation: the request carries one int32 H x W
+segmentation per frame and ``segment_names`` ``{id: name}`` ("green_cube", "cabinet_handle", ...);
+frames rank by the segment's visible pixel count.
 """
 
 from __future__ import annotations
@@ -36,7 +26,12 @@ def _words(text: str) -> list[str]:
 
 
 def match_segment(phrase: str, segment_names: Mapping[int, str], pixel_counts: Mapping[int, int]) -> int | None:
-    """The id whose name best matches ``phrase`` (see the module docstring), or None."""
+    """The id whose name best matches ``phrase``, or None when no name shares a word with it.
+
+    Words split on ``_`` and spaces ("box"/"block" count as "cube", "can" as "cylinder"); the most
+    shared words win, ties go to more of the name matched, then more visible pixels: "red cube" ->
+    ``red_cube`` over ``small_red_cube``, "handle" -> ``cabinet_handle``.
+    """
     wanted = set(_words(phrase)) - {"the", "a", "an", "of"}
     best: tuple[int, float, int] | None = None
     best_id = None
@@ -52,7 +47,9 @@ def match_segment(phrase: str, segment_names: Mapping[int, str], pixel_counts: M
 
 
 class OracleBackend:
-    """Segmentation lookup; see the module docstring."""
+    """Segmentation lookup. In each frame where the segment is visible its pixel is, with depth,
+    the one whose 3D point is nearest the segment's 3D centroid (robust to perspective), without
+    depth the one nearest the pixel centroid."""
 
     name = "oracle"
 

@@ -1,29 +1,9 @@
 """Connected regions of a binary mask and per-region statistics, in time linear in the pixel count.
 
-``close_3x3`` is a 3x3 binary closing by shifted ORs and ANDs (what
-``scipy.ndimage.binary_closing`` computes, at a fraction of its cost). ``measure_regions``
-labels the components of a *connectivity* mask once (``scipy.ndimage.label``) and keeps, for
-each component with at least ``min_pixels`` pixels of the *measured* mask, those pixels grouped
-by region (raster order inside a region, regions in label order). Every statistic
-below is then one pass over the grouped pixels (``bincount`` / ``ufunc.reduceat``), never a scan
-of the image per region, so an image of thousands of regions costs what an image of one does:
-O(N) for labelling and the sums, O(M log M) for the percentiles over the M measured pixels.
-
-For region ``g`` with pixels ``(r_i, c_i)``:
-
-- centroid ``(mean r_i, mean c_i)``; ``nearest_to_centroid`` the first pixel (raster order) that
-  minimises ``(r_i - r_mean)^2 + (c_i - c_mean)^2``;
-- bounding box ``max r - min r + 1`` by ``max c - min c + 1``;
-- ``group_percentiles``: numpy's default (linear) percentile of a value per region: for the
-  ``n`` sorted values ``x_0 <= ... <= x_{n-1}`` and ``p`` in [0, 100], position
-  ``h = p / 100 * (n - 1)``, result ``x_floor(h) + (x_ceil(h) - x_floor(h)) * (h - floor(h))``;
-- ``spaced_subset``: every k-th pixel of a region, to bound the cost of statistics that need a
-  sort (a percentile of 4096 evenly spaced pixels of a blob is that of the blob to within its
-  pixel spacing);
-- ``principal_spread``: the 5-95 % spread of 2D points along their principal axis, the axis of
-  angle ``theta = atan2(2 S_xy, S_xx - S_yy) / 2`` of the centred second moments ``S`` (the
-  eigenvector of the larger eigenvalue, i.e. the first right singular vector of the centred
-  points).
+``measure_regions`` labels the components once (``scipy.ndimage.label``) and groups the measured
+pixels by region (raster order inside a region, regions in label order); every statistic is then
+one pass over the grouped pixels (``bincount`` / ``ufunc.reduceat``), never a scan of the image
+per region, so thousands of regions cost what one does: O(N), O(M log M) for percentiles.
 """
 
 from __future__ import annotations
@@ -119,7 +99,11 @@ def measure_regions(connect: NDArray[np.bool_], measured: NDArray[np.bool_], min
 
 def spaced_subset(group: NDArray[np.intp], count: int, max_per_group: int) -> NDArray[np.bool_]:
     """Every k-th element of each group (``k = ceil(n_g / max_per_group)``, from its first), so at
-    most ``max_per_group`` of each and all of a group no larger; ``group`` must be non-decreasing."""
+    most ``max_per_group`` of each and all of a group no larger; ``group`` must be non-decreasing.
+
+    Bounds the cost of statistics that sort: a percentile of 4096 evenly spaced pixels of a blob is
+    the blob's to within its pixel spacing.
+    """
     sizes = np.bincount(group, minlength=count)
     if sizes.max(initial=0) <= max_per_group:
         return np.ones(group.size, dtype=bool)
@@ -131,7 +115,11 @@ def spaced_subset(group: NDArray[np.intp], count: int, max_per_group: int) -> ND
 def group_percentiles(
     values: NDArray[np.float64], group: NDArray[np.intp], count: int, percents: Sequence[float]
 ) -> NDArray[np.float64]:
-    """``(len(percents), count)`` linear percentiles of ``values`` per region (NaN for an empty one)."""
+    """``(len(percents), count)`` linear percentiles of ``values`` per region (NaN for an empty one).
+
+    numpy's default: for ``n`` sorted values and ``p`` in [0, 100], ``h = p / 100 * (n - 1)`` and
+    ``x_floor(h) + (x_ceil(h) - x_floor(h)) * (h - floor(h))``.
+    """
     order = np.lexsort((values, group))
     ordered = values[order]
     sizes = np.bincount(group, minlength=count)
@@ -154,7 +142,11 @@ def group_percentiles(
 def principal_spread(
     xy: NDArray[np.float64], group: NDArray[np.intp], count: int, low: float = 5.0, high: float = 95.0
 ) -> NDArray[np.float64]:
-    """Per region, the ``low``-``high`` percentile spread of its points along their principal axis."""
+    """Per region, the ``low``-``high`` percentile spread of its points along their principal axis.
+
+    The axis has angle ``theta = atan2(2 S_xy, S_xx - S_yy) / 2`` for the centred second moments
+    ``S`` (the eigenvector of the larger eigenvalue).
+    """
     sizes = np.maximum(np.bincount(group, minlength=count), 1)
     centred = (
         xy - np.stack([np.bincount(group, weights=xy[:, k], minlength=count) / sizes for k in range(2)], axis=1)[group]
