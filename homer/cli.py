@@ -1,23 +1,23 @@
-"""The ``homer`` command line.
+"""The ``homer`` command line; each command lives in the module that owns it, this file only knows where.
 
-Each command lives in the module that owns it; this file only knows where. A command module
-exposes ``register(subparsers)``, which adds its parser and sets ``func=<callable(args) -> int>``
-as the parser default. A command group (``homer keypoints serve|locate|annotate``) may gather
-subcommands from several modules, each exposing ``add_subcommands(subparsers)`` with the same
-contract, so that a server's subcommands and a client's live in their own layers. ``homer bench
-<part>`` names modules exposing ``register_bench(parser)``. Command modules import torch and
-mujoco only where a command runs, so that ``homer --help`` and the robot-side commands stay light.
+A command module exposes ``register(subparsers)`` (a group's modules ``add_subcommands``, a ``homer
+bench`` part ``register_bench``), which sets ``func=<callable(args) -> int>``. Every command module
+is imported to build the parser, so torch and mujoco are imported only where a command runs.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import os
 import sys
 from typing import NamedTuple
 
 from homer.config_cli import HelpFormatter
+
+# The root handler configure_logging installs, by name: ``python -m homer.cli`` loads this module twice.
+LOG_HANDLER_NAME = "homer.stderr"
 
 # MuJoCo picks its GL backend at first import; offscreen EGL is the only one on headless hosts.
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -59,6 +59,30 @@ BENCHES: dict[str, str] = {
 }
 
 
+class _StderrHandler(logging.StreamHandler):
+    """A stream handler on whatever ``sys.stderr`` is when a record is written (a test's capture too)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.stream = sys.stderr  # under the handler's lock, as emit always is
+        super().emit(record)
+
+
+def configure_logging(level: int | str = logging.INFO, fmt: str = "%(message)s") -> None:
+    """Send log records of ``level`` and above to stderr as ``fmt``: progress and diagnostics of a command.
+
+    Called by :func:`main` before a command runs; a server calls it again with its own level and
+    format. Each call replaces the handler the previous one installed and leaves others alone.
+    """
+    root = logging.getLogger()
+    for handler in [h for h in root.handlers if h.get_name() == LOG_HANDLER_NAME]:
+        root.removeHandler(handler)
+    handler = _StderrHandler()
+    handler.set_name(LOG_HANDLER_NAME)
+    handler.setFormatter(logging.Formatter(fmt))
+    root.addHandler(handler)
+    root.setLevel(level)
+
+
 def _add_group(sub: argparse._SubParsersAction, name: str, group: Group) -> None:
     """``homer <name> SUBCOMMAND``, its subcommands added by each module of ``group``."""
     parser = sub.add_parser(name, help=group.help, description=group.help, formatter_class=HelpFormatter)
@@ -95,6 +119,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    configure_logging()
     return int(args.func(args) or 0)
 
 

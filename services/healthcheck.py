@@ -1,12 +1,8 @@
 """Container health check: ``python -m homer.services.healthcheck HOST:PORT [SERVICE] [--tls-ca PEM]``.
 
-Exits 0 when the server's standard ``grpc.health.v1`` service answers SERVING within the
-timeout, 1 otherwise, printing ``SERVING`` or ``NOT SERVING: <why>``. A server started with
-``--tls-cert``/``--tls-key`` is checked over TLS with ``--tls-ca`` (the root certificate that
-signed it; the certificate must name the host of ``HOST:PORT``). When a plaintext check fails,
-a TLS handshake tells a TLS server (then the message says to pass ``--tls-ca``) from one that
-is down. Health checks need no token. Used by ``docker-compose.yml``; imports only grpcio and
-the standard library.
+Exits 0 when the server's ``grpc.health.v1`` service answers SERVING within the timeout, else 1,
+printing ``SERVING`` or ``NOT SERVING: <why>`` (which says so when the server speaks TLS and
+``--tls-ca`` is missing). Needs no token; imports only grpcio and the standard library.
 """
 
 from __future__ import annotations

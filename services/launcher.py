@@ -1,10 +1,9 @@
 """``homer up``: the three HoMeR services as local processes, for machines without Docker.
 
-Each service is ``homer <part> serve`` in a subprocess (``python -m homer.cli``), on its fixed
-port or a free one (``--port 0``, read from the server's ``serving ... on HOST:PORT`` stdout line).
-:func:`launch_services` waits until every server passes its health check; ``homer up`` then waits
-for Ctrl-C or SIGTERM and stops them, and stops all if one dies (exit status 1). A token reaches
-the servers through ``HOMER_TOKEN`` in their environment, never their command line (``ps``).
+Each service is ``homer <part> serve`` in a subprocess, on its port or a free one (``--port 0``,
+read from its ``serving ... on HOST:PORT`` line). ``homer up`` waits for every health check, then
+for Ctrl-C or SIGTERM, and stops all if one dies (exit 1). A token travels in ``HOMER_TOKEN``,
+never on a command line (``ps``).
 """
 
 from __future__ import annotations

@@ -1,12 +1,9 @@
-"""One way to build and run every HoMeR gRPC server.
+"""One way to build and run every HoMeR gRPC server (WBC, keypoints, policy).
 
-``build_server`` starts a ``grpc.server`` the same way for the WBC, keypoint and policy services:
-a thread pool, the standard ``grpc.health.v1`` service (open without a token, for probes), server
-reflection, raised message limits, an optional bearer token and optional TLS (docs/services.md).
-``translate_errors`` turns a handler's ``ValueError`` into ``INVALID_ARGUMENT`` and anything else
-into ``INTERNAL``, and the server keeps serving. ``ServerConfig``, ``start_server``,
-``configure_logging`` and ``serve_until_signalled`` give every ``homer <service> serve`` the same
-options, logs and SIGINT/SIGTERM shutdown.
+``build_server``: a thread pool, the standard health service (open without a token, for probes),
+reflection, raised message limits, an optional bearer token and TLS; ``translate_errors``: a
+handler's ``ValueError`` is ``INVALID_ARGUMENT``, anything else ``INTERNAL``. ``ServerConfig`` and
+the rest give every ``homer <service> serve`` the same options, logs and SIGINT/SIGTERM shutdown.
 """
 
 from __future__ import annotations
@@ -17,7 +14,6 @@ import logging
 import os
 import pathlib
 import signal
-import sys
 import threading
 from collections.abc import Callable, Sequence
 from concurrent import futures
@@ -30,6 +26,7 @@ from grpc_reflection.v1alpha import reflection
 from homer.services.tls import server_credentials
 from homer_client.channel import DEFAULT_MAX_MESSAGE_BYTES, token_or_env
 
+from homer.cli import configure_logging as configure_command_logging
 from homer.config_cli import option
 
 _LOGGER = logging.getLogger(__name__)
@@ -333,11 +330,9 @@ def start_server(
 def configure_logging(level: LogLevel) -> None:
     """Log records of ``level`` and above to stderr, one line each (time, level, logger, message).
 
-    Called once by a command's entry point; a process that configured logging already keeps its
-    handlers and gets only the level.
+    Replaces the plain progress format ``homer``'s entry point set up (``homer.cli.configure_logging``).
     """
-    logging.basicConfig(format=LOG_FORMAT, stream=sys.stderr)
-    logging.getLogger().setLevel(level)
+    configure_command_logging(level, LOG_FORMAT)
 
 
 def serve_until_signalled(running: RunningServer, grace_s: float = 2.0) -> int:

@@ -1,10 +1,8 @@
 """TLS credentials for the servers, with the operator's mistakes named before gRPC sees them.
 
-gRPC reports a bad certificate/key pair only as "Failed to bind to address". Here the two PEM
-files are read and checked first with the standard library's ``ssl`` (the same OpenSSL checks
-a TLS server makes): each file exists and holds what its flag says (a certificate for
-``--tls-cert``, a private key for ``--tls-key``, naming a swap), and the key belongs to the
-certificate. Each failure is a ``ValueError`` naming the flag and the file.
+gRPC reports a bad certificate/key pair only as "Failed to bind to address", so both PEM files are
+checked first with ``ssl`` (each holds what its flag says, the key belongs to the certificate);
+each failure is a ``ValueError`` naming the flag and the file.
 """
 
 from __future__ import annotations

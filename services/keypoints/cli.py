@@ -1,8 +1,6 @@
 """``homer keypoints serve``: the keypoint service (prompt and RGB-D frames -> pixels and 3D points).
 
-Prints ``serving homer.v1.KeypointService on HOST:PORT`` to stdout once it answers health checks
-(``--port 0`` picks a free port; read it from that line) and stops on SIGINT/SIGTERM. Backends,
-MolMo's offline weights and the request limits: docs/services.md.
+Backends, MolMo's offline weights and the request limits: docs/services.md.
 """
 
 from __future__ import annotations

@@ -1,27 +1,8 @@
-"""``homer.v1.KeypointService`` over the pointing backends.
+"""``homer.v1.KeypointService`` over the pointing backends (``homer_keypoints.locate``).
 
-``Locate`` checks the request's size (``locate.check_request_size``: frames, total pixels, prompt
-and name lengths, all from lengths and headers, before anything is decoded), picks the request's
-``backend`` among the enabled ones (``""`` = the server's default), validates the frames, asks
-the backend and back-projects its pixels (``homer_keypoints.locate``). Status codes:
-
-- ``INVALID_ARGUMENT``: bad input -- a request over a limit (the message names it and the flag
-  that sets it), empty prompt, no frames, undecodable image or tensor bytes, rgb/depth shape
-  mismatch, bad K, non-rigid ``world_from_camera``, partial calibration, missing oracle
-  segmentation, an unknown or disabled backend (the message lists the enabled ones). Client
-  strings are quoted through ``homer_client.wire.preview``, so a reply never grows with them;
-- ``FAILED_PRECONDITION``: the backend cannot run here (e.g. molmo without transformers,
-  weights or GPU; the message says how to install or run it), or no valid depth near a pixel
-  the backend named;
-- ``RESOURCE_EXHAUSTED`` ("busy: ..."): ``max_concurrent`` calls are being answered already; the
-  call is refused at once, before its frames are decoded, so that the server's handler threads
-  (gRPC's ``--max-workers``, which must be larger) always keep one free for health checks.
-  ``homer_client.keypoints.KeypointClient`` retries it within its retry deadline;
-- ``INTERNAL``: a bug, with its message. The server keeps serving after every one of them.
-
-``inference_time_ms`` is the server-side time of the whole call (decoding, backend, parsing,
-back-projection). Backends are built lazily, once (``BackendRegistry``); the color and oracle
-backends are pure functions and run in parallel, the molmo backend serialises generation.
+``Locate`` checks the request's size before anything is decoded, picks its ``backend`` among the
+enabled ones (``""``: the server's default), asks it and back-projects its pixels to world-frame
+points. Status codes: docs/services.md.
 """
 
 from __future__ import annotations
@@ -46,7 +27,13 @@ DEFAULT_MAX_CONCURRENT = 4  # Locate calls answered at once; below homer.service
 
 
 class KeypointServicer(keypoint_pb2_grpc.KeypointServiceServicer):
-    """Serves ``Locate``; see the module docstring."""
+    """Serves ``Locate``, at most ``max_concurrent`` calls at once.
+
+    A call beyond them is refused at once with ``RESOURCE_EXHAUSTED`` ("busy: ..."), before its
+    frames are decoded, so that a handler thread (``--max-workers``, which must be larger) stays
+    free for health checks. Backends are built lazily, once (``BackendRegistry``); color and oracle
+    run in parallel, molmo serialises generation. ``inference_time_ms`` is the whole call's time.
+    """
 
     def __init__(
         self,

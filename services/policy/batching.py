@@ -1,33 +1,8 @@
 """Micro-batching of concurrent inference requests of one kind (keypose or dense).
 
-Handler threads :meth:`Batcher.submit` one request each and block; one worker thread per
-:class:`Batcher` takes the oldest waiting request and collects more until the first of:
-
-- ``max_batch`` requests are waiting;
-- ``wait_s`` has passed since the oldest one arrived or, if it arrived during the previous
-  batch's forward pass, since that pass ended (the clients just answered are about to send
-  their next requests: with B robots in a closed loop the batches stay at B instead of
-  splitting into those answered and those that queued meanwhile);
-- given ``expected`` (the sources, e.g. sessions, active in the last ``ACTIVE_S``:
-  :class:`RecentSources`), every expected source has a request waiting -- so a lone robot's
-  request runs at once instead of waiting for batch-mates that will not come.
-
-Then it runs them:
-
-- requests are grouped by their ``key`` (what must agree to stack them: a cloud's number of
-  used points, a frame size), in order of arrival; each group is one ``run_batch(items)`` call,
-  which returns one result per item, in order;
-- a request waits at most ``wait_s`` for batch-mates once the worker is free (plus the
-  forward passes of the groups before it in its window), and a group of ``B`` costs one
-  forward pass instead of ``B``.
-
-``max_batch = 1`` runs the requests one at a time, in arrival order, without waiting.
-:meth:`Batcher.batch_sizes` counts the groups run by size.
-
-An exception of ``run_batch`` fails every request of its group: a group of one re-raises it;
-in a larger group each request raises a ``RuntimeError`` naming the batch size and the
-exception's type (the inputs were checked before submission, so it is a fault of the server,
-and one request's error text is not sent to the others; it is logged).
+Handler threads :meth:`Batcher.submit` one request each and block; one worker thread takes a window
+of waiting requests and runs each group of equal ``key`` (what must agree to stack them: a cloud's
+used points, a frame size) as one ``run_batch`` call, so a group of ``B`` costs one forward pass.
 """
 
 from __future__ import annotations
@@ -98,7 +73,16 @@ class _Pending:
 
 
 class Batcher:
-    """Runs submitted items in batches on a worker thread (see the module docstring)."""
+    """Runs submitted items in batches on a worker thread; ``batch_sizes`` counts the groups run.
+
+    A window closes at the first of: ``max_batch`` requests waiting; ``wait_s`` after the oldest
+    arrived or, if it queued during the previous forward pass, after that pass (the clients just
+    answered are about to send again, so B closed-loop robots keep batches of B); every source of
+    ``expected()`` (e.g. the sessions active in the last ``ACTIVE_S``) has a request waiting, so a
+    lone robot never waits. ``max_batch = 1`` runs requests one at a time, in arrival order. A
+    ``run_batch`` exception fails its group: alone, the request re-raises it; in a larger group
+    each gets a ``RuntimeError`` naming the batch size and the exception's type (logged).
+    """
 
     def __init__(
         self,

@@ -3,8 +3,7 @@
     homer policy serve --keypose runs/cube/keypose-cond --dense runs/cube/dense
     homer policy serve --policy runs/cube          # runs/cube/keypose and runs/cube/dense
 
-Prints ``serving homer.v1.PolicyService on HOST:PORT`` to stdout once it answers health checks,
-and on shutdown ``batch sizes run: {json}`` (forward passes of each size, per kind).
+On shutdown it prints ``batch sizes run: {json}`` (forward passes of each size, per kind) to stdout.
 """
 
 from __future__ import annotations

@@ -1,27 +1,10 @@
-"""Decoding and validation of policy-service requests; every check raises ``ValueError``
-naming the field (the server answers ``INVALID_ARGUMENT``).
+"""Decoding and validation of policy-service requests; every check raises ``ValueError`` naming the
+field (the server answers ``INVALID_ARGUMENT``).
 
-Sizes first (:func:`check_act_sizes`; ``Reset``'s session id and prompt are checked by
-:class:`homer.services.policy.sessions.SessionStore`): every string and repeated field is bounded
-before anything reads it -- names (session id, camera names) at most
-``vocabulary.MAX_NAME_CHARS`` characters, a prompt at most ``vocabulary.MAX_PROMPT_CHARS``, at most
-``MAX_FRAMES`` frames, poses of at most 3 + 4 values, ``salient_point_world`` at most 3
-values, ``base_pose`` at most 3 and ``q`` at most ``MAX_JOINT_VALUES``; error messages quote
-at most a short prefix of a bad string (``wire.preview``).
-
-Mode (:func:`mode_from_request`): every ``Act`` names its decision, ``MODE_KEYPOSE`` or
-``MODE_DENSE``; the client owns the mode, and a request without one (``MODE_UNSPECIFIED``, as
-from a client older than the ``Mode`` enum) is refused naming ``policy_mode``.
-
-Ranges: the models were trained on a robot in a room, so inputs that no robot measures are
-refused rather than passed to a model that would turn them into non-finite outputs:
-
-- world-frame positions (the end effector, the salient point, the cloud's x y z) lie within
-  ``MAX_WORKSPACE_M`` of the world origin: ``|p| <= 100 m``, far beyond any room a mobile base
-  drives in (the WBC's own limit on a target's distance from the robot is 3 m);
-- ``gripper_opening`` in [0, 1] (0 open, 1 closed) up to ``GRIPPER_SLACK``;
-- the measured ee quaternion is unit: ``| |q| - 1 | <= QUATERNION_NORM_TOLERANCE`` (a measured
-  orientation is normalised by whoever measured it; the policies read it as sent).
+Sizes are checked before anything reads the contents. Inputs no robot measures are refused rather
+than turned into non-finite outputs by a model trained in a room: world-frame positions (end
+effector, salient point, cloud) within ``MAX_WORKSPACE_M`` (100 m) of the origin, a gripper opening
+in [0, 1] (0 open, 1 closed), a measured quaternion (w x y z) of unit norm.
 """
 
 from __future__ import annotations
@@ -47,7 +30,11 @@ _COLOR_SLACK = 1e-3  # colours a little outside [0, 1] (rounding) are accepted
 
 
 def check_act_sizes(request: policy_pb2.ActRequest) -> None:
-    """Bounds on every string and repeated field of an ``ActRequest`` (see the module docstring)."""
+    """Bounds on every string and repeated field of an ``ActRequest``, before anything reads them.
+
+    Names (session id, cameras) at most ``vocabulary.MAX_NAME_CHARS`` characters, ``MAX_FRAMES`` frames,
+    poses of at most 3 + 4 values, a salient point of at most 3, ``q`` of at most ``MAX_JOINT_VALUES``.
+    ``Reset``'s session id and prompt are checked by ``SessionStore.reset``."""
     wire.check_text(request.session_id, "session_id")
     observation = request.observation
     _check_count(observation.salient_point_world, 3, "observation.salient_point_world")
@@ -77,7 +64,9 @@ def _check_count(values: Sequence[object], most: int, field: str) -> None:
 
 
 def mode_from_request(request: policy_pb2.ActRequest) -> PolicyMode:
-    """The decision the request asks for: ``keypose`` or ``dense`` (see the module docstring)."""
+    """The decision the request asks for: ``keypose`` or ``dense``; the client (its agent) owns the mode.
+
+    ``MODE_UNSPECIFIED`` (a message without the field) and ``MODE_TERMINATE`` are refused."""
     mode = wire.policy_mode_from_proto(request.policy_mode, "policy_mode")
     if mode is PolicyMode.TERMINATE:
         raise ValueError(

@@ -1,61 +1,9 @@
 """``homer.v1.PolicyService`` over a keypose policy and an optional dense policy.
 
-Sessions (:mod:`homer.services.policy.sessions`): ``Reset`` starts one (its diffusion noise
-stream seeded from ``seed``); ``Act`` answers one decision of it, in the mode the request names
-(``policy_mode``, required: the client -- :class:`homer_policy.agent.HybridAgent` -- owns the
-mode, the server keeps none):
-
-- ``keypose``: :meth:`KeyposePolicy.predict_batch` on ``observation.point_cloud`` (float32
-  N x 6, world frame) and the proprioception (8,) = ee position world (3), ee quaternion wxyz
-  (4), gripper opening (1) -- exactly :func:`homer_policy.agent.proprio_from_obs` of
-  ``{ee_pose_world, gripper_opening}`` -- and, for HoMeR-Cond, ``salient_point_world`` (3)
-  if given (without it the model's own saliency decides; an unconditioned model ignores it).
-  Returns ``target_pose_world``, ``gripper`` (probability closed) and ``next_policy_mode``.
-- ``dense``: :meth:`DensePolicy.predict_batch` on one RGB frame per camera of the dense
-  config, stacked in the config's camera order (frames may arrive in any order), with the
-  session's own ``torch.Generator``; returns the first ``execute_steps`` actions of the chunk
-  as ``DeltaAction`` (world-frame delta position, delta rotation ``quat_from_rotvec(dr)``,
-  absolute gripper, the mode after that action). The response's ``next_policy_mode`` is the
-  mode of the next decision when the chunk is executed as :class:`homer_policy.agent.HybridAgent`
-  does (:func:`homer_policy.agent.chunk_plan`: only the first action when the mode after it is
-  not ``dense``, then that mode; else all of them, then ``dense``).
-
-Because a session's noise stream is its own, session ``s`` reset with seed ``k`` draws the same
-chunks as an in-process ``DensePolicy`` after ``reseed(k)`` (or
-``DensePolicy.from_checkpoint(..., seed=k)``) given the same inputs.
-
-Batching (:mod:`homer.services.policy.batching`): concurrent ``Act`` calls of one kind run as one
-forward pass of up to ``max_batch`` requests, collected for at most ``batch_wait_s`` after
-the oldest arrived, and only while some session seen in the last ``batching.ACTIVE_S`` (by
-``Reset`` or ``Act``) has no request waiting yet, so a lone robot is never delayed. Keypose
-requests are grouped by the number of points the model reads (``min(N, num_points)``), dense
-ones by frame size. A request's answer does not depend on its
-batch-mates beyond float rounding of the batched products: its cloud subset, conditioning and
-saliency are its own, and its diffusion noise is drawn from its session's generator. A batch
-of one is exactly the in-process ``predict`` (a lone robot's answers are bit for bit the
-in-process ones); ``max_batch = 1`` runs requests one at a time, so that concurrent sessions
-too get exactly their answers alone.
-
-Threading: handler threads decode and validate requests in parallel; each session's ``lock``
-serialises its own calls; one worker thread per model runs its batches. ``inference_time_ms``
-is the server-side compute of the call: decoding, validation and its batch's forward pass,
-without the time spent waiting for a batch to fill or for the model.
-
-Status codes (the server keeps serving after each):
-
-- ``INVALID_ARGUMENT``: input that does not match the loaded models, with what was expected
-  (:mod:`homer.services.policy.requests`): strings and repeated fields over their size limits
-  (checked first), a point cloud that is not float32 N x 6 (N >= 1; the keypose policy uses
-  every point up to ``num_points`` and a fixed random subset of a larger cloud), non-finite
-  values, positions beyond ``MAX_WORKSPACE_M`` of the origin, colours outside [0, 1], a
-  gripper opening outside [0, 1], a measured quaternion that is not unit, a salient point
-  that is not 3 finite values, missing / unknown / repeated cameras, frames of different sizes
-  (the dense policy accepts any H x W, the same for every camera, and resizes to its
-  ``resize_hw``, reported by ``GetInfo``), undecodable image or tensor bytes, a missing pose,
-  a missing (``MODE_UNSPECIFIED``), unknown or ``MODE_TERMINATE`` mode, a bad session id;
-- ``NOT_FOUND``: an unknown (or pushed out) session: call ``Reset``;
-- ``FAILED_PRECONDITION``: a dense decision on a server without a dense checkpoint;
-- ``INTERNAL``: a fault of the server itself (e.g. a model producing non-finite values).
+``Reset`` starts a session (:mod:`.sessions`: the episode's diffusion noise stream, seeded by
+``seed``); ``Act`` answers one decision in the mode the request names, as the in-process policy
+would; concurrent ``Act`` calls of one kind run as one forward pass (:mod:`.batching`). Status
+codes, batching and sessions as a client sees them: docs/services.md.
 """
 
 from __future__ import annotations
@@ -94,7 +42,16 @@ DenseItem = tuple[NDArray[np.uint8], NDArray[np.float32], Any]  # images, propri
 
 
 class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
-    """Serves ``Reset``, ``Act`` and ``GetInfo``; see the module docstring."""
+    """Serves ``Reset``, ``Act`` and ``GetInfo``.
+
+    A keypose ``Act`` runs ``KeyposePolicy.predict_batch`` on the cloud (float32 N x 6, world
+    frame), the proprioception and, for HoMeR-Cond, the salient point. A dense one runs
+    ``DensePolicy.predict_batch`` on one frame per camera of the dense config with the session's
+    generator, so session ``s`` reset with seed ``k`` draws the chunks of an in-process
+    ``DensePolicy`` after ``reseed(k)``; it answers the first ``execute_steps`` actions as
+    world-frame deltas, ``next_policy_mode`` as ``homer_policy.agent.chunk_plan`` executes them.
+    ``inference_time_ms`` is the call's decoding, validation and forward pass, without the waits.
+    """
 
     def __init__(
         self,

@@ -1,26 +1,9 @@
-"""Policy-server sessions: what only the server can keep of one robot episode -- its diffusion
-noise stream and the retry cache of its last answer. The mode is the client's (the agent's):
-every ``Act`` names it.
+"""Policy-server sessions: what only the server keeps of one robot episode, its diffusion noise stream
+and the retry cache of its last answer (the mode is the client's: every ``Act`` names it).
 
-A :class:`Session` belongs to one client episode. Its ``lock`` serialises the calls of that
-session (two ``Act`` calls of one session run one after the other, in arrival order); calls of
-different sessions never share state. A :class:`SessionStore` keeps at most ``max_sessions``
-of them, least recently used first out: a session that a new ``Reset`` pushes out is gone
-(``get`` raises :class:`UnknownSessionError`), and its client must ``Reset`` again.
-
-Retries: a session remembers its last answered ``ActRequest.sequence`` and reply; the server
-answers a repeat of that sequence from it without running the policy, so a client that retries
-after a lost reply cannot draw the session's noise twice.
-
-Memory: a session holds its generator and its last reply (one chunk), so ``max_sessions`` of
-them hold a few MB at most; the store holds the only lasting reference to a session, so one
-that is pushed out is freed once a call still running on it returns.
-
-``Reset`` of an existing id replaces the session with a fresh one (noise restarted from the new
-seed, no cached reply). A call already running on the old one finishes on the old object and
-does not touch the new one.
-
-This module is torch-free: the noise generator is built by the caller's ``make_generator``.
+A repeat of the last answered ``ActRequest.sequence`` is answered from the cache, so a client that
+retries after a lost reply never draws the session's noise twice. Torch-free: the noise generator
+comes from the caller's ``make_generator``.
 """
 
 from __future__ import annotations
@@ -48,7 +31,8 @@ class UnknownSessionError(KeyError):
 
 @dataclass
 class Session:
-    """The state of one episode. Mutate it only while holding ``lock``."""
+    """The state of one client episode. Mutate it only while holding ``lock``, which serialises the
+    session's calls in arrival order; calls of different sessions share no state."""
 
     session_id: str
     generator: Any  # the session's diffusion noise stream (torch.Generator), None without a dense policy
@@ -58,7 +42,11 @@ class Session:
 
 
 class SessionStore:
-    """Thread-safe LRU map ``session_id -> Session`` holding at most ``max_sessions``."""
+    """Thread-safe LRU map ``session_id -> Session`` holding at most ``max_sessions``.
+
+    A session pushed out by a newer ``reset`` is gone (``get`` raises :class:`UnknownSessionError`)
+    and freed once a call still running on it returns; ``reset`` of an existing id replaces it with
+    a fresh one (a call running on the old object finishes there)."""
 
     def __init__(self, make_generator: Callable[[int], Any], max_sessions: int = DEFAULT_MAX_SESSIONS) -> None:
         if max_sessions < 1:

@@ -1,5 +1,1 @@
-"""The whole-body controller as a gRPC service (``homer.v1.WholeBodyController``).
-
-``server.WholeBodyControllerServicer`` wraps ``homer_wbc.controller.WholeBodyController``;
-``cli`` adds ``homer wbc serve``.
-"""
+"""The whole-body controller as a gRPC service (``homer.v1.WholeBodyController``) and ``homer wbc serve``."""

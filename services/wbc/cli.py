@@ -1,8 +1,4 @@
-"""``homer wbc serve``: the whole-body controller as a gRPC service.
-
-Prints ``serving homer.v1.WholeBodyController on HOST:PORT`` to stdout once it answers health
-checks (``--port 0`` picks a free port; read it from that line) and stops on SIGINT/SIGTERM.
-"""
+"""``homer wbc serve``: the whole-body controller as a gRPC service."""
 
 from __future__ import annotations
 

@@ -1,26 +1,9 @@
 """``homer.v1.WholeBodyController`` over ``homer_wbc.controller.WholeBodyController``.
 
-Stateless: each ``Solve`` is one differential-IK step from the ``q`` in the request toward
-the target pose (world frame, ``ee_site``), as the controller defines it.
-
-Threading: a ``WholeBodyController`` keeps solver state (a mink configuration and its
-``MjData``) and is not thread-safe, so the servicer keeps **one controller per handler
-thread** (``threading.local``), each built on its own copy of the ``MjModel`` by the factory.
-Requests run in parallel on up to ``max_workers`` threads without a lock; the memory cost is
-one small controller per thread. One more controller, built at start-up, answers
-``GetInfo`` (read-only attributes) and proves the model and configuration work before the
-server reports SERVING.
-
-Validation at the service edge (``ValueError`` -> ``INVALID_ARGUMENT``, see
-``homer.services.server.translate_errors``): ``q`` has one finite value per joint, each within its
-position limits or at most one control step beyond them (``velocity_limit * dt``: the
-controller moves a joint back toward its range no faster than that, so such a ``q`` still gets
-a ``q_command`` inside the limits ``GetInfo`` reports, as the contract promises; a joint
-farther out is a caller's bug, such as degrees or unwrapped angles), the target pose
-passes ``homer_client.wire.pose_from_proto``, ``control_mode`` is set (``CONTROL_MODE_UNSPECIFIED``,
-as from a client older than the enum, is refused naming the field), and the target lies within
-``max_target_distance_m`` of the base origin ``(q[0], q[1], 0)`` (world frame) -- a farther
-target is a caller's bug (wrong frame or units), not a reachable goal.
+Stateless: each ``Solve`` is one differential-IK step from the request's ``q`` toward the target
+pose (world frame, ``ee_site``). A controller keeps solver state and is not thread-safe, so each
+handler thread builds its own on a private copy of the ``MjModel``; requests run in parallel
+without a lock.
 """
 
 from __future__ import annotations
@@ -55,7 +38,15 @@ def controller_factory(model: mujoco.MjModel, config: WbcConfig | None = None) -
 
 
 class WholeBodyControllerServicer(wbc_pb2_grpc.WholeBodyControllerServicer):
-    """Serves ``Solve`` and ``GetInfo`` with one controller per handler thread."""
+    """Serves ``Solve`` and ``GetInfo`` with one controller per handler thread.
+
+    One more controller, built here, answers ``GetInfo`` and proves the model works before the
+    server reports SERVING. ``Solve`` refuses (``ValueError``): a ``q`` without one finite value per
+    joint or more than one control step (``velocity_limit * dt``) beyond a limit, so that
+    ``q_command`` stays inside the limits ``GetInfo`` reports (farther out is a caller's bug, such
+    as degrees); an unset ``control_mode``; a target over ``max_target_distance_m`` from the base
+    origin ``(q[0], q[1], 0)`` (a wrong frame or unit, not a reachable goal).
+    """
 
     def __init__(
         self,
