@@ -1,25 +1,10 @@
-"""Client channels to HoMeR servers (robot side: imports grpcio and protobuf only).
+"""Client channels to HoMeR servers and the one call policy of every HoMeR client (grpcio only).
 
-``open_channel`` makes a channel with the same message limit as the servers (64 MiB), an
-optional TLS root certificate, and an optional bearer token sent as
-``authorization: Bearer <token>`` metadata on every call (a client interceptor, so it works
-with and without TLS; without TLS the token is in clear text, acceptable on 127.0.0.1 only).
-Its reconnect back-off is short (``RECONNECT_OPTIONS``: 0.1 s, growing to at most 1 s), so a
-restarted server is found again within about a second; gRPC's own default grows to 120 s,
-longer than any client's retry deadline.
-``wait_for_health`` (from :mod:`homer_client.health`) blocks until the server's standard health
-service reports SERVING.
-
-``call_with_retry`` is the one call policy of every HoMeR client: each attempt has a deadline
-of ``timeout_s``; ``UNAVAILABLE`` (server not up yet, killed, restarting, connection dropped)
-is retried with exponential back-off (0.05 s doubling to 1 s) until ``retry_deadline_s`` has
-passed since the first attempt, so a call returns or fails within
-``retry_deadline_s + timeout_s`` and never hangs. Every failure is raised as
-:class:`ServiceError`, a ``grpc.RpcError`` whose ``code()`` and ``details()`` are gRPC's and
-whose message names the service, its address and the method.
-
-``CallStats`` is a client interceptor that counts calls and their round-trip time per method
-(``open_channel(..., interceptors=[stats])``), for benchmarks and logs.
+``open_channel``: the servers' message limit (64 MiB), optional TLS, an optional bearer token on
+every call, and a short reconnect back-off (0.1 s growing to 1 s; gRPC's own grows to 120 s), so a
+restarted server is found again within about a second. ``call_with_retry``: a deadline per attempt,
+``UNAVAILABLE`` retried until ``retry_deadline_s``, every failure a :class:`ServiceError` naming the
+service. ``CallStats`` counts calls and their round-trip time per method.
 """
 
 from __future__ import annotations

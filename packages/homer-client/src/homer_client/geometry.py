@@ -1,14 +1,8 @@
-"""Rigid-body geometry on numpy arrays, shared by every part of HoMeR.
+"""Rigid-body geometry on numpy arrays, shared by every part of HoMeR (pure numpy, import-light).
 
-Conventions (the same as the gRPC contracts in ``protos/homer/v1/common.proto``):
-
-- Quaternions are ``(w, x, y, z)``, Hamilton product, unit norm; ``q`` and ``-q`` are the
-  same rotation.
-- A pose is a position ``p`` (3,) in metres plus a quaternion ``q`` (4,); as a matrix it is
-  the 4x4 homogeneous transform ``T = [[R(q), p], [0, 1]]``.
-- ``a_from_b`` maps coordinates in frame b to frame a: ``x_a = a_from_b @ x_b``.
-
-Everything here is pure numpy and import-light, so the robot-side client can use it.
+Quaternions are (w, x, y, z), Hamilton product, unit norm (``q`` and ``-q`` the same rotation). A
+pose is a position (3,) in metres and a quaternion, as a matrix ``T = [[R(q), p], [0, 1]]``;
+``a_from_b`` maps coordinates in frame b to frame a: ``x_a = a_from_b @ x_b``.
 """
 
 from __future__ import annotations

@@ -1,13 +1,7 @@
-"""The standard gRPC health check (``grpc.health.v1.Health/Check``), spoken with grpcio alone.
+"""The standard gRPC health check (``grpc.health.v1.Health/Check``) spoken with grpcio alone.
 
-The two messages are tiny, so they are encoded here by hand instead of through
-grpcio-health-checking (one dependency fewer on the robot) or a copy of Google's generated
-``health.proto`` (which would register ``grpc/health/v1/health.proto`` a second time in a
-process that also imports ``grpc_health``, as the servers do):
-
-- ``HealthCheckRequest``: field 1, ``string service`` (length-delimited; omitted when empty).
-- ``HealthCheckResponse``: field 1, ``ServingStatus status`` (varint enum, :class:`ServingStatus`).
-
+Its two tiny messages are encoded here by hand: no grpcio-health-checking on the robot, and no
+second registration of ``grpc/health/v1/health.proto`` in a server that imports ``grpc_health``.
 ``wait_for_health`` blocks until a server reports SERVING.
 """
 

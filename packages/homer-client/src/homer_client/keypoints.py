@@ -1,21 +1,10 @@
 """Robot-side client of ``homer.v1.KeypointService`` (numpy, grpcio, protobuf and pillow only).
 
-    with KeypointClient("127.0.0.1:50062") as keypoints:
-        result = keypoints.locate("red cube", [
-            {"name": "base1", "rgb": rgb, "depth": depth_m, "intrinsics": K, "world_from_camera": T},
-        ])
-        best = result.points[0].point_world   # (3,) metres, world frame (None: frame had no depth)
-
-A frame is a dict with ``name`` and ``rgb`` (uint8 H x W x 3) and, for 3D, all of ``depth``
-(float32 H x W, metres along the optical axis), ``intrinsics`` (3 x 3 K) and
-``world_from_camera`` (4 x 4, OpenCV camera axes). Images travel as PNG (lossless; ``"jpeg"``
-is smaller, ``"raw"`` fastest). Every call has a deadline of ``timeout_s``; ``UNAVAILABLE``
-(server not up, killed, restarting) and a busy server's ``RESOURCE_EXHAUSTED`` ("busy: ...", every
-handler slot taken; the call was refused before any work) are retried with exponential back-off
-until ``retry_deadline_s`` (``Locate`` is stateless); then, and for other errors at once, it raises
-``homer_client.channel.ServiceError``, a ``grpc.RpcError`` whose message names the keypoint service
-and its address (``INVALID_ARGUMENT`` / ``FAILED_PRECONDITION`` carry the server's explanation
-in ``details()``).
+with KeypointClient("127.0.0.1:50062") as keypoints:
+    result = keypoints.locate("red cube", [
+        {"name": "base1", "rgb": rgb, "depth": depth_m, "intrinsics": K, "world_from_camera": T},
+    ])
+    best = result.points[0].point_world   # (3,) metres, world frame (None: frame had no depth)
 """
 
 from __future__ import annotations
@@ -97,14 +86,18 @@ def build_request(
 
 
 class KeypointClient(ServiceClient):
-    """A connection to one keypoint server; close it (or use ``with``) when done."""
+    """A connection to one keypoint server; close it (or use ``with``) when done.
+
+    ``Locate`` is stateless, so besides ``UNAVAILABLE`` a busy server's ``RESOURCE_EXHAUSTED``
+    ("busy: ...", refused before any work) is retried too, with back-off until ``retry_deadline_s``.
+    """
 
     service = "keypoint"
     stub_class = keypoint_pb2_grpc.KeypointServiceStub
     default_timeout_s = 30.0
 
     def locate_request(self, request: keypoint_pb2.LocateRequest) -> LocateResult:
-        """Send a prepared request (retrying ``UNAVAILABLE`` and "busy"; see the module docstring)."""
+        """Send a prepared request, retrying ``UNAVAILABLE`` and "busy"."""
         give_up_at = time.monotonic() + self.retry_deadline_s
         delay_s = 0.05
         while True:
@@ -133,9 +126,12 @@ class KeypointClient(ServiceClient):
         segment_names: Mapping[int, str] | None = None,
         image_format: str = "png",
     ) -> LocateResult:
-        """Points the server's backend names for ``prompt`` in ``frames`` (see the module docstring).
+        """Points the server's backend names for ``prompt`` in ``frames``.
 
-        ``segmentation`` / ``segment_names``: only for the ``oracle`` backend (one int32 H x W
-        id image per frame, in order, and ``{id: name}``).
+        A frame is a dict with ``name`` and ``rgb`` (uint8 H x W x 3) and, for 3D points, all of
+        ``depth`` (float32 H x W, metres along the optical axis), ``intrinsics`` (3 x 3 K) and
+        ``world_from_camera`` (4 x 4, OpenCV camera axes); images travel as ``image_format`` (png
+        lossless, jpeg smaller, raw fastest). ``segmentation`` / ``segment_names``: only for the
+        ``oracle`` backend (one int32 H x W id image per frame, in order, and ``{id: name}``).
         """
         return self.locate_request(build_request(prompt, frames, backend, segmentation, segment_names, image_format))

@@ -5,47 +5,9 @@
         keypose = policy.act_keypose(obs, salient_point=None)     # .position .quaternion .gripper .next_mode
         chunk = policy.act_dense(obs)                              # .actions (H, 7) .modes (H,)
 
-``obs`` is an observation dict as ``homer.clients.sim`` makes it: ``ee_pose_world`` (7,) position
-(m) + quaternion (w, x, y, z) in the world frame, ``gripper_opening`` (0 open, 1 closed),
-optionally ``ee_pose_base`` (7,), ``base_pose`` (3,) and ``q``; ``point_cloud`` float32
-(N, 6) for keypose decisions; ``rgb`` ``{camera: uint8 H x W x 3}`` for dense ones (only the
-cameras the server's dense policy reads are sent, as ``image_format``: PNG by default,
-lossless; ``"jpeg"`` is smaller, ``"raw"`` is fastest).
-
-Every ``Act`` names its mode (``PolicyMode.KEYPOSE`` or ``DENSE``): the caller -- the agent --
-owns the mode; the server's session keeps only the episode's noise stream. Dense chunks come
-back as the in-process ``DensePolicy`` gives them: ``actions`` (H, 7) = delta position (world,
-m), delta rotation vector (world, rad; ``quat_to_rotvec`` of the wire's quaternion), absolute
-gripper; ``modes`` (H,) the ``PolicyMode.label`` of the mode after each action. ``H`` is the
-server's ``chunk_execute_steps``.
-
-:class:`RemoteKeypose` and :class:`RemoteDense` are ``homer_policy.agent`` predictors over
-one client, so the same ``HybridAgent`` runs in-process or remote::
-
-    info = policy.info()
-    agent = HybridAgent(RemoteKeypose(policy), RemoteDense(policy),
-                        AgentConfig(cameras=info.cameras, execute_steps=info.chunk_execute_steps))
-    policy.reset(seed=episode); agent.reset()
-
-Every call has a deadline of ``timeout_s``. A call that finds the server ``UNAVAILABLE``
-(not up yet, killed, restarting, connection dropped) is retried with exponential back-off until
-``retry_deadline_s`` has passed since the first attempt; then, and for every other error at
-once, it raises ``homer_client.channel.ServiceError``, a ``grpc.RpcError`` whose message names the
-policy service and its address: ``INVALID_ARGUMENT`` carries what the model expected in
-``details()``, ``NOT_FOUND`` means the session is gone, ``FAILED_PRECONDITION`` that the
-server has no dense policy. A call returns or fails within ``retry_deadline_s + timeout_s``.
-
-Lost sessions (``on_lost_session``). A policy server keeps its sessions in memory, so a
-restarted server (or one that pushed the session out for newer ones) answers ``Act`` with
-``NOT_FOUND``. With ``on_lost_session="raise"`` (the default) that error is raised. With
-``"reset"`` (what ``homer eval --remote`` uses) the client starts the session again itself --
-``Reset`` with the **same session id, prompt and seed** it last reset with -- and sends the
-failed ``Act`` once more; a second ``NOT_FOUND`` is raised.
-``session_restarts`` counts these recoveries. The episode carries on with correct decisions,
-but the session's diffusion noise restarts from the seed: the dense chunks after a recovery
-are those a fresh session would draw, not those the lost one would have drawn, so the episode
-is no longer bit-identical to an uninterrupted run. Only a session this client started can be
-recovered (not one whose ``session_id`` was set by hand).
+:class:`RemoteKeypose` and :class:`RemoteDense` are ``homer_policy.agent`` predictors over one
+client, so the same ``HybridAgent`` runs in-process or remote. Retries, errors, lost sessions:
+docs/services.md.
 """
 
 from __future__ import annotations
@@ -107,7 +69,7 @@ class KeyposeAction:
 
 @dataclass(frozen=True)
 class DenseChunk:
-    """A dense decision: the chunk of world-frame delta actions to execute, in order."""
+    """A dense decision: the chunk of world-frame delta actions to execute, in order (H: ``chunk_execute_steps``)."""
 
     actions: NDArray[np.float64]  # (H, 7): delta position (m), delta rotation vector (rad), gripper
     modes: NDArray[np.int64]  # (H,) PolicyMode.label of the mode after each action
@@ -185,7 +147,15 @@ def pose_from_reply(pose: common_pb2.Pose, field: str) -> tuple[NDArray[np.float
 
 
 class PolicyClient(ServiceClient):
-    """A connection to one policy server and the current session; close it (or use ``with``)."""
+    """A connection to one policy server and the current session; close it (or use ``with``).
+
+    ``obs`` holds ``ee_pose_world`` (7,) and ``gripper_opening`` (0 open, 1 closed), optionally
+    ``ee_pose_base``, ``base_pose`` and ``q``; ``point_cloud`` float32 (N, 6) for a keypose,
+    ``rgb`` ``{camera: uint8 H x W x 3}`` for a chunk (only the server's dense cameras are sent, as
+    ``image_format``: png lossless, jpeg smaller, raw fastest). Every ``Act`` names its mode: the
+    caller, the agent, owns it. With ``on_lost_session="reset"`` a lost session (NOT_FOUND) is
+    reset with the same id, prompt and seed and the call sent once more (``session_restarts``).
+    """
 
     service = "policy"
     stub_class = policy_pb2_grpc.PolicyServiceStub
@@ -293,7 +263,7 @@ class PolicyClient(ServiceClient):
         )
 
     def _restart_session(self) -> None:
-        """``Reset`` the lost session again with its id, prompt and seed (see the module docstring)."""
+        """``Reset`` the lost session again with its id, prompt and seed: its noise restarts from the seed."""
         assert self._started is not None
         session_id, prompt, seed = self._started
         self.reset(prompt=prompt, seed=seed, session_id=session_id)

@@ -1,13 +1,9 @@
-"""The names that cross module boundaries: the policy and control modes, the proprioception
-layout, the observation dict, located keypoints and the limits that several modules check.
+"""The names that cross module boundaries: policy and control modes, the proprioception layout, the
+observation dict, located keypoints and the shared limits (numpy only; the wire enums: ``wire``).
 
-numpy only: the robot-side client, the servers, ``homer_policy``, ``homer_wbc`` and
-``homer_keypoints`` all import it. The wire forms of the modes (the ``homer.v1`` enums) are
-mapped in ``homer_client.wire``.
-
-Conventions: poses are (7,) ``[x y z qw qx qy qz]`` (metres, unit quaternion w x y z), in the
-frame their name ends with (``_world``: the fixed world frame, z up; ``_base``: the mobile
-base, x forward, z up). The gripper opening is a closure, 0 open ... 1 closed.
+Poses are (7,) ``[x y z qw qx qy qz]`` (metres, unit quaternion) in the frame their name ends with
+(``_world``: fixed, z up; ``_base``: the mobile base, x forward, z up); the gripper opening is a
+closure, 0 open ... 1 closed.
 """
 
 from __future__ import annotations

@@ -1,20 +1,12 @@
 """Robot-side client of ``homer.v1.WholeBodyController`` (numpy, grpcio and protobuf only).
 
     with WbcClient("127.0.0.1:50051") as wbc:
-        info = wbc.info()
         step = wbc.solve(q, position, quaternion, mode=ControlMode.WHOLE_BODY)
         send_to_robot(step.q_command)
         pending = wbc.solve_ahead(step.q_command, next_position, next_quaternion)  # in flight ...
-        ...                                                                      # ... while the robot moves
-        step = pending.result()
+        step = pending.result()                                                  # ... while the robot moves
 
-Every call has a deadline of ``timeout_s``. A call that finds the server ``UNAVAILABLE``
-(not up yet, killed, restarting, connection dropped) is retried with exponential back-off until
-``retry_deadline_s`` has passed since the first attempt (``Solve`` is stateless, so a retried
-solve is the same solve); then, and for every other error at once, it raises
-``homer_client.channel.ServiceError``, a ``grpc.RpcError`` whose message names the WBC service and its
-address (``INVALID_ARGUMENT`` carries the server's explanation in ``details()``). A call
-therefore returns or fails within ``retry_deadline_s + timeout_s``.
+``Solve`` is stateless, so a retried solve (``UNAVAILABLE``, until ``retry_deadline_s``) is the same solve.
 """
 
 from __future__ import annotations

@@ -1,25 +1,10 @@
 """Conversions between numpy arrays and the ``homer_client.v1`` wire messages, with validation.
 
-Used by every server and by the robot-side client, so it imports only numpy, protobuf (via
-the generated ``homer_client.v1`` modules) and, for png and jpeg images only, pillow (the
-``images`` extra of homer-client; ``"raw"`` images need nothing more). Every conversion checks
-what it receives and raises ``ValueError`` saying which field is wrong and what was expected
-versus what arrived; servers turn that into ``INVALID_ARGUMENT`` (see
-``homer.services.server.translate_errors``).
-
-Wire conventions (``protos/homer/v1/common.proto``):
-
-- ``Tensor``: numpy dtype name, shape, and the raw little-endian bytes in row-major (C) order;
-  ``len(data) == prod(shape) * itemsize``. Never pickle.
-- ``Image``: ``"png"``, ``"jpeg"`` or ``"raw"`` (row-major uint8 RGB, height x width x 3).
-- ``Pose``: position (3 values, metres) and quaternion (4 values, w x y z). Quaternions need
-  not arrive normalised; they are normalised here and a zero or non-finite one is refused.
-- ``CameraFrame``: an RGB image plus optional depth (float32 H x W, metres), intrinsics
-  (3 x 3 pinhole K) and ``world_from_camera`` (4 x 4, OpenCV camera axes).
-- ``Mode`` / ``ControlMode``: the ``homer.v1`` enums of ``homer_client.vocabulary.PolicyMode``
-  and ``ControlMode``, mapped here and nowhere else. ``*_UNSPECIFIED`` (0) is what a message
-  without the field holds: a request of a peer from before these enums (its string field is
-  reserved now) arrives so, and is refused naming the field.
+The formats are those of ``protos/homer/v1/common.proto`` (a ``Tensor`` is dtype, shape and
+little-endian row-major bytes, never pickle; a pose is metres and a w x y z quaternion). Every
+conversion raises ``ValueError`` naming the wrong field (servers answer ``INVALID_ARGUMENT``). The
+``homer.v1`` enums of ``PolicyMode`` and ``ControlMode`` are mapped here and nowhere else. numpy and
+protobuf only; png and jpeg images need pillow (homer-client's ``images`` extra).
 """
 
 from __future__ import annotations
