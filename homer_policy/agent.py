@@ -1,39 +1,10 @@
 """The hybrid agent: follows the keypose and dense sub-policies' predicted modes.
 
-Control flow (one call of :meth:`HybridAgent.act` per 10 Hz control step):
-
-- It starts in ``keypose`` mode (``AgentConfig.start_mode``). A keypose decision asks the keypose policy for an absolute
-  end-effector target (world frame), its gripper command and the mode that follows. The target
-  is then executed by interpolation (:func:`homer_wbc.interpolation.interpolation_step`: straight
-  steps of at most 10 cm, slerp) until the measured end effector is within tolerance, or a step
-  budget runs out; then the predicted next mode takes over.
-- A dense decision asks the dense policy for a chunk of ``horizon`` actions (delta position and
-  rotation vector in the world frame, absolute gripper, and the mode after each action) and
-  executes the first ``execute_steps`` of them. Deltas compose on the *commanded* target, which
-  starts from the measured pose when dense mode is entered:
-  ``p_t = p_{t-1} + dp``, ``R_t = exp([dr]) R_{t-1}``. Where contact stops the arm (fingertips
-  on the table) the deltas wind the target up past it; ``AgentConfig.max_target_lead_m`` (off by
-  default) keeps it within a distance of the measured pose (:func:`limit_lead`). The mode
-  switch follows :func:`chunk_plan`: only the mode predicted for the *next* step (after the chunk's first
-  action) can end dense mode. Modes further ahead in the chunk are forecasts tied to the
-  demonstrations' pace: honouring them made roll-outs that lag the demonstrations (a slower
-  lift) terminate before the cube was up.
-- ``terminate`` ends the episode (the agent holds its last command).
-- Gripper commands are binary by default (``AgentConfig.gripper_threshold``), and a closed
-  gripper stays closed through dense chunks that end closed (``AgentConfig.gripper_latch``).
-- A missed grasp is retried (``AgentConfig.regrasps``): when the gripper has been commanded
-  closed and the fingers read closed on nothing (closure ``>= empty_grasp_closure``) for
-  ``empty_grasp_steps`` steps in a row, the agent opens the gripper, backs the end effector
-  ``regrasp_lift_m`` straight up, returns it to the episode's start pose (``regrasp_from_start``)
-  and asks the keypose policy again (the dense policy, without one), at most ``regrasps`` times
-  an episode; the 2nd and 4th retries turn a top-down grasp's jaws (``regrasp_turn_deg``). A
-  ``terminate`` while the fingers read so (after one step) is a miss too: the policies learnt to
-  stop after a lift, not to check it. They never see a miss in 20 successful demonstrations, so
-  without this a miss ends in a closed gripper hovering until the step limit.
-
-Every target goes to the whole-body controller through the environment (or the WBC service).
-The agent itself is numpy-only: the sub-policies are any objects with the ``predict`` methods of
-:class:`KeyposePredictor` / :class:`DensePredictor` (in-process models or remote clients).
+One :meth:`HybridAgent.act` per control step: keyposes are reached by interpolation
+(``homer_wbc.interpolation``), dense chunks executed a few actions at a time, ``terminate`` ends
+the episode; a missed grasp is retried. Every target is an absolute end-effector pose in the world
+frame for the whole-body controller. Numpy only: the sub-policies are any objects with the
+``predict`` of :class:`KeyposePredictor` / :class:`DensePredictor` (models or remote clients).
 """
 
 from __future__ import annotations
@@ -70,7 +41,9 @@ def chunk_plan(modes: Sequence[PolicyMode | str], execute_steps: int) -> tuple[i
     """(actions of a dense chunk to execute, the mode after them) for the chunk's per-action modes.
 
     If the mode after the first action is not ``dense``, execute that action and switch to it;
-    otherwise execute ``execute_steps`` actions and decide again in dense mode.
+    otherwise execute ``execute_steps`` actions and decide again in dense mode. Modes further ahead
+    are forecasts tied to the demonstrations' pace: honouring them made roll-outs that lag the
+    demonstrations (a slower lift) terminate before the cube was up.
     """
     if not modes:
         raise ValueError("a dense chunk needs at least one action")
@@ -81,7 +54,8 @@ def chunk_plan(modes: Sequence[PolicyMode | str], execute_steps: int) -> tuple[i
 
 
 def apply_delta(target_world: NDArray, delta: NDArray, delta_quaternion: NDArray | None = None) -> NDArray[np.float64]:
-    """Compose a world-frame delta (dp (3,), rotation vector (3,)) onto a pose (7,).
+    """Compose a world-frame delta (dp (3,), rotation vector (3,)) onto a pose (7,):
+    ``p' = p + dp``, ``R' = exp([dr]) R``.
 
     ``delta_quaternion`` (4,) w x y z: the same rotation as a quaternion, where the caller has
     it as such (a remote dense chunk travels as quaternions); by default
@@ -229,7 +203,16 @@ class AgentStep:
 
 
 class HybridAgent:
-    """Runs HoMeR's hybrid policy on observations from ``homer.clients.sim`` (or the real robot)."""
+    """Runs HoMeR's hybrid policy on observations from ``homer.clients.sim`` (or the real robot).
+
+    Starts in ``AgentConfig.start_mode``. A keypose decision asks for an absolute target, its
+    gripper command and the next mode, and interpolates toward the target until the measured end
+    effector is within tolerance or ``max_keypose_steps`` run out. A dense decision asks for a chunk
+    of ``horizon`` actions (world-frame delta position and rotation vector, gripper, mode after
+    each) and executes them as :func:`chunk_plan` says; the deltas compose on the *commanded*
+    target, which starts from the measured pose on entering dense mode (:func:`apply_delta`,
+    optionally :func:`limit_lead`). After ``terminate`` the agent holds its last command.
+    """
 
     def __init__(
         self,
@@ -409,7 +392,8 @@ class HybridAgent:
 
     def _missed_grasp(self, obs: dict) -> bool:
         """Whether the fingers have read closed on nothing for ``empty_grasp_steps`` steps of a
-        closed command (one step once the policy has said ``terminate``), with a regrasp left."""
+        closed command (one step once the policy has said ``terminate``: the policies learnt to
+        stop after a lift, not to check it), with a regrasp left."""
         cfg = self.config
         if (
             self.regrasps >= cfg.regrasps
@@ -423,7 +407,8 @@ class HybridAgent:
 
     def _back_off(self, measured: NDArray) -> None:
         """Open, back ``regrasp_lift_m`` straight up (world z), return to the episode's start pose
-        (``regrasp_from_start``), then decide again."""
+        (``regrasp_from_start``), then ask the keypose policy again (the dense one, without one);
+        the 2nd and 4th retries turn a top-down grasp's jaws (``turn_top_down_jaws``)."""
         self.regrasps += 1
         self._empty_grasp_steps = 0
         self._chunk = []

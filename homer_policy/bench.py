@@ -1,9 +1,8 @@
 """``homer bench policy``: inference latency and training throughput of both policies.
 
-Prints one JSON object: per preset (randomly initialised models), p50/p95 of one keypose
-prediction and of one dense DDIM chunk at one thread, and training steps per second on synthetic
-batches in the preset's number format and layout (and in float32 where that differs). A float32
-matmul timed in the same run is the reference the ratios divide by (docs/benchmarks.md).
+One JSON object: per preset (random models), p50/p95 of a keypose prediction and of a dense chunk
+at one thread, and training steps/s in the preset's number format and layout (and float32 where
+that differs), against a float32 matmul timed in the same run (docs/benchmarks.md).
 """
 
 from __future__ import annotations

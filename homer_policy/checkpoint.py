@@ -1,24 +1,10 @@
 """Policy checkpoints: safetensors weights + a JSON description, never pickle.
 
-A checkpoint is a directory:
-
-- ``model.safetensors`` -- the weights to run (the EMA weights after training);
-- ``config.json`` -- ``format``/``format_version``, ``policy`` ("keypose" or "dense"),
-  ``preset``, the full typed ``model_config`` and ``train_config``, ``normalization``
-  statistics, ``dataset`` path, ``step`` and a ``metrics`` summary;
-- optionally ``training_state.safetensors`` -- raw (non-EMA) weights under ``model.``,
-  optimiser tensors under ``optimizer.``, for ``--resume`` (the non-tensor optimiser settings
-  are in ``config.json`` under ``optimizer``).
-
-Files are written under temporary names and renamed, ``config.json`` last, so a directory
-with a ``config.json`` is complete. Loading checks that every weight file really is
-safetensors (a pickle or a ``torch.save`` zip renamed to ``.safetensors`` is refused) before
-handing it to the safetensors reader. :func:`load_model` is the loading both policies'
-``from_checkpoint`` share: the config rebuilt as its typed class, the network built from it,
-and every weight matched to a parameter (a missing or unexpected name is refused).
-
-Torch and safetensors are imported inside the functions that need them: reading a
-``config.json`` (the benchmark, ``homer train --resume``) stays light.
+A checkpoint is a directory: ``model.safetensors`` (the weights to run, EMA after training),
+``config.json`` (format, policy, preset, typed model and train configs, normalisation statistics,
+dataset, step, metrics) and, for ``--resume``, ``training_state.safetensors`` (raw weights under
+``model.``, optimiser tensors under ``optimizer.``). Files are renamed into place, ``config.json``
+last, so a directory with one is complete.
 """
 
 from __future__ import annotations
@@ -61,7 +47,7 @@ def save_checkpoint(
     training_state: dict[str, torch.Tensor] | None = None,
 ) -> Path:
     """Write a checkpoint into ``directory`` (created); ``config`` gets ``format`` fields added."""
-    from safetensors.torch import save_file  # torch: see the module docstring
+    from safetensors.torch import save_file  # torch only here: reading a config.json stays light
 
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
@@ -79,7 +65,8 @@ def save_checkpoint(
 
 
 def check_safetensors_file(path: str | Path) -> None:
-    """Raise :class:`CheckpointError` unless ``path`` is a well-formed safetensors file."""
+    """Raise :class:`CheckpointError` unless ``path`` is a well-formed safetensors file (a pickle
+    or a ``torch.save`` zip renamed to ``.safetensors`` is refused before any reader sees it)."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path} does not exist or is not a file")
@@ -105,7 +92,7 @@ def check_safetensors_file(path: str | Path) -> None:
 
 def load_tensors(path: str | Path) -> dict[str, torch.Tensor]:
     """The tensors of a checked safetensors file, on the CPU."""
-    from safetensors.torch import load_file  # torch: see the module docstring
+    from safetensors.torch import load_file  # torch only here: reading a config.json stays light
 
     check_safetensors_file(path)
     return load_file(str(path))

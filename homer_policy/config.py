@@ -1,24 +1,10 @@
 """Typed configurations of HoMeR's learned policies and their training, with named presets.
 
-Three dataclasses, all plain JSON-serialisable values so that a checkpoint's ``config.json``
-holds the whole configuration:
-
-- :class:`KeyposeConfig`: the point-cloud keypose Transformer (HoMeR and HoMeR-Cond) and its
-  training augmentations;
-- :class:`DenseConfig`: the Diffusion-Policy dense policy (ResNet-18/GroupNorm image encoders,
-  conditional 1D UNet, DDPM training / DDIM sampling);
-- :class:`TrainConfig`: optimiser, schedule, EMA, batch, steps, checkpoints.
-
-Presets (:func:`keypose_preset`, :func:`dense_preset`, :func:`train_preset`):
-
-``paper``
-    The sizes of the HoMeR paper, for a GPU: keypose 1024 points, 6 layers, 512-dim, 8 heads,
-    dropout 0.1; dense ResNet-18 (width 64) per camera with spatial softmax, UNet down dims
-    (256, 512, 1024), 100 DDPM steps; batch 64, lr 1e-4 cosine, EMA to 0.9999.
-``cpu``
-    Smaller models and fewer steps, so that 20 demonstrations train on a 2-core CPU within
-    about 15 min (keypose) and 20 min (dense); the preset functions say what each setting
-    does, and docs/experiments.md how they were sized.
+:class:`KeyposeConfig` (the point-cloud Transformer, HoMeR and HoMeR-Cond), :class:`DenseConfig`
+(Diffusion Policy) and :class:`TrainConfig` hold plain JSON values, so a checkpoint's
+``config.json`` holds the whole configuration. Presets: ``paper`` (the paper's sizes, for a GPU)
+and ``cpu`` (20 demonstrations train on a 2-core CPU in about 15 and 20 minutes); the preset
+functions say what each setting does.
 """
 
 from __future__ import annotations

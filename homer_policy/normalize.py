@@ -1,14 +1,9 @@
 """Normalisation statistics, fitted on a dataset and stored in a checkpoint's ``config.json``.
 
 Both normalisers are affine, ``x_n = x * scale + offset``, so the same two arrays serve numpy
-(data pipeline, inference) and torch (inside the training step).
-
-- :class:`PointNormalizer` is *isotropic* for 3D positions in the world frame:
-  ``p_n = (p - center_m) / scale_m`` with one scalar ``scale_m``, so distances keep their
-  ratios and a 3D offset in metres is ``offset_n * scale_m``.
-- :class:`RangeNormalizer` maps each dimension's [low, high] to [-1, 1] (Diffusion Policy's
-  limits normaliser); a dimension whose range is below ``min_range`` is treated as having
-  range ``min_range`` (so its constant maps to 0 and [-1, 1] back to +-min_range / 2).
+(data, inference) and torch (the training step). :class:`PointNormalizer` is isotropic for world
+positions (one ``scale_m``, so distances keep their ratios); :class:`RangeNormalizer` maps each
+dimension's [low, high] to [-1, 1] (Diffusion Policy's limits normaliser).
 """
 
 from __future__ import annotations
@@ -22,7 +17,8 @@ from numpy.typing import ArrayLike, NDArray
 
 @dataclass(frozen=True)
 class PointNormalizer:
-    """``p_n = (p - center_m) / scale_m`` for world-frame positions (metres)."""
+    """``p_n = (p - center_m) / scale_m`` for world-frame positions (metres); an offset in metres is
+    ``offset_n * scale_m``."""
 
     center_m: tuple[float, float, float]
     scale_m: float

@@ -1,14 +1,9 @@
 """Tiny random checkpoints for tests and benchmarks, saved with the project's checkpoint code.
 
-Randomly initialised keypose and dense models of a few thousand parameters whose head biases
-are set so that every decision sits far from its threshold (so CPUs that round differently
-decide alike): the keypose model always predicts ``dense`` next; the dense model predicts
-``keypose`` after action ``SWITCH_STEP`` of a chunk and ``dense`` after the others, so an
-episode alternates keypose decisions and one-action dense chunks (``homer_policy.agent``). Both
-always command the gripper closed (the dense one through an action range of [0.9, 1]), so the
-fingers close on nothing and the agent's retry of a missed grasp runs. Anything that loads a
-trained checkpoint loads these; their actions mean nothing and cost little to infer, so a
-benchmark on them measures the plumbing rather than the models.
+Keypose and dense models of a few thousand parameters whose head biases put every decision far
+from its threshold (so CPUs that round differently decide alike): an episode alternates keypose
+decisions and one-action dense chunks, the gripper always closed, so the agent's retry of a missed
+grasp runs too. A benchmark on them measures the plumbing, not the models.
 """
 
 from __future__ import annotations

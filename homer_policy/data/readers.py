@@ -1,16 +1,9 @@
 """Training samples for the two HoMeR policies, read from a dataset store (numpy only).
 
-``KeyposeSamples`` feeds the keypose policy: one sample per keypose segment at its start step,
-plus (temporal augmentation) one per step in the first fraction of the segment, all labelled
-with the segment's target. ``DenseSamples`` feeds the dense policy: one sample per step whose
-mode is ``dense``, labelled with the next ``horizon`` actions as world-frame deltas of the
-commanded end-effector targets. Frames and formulas are in the class docstrings and SCHEMA.md.
-
-The small per-episode arrays (poses, actions, keyposes) are loaded once at construction.
-Images and point clouds are read from zarr per sample, or with ``preload=True`` once, at
-construction, for exactly the steps that are samples (the same arrays either way). Decoding a
-batch of images from zarr costs about as much as a CPU training step, so a small dataset
-trains faster from memory; each reader's ``preload_bytes()`` says how much that takes.
+``KeyposeSamples``: observations in the first part of each keypose segment, labelled with its
+target; ``DenseSamples``: each dense step, labelled with the next ``horizon`` world-frame deltas of
+the commanded targets (``SCHEMA.md`` has the formulas). Small per-episode arrays load once; images
+and clouds load per sample, or all at construction with ``preload=True`` (``preload_bytes()``).
 """
 
 from __future__ import annotations

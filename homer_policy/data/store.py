@@ -1,22 +1,9 @@
 """The on-disk HoMeR dataset: one zarr v3 store, one group per demonstration episode.
 
-Layout (the full schema, with shapes, dtypes and frames, is in ``SCHEMA.md`` next to this file)::
-
-    <root>/zarr.json                 dataset attrs: format_version, cameras, image_size, ...,
-                                     episodes (the ordered list of complete episodes)
-    <root>/episodes/ep_000000/...    one complete episode
-    <root>/episodes/.incomplete-*/   an episode being written (or left by a crash): never read
-
-Crash safety. An episode is written under ``episodes/.incomplete-<uuid>``; the large per-step
-arrays (images, depth, point clouds) are flushed there every ``flush_every`` steps, the small
-ones at commit. Only when everything is on disk is the directory renamed (``os.rename``, atomic
-on POSIX) to ``episodes/ep_<index>`` and the name appended to the dataset's ``episodes`` attr
-(zarr writes ``zarr.json`` through a temporary file and a rename, so that is atomic too).
-Readers see only listed episodes. A process killed at any point therefore leaves either
-nothing or an ``.incomplete-*`` directory (or, in the microseconds between the rename and the
-list update, an unlisted ``ep_*`` directory); the next writer removes both. Commits and
-clean-ups hold an exclusive ``flock`` on ``<root>/.homer-lock``, and each episode in progress
-holds a lock on its own directory, so several collection processes may append to one dataset.
+An episode is written under ``episodes/.incomplete-<uuid>`` and renamed into place and listed
+only when complete, so a killed writer never leaves a listed partial episode and readers see
+only listed ones. The schema (shapes, dtypes, frames) and the crash-safety protocol are in
+``SCHEMA.md`` next to this file.
 """
 
 from __future__ import annotations
@@ -598,6 +585,7 @@ class DatasetWriter:
     Appending checks that ``cameras``, ``image_size``, ``control_hz`` and ``num_points`` match the
     store and that it has this code's ``FORMAT_VERSION``; ``metadata`` keys already in the store
     must keep their values (new keys are added). Opening cleans up episodes left by dead writers.
+    Commits hold the store's lock, so several collection processes may append to one dataset.
     """
 
     def __init__(

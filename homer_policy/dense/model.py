@@ -1,17 +1,9 @@
-"""The dense policy network: per-camera encoders, UNet denoiser and mode head.
+"""The dense policy network: per-camera ResNet-18 encoders, a UNet denoiser and a mode head.
 
-Condition ``c = [f_1(I_1), ..., f_C(I_C), proprio_n]`` with one ResNet-18 encoder ``f_j`` per
-camera. Images (uint8, (B, C, H, W, 3)) are resized to ``resize_hw``, cropped to ``crop_hw``
-(uniform random offset per image in training, centred at inference), in training hue-rotated
-with probability ``hue_rotation_prob`` per sample (:func:`rotate_hue`), and scaled to [-1, 1].
-With ``proprio_world_xy`` off, the normalised end-effector x, y entries of the condition are 0.
-
-``forward`` is the training loss (so data-parallel wrappers see it) =
-``mean((eps_hat(x_k, k, c) - eps)^2)`` (DDPM noise prediction on the normalised
-action sequence, ``k ~ U{0..T-1}``) ``+ CE(mode_head(c), modes)`` (mean over the horizon).
-The mode head predicts the mode after each of the ``horizon`` actions from the condition only
-(``NUM_POLICY_MODES`` logits per action, in ``PolicyMode.label`` order): the mode is a discrete
-label, not worth diffusing.
+Condition ``c = [f_1(I_1), ..., f_C(I_C), proprio_n]``. ``forward`` is the training loss, so that
+data-parallel wrappers see it: ``mean((eps_hat(x_k, k, c) - eps)^2)`` (DDPM noise prediction on
+the normalised actions, ``k ~ U{0..T-1}``) plus the cross-entropy of the modes after each action,
+predicted from ``c`` alone (a discrete label, not worth diffusing).
 """
 
 from __future__ import annotations
@@ -71,7 +63,9 @@ class DenseDiffusionModel(nn.Module):
         self.schedule = DiffusionSchedule(config.num_train_timesteps, config.beta_schedule)
 
     def preprocess(self, images: torch.Tensor, train: bool) -> torch.Tensor:
-        """uint8 (B, C, H, W, 3) -> float (B, C, 3, h, w) in [-1, 1] (resized, cropped)."""
+        """uint8 (B, C, H, W, 3) -> float (B, C, 3, h, w) in [-1, 1]: resized to ``resize_hw``,
+        cropped to ``crop_hw`` (a uniform random offset per image in training, centred otherwise),
+        in training hue-rotated with probability ``hue_rotation_prob`` per sample."""
         cfg = self.config
         if images.ndim != 5 or images.shape[1] != len(cfg.cameras) or images.shape[-1] != 3:
             raise ValueError(f"images must be (B, {len(cfg.cameras)}, H, W, 3) uint8, got {tuple(images.shape)}")
@@ -94,7 +88,8 @@ class DenseDiffusionModel(nn.Module):
         return 2.0 * x - 1.0
 
     def condition(self, images: torch.Tensor, proprio_n: torch.Tensor, train: bool) -> torch.Tensor:
-        """Global condition (B, C * feature_dim + 8) from uint8 images and normalised proprio."""
+        """Global condition (B, C * feature_dim + 8) from uint8 images and normalised proprio (its
+        end-effector x, y zeroed unless ``proprio_world_xy``)."""
         x = self.preprocess(images, train)
         features = [encoder(x[:, j]) for j, encoder in enumerate(self.encoders)]
         if not self.config.proprio_world_xy:

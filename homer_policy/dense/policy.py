@@ -1,17 +1,9 @@
-"""Dense inference on numpy inputs.
+"""Dense inference on numpy inputs: one uint8 frame per camera and proprioception (8,) in, an
+unnormalised action chunk out.
 
-:meth:`DensePolicy.predict` takes one uint8 frame per camera (n_cams, H, W, 3) in the order of
-``config.cameras`` and proprioception (8,), samples a normalised action chunk with
-``num_inference_steps`` DDIM steps, and returns it unnormalised: ``actions`` (horizon, 7) =
-delta position world (m), delta rotation vector world (rad), absolute gripper; ``modes``
-(horizon,) the argmax of the mode head after each action (a ``PolicyMode.label``). The caller executes the first
-``config.execute_steps`` actions. The sampling noise comes from the policy's own generator,
-seeded at construction (``seed``) and by :meth:`DensePolicy.reseed`, so a fresh or reseeded
-policy is reproducible; a caller that keeps several independent noise streams over one model
-(the policy server: one per session) passes its own ``generator`` (from
-:meth:`DensePolicy.make_generator`) to :meth:`DensePolicy.predict`. A policy reseeded with
-``s`` and a fresh ``make_generator(s)`` draw the same noise, hence the same chunks.
-:meth:`DensePolicy.predict_batch` samples several chunks at once, each from its own generator.
+``actions`` (horizon, 7) = delta position world (m), delta rotation vector world (rad), absolute
+gripper; ``modes`` (horizon,) the mode after each action (a ``PolicyMode.label``). The caller
+executes the first ``config.execute_steps``.
 """
 
 from __future__ import annotations
@@ -40,7 +32,13 @@ class DensePrediction:
 
 class DensePolicy:
     """A dense diffusion model with its action and proprioception normalisers, ready for numpy
-    inference (see the module docstring)."""
+    inference.
+
+    The sampling noise comes from the policy's own generator, seeded at construction and by
+    :meth:`reseed`, so a fresh or reseeded policy is reproducible. A caller keeping several noise
+    streams over one model (the policy server: one per session) passes its own generator from
+    :meth:`make_generator`; ``reseed(s)`` and ``make_generator(s)`` draw the same noise.
+    """
 
     def __init__(
         self,
@@ -117,7 +115,9 @@ class DensePolicy:
         proprio: NDArray[np.floating],
         generator: torch.Generator | None = None,
     ) -> DensePrediction:
-        """One action chunk; the noise comes from ``generator`` if given, else the policy's own."""
+        """One action chunk from frames (n_cams, H, W, 3) in ``config.cameras`` order, sampled with
+        ``num_inference_steps`` DDIM steps; the noise comes from ``generator`` if given, else the
+        policy's own."""
         images, proprio_np = self._check_inputs(images, proprio)
         image_t = torch.from_numpy(np.ascontiguousarray(images))[None].to(self.device)
         proprio_t = torch.from_numpy(self.proprio.normalize(proprio_np))[None].to(self.device)

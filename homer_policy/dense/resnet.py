@@ -1,11 +1,7 @@
 """ResNet-18 image encoder with GroupNorm, written out (no torchvision).
 
-He et al.'s ResNet-18 (BasicBlock x [2, 2, 2, 2], channels ``w, 2w, 4w, 8w``, strides 1, 2, 2, 2
-after a 7x7/2 stem and an optional 3x3/2 max-pool) with every BatchNorm replaced by
-``GroupNorm(max(1, C // 16), C)`` as in Diffusion Policy (BatchNorm interacts badly with the
-EMA of the weights). The feature map is pooled either by a spatial softmax (``K`` keypoints:
-``softmax`` over the pixels of a 1x1 conv, expected (x, y) in [-1, 1]^2, 2K values) or by a
-global average, then mapped linearly to ``feature_dim``.
+He et al.'s ResNet-18 with every BatchNorm replaced by ``GroupNorm(max(1, C // 16), C)``, as in
+Diffusion Policy (BatchNorm interacts badly with the EMA of the weights).
 """
 
 from __future__ import annotations
@@ -59,7 +55,12 @@ class SpatialSoftmax(nn.Module):
 
 
 class ResNet18Encoder(nn.Module):
-    """Image (B, 3, H, W) in [-1, 1] -> feature (B, feature_dim)."""
+    """Image (B, 3, H, W) in [-1, 1] -> feature (B, feature_dim).
+
+    BasicBlock x [2, 2, 2, 2], channels ``w, 2w, 4w, 8w``, strides 1, 2, 2, 2 after a 7x7/2 stem and
+    an optional 3x3/2 max-pool. The feature map is pooled by a spatial softmax (``K`` keypoints:
+    expected (x, y) in [-1, 1]^2, 2K values) or a global average, then mapped linearly.
+    """
 
     def __init__(
         self,

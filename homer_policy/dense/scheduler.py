@@ -1,15 +1,8 @@
 """DDPM noise schedule (training) and DDIM sampler (inference), written out.
 
 Forward process with ``abar_t = prod_{s<=t} (1 - beta_s)``, ``t = 0 .. T-1``:
-``x_t = sqrt(abar_t) x_0 + sqrt(1 - abar_t) eps``. Betas are either "squaredcos_cap_v2"
-(Nichol & Dhariwal: ``abar(u) = cos^2((u + 0.008) / 1.008 * pi / 2)``,
-``beta_t = min(1 - abar((t+1)/T) / abar(t/T), 0.999)``) or "linear" (1e-4 .. 0.02).
-
-DDIM (eta = 0, epsilon prediction) over ``S`` steps ``t_i = i * (T // S)``, ``i = S-1 .. 0``:
-``x0_hat = (x_t - sqrt(1 - abar_t) eps_hat) / sqrt(abar_t)`` clipped to [-1, 1],
-``x_prev = sqrt(abar_prev) x0_hat + sqrt(1 - abar_prev) eps_hat`` with ``abar_prev = 1`` past
-the last step -- the same arithmetic as ``diffusers.DDIMScheduler`` with ``clip_sample`` and
-``set_alpha_to_one``.
+``x_t = sqrt(abar_t) x_0 + sqrt(1 - abar_t) eps``. DDIM is eta = 0 with epsilon prediction, the
+arithmetic of ``diffusers.DDIMScheduler`` with ``clip_sample`` and ``set_alpha_to_one``.
 """
 
 from __future__ import annotations
@@ -21,7 +14,9 @@ import torch
 
 
 def make_betas(num_train_timesteps: int, schedule: str) -> torch.Tensor:
-    """The (T,) float64 betas of ``schedule`` (see the module docstring)."""
+    """The (T,) float64 betas of ``schedule``: "squaredcos_cap_v2" (Nichol & Dhariwal,
+    ``abar(u) = cos^2((u + 0.008) / 1.008 * pi / 2)``, ``beta_t = min(1 - abar((t+1)/T) / abar(t/T), 0.999)``)
+    or "linear" (1e-4 .. 0.02)."""
     if schedule == "squaredcos_cap_v2":
 
         def alpha_bar(u: float) -> float:
@@ -74,7 +69,11 @@ class DiffusionSchedule:
         num_inference_steps: int,
     ) -> torch.Tensor:
         """DDIM (eta = 0) from the initial noise ``x`` (drawn by the caller, e.g. per batch element
-        from each one's own generator); deterministic: nothing more is drawn."""
+        from each one's own generator); deterministic: nothing more is drawn.
+
+        Per step: ``x0_hat = (x_t - sqrt(1 - abar_t) eps_hat) / sqrt(abar_t)`` clipped to [-1, 1],
+        ``x_prev = sqrt(abar_prev) x0_hat + sqrt(1 - abar_prev) eps_hat``, ``abar_prev = 1`` past the last.
+        """
         device = x.device
         timesteps = self.ddim_timesteps(num_inference_steps)
         ratio = self.num_train_timesteps // num_inference_steps

@@ -1,12 +1,8 @@
 """The dense policy as a training task: statistics, batches, model, loss, optimiser.
 
-A sample is a dict with ``images`` uint8 (n_cams, H, W, 3), ``proprio`` float32 (8,),
-``actions`` float32 (horizon, 7) and ``modes`` int64 (horizon,) (see
-``homer_policy.data.readers.DenseSamples``). Actions and proprio are normalised per dimension
-to [-1, 1] with :class:`~homer_policy.normalize.RangeNormalizer` fitted on the dataset: from the
-dataset's own ``stats()`` (``{"actions": {"min", "max"}, "proprio": {...}}``, what
-``DenseSamples.stats`` returns, read without decoding images) when it has one, else from up to
-``max_samples`` evenly spaced samples. Image augmentation (random crop) happens in the model.
+A sample has the keys of ``homer_policy.data.readers.DenseSamples``; actions and proprio are
+normalised per dimension to [-1, 1] (:class:`~homer_policy.normalize.RangeNormalizer`), and the
+model does the image augmentation.
 """
 
 from __future__ import annotations
@@ -59,7 +55,9 @@ def check_sample(sample: Mapping[str, Any], config: DenseConfig) -> None:
 def fit_normalizers(
     dataset: Sequence[Mapping[str, Any]], config: DenseConfig, max_samples: int = 2000
 ) -> tuple[RangeNormalizer, RangeNormalizer]:
-    """(action normaliser, proprio normaliser) of ``dataset``."""
+    """(action normaliser, proprio normaliser) of ``dataset``: from its own ``stats()`` when it has
+    one (``DenseSamples.stats``, read without decoding images), else from up to ``max_samples``
+    evenly spaced samples."""
     if len(dataset) == 0:
         raise ValueError("the dense dataset is empty")
     stats = getattr(dataset, "stats", None)

@@ -1,12 +1,8 @@
 """Conditional 1D UNet denoiser of Diffusion Policy (Chi et al., 2023), written out.
 
-Input ``x`` (B, T, D) noisy normalised actions, the diffusion step ``k`` (B,) and a global
-condition ``c`` (B, G). The step is embedded sinusoidally then by an MLP; the block condition
-is ``[emb(k), c]``. Every residual block applies FiLM: ``h <- scale(cond) * h + bias(cond)``
-between its two ``Conv1d -> GroupNorm -> Mish`` layers. The encoder halves the time axis
-between levels (strided conv), the decoder doubles it back (transposed conv) with skip
-connections (as in the reference implementation, the decoder consumes the skips of all
-levels but the first). The output is the predicted noise, (B, T, D).
+Noisy normalised actions ``x`` (B, T, D), the diffusion step ``k`` (B,) and a global condition
+``c`` (B, G) in, the predicted noise (B, T, D) out; every residual block is FiLM-conditioned on
+``[emb(k), c]``.
 """
 
 from __future__ import annotations
@@ -61,7 +57,14 @@ class FiLMResidualBlock(nn.Module):
 
 
 class ConditionalUnet1D(nn.Module):
-    """``forward(x (B, T, D), k (B,), c (B, G))`` -> predicted noise (B, T, D); see the module docstring."""
+    """``forward(x (B, T, D), k (B,), c (B, G))`` -> predicted noise (B, T, D).
+
+    The step is embedded sinusoidally then by an MLP. Each residual block applies
+    ``h <- scale(cond) * h + bias(cond)`` between its two ``Conv1d -> GroupNorm -> Mish`` layers.
+    The encoder halves the time axis between levels (strided conv), the decoder doubles it back
+    (transposed conv) with skip connections, consuming the skips of all levels but the first, as
+    the reference implementation does.
+    """
 
     def __init__(
         self,

@@ -1,22 +1,5 @@
-"""Training objective of the keypose Transformer: the unweighted sum of five terms.
-
-With ``w`` the soft saliency target (:func:`~homer_policy.keypose.saliency.soft_saliency_target`,
-rows sum to 1) and ``m_b`` = 1 where sample ``b``'s saliency is supervised (0 on HoMeR-Cond's
-conditioned half, whose saliency map is an input):
-
-1. saliency: ``sum_b m_b * CE_b / max(1, sum_b m_b)`` with the cross-entropy of the per-point
-   softmax against the soft target minus the target's entropy (a constant, so the gradient is
-   the cross-entropy's; the term is the KL divergence and reaches 0 at the target)
-   ``CE_b = -sum_i w_bi log softmax(l_b)_i + sum_i w_bi log w_bi``;
-2. offsets: ``mean_b sum_i v_bi * smoothL1(o_bi, target_n_b - xyz_n_bi)`` (mean over xyz),
-   i.e. only the points near the salient point are regressed, in normalised units; ``v = w``,
-   except on HoMeR-Cond's conditioned half, where ``v`` is the same soft target around the
-   conditioning point the sample was given (which training moves by noise): at inference the
-   top-k points are the ones nearest the given point, so those are the offsets to train;
-3. orientation: ``mean((q_hat - s * q)^2)`` with ``q_hat`` the normalised prediction and
-   ``s = sign(q_hat . q)`` putting the target on the prediction's hemisphere;
-4. gripper: binary cross-entropy with logits against the 0/1 target;
-5. next mode: 3-way cross-entropy.
+"""Training objective of the keypose Transformer: the unweighted sum of five terms (saliency,
+offsets, orientation, gripper, next mode), all in normalised units.
 """
 
 from __future__ import annotations
@@ -58,7 +41,20 @@ class KeyposeBatch:
 
 def keypose_loss(output: KeyposeOutput, batch: KeyposeBatch, radius_n: float) -> tuple[torch.Tensor, dict[str, float]]:
     """Total loss and its terms (floats, for logging); ``radius_n`` is the soft-target radius in
-    normalised units."""
+    normalised units.
+
+    With ``w`` the soft saliency target (rows sum to 1) and ``m_b = 1`` where sample ``b``'s
+    saliency is supervised (0 on HoMeR-Cond's conditioned half, whose map is an input):
+
+    1. saliency: ``sum_b m_b KL_b / max(1, sum_b m_b)``, ``KL_b = -sum_i w_bi log softmax(l_b)_i
+       + sum_i w_bi log w_bi`` (the cross-entropy's gradient, 0 at the target);
+    2. offsets: ``mean_b sum_i v_bi smoothL1(o_bi, target_n_b - xyz_n_bi)`` (mean over xyz) with
+       ``v = w``, except on the conditioned half, where ``v`` is the soft target around the given
+       (noised) point: at inference the top-k points are the ones nearest it;
+    3. orientation: ``mean((q_hat - s q)^2)``, ``q_hat`` normalised, ``s = sign(q_hat . q)``;
+    4. gripper: binary cross-entropy with logits against the 0/1 target;
+    5. next mode: 3-way cross-entropy.
+    """
     target = soft_saliency_target(batch.xyz, batch.salient_point, radius_n)
     log_probs = F.log_softmax(output.saliency_logits, dim=1)
     entropy = -(target * torch.log(target.clamp(min=1e-12))).sum(dim=1)

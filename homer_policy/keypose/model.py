@@ -1,22 +1,10 @@
-"""The keypose Transformer.
+"""The keypose Transformer: a pre-norm encoder over a point set (no positional encoding).
 
-Tokens (no positional encoding; the points are a set):
-
-- one token per point: ``MLP([xyz_n, rgb(, cond)])`` with ``xyz_n`` the normalised position
-  (see :class:`homer_policy.normalize.PointNormalizer`), ``rgb`` in [0, 1] and, for HoMeR-Cond,
-  the conditioning saliency map value;
-- one proprioception token: ``MLP([ee_position_n (3), ee_quaternion wxyz (4), gripper (1)])``
-  (``homer_client.vocabulary.PROPRIO_NAMES``);
-- three learnable query tokens: orientation, gripper, next mode.
-
-A pre-norm Transformer encoder (:class:`EncoderLayer`) mixes all tokens. Heads:
-
-- per point ``i``: saliency logit ``l_i`` and offset ``o_i`` (3, normalised units) defined as
-  ``o_i = target_position_n - xyz_n_i`` -- the point *plus* its offset is the target
-  (``target_n = xyz_n_i + o_i``), the convention used by the loss and by inference;
-- orientation token -> raw quaternion (4, normalised by the consumer);
-- gripper token -> logit of "closed";
-- mode token -> ``NUM_POLICY_MODES`` logits, in ``PolicyMode.label`` order (keypose, dense, terminate).
+Tokens: one per point, ``MLP([xyz_n, rgb(, cond)])`` (``xyz_n`` normalised by
+:class:`~homer_policy.normalize.PointNormalizer`, ``rgb`` in [0, 1], HoMeR-Cond's conditioning map
+value); one for proprioception (``PROPRIO_NAMES``); three learnable queries (orientation, gripper,
+next mode). Each point ``i`` gets a saliency logit and an offset ``o_i = target_n - xyz_n_i``, so a
+point plus its offset is the target, the convention of the loss and of inference.
 """
 
 from __future__ import annotations
@@ -73,7 +61,12 @@ class EncoderLayer(nn.Module):
 
 
 class KeyposeTransformer(nn.Module):
-    """Point-cloud Transformer of HoMeR (``config.conditioned`` adds the conditioning channel)."""
+    """Point-cloud Transformer of HoMeR (``config.conditioned`` adds the conditioning channel).
+
+    Heads: per point a saliency logit and an offset (3, normalised units); orientation token -> raw
+    quaternion (4, normalised by the consumer); gripper token -> logit of "closed"; mode token ->
+    ``NUM_POLICY_MODES`` logits in ``PolicyMode.label`` order (keypose, dense, terminate).
+    """
 
     def __init__(self, config: KeyposeConfig) -> None:
         super().__init__()

@@ -1,24 +1,9 @@
-"""Keypose inference on numpy inputs.
+"""Keypose inference on numpy inputs: a world-frame cloud (N, 6), proprioception (8,) and, for
+HoMeR-Cond, an optional salient point (3,) in; a :class:`KeyposePrediction` out.
 
-:meth:`KeyposePolicy.predict` takes a world-frame cloud (N, 6), proprioception (8,) and,
-for HoMeR-Cond, an optional salient point (3,), and returns a :class:`KeyposePrediction`:
-
-- the cloud is reduced to ``num_points`` points with a fixed-seed random subset (every point
-  if it has at most that many), normalised with the checkpoint's statistics;
-- saliency: HoMeR (and HoMeR-Cond without a salient point, conditioning channel zero) uses
-  the softmax of its saliency logits; HoMeR-Cond given a salient point uses the soft target of
-  that point (``max(0, 1 - d / r)``, normalised) -- the conditioned half of training never
-  supervises the logits, so the given point decides which points vote;
-- position = mean of ``point_i + offset_i`` over the ``top_k`` most salient points, back in
-  world metres; quaternion = normalised orientation head, ``w >= 0``; gripper = sigmoid of
-  the gripper logit (probability of closed); mode = argmax of the mode head (a
-  ``PolicyMode.label``).
-
-An unconditioned model ignores ``salient_point``. ``saliency`` in the result has one value
-per *input* point (0 for points left out by the subset).
-
-:meth:`KeyposePolicy.predict_batch` runs B such requests (clouds reducing to the same number
-of points) in one forward pass; :meth:`KeyposePolicy.predict` is a batch of one.
+Position = mean of ``point_i + offset_i`` over the ``top_k`` most salient points (world metres);
+quaternion = the normalised orientation head, ``w >= 0``; gripper = probability of closed;
+mode = argmax of the mode head (a ``PolicyMode.label``).
 """
 
 from __future__ import annotations
@@ -86,7 +71,16 @@ class KeyposePolicy:
         proprio: NDArray[np.floating],
         salient_point: NDArray[np.floating] | None = None,
     ) -> KeyposePrediction:
-        """One decision: :meth:`predict_batch` of one request."""
+        """One decision: :meth:`predict_batch` of one request.
+
+        The cloud is reduced to ``num_points`` with a fixed-seed random subset (every point if it has
+        no more) and normalised with the checkpoint's statistics. Saliency is the softmax of the
+        logits, or, for HoMeR-Cond given ``salient_point``, that point's soft target
+        (``max(0, 1 - d / r)``, normalised): training never supervises the logits of the conditioned
+        half, so the given point decides which points vote. An unconditioned model ignores
+        ``salient_point``. The result's ``saliency`` has one value per *input* point (0 for points
+        left out by the subset).
+        """
         return self.predict_batch([point_cloud], [proprio], [salient_point])[0]
 
     @torch.inference_mode()

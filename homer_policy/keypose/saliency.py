@@ -1,14 +1,9 @@
-"""Saliency maps over a point cloud, from a 3D salient point.
+"""Saliency maps over a point cloud, from a 3D salient point ``s``, with ``d_i = |p_i - s|``.
 
-Soft target (supervision): with ``d_i = |p_i - s|`` the distance of point ``i`` to the annotated
-salient point ``s``, ``w_i = max(0, 1 - d_i / r)`` normalised to ``sum_i w_i = 1``; a cloud with
-no point within ``r`` puts all the mass on its nearest point. The weights are largest at the
-point nearest to ``s``.
-
-Conditioning map (HoMeR-Cond input channel): ``c_i = exp(-d_i^2 / sigma^2)``, not normalised.
-
-Both work on batches: points (B, N, 3), salient points (B, 3), in any common length unit
-(radius and sigma in the same unit as the points).
+Soft target (supervision): ``w_i = max(0, 1 - d_i / r)`` normalised to sum 1 (all the mass on the
+nearest point when none is within ``r``). Conditioning map (HoMeR-Cond's input channel):
+``c_i = exp(-d_i^2 / sigma^2)``, not normalised. Batched: points (B, N, 3), salient points (B, 3),
+in any one length unit.
 """
 
 from __future__ import annotations

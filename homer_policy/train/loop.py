@@ -1,32 +1,10 @@
 """The training loop shared by both policies, data-parallel through Hugging Face Accelerate.
 
-Determinism: everything random in step ``s`` is a function of ``(seed, s, rank)``:
-
-- data order: epoch ``e`` visits the samples in ``default_rng([seed, e]).permutation(n)``;
-  step ``s`` takes the global positions ``[s B, (s + 1) B)`` of the concatenated epochs, and
-  process ``rank`` of ``P`` takes its ``B / P`` slice;
-- per-sample augmentations use ``numpy.random.default_rng([seed, s, rank])``;
-- torch's RNG (dropout, diffusion noise and steps, image crops) is re-seeded each step.
-
-So ``--resume`` from the checkpoint at step ``s`` -- raw weights, optimiser tensors, EMA
-weights and its update count -- continues bitwise as if the run had not stopped (same device
-and thread count). The learning rate is a pure function of the step
-(:func:`~homer_policy.train.schedule.cosine_with_warmup`).
-
-Data parallel: under ``accelerate launch`` (GPUs) or ``ACCELERATE_USE_CPU=1 torchrun
---nproc_per_node P`` (CPU processes, gloo) the ``P`` processes each take ``B / P`` samples of
-the global batch and Accelerate's DDP averages their gradients, so the run follows the same
-path as one process with batch ``B`` (up to rounding, where the loss is a per-sample mean and
-the augmentations, which are drawn per rank, are off). Process 0 alone writes.
-
-Output directory ``out``:
-
-- ``checkpoints/step_NNNNNNN/`` -- periodic and final checkpoints with training state (the
-  ``keep_checkpoints`` newest are kept);
-- ``model.safetensors`` + ``config.json`` -- the newest EMA checkpoint, what
-  ``load_policy(out)`` loads;
-- ``metrics.jsonl`` -- one JSON line per ``log_every`` steps (process 0's losses, averaged over
-  the window), lr, EMA decay, gradient norm, steps/s.
+Everything random in step ``s`` is a function of ``(seed, s, rank)`` (data order, per-sample
+augmentations, torch's RNG re-seeded each step) and the learning rate a function of ``s``, so
+``--resume`` from a checkpoint continues bitwise as if the run had not stopped (same device and
+thread count). Under ``accelerate launch`` or ``ACCELERATE_USE_CPU=1 torchrun`` the ``P`` processes
+each take ``B / P`` samples of the global batch ``B`` and DDP averages their gradients.
 """
 
 from __future__ import annotations
@@ -105,7 +83,11 @@ def step_seed(seed: int, step: int, rank: int) -> int:
 
 
 def batch_indices(num_samples: int, batch_size: int, seed: int, step: int) -> list[int]:
-    """Dataset indices of the global batch of ``step`` (epoch-wise seeded permutations)."""
+    """Dataset indices of the global batch of ``step`` (epoch-wise seeded permutations).
+
+    Epoch ``e`` visits the samples in ``default_rng([seed, e]).permutation(n)``; step ``s`` takes the
+    positions ``[s B, (s + 1) B)`` of the concatenated epochs (process ``rank`` then its ``B / P`` slice).
+    """
     if num_samples == 0:
         raise ValueError("the dataset is empty")
     out: list[int] = []
@@ -208,6 +190,14 @@ def train(
     ``cfg.num_threads`` (if > 0) holds for the run only: torch's thread count is given back
     afterwards, so that what the same process does next (the benchmark's evaluation cells)
     runs as it would have without the training.
+
+    ``out_dir`` receives ``checkpoints/step_NNNNNNN/`` (periodic and final checkpoints with raw
+    weights, optimiser tensors, EMA weights and update count; the ``keep_checkpoints`` newest kept),
+    ``model.safetensors`` + ``config.json`` (the newest EMA weights, what ``load_policy(out)``
+    loads) and ``metrics.jsonl`` (every ``log_every`` steps: process 0's losses averaged over the
+    window, lr, EMA decay, gradient norm, steps/s). Process 0 alone writes. Data-parallel runs
+    follow one process's path up to rounding where the loss is a per-sample mean and augmentations
+    (drawn per rank) are off.
     """
     threads_before = torch.get_num_threads()
     if cfg.num_threads > 0:

@@ -1,9 +1,6 @@
-"""Which number formats the training machine computes fast.
-
-``native_bf16_cpu()`` is true where the CPU has bfloat16 instructions (AVX512-BF16 or AMX
-tiles). There, ``torch.autocast("cpu", torch.bfloat16)`` runs convolutions and matrix products
-in bf16 through oneDNN; elsewhere PyTorch emulates bf16, which is slower than float32, so
-the ``cpu`` presets only turn bf16 on where this says so (:func:`homer_policy.config.train_preset`).
+"""Which number formats the training machine computes fast: bf16 autocast runs natively through
+oneDNN on CPUs with AVX512-BF16 or AMX and is emulated, slower than float32, elsewhere, so the
+``cpu`` presets turn it on only where :func:`native_bf16_cpu` says so.
 """
 
 from __future__ import annotations
