@@ -6,12 +6,13 @@ Per QP solve, with ``dq`` the displacement of the controlled joints over one sub
                + sum_base (c_d dq)² + (qp_damping + lm_damping ||W_f e||²) ||dq||²
     subject to the velocity, position and (optional) collision limits of ``homer_wbc.limits``
 
-with ``e``, ``J_e`` mink's frame-task error and jacobian on ``pinch_site`` (``homer_wbc.frame_error``,
-world frame target) and ``W_f = diag(position_cost, orientation_cost)``: the QP ``mink.solve_ik``
-builds from a ``FrameTask``, ``PostureTask`` and ``DampingTask`` (``homer_wbc.reference`` runs it
-through mink), here on the controlled joints with MuJoCo's site jacobian. A control step of ``dt``
-seconds runs up to ``max_iterations`` solves of ``substep_dt = dt / max_iterations`` each, so no
-joint moves more than ``v_max * dt`` in a step nor leaves its range.
+with ``e``, ``J_e`` mink's frame-task error and jacobian of ``pinch_site`` toward a world-frame
+target (``homer_wbc.frame_error``) and ``W_f = diag(position_cost, orientation_cost)``: the QP
+``mink.solve_ik`` builds from a ``FrameTask``, ``PostureTask`` and ``DampingTask``
+(``homer_wbc.reference`` runs it through mink), here on the controlled joints with MuJoCo's site
+jacobian. A control step of ``dt`` seconds runs up to ``max_iterations`` solves of
+``substep_dt = dt / max_iterations`` each, so no joint moves more than ``v_max * dt`` in a step
+nor leaves its range.
 """
 
 from __future__ import annotations

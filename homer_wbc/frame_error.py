@@ -2,9 +2,10 @@
 
 For the end-effector frame ``b`` at world pose ``T_wb`` and a target ``T_wt``, mink's frame task
 uses the error ``e = log(T_wb^-1 T_wt)`` (a body twist, translation first: ``SE3.minus``) and the
-jacobian ``J_e = -jlog(T_tb) @ blockdiag(R_wb^T, R_wb^T) J`` with ``J`` MuJoCo's world-aligned
-jacobian. ``frame_error_and_jlog`` returns ``(e, jlog(T_tb))`` with mink's own kernels (compiled
-when mink has them, else its numpy ``SE3``); poses are ``wxyz_xyz`` (quaternion w x y z, position).
+jacobian ``J_e = -jlog(T_tb) @ blockdiag(R_wb^T, R_wb^T) J``, with ``J`` MuJoCo's world-aligned
+jacobian and ``jlog`` the inverse right jacobian of SE(3). ``frame_error_and_jlog`` returns
+``(e, jlog(T_tb))`` with mink's own kernels (compiled when mink has them, else its numpy ``SE3``);
+poses are ``wxyz_xyz`` (quaternion w x y z, then position).
 """
 
 from __future__ import annotations
