@@ -1,15 +1,14 @@
 """``homer breakdown``: where episodes fail, by the target object's shape and pose.
 
-Reads the episodes of ``homer eval``'s ``results.json`` or ``homer benchmark generalization``'s
-``generalization.json``, merges files of the same (task, policy) and counts episodes and successes
-per bin of each factor (the box's extents, its long axis against the gripper's nominal closing
-axis, the keypose hand-off distance, the retried grasps); a bin is ``[low, high)``, the last closed.
+Merges the episodes of ``results.json`` / ``generalization.json`` files of one (task, policy) and
+counts episodes and successes per bin (``[low, high)``, the last closed) of each factor.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import sys
 from collections.abc import Sequence
@@ -19,6 +18,7 @@ from typing import Any
 
 from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
 
+_LOGGER = logging.getLogger(__name__)
 ROBOT_START_XY = (0.0, 0.0)  # the simulator resets the base to the world origin, yaw 0 (RETRACT_Q)
 
 BINS: dict[str, tuple[float, ...]] = {
@@ -260,7 +260,7 @@ def run(config: BreakdownConfig) -> int:
         return 2
     print(json.dumps(document, indent=None if config.compact else 2))
     if config.plot:
-        print(f"homer breakdown: wrote {config.plot}", file=sys.stderr)
+        _LOGGER.info("homer breakdown: wrote %s", config.plot)
     return 0
 
 

@@ -1,9 +1,8 @@
 """``homer demo``: the three services end to end on the simulated robot.
 
-Starts the WBC, keypoint (``color``) and policy servers on free 127.0.0.1 ports with the shipped
-policy (``homer_policy/pretrained/cube_cond_cpu``), drives the robot to four end-effector targets
-through the WBC service (measured in MuJoCo), runs a short ``homer eval --remote`` with videos,
-and stops the services (targets: :func:`demo_targets`, exit codes: :func:`run`).
+Starts the WBC, keypoint (``color``) and policy servers on free ports with the shipped policy,
+drives the robot to four end-effector targets through the WBC service, runs a short ``homer eval
+--remote`` with videos, and stops the services.
 """
 
 from __future__ import annotations

@@ -1,9 +1,7 @@
 """``homer eval``: the hybrid agent in the simulator on held-out seeds, in-process or ``--remote``.
 
-In-process the checkpoints are loaded here and every target goes to the in-process whole-body
-controller; with ``--remote`` the same agent (:class:`homer_policy.agent.HybridAgent`) runs
-through the three services, so both give the same episodes for the same seeds. Episode ``i``
-runs seed ``seed_start + i``. Seeds, salient points, outputs and failures: docs/evaluation.md.
+Both run the same ``homer_policy.agent.HybridAgent`` (remote: through the three services), so they
+give the same episodes for the same seeds. Seeds, salient points, outputs, failures: docs/evaluation.md.
 """
 
 from __future__ import annotations

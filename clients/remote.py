@@ -1,11 +1,8 @@
 """The three services seen from the robot side, bundled for ``homer eval --remote``.
 
-``RemoteStack.connect(RemoteConfig)`` opens clients of the WBC service, the policy server and
-(when the evaluation needs a salient point) the keypoint server, checks that they answer, and
-offers the hooks the in-process evaluation uses: a WBC controller factory for ``HomerEnv``, the
-sub-policies, ``locate`` and a per-episode ``reset``. Retries, lost sessions and image formats:
-docs/services.md and docs/evaluation.md. Imports stay light (numpy, grpcio, protobuf): this is
-what runs on the robot's laptop.
+``RemoteStack.connect(RemoteConfig)`` opens and checks the WBC, policy and (for a salient point)
+keypoint clients and offers the hooks the in-process evaluation uses. Light imports (numpy, grpcio,
+protobuf): this runs on the robot's laptop. Retries, lost sessions, image formats: docs/services.md.
 """
 
 from __future__ import annotations

@@ -1,8 +1,7 @@
 """What software produced a result: package versions, the source commit, torch's thread count.
 
-Evaluation numbers move with the physics engine, the solver and torch's kernels (a close-call
-episode can go the other way), so ``homer eval`` and ``homer benchmark`` store this next to
-every result, and two results can be compared knowing whether they ran the same software.
+Evaluation numbers move with the physics engine, the solver and torch's kernels, so ``homer eval``
+and ``homer benchmark`` store this next to every result.
 """
 
 from __future__ import annotations

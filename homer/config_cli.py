@@ -1,16 +1,8 @@
-"""Command lines derived from typed configs.
+"""Command lines derived from typed configs: a frozen dataclass's fields are a command's options.
 
-A run's config is a frozen dataclass; each field becomes one option, named after the field
-(``regrasp_turn_deg`` -> ``--regrasp-turn-deg``), typed by its annotation and documented by the
-string literal under it (its attribute docstring). A nested dataclass field contributes its own
-fields as an argument group, without a prefix, so a flag keeps its name wherever its config sits;
-the nested field's default instance gives those fields' defaults.
-A new option is one edit: the field, its type, its default and its docstring.
-
-Types: ``bool`` (``--x`` when the default is false, ``--x/--no-x`` when true or ``None``), ``int``,
-``float``, ``str``, ``pathlib.Path``, ``Literal[...]`` and ``enum.Enum`` (choices), ``X | None`` (the
-type of ``X``, default ``None``), ``tuple[X, ...]`` (one or more values after the flag, or with
-``option(repeat=True)`` one value per use of the flag). Anything else needs ``option(parse=...)``.
+A field becomes ``--field-name``, typed by its annotation and documented by the string literal
+under it (its attribute docstring); a nested dataclass field adds its own fields as an argument
+group, without a prefix, its default instance giving their defaults. A new option is one edit.
 """
 
 from __future__ import annotations
@@ -190,7 +182,13 @@ def _shown(default: Any) -> str:
 
 
 def add_config_arguments(parser: argparse.ArgumentParser, cls: type, **defaults: Any) -> None:
-    """Add one option per leaf field of the dataclass ``cls``; ``defaults`` override its defaults."""
+    """Add one option per leaf field of the dataclass ``cls``; ``defaults`` override its defaults.
+
+    Types: ``bool`` (``--x`` when the default is false, ``--x/--no-x`` when true or ``None``), ``int``,
+    ``float``, ``str``, ``pathlib.Path``, ``Literal[...]`` and ``enum.Enum`` (choices), ``X | None`` (the
+    type of ``X``), ``tuple[X, ...]`` (one or more values after the flag, or with ``option(repeat=True)``
+    one value per use of the flag). Anything else needs ``option(parse=...)``.
+    """
     groups: dict[type, Any] = {}
     seen: dict[str, tuple[str, ...]] = {}
     for path, f, kind, owner, field_default in _leaf_fields(cls):

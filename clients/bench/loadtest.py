@@ -1,25 +1,9 @@
-"""Several robots against one policy server: throughput and latency of concurrent ``Act``
-calls with and without batching (the ``concurrent_clients`` section of ``homer bench serve``).
+"""Several robots against one policy server: ``Act`` throughput and latency with and without batching
+(the ``concurrent_clients`` section of ``homer bench serve``; its fields: docs/benchmarks.md).
 
-Two real ``homer policy serve`` subprocesses run on 127.0.0.1 with the same torch threads:
-``--max-batch 1`` (one request at a time) and ``--max-batch N`` (``--batch-wait-ms``). For
-each kind (keypose, dense), ``clients`` threads -- one channel and one session each, like
-separate robots -- send the same prepared request (a real scene's observation) back to back,
-all starting together, after ``warmup`` untimed calls each. The two servers' series alternate
-over ``rounds`` rounds, so that drifting load on a shared machine weighs on both alike:
-
-- ``acts_per_s`` = timed calls / wall time from the common starts until the last answers
-  (``acts_per_s_per_round``: each round's);
-- ``latency_ms``: p50/p95 of each call's round trip; ``server_compute_ms``: what the server
-  reports (decoding plus its batch's forward pass, without the waits);
-- ``one_client_latency_ms``: the same call from one client alone, measured after the
-  concurrent series (once their sessions no longer count as active, so the batching server
-  does not wait for them);
-- ``batch_sizes``: forward passes run per batch size, as the server prints them on shutdown.
-
-``model_forward_ms`` is the in-process cost of the same requests through ``predict_batch`` at
-batch 1 and at batch ``clients`` (same threads): ``per_item_speedup`` = (B x batch-1 time) /
-batch-B time is the most batching can give when the forward pass is the bottleneck.
+Two real ``homer policy serve`` subprocesses run at once, ``--max-batch 1`` and ``--max-batch N``;
+per kind, ``clients`` threads with a channel and a session each (separate robots) send the same
+prepared request of a real scene back to back, all starting together.
 """
 
 from __future__ import annotations
@@ -208,9 +192,9 @@ def measure_concurrent(
     threads: int,
     rounds: int = 4,
 ) -> dict[str, Any]:
-    """The ``concurrent_clients`` section (see the module docstring). Both servers run at once
-    and their series alternate, ``rounds`` times (``requests / rounds`` calls per client each),
-    so that a machine whose load drifts weighs on both settings alike."""
+    """The ``concurrent_clients`` section. The two servers' series alternate, ``rounds`` times
+    (``requests / rounds`` calls per client each, after ``warmup`` untimed ones), so that a machine
+    whose load drifts weighs on both settings alike."""
     settings = {"one_at_a_time": 1, "batched": max_batch}
     kinds = ("keypose", "dense")
     per_round = max(1, requests // rounds)

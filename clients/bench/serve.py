@@ -1,11 +1,9 @@
 """``homer bench serve``: what the gRPC services cost over loopback, per call and per control step.
 
-Starts the three real servers (``homer.services.launcher.launch_services``) with the checkpoints
-of ``--policy DIR`` (by default tiny random ones, so that the numbers are about the plumbing),
-times ``Locate``, ``Act`` and ``Solve`` (transport against server compute, per image format),
-runs the same episodes in-process and ``--remote`` (``homer eval``'s code), and with
-``--clients N`` several robots against a one-at-a-time and a batching policy server. Prints one
-JSON object; its fields: docs/benchmarks.md.
+Starts the three real servers with ``--policy DIR``'s checkpoints (by default tiny random ones: the
+numbers are about the plumbing), times ``Locate``, ``Act`` and ``Solve``, runs the same episodes
+in-process and ``--remote``, and with ``--clients N`` several robots against one policy server.
+Prints one JSON object; its fields: docs/benchmarks.md.
 """
 
 from __future__ import annotations

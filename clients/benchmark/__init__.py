@@ -1,7 +1,5 @@
-"""``homer benchmark <name>``: whole experiments of the paper (data, training, evaluation, report).
-
-Unlike ``homer bench`` (performance micro-benchmarks), each benchmark reproduces a table of the
-HoMeR paper and writes markdown, JSON and a chart: ``generalization`` (:mod:`.generalization`).
+"""``homer benchmark <name>``: whole experiments of the paper (data, training, evaluation, report),
+unlike ``homer bench``'s micro-benchmarks; ``generalization`` writes markdown, JSON and a chart.
 """
 
 from __future__ import annotations

@@ -1,9 +1,8 @@
 """``homer benchmark generalization``: the paper's Cube generalization table, end to end.
 
-DP (WBC), HoMeR, HoMeR-Cond-NoAugs and HoMeR-Cond (:mod:`.settings`), trained on the same
-scripted ``cube`` demonstrations (:mod:`.training`), evaluated on four Cube variants: every
-(method, variant) cell not cached with equal settings runs ``homer eval``'s ``evaluate`` on its
-:class:`EvalConfig`, and the report is written. The pipeline and its caches: docs/benchmarks.md.
+Four methods (:mod:`.settings`) trained on the same scripted ``cube`` demonstrations (:mod:`.training`)
+and evaluated on four Cube variants, each cell not cached with equal settings by ``evaluate``; then
+the report. The pipeline and its caches: docs/benchmarks.md.
 """
 
 from __future__ import annotations
@@ -11,6 +10,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
+import logging
 import os
 import sys
 from collections.abc import Iterator
@@ -48,6 +48,8 @@ from homer_client.channel import token_or_env
 from tqdm import tqdm
 
 from homer.config_cli import HelpFormatter, config_key
+
+_LOGGER = logging.getLogger(__name__)
 
 
 # -- 3. evaluation ---------------------------------------------------------------------------------
@@ -299,10 +301,13 @@ def run(config: GeneralizationConfig) -> int:
     (out / TABLE_FILE).write_text(text)
     bar_chart(table, out / CHART_FILE, f"{title} ({config.episodes} episodes per cell, preset {config.preset})")
     print(text)
-    print(
-        f"homer benchmark generalization: {evaluated} cell(s) evaluated, {reused} reused; "
-        f"wrote {out / TABLE_FILE}, {results_path}, {out / CHART_FILE}",
-        file=sys.stderr,
+    _LOGGER.info(
+        "homer benchmark generalization: %d cell(s) evaluated, %d reused; wrote %s, %s, %s",
+        evaluated,
+        reused,
+        out / TABLE_FILE,
+        results_path,
+        out / CHART_FILE,
     )
     return 0
 

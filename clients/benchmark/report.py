@@ -1,9 +1,7 @@
-"""The generalization benchmark's outputs: a markdown table and a grouped bar chart.
+"""The generalization benchmark's outputs: a markdown table and a grouped bar chart of a :class:`Table`.
 
-Both take a :class:`Table`: successes per (method, variant) out of ``episodes``, the paper's
-figures (out of ``paper_episodes`` = 20) and the goal for one method. A goal figure ``g`` of 20
-is met by ``k`` of ``N`` when ``k / N >= g / 20``, i.e. ``k >= ceil(g N / 20)``; the paper's
-figures are drawn scaled by ``N / 20`` when ``N`` is not 20.
+A goal figure ``g`` of 20 episodes is met by ``k`` of ``N`` when ``k >= ceil(g N / 20)``; the paper's
+figures are drawn scaled by ``N / 20``.
 """
 
 from __future__ import annotations

@@ -1,8 +1,5 @@
-"""What the generalization benchmark compares, and how a run of it is configured.
-
-The methods (with the run folders they train and the paper's figures), the Cube variants, the
-goal, and :class:`GeneralizationConfig`, from which ``homer benchmark generalization``'s options
-are derived.
+"""What the generalization benchmark compares (methods, Cube variants, the goal) and
+:class:`GeneralizationConfig`, from which ``homer benchmark generalization``'s options are derived.
 """
 
 from __future__ import annotations

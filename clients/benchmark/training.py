@@ -1,16 +1,14 @@
-"""The generalization benchmark's data and run folders.
-
-The demonstrations are collected where missing, annotated with a keypoint backend's points where a
-run trains on them, and each run folder is trained, resumed or reused (``benchmark_run.json``
-records what it was trained with).
+"""The generalization benchmark's data and run folders: demonstrations collected where missing,
+annotated with a keypoint backend's points where a run trains on them, and each run folder trained,
+resumed or reused (``benchmark_run.json`` records what it was trained with).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import shutil
-import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
@@ -31,6 +29,8 @@ from homer_policy.data.readers import PROMPTED_POINT_KEY
 from homer_policy.data.store import DatasetError, open_dataset
 from homer_policy.train.cli import DenseTrainConfig, KeyposeTrainConfig, TrainRunConfig, build_configs
 from homer_policy.train.cli import train as train_policy
+
+_LOGGER = logging.getLogger(__name__)
 
 
 # -- 1. data ---------------------------------------------------------------------------------------
@@ -219,7 +219,7 @@ def ensure_prompted_points(config: GeneralizationConfig, data: DataInfo) -> str:
             f"{backend!r}; run `homer keypoints annotate --data {data.path} --backend {backend} --overwrite`"
         )
     where = f"the keypoint server at {services.keypoints}" if services.remote else "in-process"
-    print(f"homer benchmark: annotating {data.path} with the {backend!r} keypoint backend ({where})", file=sys.stderr)
+    _LOGGER.info("homer benchmark: annotating %s with the %r keypoint backend (%s)", data.path, backend, where)
     client = None
     try:
         if services.remote:  # the cells' own keypoint server (MolMo's weights need not be here)
@@ -240,7 +240,7 @@ def ensure_prompted_points(config: GeneralizationConfig, data: DataInfo) -> str:
     finally:
         if client is not None:
             client.close()
-    print(f"homer benchmark: prompted points {json.dumps(summary(results))}", file=sys.stderr)
+    _LOGGER.info("homer benchmark: prompted points %s", json.dumps(summary(results)))
     return backend
 
 
@@ -266,7 +266,7 @@ def ensure_runs(config: GeneralizationConfig, data: DataInfo, runs: Sequence[str
             state, why = "train", "--retrain"
         if state == "other":
             raise BenchmarkError(f"{why}; pass --retrain to replace it, or choose another --runs")
-        print(f"homer benchmark: {run}: {state} ({why})", file=sys.stderr)
+        _LOGGER.info("homer benchmark: %s: %s (%s)", run, state, why)
         if state in ("train", "resume"):
             run_dir.mkdir(parents=True, exist_ok=True)
             (run_dir / STAMP_FILE).write_text(json.dumps(stamp, indent=2) + "\n")

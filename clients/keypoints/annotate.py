@@ -1,9 +1,7 @@
 """``homer keypoints annotate``: label a dataset's keypose steps with the point a keypoint backend
-names for the episode's prompt.
+names for the episode's prompt, so that HoMeR-Cond trains on what that backend really gives.
 
-HoMeR-Cond trained on these points conditions on what the backend it runs with really gives (a
-point on the surface the cameras see, not the annotated centre; docs/policies.md). Each episode gets
-``keypoints/prompted_point_world`` (T, 3), world (m), NaN where there is none.
+Each episode gets ``keypoints/prompted_point_world`` (T, 3), world frame (m), NaN where there is none.
 """
 
 from __future__ import annotations

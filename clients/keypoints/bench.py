@@ -1,9 +1,5 @@
-"""``homer bench keypoints``: what one ``Locate`` frame costs with the color backend, for a normal
-scene and for adversarial images, in-process and through a real server on loopback.
-
-Prints one JSON object: per frame the in-process, round-trip and server-compute times (p50, max)
-against the 200 ms goal, a 4096x4096 frame in-process and the server's refusal of it, and health
-check latency while eight clients keep sending heavy requests (docs/benchmarks.md).
+"""``homer bench keypoints``: what one ``Locate`` frame costs with the color backend, in-process and
+through a real server on loopback, on a rendered scene and adversarial images (docs/benchmarks.md).
 """
 
 from __future__ import annotations

@@ -1,8 +1,5 @@
-"""``homer keypoints locate`` (one query to a keypoint server, answer as JSON) and ``homer keypoints
-annotate`` (:mod:`homer.clients.keypoints.annotate`): the client side of the ``keypoints`` group.
-
-``locate`` sends one image (PNG/JPEG), optionally with depth (``.npy``, metres, H x W), intrinsics
-and world_from_camera, and prints the answer as one JSON object on stdout.
+"""``homer keypoints locate`` (one query to a keypoint server, the answer as JSON on stdout) and
+``homer keypoints annotate``: the client side of the ``keypoints`` group.
 """
 
 from __future__ import annotations

@@ -1,8 +1,7 @@
-"""``homer bench sim``: control steps per second of the full simulated step, and where time goes.
+"""``homer bench sim``: control steps per second of the full simulated step, and where the time goes.
 
-The full step is ``HomerEnv.step`` (whole-body IK, 50 physics steps, three cameras rendered, the
-point cloud) on a scripted end-effector circle; physics alone and one camera's render, timed in the
-same run, are the references to compare across machines. Pinned to one core by default. No torch.
+The full step is ``HomerEnv.step`` on a scripted end-effector circle; physics alone and one camera's
+render, timed in the same run, are the references to compare across machines. No torch.
 """
 
 from __future__ import annotations

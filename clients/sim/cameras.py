@@ -1,22 +1,11 @@
 """RGB-D (and segmentation) cameras of the simulated robot, in the OpenCV convention.
 
-Frames and conventions:
-
-- MuJoCo cameras look along their -z with +y up. The OpenCV camera frame (x right, y down,
-  z forward, the gRPC contracts' convention) is the MuJoCo frame turned by ``diag(1, -1, -1)``:
-  ``world_from_camera = [[R_mj @ diag(1, -1, -1), p], [0, 1]]``.
-- Intrinsics from MuJoCo's vertical field of view ``fovy`` (square pixels, image ``H x W``):
-  ``f = (H / 2) / tan(fovy / 2)``, ``K = [[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1]]``
-  with pixel ``(u, v)`` = (column, row) naming the *centre* of that pixel, row 0 at the top.
-- Depth is ``z`` in the OpenCV camera frame (distance along the optical axis, metres, float32),
-  as ``mujoco.Renderer`` linearises the depth buffer; pixels that see nothing read the far
-  clipping distance.
-- Back-projection of pixel ``(u, v)`` with depth ``z``:
-  ``x_cam = ((u - cx) z / fx, (v - cy) z / fy, z)``, then ``x_world = world_from_camera x_cam``.
-
-Rendering runs offscreen (``MUJOCO_GL=egl``) with shadows and reflections off (set after every
-``update_scene``; 5x faster on the CPU). ``CameraRenderer`` keeps one ``mujoco.Renderer`` per
-image size for one compiled model and reuses it for every camera and every frame.
+The camera frame is OpenCV's (x right, y down, z forward), MuJoCo's turned by ``diag(1, -1, -1)``:
+``world_from_camera = [[R_mj @ diag(1, -1, -1), p], [0, 1]]``. From MuJoCo's ``fovy``:
+``f = (H / 2) / tan(fovy / 2)``, ``K = [[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1]]``, pixel
+``(u, v)`` = (column, row) naming the pixel's centre. Depth ``z`` is metres along the optical axis
+(the far clip where nothing is seen); ``(u, v, z)`` back-projects to ``((u - cx) z / fx, (v - cy) z
+/ fy, z)``. Rendering is offscreen EGL with shadows and reflections off (5x faster on the CPU).
 """
 
 from __future__ import annotations

@@ -1,9 +1,8 @@
 """``homer collect``: record scripted demonstrations with HoMeR annotations into a dataset.
 
-Attempt ``i`` resets ``HomerEnv`` with scene seed ``seed_start + i`` and runs the task's scripted
-expert; only successful episodes are stored (keypose segments, dense steps, terminate). Collecting
-into an existing dataset resumes: a seed it holds for the task and its options is not recorded
-again and counts towards ``episodes`` (docs/simulation.md).
+Attempt ``i`` runs the task's expert on scene seed ``seed_start + i``; only successes are stored.
+Collecting into an existing dataset resumes: a seed it holds for the task and its options counts
+towards ``episodes`` and is not recorded again.
 """
 
 from __future__ import annotations

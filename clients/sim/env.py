@@ -1,28 +1,11 @@
 """``HomerEnv``: TidyBot++ in MuJoCo, controlled at 10 Hz through the whole-body controller.
 
-One control step (``step``), from the current *commanded* joint positions ``q_cmd`` (10,) — the
-position actuators' targets, not the measured joints, so that tracking lag does not feed back
-into the IK:
-
-1. IK: ``WholeBodyController.solve(q_cmd, ee_target_world, mode)`` with mode ``whole_body``
-   (base + arm) or ``arm_only`` (the base joints are not IK variables). In the decoupled form
-   (``base_target`` given) the base command first moves toward ``(x, y, theta)`` by at most the
-   base velocity limit times the control period (theta along the shorter way round), then the arm
-   solves ``arm_only`` around the moved base;
-2. actuation: the 10 position actuators get the IK's ``q_command``, the gripper actuator the
-   gripper command (0 open ... 1 closed);
-3. physics: ``mj_step`` for one control period (``physics_dt`` 2 ms, 50 steps at 10 Hz), then
-   ``mj_forward`` so that poses and images are of the final state;
-4. observation (``observe``): cameras, fused point cloud, proprioception -- an
-   ``homer_client.vocabulary.Observation`` dict, keyed by ``ObsKey``.
-
-Frames: the world has z up, the robot starts at the origin facing +x. The base frame is the
-``base_link`` body (on the floor under the base centre, x forward). Poses are (7,)
-``[x y z qw qx qy qz]``. Camera calibration follows ``homer.clients.sim.cameras`` (OpenCV axes).
-
-Determinism: ``reset(seed)`` rebuilds and recompiles the scene from ``np.random.default_rng(seed)``
-(the task draws every random choice from it), so the same seed and the same actions give the
-same episode, bit for bit (MuJoCo and the CPU rasteriser are deterministic).
+A step solves the IK from the *commanded* joints ``q_cmd`` (10,) (the actuators' targets, so that
+tracking lag does not feed back into the IK), sends ``q_command`` and the gripper (0 open ... 1
+closed) to the position actuators, runs 50 physics steps of 2 ms and observes. The world has z up,
+the robot starts at the origin facing +x; poses are (7,) ``[x y z qw qx qy qz]``, cameras OpenCV.
+``reset(seed)`` draws the scene from ``np.random.default_rng(seed)``, so the same seed and actions
+give the same episode, bit for bit.
 """
 
 from __future__ import annotations
@@ -163,7 +146,7 @@ def _wrap_angle(angle_rad: float) -> float:
 
 
 class HomerEnv:
-    """Gymnasium-style environment (see the module doc); ``reset(seed)`` before the first ``step``."""
+    """Gymnasium-style environment; ``reset(seed)`` before the first ``step``."""
 
     def __init__(
         self,
@@ -227,7 +210,13 @@ class HomerEnv:
         return self.observe()
 
     def step(self, action: dict[str, Any]) -> tuple[Observation, bool, bool, dict[str, Any]]:
-        """One control step (module doc); returns ``(obs, success, done, info)``."""
+        """One control step; returns ``(obs, success, done, info)``.
+
+        ``action``: ``{ee_target_world (7,), gripper[, wbc_mode]}`` (``whole_body``, the default, or
+        ``arm_only``), or the decoupled ``{base_target (x, y, theta), ee_target_world, gripper}``: the
+        base command first moves toward ``base_target`` by at most its velocity limit per control
+        period (theta the shorter way round), then the arm solves ``arm_only`` around it.
+        """
         model, data = self._require_reset()
         start = time.perf_counter()
         ee_target, gripper, mode, base_target = self._parse_action(action)
@@ -384,7 +373,7 @@ class HomerEnv:
         return _pose_array(self._world_from_ee())
 
     def world_from_base(self) -> np.ndarray:
-        """Measured (4, 4) pose of ``base_link`` in the world."""
+        """Measured (4, 4) pose of ``base_link`` (on the floor under the base centre, x forward) in the world."""
         _, data = self._require_reset()
         body = data.body("base_link")
         return pose_to_matrix(body.xpos, body.xquat)

@@ -1,36 +1,10 @@
 """Scripted experts for the six tasks, with HoMeR's annotations (keypose / dense / terminate).
 
-An expert solves its task through the same action interface a policy uses
-(``env.step({"ee_target_world": (7,), "gripper": float})``, world frame, quaternions w x y z)
-and labels every step:
-
-- **keypose** segments: an absolute end-effector target (the *keypose*) reached by
-  ``homer_wbc.interpolation.interpolation_step`` from the measured pose — straight-line steps of
-  at most ``max_step_m`` (<= 10 cm) with slerped orientation — until the measured pose is within
-  1 cm (and 5 degrees) of it (``keypose_reached``); then the segment ends. Each keypose segment
-  is annotated with its target pose, gripper command and *salient point* (the 3D point on the
-  object it is about: the cube's centre, the grasp point on a handle).
-- **dense** segments: per-step delta end-effector motions at 10 Hz, each step's target is the
-  previous step's target plus a small move (the first from the measured pose), with Gaussian
-  noise on every move: descend, close, lift for cubes; approach, close on the handle and pull
-  along the door's arc for doors (the pulled pose is rotated about the hinge axis, so the
-  position follows the circle around the axis and the orientation turns with the door).
-- **terminate**: once the plan has finished its motion with the task succeeded,
-  ``TERMINATE_STEPS`` more steps holding the last target. Plans finish what they are doing
-  after the environment first reports success (cubes: the lift to its full height and a short
-  hold; doors: a few more pulling steps), so that the terminate label falls on an unambiguous
-  "done" state well past the success threshold, and a policy does not learn to stop mid-lift.
-
-Variety like a person's, all drawn from the episode's ``rng``: approach height and tilt and the
-pre-grasp yaw (cubes) or stand-off and lateral offset (doors), grasp offsets, wrist roll, speeds,
-and the dense-action noise. Cubes: the keypose's yaw depends only on where the cube is (across
-the reach direction, +-15 degrees); turning to the nearest face-aligned yaw happens in the dense
-descent, where the wrist camera sees the cube up close -- a cube's yaw is hard to read from a
-few dozen points of a base-camera cloud, and random face choices would make the keypose
-orientation multimodal.
-
-Experts read the privileged simulator state (object poses, hinge axes) from ``env.model`` and
-``env.data``; a policy sees only observations.
+An expert acts through a policy's interface (``env.step({"ee_target_world": (7,) world frame,
+"gripper": float})``) and labels each step: keypose segments (an absolute target and its salient
+point, approached by ``homer_wbc.interpolation`` steps until ``keypose_reached``), dense segments
+(noisy per-step deltas), then ``TERMINATE_STEPS`` holding once the motion is done. Its variety
+comes from the episode's ``rng``; it reads privileged simulator state (object poses, hinge axes).
 """
 
 from __future__ import annotations

@@ -1,21 +1,9 @@
-"""Fused, cropped, farthest-point-sampled point clouds from calibrated RGB-D frames.
+"""Fused, cropped, farthest-point-sampled point clouds from calibrated RGB-D frames (numpy, world frame, m).
 
-Pipeline (all vectorised numpy, world frame, metres):
-
-1. back-project each depth image (the formula of ``homer.clients.sim.cameras.backproject_depth``) and
-   keep the pixels with a valid depth (``0 < z < max_depth_m``, which also drops the far-plane
-   background);
-2. crop to the workspace (``WorkspaceCrop``): world ``z`` in ``[min_height_m, max_height_m]``
-   (no floor points) and an ``x, y`` box given in the robot *base* frame, so the box travels
-   with the robot;
-3. reduce to ``num_points`` by farthest-point sampling (FPS). Exact FPS costs
-   ``O(num_points * M)``, so clouds with more than ``max_candidates`` points are first
-   voxel-downsampled (one point per occupied voxel, the one with the smallest index), with the
-   voxel edge grown until at most ``max_candidates`` voxels remain.
-
-FPS starts at the point farthest from the centroid, so the result does not depend on a random
-seed. A cloud with fewer than ``num_points`` points is returned whole and then repeated in FPS
-order up to ``num_points`` (an empty cloud is an error: the caller decides what that means).
+Each depth image is back-projected (``cameras.backproject_depth``), pixels with ``0 < z <
+max_depth_m`` kept, and the points cropped to the workspace (``WorkspaceCrop``: world ``z`` off the
+floor, an ``x, y`` box in the base frame that travels with the robot); ``sample_point_cloud`` then
+reduces them to ``num_points`` by farthest-point sampling, deterministic (no random seed).
 """
 
 from __future__ import annotations
@@ -161,8 +149,10 @@ def sample_point_cloud(
 ) -> np.ndarray:
     """(num_points, 6) float32 ``xyz rgb``: voxel pre-filter to ``<= max_candidates``, then FPS.
 
-    The voxel edge starts at ``voxel_size_m`` and grows by ``1.25 * sqrt(voxels / max_candidates)``
-    (points on surfaces: voxel count ~ 1 / edge^2) until few enough voxels remain.
+    Exact FPS costs ``O(num_points * M)``, so a larger cloud is first voxel-downsampled: the voxel
+    edge starts at ``voxel_size_m`` and grows by ``1.25 * sqrt(voxels / max_candidates)`` (points on
+    surfaces: voxel count ~ 1 / edge^2) until few enough voxels remain. A cloud of fewer than
+    ``num_points`` points is repeated in FPS order; an empty one is an error (the caller decides).
     """
     if num_points < 1:
         raise ValueError(f"num_points must be >= 1, got {num_points}")

@@ -1,9 +1,4 @@
-"""``homer replay``: render a recorded episode to an MP4 for inspection.
-
-Each frame shows the chosen camera views side by side above a caption strip with the step, the
-step's mode (keypose blue, dense green, terminate red) and the measured gripper opening
-(0 open ... 1 closed) as text and a bar.
-"""
+"""``homer replay``: render a recorded episode to an MP4 for inspection (``video``'s layout)."""
 
 from __future__ import annotations
 

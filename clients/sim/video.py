@@ -1,9 +1,7 @@
-"""Episode videos: camera views side by side above a caption strip (step, mode, gripper).
+"""Episode videos: camera views side by side above a caption strip (step, mode, gripper opening).
 
-Used by ``homer replay`` (recorded episodes) and ``homer eval --video-dir`` (policy roll-outs),
-so a demonstration and a roll-out look the same. Modes are colour-coded: keypose blue, dense
-green, terminate red, the agent's regrasp back-off orange; the gripper value is 0 open ... 1
-closed, shown as text and a bar.
+``homer replay`` and ``homer eval --video-dir`` both use it, so a demonstration and a roll-out look
+the same: keypose blue, dense green, terminate red, the agent's regrasp back-off orange.
 """
 
 from __future__ import annotations

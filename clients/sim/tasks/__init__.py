@@ -1,19 +1,8 @@
-"""The six simulated HoMeR tasks and ``make_task``.
+"""The six simulated HoMeR tasks and ``make_task``: ``cube``, ``cube_size``, ``cube_distractor``,
+``cube_specified``, ``cabinet`` and ``dishwasher`` (what each asks: docs/simulation.md).
 
-====================  =====================================================  =========
-name                  what                                                   max_steps
-====================  =====================================================  =========
-``cube``              lift a 4 cm green cube above 0.10 m                    325
-``cube_size``         lift a green box of random size                        325
-``cube_distractor``   lift the green cube among three distractors            325
-``cube_specified``    lift the named cube (``target="green"`` or ``"red"``)  325
-``cabinet``           open a side-hinged cabinet door past 0.5 rad           800
-``dishwasher``        pull a dishwasher door down past pi/8 rad              1000
-====================  =====================================================  =========
-
-Seeds: ``reset(seed)`` draws the whole scene from ``np.random.default_rng(seed)``. Demonstrations
-are collected from seed 0 upward (``homer collect --seed-start``); evaluation uses the held-out
-seeds from ``EVALUATION_SEED_START`` upward, which collection never reaches.
+``reset(seed)`` draws the whole scene from ``np.random.default_rng(seed)``; demonstrations come from
+seed 0 up, the evaluation uses the held-out seeds from ``EVALUATION_SEED_START``.
 """
 
 from __future__ import annotations

@@ -1,18 +1,8 @@
-"""The task protocol: what a simulated HoMeR task adds to the robot's scene and how it is scored.
+"""The task protocol: what a simulated task adds to the robot's scene and how it is scored.
 
-A ``Task`` is a small object the environment (``homer.clients.sim.env.HomerEnv``) drives each reset:
-
-1. ``build_scene(spec, rng)`` adds the task's named bodies to the robot's ``MjSpec`` (world
-   frame: the robot starts at the origin facing +x, z up, metres); every randomised placement
-   or size is drawn from ``rng`` here and remembered on the task, so the same seed gives the same
-   scene;
-2. the environment compiles the spec and puts the robot in ``RETRACT_Q``;
-3. ``initialize(model, data, rng)`` sets the task's own state after compilation (doors closed);
-4. every control step the environment asks ``success(model, data)``.
-
-``target_point_world`` is the oracle salient point (the point the prompt names), used for
-annotation and evaluation; ``segment_names`` maps body names to semantic object names for
-segmentation masks.
+At each reset the environment calls ``build_scene(spec, rng)`` (the task's named bodies in the world
+frame, every random choice drawn from ``rng`` and remembered), compiles the spec, puts the robot in
+``RETRACT_Q`` and calls ``initialize``; every control step it asks ``success``.
 """
 
 from __future__ import annotations
@@ -43,7 +33,7 @@ class Task(abc.ABC):
 
     @abc.abstractmethod
     def target_point_world(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
-        """(3,) world point the prompt names (target cube centre, handle grasp point), metres."""
+        """The oracle salient point: the (3,) world point (m) the prompt names (cube centre, handle grasp point)."""
 
     @abc.abstractmethod
     def prompt(self) -> str:

@@ -1,8 +1,6 @@
 """``cabinet``: open a side-hinged cabinet door (vertical hinge on the robot's right) past 0.5 rad.
 
-Carcass 0.5 m wide, 0.4 m deep, 0.8 m tall; the door opens toward the robot about +z; a
-vertical 16 cm bar handle 6 cm in front of the door, 6 cm from its free (left) edge, at 0.5 m.
-Placement: front plane at world x = 1.0 + dx, dx in [0.1, 0.8]; centre y = dy in [-0.5, 0.5].
+The door opens toward the robot about +z; its vertical bar handle is near the free (left) edge.
 """
 
 from __future__ import annotations

@@ -1,24 +1,9 @@
-"""Pick tasks on the floor: lift the named cube (or box) above ``LIFT_HEIGHT_M``.
+"""Pick tasks on the floor: lift the named cube (or box) until its centre is above ``LIFT_HEIGHT_M``.
 
-World frame: the robot starts at the origin facing +x; every object rests on the floor
-(z = its half-height) with a free joint, a yaw uniform in [-pi/2, pi/2) and its own colour.
-Object bodies are named after what they are (``green_cube``, ``red_cube``, ``blue_cylinder``,
-``magenta_cylinder``, ``small_red_cube``); each has one geom ``<body>_geom``. A task lifts its
-*target* body; success is the target's centre above ``LIFT_HEIGHT_M``.
-
-Tasks (ranges are world-frame metres, uniform):
-
-- ``cube``: a 4 cm green cube (half-extent 0.02, density 5000), x in [0.5, 1.3], y in [-0.2, 0.2].
-- ``cube_size``: the green cube with half-extents per axis in [0.02, 0.04] x [0.01, 0.0275] x
-  [0.01, 0.0275] (local x is always the longest horizontal side; grasp across local y),
-  x in [0.5, 1.0], y in [-0.2, 0.2].
-- ``cube_distractor``: the green cube (x in [0.5, 1.0]) plus a blue and a magenta cylinder
-  (radius 2 cm, half-height 1 cm) and a small red cube (half-extent 1 cm), x in [0.6, 0.9];
-  y in [-0.2, 0.2] for all; every pair of centres at least 5 cm apart (rejection sampling).
-- ``cube_specified``: a green and a red 4 cm cube, x in [0.5, 0.9], y in [-0.2, 0.2], centres
-  at least 6 cm apart (a 2 cm gap between facing sides when the cubes are aligned, i.e. 2 cm plus
-  the 4 cm cube size). ``target`` ("green" by default, "red" for the novel-colour test) names the
-  cube to lift; success is the named cube above 0.10 m, whatever the other cube does.
+World frame, metres: the robot starts at the origin facing +x; every object rests on the floor with a
+free joint, a yaw uniform in [-pi/2, pi/2), its own colour and a position uniform in its task's x and
+y ranges. Bodies are named after what they are (``green_cube``, ``small_red_cube``, ...), each with
+one geom ``<body>_geom``.
 """
 
 from __future__ import annotations
@@ -160,7 +145,9 @@ class CubeTask(CubeLiftTask):
 
 
 class CubeSizeTask(CubeLiftTask):
-    """``cube_size``: lift a green box of random half-extents in [0.02, 0.01, 0.01] .. [0.04, 0.0275, 0.0275]."""
+    """``cube_size``: lift a green box of random half-extents in [0.02, 0.01, 0.01] .. [0.04, 0.0275, 0.0275].
+
+    Local x is always the longest horizontal side (the grasp closes across local y)."""
 
     name = "cube_size"
     X_RANGE = (0.5, 1.0)
@@ -174,7 +161,9 @@ class CubeSizeTask(CubeLiftTask):
 
 
 class CubeDistractorTask(CubeLiftTask):
-    """``cube_distractor``: lift the green cube among a blue and a magenta cylinder and a small red cube."""
+    """``cube_distractor``: lift the green cube among a blue and a magenta cylinder and a small red cube.
+
+    Every pair of centres is at least ``MIN_DISTANCE_M`` apart (rejection sampling)."""
 
     name = "cube_distractor"
     TARGET_X_RANGE = (0.5, 1.0)
@@ -197,7 +186,9 @@ class CubeDistractorTask(CubeLiftTask):
 
 
 class CubeSpecifiedTask(CubeLiftTask):
-    """``cube_specified``: a green and a red cube; lift the one ``target`` names ("green" or "red")."""
+    """``cube_specified``: a green and a red cube; lift the one ``target`` names ("green" or "red").
+
+    Success is the named cube lifted, whatever the other one does; "red" is the novel-colour test."""
 
     name = "cube_specified"
     X_RANGE = (0.5, 0.9)

@@ -1,10 +1,7 @@
 """``dishwasher``: pull a bottom-hinged dishwasher door down past pi/8 rad.
 
-Carcass 0.6 m wide, 0.55 m deep, 0.7 m tall; the door (from 0.08 m to 0.66 m above the floor)
-hinges along its bottom edge and opens down toward the robot; a horizontal 30 cm bar handle
-5 cm in front of the door at 0.6 m. A counterbalance spring (4 N m/rad) plus friction loss
-(2 N m) holds the 2 kg door wherever it is left. Placement: front plane at world
-x = 1.0 + dx, dx in [0.1, 0.7]; centre y = dy in [-0.5, 0.5].
+The door hinges along its bottom edge and opens down toward the robot; a counterbalance spring
+(4 N m/rad) plus friction loss (2 N m) holds the 2 kg door wherever it is left.
 """
 
 from __future__ import annotations

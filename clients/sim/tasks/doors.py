@@ -1,20 +1,10 @@
 """Articulated-door tasks: a static carcass with a hinged door and a bar handle; open the door.
 
-Bodies (``<p>`` is the task's prefix, ``cabinet`` or ``dishwasher``): ``<p>`` the carcass
-(static, child of the world), ``<p>_door`` its child with the hinge joint ``<p>_door_hinge``,
-and ``<p>_handle`` welded to the door. Door contacts with its own carcass are filtered (parent
-and child); every carcass, door and handle geom has ``conaffinity`` bit 2 set so the robot's
-base bumps into it.
-
-The carcass faces the robot: its front plane is at world ``x = NOMINAL_FRONT_X_M + dx``, centred
-at ``y = dy`` with ``(dx, dy)`` drawn per task. ``NOMINAL_FRONT_X_M = 1.0`` puts every handle more
-than 1 m ahead of the start, beyond the Gen3's reach (about 0.9 m), so base and arm must move.
-
-Handle frame (the ``<p>_handle`` body): local +z along the bar, local +x the outward normal of
-the door (from the door towards the robot when closed), the origin at the bar's centre, which is
-the task's ``target_point_world``. The hinge angle (rad) grows as the door opens; success is the
-angle beyond the task's ``success_angle_rad``. The joint has damping, friction loss and (for the
-dishwasher) a counterbalance spring, so a door stays where it is left.
+The carcass faces the robot, its front plane at world ``x = NOMINAL_FRONT_X_M + dx`` (1 m: every
+handle beyond the Gen3's reach of about 0.9 m, so base and arm move together), centred at ``y = dy``.
+Handle frame (the ``<p>_handle`` body): +z along the bar, +x the door's outward normal (toward the
+robot when closed), the origin at the bar's centre, the task's ``target_point_world``. The hinge
+angle (rad) grows as the door opens; damping and friction loss keep a door where it is left.
 """
 
 from __future__ import annotations
@@ -86,7 +76,12 @@ def _box(
 
 
 class HingedDoorTask(Task):
-    """Open a hinged door past ``success_angle_rad``; subclasses give the geometry and placement ranges."""
+    """Open a hinged door past ``success_angle_rad``; subclasses give the geometry and placement ranges.
+
+    Bodies (``<p>`` the ``prefix``): the static carcass ``<p>``, its child ``<p>_door`` with the joint
+    ``<p>_door_hinge``, and ``<p>_handle`` welded to the door. The door's contacts with its carcass
+    are filtered; every geom has ``conaffinity`` bit 2, so the robot's base bumps into it.
+    """
 
     prefix: str
     geometry: DoorGeometry
