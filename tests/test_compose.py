@@ -171,6 +171,19 @@ def _policy_dirs(service: dict) -> list[str]:
     return [command[command.index(flag) + 1] for flag in ("--keypose", "--dense")]
 
 
+def test_the_images_run_commands_outside_the_source_folder(compose: dict) -> None:
+    # In /app the source folder homer/ would shadow the installed package, which alone maps
+    # clients/ and services/ to homer.clients and homer.services (python -m homer.services.healthcheck).
+    for name in ("cpu.Dockerfile", "gpu.Dockerfile"):
+        workdirs = [
+            line.split()[1]
+            for line in (ROOT / "services" / "docker" / name).read_text().splitlines()
+            if line.startswith("WORKDIR ")
+        ]
+        assert workdirs[0] == "/app" and workdirs[-1] != "/app", (name, workdirs)
+    assert all(service.get("working_dir") != "/app" for service in compose["services"].values())
+
+
 def test_default_policy_is_the_shipped_one_and_runs_override_it(compose: dict, gpu: dict) -> None:
     dockerfiles = {
         name: (ROOT / "services" / "docker" / name).read_text() for name in ("cpu.Dockerfile", "gpu.Dockerfile")

@@ -52,3 +52,6 @@ RUN pip install --no-cache-dir --no-deps ./packages/homer-client . \
     && if pip list 2>/dev/null | grep -i '^nvidia-'; then echo 'CUDA packages in the CPU image' >&2; exit 1; fi
 
 USER homer
+# Commands run outside /app: there the source folder homer/ would shadow the installed package
+# (which maps clients/ and services/ to homer.clients and homer.services).
+WORKDIR /home/homer

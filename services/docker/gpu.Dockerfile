@@ -47,3 +47,6 @@ RUN pip install --no-cache-dir --no-deps ./packages/homer-client . \
     && python -c "import torch; assert torch.version.cuda, torch.__version__; print('torch', torch.__version__, 'CUDA', torch.version.cuda)"
 
 USER homer
+# Commands run outside /app: there the source folder homer/ would shadow the installed package
+# (which maps clients/ and services/ to homer.clients and homer.services).
+WORKDIR /home/homer
