@@ -9,15 +9,12 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import logging
 import os
 import sys
 from typing import NamedTuple
 
 from homer.config_cli import HelpFormatter
-
-# The root handler configure_logging installs, by name: ``python -m homer.cli`` loads this module twice.
-LOG_HANDLER_NAME = "homer.stderr"
+from homer.logs import configure_logging
 
 # MuJoCo picks its GL backend at first import; offscreen EGL is the only one on headless hosts.
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -57,30 +54,6 @@ BENCHES: dict[str, str] = {
     "serve": "homer.clients.bench.serve",
     "keypoints": "homer.clients.keypoints.bench",
 }
-
-
-class _StderrHandler(logging.StreamHandler):
-    """A stream handler on whatever ``sys.stderr`` is when a record is written (a test's capture too)."""
-
-    def emit(self, record: logging.LogRecord) -> None:
-        self.stream = sys.stderr  # under the handler's lock, as emit always is
-        super().emit(record)
-
-
-def configure_logging(level: int | str = logging.INFO, fmt: str = "%(message)s") -> None:
-    """Send log records of ``level`` and above to stderr as ``fmt``: progress and diagnostics of a command.
-
-    Called by :func:`main` before a command runs; a server calls it again with its own level and
-    format. Each call replaces the handler the previous one installed and leaves others alone.
-    """
-    root = logging.getLogger()
-    for handler in [h for h in root.handlers if h.get_name() == LOG_HANDLER_NAME]:
-        root.removeHandler(handler)
-    handler = _StderrHandler()
-    handler.set_name(LOG_HANDLER_NAME)
-    handler.setFormatter(logging.Formatter(fmt))
-    root.addHandler(handler)
-    root.setLevel(level)
 
 
 def _add_group(sub: argparse._SubParsersAction, name: str, group: Group) -> None:

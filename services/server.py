@@ -26,8 +26,8 @@ from grpc_reflection.v1alpha import reflection
 from homer.services.tls import server_credentials
 from homer_client.channel import DEFAULT_MAX_MESSAGE_BYTES, token_or_env
 
-from homer.cli import configure_logging as configure_command_logging
 from homer.config_cli import option
+from homer.logs import configure_logging as configure_command_logging
 
 _LOGGER = logging.getLogger(__name__)
 
@@ -330,7 +330,7 @@ def start_server(
 def configure_logging(level: LogLevel) -> None:
     """Log records of ``level`` and above to stderr, one line each (time, level, logger, message).
 
-    Replaces the plain progress format ``homer``'s entry point set up (``homer.cli.configure_logging``).
+    Replaces the plain progress format ``homer``'s entry point set up (``homer.logs.configure_logging``).
     """
     configure_command_logging(level, LOG_FORMAT)
 
