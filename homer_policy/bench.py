@@ -82,7 +82,7 @@ def _matmul_reference(repeats: int = 50) -> dict[str, float]:
 
 
 def _train_rate(
-    task: Any,
+    training: Any,
     samples: list[dict[str, Any]],
     batch_size: int,
     steps: int,
@@ -92,7 +92,7 @@ def _train_rate(
 ) -> dict[str, Any]:
     import torch  # as in _matmul_reference
 
-    model = task.build_model()
+    model = training.build_model()
     if channels_last:
         model = model.to(memory_format=torch.channels_last)
     model.train()
@@ -101,9 +101,9 @@ def _train_rate(
     autocast_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(mixed_precision)
 
     def step() -> None:
-        batch = task.collate([samples[i % len(samples)] for i in range(batch_size)], rng, train=True)
+        batch = training.collate([samples[i % len(samples)] for i in range(batch_size)], rng, train=True)
         with torch.autocast("cpu", dtype=autocast_dtype, enabled=autocast_dtype is not None):
-            loss, _ = task.loss(model, batch)
+            loss, _ = training.loss(model, batch)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         optimizer.step()
@@ -121,12 +121,12 @@ def _train_rate(
 
 
 def _preset_train_rate(
-    task: Any, samples: list[dict[str, Any]], batch_size: int, steps: int, train: Any
+    training: Any, samples: list[dict[str, Any]], batch_size: int, steps: int, train: Any
 ) -> dict[str, Any]:
     """Training steps/s in the preset's format and layout, and against float32 where they differ."""
-    rate = _train_rate(task, samples, batch_size, steps, 1e-4, train.mixed_precision, train.channels_last)
+    rate = _train_rate(training, samples, batch_size, steps, 1e-4, train.mixed_precision, train.channels_last)
     if train.mixed_precision != "no" or train.channels_last:
-        reference = _train_rate(task, samples, batch_size, steps, 1e-4)
+        reference = _train_rate(training, samples, batch_size, steps, 1e-4)
         rate["float32_steps_per_s"] = reference["steps_per_s"]
         rate["speedup_over_float32"] = rate["steps_per_s"] / reference["steps_per_s"]
     return rate
@@ -138,17 +138,17 @@ def _measure_preset(name: str, config: PolicyBenchConfig) -> dict[str, Any]:
 
     from homer_policy.dense.policy import DensePolicy
     from homer_policy.dense.synthetic import dense_samples
-    from homer_policy.dense.task import DenseTask
+    from homer_policy.dense.training import DenseTraining
     from homer_policy.keypose.policy import KeyposePolicy
     from homer_policy.keypose.synthetic import keypose_samples
-    from homer_policy.keypose.task import KeyposeTask
+    from homer_policy.keypose.training import KeyposeTraining
 
     paper = name == "paper"
     repeats = config.paper_repeats if paper else config.repeats
     keypose_data = keypose_samples(8, seed=1)
     dense_data = dense_samples(8, seed=1)
-    keypose_task = KeyposeTask.from_dataset(keypose_preset(name), keypose_data)
-    dense_task = DenseTask.from_dataset(dense_preset(name), dense_data)
+    keypose_task = KeyposeTraining.from_dataset(keypose_preset(name), keypose_data)
+    dense_task = DenseTraining.from_dataset(dense_preset(name), dense_data)
     result: dict[str, Any] = {}
 
     torch.set_num_threads(1)

@@ -23,7 +23,7 @@ from homer_keypoints.backends import BackendOptions, BackendRegistry
 from homer_policy.config import keypose_preset
 from homer_policy.data.readers import PROMPTED_POINT_KEY, KeyposeSamples
 from homer_policy.data.store import DatasetError, open_dataset, write_annotation
-from homer_policy.keypose.task import KeyposeTask
+from homer_policy.keypose.training import KeyposeTraining
 
 CUBE_HALF_EXTENT_M = 0.02
 
@@ -205,7 +205,7 @@ def test_cond_training_conditions_on_the_prompted_point(data, capsys) -> None:
         distractor_prob=0.0,
     )
     assert cfg.cond_point_prompted
-    task = KeyposeTask.from_dataset(cfg, samples)
+    task = KeyposeTraining.from_dataset(cfg, samples)
     batch = task.collate(data_list, np.random.default_rng(0), train=True)
     shifted_salient = task.normalizer.denormalize(batch.salient_point.numpy())
     for i, sample in enumerate(data_list):

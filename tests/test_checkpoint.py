@@ -22,10 +22,10 @@ from homer_policy.checkpoint import (
 from homer_policy.config import DenseConfig, KeyposeConfig, config_to_json
 from homer_policy.dense.policy import DensePolicy
 from homer_policy.dense.synthetic import dense_samples
-from homer_policy.dense.task import DenseTask
+from homer_policy.dense.training import DenseTraining
 from homer_policy.keypose.policy import KeyposePolicy
 from homer_policy.keypose.synthetic import keypose_samples
-from homer_policy.keypose.task import KeyposeTask
+from homer_policy.keypose.training import KeyposeTraining
 
 torch.set_num_threads(1)
 
@@ -37,7 +37,7 @@ DENSE = DenseConfig(
 )  # fmt: skip
 
 
-def _save(task: KeyposeTask | DenseTask, model: torch.nn.Module, directory: Path) -> None:
+def _save(task: KeyposeTraining | DenseTraining, model: torch.nn.Module, directory: Path) -> None:
     meta = {
         "policy": task.kind,
         "preset": "test",
@@ -53,7 +53,7 @@ def _save(task: KeyposeTask | DenseTask, model: torch.nn.Module, directory: Path
 
 def test_keypose_round_trip_same_predictions(tmp_path: Path) -> None:
     data = keypose_samples(3, seed=0, num_points=200)
-    task = KeyposeTask.from_dataset(KEYPOSE, data)
+    task = KeyposeTraining.from_dataset(KEYPOSE, data)
     torch.manual_seed(0)
     model = task.build_model()
     original = KeyposePolicy(model, task.normalizer)
@@ -71,7 +71,7 @@ def test_keypose_round_trip_same_predictions(tmp_path: Path) -> None:
 
 def test_dense_round_trip_same_predictions(tmp_path: Path) -> None:
     data = dense_samples(4, num_cameras=1, image_hw=(32, 32))
-    task = DenseTask.from_dataset(DENSE, data)
+    task = DenseTraining.from_dataset(DENSE, data)
     model = task.build_model()
     _save(task, model, tmp_path / "dense")
     original = DensePolicy(model, task.actions, task.proprio, seed=3)
@@ -85,7 +85,7 @@ def test_dense_round_trip_same_predictions(tmp_path: Path) -> None:
 
 def _valid_checkpoint(tmp_path: Path) -> Path:
     data = keypose_samples(2, seed=1, num_points=100)
-    task = KeyposeTask.from_dataset(KEYPOSE, data)
+    task = KeyposeTraining.from_dataset(KEYPOSE, data)
     _save(task, task.build_model(), tmp_path / "ok")
     return tmp_path / "ok"
 

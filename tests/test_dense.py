@@ -16,7 +16,7 @@ from homer_policy.dense.policy import DensePolicy
 from homer_policy.dense.resnet import ResNet18Encoder
 from homer_policy.dense.scheduler import DiffusionSchedule
 from homer_policy.dense.synthetic import dense_samples
-from homer_policy.dense.task import DenseTask
+from homer_policy.dense.training import DenseTraining
 from homer_policy.dense.unet import ConditionalUnet1D
 from homer_policy.hue import hue_rotation_matrices
 from homer_policy.normalize import RangeNormalizer
@@ -150,7 +150,7 @@ def test_condition_without_world_xy_ignores_the_end_effector_position() -> None:
 
 def test_policy_predict_unnormalises_and_checks_inputs() -> None:
     data = dense_samples(8, num_cameras=2)
-    task = DenseTask.from_dataset(TINY, data)
+    task = DenseTraining.from_dataset(TINY, data)
     policy = DensePolicy(task.build_model(), task.actions, task.proprio)
     prediction = policy.predict(data[0]["images"], data[0]["proprio"])
     assert prediction.actions.shape == (16, 7) and prediction.modes.shape == (16,)
@@ -208,7 +208,7 @@ def test_task_uses_dataset_stats_when_available() -> None:
                 "proprio": {"min": np.zeros(8), "max": np.ones(8)},
             }
 
-    task = DenseTask.from_dataset(TINY, WithStats(data))
+    task = DenseTraining.from_dataset(TINY, WithStats(data))
     assert task.actions.low == (-2.0,) * 7
 
 
@@ -221,7 +221,7 @@ def test_cpu_preset_is_smaller_than_paper() -> None:
 @pytest.mark.slow
 def test_tiny_model_overfits_a_handful_of_samples(tmp_path) -> None:
     data = dense_samples(4, seed=2, num_cameras=2, image_hw=(36, 36))
-    task = DenseTask.from_dataset(TINY, data)
+    task = DenseTraining.from_dataset(TINY, data)
     train_cfg = TrainConfig(
         steps=350, batch_size=4, lr=1e-3, warmup_steps=10, log_every=50, checkpoint_every=1000, num_threads=1
     )

@@ -17,7 +17,7 @@ from homer_policy.keypose.model import KeyposeOutput, KeyposeTransformer, topk_p
 from homer_policy.keypose.policy import KeyposePolicy
 from homer_policy.keypose.saliency import conditioning_map, soft_saliency_target
 from homer_policy.keypose.synthetic import keypose_samples
-from homer_policy.keypose.task import KeyposeTask
+from homer_policy.keypose.training import KeyposeTraining
 from homer_policy.normalize import PointNormalizer
 from homer_policy.train.loop import train
 
@@ -125,7 +125,7 @@ def test_conditioned_half_gets_no_saliency_gradient() -> None:
 def test_cond_collate_masks_and_saliency_head_gets_no_gradient_when_all_given() -> None:
     data = keypose_samples(6, seed=3, num_points=128)
     cfg = dataclasses.replace(TINY, conditioned=True, cond_given_prob=1.0)
-    task = KeyposeTask.from_dataset(cfg, data)
+    task = KeyposeTraining.from_dataset(cfg, data)
     batch = task.collate(data, np.random.default_rng(0), train=True)
     assert batch.points.shape == (6, 64, 7)
     assert torch.all(batch.saliency_supervised == 0) and float(batch.points[..., 6].max()) > 0.5
@@ -135,7 +135,7 @@ def test_cond_collate_masks_and_saliency_head_gets_no_gradient_when_all_given() 
     assert model.saliency_head.weight.grad is None or torch.count_nonzero(model.saliency_head.weight.grad) == 0
     assert torch.count_nonzero(model.offset_head.weight.grad) > 0
     # the other half: map zeroed, saliency supervised
-    task_free = KeyposeTask(dataclasses.replace(cfg, cond_given_prob=0.0), task.normalizer)
+    task_free = KeyposeTraining(dataclasses.replace(cfg, cond_given_prob=0.0), task.normalizer)
     free = task_free.collate(data, np.random.default_rng(0), train=True)
     assert torch.all(free.saliency_supervised == 1) and torch.all(free.points[..., 6] == 0)
 
@@ -143,7 +143,7 @@ def test_cond_collate_masks_and_saliency_head_gets_no_gradient_when_all_given() 
 def test_translation_moves_cloud_salient_point_target_and_ee_together() -> None:
     data = keypose_samples(1, seed=4, num_points=128)
     cfg = dataclasses.replace(TINY, num_points=128, translate_aug_m=0.05)
-    task = KeyposeTask.from_dataset(cfg, data)
+    task = KeyposeTraining.from_dataset(cfg, data)
     plain = task.collate(data, np.random.default_rng(7), train=False)
     moved = task.collate(data, np.random.default_rng(7), train=True)
     shift = moved.salient_point - plain.salient_point
@@ -175,10 +175,10 @@ def test_distractors_and_rgb_drop() -> None:
 def test_cond_hue_rotation_turns_colours_only_where_the_map_is_given() -> None:
     data = keypose_samples(8, seed=6, num_points=128)
     cfg = dataclasses.replace(TINY, num_points=128, conditioned=True, cond_hue_rotation_prob=1.0, translate_aug_m=0.0)
-    task = KeyposeTask.from_dataset(cfg, data)
+    task = KeyposeTraining.from_dataset(cfg, data)
 
     def colours(given_prob: float, hue_prob: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
-        t = KeyposeTask(
+        t = KeyposeTraining(
             dataclasses.replace(cfg, cond_given_prob=given_prob, cond_hue_rotation_prob=hue_prob), task.normalizer
         )
         rotated = t.collate(data, np.random.default_rng(1), train=True)
@@ -198,13 +198,13 @@ def test_cond_hue_rotation_turns_colours_only_where_the_map_is_given() -> None:
     assert torch.equal(unrotated_rgb, free_rgb)
 
 
-def _cond_batches(**changes: float) -> tuple[KeyposeTask, KeyposeTask, list, KeyposeBatch, KeyposeBatch]:
+def _cond_batches(**changes: float) -> tuple[KeyposeTraining, KeyposeTraining, list, KeyposeBatch, KeyposeBatch]:
     """(plain task, task with ``changes``, samples, and their training batches from the same seed):
     4 samples that always get the conditioning map, no translation."""
     data = keypose_samples(4, seed=8, num_points=128)
     cfg = dataclasses.replace(TINY, num_points=128, conditioned=True, cond_given_prob=1.0, translate_aug_m=0.0)
-    task = KeyposeTask.from_dataset(cfg, data)
-    changed_task = KeyposeTask(dataclasses.replace(cfg, **changes), task.normalizer)
+    task = KeyposeTraining.from_dataset(cfg, data)
+    changed_task = KeyposeTraining(dataclasses.replace(cfg, **changes), task.normalizer)
     plain = task.collate(data, np.random.default_rng(2), train=True)
     changed = changed_task.collate(data, np.random.default_rng(2), train=True)
     return task, changed_task, data, plain, changed
@@ -328,7 +328,7 @@ def test_model_shapes_and_bad_inputs() -> None:
 def test_tiny_model_overfits_a_handful_of_samples(tmp_path) -> None:
     data = keypose_samples(4, seed=8, num_points=128)
     cfg = dataclasses.replace(TINY, hidden_dim=64, num_heads=4, translate_aug_m=0.0, salient_radius_m=0.05)
-    task = KeyposeTask.from_dataset(cfg, data)
+    task = KeyposeTraining.from_dataset(cfg, data)
     train_cfg = TrainConfig(
         steps=300, batch_size=4, lr=1e-3, warmup_steps=10, log_every=50, checkpoint_every=1000, num_threads=1
     )

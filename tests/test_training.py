@@ -22,7 +22,7 @@ from homer_policy.config import KeyposeConfig, TrainConfig, keypose_preset, trai
 from homer_policy.dense.policy import DensePolicy
 from homer_policy.keypose.policy import KeyposePolicy
 from homer_policy.keypose.synthetic import keypose_samples
-from homer_policy.keypose.task import KeyposeTask
+from homer_policy.keypose.training import KeyposeTraining
 from homer_policy.train import cli as train_cli
 from homer_policy.train.cli import DenseTrainConfig, KeyposeTrainConfig, TrainRunConfig
 from homer_policy.train.ema import EMA, ema_decay
@@ -90,7 +90,7 @@ def _train_cfg(**kw) -> TrainConfig:
 def test_resume_continues_step_count_and_reproduces_the_loss_curve(tmp_path: Path) -> None:
     data = keypose_samples(5, seed=0, num_points=100)
     cfg = dataclasses.replace(TINY, conditioned=True, drop_rgb_prob=0.5, distractor_prob=0.5)
-    task = KeyposeTask.from_dataset(cfg, data)
+    task = KeyposeTraining.from_dataset(cfg, data)
     straight = train(task, data, _train_cfg(), tmp_path / "run", progress=False)
     assert straight.step == 6 and len(straight.losses) == 6
     final_ema = load_tensors(tmp_path / "run" / "model.safetensors")
@@ -117,7 +117,7 @@ def test_resume_continues_step_count_and_reproduces_the_loss_curve(tmp_path: Pat
 
 def test_seed_makes_runs_repeatable(tmp_path: Path) -> None:
     data = keypose_samples(4, seed=2, num_points=100)
-    task = KeyposeTask.from_dataset(TINY, data)
+    task = KeyposeTraining.from_dataset(TINY, data)
     a = train(task, data, _train_cfg(steps=3), tmp_path / "a", progress=False)
     b = train(task, data, _train_cfg(steps=3), tmp_path / "b", progress=False)
     c = train(task, data, _train_cfg(steps=3, seed=5), tmp_path / "c", progress=False)
@@ -126,7 +126,7 @@ def test_seed_makes_runs_repeatable(tmp_path: Path) -> None:
 
 def test_train_gives_torch_its_thread_count_back(tmp_path: Path) -> None:
     data = keypose_samples(3, seed=2, num_points=100)
-    task = KeyposeTask.from_dataset(TINY, data)
+    task = KeyposeTraining.from_dataset(TINY, data)
     torch.set_num_threads(2)
     try:
         train(task, data, _train_cfg(steps=1, num_threads=1), tmp_path / "run", progress=False)
@@ -161,11 +161,11 @@ def test_channels_last_bf16_dense_training_matches_and_saves_standard_tensors(tm
     standard layout's; with bf16 autocast on top the run trains, resumes bit-identically, and its
     checkpoint (written in the standard layout) loads and predicts."""
     from homer_policy.dense.synthetic import dense_samples
-    from homer_policy.dense.task import DenseTask
+    from homer_policy.dense.training import DenseTraining
     from homer_policy.tiny import DENSE
 
     data = dense_samples(6, seed=0, num_cameras=len(DENSE.cameras), image_hw=(40, 48))
-    task = DenseTask.from_dataset(DENSE, data)
+    task = DenseTraining.from_dataset(DENSE, data)
     standard = train(task, data, _train_cfg(steps=3), tmp_path / "standard", progress=False)
     nhwc = train(task, data, _train_cfg(steps=3, channels_last=True), tmp_path / "nhwc", progress=False)
     np.testing.assert_allclose(nhwc.losses, standard.losses, rtol=1e-4)

@@ -240,7 +240,7 @@ def train(config: PolicyTrainConfig) -> int:
 
     episodes = list(run.episodes) if run.episodes is not None else None
     if isinstance(model_cfg, KeyposeConfig):
-        from homer_policy.keypose.task import KeyposeTask  # torch, as above
+        from homer_policy.keypose.training import KeyposeTraining  # torch, as above
 
         dataset: Any = KeyposeSamples(
             run.data,
@@ -259,9 +259,9 @@ def train(config: PolicyTrainConfig) -> int:
                 )
                 return 2
             _LOGGER.info("homer train keypose: %.0f%% of the samples have a prompted point", 100 * share)
-        task: Any = KeyposeTask.from_dataset(model_cfg, dataset)
+        training: Any = KeyposeTraining.from_dataset(model_cfg, dataset)
     else:
-        from homer_policy.dense.task import DenseTask  # torch, as above
+        from homer_policy.dense.training import DenseTraining  # torch, as above
 
         dataset = DenseSamples(
             run.data,
@@ -271,7 +271,7 @@ def train(config: PolicyTrainConfig) -> int:
             all_steps=model_cfg.train_on_all_steps,
             preload=train_cfg.preload_data,
         )
-        task = DenseTask.from_dataset(model_cfg, dataset)
+        training = DenseTraining.from_dataset(model_cfg, dataset)
     held = f", {dataset.preload_bytes() / 2**20:.0f} MiB preloaded" if train_cfg.preload_data else ""
     _LOGGER.info(
         "homer train %s: %d samples from %s%s, preset %s, %d steps",
@@ -283,7 +283,7 @@ def train(config: PolicyTrainConfig) -> int:
         train_cfg.steps,
     )
     result = loop.train(
-        task,
+        training,
         dataset,
         train_cfg,
         run.out,

@@ -54,8 +54,8 @@ class Batch(Protocol):
     def to(self, device: torch.device | str) -> Batch: ...
 
 
-class PolicyTask(Protocol):
-    """What the loop needs from a policy (see ``KeyposeTask`` and ``DenseTask``)."""
+class PolicyTraining(Protocol):
+    """What the loop needs from a policy (see ``KeyposeTraining`` and ``DenseTraining``)."""
 
     kind: str
 
@@ -106,9 +106,9 @@ class _StepBatches(torch.utils.data.Dataset):
     can prefetch it)."""
 
     def __init__(
-        self, task: PolicyTask, dataset: Sequence[Mapping[str, Any]], cfg: TrainConfig, rank: int, world: int
+        self, training: PolicyTraining, dataset: Sequence[Mapping[str, Any]], cfg: TrainConfig, rank: int, world: int
     ) -> None:
-        self.task, self.dataset, self.cfg, self.rank, self.world = task, dataset, cfg, rank, world
+        self.training, self.dataset, self.cfg, self.rank, self.world = training, dataset, cfg, rank, world
         self.local = cfg.batch_size // world
 
     def __len__(self) -> int:
@@ -118,7 +118,7 @@ class _StepBatches(torch.utils.data.Dataset):
         indices = batch_indices(len(self.dataset), self.cfg.batch_size, self.cfg.seed, step)
         mine = indices[self.rank * self.local : (self.rank + 1) * self.local]
         rng = np.random.default_rng([self.cfg.seed, step, self.rank])
-        return self.task.collate([self.dataset[i] for i in mine], rng, train=True)
+        return self.training.collate([self.dataset[i] for i in mine], rng, train=True)
 
 
 def _identity(batch: Batch) -> Batch:
@@ -160,22 +160,22 @@ def _optimizer_from_tensors(tensors: dict[str, torch.Tensor], meta: dict[str, An
     return {"state": state, "param_groups": meta["param_groups"]}
 
 
-def _check_resume(meta: dict[str, Any], task: PolicyTask, cfg: TrainConfig) -> None:
-    if meta["policy"] != task.kind:
-        raise CheckpointError(f"cannot resume a {task.kind} run from a {meta['policy']} checkpoint")
-    if meta["model_config"] != json.loads(json.dumps(task.model_config_json())):
+def _check_resume(meta: dict[str, Any], training: PolicyTraining, cfg: TrainConfig) -> None:
+    if meta["policy"] != training.kind:
+        raise CheckpointError(f"cannot resume a {training.kind} run from a {meta['policy']} checkpoint")
+    if meta["model_config"] != json.loads(json.dumps(training.model_config_json())):
         raise CheckpointError("the model config differs from the checkpoint's; resume with the same settings")
     saved = meta["train_config"]
     now = json.loads(json.dumps(config_to_json(cfg)))
     changed = sorted(k for k in now if k not in RESUMABLE_CHANGES and saved.get(k) != now[k])
     if changed:
         raise CheckpointError(f"train settings {changed} differ from the checkpoint's; resume with the same values")
-    if meta["normalization"] != json.loads(json.dumps(task.normalization_json())):
+    if meta["normalization"] != json.loads(json.dumps(training.normalization_json())):
         raise CheckpointError("the dataset statistics differ from the checkpoint's: resume on the same data")
 
 
 def train(
-    task: PolicyTask,
+    training: PolicyTraining,
     dataset: Sequence[Mapping[str, Any]],
     cfg: TrainConfig,
     out_dir: str | Path,
@@ -185,7 +185,7 @@ def train(
     resume: bool = False,
     progress: bool = True,
 ) -> TrainResult:
-    """Train ``task``'s model on ``dataset`` for ``cfg.steps`` steps into ``out_dir``.
+    """Train ``training``'s model on ``dataset`` for ``cfg.steps`` steps into ``out_dir``.
 
     ``cfg.num_threads`` (if > 0) holds for the run only: torch's thread count is given back
     afterwards, so that what the same process does next (the benchmark's evaluation cells)
@@ -204,7 +204,7 @@ def train(
         torch.set_num_threads(cfg.num_threads)
     try:
         return _train(
-            task,
+            training,
             dataset,
             cfg,
             Path(out_dir),
@@ -218,7 +218,7 @@ def train(
 
 
 def _train(
-    task: PolicyTask,
+    training: PolicyTraining,
     dataset: Sequence[Mapping[str, Any]],
     cfg: TrainConfig,
     out_dir: Path,
@@ -249,11 +249,11 @@ def _train(
     random.seed(cfg.seed)
     np.random.seed(cfg.seed % 2**32)
     torch.manual_seed(cfg.seed)
-    model = task.build_model()
+    model = training.build_model()
     if cfg.channels_last:
         model = model.to(memory_format=torch.channels_last)
     ema = EMA(model, cfg.ema_power, cfg.ema_inv_gamma, cfg.ema_max_decay)
-    optimizer = task.make_optimizer(model.parameters(), cfg)
+    optimizer = training.make_optimizer(model.parameters(), cfg)
 
     start_step = 0
     checkpoint = latest_checkpoint(out_dir)
@@ -263,7 +263,7 @@ def _train(
         )
     if resume and checkpoint is not None:
         meta = read_config(checkpoint)
-        _check_resume(meta, task, cfg)
+        _check_resume(meta, training, cfg)
         state = load_tensors(checkpoint / TRAINING_STATE_FILE)
         model.load_state_dict({k[len("model.") :]: v for k, v in state.items() if k.startswith("model.")})
         optimizer.load_state_dict(_optimizer_from_tensors(state, meta["optimizer"]))
@@ -277,7 +277,7 @@ def _train(
     model, optimizer = accelerator.prepare(model, optimizer)
     ema.shadow = {k: v.to(accelerator.device) for k, v in ema.shadow.items()}
     loader = torch.utils.data.DataLoader(
-        _StepBatches(task, dataset, cfg, rank, world),
+        _StepBatches(training, dataset, cfg, rank, world),
         batch_size=None,
         sampler=range(start_step, cfg.steps),
         num_workers=cfg.num_workers,
@@ -299,11 +299,11 @@ def _train(
                 optimizer.optimizer if hasattr(optimizer, "optimizer") else optimizer
             )
             meta = {
-                "policy": task.kind,
+                "policy": training.kind,
                 "preset": preset,
-                "model_config": task.model_config_json(),
+                "model_config": training.model_config_json(),
                 "train_config": config_to_json(cfg),
-                "normalization": task.normalization_json(),
+                "normalization": training.normalization_json(),
                 "dataset": dataset_path,
                 "num_samples": len(dataset),
                 "num_processes": world,
@@ -326,7 +326,7 @@ def _train(
     bar = tqdm(
         total=cfg.steps,
         initial=start_step,
-        desc=f"train {task.kind}",
+        desc=f"train {training.kind}",
         disable=not (progress and main),
         dynamic_ncols=True,
     )
@@ -341,7 +341,7 @@ def _train(
         model.train()
         batch = batch.to(accelerator.device)
         with accelerator.autocast():
-            loss, terms = task.loss(model, batch)
+            loss, terms = training.loss(model, batch)
         accelerator.backward(loss)
         grad_norm = accelerator.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm)
         optimizer.step()

@@ -1,7 +1,7 @@
-"""The keypose policy as a training task: statistics, batches, model, loss, optimiser.
+"""The keypose policy in training: statistics, batches, model, loss, optimiser.
 
 A sample is a dict with the keys of :data:`SAMPLE_KEYS` (see
-``homer_policy.data.readers.KeyposeSamples``); :meth:`KeyposeTask.collate` turns a list of them
+``homer_policy.data.readers.KeyposeSamples``); :meth:`KeyposeTraining.collate` turns a list of them
 into a :class:`~homer_policy.keypose.loss.KeyposeBatch`, augmenting in training.
 """
 
@@ -65,7 +65,7 @@ def fit_point_normalizer(
     return PointNormalizer.fit(np.concatenate(chunks, axis=0))
 
 
-class KeyposeTask:
+class KeyposeTraining:
     """Everything the training loop needs to know about the keypose policy."""
 
     kind = "keypose"
@@ -75,7 +75,7 @@ class KeyposeTask:
         self.normalizer = normalizer
 
     @classmethod
-    def from_dataset(cls, config: KeyposeConfig, dataset: Sequence[Mapping[str, Any]]) -> KeyposeTask:
+    def from_dataset(cls, config: KeyposeConfig, dataset: Sequence[Mapping[str, Any]]) -> KeyposeTraining:
         return cls(config, fit_point_normalizer(dataset))
 
     def normalization_json(self) -> dict[str, Any]:

@@ -1,4 +1,4 @@
-"""The dense policy as a training task: statistics, batches, model, loss, optimiser.
+"""The dense policy in training: statistics, batches, model, loss, optimiser.
 
 A sample has the keys of ``homer_policy.data.readers.DenseSamples``; actions and proprio are
 normalised per dimension to [-1, 1] (:class:`~homer_policy.normalize.RangeNormalizer`), and the
@@ -81,7 +81,7 @@ def fit_normalizers(
     return actions, proprio
 
 
-class DenseTask:
+class DenseTraining:
     """Everything the training loop needs to know about the dense policy."""
 
     kind = "dense"
@@ -92,7 +92,7 @@ class DenseTask:
         self.proprio = proprio
 
     @classmethod
-    def from_dataset(cls, config: DenseConfig, dataset: Sequence[Mapping[str, Any]]) -> DenseTask:
+    def from_dataset(cls, config: DenseConfig, dataset: Sequence[Mapping[str, Any]]) -> DenseTraining:
         return cls(config, *fit_normalizers(dataset, config))
 
     def normalization_json(self) -> dict[str, Any]:
