@@ -7,6 +7,8 @@
         step = pending.result()                                                  # ... while the robot moves
 
 ``Solve`` is stateless, so a retried solve (``UNAVAILABLE``, until ``retry_deadline_s``) is the same solve.
+A server driving the robot (``homer wbc serve --robot tidybot``) also takes ``start_episode``, ``track``
+(one attempt, never retried: a late command is a stale one) and ``stop``.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from homer_client import wire
-from homer_client.channel import ServiceClient
+from homer_client.channel import ServiceClient, call_with_retry
 from homer_client.v1 import wbc_pb2, wbc_pb2_grpc
 from homer_client.vocabulary import ControlMode
 
@@ -45,6 +47,30 @@ class WbcSolution:
     position_error_m: float
     orientation_error_rad: float
     iterations: int
+    solve_time_ms: float
+
+
+@dataclass(frozen=True)
+class RobotState:
+    """The robot's measured state: base pose in the odometry frame (x m, y m, theta rad), the 7 arm
+    joints as the arm reports them ([-pi, pi)) and the gripper (0 open, 1 closed)."""
+
+    base_pose_odom: NDArray[np.float64]
+    arm_q: NDArray[np.float64]
+    gripper: float
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    """One ``Track``: the command sent to the robot and the measured state it was solved from."""
+
+    base_pose_odom_command: NDArray[np.float64]  # (3,) odometry frame
+    arm_q_command: NDArray[np.float64]  # (7,) wrapped to [0, 2 pi), as the arm received them
+    gripper_command: float
+    measured: RobotState
+    converged: bool
+    position_error_m: float
+    orientation_error_rad: float
     solve_time_ms: float
 
 
@@ -88,6 +114,62 @@ class WbcClient(ServiceClient):
         if self._closed:
             raise RuntimeError(f"{type(self).__name__}({self.address!r}) is closed")
         return PendingSolve(self, request, self._stub.Solve.future(request, timeout=self.timeout_s))
+
+    def start_episode(self, episode_id: str, reset: bool = False, timeout_s: float = 60.0) -> RobotState:
+        """Start an episode on the robot (``reset``: base odometry to zero, arm to retract, gripper
+        open, which takes seconds on the robot: hence its own deadline ``timeout_s``)."""
+        if self._closed:
+            raise RuntimeError(f"{type(self).__name__}({self.address!r}) is closed")
+        request = wbc_pb2.StartEpisodeRequest(episode_id=episode_id, reset=reset)
+        reply: wbc_pb2.StartEpisodeResponse = call_with_retry(
+            self._stub.StartEpisode,
+            request,
+            self.service,
+            self.address,
+            "StartEpisode",
+            timeout_s,
+            self.retry_deadline_s,
+        )
+        return _robot_state(reply.measured)
+
+    def track(
+        self,
+        episode_id: str,
+        position: ArrayLike,
+        quaternion: ArrayLike,
+        gripper: float,
+        mode: ControlMode | str = ControlMode.WHOLE_BODY,
+    ) -> TrackResult:
+        """Move the robot one control step toward the end-effector target (world frame; w, x, y, z).
+
+        One attempt with the deadline ``timeout_s``: a failure raises ``ServiceError`` at once.
+        """
+        request = wbc_pb2.TrackRequest(
+            episode_id=episode_id,
+            target=wire.pose_to_proto(position, quaternion, "target", normalize=False),
+            gripper=float(gripper),
+            control_mode=wire.control_mode_to_proto(mode),
+        )
+        if self._closed:
+            raise RuntimeError(f"{type(self).__name__}({self.address!r}) is closed")
+        reply: wbc_pb2.TrackResponse = call_with_retry(
+            self._stub.Track, request, self.service, self.address, "Track", self.timeout_s, 0.0
+        )
+        return TrackResult(
+            base_pose_odom_command=np.array(reply.base_pose_odom_command, dtype=np.float64),
+            arm_q_command=np.array(reply.arm_q_command, dtype=np.float64),
+            gripper_command=reply.gripper_command,
+            measured=_robot_state(reply.measured),
+            converged=reply.converged,
+            position_error_m=reply.position_error_m,
+            orientation_error_rad=reply.orientation_error_rad,
+            solve_time_ms=reply.solve_time_ms,
+        )
+
+    def stop(self, reason: str = "") -> RobotState:
+        """Hold the robot where it is; ``track`` is refused until the next ``start_episode``."""
+        reply: wbc_pb2.StopResponse = self._call(self._stub.Stop, wbc_pb2.StopRequest(reason=reason), "Stop")
+        return _robot_state(reply.measured)
 
     def _solve_prepared(self, request: wbc_pb2.SolveRequest) -> WbcSolution:
         return _solution(self._call(self._stub.Solve, request, "Solve"))
@@ -134,4 +216,12 @@ def _solution(reply: wbc_pb2.SolveResponse) -> WbcSolution:
         orientation_error_rad=reply.orientation_error_rad,
         iterations=reply.iterations,
         solve_time_ms=reply.solve_time_ms,
+    )
+
+
+def _robot_state(state: wbc_pb2.RobotState) -> RobotState:
+    return RobotState(
+        base_pose_odom=np.array(state.base_pose_odom, dtype=np.float64),
+        arm_q=np.array(state.arm_q, dtype=np.float64),
+        gripper=state.gripper,
     )

@@ -64,3 +64,71 @@ class RobotInfo(_message.Message):
     velocity_limit: _containers.RepeatedScalarFieldContainer[float]
     dt: float
     def __init__(self, joint_names: _Optional[_Iterable[str]] = ..., lower: _Optional[_Iterable[float]] = ..., upper: _Optional[_Iterable[float]] = ..., retract_q: _Optional[_Iterable[float]] = ..., ee_site: _Optional[str] = ..., velocity_limit: _Optional[_Iterable[float]] = ..., dt: _Optional[float] = ...) -> None: ...
+
+class RobotState(_message.Message):
+    __slots__ = ("base_pose_odom", "arm_q", "gripper")
+    BASE_POSE_ODOM_FIELD_NUMBER: _ClassVar[int]
+    ARM_Q_FIELD_NUMBER: _ClassVar[int]
+    GRIPPER_FIELD_NUMBER: _ClassVar[int]
+    base_pose_odom: _containers.RepeatedScalarFieldContainer[float]
+    arm_q: _containers.RepeatedScalarFieldContainer[float]
+    gripper: float
+    def __init__(self, base_pose_odom: _Optional[_Iterable[float]] = ..., arm_q: _Optional[_Iterable[float]] = ..., gripper: _Optional[float] = ...) -> None: ...
+
+class StartEpisodeRequest(_message.Message):
+    __slots__ = ("episode_id", "reset")
+    EPISODE_ID_FIELD_NUMBER: _ClassVar[int]
+    RESET_FIELD_NUMBER: _ClassVar[int]
+    episode_id: str
+    reset: bool
+    def __init__(self, episode_id: _Optional[str] = ..., reset: _Optional[bool] = ...) -> None: ...
+
+class StartEpisodeResponse(_message.Message):
+    __slots__ = ("measured",)
+    MEASURED_FIELD_NUMBER: _ClassVar[int]
+    measured: RobotState
+    def __init__(self, measured: _Optional[_Union[RobotState, _Mapping]] = ...) -> None: ...
+
+class TrackRequest(_message.Message):
+    __slots__ = ("episode_id", "target", "gripper", "control_mode")
+    EPISODE_ID_FIELD_NUMBER: _ClassVar[int]
+    TARGET_FIELD_NUMBER: _ClassVar[int]
+    GRIPPER_FIELD_NUMBER: _ClassVar[int]
+    CONTROL_MODE_FIELD_NUMBER: _ClassVar[int]
+    episode_id: str
+    target: _common_pb2.Pose
+    gripper: float
+    control_mode: ControlMode
+    def __init__(self, episode_id: _Optional[str] = ..., target: _Optional[_Union[_common_pb2.Pose, _Mapping]] = ..., gripper: _Optional[float] = ..., control_mode: _Optional[_Union[ControlMode, str]] = ...) -> None: ...
+
+class TrackResponse(_message.Message):
+    __slots__ = ("base_pose_odom_command", "arm_q_command", "gripper_command", "measured", "converged", "position_error_m", "orientation_error_rad", "solve_time_ms")
+    BASE_POSE_ODOM_COMMAND_FIELD_NUMBER: _ClassVar[int]
+    ARM_Q_COMMAND_FIELD_NUMBER: _ClassVar[int]
+    GRIPPER_COMMAND_FIELD_NUMBER: _ClassVar[int]
+    MEASURED_FIELD_NUMBER: _ClassVar[int]
+    CONVERGED_FIELD_NUMBER: _ClassVar[int]
+    POSITION_ERROR_M_FIELD_NUMBER: _ClassVar[int]
+    ORIENTATION_ERROR_RAD_FIELD_NUMBER: _ClassVar[int]
+    SOLVE_TIME_MS_FIELD_NUMBER: _ClassVar[int]
+    base_pose_odom_command: _containers.RepeatedScalarFieldContainer[float]
+    arm_q_command: _containers.RepeatedScalarFieldContainer[float]
+    gripper_command: float
+    measured: RobotState
+    converged: bool
+    position_error_m: float
+    orientation_error_rad: float
+    solve_time_ms: float
+    def __init__(self, base_pose_odom_command: _Optional[_Iterable[float]] = ..., arm_q_command: _Optional[_Iterable[float]] = ..., gripper_command: _Optional[float] = ..., measured: _Optional[_Union[RobotState, _Mapping]] = ..., converged: _Optional[bool] = ..., position_error_m: _Optional[float] = ..., orientation_error_rad: _Optional[float] = ..., solve_time_ms: _Optional[float] = ...) -> None: ...
+
+class StopRequest(_message.Message):
+    __slots__ = ("reason",)
+    REASON_FIELD_NUMBER: _ClassVar[int]
+    reason: str
+    def __init__(self, reason: _Optional[str] = ...) -> None: ...
+
+class StopResponse(_message.Message):
+    __slots__ = ("measured",)
+    MEASURED_FIELD_NUMBER: _ClassVar[int]
+    measured: RobotState
+    def __init__(self, measured: _Optional[_Union[RobotState, _Mapping]] = ...) -> None: ...

@@ -44,6 +44,21 @@ class WholeBodyControllerStub:
                 request_serializer=homer_dot_v1_dot_wbc__pb2.GetInfoRequest.SerializeToString,
                 response_deserializer=homer_dot_v1_dot_wbc__pb2.RobotInfo.FromString,
                 _registered_method=True)
+        self.StartEpisode = channel.unary_unary(
+                '/homer.v1.WholeBodyController/StartEpisode',
+                request_serializer=homer_dot_v1_dot_wbc__pb2.StartEpisodeRequest.SerializeToString,
+                response_deserializer=homer_dot_v1_dot_wbc__pb2.StartEpisodeResponse.FromString,
+                _registered_method=True)
+        self.Track = channel.unary_unary(
+                '/homer.v1.WholeBodyController/Track',
+                request_serializer=homer_dot_v1_dot_wbc__pb2.TrackRequest.SerializeToString,
+                response_deserializer=homer_dot_v1_dot_wbc__pb2.TrackResponse.FromString,
+                _registered_method=True)
+        self.Stop = channel.unary_unary(
+                '/homer.v1.WholeBodyController/Stop',
+                request_serializer=homer_dot_v1_dot_wbc__pb2.StopRequest.SerializeToString,
+                response_deserializer=homer_dot_v1_dot_wbc__pb2.StopResponse.FromString,
+                _registered_method=True)
 
 
 class WholeBodyControllerServicer:
@@ -63,6 +78,30 @@ class WholeBodyControllerServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def StartEpisode(self, request, context):
+        """Robot mode only (`homer wbc serve --robot tidybot`; elsewhere UNIMPLEMENTED): start an
+        episode, optionally resetting the base and arm; Track is refused until one has started.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def Track(self, request, context):
+        """Robot mode only: solve toward `target` from the robot's measured state and send the command.
+        The robot is held (targets = measured state) when no Track arrives for 2.5 control periods.
+        A base or arm server error holds the robot and answers UNAVAILABLE (unreachable) or INTERNAL.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def Stop(self, request, context):
+        """Robot mode only: hold the robot; Track is refused (FAILED_PRECONDITION) until StartEpisode.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_WholeBodyControllerServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -75,6 +114,21 @@ def add_WholeBodyControllerServicer_to_server(servicer, server):
                     servicer.GetInfo,
                     request_deserializer=homer_dot_v1_dot_wbc__pb2.GetInfoRequest.FromString,
                     response_serializer=homer_dot_v1_dot_wbc__pb2.RobotInfo.SerializeToString,
+            ),
+            'StartEpisode': grpc.unary_unary_rpc_method_handler(
+                    servicer.StartEpisode,
+                    request_deserializer=homer_dot_v1_dot_wbc__pb2.StartEpisodeRequest.FromString,
+                    response_serializer=homer_dot_v1_dot_wbc__pb2.StartEpisodeResponse.SerializeToString,
+            ),
+            'Track': grpc.unary_unary_rpc_method_handler(
+                    servicer.Track,
+                    request_deserializer=homer_dot_v1_dot_wbc__pb2.TrackRequest.FromString,
+                    response_serializer=homer_dot_v1_dot_wbc__pb2.TrackResponse.SerializeToString,
+            ),
+            'Stop': grpc.unary_unary_rpc_method_handler(
+                    servicer.Stop,
+                    request_deserializer=homer_dot_v1_dot_wbc__pb2.StopRequest.FromString,
+                    response_serializer=homer_dot_v1_dot_wbc__pb2.StopResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -131,6 +185,87 @@ class WholeBodyController:
             '/homer.v1.WholeBodyController/GetInfo',
             homer_dot_v1_dot_wbc__pb2.GetInfoRequest.SerializeToString,
             homer_dot_v1_dot_wbc__pb2.RobotInfo.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def StartEpisode(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/homer.v1.WholeBodyController/StartEpisode',
+            homer_dot_v1_dot_wbc__pb2.StartEpisodeRequest.SerializeToString,
+            homer_dot_v1_dot_wbc__pb2.StartEpisodeResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def Track(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/homer.v1.WholeBodyController/Track',
+            homer_dot_v1_dot_wbc__pb2.TrackRequest.SerializeToString,
+            homer_dot_v1_dot_wbc__pb2.TrackResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def Stop(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/homer.v1.WholeBodyController/Stop',
+            homer_dot_v1_dot_wbc__pb2.StopRequest.SerializeToString,
+            homer_dot_v1_dot_wbc__pb2.StopResponse.FromString,
             options,
             channel_credentials,
             insecure,
