@@ -28,11 +28,20 @@ SOURCE_ROOTS: dict[str, str] = {
     "services": "homer.services",
     "homer_policy": "homer_policy",
     "homer_wbc": "homer_wbc",
+    "homer_robot": "homer_robot",
     "homer_keypoints": "homer_keypoints",
     "packages/homer-client/src/homer_client": "homer_client",
 }
 # The root project's packages (pyproject.toml's [tool.setuptools] packages); homer_client is its own distribution.
-ROOT_PROJECT_PACKAGES = ("homer", "homer.clients", "homer.services", "homer_policy", "homer_wbc", "homer_keypoints")
+ROOT_PROJECT_PACKAGES = (
+    "homer",
+    "homer.clients",
+    "homer.services",
+    "homer_policy",
+    "homer_wbc",
+    "homer_robot",
+    "homer_keypoints",
+)
 SKIP_DIRS = {".git", ".venv", "venv", "build", "dist", "__pycache__", ".pytest_cache", ".ruff_cache", "node_modules"}
 SKIP_TOP_LEVEL = {"data", "runs", "out", "logs", "models"}  # local state (.gitignore), never source
 
@@ -48,11 +57,12 @@ CLIENT_MAY_IMPORT = ("numpy", "grpc", "google.protobuf", "homer_client")
 """Besides the standard library; pillow only inside a function (the ``images`` extra)."""
 CLIENT_OPTIONAL = ("PIL",)
 
-LIBRARIES = ("homer_policy", "homer_wbc", "homer_keypoints")
+LIBRARIES = ("homer_policy", "homer_wbc", "homer_robot", "homer_keypoints")
 LIBRARIES_NEVER_IMPORT = ("homer.clients", "homer.services")
 LIBRARY_CLIENT_PARTS: dict[str, tuple[str, ...]] = {
     "homer_policy": ("homer_client.vocabulary", "homer_client.geometry"),
     "homer_wbc": ("homer_client.vocabulary", "homer_client.geometry"),
+    "homer_robot": ("homer_client.vocabulary", "homer_client.geometry"),
     # The pointing pipeline decodes and checks the wire's camera frames (wire) and answers a
     # LocateRequest (v1.keypoint_pb2), so it shares those with the keypoint server.
     "homer_keypoints": ("homer_client.vocabulary", "homer_client.geometry", "homer_client.wire", "homer_client.v1"),
@@ -71,6 +81,7 @@ TORCH_FREE_CONFIG = "torch, the policy extra: homer_policy.config imports this m
 SIMULATOR = "the simulator (MuJoCo rendering, mink): loaded where episodes run, not by every `homer` command"
 MATPLOTLIB = "matplotlib: only the plot needs it (about 0.3 s to import)"
 MOLMO = "the molmo extra (torch, transformers, huggingface_hub): imported when the backend is built"
+ROBOT_EXTRA = "cv2, the robot extra: every `homer` command imports the calibrate command to build the parser"
 PILLOW = "pillow, homer-client's optional images extra: raw images need nothing more"
 
 DEFERRED_IMPORTS: dict[tuple[str, str], str] = {
@@ -109,6 +120,7 @@ DEFERRED_IMPORTS: dict[tuple[str, str], str] = {
     ("homer.clients.sim.bench", "homer.clients.sim.env"): SIMULATOR,
     ("homer.clients.sim.collect", "homer.clients.sim.env"): SIMULATOR,
     ("homer.clients.breakdown", "matplotlib"): MATPLOTLIB,
+    ("homer.clients.robot.calibrate", "homer_robot.calibration"): ROBOT_EXTRA,
     ("homer.clients.benchmark.report", "matplotlib"): MATPLOTLIB,
 }
 """The imports that may sit inside a function in the shipped code (everything but tests/): an

@@ -1,0 +1,1 @@
+"""Programs for the real robot and its stand-in."""
