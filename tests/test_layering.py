@@ -83,6 +83,7 @@ MATPLOTLIB = "matplotlib: only the plot needs it (about 0.3 s to import)"
 MOLMO = "the molmo extra (torch, transformers, huggingface_hub): imported when the backend is built"
 ROBOT_EXTRA = "cv2, the robot extra: every `homer` command imports the calibrate command to build the parser"
 PILLOW = "pillow, homer-client's optional images extra: raw images need nothing more"
+REALSENSE = "pyrealsense2, the realsense extra: only a robot with RealSense cameras installs it; a clear error names it"
 
 DEFERRED_IMPORTS: dict[tuple[str, str], str] = {
     # (importing module, imported module or package): why the import waits inside a function.
@@ -121,6 +122,7 @@ DEFERRED_IMPORTS: dict[tuple[str, str], str] = {
     ("homer.clients.sim.collect", "homer.clients.sim.env"): SIMULATOR,
     ("homer.clients.breakdown", "matplotlib"): MATPLOTLIB,
     ("homer.clients.robot.calibrate", "homer_robot.calibration"): ROBOT_EXTRA,
+    ("homer_robot.cameras.realsense", "pyrealsense2"): REALSENSE,
     ("homer.clients.benchmark.report", "matplotlib"): MATPLOTLIB,
 }
 """The imports that may sit inside a function in the shipped code (everything but tests/): an

@@ -1,0 +1,1 @@
+"""The robot's cameras behind one interface (``Camera.read() -> CameraFrame``): RealSense, RTSP, recorded."""
