@@ -42,7 +42,8 @@ class RtspCamera:
     ``intrinsics`` is a 3x3 K or a JSON file (``load_intrinsics``), None where unknown (the dense
     policy needs only the image). ``max_fps`` paces the reads, as HoMeR does (reading faster than the
     stream adds latency spikes); None reads as fast as frames decode. When the source ends or fails
-    the last frame stays, growing older: check ``frame.age_s()``.
+    the last frame stays, growing older: check ``frame.age_s()``. With ``gstreamer=True`` a source
+    holding ``!`` is taken as a whole GStreamer pipeline, a URL gets ``gstreamer_pipeline(url)``.
     """
 
     def __init__(
@@ -61,7 +62,8 @@ class RtspCamera:
         self.base_from_camera = None if base_from_camera is None else as_transform(base_from_camera, "base_from_camera")
         self._min_period_s = 0.0 if not max_fps else 1.0 / max_fps
         if gstreamer:
-            self._capture = cv2.VideoCapture(gstreamer_pipeline(self.source), cv2.CAP_GSTREAMER)
+            pipeline = self.source if "!" in self.source else gstreamer_pipeline(self.source)
+            self._capture = cv2.VideoCapture(pipeline, cv2.CAP_GSTREAMER)
         else:
             self._capture = cv2.VideoCapture(self.source)
         if not self._capture.isOpened():
@@ -80,6 +82,11 @@ class RtspCamera:
         self._open_timeout_s = open_timeout_s
         self._thread = threading.Thread(target=self._run, name=f"camera-{name}", daemon=True)
         self._thread.start()
+
+    @classmethod
+    def kinova(cls, arm_ip: str = KINOVA_DEFAULT_IP, **kwargs) -> RtspCamera:
+        """The Kinova wrist camera at ``rtsp://<arm_ip>/color`` (keyword arguments as ``RtspCamera``)."""
+        return cls(kinova_color_url(arm_ip), **kwargs)
 
     @property
     def frames_decoded(self) -> int:
