@@ -35,6 +35,7 @@ COMMANDS: dict[str, str | Group] = {
         ("homer.services.keypoints.cli", "homer.clients.keypoints.cli"),
     ),
     "policy": Group("the policy service (keypose + dense sub-policies)", ("homer.services.policy.cli",)),
+    "robot": Group("the robot: stand-in servers", ("homer.clients.robot.standin",)),
     "collect": "homer.clients.sim.collect",
     "replay": "homer.clients.sim.replay",
     "info": "homer.clients.sim.info",
@@ -44,6 +45,7 @@ COMMANDS: dict[str, str | Group] = {
     "up": "homer.services.launcher",
     "demo": "homer.clients.demo",
     "benchmark": "homer.clients.benchmark",
+    "calibrate": "homer.clients.robot.calibrate",
 }
 
 # homer bench <part> -> module with register_bench(parser)

@@ -1,0 +1,288 @@
+"""``homer calibrate``: the base cameras' extrinsics from an ArUco marker held in the gripper.
+
+For each arm joint pose: command the arm, read every camera, detect the marker; then solve
+``base_from_gripper_i @ gripper_from_marker = base_from_camera @ camera_from_marker_i`` per camera
+(``homer_robot.calibration``), optionally refine the second camera against the first by ICP, write
+``<camera>_extrinsics.json`` and ``fused_cloud_top.png`` (the fused cloud seen from above).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import math
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import mujoco
+import numpy as np
+from PIL import Image
+
+from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
+from homer_wbc.robot_model import ARM_JOINTS, ARM_RETRACT_Q, EE_SITE, build_robot_spec
+
+log = logging.getLogger(__name__)
+
+# The arm-mount frame's crop box of the fused cloud (m); the mount is ARM_X_OFFSET forward, BASE_HEIGHT up.
+ARM_X_OFFSET_M, BASE_HEIGHT_M = 0.1199, 0.3948
+CROP_BOX_ARM_M = np.array([[0.2, 1.0], [-0.5, 0.5], [-0.35, 0.3]])
+TOP_VIEW_PX_PER_M = 400
+
+
+class Arm(Protocol):
+    """tidybot2's arm (HoMeR's joint-target extension): ``{'arm_qpos': (7,), 'gripper_pos': (1,)}``."""
+
+    def execute_action(self, action: dict[str, np.ndarray]) -> None: ...
+    def get_qpos(self) -> np.ndarray: ...
+
+
+class Camera(Protocol):
+    def read(self) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+        """``(rgb (H, W, 3) uint8, depth_m (H, W) float32 or None, intrinsics (3, 3))``."""
+        ...
+
+
+class ArmKinematics(Protocol):
+    def base_from_gripper(self, arm_qpos: np.ndarray) -> np.ndarray:
+        """(4, 4) pose of the gripper in the base frame for 7 arm joint angles (rad)."""
+        ...
+
+
+class MujocoArmKinematics:
+    """``base_from_gripper`` from the project's TidyBot++ model (``homer_wbc``): ``pinch_site`` in ``base_link``."""
+
+    def __init__(self) -> None:
+        self.model = build_robot_spec(floor=False, keyframes=False).compile()
+        self.data = mujoco.MjData(self.model)
+        self._qpos_index = [self.model.joint(name).qposadr[0] for name in ARM_JOINTS]
+
+    def base_from_gripper(self, arm_qpos: np.ndarray) -> np.ndarray:
+        self.data.qpos[:] = 0.0  # the base at the origin: world = base_link
+        self.data.qpos[self._qpos_index] = np.asarray(arm_qpos, dtype=np.float64)
+        mujoco.mj_kinematics(self.model, self.data)
+        transform = np.eye(4)
+        transform[:3, :3] = self.data.site(EE_SITE).xmat.reshape(3, 3)
+        transform[:3, 3] = self.data.site(EE_SITE).xpos
+        return transform
+
+
+def default_poses() -> list[np.ndarray]:
+    """Eight arm poses around the retract pose (shoulder, elbow and wrist joints turned by up to 0.3 rad)."""
+    offsets = [(0, 0, 0, 0, 0, 0, 0), (0.3, 0, 0, 0, 0, 0, 0.4), (-0.3, 0, 0, 0, 0, 0, -0.4), (0, 0.2, 0, 0.2, 0, 0, 0)]
+    offsets += [(0, -0.1, 0, -0.2, 0, 0.3, 0), (0.2, 0.1, 0, 0, 0.3, -0.2, 0), (-0.2, 0.1, 0, 0, -0.3, 0.2, 0)]
+    offsets += [(0.1, 0.2, 0.2, 0.1, 0, -0.3, 0.3)]
+    return [ARM_RETRACT_Q + np.array(offset) for offset in offsets]
+
+
+def load_poses(path: str | Path) -> list[np.ndarray]:
+    """A JSON list of 7-joint arm poses (rad)."""
+    poses = [np.asarray(q, dtype=np.float64) for q in json.loads(Path(path).read_text())]
+    if not poses or any(q.shape != (7,) for q in poses):
+        raise ValueError(f"{path}: expected a JSON list of 7-joint arm poses")
+    return poses
+
+
+def move_arm(arm: Arm, arm_qpos: np.ndarray, gripper_pos: float, tolerance_rad: float, timeout_s: float) -> None:
+    """Command the joint target (sent as ``qpos % 2 pi``, as HoMeR does) and wait until the arm is there."""
+    target = np.asarray(arm_qpos, dtype=np.float64)
+    arm.execute_action({"arm_qpos": np.mod(target, 2 * math.pi), "gripper_pos": np.array([gripper_pos])})
+    deadline = time.monotonic() + timeout_s
+    while True:
+        error = np.abs((np.asarray(arm.get_qpos()) - target + math.pi) % (2 * math.pi) - math.pi)
+        if error.max() <= tolerance_rad:
+            return
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"the arm did not reach {np.round(target, 3).tolist()} (error {error.max():.3f} rad)")
+        time.sleep(0.05)
+
+
+@dataclass
+class CalibrationResult:
+    """Per camera: the solution (``homer_robot.calibration.EyeToHandSolution``), the detection count and
+    its last frame; ``icp``: the ICP refinement of the second camera against the first, if run."""
+
+    solutions: dict[str, Any]
+    detections: dict[str, int]
+    frames: dict[str, tuple[np.ndarray, np.ndarray | None, np.ndarray]] = field(repr=False)
+    icp: Any = None
+
+
+def calibrate(
+    poses: Sequence[np.ndarray],
+    arm: Arm,
+    cameras: Mapping[str, Camera],
+    robot_model: ArmKinematics,
+    *,
+    marker_length_m: float = 0.05,
+    gripper_pos: float = 1.0,
+    settle_s: float = 0.0,
+    tolerance_rad: float = 0.02,
+    timeout_s: float = 20.0,
+    icp: bool = False,
+) -> CalibrationResult:
+    """Move through ``poses``, detect the marker in every camera at each, solve each camera's extrinsics.
+
+    Raises ``ValueError`` naming the camera when it saw the marker in fewer than 3 poses.
+    """
+    # cv2 is the robot extra: `homer --help` and every other command run without it.
+    from homer_robot import calibration
+
+    gripper_poses: dict[str, list[np.ndarray]] = {name: [] for name in cameras}
+    detections: dict[str, list[Any]] = {name: [] for name in cameras}
+    frames: dict[str, tuple[np.ndarray, np.ndarray | None, np.ndarray]] = {}
+    for index, arm_qpos in enumerate(poses):
+        move_arm(arm, arm_qpos, gripper_pos, tolerance_rad, timeout_s)
+        time.sleep(settle_s)
+        base_from_gripper = robot_model.base_from_gripper(np.asarray(arm.get_qpos(), dtype=np.float64))
+        for name, camera in cameras.items():
+            frames[name] = camera.read()
+            detection = calibration.detect_marker(frames[name][0], frames[name][2], marker_length_m)
+            log.info("pose %d, camera %s: marker %s", index, name, "seen" if detection else "not seen")
+            if detection is not None:
+                gripper_poses[name].append(base_from_gripper)
+                detections[name].append(detection)
+    solutions = {}
+    for name in cameras:
+        if len(detections[name]) < calibration.MIN_POSES:
+            raise ValueError(
+                f"camera {name!r} saw marker {calibration.MARKER_ID} in {len(detections[name])} of {len(poses)} "
+                f"poses; calibration needs at least {calibration.MIN_POSES}: choose poses that face it"
+            )
+        intrinsics = frames[name][2]
+        solutions[name] = calibration.solve_eye_to_hand(
+            np.stack(gripper_poses[name]), detections[name], intrinsics, marker_length_m
+        )
+    result = CalibrationResult(solutions, {name: len(d) for name, d in detections.items()}, frames)
+    names = list(cameras)
+    if icp and len(names) >= 2:
+        first, second = (points_in_base(frames[n], solutions[n].base_from_camera)[0] for n in names[:2])
+        result.icp = calibration.icp_point_to_point(second, first)
+        log.info("ICP of %s onto %s: fitness %.3f", names[1], names[0], result.icp.fitness)
+    return result
+
+
+def points_in_base(
+    frame: tuple[np.ndarray, np.ndarray | None, np.ndarray], base_from_camera: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) base-frame points and (N, 3) uint8 colours of a frame's valid depth inside the crop box."""
+    rgb, depth_m, intrinsics = frame
+    if depth_m is None:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+    rows, cols = np.nonzero(np.isfinite(depth_m) & (depth_m > 0))
+    z = depth_m[rows, cols].astype(np.float64)
+    camera_points = np.stack(
+        [(cols - intrinsics[0, 2]) * z / intrinsics[0, 0], (rows - intrinsics[1, 2]) * z / intrinsics[1, 1], z], axis=1
+    )
+    points = camera_points @ base_from_camera[:3, :3].T + base_from_camera[:3, 3]
+    in_arm_frame = points - np.array([ARM_X_OFFSET_M, 0.0, BASE_HEIGHT_M])
+    keep = np.all((in_arm_frame >= CROP_BOX_ARM_M[:, 0]) & (in_arm_frame <= CROP_BOX_ARM_M[:, 1]), axis=1)
+    return points[keep], rgb[rows[keep], cols[keep]]
+
+
+def top_view(points_base: np.ndarray, colors: np.ndarray) -> np.ndarray:
+    """(H, W, 3) picture of the crop box from above: +x (forward) up the image, +y (left) to the left; the
+    highest point wins each pixel."""
+    x_range = CROP_BOX_ARM_M[0] + ARM_X_OFFSET_M
+    y_range = CROP_BOX_ARM_M[1]
+    height = int(round((x_range[1] - x_range[0]) * TOP_VIEW_PX_PER_M))
+    width = int(round((y_range[1] - y_range[0]) * TOP_VIEW_PX_PER_M))
+    image = np.full((height, width, 3), 40, dtype=np.uint8)
+    order = np.argsort(points_base[:, 2])  # low first, so the highest point is written last
+    rows = ((x_range[1] - points_base[order, 0]) * TOP_VIEW_PX_PER_M).astype(int).clip(0, height - 1)
+    cols = ((y_range[1] - points_base[order, 1]) * TOP_VIEW_PX_PER_M).astype(int).clip(0, width - 1)
+    image[rows, cols] = colors[order]
+    return image
+
+
+def write_results(result: CalibrationResult, out_dir: str | Path) -> list[Path]:
+    """``<camera>_extrinsics.json`` per camera (the second ICP-refined when ICP ran) and ``fused_cloud_top.png``."""
+    from homer_robot import calibration  # cv2, the robot extra (as in calibrate)
+
+    out_dir = Path(out_dir)
+    written = []
+    names = list(result.solutions)
+    for index, name in enumerate(names):
+        solution, extra = result.solutions[name], {}
+        if index == 1 and result.icp is not None:
+            extra = {"icp_fitness": result.icp.fitness, "icp_inlier_rmse_m": result.icp.inlier_rmse_m}
+            extra["base_from_camera_before_icp"] = solution.base_from_camera.tolist()
+            refined = result.icp.target_from_source @ solution.base_from_camera
+            solution = dataclasses.replace(solution, base_from_camera=refined)
+            result.solutions[name] = solution
+        written.append(out_dir / f"{name}_extrinsics.json")
+        calibration.save_extrinsics(written[-1], name, solution, extra=extra)
+    clouds = [points_in_base(result.frames[n], result.solutions[n].base_from_camera) for n in names]
+    points = np.concatenate([c[0] for c in clouds])
+    colors = np.concatenate([c[1] for c in clouds])
+    written.append(out_dir / "fused_cloud_top.png")
+    Image.fromarray(top_view(points, colors)).save(written[-1])
+    return written
+
+
+class RobotNotConnectedError(RuntimeError):
+    """The command has no real-device wiring yet."""
+
+
+@dataclass(frozen=True)
+class CalibrateConfig:
+    """What ``homer calibrate`` moves through, and where it writes."""
+
+    out: Path = field(default=Path("calib"), metadata=option(metavar="DIR"))
+    """directory for <camera>_extrinsics.json and fused_cloud_top.png"""
+    poses: Path | None = field(default=None, metadata=option(metavar="JSON"))
+    """JSON list of 7-joint arm poses (rad); default: 8 poses around the retract pose"""
+    cameras: tuple[str, ...] = field(default=("base1", "base2"), metadata=option(repeat=True, metavar="NAME"))
+    """base cameras to calibrate (repeatable); the second is ICP-refined against the first"""
+    marker_length_m: float = 0.05
+    """side of the printed ArUco marker (id 0, DICT_4X4_50)"""
+    gripper_pos: float = 1.0
+    """gripper command holding the marker (0 open, 1 closed)"""
+    settle_s: float = 0.5
+    """wait after each move before reading the cameras"""
+    icp: bool = True
+    """refine the second camera against the first by ICP of their point clouds"""
+
+
+def connect_robot(config: CalibrateConfig) -> tuple[Arm, dict[str, Camera]]:
+    """The real arm and cameras; not wired yet."""
+    raise RobotNotConnectedError(
+        "not connected: homer calibrate has no real-device wiring yet (tidybot2's arm server on localhost:50001, "
+        f"RealSense cameras {', '.join(config.cameras)}). From Python, pass an arm (execute_action, get_qpos) "
+        "and cameras (read() -> (rgb, depth_m, intrinsics)) to homer.clients.robot.calibrate.calibrate("
+        "poses, arm, cameras, MujocoArmKinematics()), then write_results(result, out_dir)"
+    )
+
+
+def run(config: CalibrateConfig) -> int:
+    """Calibrate on the real robot; 0 on success, 2 when the robot is not connected or the poses are bad."""
+    try:
+        poses = load_poses(config.poses) if config.poses is not None else default_poses()
+        arm, cameras = connect_robot(config)
+        result = calibrate(
+            poses, arm, cameras, MujocoArmKinematics(), marker_length_m=config.marker_length_m,
+            gripper_pos=config.gripper_pos, settle_s=config.settle_s, icp=config.icp,
+        )  # fmt: skip
+    except (RobotNotConnectedError, ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    for path in write_results(result, config.out):
+        print(path)
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "calibrate",
+        help="base-camera extrinsics from an ArUco marker held in the gripper (real robot)",
+        description="Move the arm through joint poses holding ArUco marker 0 (50 mm, DICT_4X4_50), solve each "
+        "base camera's base_from_camera, write one JSON per camera and a top view of the fused cloud.",
+        formatter_class=HelpFormatter,
+    )
+    add_config_arguments(parser, CalibrateConfig)
+    parser.set_defaults(func=lambda args: run(config_from_args(CalibrateConfig, args)))

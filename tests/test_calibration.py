@@ -1,0 +1,258 @@
+"""Camera calibration: marker images rendered by MuJoCo, the eye-to-hand solve, its JSON, ICP and ``calibrate``.
+
+The scene is built from an MJCF string: a camera fixed in the base (the world here) at a known pose,
+and a textured plane showing ArUco marker 0, carried by a mocap "gripper" body at a known
+``gripper_from_marker`` offset.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import cv2
+import mujoco
+import numpy as np
+import pytest
+from homer.clients.robot.calibrate import calibrate, write_results
+from homer.clients.sim.cameras import MUJOCO_FROM_OPENCV, intrinsics_from_fovy, world_from_camera_opencv
+from PIL import Image
+from scipy.spatial.transform import Rotation
+
+from homer.cli import main
+from homer_robot.calibration import (
+    MARKER_DICTIONARY,
+    MARKER_LENGTH_M,
+    detect_marker,
+    icp_point_to_point,
+    load_extrinsics,
+    pose_matrix,
+    save_extrinsics,
+    solve_eye_to_hand,
+)
+
+HEIGHT, WIDTH, FOVY_DEG = 480, 640, 42.0
+MARKER_PX, BORDER_PX = 240, 60  # the printed square and its white margin (the margin is needed to detect it)
+PLANE_HALF_M = 0.5 * MARKER_LENGTH_M * (MARKER_PX + 2 * BORDER_PX) / MARKER_PX
+CAMERA_POS = np.array([0.15, 0.02, 0.65])
+GRIPPER_FROM_MARKER = pose_matrix(np.array([0.2, -0.3, 0.9]), np.array([0.01, -0.02, 0.06]))
+
+
+def look_at(position: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation whose +z looks from ``position`` at ``target``, -y towards ``up`` (OpenCV camera axes)."""
+    z = (target - position) / np.linalg.norm(target - position)
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z], axis=1)
+
+
+BASE_FROM_CAMERA = np.eye(4)
+BASE_FROM_CAMERA[:3, :3] = look_at(CAMERA_POS, np.array([0.55, 0.0, 0.25]), np.array([0.0, 0.0, 1.0]))
+BASE_FROM_CAMERA[:3, 3] = CAMERA_POS
+
+
+def wxyz(rotation: np.ndarray) -> str:
+    x, y, z, w = Rotation.from_matrix(rotation).as_quat()
+    return f"{w} {x} {y} {z}"
+
+
+class MarkerScene:
+    """The base camera and the marker on a mocap gripper; ``render(base_from_gripper)`` -> RGB."""
+
+    def __init__(self, tmp_path: Path) -> None:
+        marker = cv2.aruco.generateImageMarker(cv2.aruco.getPredefinedDictionary(MARKER_DICTIONARY), 0, MARKER_PX)
+        texture = np.pad(marker, BORDER_PX, constant_values=255)
+        texture_path = tmp_path / "marker0.png"
+        Image.fromarray(np.repeat(texture[:, :, None], 3, axis=2)).save(texture_path)
+        camera_quat = wxyz(BASE_FROM_CAMERA[:3, :3] @ MUJOCO_FROM_OPENCV)  # OpenCV axes -> MuJoCo's
+        xml = f"""
+        <mujoco>
+          <visual><global offwidth="{WIDTH}" offheight="{HEIGHT}"/>
+            <headlight ambient="0.7 0.7 0.7" diffuse="0.3 0.3 0.3" specular="0 0 0"/></visual>
+          <asset>
+            <texture name="marker" type="2d" file="{texture_path}"/>
+            <material name="marker" texture="marker" texrepeat="1 1" specular="0" shininess="0"/>
+          </asset>
+          <worldbody>
+            <camera name="base_cam" pos="{" ".join(map(str, CAMERA_POS))}" quat="{camera_quat}" fovy="{FOVY_DEG}"/>
+            <body name="gripper" mocap="true">
+              <geom type="box" size="0.01 0.01 0.03" pos="0 0 -0.03" rgba="0.3 0.3 0.3 1"/>
+              <body name="marker" pos="{" ".join(map(str, GRIPPER_FROM_MARKER[:3, 3]))}"
+                    quat="{wxyz(GRIPPER_FROM_MARKER[:3, :3])}">
+                <geom type="plane" size="{PLANE_HALF_M} {PLANE_HALF_M} 0.01" material="marker"/>
+              </body>
+            </body>
+          </worldbody>
+        </mujoco>"""
+        self.model = mujoco.MjModel.from_xml_string(xml)
+        self.data = mujoco.MjData(self.model)
+        self.renderer = mujoco.Renderer(self.model, height=HEIGHT, width=WIDTH)
+        self.intrinsics = intrinsics_from_fovy(FOVY_DEG, HEIGHT, WIDTH)
+
+    def render(self, base_from_gripper: np.ndarray) -> np.ndarray:
+        self.data.mocap_pos[0] = base_from_gripper[:3, 3]
+        x, y, z, w = Rotation.from_matrix(base_from_gripper[:3, :3]).as_quat()
+        self.data.mocap_quat[0] = [w, x, y, z]
+        mujoco.mj_forward(self.model, self.data)
+        self.renderer.update_scene(self.data, "base_cam")
+        return self.renderer.render().copy()
+
+    def base_from_camera(self) -> np.ndarray:
+        mujoco.mj_forward(self.model, self.data)
+        return world_from_camera_opencv(self.data, "base_cam")
+
+    def marker_poses(self, count: int = 8, seed: int = 0) -> list[np.ndarray]:
+        """``base_from_marker`` of ``count`` poses near the camera's view centre, each facing it within 30 deg."""
+        rng = np.random.default_rng(seed)
+        poses = []
+        for _ in range(count):
+            position = np.array([0.55, 0.0, 0.25]) + rng.uniform(-0.08, 0.08, size=3)
+            facing = look_at(CAMERA_POS, position, np.array([0.0, 0.0, 1.0]))  # camera axes at the marker
+            face_camera = facing @ np.diag([1.0, -1.0, -1.0])  # marker z back at the camera, y up
+            tilt = Rotation.from_rotvec(rng.uniform(-0.5, 0.5, size=3)).as_matrix()
+            pose = np.eye(4)
+            pose[:3, :3], pose[:3, 3] = face_camera @ tilt, position
+            poses.append(pose)
+        return poses
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
+def rotation_error_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(Rotation.from_matrix(a[:3, :3].T @ b[:3, :3]).magnitude()))
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory: pytest.TempPathFactory):
+    marker_scene = MarkerScene(tmp_path_factory.mktemp("marker"))
+    yield marker_scene
+    marker_scene.close()
+
+
+@pytest.fixture(scope="module")
+def gripper_poses(scene: MarkerScene) -> list[np.ndarray]:
+    return [base_from_marker @ np.linalg.inv(GRIPPER_FROM_MARKER) for base_from_marker in scene.marker_poses()]
+
+
+def test_the_scene_camera_sits_where_the_test_put_it_in_opencv_axes(scene: MarkerScene) -> None:
+    np.testing.assert_allclose(scene.base_from_camera(), BASE_FROM_CAMERA, atol=1e-6)
+
+
+def test_the_solve_recovers_base_from_camera_within_5_mm_and_1_degree_from_rendered_marker_images(
+    scene: MarkerScene, gripper_poses: list[np.ndarray]
+) -> None:
+    detections = [detect_marker(scene.render(pose), scene.intrinsics) for pose in gripper_poses]
+    assert all(d is not None for d in detections)
+    solution = solve_eye_to_hand(np.stack(gripper_poses), detections, scene.intrinsics)
+    assert np.linalg.norm(solution.base_from_camera[:3, 3] - BASE_FROM_CAMERA[:3, 3]) < 0.005
+    assert rotation_error_deg(solution.base_from_camera, BASE_FROM_CAMERA) < 1.0
+    assert np.linalg.norm(solution.gripper_from_marker[:3, 3] - GRIPPER_FROM_MARKER[:3, 3]) < 0.005
+    assert rotation_error_deg(solution.gripper_from_marker, GRIPPER_FROM_MARKER) < 1.0
+    assert solution.reprojection_rms_px < 1.0
+
+
+def test_extrinsics_survive_a_json_round_trip(scene: MarkerScene, gripper_poses, tmp_path: Path) -> None:
+    detections = [detect_marker(scene.render(pose), scene.intrinsics) for pose in gripper_poses[:4]]
+    solution = solve_eye_to_hand(np.stack(gripper_poses[:4]), detections, scene.intrinsics)
+    path = tmp_path / "base1_extrinsics.json"
+    save_extrinsics(path, "base1", solution, extra={"icp_fitness": 0.9})
+    camera, base_from_camera, record = load_extrinsics(path)
+    assert camera == "base1" and record["icp_fitness"] == 0.9 and "date" in record
+    np.testing.assert_array_equal(base_from_camera, solution.base_from_camera)
+    assert len(json.loads(path.read_text())["translation_residuals_m"]) == 4
+
+
+def test_fewer_than_three_detections_are_refused_with_a_clear_error(scene: MarkerScene, gripper_poses) -> None:
+    detections = [detect_marker(scene.render(pose), scene.intrinsics) for pose in gripper_poses[:2]]
+    with pytest.raises(ValueError, match="at least 3 poses"):
+        solve_eye_to_hand(np.stack(gripper_poses[:2]), detections, scene.intrinsics)
+
+
+class StandInArm:
+    """tidybot2's arm protocol; it reaches every target at once and reports it wrapped to [-pi, pi)."""
+
+    def __init__(self) -> None:
+        self.qpos = np.zeros(7)
+        self.actions: list[dict[str, np.ndarray]] = []
+
+    def execute_action(self, action: dict[str, np.ndarray]) -> None:
+        self.actions.append(action)
+        self.qpos = np.asarray(action["arm_qpos"], dtype=np.float64)
+
+    def get_qpos(self) -> np.ndarray:
+        return (self.qpos + np.pi) % (2 * np.pi) - np.pi
+
+
+class PoseKinematics:
+    """A stand-in arm model whose 'joints' are the gripper's pose: (x, y, z, rotation vector, unused)."""
+
+    def base_from_gripper(self, arm_qpos: np.ndarray) -> np.ndarray:
+        return pose_matrix(arm_qpos[3:6], arm_qpos[:3])
+
+
+class SceneCamera:
+    """The scene's camera behind the ``read()`` protocol, rendering the gripper where the stand-in arm holds it;
+    ``blind_after`` poses on, it sees nothing (a black image)."""
+
+    def __init__(self, scene: MarkerScene, arm: StandInArm, blind_after: int | None = None) -> None:
+        self.scene, self.arm, self.blind_after, self.reads = scene, arm, blind_after, 0
+
+    def read(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        self.reads += 1
+        rgb = self.scene.render(PoseKinematics().base_from_gripper(self.arm.get_qpos()))
+        if self.blind_after is not None and self.reads > self.blind_after:
+            rgb = np.zeros_like(rgb)
+        self.scene.renderer.enable_depth_rendering()
+        depth_m = self.scene.renderer.render().astype(np.float32)
+        self.scene.renderer.disable_depth_rendering()
+        return rgb, depth_m, self.scene.intrinsics
+
+
+def joint_poses(gripper_poses: list[np.ndarray]) -> list[np.ndarray]:
+    return [np.concatenate([p[:3, 3], Rotation.from_matrix(p[:3, :3]).as_rotvec(), [0.0]]) for p in gripper_poses]
+
+
+def test_calibrate_moves_the_arm_through_every_pose_and_writes_the_extrinsics_and_a_top_view(
+    scene: MarkerScene, gripper_poses, tmp_path: Path
+) -> None:
+    arm = StandInArm()
+    poses = joint_poses(gripper_poses)
+    result = calibrate(poses, arm, {"base1": SceneCamera(scene, arm)}, PoseKinematics())
+    assert len(arm.actions) == len(poses) and result.detections == {"base1": len(poses)}
+    written = write_results(result, tmp_path)
+    assert [p.name for p in written] == ["base1_extrinsics.json", "fused_cloud_top.png"]
+    _, base_from_camera, _ = load_extrinsics(written[0])
+    assert np.linalg.norm(base_from_camera[:3, 3] - BASE_FROM_CAMERA[:3, 3]) < 0.005
+    top = np.asarray(Image.open(written[1]))
+    assert (top != 40).any(axis=2).sum() > 50  # the marker plane and the gripper show from above
+
+
+def test_calibrate_names_the_camera_that_saw_the_marker_in_fewer_than_three_poses(scene, gripper_poses) -> None:
+    arm = StandInArm()
+    with pytest.raises(ValueError, match="camera 'base2' saw marker 0 in 2 of 4 poses"):
+        calibrate(joint_poses(gripper_poses[:4]), arm, {"base2": SceneCamera(scene, arm, 2)}, PoseKinematics())
+
+
+def test_icp_recovers_a_small_rigid_offset_between_two_clouds() -> None:
+    rng = np.random.default_rng(3)
+    floor = np.column_stack([rng.uniform(0, 0.6, 3000), rng.uniform(-0.3, 0.3, 3000), np.zeros(3000)])
+    wall = np.column_stack([np.full(1500, 0.6), rng.uniform(-0.3, 0.3, 1500), rng.uniform(0, 0.4, 1500)])
+    side = np.column_stack([rng.uniform(0, 0.6, 1500), np.full(1500, 0.3), rng.uniform(0, 0.4, 1500)])
+    box = np.column_stack([rng.uniform(0.2, 0.3, 800), rng.uniform(-0.1, 0.0, 800), rng.uniform(0, 0.1, 800)])
+    target = np.vstack([floor, wall, side, box])
+    offset = pose_matrix(np.radians([0.8, -0.5, 1.5]), np.array([0.008, -0.006, 0.004]))
+    source = (target - offset[:3, 3]) @ offset[:3, :3]  # offset^-1 applied: ICP must find target_from_source = offset
+    result = icp_point_to_point(source, target, max_distance_m=0.03)
+    assert np.linalg.norm(result.target_from_source[:3, 3] - offset[:3, 3]) < 0.001
+    assert rotation_error_deg(result.target_from_source, offset) < 0.05
+    assert result.fitness > 0.99 and result.inlier_rmse_m < 0.001
+
+
+def test_homer_calibrate_without_a_robot_says_it_is_not_connected_and_what_to_pass(capsys) -> None:
+    assert main(["calibrate"]) == 2
+    error = capsys.readouterr().err
+    assert "not connected" in error and "calibrate(poses, arm, cameras" in error
