@@ -33,6 +33,7 @@ from homer_robot.calibration import (
     save_extrinsics,
     solve_eye_to_hand,
 )
+from homer_robot.cameras.base import load_base_from_camera
 
 HEIGHT, WIDTH, FOVY_DEG = 480, 640, 42.0
 MARKER_PX, BORDER_PX = 240, 60  # the printed square and its white margin (the margin is needed to detect it)
@@ -163,6 +164,7 @@ def test_extrinsics_survive_a_json_round_trip(scene: MarkerScene, gripper_poses,
     camera, base_from_camera, record = load_extrinsics(path)
     assert camera == "base1" and record["icp_fitness"] == 0.9 and "date" in record
     np.testing.assert_array_equal(base_from_camera, solution.base_from_camera)
+    np.testing.assert_allclose(load_base_from_camera(path, "base1"), solution.base_from_camera)  # what cameras read
     assert len(json.loads(path.read_text())["translation_residuals_m"]) == 4
 
 

@@ -25,13 +25,11 @@ import numpy as np
 from PIL import Image
 
 from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
+from homer_robot.cameras.pointcloud import ARM_MOUNT_FROM_BASE, BASE_FROM_ARM_MOUNT, HOMER_CROP_BOX
 from homer_wbc.robot_model import ARM_JOINTS, ARM_RETRACT_Q, EE_SITE, build_robot_spec
 
 log = logging.getLogger(__name__)
 
-# The arm-mount frame's crop box of the fused cloud (m); the mount is ARM_X_OFFSET forward, BASE_HEIGHT up.
-ARM_X_OFFSET_M, BASE_HEIGHT_M = 0.1199, 0.3948
-CROP_BOX_ARM_M = np.array([[0.2, 1.0], [-0.5, 0.5], [-0.35, 0.3]])
 TOP_VIEW_PX_PER_M = 400
 
 
@@ -170,7 +168,7 @@ def calibrate(
 def points_in_base(
     frame: tuple[np.ndarray, np.ndarray | None, np.ndarray], base_from_camera: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 3) base-frame points and (N, 3) uint8 colours of a frame's valid depth inside the crop box."""
+    """(N, 3) base-frame points and (N, 3) uint8 colours of a frame's valid depth inside HoMeR's crop box."""
     rgb, depth_m, intrinsics = frame
     if depth_m is None:
         return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
@@ -180,16 +178,15 @@ def points_in_base(
         [(cols - intrinsics[0, 2]) * z / intrinsics[0, 0], (rows - intrinsics[1, 2]) * z / intrinsics[1, 1], z], axis=1
     )
     points = camera_points @ base_from_camera[:3, :3].T + base_from_camera[:3, 3]
-    in_arm_frame = points - np.array([ARM_X_OFFSET_M, 0.0, BASE_HEIGHT_M])
-    keep = np.all((in_arm_frame >= CROP_BOX_ARM_M[:, 0]) & (in_arm_frame <= CROP_BOX_ARM_M[:, 1]), axis=1)
+    keep = HOMER_CROP_BOX.mask(points @ ARM_MOUNT_FROM_BASE[:3, :3].T + ARM_MOUNT_FROM_BASE[:3, 3])
     return points[keep], rgb[rows[keep], cols[keep]]
 
 
 def top_view(points_base: np.ndarray, colors: np.ndarray) -> np.ndarray:
     """(H, W, 3) picture of the crop box from above: +x (forward) up the image, +y (left) to the left; the
     highest point wins each pixel."""
-    x_range = CROP_BOX_ARM_M[0] + ARM_X_OFFSET_M
-    y_range = CROP_BOX_ARM_M[1]
+    x_range = np.array(HOMER_CROP_BOX.x_m) + BASE_FROM_ARM_MOUNT[0, 3]
+    y_range = np.array(HOMER_CROP_BOX.y_m) + BASE_FROM_ARM_MOUNT[1, 3]
     height = int(round((x_range[1] - x_range[0]) * TOP_VIEW_PX_PER_M))
     width = int(round((y_range[1] - y_range[0]) * TOP_VIEW_PX_PER_M))
     image = np.full((height, width, 3), 40, dtype=np.uint8)
