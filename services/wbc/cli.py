@@ -11,6 +11,7 @@ from typing import Literal
 
 import mujoco
 from homer.services.server import ServerConfig, configure_logging, serve_until_signalled, start_server
+from homer.services.wbc.robot import RobotConfig, tidybot_servicer
 from homer.services.wbc.server import (
     DEFAULT_MAX_TARGET_DISTANCE_M,
     SERVICE_NAME,
@@ -38,6 +39,7 @@ class WbcServeConfig:
     """keep arm geoms away from the base geoms (slower solves)"""
     max_target_distance_m: float = field(default=DEFAULT_MAX_TARGET_DISTANCE_M, metadata=option(metavar="M"))
     """refuse targets farther than this from the base origin"""
+    robot: RobotConfig = field(default_factory=RobotConfig)
     server: ServerConfig = field(default_factory=lambda: ServerConfig(port=DEFAULT_PORT))
 
 
@@ -77,12 +79,27 @@ def run_serve(config: WbcServeConfig) -> int:
         overrides["solver"] = config.solver
     if config.collision_avoidance:
         overrides["collision_avoidance"] = True
+    on_robot = config.robot.robot == "tidybot"
+    if on_robot:
+        overrides["dt"] = config.robot.control_period_s  # one solve per Track
     try:
-        servicer = WholeBodyControllerServicer(
-            controller_factory(model, WbcConfig(**overrides)), config.max_target_distance_m
-        )
-        running = start_server([add_to_server(servicer)], [SERVICE_NAME], config.server)
-    except (ValueError, OSError) as exc:
+        make_controller = controller_factory(model, WbcConfig(**overrides))
+        if on_robot:
+            servicer = tidybot_servicer(make_controller, config.robot, config.max_target_distance_m)
+        else:
+            servicer = WholeBodyControllerServicer(make_controller, config.max_target_distance_m)
+    except (ValueError, RuntimeError) as exc:  # RuntimeError: no $HOMER_RPC_AUTHKEY
         print(f"homer wbc serve: {exc}", file=sys.stderr)
         return 2
-    return serve_until_signalled(running)
+    try:
+        running = start_server([add_to_server(servicer)], [SERVICE_NAME], config.server)
+    except (ValueError, OSError) as exc:
+        if on_robot:
+            servicer.close()
+        print(f"homer wbc serve: {exc}", file=sys.stderr)
+        return 2
+    try:
+        return serve_until_signalled(running)
+    finally:
+        if on_robot:
+            servicer.close()  # holds the robot if an episode is running

@@ -93,14 +93,8 @@ class WholeBodyControllerServicer(wbc_pb2_grpc.WholeBodyControllerServicer):
             )
         return q
 
-    @translate_errors
-    def Solve(self, request: wbc_pb2.SolveRequest, context: grpc.ServicerContext) -> wbc_pb2.SolveResponse:
-        q = self._validated_q(list(request.q))
-        if not request.HasField("target"):
-            raise ValueError("target: missing (the desired end-effector pose in the world frame)")
-        # Checked here, normalised by the controller itself: the same arithmetic as in-process.
-        position, quaternion = wire.pose_from_proto(request.target, "target", normalize=False)
-        mode = wire.control_mode_from_proto(request.control_mode, "control_mode")
+    def check_target_distance(self, position: np.ndarray, q: np.ndarray) -> None:
+        """``ValueError`` when ``position`` (world) is over ``max_target_distance_m`` from the base at ``q``."""
         base_origin = np.array([q[0], q[1], 0.0])
         distance_m = float(np.linalg.norm(position - base_origin))
         if distance_m > self.max_target_distance_m:
@@ -109,6 +103,16 @@ class WholeBodyControllerServicer(wbc_pb2_grpc.WholeBodyControllerServicer):
                 f"{np.round(base_origin, 3).tolist()}; the limit is {self.max_target_distance_m:g} m "
                 f"(server flag --max-target-distance-m)"
             )
+
+    @translate_errors
+    def Solve(self, request: wbc_pb2.SolveRequest, context: grpc.ServicerContext) -> wbc_pb2.SolveResponse:
+        q = self._validated_q(list(request.q))
+        if not request.HasField("target"):
+            raise ValueError("target: missing (the desired end-effector pose in the world frame)")
+        # Checked here, normalised by the controller itself: the same arithmetic as in-process.
+        position, quaternion = wire.pose_from_proto(request.target, "target", normalize=False)
+        mode = wire.control_mode_from_proto(request.control_mode, "control_mode")
+        self.check_target_distance(position, q)
         controller = self._controller()
         start = time.perf_counter()
         result = controller.solve(q, (position, quaternion), mode=mode)

@@ -1,0 +1,214 @@
+"""``homer wbc serve --robot tidybot``: a real server process driving tidybot2-protocol base and arm servers.
+
+The base and arm here are small recording stand-ins served by ``multiprocessing.managers`` on
+loopback with an authkey, with tidybot2's method names and dict keys; their measured state is
+what the test sets, so each command the WBC sends can be checked exactly.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+from multiprocessing.managers import BaseManager
+
+import grpc
+import numpy as np
+import pytest
+from homer.services.launcher import service_process
+from homer.services.wbc.robot import loopback_address
+from homer_client.channel import ServiceError
+from homer_client.wbc import WbcClient
+
+from homer_robot import frames
+from homer_robot.tidybot import AUTHKEY_ENV
+from homer_wbc.controller import WholeBodyController
+from homer_wbc.robot_model import ARM_RETRACT_Q, load_robot_model
+
+AUTHKEY = "test-rpc-authkey"
+PERIOD_S = 0.1
+
+
+class FakeBase:
+    """tidybot2's ``Base``: ``base_pose`` is what the test sets; every action is recorded."""
+
+    def __init__(self) -> None:
+        self.base_pose = np.array([1.0, 0.5, 0.3])
+        self.actions: list[np.ndarray] = []
+        self.resets = 0
+
+    def reset(self) -> None:
+        self.resets += 1
+        self.base_pose = np.zeros(3)
+
+    def execute_action(self, action: dict) -> None:
+        self.actions.append(np.array(action["base_pose"], dtype=float))
+
+    def get_state(self) -> dict:
+        return {"base_pose": self.base_pose.copy()}
+
+    def close(self) -> None:
+        pass
+
+
+class FakeArm:
+    """tidybot2's ``Arm`` with HoMeR's ``arm_qpos``; ``fail_next`` makes the next action raise."""
+
+    def __init__(self) -> None:
+        self.q = frames.wrap_to_pi(ARM_RETRACT_Q)
+        self.gripper_pos = 0.0
+        self.actions: list[tuple[np.ndarray, float]] = []
+        self.fail_next = False
+
+    def reset(self) -> None:
+        self.q = frames.wrap_to_pi(ARM_RETRACT_Q)
+
+    def execute_action(self, action: dict) -> None:
+        if self.fail_next:
+            self.fail_next = False
+            raise RuntimeError("arm fault: joint 4 following error")
+        self.actions.append((np.array(action["arm_qpos"], dtype=float), float(action["gripper_pos"][0])))
+
+    def get_qpos(self) -> np.ndarray:
+        return self.q.copy()
+
+    def get_state(self) -> dict:
+        return {"arm_pos": np.zeros(3), "arm_quat": np.array([0.0, 0.0, 0.0, 1.0]), "gripper_pos": np.array([0.0])}
+
+    def close(self) -> None:
+        pass
+
+
+def _serve_one(type_name: str, instance: object) -> tuple[str, int]:
+    class Manager(BaseManager):
+        pass
+
+    Manager.register(type_name, callable=lambda **kwargs: instance)  # every client gets the one instance
+    server = Manager(address=("127.0.0.1", 0), authkey=AUTHKEY.encode()).get_server()
+    server.stop_event = threading.Event()  # what serve_forever sets up, without its sys.exit
+    threading.Thread(target=server.accepter, daemon=True).start()
+    return server.address
+
+
+@pytest.fixture(scope="module")
+def robot() -> tuple[FakeBase, FakeArm, tuple[str, int], tuple[str, int]]:
+    base, arm = FakeBase(), FakeArm()
+    return base, arm, _serve_one("Base", base), _serve_one("Arm", arm)
+
+
+@pytest.fixture(scope="module")
+def wbc(robot) -> Iterator[WbcClient]:
+    _, _, base_address, arm_address = robot
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv(AUTHKEY_ENV, AUTHKEY)
+        arguments = ["--robot", "tidybot", "--control-period-s", str(PERIOD_S)]
+        arguments += [
+            "--base-server",
+            ":".join(map(str, base_address)),
+            "--arm-server",
+            ":".join(map(str, arm_address)),
+        ]
+        with service_process("wbc", arguments, start_timeout_s=60.0) as service:
+            with WbcClient(service.address, retry_deadline_s=0.0) as client:
+                yield client
+
+
+@pytest.fixture(scope="module")
+def controller() -> WholeBodyController:
+    return WholeBodyController(load_robot_model())
+
+
+def _target_ahead(controller: WholeBodyController, ahead_m: float = 0.8) -> tuple[np.ndarray, np.ndarray]:
+    """An end-effector target ``ahead_m`` in front of the retract pose, in the episode's world frame."""
+    position, quaternion = controller.ee_pose(np.concatenate([np.zeros(3), ARM_RETRACT_Q]))
+    return position + np.array([ahead_m, 0.0, 0.0]), quaternion
+
+
+def test_track_sends_joint_targets_within_the_limits_and_a_base_step_within_the_velocity_limits(
+    robot, wbc, controller
+) -> None:
+    base, arm, _, _ = robot
+    measured = wbc.start_episode("limits", reset=False)
+    np.testing.assert_allclose(measured.base_pose_odom, base.base_pose)
+    position, quaternion = _target_ahead(controller)
+    result = wbc.track("limits", position, quaternion, gripper=1.0)
+
+    step = controller.velocity_limit * controller.dt
+    base_step = result.base_pose_odom_command - result.measured.base_pose_odom
+    assert np.all(np.abs(base_step) <= step[:3] + 1e-9)
+    assert np.linalg.norm(base_step[:2]) > 0.01, "a far target moves the base"
+    heading = np.arctan2(base_step[1], base_step[0])
+    assert abs(heading - base.base_pose[2]) < 0.2, "world x is where the base faced at episode start"
+    assert np.all((result.arm_q_command >= 0.0) & (result.arm_q_command < 2 * np.pi))
+    arm_q = frames.arm_q_to_model(result.arm_q_command, ARM_RETRACT_Q)
+    assert np.all(np.abs(frames.wrap_to_pi(arm_q - result.measured.arm_q)) <= step[3:] + 1e-9)
+    assert np.all((arm_q >= controller.lower[3:] - 1e-9) & (arm_q <= controller.upper[3:] + 1e-9))
+    # What the servers received is what Track reports it sent.
+    np.testing.assert_allclose(base.actions[-1], result.base_pose_odom_command)
+    sent_q, sent_gripper = arm.actions[-1]
+    np.testing.assert_allclose(sent_q, result.arm_q_command)
+    np.testing.assert_allclose(sent_q, np.mod(sent_q, 2 * np.pi))
+    assert sent_gripper == result.gripper_command == 1.0
+
+
+def test_silence_for_more_than_two_and_a_half_periods_holds_the_robot_at_its_measured_state(
+    robot, wbc, controller
+) -> None:
+    base, arm, _, _ = robot
+    wbc.start_episode("silence", reset=False)
+    wbc.track("silence", *_target_ahead(controller), gripper=1.0)
+    base.base_pose = base.base_pose + np.array([0.03, 0.01, 0.02])  # the robot moved on
+    arm.q = frames.wrap_to_pi(arm.q + 0.05)
+    count = len(base.actions)
+    time.sleep(1.5 * PERIOD_S)
+    assert len(base.actions) == count, "no hold within 2.5 periods of the last Track"
+    time.sleep(5.0 * PERIOD_S)
+    assert len(base.actions) == count + 1, "one hold once the Tracks stop"
+    np.testing.assert_allclose(base.actions[-1], base.base_pose)
+    held_q, held_gripper = arm.actions[-1]
+    np.testing.assert_allclose(held_q, np.mod(arm.q, 2 * np.pi))
+    assert held_gripper == 1.0, "a hold keeps the last gripper command (the measured opening would let go)"
+
+
+def test_an_arm_server_error_is_reported_and_holds_the_robot_and_the_server_keeps_serving(
+    robot, wbc, controller
+) -> None:
+    base, arm, _, _ = robot
+    wbc.start_episode("fault", reset=False)
+    arm.fail_next = True
+    with pytest.raises(ServiceError) as raised:
+        wbc.track("fault", *_target_ahead(controller), gripper=0.0)
+    assert raised.value.code() == grpc.StatusCode.INTERNAL
+    assert "arm server" in raised.value.details() and "following error" in raised.value.details()
+    np.testing.assert_allclose(base.actions[-1], base.base_pose)  # held
+    np.testing.assert_allclose(arm.actions[-1][0], np.mod(arm.q, 2 * np.pi))
+    result = wbc.track("fault", *_target_ahead(controller), gripper=0.0)
+    np.testing.assert_allclose(arm.actions[-1][0], result.arm_q_command)
+
+
+def test_stop_holds_and_track_is_refused_naming_stop_until_the_next_episode(robot, wbc, controller) -> None:
+    base, arm, _, _ = robot
+    wbc.start_episode("stop", reset=False)
+    wbc.track("stop", *_target_ahead(controller), gripper=0.0)
+    held = wbc.stop("operator pressed stop")
+    np.testing.assert_allclose(base.actions[-1], held.base_pose_odom)
+    np.testing.assert_allclose(arm.actions[-1][0], np.mod(held.arm_q, 2 * np.pi))
+    with pytest.raises(ServiceError) as raised:
+        wbc.track("stop", *_target_ahead(controller), gripper=0.0)
+    assert raised.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+    assert "Stop" in raised.value.details() and "operator pressed stop" in raised.value.details()
+    measured = wbc.start_episode("after-stop", reset=True)
+    assert base.resets == 1 and np.allclose(measured.base_pose_odom, 0.0)
+    wbc.track("after-stop", *_target_ahead(controller), gripper=0.0)
+    with pytest.raises(ServiceError) as raised:
+        wbc.track("stop", *_target_ahead(controller), gripper=0.0)
+    assert raised.value.code() == grpc.StatusCode.FAILED_PRECONDITION and "after-stop" in raised.value.details()
+
+
+def test_the_robot_servers_must_be_on_this_computer() -> None:
+    assert loopback_address("127.0.0.1:50000", "--base-server") == ("127.0.0.1", 50000)
+    assert loopback_address("localhost:50001", "--arm-server") == ("localhost", 50001)
+    with pytest.raises(ValueError, match="loopback"):
+        loopback_address("192.168.1.10:50000", "--base-server")
+    with pytest.raises(ValueError, match="HOST:PORT"):
+        loopback_address("50000", "--base-server")
