@@ -53,6 +53,10 @@ def look_at(position: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndar
 BASE_FROM_CAMERA = np.eye(4)
 BASE_FROM_CAMERA[:3, :3] = look_at(CAMERA_POS, np.array([0.55, 0.0, 0.25]), np.array([0.0, 0.0, 1.0]))
 BASE_FROM_CAMERA[:3, 3] = CAMERA_POS
+CAMERA2_POS = np.array([0.2, 0.4, 0.6])
+CAMERA2_ROTATION = look_at(CAMERA2_POS, np.array([0.6, 0.0, 0.15]), np.array([0.0, 0.0, 1.0]))
+BOXES = ((0.75, -0.15, 0.05, 0.08, 0.06, 0.05), (0.85, 0.2, 0.08, 0.05, 0.1, 0.08), (0.6, 0.3, 0.03, 0.1, 0.05, 0.03))
+"""(x, y, z, half sizes) of boxes on the floor in both cameras' view: geometry for ICP."""
 
 
 def wxyz(rotation: np.ndarray) -> str:
@@ -68,6 +72,10 @@ class MarkerScene:
         texture = np.pad(marker, BORDER_PX, constant_values=255)
         texture_path = tmp_path / "marker0.png"
         Image.fromarray(np.repeat(texture[:, :, None], 3, axis=2)).save(texture_path)
+        boxes = "".join(
+            f'<geom type="box" pos="{x} {y} {z}" size="{a} {b} {c}" rgba="0.8 0.4 0.2 1"/>'
+            for x, y, z, a, b, c in BOXES
+        )
         camera_quat = wxyz(BASE_FROM_CAMERA[:3, :3] @ MUJOCO_FROM_OPENCV)  # OpenCV axes -> MuJoCo's
         xml = f"""
         <mujoco>
@@ -79,6 +87,9 @@ class MarkerScene:
           </asset>
           <worldbody>
             <camera name="base_cam" pos="{" ".join(map(str, CAMERA_POS))}" quat="{camera_quat}" fovy="{FOVY_DEG}"/>
+            <camera name="base_cam2" pos="{" ".join(map(str, CAMERA2_POS))}"
+                    quat="{wxyz(CAMERA2_ROTATION @ MUJOCO_FROM_OPENCV)}" fovy="{FOVY_DEG}"/>
+            {boxes}
             <body name="gripper" mocap="true">
               <geom type="box" size="0.01 0.01 0.03" pos="0 0 -0.03" rgba="0.3 0.3 0.3 1"/>
               <body name="marker" pos="{" ".join(map(str, GRIPPER_FROM_MARKER[:3, 3]))}"
@@ -93,17 +104,17 @@ class MarkerScene:
         self.renderer = mujoco.Renderer(self.model, height=HEIGHT, width=WIDTH)
         self.intrinsics = intrinsics_from_fovy(FOVY_DEG, HEIGHT, WIDTH)
 
-    def render(self, base_from_gripper: np.ndarray) -> np.ndarray:
+    def render(self, base_from_gripper: np.ndarray, camera: str = "base_cam") -> np.ndarray:
         self.data.mocap_pos[0] = base_from_gripper[:3, 3]
         x, y, z, w = Rotation.from_matrix(base_from_gripper[:3, :3]).as_quat()
         self.data.mocap_quat[0] = [w, x, y, z]
         mujoco.mj_forward(self.model, self.data)
-        self.renderer.update_scene(self.data, "base_cam")
+        self.renderer.update_scene(self.data, camera)
         return self.renderer.render().copy()
 
-    def base_from_camera(self) -> np.ndarray:
+    def base_from_camera(self, camera: str = "base_cam") -> np.ndarray:
         mujoco.mj_forward(self.model, self.data)
-        return world_from_camera_opencv(self.data, "base_cam")
+        return world_from_camera_opencv(self.data, camera)
 
     def marker_poses(self, count: int = 8, seed: int = 0) -> list[np.ndarray]:
         """``base_from_marker`` of ``count`` poses near the camera's view centre, each facing it within 30 deg."""
@@ -200,12 +211,12 @@ class SceneCamera:
     """The scene's camera behind the ``read()`` protocol, rendering the gripper where the stand-in arm holds it;
     ``blind_after`` poses on, it sees nothing (a black image)."""
 
-    def __init__(self, scene: MarkerScene, arm: StandInArm, blind_after: int | None = None) -> None:
-        self.scene, self.arm, self.blind_after, self.reads = scene, arm, blind_after, 0
+    def __init__(self, scene: MarkerScene, arm: StandInArm, blind_after: int | None = None, camera: str = "base_cam"):
+        self.scene, self.arm, self.blind_after, self.reads, self.camera = scene, arm, blind_after, 0, camera
 
     def read(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         self.reads += 1
-        rgb = self.scene.render(PoseKinematics().base_from_gripper(self.arm.get_qpos()))
+        rgb = self.scene.render(PoseKinematics().base_from_gripper(self.arm.get_qpos()), self.camera)
         if self.blind_after is not None and self.reads > self.blind_after:
             rgb = np.zeros_like(rgb)
         self.scene.renderer.enable_depth_rendering()
@@ -231,6 +242,19 @@ def test_calibrate_moves_the_arm_through_every_pose_and_writes_the_extrinsics_an
     assert np.linalg.norm(base_from_camera[:3, 3] - BASE_FROM_CAMERA[:3, 3]) < 0.005
     top = np.asarray(Image.open(written[1]))
     assert (top != 40).any(axis=2).sum() > 50  # the marker plane and the gripper show from above
+
+
+def test_calibrate_refines_the_second_camera_by_icp_and_reports_its_fitness(scene, gripper_poses, tmp_path) -> None:
+    arm = StandInArm()
+    cameras = {"base1": SceneCamera(scene, arm), "base2": SceneCamera(scene, arm, camera="base_cam2")}
+    result = calibrate(joint_poses(gripper_poses), arm, cameras, PoseKinematics(), icp=True)
+    assert result.detections["base2"] >= 3 and result.icp.fitness > 0.5
+    written = write_results(result, tmp_path)
+    _, base_from_camera2, record = load_extrinsics(written[1])
+    assert record["icp_fitness"] == result.icp.fitness
+    truth = scene.base_from_camera("base_cam2")
+    assert np.linalg.norm(base_from_camera2[:3, 3] - truth[:3, 3]) < 0.005
+    assert rotation_error_deg(base_from_camera2, truth) < 1.0
 
 
 def test_calibrate_names_the_camera_that_saw_the_marker_in_fewer_than_three_poses(scene, gripper_poses) -> None:
