@@ -30,6 +30,7 @@ from homer_wbc.robot_model import BASE_JOINTS
 
 _LOGGER = logging.getLogger(__name__)
 HOLD_AFTER_PERIODS = 2.5  # the watchdog holds the robot after this many control periods without a Track
+HOLD_RETRY_S = 1.0  # how soon the watchdog tries again after a hold failed
 _N_BASE = len(BASE_JOINTS)
 
 
@@ -166,12 +167,16 @@ class TidybotServicer(WholeBodyControllerServicer):
         context.abort(exc.code, status_details(str(exc)))
 
     def _watch(self) -> None:
+        retry_at_s = 0.0  # a hold that failed is tried again once a second, not every period
         while not self._closing.wait(self.control_period_s):
             with self._lock:
-                silent_s = time.monotonic() - self._last_command_s
-                if self._episode_id is not None and not self._holding:
-                    if silent_s > HOLD_AFTER_PERIODS * self.control_period_s:
-                        self._hold(f"no Track for {silent_s:.2f} s")
+                now_s = time.monotonic()
+                silent_s = now_s - self._last_command_s
+                if self._episode_id is None or self._holding or now_s < retry_at_s:
+                    continue
+                if silent_s > HOLD_AFTER_PERIODS * self.control_period_s:
+                    if self._hold(f"no Track for {silent_s:.2f} s"):
+                        retry_at_s = now_s + HOLD_RETRY_S
 
     def close(self) -> None:
         """Stop the watchdog; hold the robot if an episode is running."""
