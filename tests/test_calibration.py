@@ -17,7 +17,7 @@ import cv2
 import mujoco
 import numpy as np
 import pytest
-from homer.clients.robot.calibrate import calibrate, write_results
+from homer.clients.robot.calibrate import MujocoArmKinematics, calibrate, default_poses, load_poses, write_results
 from homer.clients.sim.cameras import MUJOCO_FROM_OPENCV, intrinsics_from_fovy, world_from_camera_opencv
 from PIL import Image
 from scipy.spatial.transform import Rotation
@@ -282,3 +282,20 @@ def test_homer_calibrate_without_a_robot_says_it_is_not_connected_and_what_to_pa
     assert main(["calibrate"]) == 2
     error = capsys.readouterr().err
     assert "not connected" in error and "calibrate(poses, arm, cameras" in error
+
+
+def test_the_default_poses_move_the_gripper_of_the_robot_model_to_distinct_places() -> None:
+    poses = default_poses()
+    assert len(poses) == 8 and all(q.shape == (7,) for q in poses)
+    gripper = np.stack([MujocoArmKinematics().base_from_gripper(q)[:3, 3] for q in poses])
+    distances = np.linalg.norm(gripper[:, None] - gripper[None], axis=-1)
+    assert distances[~np.eye(len(poses), dtype=bool)].min() > 0.01
+
+
+def test_a_poses_file_that_is_not_a_list_of_seven_joint_poses_is_refused(tmp_path: Path, capsys) -> None:
+    path = tmp_path / "poses.json"
+    path.write_text(json.dumps([[0.0] * 6]))
+    with pytest.raises(ValueError, match="7-joint"):
+        load_poses(path)
+    assert main(["calibrate", "--poses", str(path)]) == 2
+    assert "7-joint" in capsys.readouterr().err
