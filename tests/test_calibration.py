@@ -251,7 +251,8 @@ def test_calibrate_refines_the_second_camera_by_icp_and_reports_its_fitness(scen
     assert result.detections["base2"] >= 3 and result.icp.fitness > 0.5
     written = write_results(result, tmp_path)
     _, base_from_camera2, record = load_extrinsics(written[1])
-    assert record["icp_fitness"] == result.icp.fitness
+    assert record["icp_fitness"] == result.icp.fitness and record["icp_applied"]
+    np.testing.assert_allclose(record["base_from_camera_before_icp"], result.base_from_camera_before_icp)
     truth = scene.base_from_camera("base_cam2")
     assert np.linalg.norm(base_from_camera2[:3, 3] - truth[:3, 3]) < 0.005
     assert rotation_error_deg(base_from_camera2, truth) < 1.0

@@ -103,12 +103,15 @@ def move_arm(arm: Arm, arm_qpos: np.ndarray, gripper_pos: float, tolerance_rad: 
 @dataclass
 class CalibrationResult:
     """Per camera: the solution (``homer_robot.calibration.EyeToHandSolution``), the detection count and
-    its last frame; ``icp``: the ICP refinement of the second camera against the first, if run."""
+    its last frame; ``icp``: the ICP of the second camera's cloud onto the first's, if run
+    (``homer_robot.calibration.IcpResult``), applied to the second camera's solution when ``icp_applied``."""
 
     solutions: dict[str, Any]
     detections: dict[str, int]
     frames: dict[str, tuple[np.ndarray, np.ndarray | None, np.ndarray]] = field(repr=False)
     icp: Any = None
+    icp_applied: bool = False
+    base_from_camera_before_icp: np.ndarray | None = None
 
 
 def calibrate(
@@ -123,10 +126,14 @@ def calibrate(
     tolerance_rad: float = 0.02,
     timeout_s: float = 20.0,
     icp: bool = False,
+    icp_min_fitness: float = 0.5,
 ) -> CalibrationResult:
     """Move through ``poses``, detect the marker in every camera at each, solve each camera's extrinsics.
 
-    Raises ``ValueError`` naming the camera when it saw the marker in fewer than 3 poses.
+    With ``icp``, the second camera's cloud (from its last frame) is aligned to the first's and, where at
+    least ``icp_min_fitness`` of its points found a partner, its ``base_from_camera`` becomes
+    ``target_from_source @ base_from_camera``. Raises ``ValueError`` naming the camera when it saw the
+    marker in fewer than 3 poses.
     """
     # cv2 is the robot extra: `homer --help` and every other command run without it.
     from homer_robot import calibration
@@ -161,7 +168,19 @@ def calibrate(
     if icp and len(names) >= 2:
         first, second = (points_in_base(frames[n], solutions[n].base_from_camera)[0] for n in names[:2])
         result.icp = calibration.icp_point_to_point(second, first)
-        log.info("ICP of %s onto %s: fitness %.3f", names[1], names[0], result.icp.fitness)
+        result.icp_applied = result.icp.fitness >= icp_min_fitness
+        log.info(
+            "ICP of %s onto %s: fitness %.3f%s",
+            names[1],
+            names[0],
+            result.icp.fitness,
+            "" if result.icp_applied else f" < {icp_min_fitness}: not applied",
+        )
+        if result.icp_applied:
+            solution = solutions[names[1]]
+            result.base_from_camera_before_icp = solution.base_from_camera
+            refined = result.icp.target_from_source @ solution.base_from_camera
+            solutions[names[1]] = dataclasses.replace(solution, base_from_camera=refined)
     return result
 
 
@@ -198,22 +217,21 @@ def top_view(points_base: np.ndarray, colors: np.ndarray) -> np.ndarray:
 
 
 def write_results(result: CalibrationResult, out_dir: str | Path) -> list[Path]:
-    """``<camera>_extrinsics.json`` per camera (the second ICP-refined when ICP ran) and ``fused_cloud_top.png``."""
+    """``<camera>_extrinsics.json`` per camera (the second with the ICP's fitness) and ``fused_cloud_top.png``."""
     from homer_robot import calibration  # cv2, the robot extra (as in calibrate)
 
     out_dir = Path(out_dir)
     written = []
     names = list(result.solutions)
     for index, name in enumerate(names):
-        solution, extra = result.solutions[name], {}
+        extra: dict[str, Any] = {}
         if index == 1 and result.icp is not None:
             extra = {"icp_fitness": result.icp.fitness, "icp_inlier_rmse_m": result.icp.inlier_rmse_m}
-            extra["base_from_camera_before_icp"] = solution.base_from_camera.tolist()
-            refined = result.icp.target_from_source @ solution.base_from_camera
-            solution = dataclasses.replace(solution, base_from_camera=refined)
-            result.solutions[name] = solution
+            extra["icp_applied"] = result.icp_applied
+            if result.base_from_camera_before_icp is not None:
+                extra["base_from_camera_before_icp"] = result.base_from_camera_before_icp.tolist()
         written.append(out_dir / f"{name}_extrinsics.json")
-        calibration.save_extrinsics(written[-1], name, solution, extra=extra)
+        calibration.save_extrinsics(written[-1], name, result.solutions[name], extra=extra)
     clouds = [points_in_base(result.frames[n], result.solutions[n].base_from_camera) for n in names]
     points = np.concatenate([c[0] for c in clouds])
     colors = np.concatenate([c[1] for c in clouds])
@@ -244,6 +262,8 @@ class CalibrateConfig:
     """wait after each move before reading the cameras"""
     icp: bool = True
     """refine the second camera against the first by ICP of their point clouds"""
+    icp_min_fitness: float = 0.5
+    """apply the ICP only when this share of the second cloud's points found a partner"""
 
 
 def connect_robot(config: CalibrateConfig) -> tuple[Arm, dict[str, Camera]]:
@@ -264,6 +284,7 @@ def run(config: CalibrateConfig) -> int:
         result = calibrate(
             poses, arm, cameras, MujocoArmKinematics(), marker_length_m=config.marker_length_m,
             gripper_pos=config.gripper_pos, settle_s=config.settle_s, icp=config.icp,
+            icp_min_fitness=config.icp_min_fitness,
         )  # fmt: skip
     except (RobotNotConnectedError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
