@@ -31,6 +31,7 @@ from homer_robot.calibration import (
     load_extrinsics,
     pose_matrix,
     save_extrinsics,
+    solve_ax_yb_linear,
     solve_eye_to_hand,
 )
 from homer_robot.cameras.base import load_base_from_camera
@@ -300,3 +301,25 @@ def test_a_poses_file_that_is_not_a_list_of_seven_joint_poses_is_refused(tmp_pat
         load_poses(path)
     assert main(["calibrate", "--poses", str(path)]) == 2
     assert "7-joint" in capsys.readouterr().err
+
+
+def test_the_closed_form_agrees_with_opencvs_robot_world_hand_eye_on_the_same_detections(
+    scene: MarkerScene, gripper_poses: list[np.ndarray]
+) -> None:
+    # OpenCV solves cam_T_world_i = cam_T_gripper gripper_T_base_i base_T_world; here its "cam" is the
+    # marker and its "world" the base camera: marker_from_camera_i = Y^-1 gripper_from_base_i X.
+    detections = [detect_marker(scene.render(pose), scene.intrinsics) for pose in gripper_poses]
+    camera_from_marker = np.stack([d.camera_from_marker for d in detections])
+    marker_from_camera = np.linalg.inv(camera_from_marker)
+    gripper_from_base = np.linalg.inv(np.stack(gripper_poses))
+    camera_from_base_r, camera_from_base_t, marker_from_gripper_r, _ = cv2.calibrateRobotWorldHandEye(
+        [m[:3, :3].copy() for m in marker_from_camera], [m[:3, 3:].copy() for m in marker_from_camera],
+        [g[:3, :3].copy() for g in gripper_from_base], [g[:3, 3:].copy() for g in gripper_from_base],
+    )  # fmt: skip
+    opencv = np.eye(4)
+    opencv[:3, :3], opencv[:3, 3] = camera_from_base_r, camera_from_base_t.ravel()
+    base_from_camera, gripper_from_marker = solve_ax_yb_linear(np.stack(gripper_poses), camera_from_marker)
+    # Both are linear (Kronecker) solves of the same equations: the rotations match, the translations nearly.
+    assert np.linalg.norm(base_from_camera[:3, 3] - np.linalg.inv(opencv)[:3, 3]) < 0.005
+    assert rotation_error_deg(base_from_camera, np.linalg.inv(opencv)) < 0.1
+    assert rotation_error_deg(gripper_from_marker[:3, :3].T, marker_from_gripper_r) < 0.1
