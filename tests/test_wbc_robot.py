@@ -1,8 +1,8 @@
 """``homer wbc serve --robot tidybot``: a real server process driving tidybot2-protocol base and arm servers.
 
-The base and arm here are small recording stand-ins served by ``multiprocessing.managers`` on
-loopback with an authkey, with tidybot2's method names and dict keys; their measured state is
-what the test sets, so each command the WBC sends can be checked exactly.
+First against small recording fakes served by ``multiprocessing.managers`` on loopback with an
+authkey (tidybot2's method names and dict keys; their measured state is what the test sets, so each
+command the WBC sends is checked exactly), then against the MuJoCo stand-in robot end to end.
 """
 
 from __future__ import annotations
@@ -15,12 +15,13 @@ from multiprocessing.managers import BaseManager
 import grpc
 import numpy as np
 import pytest
+from homer.clients.robot.standin import StandinConfig, StandinServers
 from homer.services.launcher import service_process
 from homer.services.wbc.robot import loopback_address
 from homer_client.channel import ServiceError
 from homer_client.wbc import WbcClient
 
-from homer_robot import frames
+from homer_robot import frames, tidybot
 from homer_robot.tidybot import AUTHKEY_ENV
 from homer_wbc.controller import WholeBodyController
 from homer_wbc.robot_model import ARM_RETRACT_Q, load_robot_model
@@ -212,3 +213,61 @@ def test_the_robot_servers_must_be_on_this_computer() -> None:
         loopback_address("192.168.1.10:50000", "--base-server")
     with pytest.raises(ValueError, match="HOST:PORT"):
         loopback_address("50000", "--base-server")
+
+
+# Against the stand-in robot (``homer robot standin``: tidybot2's servers over the project's MuJoCo robot).
+
+
+@pytest.fixture(scope="module")
+def standin() -> Iterator[StandinServers]:
+    servers = StandinServers(StandinConfig(base_port=0, arm_port=0), AUTHKEY.encode())  # free ports
+    yield servers
+    servers.close()
+
+
+@pytest.fixture(scope="module")
+def standin_wbc(standin) -> Iterator[WbcClient]:
+    base_address, arm_address = standin.addresses
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv(AUTHKEY_ENV, AUTHKEY)
+        arguments = ["--robot", "tidybot", "--base-server", ":".join(map(str, base_address))]
+        arguments += ["--arm-server", ":".join(map(str, arm_address))]
+        with service_process("wbc", arguments, start_timeout_s=60.0) as service:
+            with WbcClient(service.address, retry_deadline_s=0.0) as client:
+                yield client
+
+
+def _ee_position(controller: WholeBodyController, measured, world_from_odom: np.ndarray) -> np.ndarray:
+    base_pose_world = frames.base_pose_world_from_odom(measured.base_pose_odom, world_from_odom)
+    q = np.concatenate([base_pose_world, frames.arm_q_to_model(measured.arm_q, ARM_RETRACT_Q)])
+    return controller.ee_pose(q)[0]
+
+
+def test_tracking_at_ten_hertz_brings_the_stand_in_robots_end_effector_to_the_target(standin_wbc, controller) -> None:
+    start = standin_wbc.start_episode("stand-in", reset=True)
+    world_from_odom = frames.world_from_odom_at_episode_start(start.base_pose_odom)
+    start_position = _ee_position(controller, start, world_from_odom)
+    _, quaternion = _target_ahead(controller, 0.0)
+    target = start_position + np.array([0.3, 0.1, 0.05])
+    for _ in range(30):
+        begun = time.monotonic()
+        result = standin_wbc.track("stand-in", target, quaternion, gripper=0.0)
+        time.sleep(max(0.0, PERIOD_S - (time.monotonic() - begun)))
+    reached = _ee_position(controller, standin_wbc.track("stand-in", target, quaternion, 0.0).measured, world_from_odom)
+    assert np.linalg.norm(reached - target) < 0.01, f"end effector at {reached}, target {target}"
+    assert np.linalg.norm(result.measured.base_pose_odom[:2]) > 0.05, "whole-body mode moved the base"
+
+
+def test_a_stand_in_arm_fault_is_reported_naming_the_arm_server_and_the_next_track_is_served(
+    standin, standin_wbc, controller
+) -> None:
+    standin_wbc.start_episode("fault", reset=True)
+    arm = tidybot.connect_arm(standin.addresses[1], AUTHKEY.encode())
+    arm.inject_fault("once")
+    target = _target_ahead(controller, 0.1)
+    with pytest.raises(ServiceError) as raised:
+        standin_wbc.track("fault", *target, gripper=0.0)
+    assert raised.value.code() == grpc.StatusCode.INTERNAL
+    assert "arm server" in raised.value.details() and "stand-in arm fault" in raised.value.details()
+    result = standin_wbc.track("fault", *target, gripper=0.0)
+    assert result.arm_q_command.shape == (7,)
