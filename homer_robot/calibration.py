@@ -128,8 +128,8 @@ def solve_eye_to_hand(
     intrinsics: np.ndarray,
     marker_length_m: float = MARKER_LENGTH_M,
 ) -> EyeToHandSolution:
-    """``X``, ``Y`` from N >= 3 poses: the closed form, refined by least squares on the corners' reprojection
-    error (the corners ``Y`` puts in the marker frame, seen through ``X^-1 A_i``)."""
+    """``X``, ``Y`` from N >= 3 poses: the closed form, refined by robust (soft L1) least squares on the
+    corners' reprojection error (the corners ``Y`` puts in the marker frame, seen through ``X^-1 A_i``)."""
     base_from_gripper = np.asarray(base_from_gripper, dtype=np.float64)
     if len(detections) < MIN_POSES or len(base_from_gripper) != len(detections):
         raise ValueError(
@@ -151,7 +151,9 @@ def solve_eye_to_hand(
         pixels = np.einsum("ij,nmj->nmi", intrinsics, points[..., :3])
         return pixels[..., :2] / pixels[..., 2:3]
 
-    fit = least_squares(lambda p: (project(p) - observed).ravel(), np.concatenate([_as_params(x0), _as_params(y0)]))
+    initial = np.concatenate([_as_params(x0), _as_params(y0)])
+    # soft_l1: a corner pixels off (blur, a glint) weighs less than the rest; below 1 px it is least squares.
+    fit = least_squares(lambda p: (project(p) - observed).ravel(), initial, loss="soft_l1", f_scale=1.0)
     base_from_camera = pose_matrix(fit.x[:3], fit.x[3:6])
     gripper_from_marker = pose_matrix(fit.x[6:9], fit.x[9:12])
     predicted = base_from_gripper @ gripper_from_marker

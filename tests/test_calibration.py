@@ -26,6 +26,7 @@ from homer.cli import main
 from homer_robot.calibration import (
     MARKER_DICTIONARY,
     MARKER_LENGTH_M,
+    MarkerDetection,
     detect_marker,
     icp_point_to_point,
     load_extrinsics,
@@ -323,3 +324,16 @@ def test_the_closed_form_agrees_with_opencvs_robot_world_hand_eye_on_the_same_de
     assert np.linalg.norm(base_from_camera[:3, 3] - np.linalg.inv(opencv)[:3, 3]) < 0.005
     assert rotation_error_deg(base_from_camera, np.linalg.inv(opencv)) < 0.1
     assert rotation_error_deg(gripper_from_marker[:3, :3].T, marker_from_gripper_r) < 0.1
+
+
+def test_one_corner_detected_12_px_off_moves_base_from_camera_less_than_5_mm_and_1_degree(
+    scene: MarkerScene, gripper_poses: list[np.ndarray]
+) -> None:
+    detections = [detect_marker(scene.render(pose), scene.intrinsics) for pose in gripper_poses]
+    off = detections[2]
+    detections[2] = MarkerDetection(
+        off.corners_px + np.array([[12.0, -8.0], [0, 0], [0, 0], [0, 0]]), off.camera_from_marker
+    )
+    solution = solve_eye_to_hand(np.stack(gripper_poses), detections, scene.intrinsics)
+    assert np.linalg.norm(solution.base_from_camera[:3, 3] - BASE_FROM_CAMERA[:3, 3]) < 0.005
+    assert rotation_error_deg(solution.base_from_camera, BASE_FROM_CAMERA) < 1.0
