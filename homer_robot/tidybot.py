@@ -44,7 +44,8 @@ ARM_STATE_KEYS: tuple[str, ...] = (ARM_POS, ARM_QUAT, GRIPPER_POS)
 
 # Limits of the robot's own controllers (tidybot2's Vehicle; HoMeR's JointCompliantController).
 BASE_MAX_VEL = (0.5, 0.5, 1.57)  # m/s, m/s, rad/s
-BASE_MAX_ACCEL = (0.5, 0.5, 1.57)  # what HoMeR's client asks for (the server's default is half)
+BASE_MAX_ACCEL = (0.5, 0.5, 1.57)  # what HoMeR's client asks for
+BASE_SERVER_DEFAULT_MAX_ACCEL = (0.25, 0.25, 0.79)  # base_server.Base's own default, for a bare Base()
 ARM_MAX_VEL_RAD_S = tuple(np.deg2rad([80.0] * 4 + [140.0] * 3))
 COMMAND_TIMEOUT_S = 0.25  # both controllers hold still after 2.5 policy periods without a command
 

@@ -69,20 +69,22 @@ def test_reset_then_get_state_has_tidybot2s_keys_and_shapes(base, arm) -> None:
 
 def test_the_base_approaches_its_target_no_faster_than_the_velocity_limits_and_reaches_it(base) -> None:
     base.reset()
-    target = np.array([0.4, -0.3, 1.0])
+    target = np.array([1.2, -0.3, 2.0])  # long enough for x and theta to cruise at their limits
     samples: list[tuple[float, np.ndarray]] = []
 
     def send() -> None:
         base.execute_action(tidybot.base_action(target))
-        samples.append((time.monotonic(), base.get_state()["base_pose"]))
+        before = time.monotonic()
+        pose = base.get_state()["base_pose"]
+        samples.append((0.5 * (before + time.monotonic()), pose))  # the call's midpoint
 
-    _stream(send, seconds=3.0)
+    _stream(send, seconds=4.5)
     times = np.array([t for t, _ in samples])
     poses = np.array([p for _, p in samples])
-    window = 4  # speeds over ~0.2 s, longer than one poll's jitter
+    window = 10  # speeds over ~0.5 s: a poll's jitter is a small part of it
     speeds = np.abs(poses[window:] - poses[:-window]) / (times[window:] - times[:-window])[:, None]
     assert np.all(speeds.max(axis=0) <= np.array(tidybot.BASE_MAX_VEL) * 1.1), speeds.max(axis=0)
-    assert speeds[:, 0].max() > 0.3  # it did move at speed, not creep
+    assert speeds[:, 0].max() > 0.4 and speeds[:, 2].max() > 1.2  # it did move at speed, not creep
     np.testing.assert_allclose(poses[-1], target, atol=0.01)
 
 
@@ -140,6 +142,17 @@ def test_a_server_that_is_not_there_gives_an_error_naming_the_address() -> None:
     port = _free_port()
     with pytest.raises(ConnectionError, match=f"127.0.0.1:{port}"):
         tidybot.connect_base(("127.0.0.1", port), b"key", timeout_s=2.0)
+
+
+def test_a_server_that_never_answers_times_out_naming_the_address() -> None:
+    with socket.socket() as silent:  # accepts TCP connections (the kernel's backlog) and says nothing
+        silent.bind(("127.0.0.1", 0))
+        silent.listen()
+        port = silent.getsockname()[1]
+        start = time.monotonic()
+        with pytest.raises(TimeoutError, match=f"127.0.0.1:{port}"):
+            tidybot.connect_arm(("127.0.0.1", port), b"key", timeout_s=0.5)
+        assert time.monotonic() - start < 2.0
 
 
 def test_an_injected_arm_fault_raises_on_the_client_and_the_servers_keep_serving(arm, base) -> None:

@@ -46,7 +46,9 @@ class StandinConfig:
 class Base:
     """tidybot2's ``Base``: ``reset``, ``execute_action({'base_pose'})``, ``get_state``, ``close``."""
 
-    def __init__(self, robot: SimRobot, max_vel=tidybot.BASE_MAX_VEL, max_accel=(0.25, 0.25, 0.79)) -> None:
+    def __init__(
+        self, robot: SimRobot, max_vel=tidybot.BASE_MAX_VEL, max_accel=tidybot.BASE_SERVER_DEFAULT_MAX_ACCEL
+    ) -> None:
         self._robot = robot
         self.max_vel, self.max_accel = tuple(max_vel), tuple(max_accel)
 
@@ -123,7 +125,7 @@ class StandinServers:
         faults: dict[str, str | None] = {"kind": None}
         host = tidybot.DEFAULT_HOST
 
-        def make_base(max_vel=tidybot.BASE_MAX_VEL, max_accel=(0.25, 0.25, 0.79)) -> Base:
+        def make_base(max_vel=tidybot.BASE_MAX_VEL, max_accel=tidybot.BASE_SERVER_DEFAULT_MAX_ACCEL) -> Base:
             return Base(self.robot, max_vel, max_accel)
 
         def make_arm() -> Arm:
