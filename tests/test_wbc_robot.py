@@ -7,6 +7,7 @@ command the WBC sends is checked exactly), then against the MuJoCo stand-in robo
 
 from __future__ import annotations
 
+import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -17,7 +18,10 @@ import numpy as np
 import pytest
 from homer.clients.robot.standin import StandinConfig, StandinServers
 from homer.services.launcher import service_process
-from homer.services.wbc.robot import loopback_address
+from homer.services.server import build_server
+from homer.services.wbc.cli import WbcServeConfig, run_serve
+from homer.services.wbc.robot import Link, RobotConfig, TidybotServicer, loopback_address
+from homer.services.wbc.server import SERVICE_NAME, WholeBodyControllerServicer, add_to_server, controller_factory
 from homer_client.channel import ServiceError
 from homer_client.wbc import WbcClient
 
@@ -213,6 +217,53 @@ def test_the_robot_servers_must_be_on_this_computer() -> None:
         loopback_address("192.168.1.10:50000", "--base-server")
     with pytest.raises(ValueError, match="HOST:PORT"):
         loopback_address("50000", "--base-server")
+
+
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def test_an_unreachable_base_server_answers_unavailable_naming_it_and_the_server_keeps_serving() -> None:
+    dead = ("127.0.0.1", _free_port())
+    servicer = TidybotServicer(
+        controller_factory(load_robot_model()),
+        Link("base", dead, lambda address: tidybot.connect_base(address, b"key")),
+        Link("arm", dead, lambda address: tidybot.connect_arm(address, b"key")),
+        control_period_s=PERIOD_S,
+        max_target_distance_m=3.0,
+    )
+    running = build_server([add_to_server(servicer)], [SERVICE_NAME], port=0)
+    try:
+        with WbcClient(running.address, retry_deadline_s=0.0) as client:
+            with pytest.raises(ServiceError) as raised:
+                client.start_episode("no robot")
+            assert raised.value.code() == grpc.StatusCode.UNAVAILABLE
+            assert f"base server at 127.0.0.1:{dead[1]}" in raised.value.details()
+            assert client.info().joint_names  # still serving
+    finally:
+        running.stop(grace=None)
+        servicer.close()
+
+
+def test_a_simulation_server_does_not_drive_a_robot() -> None:
+    running = build_server(
+        [add_to_server(WholeBodyControllerServicer(controller_factory(load_robot_model())))], [SERVICE_NAME], port=0
+    )
+    try:
+        with WbcClient(running.address, retry_deadline_s=0.0) as client:
+            with pytest.raises(ServiceError) as raised:
+                client.track("episode", np.array([0.5, 0.0, 0.5]), np.array([1.0, 0.0, 0.0, 0.0]), gripper=0.0)
+            assert raised.value.code() == grpc.StatusCode.UNIMPLEMENTED
+    finally:
+        running.stop(grace=None)
+
+
+def test_serving_the_robot_without_the_authkey_in_the_environment_exits_2(monkeypatch, capsys) -> None:
+    monkeypatch.delenv(AUTHKEY_ENV, raising=False)
+    assert run_serve(WbcServeConfig(robot=RobotConfig(robot="tidybot"))) == 2
+    assert AUTHKEY_ENV in capsys.readouterr().err
 
 
 # Against the stand-in robot (``homer robot standin``: tidybot2's servers over the project's MuJoCo robot).
