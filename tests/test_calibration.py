@@ -302,6 +302,9 @@ def test_a_poses_file_that_is_not_a_list_of_seven_joint_poses_is_refused(tmp_pat
         load_poses(path)
     assert main(["calibrate", "--poses", str(path)]) == 2
     assert "7-joint" in capsys.readouterr().err
+    path.write_text(json.dumps({"poses": 3}))
+    with pytest.raises(ValueError, match="7-joint"):
+        load_poses(path)
 
 
 def test_the_closed_form_agrees_with_opencvs_robot_world_hand_eye_on_the_same_detections(

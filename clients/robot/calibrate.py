@@ -71,7 +71,7 @@ class MujocoArmKinematics:
 
 
 def default_poses() -> list[np.ndarray]:
-    """Eight arm poses around the retract pose (shoulder, elbow and wrist joints turned by up to 0.3 rad)."""
+    """Eight arm poses around the retract pose (joints turned by up to 0.4 rad from it)."""
     offsets = [(0, 0, 0, 0, 0, 0, 0), (0.3, 0, 0, 0, 0, 0, 0.4), (-0.3, 0, 0, 0, 0, 0, -0.4), (0, 0.2, 0, 0.2, 0, 0, 0)]
     offsets += [(0, -0.1, 0, -0.2, 0, 0.3, 0), (0.2, 0.1, 0, 0, 0.3, -0.2, 0), (-0.2, 0.1, 0, 0, -0.3, 0.2, 0)]
     offsets += [(0.1, 0.2, 0.2, 0.1, 0, -0.3, 0.3)]
@@ -80,7 +80,8 @@ def default_poses() -> list[np.ndarray]:
 
 def load_poses(path: str | Path) -> list[np.ndarray]:
     """A JSON list of 7-joint arm poses (rad)."""
-    poses = [np.asarray(q, dtype=np.float64) for q in json.loads(Path(path).read_text())]
+    data = json.loads(Path(path).read_text())
+    poses = [np.asarray(q, dtype=np.float64) for q in data] if isinstance(data, list) else []
     if not poses or any(q.shape != (7,) for q in poses):
         raise ValueError(f"{path}: expected a JSON list of 7-joint arm poses")
     return poses
