@@ -205,7 +205,9 @@ class TidybotServicer(WholeBodyControllerServicer):
             self._world_from_odom = frames.world_from_odom_at_episode_start(measured.base_pose_odom)
             self._model_arm_q = np.asarray(self.reference.retract_q[_N_BASE:], np.float64)
             self._episode_id, self._stopped_because = request.episode_id, None
-            self._gripper_command, self._last_command_s, self._holding = None, time.monotonic(), True
+            # Not holding yet: without a Track within 2.5 periods the watchdog holds (the robot
+            # may still be moving toward the last episode's target).
+            self._gripper_command, self._last_command_s, self._holding = None, time.monotonic(), False
             _LOGGER.info("episode %r started (reset: %s)", request.episode_id, request.reset)
             return wbc_pb2.StartEpisodeResponse(measured=measured.to_proto())
 
