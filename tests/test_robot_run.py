@@ -1,0 +1,245 @@
+"""``homer run --robot tidybot``: the laptop's control loop against a fake WBC servicer on a real gRPC
+server, recorded cameras of a simulated scene, and the tiny policies (in-process, or behind a real
+policy server)."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import grpc
+import numpy as np
+import pytest
+from homer.clients.robot.camera_specs import parse_camera_specs
+from homer.clients.robot.loop import LateChunkTrimmer, RobotLoop
+from homer.clients.robot.observe import ObserveConfig, RobotObserver, StaleFrameError
+from homer.clients.robot.run import parse_config, run, stop_on_signals
+from homer.clients.sim.env import EnvConfig, HomerEnv
+from homer.services.server import build_server
+from homer.services.wbc.server import SERVICE_NAME
+from homer_client import wire
+from homer_client.v1 import wbc_pb2, wbc_pb2_grpc
+from homer_client.vocabulary import PolicyMode
+from homer_client.wbc import WbcClient
+
+from homer_policy.agent import AgentConfig, HybridAgent
+from homer_policy.data.store import open_dataset
+from homer_robot.cameras.base import CameraFrame
+from homer_robot.cameras.recorded import RecordedCamera, write_frame_folder
+from homer_robot.frames import wrap_to_pi
+from homer_wbc.robot_model import ARM_RETRACT_Q
+
+CAMERAS = ("base1", "base2", "wrist")
+
+
+class FakeWbc(wbc_pb2_grpc.WholeBodyControllerServicer):
+    """A robot that never moves: records StartEpisode, Track and Stop, answers the retract posture."""
+
+    def __init__(self) -> None:
+        self.starts: list[str] = []
+        self.targets: list[np.ndarray] = []
+        self.grippers: list[float] = []
+        self.stops: list[str] = []
+        self.episode: str | None = None
+
+    def _state(self) -> wbc_pb2.RobotState:
+        gripper = self.grippers[-1] if self.grippers else 0.0
+        return wbc_pb2.RobotState(
+            base_pose_odom=[0.0, 0.0, 0.0], arm_q=wrap_to_pi(ARM_RETRACT_Q).tolist(), gripper=gripper
+        )
+
+    def GetInfo(self, request, context):
+        return wbc_pb2.RobotInfo(dt=0.1, ee_site="pinch_site")
+
+    def StartEpisode(self, request, context):
+        self.starts.append(request.episode_id)
+        self.episode = request.episode_id
+        return wbc_pb2.StartEpisodeResponse(measured=self._state())
+
+    def Track(self, request, context):
+        if request.episode_id != self.episode:
+            context.abort(grpc.StatusCode.FAILED_PRECONDITION, "no episode")
+        position, quaternion = wire.pose_from_proto(request.target, "target", normalize=False)
+        self.targets.append(np.concatenate([position, quaternion]))
+        self.grippers.append(request.gripper)
+        return wbc_pb2.TrackResponse(measured=self._state(), converged=True)
+
+    def Stop(self, request, context):
+        self.stops.append(request.reason)
+        self.episode = None
+        return wbc_pb2.StopResponse(measured=self._state())
+
+
+@pytest.fixture
+def fake_wbc():
+    servicer = FakeWbc()
+    running = build_server([(wbc_pb2_grpc.add_WholeBodyControllerServicer_to_server, servicer)], [SERVICE_NAME])
+    yield servicer, running.address
+    running.server.stop(grace=None)
+
+
+@pytest.fixture(scope="module")
+def scene_frames(tmp_path_factory) -> Path:
+    """Folders of 40 copies of each camera's frame of a simulated cube scene (``recorded:PATH``)."""
+    env = HomerEnv("cube", EnvConfig(image_size=(96, 96)))
+    try:
+        obs = env.reset(0)
+        base_from_world = np.linalg.inv(env.world_from_base())
+    finally:
+        env.close()
+    root = tmp_path_factory.mktemp("frames")
+    for cam in CAMERAS:
+        base_from_camera = None if cam == "wrist" else base_from_world @ obs["world_from_camera"][cam]
+        depth = None if cam == "wrist" else obs["depth"][cam]
+        frames = [
+            CameraFrame(cam, obs["rgb"][cam], depth, obs["intrinsics"][cam], 0.1 * i, i, base_from_camera)
+            for i in range(40)
+        ]
+        write_frame_folder(root / cam, frames)
+    return root
+
+
+def cameras_of(root: Path) -> dict[str, RecordedCamera]:
+    return {cam: RecordedCamera.from_folder(root / cam) for cam in CAMERAS}
+
+
+@dataclass
+class Chunk:
+    actions: np.ndarray
+    modes: np.ndarray
+
+
+class SlowDense:
+    """A dense predictor answering after ``delay_s``: 8 actions, action i moves +x by (i + 1) mm."""
+
+    def __init__(self, delay_s: float) -> None:
+        self.delay_s = delay_s
+        self.calls = 0
+
+    def predict(self, images, proprio) -> Chunk:
+        self.calls += 1
+        time.sleep(self.delay_s)
+        actions = np.zeros((8, 7))
+        actions[:, 0] = 0.001 * np.arange(1, 9)
+        return Chunk(actions, np.full(8, PolicyMode.DENSE.label))
+
+
+def dense_loop(address: str, root: Path, dense, cameras=None) -> tuple[RobotLoop, LateChunkTrimmer, WbcClient]:
+    client = WbcClient(address, timeout_s=1.0)
+    observer = RobotObserver(cameras or cameras_of(root), ObserveConfig(image_hw=(48, 48), num_points=64))
+    trimmer = LateChunkTrimmer(dense, 0.1, 8)
+    agent = HybridAgent(None, trimmer, AgentConfig(start_mode="dense", cameras=CAMERAS, gripper_threshold=None))
+    return RobotLoop(client, observer, agent, 10.0, trimmer), trimmer, client
+
+
+def test_camera_specs_name_each_camera_with_its_kind_and_argument() -> None:
+    specs = parse_camera_specs("base1=realsense:123,wrist=rtsp:rtsp://10.0.0.2/color, base2=recorded:/tmp/b")
+    assert [(s.name, s.kind, s.argument) for s in specs] == [
+        ("base1", "realsense", "123"),
+        ("wrist", "rtsp", "rtsp://10.0.0.2/color"),
+        ("base2", "recorded", "/tmp/b"),
+    ]
+    for bad in ("base1=webcam:0", "base1", "", "a=rtsp:x,a=rtsp:y"):
+        with pytest.raises(ValueError):
+            parse_camera_specs(bad)
+
+
+def test_a_late_dense_chunk_loses_the_actions_of_the_periods_already_past(fake_wbc, scene_frames) -> None:
+    servicer, address = fake_wbc
+    loop, trimmer, client = dense_loop(address, scene_frames, SlowDense(0.25))
+    try:
+        report = loop.run("late", max_steps=6, reset=False)
+    finally:
+        client.close()
+    assert report.ended == "max_steps" and report.steps == 6 and report.error == ""
+    assert trimmer.drops and trimmer.drops[0] >= 2  # 0.25 s: at least two periods late
+    assert report.late_chunks == len(trimmer.drops) and report.trimmed_actions == sum(trimmer.drops)
+    # The robot does not move, so the first target is the start pose plus the first action kept.
+    first_dx = servicer.targets[0][0] - loop.observer.kinematics.ee_pose_world()[0]
+    assert first_dx == pytest.approx(0.001 * (1 + trimmer.drops[0]), abs=1e-9)
+    assert report.missed_periods >= 2  # the late answer's periods passed without a Track
+    assert servicer.stops and "max_steps" in servicer.stops[-1]
+
+
+def test_a_stale_frame_holds_the_robot_and_ends_the_episode_with_the_reason(fake_wbc, scene_frames) -> None:
+    servicer, address = fake_wbc
+
+    class AgingCamera:
+        """Fresh frames for three reads, then the same frame, a second old."""
+
+        def __init__(self, inner: RecordedCamera) -> None:
+            self.inner, self.name, self.reads = inner, inner.name, 0
+
+        def read(self, timeout_s: float = 1.0) -> CameraFrame:
+            self.reads += 1
+            frame = self.inner.read(timeout_s)
+            if self.reads > 3 and self.name == "base2":
+                return CameraFrame(**{**frame.__dict__, "timestamp_s": time.monotonic() - 1.0})
+            return frame
+
+        def close(self) -> None:
+            pass
+
+    cameras = {name: AgingCamera(camera) for name, camera in cameras_of(scene_frames).items()}
+    loop, _, client = dense_loop(address, scene_frames, SlowDense(0.0), cameras)
+    try:
+        report = loop.run("stale", max_steps=20, reset=False)
+    finally:
+        client.close()
+    assert report.ended == "error" and StaleFrameError.__name__ in report.error
+    assert "base2" in report.error and "stale camera frame" in report.error
+    assert report.steps == 3 and len(servicer.targets) == 3
+    assert report.held and len(servicer.stops) == 1 and "error" in servicer.stops[0]
+
+
+def test_an_operator_interrupt_stops_the_robot_and_ends_the_episode(fake_wbc, scene_frames) -> None:
+    servicer, address = fake_wbc
+    loop, _, client = dense_loop(address, scene_frames, SlowDense(0.0))
+    timer = threading.Timer(0.45, lambda: os.kill(os.getpid(), signal.SIGINT))
+    try:
+        with stop_on_signals(loop):
+            timer.start()
+            report = loop.run("interrupted", max_steps=30, reset=False)
+    finally:
+        timer.cancel()
+        client.close()
+    assert report.ended == "stopped" and report.held
+    assert 1 <= report.steps < 30 and len(servicer.targets) == report.steps
+    assert len(servicer.stops) == 1 and "stopped" in servicer.stops[0]
+    assert "Ctrl-C" in loop.stop_reason
+
+
+@pytest.mark.slow
+def test_homer_run_drives_the_tiny_policies_through_the_services_and_records_the_episode(
+    fake_wbc, scene_frames, tmp_path
+) -> None:
+    from homer.services.launcher import launch_services
+
+    from tests.tiny_policies import save_tiny_policies
+
+    servicer, address = fake_wbc
+    policies = save_tiny_policies(tmp_path / "run")
+    specs = ",".join(f"{cam}=recorded:{scene_frames / cam}" for cam in CAMERAS)
+    with launch_services(["--policy", str(policies), "--threads", "1"]) as services:
+        config = parse_config(
+            ["--robot", "tidybot", "--task", "cube", "--prompt", "red cube", "--cameras", specs]
+            + ["--wbc", address, "--policy-server", services.address("policy")]
+            + ["--keypoints", services.address("keypoints"), "--max-steps", "8", "--out", str(tmp_path / "data")]
+        )
+        report = run(config)
+    assert report.error == "" and report.ended in ("max_steps", "terminated")
+    assert len(servicer.starts) == 1 and report.steps == len(servicer.targets) >= 1
+    assert report.held and len(servicer.stops) == 1
+    episode = open_dataset(tmp_path / "data").episode(0)
+    assert episode.num_steps == report.steps
+    np.testing.assert_allclose(episode["action/ee_target_world"][:], np.stack(servicer.targets), atol=1e-12)
+    np.testing.assert_allclose(episode["action/gripper"][:], servicer.grippers)
+    assert episode["action/mode"][0] == PolicyMode.KEYPOSE.label  # the tiny keypose policy decides first
+    assert episode.attrs["ended"] == report.ended and episode.attrs["episode_id"] == report.episode_id
