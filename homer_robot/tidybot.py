@@ -83,21 +83,22 @@ class ArmProxy(Protocol):
     def close(self) -> None: ...
 
 
-class TolerantServer(Server):
-    """``multiprocessing``'s manager server, except that a client failing the authkey challenge (or
-    hanging up during it) does not stop it accepting: the stock accepter thread dies on the
-    ``AuthenticationError``/``EOFError`` (a property of tidybot2's real servers too)."""
+class StoppableServer(Server):
+    """``multiprocessing``'s manager server whose accepter thread ends once its listener is closed
+    (the stock one retries ``accept`` on the closed listener forever, at full speed), so that a
+    server run in a thread of a longer-lived process (the stand-in, tests) can be stopped:
+    ``server.stop_event.set(); server.listener.close()``. Authentication is unchanged: each
+    connection's thread checks the authkey, and a wrong one affects that connection only."""
 
     def accepter(self) -> None:
         while True:
             try:
                 connection = self.listener.accept()
-            except (OSError, EOFError, multiprocessing.AuthenticationError):
+            except OSError:
                 if getattr(self.listener, "_listener", None) is None:
                     return  # the listener was closed: the server is stopping
                 continue
-            thread = threading.Thread(target=self.handle_request, args=(connection,), daemon=True)
-            thread.start()
+            threading.Thread(target=self.handle_request, args=(connection,), daemon=True).start()
 
 
 def authkey_from_env(environ: Mapping[str, str] | None = None) -> bytes:

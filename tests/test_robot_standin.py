@@ -172,6 +172,18 @@ def test_an_injected_arm_fault_raises_on_the_client_and_the_servers_keep_serving
     assert arm.get_qpos().shape == (7,)
 
 
+def test_closing_the_stand_in_stops_its_servers_and_frees_the_ports() -> None:
+    standin = StandinServers(StandinConfig(base_port=0, arm_port=0), AUTHKEY.encode())
+    assert standin.serving()
+    base_address, arm_address = standin.addresses
+    assert tidybot.connect_base(base_address, AUTHKEY.encode()).get_state()["base_pose"].shape == (3,)
+    standin.close()
+    assert not standin.serving()
+    for address in (base_address, arm_address):
+        with pytest.raises(ConnectionError, match=f"{address[0]}:{address[1]}"):
+            tidybot.connect_arm(address, AUTHKEY.encode(), timeout_s=2.0)
+
+
 def test_homer_robot_standin_serves_both_protocols_from_the_command_line() -> None:
     base_port, arm_port = _free_port(), _free_port()
     env = {**os.environ, tidybot.AUTHKEY_ENV: AUTHKEY, "MUJOCO_GL": "egl"}

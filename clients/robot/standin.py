@@ -108,13 +108,13 @@ class Arm:
 
 
 class StandinBaseManager(tidybot.BaseManager):
-    """The base server's manager: tidybot2's registration, a server that survives a wrong authkey."""
+    """The base server's manager: tidybot2's registration, a server that can be stopped."""
 
-    _Server = tidybot.TolerantServer
+    _Server = tidybot.StoppableServer
 
 
 class StandinArmManager(tidybot.ArmManager):
-    _Server = tidybot.TolerantServer
+    _Server = tidybot.StoppableServer
 
 
 class StandinServers:
@@ -148,6 +148,10 @@ class StandinServers:
         for thread in self._threads:
             thread.start()
 
+    def serving(self) -> bool:
+        """Whether either server's thread still runs."""
+        return any(thread.is_alive() for thread in self._threads)
+
     def close(self) -> None:
         for server in self._servers:
             stop = getattr(server, "stop_event", None)
@@ -159,7 +163,7 @@ class StandinServers:
         self.robot.close()
 
 
-def _serve_forever(server: tidybot.TolerantServer) -> None:
+def _serve_forever(server: tidybot.StoppableServer) -> None:
     try:
         server.serve_forever()
     except SystemExit:  # how multiprocessing's server ends serve_forever, even in a thread
