@@ -89,7 +89,12 @@ def base_pose_odom_from_world(base_pose_world: ArrayLike, world_from_odom: Array
 
 
 def base_from_arm_mount() -> FloatArray:
-    """The arm mount (the arm server's frame) in the base frame: ``Trans(ARM_X_OFFSET_M, 0, BASE_HEIGHT_M)``."""
+    """The arm mount (the arm server's frame) in the base frame: ``Trans(ARM_X_OFFSET_M, 0, BASE_HEIGHT_M)``.
+
+    The real robot's. The project's MuJoCo model (and so the stand-in robot) mounts the arm at
+    ``(0, 0, robot_model.ARM_MOUNT_HEIGHT_M)``; code that turns arm-server poses into base
+    coordinates on the stand-in should use the model's ``arm_base`` body instead.
+    """
     T = np.eye(4)
     T[:3, 3] = (ARM_X_OFFSET_M, 0.0, BASE_HEIGHT_M)
     return T

@@ -118,7 +118,12 @@ class SimRobot:
             return self._arm_q()
 
     def arm_state(self) -> tuple[np.ndarray, np.ndarray, float]:
-        """The pinch point's position and (w, x, y, z) orientation in the arm's base frame, and the gripper."""
+        """The pinch point's position and (w, x, y, z) orientation in the arm's base frame, and the gripper.
+
+        The arm's base frame is the model's ``arm_base`` body (at the base centre, 0.335 m up; the
+        real mount is 0.1199 m ahead and 0.3948 m up). The pinch point is the flange + 0.12 m, as
+        the Kinova URDF's ``tool_frame`` that tidybot2's ``get_tool_pose`` reports.
+        """
         with self.lock:
             mount = self.data.body("arm_base")
             site = self.data.site(EE_SITE)
