@@ -46,6 +46,7 @@ COMMANDS: dict[str, str | Group] = {
     "demo": "homer.clients.demo",
     "benchmark": "homer.clients.benchmark",
     "calibrate": "homer.clients.robot.calibrate",
+    "run": "homer.clients.robot.run",
 }
 
 # homer bench <part> -> module with register_bench(parser)

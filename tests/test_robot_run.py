@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from homer.clients.robot.camera_specs import parse_camera_specs
 from homer.clients.robot.loop import LateChunkTrimmer, RobotLoop
-from homer.clients.robot.observe import ObserveConfig, RobotObserver, StaleFrameError
+from homer.clients.robot.observe import SIM_CROP_BOX, ObserveConfig, RobotObserver, StaleFrameError
 from homer.clients.robot.run import parse_config, run, stop_on_signals
 from homer.clients.sim.env import EnvConfig, HomerEnv
 from homer.services.server import build_server
@@ -27,7 +27,7 @@ from homer.services.wbc.server import SERVICE_NAME
 from homer_client import wire
 from homer_client.v1 import wbc_pb2, wbc_pb2_grpc
 from homer_client.vocabulary import PolicyMode
-from homer_client.wbc import WbcClient
+from homer_client.wbc import RobotState, WbcClient
 
 from homer_policy.agent import AgentConfig, HybridAgent
 from homer_policy.data.store import open_dataset
@@ -86,8 +86,8 @@ def fake_wbc():
 
 
 @pytest.fixture(scope="module")
-def scene_frames(tmp_path_factory) -> Path:
-    """Folders of 40 copies of each camera's frame of a simulated cube scene (``recorded:PATH``)."""
+def scene(tmp_path_factory) -> tuple[Path, dict]:
+    """Folders of 40 copies of each camera's frame of a simulated cube scene (``recorded:PATH``), and its observation."""
     env = HomerEnv("cube", EnvConfig(image_size=(96, 96)))
     try:
         obs = env.reset(0)
@@ -103,7 +103,12 @@ def scene_frames(tmp_path_factory) -> Path:
             for i in range(40)
         ]
         write_frame_folder(root / cam, frames)
-    return root
+    return root, obs
+
+
+@pytest.fixture(scope="module")
+def scene_frames(scene) -> Path:
+    return scene[0]
 
 
 def cameras_of(root: Path) -> dict[str, RecordedCamera]:
@@ -149,6 +154,30 @@ def test_camera_specs_name_each_camera_with_its_kind_and_argument() -> None:
     for bad in ("base1=webcam:0", "base1", "", "a=rtsp:x,a=rtsp:y"):
         with pytest.raises(ValueError):
             parse_camera_specs(bad)
+
+
+def test_the_observation_of_the_simulated_scene_matches_the_simulator_with_its_crop(scene) -> None:
+    root, sim_obs = scene
+    config = ObserveConfig(image_hw=(96, 96), num_points=1024, crop_box_arm_mount=SIM_CROP_BOX)
+    observer = RobotObserver(cameras_of(root), config)
+    measured = RobotState(sim_obs["base_pose"], wrap_to_pi(sim_obs["q"][3:]), sim_obs["gripper_opening"])
+    observer.start_episode(RobotState(np.zeros(3), measured.arm_q, 0.0))
+    timed = observer.observe(measured, 0)
+    obs = timed.obs
+    np.testing.assert_allclose(obs["ee_pose_world"], sim_obs["ee_pose_world"], atol=1e-6)
+    np.testing.assert_allclose(obs["ee_pose_base"], sim_obs["ee_pose_base"], atol=1e-6)
+    np.testing.assert_allclose(obs["q"], sim_obs["q"], atol=1e-9)
+    np.testing.assert_allclose(obs["point_cloud"], sim_obs["point_cloud"], atol=1e-4)
+    for cam in CAMERAS:
+        np.testing.assert_allclose(obs["world_from_camera"][cam], sim_obs["world_from_camera"][cam], atol=1e-6)
+        assert obs["rgb"][cam].shape == (96, 96, 3)
+    assert set(timed.frame_ages_s) == set(CAMERAS) and timed.timestamp_s > 0
+
+
+def test_the_robots_crop_keeps_only_its_table_box_so_a_floor_scene_is_empty(scene) -> None:
+    observer = RobotObserver(cameras_of(scene[0]), ObserveConfig(image_hw=(96, 96), num_points=64))
+    obs = observer.observe(RobotState(np.zeros(3), wrap_to_pi(ARM_RETRACT_Q), 0.0), 0).obs
+    assert not np.any(obs["point_cloud"])  # HoMeR's box starts 4.5 cm above the floor: zeros, as the simulator
 
 
 def test_a_late_dense_chunk_loses_the_actions_of_the_periods_already_past(fake_wbc, scene_frames) -> None:

@@ -12,6 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from homer.clients.robot.standin_cameras import StandinCamera
+
 from homer_robot.cameras.base import Camera, CameraError, load_base_from_camera
 from homer_robot.cameras.realsense import RealSenseCamera
 from homer_robot.cameras.recorded import RecordedCamera
@@ -62,8 +64,6 @@ def open_camera(spec: CameraSpec, calibration_dir: Path | None = None) -> Camera
             return RecordedCamera.from_dataset(path, spec.name)
         return RecordedCamera.from_folder(path)
     if spec.kind == "standin":
-        from homer.clients.robot.standin_cameras import StandinCamera  # renders with MuJoCo: only for the stand-in
-
         return StandinCamera(spec.argument, spec.name)
     raise CameraError(f"unknown camera kind {spec.kind!r}")  # pragma: no cover (parse_camera_specs checks)
 

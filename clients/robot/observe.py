@@ -24,10 +24,21 @@ from PIL import Image
 
 from homer_robot import frames
 from homer_robot.cameras.base import Camera, CameraError, CameraFrame
-from homer_robot.cameras.pointcloud import fuse_point_cloud
+from homer_robot.cameras.pointcloud import HOMER_CROP_BOX, CropBox, fuse_point_cloud
+from homer_robot.frames import ARM_X_OFFSET_M, BASE_HEIGHT_M
 from homer_wbc.robot_model import CONTROLLED_JOINTS, EE_SITE, RETRACT_Q, WRIST_CAMERA_FOVY_DEG, build_robot_spec
 
 POINT_CLOUD_CAMERAS: tuple[str, ...] = ("base1", "base2")  # the simulator's (clients/sim/env.py)
+
+SIM_CROP_BOX = CropBox(
+    x_m=(-0.6 - ARM_X_OFFSET_M, 2.5 - ARM_X_OFFSET_M),
+    y_m=(-1.5, 1.5),
+    z_m=(0.02 - BASE_HEIGHT_M, 2.0 - BASE_HEIGHT_M),
+    max_depth_m=5.0,
+)
+"""The simulator's workspace crop (``EnvConfig``: base-frame x, y; height 0.02-2 m; depth 5 m) as an
+arm-mount box: for policies trained in simulation, and the stand-in robot's scenes (objects on the floor)."""
+CROP_BOXES: dict[str, CropBox] = {"homer": HOMER_CROP_BOX, "sim": SIM_CROP_BOX}
 
 
 class StaleFrameError(CameraError):
@@ -42,6 +53,7 @@ class ObserveConfig:
     num_points: int = 1024  # the policy's point count (farthest-point sampled)
     max_frame_age_s: float = 0.25  # an older frame is stale
     point_cloud_cameras: tuple[str, ...] = POINT_CLOUD_CAMERAS
+    crop_box_arm_mount: CropBox = HOMER_CROP_BOX  # the real robot's; SIM_CROP_BOX for simulated scenes
     read_timeout_s: float = 1.0  # a camera's first frame may take this long
     cameras: tuple[str, ...] = ("base1", "base2", "wrist")  # the observation's cameras (the dense policy's)
 
@@ -69,6 +81,7 @@ class RobotKinematics:
         self.data.qpos[:] = 0.0
         self.data.qpos[self._qpos_index] = np.asarray(q, np.float64)
         mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_camlight(self.model, self.data)  # camera poses (mj_kinematics leaves them)
 
     def ee_pose_world(self) -> np.ndarray:
         """(7,) pinch-site pose, world, at the last :meth:`update`."""
@@ -160,7 +173,7 @@ class RobotObserver:
         for name in self.config.cameras:
             self._add_camera(obs, name, frames_by_name[name], world_from_base)
         cloud_frames = [frames_by_name[name] for name in self.config.point_cloud_cameras]
-        points, colours = fuse_point_cloud(cloud_frames, world_from_base=world_from_base)
+        points, colours = fuse_point_cloud(cloud_frames, self.config.crop_box_arm_mount, world_from_base)
         if len(points) == 0:  # nothing in the crop box: zeros, as the simulator gives
             obs[ObsKey.POINT_CLOUD] = np.zeros((self.config.num_points, 6), np.float32)
         else:

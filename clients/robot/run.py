@@ -25,7 +25,7 @@ from typing import Literal
 from homer.clients.remote import RemoteConfig, RemoteStack
 from homer.clients.robot.camera_specs import open_cameras, parse_camera_specs
 from homer.clients.robot.loop import LateChunkTrimmer, RobotLoop, RunReport
-from homer.clients.robot.observe import ObserveConfig, RobotObserver
+from homer.clients.robot.observe import CROP_BOXES, POINT_CLOUD_CAMERAS, ObserveConfig, RobotObserver
 from homer_client.channel import ServiceError, token_or_env
 from homer_client.wbc import WbcClient
 
@@ -40,11 +40,11 @@ class RobotServices:
     """services"""
 
     wbc: str = field(default="127.0.0.1:50051", metadata=option(metavar="ADDR"))
-    """WBC server driving the robot (homer wbc serve --robot tidybot)"""
+    """WBC server (homer wbc serve --robot tidybot)"""
     policy_server: str = field(default="127.0.0.1:50053", metadata=option(metavar="ADDR"))
     """policy server address"""
     keypoints: str = field(default="127.0.0.1:50052", metadata=option(metavar="ADDR"))
-    """keypoint server address (HoMeR-Cond's salient point)"""
+    """keypoint server address"""
     keypoint_server_backend: str = field(default="", metadata=option(metavar="NAME"))
     """backend the keypoint server uses ('': its default)"""
     token: str | None = field(default=None, metadata=option(metavar="TOKEN"))
@@ -81,7 +81,7 @@ class RunConfig:
     prompt: str | None = field(default=None, metadata=option(metavar="TEXT"))
     """object prompt for the keypoint server (HoMeR-Cond)"""
     cameras: str = field(default="", metadata=option(metavar="SPEC"))
-    """NAME=KIND:ARG,...; KIND realsense:SERIAL, rtsp:URL, recorded:PATH, standin:ADDR"""
+    """NAME=KIND:ARG,...: realsense:SERIAL, rtsp:URL, recorded:PATH, standin:PORT"""
     calibration: Path | None = field(default=None, metadata=option(metavar="DIR"))
     """folder of NAME.json camera extrinsics (homer calibrate)"""
     out: Path | None = field(default=None, metadata=option(metavar="DIR"))
@@ -91,9 +91,11 @@ class RunConfig:
     control_hz: float = field(default=10.0, metadata=option(metavar="HZ"))
     """control rate"""
     max_frame_age_s: float = field(default=0.25, metadata=option(metavar="S"))
-    """an older camera frame holds the robot and ends the episode"""
+    """an older camera frame holds the robot, ends the episode"""
+    crop: Literal["homer", "sim"] = field(default="homer", metadata=option(metavar="BOX"))
+    """point-cloud crop: homer (the robot's table box) or sim (the simulator's, stand-in)"""
     reset: bool = True
-    """reset the robot at episode start (arm retract, gripper open, odometry zero)"""
+    """reset the robot first (arm retract, gripper open)"""
     seed: int = field(default=0, metadata=option(metavar="SEED"))
     """the dense policy's noise seed"""
     salient_point: Literal["auto", "none", "keypoints"] = field(default="auto", metadata=option(metavar="SOURCE"))
@@ -163,7 +165,8 @@ def _run_with(config: RunConfig, stack: RemoteStack, cameras: Mapping[str, Camer
             image_hw=image_hw,
             num_points=info.num_points or 1024,
             max_frame_age_s=config.max_frame_age_s,
-            cameras=tuple(stack.cameras),
+            crop_box_arm_mount=CROP_BOXES[config.crop],
+            cameras=tuple(dict.fromkeys([*stack.cameras, *POINT_CLOUD_CAMERAS])),  # the keypoint server's too
         ),
     )
     period_s = 1.0 / config.control_hz
