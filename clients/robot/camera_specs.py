@@ -2,7 +2,7 @@
 
 Kinds: ``realsense:SERIAL`` (a D435 by serial number), ``rtsp:URL`` (or ``rtsp:ARM_IP``, the Kinova
 wrist stream ``rtsp://ARM_IP/color``), ``recorded:PATH`` (camera NAME of a HoMeR dataset's first
-episode, or a PNG + .npy frame folder; ``homer_robot.cameras.recorded``) and ``standin:ADDR`` (the
+episode, or a PNG + .npy frame folder; ``homer_robot.cameras.recorded``) and ``standin:PORT`` (the
 stand-in robot's rendered views, ``clients/robot/standin_cameras.py``). A base camera's extrinsics
 come from ``CALIBRATION_DIR/NAME.json`` (``homer calibrate`` writes them) where that file exists.
 """
