@@ -276,6 +276,17 @@ def test_homer_run_drives_the_tiny_policies_through_the_services_and_records_the
     np.testing.assert_allclose(episode["action/gripper"][:], servicer.grippers)
     assert episode["action/mode"][0] == PolicyMode.KEYPOSE.label  # the tiny keypose policy decides first
     assert episode.attrs["ended"] == report.ended and episode.attrs["episode_id"] == report.episode_id
+    observed_at_s = np.asarray(episode.attrs["observed_at_s"])
+    assert len(observed_at_s) == report.steps and np.all(np.diff(observed_at_s) > 0)  # time-stamped, in order
+    keyposes = episode.keyposes()
+    assert len(keyposes["start_step"]) >= 1 and keyposes["start_step"][0] == 0  # the first decision's segment
+
+
+def test_homer_run_refuses_a_bad_camera_spec_with_exit_status_2(capsys) -> None:
+    from homer.cli import main
+
+    assert main(["run", "--robot", "tidybot", "--task", "cube", "--cameras", "base1=webcam:0"]) == 2
+    assert "expected NAME=KIND:ARG" in capsys.readouterr().err
 
 
 def _free_port() -> int:

@@ -105,6 +105,19 @@ class RunReport:
     recorded: str = ""  # the dataset folder, where one was written
 
 
+@dataclass(frozen=True)
+class LoopStep:
+    """One period as it ran: the observation, the command sent and the agent's mode (kept for the record)."""
+
+    obs: dict
+    action: dict  # ee_target_world (7,), gripper
+    mode: str  # the agent's step mode (a PolicyMode, or "regrasp")
+    decision: bool
+    keypose: dict | None  # the keypose decision made this step, if any
+    observed_s: float  # monotonic time of the observation
+    frame_age_s: float  # the oldest frame's age then
+
+
 class EpisodeLog:
     """Writes the episode's steps (frames, proprioception, commanded target, mode) and keypose segments."""
 
@@ -168,7 +181,7 @@ class RobotLoop:
         """Start the episode, run it to its end, hold the robot, record it into ``writer`` (if any)."""
         report = RunReport(episode_id)
         self.agent.reset()
-        steps: list[tuple[dict, dict, str, bool]] = []
+        steps: list[LoopStep] = []
         start_s = time.monotonic()
         try:
             measured = self.wbc.start_episode(episode_id, reset=reset)
@@ -190,7 +203,9 @@ class RobotLoop:
             self._record(writer, task or "robot", report, steps)
         return report
 
-    def _periods(self, episode_id: str, measured: RobotState, max_steps: int, report: RunReport, steps: list) -> str:
+    def _periods(
+        self, episode_id: str, measured: RobotState, max_steps: int, report: RunReport, steps: list[LoopStep]
+    ) -> str:
         t0 = time.monotonic()
         k = 0
         while report.steps < max_steps:
@@ -211,9 +226,9 @@ class RobotLoop:
             keypose = None
             if info.decision and info.mode == PolicyMode.KEYPOSE and self.agent.decisions:
                 keypose = dict(self.agent.decisions[-1])
-            steps.append(
-                (timed.obs, {"ee_target_world": target, "gripper": gripper}, str(info.mode), info.decision, keypose)
-            )
+            action = {"ee_target_world": target, "gripper": gripper}
+            age_s = max(timed.frame_ages_s.values(), default=0.0)
+            steps.append(LoopStep(timed.obs, action, str(info.mode), info.decision, keypose, timed.timestamp_s, age_s))
             report.steps += 1
             now_index = int(math.floor((time.monotonic() - t0) / self.period_s))
             report.missed_periods += max(0, now_index - k)  # periods k .. now_index - 1 got no Track in time
@@ -228,7 +243,9 @@ class RobotLoop:
             _LOGGER.error("Stop failed (%s: %s); the WBC's watchdog holds the robot", type(exc).__name__, exc)
             return False
 
-    def _record(self, writer: DatasetWriter, task: str, report: RunReport, steps: list) -> None:
+    def _record(self, writer: DatasetWriter, task: str, report: RunReport, steps: list[LoopStep]) -> None:
+        """The episode into ``writer``; its attrs add how it ran (each step's observation time from the
+        first, s, and oldest frame age, s)."""
         attrs = {
             "episode_id": report.episode_id,
             "ended": report.ended,
@@ -236,10 +253,13 @@ class RobotLoop:
             "missed_periods": report.missed_periods,
             "trimmed_actions": report.trimmed_actions,
             "robot": "tidybot",
+            "observed_at_s": [step.observed_s - steps[0].observed_s for step in steps],
+            "frame_age_s": [step.frame_age_s for step in steps],
+            "salient_points": report.salient_points,
         }
         with writer.episode(task, 0, attrs) as recorder:
             log = EpisodeLog(recorder)
-            for obs, action, mode, decision, keypose in steps:
-                log.add(obs, action, mode, decision, keypose)
+            for step in steps:
+                log.add(step.obs, step.action, step.mode, step.decision, step.keypose)
             log.finish()
         report.recorded = str(writer.path)
