@@ -4,7 +4,9 @@ World is the WBC's: the base frame at ``StartEpisode`` (``homer_robot.frames.wor
 as the robot server solves ``Track`` targets in it. The end-effector pose is forward kinematics of the
 project's robot model (``homer_wbc.robot_model``); the point cloud fuses the base RGB-D cameras
 (``homer_robot.cameras.fuse_point_cloud``, world frame) and is sampled to the policy's ``num_points``
-as in the simulator. A frame older than ``max_frame_age_s`` raises :class:`StaleFrameError`.
+as in the simulator, cropped to HoMeR's box (``--crop homer``) or the simulator's workspace (``sim``).
+Proprioception is the state the WBC measured at the last ``Track`` (or ``StartEpisode``): about one
+period old. A frame older than ``max_frame_age_s`` raises :class:`StaleFrameError`.
 """
 
 from __future__ import annotations
@@ -122,11 +124,11 @@ class RobotObserver:
     def __init__(
         self, cameras: Mapping[str, Camera], config: ObserveConfig, kinematics: RobotKinematics | None = None
     ) -> None:
-        missing = [name for name in config.cameras if name not in cameras]
-        if missing:
-            raise CameraError(f"no camera for {missing}; the policy needs {list(config.cameras)}")
         self.cameras = dict(cameras)
         self.config = config
+        missing = [name for name in self._needed() if name not in cameras]
+        if missing:
+            raise CameraError(f"no camera named {missing} (--cameras); the observation needs {self._needed()}")
         self.kinematics = kinematics or RobotKinematics()
         self.world_from_odom = np.eye(4)
         self._model_arm_q = RETRACT_Q[3:].copy()
