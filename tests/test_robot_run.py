@@ -232,10 +232,12 @@ def test_a_stale_frame_holds_the_robot_and_ends_the_episode_with_the_reason(fake
     assert report.held and len(servicer.stops) == 1 and "error" in servicer.stops[0]
 
 
-def test_an_operator_interrupt_stops_the_robot_and_ends_the_episode(fake_wbc, scene_frames) -> None:
+@pytest.mark.parametrize(("sent", "named"), [(signal.SIGINT, "Ctrl-C"), (signal.SIGTERM, "SIGTERM")])
+def test_an_operator_interrupt_stops_the_robot_and_ends_the_episode(fake_wbc, scene_frames, sent, named) -> None:
     servicer, address = fake_wbc
     loop, _, client = dense_loop(address, scene_frames, SlowDense(0.0))
-    timer = threading.Timer(0.45, lambda: os.kill(os.getpid(), signal.SIGINT))
+    before = signal.getsignal(sent)
+    timer = threading.Timer(0.45, lambda: os.kill(os.getpid(), sent))
     try:
         with stop_on_signals(loop):
             timer.start()
@@ -246,7 +248,8 @@ def test_an_operator_interrupt_stops_the_robot_and_ends_the_episode(fake_wbc, sc
     assert report.ended == "stopped" and report.held
     assert 1 <= report.steps < 30 and len(servicer.targets) == report.steps
     assert len(servicer.stops) == 1 and "stopped" in servicer.stops[0]
-    assert "Ctrl-C" in loop.stop_reason
+    assert named in loop.stop_reason
+    assert signal.getsignal(sent) is before  # the handlers are put back
 
 
 @pytest.mark.slow
