@@ -56,6 +56,7 @@ BENCHES: dict[str, str] = {
     "policy": "homer_policy.bench",
     "serve": "homer.clients.bench.serve",
     "keypoints": "homer.clients.keypoints.bench",
+    "standin": "homer.clients.robot.bench_standin",
 }
 
 

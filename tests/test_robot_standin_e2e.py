@@ -39,7 +39,7 @@ def test_homer_run_drives_the_stand_in_robot_with_the_shipped_policy_and_leaves_
     monkeypatch.setenv(tidybot.AUTHKEY_ENV, "standin-e2e")
     base_port, arm_port, camera_port = _free_port(), _free_port(), _free_port()
     standin = subprocess.Popen(
-        [sys.executable, "-m", "homer.clients.robot.standin_cameras", "--task", "cube"]
+        [sys.executable, "-m", "homer.cli", "robot", "standin", "--task", "cube"]
         + ["--base-port", str(base_port), "--arm-port", str(arm_port), "--camera-port", str(camera_port)],
         stdout=subprocess.PIPE,
         text=True,

@@ -3,7 +3,9 @@
 Two ``BaseManager`` servers on 127.0.0.1 (only: the protocol is pickle) with tidybot2's exact
 registration (``Base``, ``Arm``; their methods and dict keys, ``homer_robot.tidybot``) and the
 authkey from ``HOMER_RPC_AUTHKEY``, so that the real robot's client path runs unchanged against
-a simulation (``clients/robot/standin_sim.py``). ``Arm.inject_fault`` exists on the stand-in only.
+a simulation (``clients/robot/standin_sim.py``); with a camera server for its rendered views on
+``--camera-port`` (50002; 0: none, ``clients/robot/standin_cameras.py``). ``Arm.inject_fault`` and
+``Arm.task_success`` exist on the stand-in only.
 """
 
 from __future__ import annotations
@@ -12,14 +14,15 @@ import argparse
 import sys
 import threading
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+from homer.clients.robot.standin_cameras import DEFAULT_CAMERA_PORT, StandinCameraServer
 from homer.clients.robot.standin_sim import SimRobot
 from homer.clients.sim.tasks import TASK_NAMES
 
-from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args
+from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
 from homer_robot import frames, tidybot
 
 TaskName = Literal[TASK_NAMES]  # type: ignore[valid-type]
@@ -41,6 +44,12 @@ class StandinConfig:
     """scene seed"""
     control_hz: float = 100.0
     """rate of the stand-in's controllers; physics steps of 2 ms in between, in real time"""
+    camera_port: int = DEFAULT_CAMERA_PORT
+    """TCP port of the camera server (--cameras NAME=standin:PORT); 0: no cameras"""
+    image_size: int = field(default=128, metadata=option(metavar="PX"))
+    """rendered image side, pixels"""
+    fps: float = 15.0
+    """camera frames rendered per second"""
 
 
 class Base:
@@ -105,6 +114,10 @@ class Arm:
         if kind not in FAULT_KINDS:
             raise ValueError(f"fault kind must be one of {FAULT_KINDS}, got {kind!r}")
         self._faults["kind"] = kind
+
+    def task_success(self) -> bool:
+        """Stand-in only: whether the simulated task succeeds now (the simulator's success test)."""
+        return self._robot.task_success()
 
 
 class StandinBaseManager(tidybot.BaseManager):
@@ -178,15 +191,26 @@ def serve(config: StandinConfig) -> int:
     except (RuntimeError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    cameras = None
+    if config.camera_port:
+        try:
+            size = (config.image_size, config.image_size)
+            cameras = StandinCameraServer(servers.robot, config.camera_port, authkey, image_hw=size, fps=config.fps)
+        except OSError as exc:
+            servers.close()
+            print(f"error: camera server: {exc}", file=sys.stderr)
+            return 2
     (bh, bp), (ah, ap) = servers.addresses
-    print(
-        f"stand-in robot ({config.task}, seed {config.seed}): base server {bh}:{bp}, arm server {ah}:{ap}", flush=True
-    )
+    served = "" if cameras is None else f", cameras {cameras.address[0]}:{cameras.address[1]}"
+    print(f"stand-in robot ({config.task}, seed {config.seed}): base server {bh}:{bp}, arm server {ah}:{ap}{served}")
+    sys.stdout.flush()
     try:
         threading.Event().wait()
     except KeyboardInterrupt:
         pass
     finally:
+        if cameras is not None:
+            cameras.close()
         servers.close()
     return 0
 
@@ -194,9 +218,10 @@ def serve(config: StandinConfig) -> int:
 def add_subcommands(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "standin",
-        help="tidybot2's base and arm servers on 127.0.0.1, backed by the MuJoCo robot",
-        description="Serve tidybot2's Base (port 50000) and Arm (50001) managers on 127.0.0.1 with the "
-        "authkey from HOMER_RPC_AUTHKEY, backed by the project's MuJoCo TidyBot++ in real time.",
+        help="tidybot2's base and arm servers and the cameras on 127.0.0.1, backed by the MuJoCo robot",
+        description="Serve tidybot2's Base (port 50000) and Arm (50001) managers and the rendered cameras "
+        "(50002) on 127.0.0.1 with the authkey from HOMER_RPC_AUTHKEY, backed by the project's MuJoCo "
+        "TidyBot++ in real time.",
         formatter_class=HelpFormatter,
     )
     add_config_arguments(parser, StandinConfig)

@@ -4,25 +4,20 @@
 in one thread at ``fps`` and serves the newest frames through a ``BaseManager`` (``Cameras``) on
 127.0.0.1 only (the protocol is pickle), with the authkey from ``HOMER_RPC_AUTHKEY``.
 :class:`StandinCamera` is the laptop's side (``--cameras base1=standin:PORT``), a ``Camera``.
-``python -m homer.clients.robot.standin_cameras`` runs the stand-in's base and arm servers with it.
+``homer robot standin`` serves it beside the base and arm servers (``--camera-port``, default 50002).
 """
 
 from __future__ import annotations
 
-import argparse
-import sys
 import threading
 import time
-from dataclasses import dataclass, field
 from multiprocessing.managers import BaseManager
 from typing import Any
 
 import numpy as np
-from homer.clients.robot.standin import StandinConfig, StandinServers
 from homer.clients.robot.standin_sim import SimRobot
 from homer.clients.sim.cameras import CameraRenderer
 
-from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
 from homer_robot import tidybot
 from homer_robot.cameras.base import CameraError, CameraFrame
 from homer_wbc.robot_model import CAMERAS
@@ -169,47 +164,3 @@ class StandinCamera:
 
     def close(self) -> None:
         """Nothing to release: the proxy's connection closes with it."""
-
-
-@dataclass(frozen=True)
-class StandinCamerasConfig:
-    """The stand-in robot's servers and its camera server."""
-
-    standin: StandinConfig = field(default_factory=StandinConfig)
-    camera_port: int = DEFAULT_CAMERA_PORT
-    """TCP port of the camera server (127.0.0.1)"""
-    image_size: int = field(default=128, metadata=option(metavar="PX"))
-    """rendered image side, pixels"""
-    fps: float = 15.0
-    """frames rendered per second"""
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m homer.clients.robot.standin_cameras", formatter_class=HelpFormatter
-    )
-    add_config_arguments(parser, StandinCamerasConfig)
-    config = config_from_args(StandinCamerasConfig, parser.parse_args(argv))
-    try:
-        authkey = tidybot.authkey_from_env()
-        servers = StandinServers(config.standin, authkey)
-        size = (config.image_size, config.image_size)
-        cameras = StandinCameraServer(servers.robot, config.camera_port, authkey, image_hw=size, fps=config.fps)
-    except (RuntimeError, OSError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    (bh, bp), (ah, ap) = servers.addresses
-    ch, cp = cameras.address
-    print(f"stand-in robot: base server {bh}:{bp}, arm server {ah}:{ap}, cameras {ch}:{cp}", flush=True)
-    try:
-        threading.Event().wait()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        cameras.close()
-        servers.close()
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

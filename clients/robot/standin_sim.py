@@ -37,7 +37,7 @@ class SimRobot:
 
     def __init__(self, task: str = "cube", seed: int = 0, control_hz: float = 100.0) -> None:
         rng = np.random.default_rng(seed)
-        scene = make_task(task)
+        scene = self.task = make_task(task)
         spec = build_robot_spec(floor=True, keyframes=False)
         scene.build_scene(spec, rng)
         self.model = spec.compile()
@@ -133,6 +133,11 @@ class SimRobot:
             quat = np.zeros(4)
             mujoco.mju_mat2Quat(quat, rotation.reshape(-1))
             return position, quat, gripper_opening(self.model, self.data)
+
+    def task_success(self) -> bool:
+        """Whether the task's success test (the simulator's, ``Task.success``) holds in the current state."""
+        with self.lock:
+            return bool(self.task.success(self.model, self.data))
 
     def close(self) -> None:
         self._stop.set()
