@@ -35,7 +35,9 @@ COMMANDS: dict[str, str | Group] = {
         ("homer.services.keypoints.cli", "homer.clients.keypoints.cli"),
     ),
     "policy": Group("the policy service (keypose + dense sub-policies)", ("homer.services.policy.cli",)),
-    "robot": Group("the robot: stand-in servers", ("homer.clients.robot.standin",)),
+    "robot": Group(
+        "the robot: stand-in servers, replay", ("homer.clients.robot.standin", "homer.clients.robot.replay")
+    ),
     "collect": "homer.clients.sim.collect",
     "replay": "homer.clients.sim.replay",
     "info": "homer.clients.sim.info",
