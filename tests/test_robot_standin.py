@@ -188,7 +188,7 @@ def test_homer_robot_standin_serves_both_protocols_from_the_command_line() -> No
     base_port, arm_port = _free_port(), _free_port()
     env = {**os.environ, tidybot.AUTHKEY_ENV: AUTHKEY, "MUJOCO_GL": "egl"}
     command = [sys.executable, "-m", "homer.cli", "robot", "standin", "--base-port", str(base_port)]
-    command += ["--arm-port", str(arm_port)]
+    command += ["--arm-port", str(arm_port), "--camera-port", "0"]  # no cameras: this test is about Base and Arm
     process = subprocess.Popen(command, env=env, cwd=REPO, stdout=subprocess.PIPE, text=True)
     try:
         assert "stand-in robot" in process.stdout.readline()
