@@ -4,7 +4,7 @@ Kinds: ``realsense:SERIAL`` (a D435 by serial number), ``rtsp:URL`` (or ``rtsp:A
 wrist stream ``rtsp://ARM_IP/color``), ``recorded:PATH`` (camera NAME of a HoMeR dataset's first
 episode, or a PNG + .npy frame folder; ``homer_robot.cameras.recorded``) and ``standin:PORT`` (the
 stand-in robot's rendered views, ``clients/robot/standin_cameras.py``). A base camera's extrinsics
-come from ``CALIBRATION_DIR/NAME.json`` (``homer calibrate`` writes them) where that file exists.
+come from ``CALIBRATION_DIR/NAME_extrinsics.json`` (``homer calibrate`` writes them) where that file exists.
 """
 
 from __future__ import annotations
@@ -50,8 +50,9 @@ def parse_camera_specs(text: str) -> tuple[CameraSpec, ...]:
 
 
 def open_camera(spec: CameraSpec, calibration_dir: Path | None = None) -> Camera:
-    """The camera ``spec`` names, with ``calibration_dir/<name>.json`` extrinsics where that file exists."""
-    calibration = None if calibration_dir is None else Path(calibration_dir) / f"{spec.name}.json"
+    """The camera ``spec`` names, with ``calibration_dir/<name>_extrinsics.json`` (what ``homer calibrate``
+    writes) as its extrinsics where that file exists."""
+    calibration = None if calibration_dir is None else Path(calibration_dir) / f"{spec.name}_extrinsics.json"
     base_from_camera = load_base_from_camera(calibration) if calibration is not None and calibration.exists() else None
     if spec.kind == "realsense":
         return RealSenseCamera(spec.argument, spec.name, base_from_camera)

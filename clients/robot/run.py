@@ -83,7 +83,7 @@ class RunConfig:
     cameras: str = field(default="", metadata=option(metavar="SPEC"))
     """NAME=KIND:ARG,...: realsense:SERIAL, rtsp:URL, recorded:PATH, standin:PORT"""
     calibration: Path | None = field(default=None, metadata=option(metavar="DIR"))
-    """folder of NAME.json camera extrinsics (homer calibrate)"""
+    """folder of NAME_extrinsics.json camera extrinsics (homer calibrate)"""
     out: Path | None = field(default=None, metadata=option(metavar="DIR"))
     """record the episode into this dataset folder"""
     max_steps: int = field(default=600, metadata=option(parse=whole_number(1), metavar="N"))

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 from dataclasses import dataclass
 
 # Offscreen rendering needs EGL on headless machines; MuJoCo reads this when it is first imported.
@@ -23,6 +24,9 @@ import numpy as np
 # MuJoCo camera axes (x right, y up, z backward) to OpenCV's (x right, y down, z forward).
 MUJOCO_FROM_OPENCV = np.diag([1.0, -1.0, -1.0])
 BACKGROUND_SEGMENT_ID = 0
+# One thread renders at a time in a process: Mesa's EGL drivers crash (segfault in glReadPixels)
+# when several threads render with their own contexts at once, as concurrent evaluations do.
+_RENDER_LOCK = threading.Lock()
 BACKGROUND_SEGMENT_NAME = "background"
 
 
@@ -148,11 +152,12 @@ class CameraRenderer:
 
     def render_rgb(self, data: mujoco.MjData, camera: str, height: int, width: int) -> np.ndarray:
         """(H, W, 3) uint8 colour image of ``camera``."""
-        renderer = self._renderer(height, width)
-        renderer.disable_depth_rendering()
-        renderer.disable_segmentation_rendering()
-        self._update(renderer, data, camera)
-        return renderer.render()
+        with _RENDER_LOCK:
+            renderer = self._renderer(height, width)
+            renderer.disable_depth_rendering()
+            renderer.disable_segmentation_rendering()
+            self._update(renderer, data, camera)
+            return renderer.render()
 
     def capture(
         self, data: mujoco.MjData, camera: str, height: int, width: int, depth: bool = True, segmentation: bool = False
@@ -163,21 +168,23 @@ class CameraRenderer:
         """
         if segmentation and self.labeler is None:
             raise ValueError("segmentation was requested but this CameraRenderer has no SegmentLabeler")
-        renderer = self._renderer(height, width)
-        self._update(renderer, data, camera)
-        renderer.disable_depth_rendering()
-        renderer.disable_segmentation_rendering()
-        rgb = renderer.render()
-        depth_m = None
-        if depth:
-            renderer.enable_depth_rendering()
-            depth_m = renderer.render()
+        with _RENDER_LOCK:
+            renderer = self._renderer(height, width)
+            self._update(renderer, data, camera)
             renderer.disable_depth_rendering()
-        labels = None
-        if segmentation:
-            renderer.enable_segmentation_rendering()
-            labels = self.labeler.label(renderer.render())  # type: ignore[union-attr]
             renderer.disable_segmentation_rendering()
+            rgb = renderer.render()
+            depth_m = None
+            if depth:
+                renderer.enable_depth_rendering()
+                depth_m = renderer.render()
+                renderer.disable_depth_rendering()
+            segmentation_ids = None
+            if segmentation:
+                renderer.enable_segmentation_rendering()
+                segmentation_ids = renderer.render()
+                renderer.disable_segmentation_rendering()
+        labels = None if segmentation_ids is None else self.labeler.label(segmentation_ids)  # type: ignore[union-attr]
         fovy_deg = float(self.model.cam_fovy[self.model.camera(camera).id])
         return CameraFrame(
             rgb=rgb,
@@ -189,6 +196,7 @@ class CameraRenderer:
 
     def close(self) -> None:
         """Frees every renderer's GL context."""
-        for renderer in self._renderers.values():
-            renderer.close()
-        self._renderers.clear()
+        with _RENDER_LOCK:
+            for renderer in self._renderers.values():
+                renderer.close()
+            self._renderers.clear()
