@@ -86,9 +86,19 @@ class ArmProxy(Protocol):
 class StoppableServer(Server):
     """``multiprocessing``'s manager server whose accepter thread ends once its listener is closed
     (the stock one retries ``accept`` on the closed listener forever, at full speed), so that a
-    server run in a thread of a longer-lived process (the stand-in, tests) can be stopped:
-    ``server.stop_event.set(); server.listener.close()``. Authentication is unchanged: each
+    server run in a thread of a longer-lived process (the stand-in, tests) can be stopped with
+    ``server.stop_event.set()``. Authentication is unchanged: each
     connection's thread checks the authkey, and a wrong one affects that connection only."""
+
+    def serve_forever(self) -> None:
+        """Accept connections until ``stop_event`` is set, then return. The stock one also resets the
+        process's ``sys.stdout``/``sys.stderr`` and raises ``SystemExit``, which a thread of a longer-lived
+        process must not do (it took a test runner's captured streams with it)."""
+        accepter = threading.Thread(target=self.accepter, name="manager-accepter", daemon=True)
+        accepter.start()
+        self.stop_event.wait()
+        self.listener.close()
+        accepter.join(timeout=2.0)
 
     def accepter(self) -> None:
         while True:

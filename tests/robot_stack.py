@@ -88,6 +88,12 @@ def run_arguments(standin: Standin, wbc: str, policy: str, keypoints: str, max_s
         keypoints,
         "--max-steps",
         str(max_steps),
+        # Generous for a loaded 2-core test machine, where rendering, two policies and physics share
+        # the cores: the defaults (0.25 s, 0.5 s) are for a real robot's laptop.
+        "--max-frame-age-s",
+        "1.0",
+        "--track-timeout-s",
+        "2.0",
     ]
 
 

@@ -37,7 +37,7 @@ def test_the_stand_in_reports_success_exactly_when_the_simulators_test_holds_the
 def test_homer_bench_standin_prints_one_json_object_with_both_paths_on_the_same_seeds(monkeypatch, capfd) -> None:
     monkeypatch.delenv("HOMER_RPC_AUTHKEY", raising=False)  # the bench makes one for its own servers
     assert main(["bench", "standin", "--episodes", "1", "--seed-start", "7", "--max-steps", "5"]) == 0
-    printed = capfd.readouterr().out  # fd level: a closed BaseManager server resets sys.stdout
+    printed = capfd.readouterr().out
     result = json.loads(printed)
     assert result["max_steps"] == 5 and result["seeds"] == [7, 7]
     (episode,) = result["standin"]["per_episode"]

@@ -177,10 +177,7 @@ class StandinServers:
 
 
 def _serve_forever(server: tidybot.StoppableServer) -> None:
-    try:
-        server.serve_forever()
-    except SystemExit:  # how multiprocessing's server ends serve_forever, even in a thread
-        pass
+    server.serve_forever()
 
 
 def serve(config: StandinConfig) -> int:

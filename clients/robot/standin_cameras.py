@@ -77,10 +77,7 @@ class StandinCameraServer:
         self._serve_thread.start()
 
     def _serve(self) -> None:
-        try:
-            self._server.serve_forever()
-        except SystemExit:  # how multiprocessing's server ends serve_forever, even in a thread
-            pass
+        self._server.serve_forever()
 
     def _render(self) -> None:
         renderer = CameraRenderer(self.robot.model)  # GL context of this thread
