@@ -15,6 +15,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 import threading
+import time
 from collections.abc import Mapping
 from multiprocessing.managers import BaseManager as _MPBaseManager
 from multiprocessing.managers import Server
@@ -107,6 +108,7 @@ class StoppableServer(Server):
             except OSError:
                 if getattr(self.listener, "_listener", None) is None:
                     return  # the listener was closed: the server is stopping
+                time.sleep(0.01)  # a failing accept (a reset handshake, no free descriptor) must not spin
                 continue
             threading.Thread(target=self.handle_request, args=(connection,), daemon=True).start()
 

@@ -26,7 +26,7 @@ from homer_client.channel import ServiceError
 from homer_client.wbc import WbcClient
 
 from homer_robot import frames, tidybot
-from homer_robot.tidybot import AUTHKEY_ENV
+from homer_robot.tidybot import AUTHKEY_ENV, StoppableServer
 from homer_wbc.controller import WholeBodyController
 from homer_wbc.robot_model import ARM_RETRACT_Q, load_robot_model
 
@@ -86,13 +86,24 @@ class FakeArm:
 
 def _serve_one(type_name: str, instance: object) -> tuple[str, int]:
     class Manager(BaseManager):
-        pass
+        _Server = StoppableServer
 
     Manager.register(type_name, callable=lambda **kwargs: instance)  # every client gets the one instance
     server = Manager(address=("127.0.0.1", 0), authkey=AUTHKEY.encode()).get_server()
-    server.stop_event = threading.Event()  # what serve_forever sets up, without its sys.exit
-    threading.Thread(target=server.accepter, daemon=True).start()
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    _SERVERS.append(server)
     return server.address
+
+
+_SERVERS: list[StoppableServer] = []
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _stop_fake_servers() -> Iterator[None]:
+    yield
+    for server in _SERVERS:
+        server.stop_event.set()
+    _SERVERS.clear()
 
 
 @pytest.fixture(scope="module")
