@@ -23,11 +23,9 @@ from homer.config_cli import option
 
 
 @dataclass(frozen=True)
-class RemoteConfig:
-    """remote evaluation through the services"""
+class ServiceAddresses:
+    """services"""
 
-    remote: bool = False
-    """use the WBC, policy and keypoint servers"""
     wbc: str = field(default="127.0.0.1:50051", metadata=option(metavar="ADDR"))
     """WBC service address"""
     policy_server: str = field(default="127.0.0.1:50053", metadata=option(metavar="ADDR"))
@@ -40,14 +38,22 @@ class RemoteConfig:
     """shared-secret token for the services (or HOMER_TOKEN)"""
     timeout_s: float = field(default=10.0, metadata=option(metavar="S"))
     """deadline of each call attempt, s"""
+    image_format: Literal["auto", "png", "raw", "jpeg"] = field(default="auto", metadata=option(metavar="FMT"))
+    """frame encoding: png, raw, jpeg; auto: raw on loopback"""
+
+
+@dataclass(frozen=True)
+class RemoteConfig(ServiceAddresses):
+    """remote evaluation through the services"""
+
+    remote: bool = False
+    """use the WBC, policy and keypoint servers"""
     retry_deadline_s: float = field(default=10.0, metadata=option(metavar="S"))
     """retry a service that is down this long, s"""
     solve_ahead: bool = True
     """send the next Solve as soon as its target is known (same answers)"""
     lost_session: Literal["reset", "raise"] = field(default="reset", metadata=option(metavar="ACTION"))
     """policy server lost the session: reset it, or raise"""
-    image_format: Literal["auto", "png", "raw", "jpeg"] = field(default="auto", metadata=option(metavar="FMT"))
-    """frame encoding: png, raw, jpeg; auto: raw on loopback"""
 
 
 def image_format_for(address: str, requested: str) -> str:

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from homer.clients.remote import RemoteConfig, RemoteStack
+from homer.clients.remote import RemoteConfig, RemoteStack, ServiceAddresses
 from homer.clients.robot.camera_specs import open_cameras, parse_camera_specs
 from homer.clients.robot.loop import LateChunkTrimmer, RobotLoop, RunReport
 from homer.clients.robot.observe import CROP_BOXES, POINT_CLOUD_CAMERAS, ObserveConfig, RobotObserver
@@ -36,38 +36,16 @@ from homer_robot.cameras.base import Camera
 
 
 @dataclass(frozen=True)
-class RobotServices:
+class RobotServices(ServiceAddresses):
     """services"""
 
-    wbc: str = field(default="127.0.0.1:50051", metadata=option(metavar="ADDR"))
-    """WBC server (homer wbc serve --robot tidybot)"""
-    policy_server: str = field(default="127.0.0.1:50053", metadata=option(metavar="ADDR"))
-    """policy server address"""
-    keypoints: str = field(default="127.0.0.1:50052", metadata=option(metavar="ADDR"))
-    """keypoint server address"""
-    keypoint_server_backend: str = field(default="", metadata=option(metavar="NAME"))
-    """backend the keypoint server uses ('': its default)"""
-    token: str | None = field(default=None, metadata=option(metavar="TOKEN"))
-    """shared-secret token for the services (or HOMER_TOKEN)"""
-    timeout_s: float = field(default=10.0, metadata=option(metavar="S"))
-    """deadline of each policy and keypoint call, s"""
     track_timeout_s: float = field(default=0.5, metadata=option(metavar="S"))
     """deadline of each Track (one attempt), s"""
-    image_format: Literal["auto", "png", "raw", "jpeg"] = field(default="auto", metadata=option(metavar="FMT"))
-    """frame encoding: png, raw, jpeg; auto: raw on loopback"""
 
     def remote_config(self) -> RemoteConfig:
         """The same services as ``homer eval --remote`` names them."""
-        return RemoteConfig(
-            remote=True,
-            wbc=self.wbc,
-            policy_server=self.policy_server,
-            keypoints=self.keypoints,
-            keypoint_server_backend=self.keypoint_server_backend,
-            token=self.token,
-            timeout_s=self.timeout_s,
-            image_format=self.image_format,
-        )
+        shared = {f.name: getattr(self, f.name) for f in dataclasses.fields(ServiceAddresses)}
+        return RemoteConfig(remote=True, **shared)
 
 
 @dataclass(frozen=True)
