@@ -12,8 +12,10 @@ from ``HOMER_RPC_AUTHKEY``. Its quaternions are (x, y, z, w) with w >= 0 (pinocc
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
+import socket
 import threading
 import time
 from collections.abc import Mapping
@@ -88,8 +90,12 @@ class StoppableServer(Server):
     """``multiprocessing``'s manager server whose accepter thread ends once its listener is closed
     (the stock one retries ``accept`` on the closed listener forever, at full speed), so that a
     server run in a thread of a longer-lived process (the stand-in, tests) can be stopped with
-    ``server.stop_event.set()``. Authentication is unchanged: each
+    ``server.stop()``. Authentication is unchanged: each
     connection's thread checks the authkey, and a wrong one affects that connection only."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.stop_event = threading.Event()  # set it to stop serving (a client's shutdown request sets it too)
 
     def serve_forever(self) -> None:
         """Accept connections until ``stop_event`` is set, then return. The stock one also resets the
@@ -98,8 +104,22 @@ class StoppableServer(Server):
         accepter = threading.Thread(target=self.accepter, name="manager-accepter", daemon=True)
         accepter.start()
         self.stop_event.wait()
-        self.listener.close()
+        self._close_listener()
         accepter.join(timeout=2.0)
+
+    def stop(self) -> None:
+        """Stop serving: :meth:`serve_forever` returns and the accept loop ends."""
+        self.stop_event.set()
+        self._close_listener()
+
+    def _close_listener(self) -> None:
+        """Close the listening socket, shutting it down first: closing alone does not wake an
+        ``accept`` blocked on it in another thread (Linux)."""
+        listening = getattr(getattr(self.listener, "_listener", None), "_socket", None)
+        if listening is not None:
+            with contextlib.suppress(OSError):
+                listening.shutdown(socket.SHUT_RDWR)
+        self.listener.close()
 
     def accepter(self) -> None:
         while True:
@@ -111,6 +131,12 @@ class StoppableServer(Server):
                 time.sleep(0.01)  # a failing accept (a reset handshake, no free descriptor) must not spin
                 continue
             threading.Thread(target=self.handle_request, args=(connection,), daemon=True).start()
+
+
+def stoppable_server(manager: _MPBaseManager) -> StoppableServer:
+    """The server of an unstarted ``manager`` as a :class:`StoppableServer` (``BaseManager.get_server``
+    builds the stock ``Server`` whatever the class's ``_Server`` says)."""
+    return StoppableServer(manager._registry, manager._address, manager._authkey, manager._serializer)
 
 
 def authkey_from_env(environ: Mapping[str, str] | None = None) -> bytes:

@@ -6,6 +6,7 @@ import os
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 
@@ -173,12 +174,16 @@ def test_an_injected_arm_fault_raises_on_the_client_and_the_servers_keep_serving
 
 
 def test_closing_the_stand_in_stops_its_servers_and_frees_the_ports() -> None:
+    threads_before = set(threading.enumerate())
     standin = StandinServers(StandinConfig(base_port=0, arm_port=0), AUTHKEY.encode())
     assert standin.serving()
     base_address, arm_address = standin.addresses
     assert tidybot.connect_base(base_address, AUTHKEY.encode()).get_state()["base_pose"].shape == (3,)
     standin.close()
     assert not standin.serving()
+    # no accept loop outlives its server (the stock one spins on the closed listener and starves the process)
+    time.sleep(0.1)
+    assert not [thread.name for thread in set(threading.enumerate()) - threads_before if "accepter" in thread.name]
     for address in (base_address, arm_address):
         with pytest.raises(ConnectionError, match=f"{address[0]}:{address[1]}"):
             tidybot.connect_arm(address, AUTHKEY.encode(), timeout_s=2.0)

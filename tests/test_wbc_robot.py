@@ -26,7 +26,7 @@ from homer_client.channel import ServiceError
 from homer_client.wbc import WbcClient
 
 from homer_robot import frames, tidybot
-from homer_robot.tidybot import AUTHKEY_ENV, StoppableServer
+from homer_robot.tidybot import AUTHKEY_ENV, StoppableServer, stoppable_server
 from homer_wbc.controller import WholeBodyController
 from homer_wbc.robot_model import ARM_RETRACT_Q, load_robot_model
 
@@ -86,10 +86,10 @@ class FakeArm:
 
 def _serve_one(type_name: str, instance: object) -> tuple[str, int]:
     class Manager(BaseManager):
-        _Server = StoppableServer
+        pass
 
     Manager.register(type_name, callable=lambda **kwargs: instance)  # every client gets the one instance
-    server = Manager(address=("127.0.0.1", 0), authkey=AUTHKEY.encode()).get_server()
+    server = stoppable_server(Manager(address=("127.0.0.1", 0), authkey=AUTHKEY.encode()))
     threading.Thread(target=server.serve_forever, daemon=True).start()
     _SERVERS.append(server)
     return server.address
@@ -102,7 +102,7 @@ _SERVERS: list[StoppableServer] = []
 def _stop_fake_servers() -> Iterator[None]:
     yield
     for server in _SERVERS:
-        server.stop_event.set()
+        server.stop()
     _SERVERS.clear()
 
 

@@ -120,16 +120,6 @@ class Arm:
         return self._robot.task_success()
 
 
-class StandinBaseManager(tidybot.BaseManager):
-    """The base server's manager: tidybot2's registration, a server that can be stopped."""
-
-    _Server = tidybot.StoppableServer
-
-
-class StandinArmManager(tidybot.ArmManager):
-    _Server = tidybot.StoppableServer
-
-
 class StandinServers:
     """Both servers in this process, each serving in a thread; ``close()`` stops them and the physics."""
 
@@ -145,13 +135,13 @@ class StandinServers:
             return Arm(self.robot, faults)
 
         # Subclasses of this instance's own: register() edits the class's registry, which its server reads.
-        base_manager = type("StandinBaseManager", (StandinBaseManager,), {})
-        arm_manager = type("StandinArmManager", (StandinArmManager,), {})
+        base_manager = type("StandinBaseManager", (tidybot.BaseManager,), {})
+        arm_manager = type("StandinArmManager", (tidybot.ArmManager,), {})
         base_manager.register(tidybot.BASE_TYPE, make_base)
         arm_manager.register(tidybot.ARM_TYPE, make_arm)
         self._servers = [
-            base_manager(address=(host, config.base_port), authkey=authkey).get_server(),
-            arm_manager(address=(host, config.arm_port), authkey=authkey).get_server(),
+            tidybot.stoppable_server(base_manager(address=(host, config.base_port), authkey=authkey)),
+            tidybot.stoppable_server(arm_manager(address=(host, config.arm_port), authkey=authkey)),
         ]
         self.addresses = [tuple(server.address) for server in self._servers]
         self._threads = [
@@ -167,10 +157,7 @@ class StandinServers:
 
     def close(self) -> None:
         for server in self._servers:
-            stop = getattr(server, "stop_event", None)
-            if stop is not None:
-                stop.set()
-            server.listener.close()
+            server.stop()
         for thread in self._threads:
             thread.join(timeout=3.0)
         self.robot.close()

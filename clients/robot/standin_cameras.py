@@ -66,9 +66,9 @@ class StandinCameraServer:
     ) -> None:
         self.robot, self.cameras, self.image_hw, self.period_s = robot, cameras, image_hw, 1.0 / fps
         self.views = _Views()
-        manager = type("StandinCameraManager", (BaseManager,), {"_Server": tidybot.StoppableServer})
+        manager = type("StandinCameraManager", (BaseManager,), {})
         manager.register(CAMERAS_TYPE, lambda: self.views)
-        self._server = manager(address=(tidybot.DEFAULT_HOST, port), authkey=authkey).get_server()
+        self._server = tidybot.stoppable_server(manager(address=(tidybot.DEFAULT_HOST, port), authkey=authkey))
         self.address = tuple(self._server.address)
         self._stop = threading.Event()
         self._render_thread = threading.Thread(target=self._render, name="standin-cameras-render", daemon=True)
@@ -114,8 +114,7 @@ class StandinCameraServer:
 
     def close(self) -> None:
         self._stop.set()
-        self._server.stop_event.set()
-        self._server.listener.close()
+        self._server.stop()
         self._render_thread.join(timeout=3.0)
         self._serve_thread.join(timeout=3.0)
 
