@@ -369,7 +369,8 @@ def test_collision_avoidance_keeps_two_centimetres(model, wbc, wbc_collision, go
                 assert_step_within_limits(controller, q, result.q_command)
                 q = result.q_command
                 closest[name] = min(closest[name], min_pair_distance(model, pairs, q))
-        assert closest["with"] >= config_min_distance(wbc_collision), (goal, mode, closest)
+        # measured here with another distmax than the controller's: equal up to MuJoCo's ccd_tolerance (1e-6)
+        assert closest["with"] >= config_min_distance(wbc_collision) - 1e-6, (goal, mode, closest)
         assert closest["without"] < 0.0, (goal, mode, closest)
 
 
