@@ -23,12 +23,12 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from homer_wbc.robot_model import ARM_JOINTS, ARM_LINKS
+from homer_wbc.robot_model import ARM_JOINTS, ARM_LINKS, TIDYBOT_ARM_MOUNT
 
 FloatArray = NDArray[np.float64]
 
-ARM_X_OFFSET_M = 0.1199  # arm mount ahead of the base centre (tidybot2/HoMeR constants.ARM_X_OFFSET)
-BASE_HEIGHT_M = 0.3948  # arm mount above the floor (constants.BASE_HEIGHT)
+ARM_X_OFFSET_M = TIDYBOT_ARM_MOUNT.forward_m  # arm mount ahead of the base centre (HoMeR's constants.ARM_X_OFFSET)
+BASE_HEIGHT_M = TIDYBOT_ARM_MOUNT.height_m  # arm mount above the floor (constants.BASE_HEIGHT)
 TWO_PI = 2.0 * np.pi
 
 ARM_JOINT_CONTINUOUS: tuple[bool, ...] = tuple(link.limit_rad is None for link in ARM_LINKS)
@@ -91,9 +91,8 @@ def base_pose_odom_from_world(base_pose_world: ArrayLike, world_from_odom: Array
 def base_from_arm_mount() -> FloatArray:
     """The arm mount (the arm server's frame) in the base frame: ``Trans(ARM_X_OFFSET_M, 0, BASE_HEIGHT_M)``.
 
-    The real robot's. The project's MuJoCo model (and so the stand-in robot) mounts the arm at
-    ``(0, 0, robot_model.ARM_MOUNT_HEIGHT_M)``; code that turns arm-server poses into base
-    coordinates on the stand-in should use the model's ``arm_base`` body instead.
+    The real robot's, and so the stand-in's and the controller's under ``--robot tidybot``
+    (``robot_model.TIDYBOT_ARM_MOUNT``); the simulator mounts the arm at ``robot_model.SIM_ARM_MOUNT``.
     """
     T = np.eye(4)
     T[:3, 3] = (ARM_X_OFFSET_M, 0.0, BASE_HEIGHT_M)

@@ -35,11 +35,27 @@ HOME_Q = np.concatenate([np.zeros(3), ARM_HOME_Q])
 BASE_VELOCITY_LIMIT = np.array([0.5, 0.5, np.pi / 2])  # m/s, m/s, rad/s
 ARM_VELOCITY_LIMIT = np.deg2rad([80.0, 80.0, 80.0, 80.0, 140.0, 140.0, 140.0])  # rad/s
 
-ARM_MOUNT_HEIGHT_M = 0.335  # arm base plate above the floor, on the base centre
 FLANGE_OFFSET_M = 0.061525  # bracelet joint frame to the tool flange, along -z of joint 7
 PINCH_OFFSET_M = 0.12  # tool flange to the pinch point, along tool +z
 FINGER_STROKE_M = 0.04  # travel of each finger from open to closed
 FINGER_OPEN_GAP_M = 0.085  # distance between the pads when open
+
+
+@dataclass(frozen=True)
+class ArmMount:
+    """Where the arm's base plate sits: ``base_from_arm_mount = Trans(forward_m, 0, height_m)``, axes
+    parallel to the base frame (``height_m`` is above the floor, where the base frame sits)."""
+
+    forward_m: float
+    height_m: float
+
+
+SIM_ARM_MOUNT = ArmMount(forward_m=0.0, height_m=0.335)
+"""The simulated robot's, as MuJoCo Menagerie's ``stanford_tidybot`` mounts it: on the base centre."""
+TIDYBOT_ARM_MOUNT = ArmMount(forward_m=0.1199, height_m=0.3948)
+"""TidyBot++ as built (HoMeR's ``constants.ARM_X_OFFSET`` and ``BASE_HEIGHT``): the model that
+``--robot tidybot`` and the stand-in robot use."""
+ARM_MOUNTS: dict[str, ArmMount] = {"sim": SIM_ARM_MOUNT, "tidybot": TIDYBOT_ARM_MOUNT}
 
 
 @dataclass(frozen=True)
@@ -146,9 +162,9 @@ def _add_base(worldbody: mujoco.MjsBody) -> mujoco.MjsBody:
     return base
 
 
-def _add_arm(base: mujoco.MjsBody) -> mujoco.MjsBody:
-    """Adds the Gen3 chain; returns the joint-7 (bracelet) body."""
-    mount = base.add_body(name="arm_base", pos=[0, 0, ARM_MOUNT_HEIGHT_M])
+def _add_arm(base: mujoco.MjsBody, arm_mount: ArmMount) -> mujoco.MjsBody:
+    """Adds the Gen3 chain at ``arm_mount``; returns the joint-7 (bracelet) body."""
+    mount = base.add_body(name="arm_base", pos=[arm_mount.forward_m, 0, arm_mount.height_m])
     mount.add_geom(
         name="link_0",
         type=mujoco.mjtGeom.mjGEOM_CYLINDER,
@@ -296,8 +312,9 @@ def _add_keyframes(spec: mujoco.MjSpec, nq_extra: int) -> None:
         spec.add_key(name=name, qpos=qpos, ctrl=ctrl)
 
 
-def build_robot_spec(floor: bool = True, keyframes: bool = True) -> mujoco.MjSpec:
-    """The robot as an editable ``MjSpec`` (2 ms timestep, implicitfast integrator).
+def build_robot_spec(floor: bool = True, keyframes: bool = True, arm_mount: ArmMount = SIM_ARM_MOUNT) -> mujoco.MjSpec:
+    """The robot as an editable ``MjSpec`` (2 ms timestep, implicitfast integrator), its arm at
+    ``arm_mount`` (the simulator's by default, :data:`TIDYBOT_ARM_MOUNT` for the real robot).
 
     Scenes add their objects to ``spec.worldbody`` before compiling. Keyframes ``retract`` and
     ``home`` assume the robot's joints are the only ones; pass ``keyframes=False`` when the scene
@@ -328,7 +345,7 @@ def build_robot_spec(floor: bool = True, keyframes: bool = True) -> mujoco.MjSpe
         spec.worldbody.add_light(pos=[0.5, 0, 3.0], dir=[0, 0, -1], diffuse=[0.7, 0.7, 0.7], castshadow=False)
         spec.worldbody.add_light(pos=[-1.0, 1.0, 2.5], dir=[0.4, -0.3, -1], diffuse=[0.3, 0.3, 0.3], castshadow=False)
     base = _add_base(spec.worldbody)
-    bracelet = _add_arm(base)
+    bracelet = _add_arm(base, arm_mount)
     _add_gripper(bracelet)
     _add_actuators(spec)
     if keyframes:
@@ -336,9 +353,9 @@ def build_robot_spec(floor: bool = True, keyframes: bool = True) -> mujoco.MjSpe
     return spec
 
 
-def load_robot_model() -> mujoco.MjModel:
+def load_robot_model(arm_mount: ArmMount = SIM_ARM_MOUNT) -> mujoco.MjModel:
     """The compiled robot on a floor, ready for the controller and tests."""
-    return build_robot_spec().compile()
+    return build_robot_spec(arm_mount=arm_mount).compile()
 
 
 def gripper_opening(model: mujoco.MjModel, data: mujoco.MjData) -> float:
@@ -360,6 +377,7 @@ def controlled_actuator_indices(model: mujoco.MjModel) -> np.ndarray:
 
 __all__ = [
     "ARM_COLLISION_GEOMS",
+    "ARM_MOUNTS",
     "ARM_HOME_Q",
     "ARM_JOINTS",
     "ARM_LINKS",
@@ -375,6 +393,9 @@ __all__ = [
     "GRIPPER_ACTUATOR",
     "HOME_Q",
     "RETRACT_Q",
+    "SIM_ARM_MOUNT",
+    "TIDYBOT_ARM_MOUNT",
+    "ArmMount",
     "build_robot_spec",
     "controlled_actuator_indices",
     "controlled_qpos_indices",

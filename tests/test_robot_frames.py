@@ -2,11 +2,19 @@
 
 from __future__ import annotations
 
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco
 import numpy as np
 import pytest
+from homer.clients.robot.observe import RobotKinematics
+from homer.clients.robot.standin_sim import SimRobot
+from homer.services.wbc.cli import load_model
 
 from homer_robot import frames
-from homer_wbc.robot_model import ARM_LINKS, ARM_RETRACT_Q
+from homer_wbc.robot_model import ARM_LINKS, ARM_RETRACT_Q, SIM_ARM_MOUNT
 
 
 def test_a_planar_pose_survives_the_matrix_round_trip() -> None:
@@ -51,6 +59,28 @@ def test_the_arm_mount_sits_0_1199_m_ahead_of_and_0_3948_m_above_the_base_centre
     # With the base at (1, 2) facing +y, the mount is 0.1199 m further along +y.
     mount = frames.world_from_arm_mount([1.0, 2.0, np.pi / 2])
     np.testing.assert_allclose(mount[:3, 3], [1.0, 2.1199, 0.3948], atol=1e-12)
+
+
+def test_the_models_of_the_robot_path_mount_the_arm_where_tidybot_does_and_the_simulator_keeps_its_own() -> None:
+    """The controller of ``homer wbc serve --robot tidybot``, the laptop's kinematics and the stand-in
+    robot all put ``arm_base`` at ``base_from_arm_mount``; the simulator's model at the base centre."""
+    stand_in = SimRobot("cube", seed=0)
+    try:
+        models = {
+            "wbc --robot tidybot": load_model("project", "tidybot"),
+            "homer run": RobotKinematics().model,
+            "stand-in": stand_in.model,
+        }
+        for name, model in models.items():
+            data = mujoco.MjData(model)
+            mujoco.mj_kinematics(model, data)  # the base at the origin: world = base_link
+            np.testing.assert_allclose(data.body("arm_base").xpos, frames.base_from_arm_mount()[:3, 3], err_msg=name)
+    finally:
+        stand_in.close()
+    sim = load_model("project", "sim")
+    data = mujoco.MjData(sim)
+    mujoco.mj_kinematics(sim, data)
+    np.testing.assert_allclose(data.body("arm_base").xpos, [0.0, 0.0, SIM_ARM_MOUNT.height_m])
 
 
 def test_wrap_to_pi_lands_in_the_half_open_interval() -> None:

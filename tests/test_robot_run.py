@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from homer.clients.robot.camera_specs import parse_camera_specs
 from homer.clients.robot.loop import LateChunkTrimmer, RobotLoop
-from homer.clients.robot.observe import SIM_CROP_BOX, ObserveConfig, RobotObserver, StaleFrameError
+from homer.clients.robot.observe import SIM_CROP_BOX, ObserveConfig, RobotKinematics, RobotObserver, StaleFrameError
 from homer.clients.robot.run import parse_config, run, stop_on_signals
 from homer.clients.sim.env import EnvConfig, HomerEnv
 from homer.services.server import build_server
@@ -34,7 +34,7 @@ from homer_policy.data.store import open_dataset
 from homer_robot.cameras.base import CameraFrame
 from homer_robot.cameras.recorded import RecordedCamera, write_frame_folder
 from homer_robot.frames import wrap_to_pi
-from homer_wbc.robot_model import ARM_RETRACT_Q
+from homer_wbc.robot_model import ARM_RETRACT_Q, SIM_ARM_MOUNT
 
 CAMERAS = ("base1", "base2", "wrist")
 
@@ -159,7 +159,7 @@ def test_camera_specs_name_each_camera_with_its_kind_and_argument() -> None:
 def test_the_observation_of_the_simulated_scene_matches_the_simulator_with_its_crop(scene) -> None:
     root, sim_obs = scene
     config = ObserveConfig(image_hw=(96, 96), num_points=1024, crop_box_arm_mount=SIM_CROP_BOX)
-    observer = RobotObserver(cameras_of(root), config)
+    observer = RobotObserver(cameras_of(root), config, RobotKinematics(SIM_ARM_MOUNT))  # the simulator's robot
     measured = RobotState(sim_obs["base_pose"], wrap_to_pi(sim_obs["q"][3:]), sim_obs["gripper_opening"])
     observer.start_episode(RobotState(np.zeros(3), measured.arm_q, 0.0))
     timed = observer.observe(measured, 0)

@@ -28,7 +28,7 @@ from homer_client.wbc import WbcClient
 from homer_robot import frames, tidybot
 from homer_robot.tidybot import AUTHKEY_ENV, StoppableServer, stoppable_server
 from homer_wbc.controller import WholeBodyController
-from homer_wbc.robot_model import ARM_RETRACT_Q, load_robot_model
+from homer_wbc.robot_model import ARM_RETRACT_Q, TIDYBOT_ARM_MOUNT, load_robot_model
 
 AUTHKEY = "test-rpc-authkey"
 PERIOD_S = 0.1
@@ -131,7 +131,7 @@ def wbc(robot) -> Iterator[WbcClient]:
 
 @pytest.fixture(scope="module")
 def controller() -> WholeBodyController:
-    return WholeBodyController(load_robot_model())
+    return WholeBodyController(load_robot_model(TIDYBOT_ARM_MOUNT))  # the model of `homer wbc serve --robot tidybot`
 
 
 def _target_ahead(controller: WholeBodyController, ahead_m: float = 0.8) -> tuple[np.ndarray, np.ndarray]:

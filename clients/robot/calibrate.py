@@ -26,7 +26,7 @@ from PIL import Image
 
 from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
 from homer_robot.cameras.pointcloud import ARM_MOUNT_FROM_BASE, BASE_FROM_ARM_MOUNT, HOMER_CROP_BOX
-from homer_wbc.robot_model import ARM_JOINTS, ARM_RETRACT_Q, EE_SITE, build_robot_spec
+from homer_wbc.robot_model import ARM_JOINTS, ARM_RETRACT_Q, EE_SITE, TIDYBOT_ARM_MOUNT, build_robot_spec
 
 log = logging.getLogger(__name__)
 
@@ -56,7 +56,7 @@ class MujocoArmKinematics:
     """``base_from_gripper`` from the project's TidyBot++ model (``homer_wbc``): ``pinch_site`` in ``base_link``."""
 
     def __init__(self) -> None:
-        self.model = build_robot_spec(floor=False, keyframes=False).compile()
+        self.model = build_robot_spec(floor=False, keyframes=False, arm_mount=TIDYBOT_ARM_MOUNT).compile()
         self.data = mujoco.MjData(self.model)
         self._qpos_index = [self.model.joint(name).qposadr[0] for name in ARM_JOINTS]
 

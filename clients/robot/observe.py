@@ -28,7 +28,15 @@ from homer_robot import frames
 from homer_robot.cameras.base import Camera, CameraError, CameraFrame
 from homer_robot.cameras.pointcloud import HOMER_CROP_BOX, CropBox, fuse_point_cloud
 from homer_robot.frames import ARM_X_OFFSET_M, BASE_HEIGHT_M
-from homer_wbc.robot_model import CONTROLLED_JOINTS, EE_SITE, RETRACT_Q, WRIST_CAMERA_FOVY_DEG, build_robot_spec
+from homer_wbc.robot_model import (
+    CONTROLLED_JOINTS,
+    EE_SITE,
+    RETRACT_Q,
+    TIDYBOT_ARM_MOUNT,
+    WRIST_CAMERA_FOVY_DEG,
+    ArmMount,
+    build_robot_spec,
+)
 
 POINT_CLOUD_CAMERAS: tuple[str, ...] = ("base1", "base2")  # the simulator's (clients/sim/env.py)
 
@@ -70,10 +78,11 @@ class TimedObservation:
 
 
 class RobotKinematics:
-    """Forward kinematics of the project's TidyBot++ model: the pinch site and the model's cameras."""
+    """Forward kinematics of the project's TidyBot++ model, its arm at ``arm_mount`` (TidyBot++'s by
+    default): the pinch site and the model's cameras."""
 
-    def __init__(self) -> None:
-        self.model = build_robot_spec(floor=False, keyframes=False).compile()
+    def __init__(self, arm_mount: ArmMount = TIDYBOT_ARM_MOUNT) -> None:
+        self.model = build_robot_spec(floor=False, keyframes=False, arm_mount=arm_mount).compile()
         self.data = mujoco.MjData(self.model)
         self._qpos_index = np.array([self.model.joint(name).qposadr[0] for name in CONTROLLED_JOINTS])
         self.camera_names = {self.model.camera(i).name for i in range(self.model.ncam)}

@@ -22,6 +22,7 @@ from homer_wbc.robot_model import (
     EE_SITE,
     GRIPPER_ACTUATOR,
     RETRACT_Q,
+    TIDYBOT_ARM_MOUNT,
     build_robot_spec,
     controlled_actuator_indices,
     controlled_qpos_indices,
@@ -38,7 +39,7 @@ class SimRobot:
     def __init__(self, task: str = "cube", seed: int = 0, control_hz: float = 100.0) -> None:
         rng = np.random.default_rng(seed)
         scene = self.task = make_task(task)
-        spec = build_robot_spec(floor=True, keyframes=False)
+        spec = build_robot_spec(floor=True, keyframes=False, arm_mount=TIDYBOT_ARM_MOUNT)  # the real robot's
         scene.build_scene(spec, rng)
         self.model = spec.compile()
         self.data = mujoco.MjData(self.model)

@@ -22,7 +22,7 @@ from homer.services.wbc.server import (
 
 from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
 from homer_wbc.config import WbcConfig
-from homer_wbc.robot_model import load_robot_model
+from homer_wbc.robot_model import ARM_MOUNTS, load_robot_model
 
 DEFAULT_PORT = 50051
 
@@ -56,10 +56,10 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
     serve.set_defaults(func=lambda args: run_serve(config_from_args(WbcServeConfig, args)))
 
 
-def load_model(spec: str) -> mujoco.MjModel:
-    """The project model for ``"project"``, else the MJCF at path ``spec``."""
+def load_model(spec: str, robot: str = "sim") -> mujoco.MjModel:
+    """The project model for ``"project"`` (its arm where ``robot`` mounts it), else the MJCF at path ``spec``."""
     if spec == "project":
-        return load_robot_model()
+        return load_robot_model(ARM_MOUNTS[robot])
     path = pathlib.Path(os.path.expandvars(os.path.expanduser(spec)))
     if not path.is_file():
         raise FileNotFoundError(f"--model: no MJCF file at {path} (use 'project' or a path to an .xml)")
@@ -70,7 +70,7 @@ def run_serve(config: WbcServeConfig) -> int:
     """Serve until SIGINT/SIGTERM; 2 when the model, the settings or the port are refused."""
     configure_logging(config.server.log_level)
     try:
-        model = load_model(config.model)
+        model = load_model(config.model, config.robot.robot)
     except (FileNotFoundError, ValueError) as exc:
         print(f"homer wbc serve: {exc}", file=sys.stderr)
         return 2
