@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Literal
 
 import grpc
@@ -40,6 +41,15 @@ class ServiceAddresses:
     """deadline of each call attempt, s"""
     image_format: Literal["auto", "png", "raw", "jpeg"] = field(default="auto", metadata=option(metavar="FMT"))
     """frame encoding: png, raw, jpeg; auto: raw on loopback"""
+    tls_ca: Path | None = field(default=None, metadata=option(metavar="PEM"))
+    """root certificate to verify the services' TLS with (turns TLS on; servers: --tls-cert/--tls-key)"""
+
+    def channel_options(self) -> dict[str, Any]:
+        """The token (``--token`` or ``HOMER_TOKEN``) and TLS root every client of these services opens
+        its channel with; a ``--tls-ca`` that is not a readable file is refused by name."""
+        if self.tls_ca is not None and not Path(self.tls_ca).is_file():
+            raise ValueError(f"--tls-ca {self.tls_ca}: no such file (a PEM root certificate)")
+        return {"token": token_or_env(self.token), "tls_ca_path": self.tls_ca}
 
 
 @dataclass(frozen=True)
@@ -157,7 +167,7 @@ class RemoteStack:
         ``interceptors`` (for example a ``homer_client.channel.CallStats``) see every call of every client.
         """
         common = {
-            "token": token_or_env(config.token),
+            **config.channel_options(),
             "timeout_s": float(config.timeout_s),
             "retry_deadline_s": float(config.retry_deadline_s),
             "interceptors": interceptors,

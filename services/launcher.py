@@ -81,8 +81,10 @@ def service_process(
     port: int = 0,
     start_timeout_s: float = START_TIMEOUT_S,
     quiet: bool = True,
+    tls_ca_path: str | os.PathLike[str] | None = None,
 ) -> Iterator[ServiceProcess]:
-    """Run ``homer <name> serve --host H --port P <arguments>``; yield it once healthy; stop it after.
+    """Run ``homer <name> serve --host H --port P <arguments>``; yield it once healthy (checked over TLS
+    against ``tls_ca_path`` when the arguments turn TLS on); stop it after.
 
     Raises :class:`ServiceFailed` when it exits during start-up, is not healthy within
     ``start_timeout_s``, or exits with a non-zero code when stopped.
@@ -114,7 +116,7 @@ def service_process(
                 raise ServiceFailed(f"{name}: exited during start-up with code {process.wait()}; output: {log[-10:]}")
             if line.startswith("serving ") and " on " in line:
                 service.address = line.rsplit(" on ", 1)[1].split()[0]
-        while not check(service.address, timeout_s=2.0):
+        while not check(service.address, timeout_s=2.0, tls_ca_path=None if tls_ca_path is None else str(tls_ca_path)):
             if time.monotonic() > deadline or not service.alive():
                 raise ServiceFailed(f"{name}: not healthy at {service.address}; output: {log[-10:]}")
             time.sleep(0.1)
@@ -146,15 +148,27 @@ def launch_services(
     token: str | None = None,
     host: str = "127.0.0.1",
     ports: dict[str, int] | None = None,
+    tls: tuple[str | os.PathLike[str], str | os.PathLike[str]] | None = None,
 ) -> Iterator[RunningServices]:
-    """WBC, keypoint and (if ``policy_arguments`` is not None) policy servers, healthy, in parallel."""
+    """WBC, keypoint and (if ``policy_arguments`` is not None) policy servers, healthy, in parallel;
+    ``tls``: ``(certificate, key)`` PEM files every server serves TLS with."""
     ports = {name: 0 for name in DEFAULT_PORTS} if ports is None else ports
-    wanted = {"wbc": wbc_arguments, "keypoints": keypoint_arguments}
+    wanted = {"wbc": list(wbc_arguments), "keypoints": list(keypoint_arguments)}
     if policy_arguments is not None:
-        wanted["policy"] = policy_arguments
+        wanted["policy"] = list(policy_arguments)
+    tls_arguments = [] if tls is None else ["--tls-cert", str(tls[0]), "--tls-key", str(tls[1])]
     with ExitStack() as stack:
         processes = {
-            name: stack.enter_context(service_process(name, args, token=token, host=host, port=ports.get(name, 0)))
+            name: stack.enter_context(
+                service_process(
+                    name,
+                    [*args, *tls_arguments],
+                    token=token,
+                    host=host,
+                    port=ports.get(name, 0),
+                    tls_ca_path=None if tls is None else tls[0],
+                )
+            )
             for name, args in wanted.items()
         }
         yield RunningServices(processes)

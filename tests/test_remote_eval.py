@@ -11,7 +11,10 @@ import torch
 from homer.clients.evaluate import EvalConfig, evaluate, parse_config
 from homer.clients.remote import RemoteStack
 from homer.services.launcher import launch_services
+from homer_client.channel import ServiceError
 
+from homer.certificates import write_self_signed
+from homer.cli import main
 from tests.tiny_policies import save_tiny_policies
 
 pytestmark = pytest.mark.slow
@@ -93,3 +96,21 @@ def test_remote_evaluation_refuses_local_checkpoint_flags(tmp_path) -> None:
     for flag in ("--policy", "--keypose", "--dense"):
         with pytest.raises(ValueError, match=f"{flag}: with --remote the policy server's checkpoints decide"):
             evaluate(eval_args("--task", "cube", "--remote", flag, str(tmp_path)))
+
+
+def test_remote_evaluation_over_tls_verifies_every_server_against_tls_ca(tmp_path, capsys) -> None:
+    run = save_tiny_policies(tmp_path / "run")
+    cert, key = write_self_signed(tmp_path / "tls")
+    episode = ["--task", "cube", "--episodes", "1", "--max-steps", "3", "--retry-deadline-s", "0"]
+    with launch_services(["--policy", str(run)], token="tls-token", tls=(cert, key)) as services:
+        connection = ["--remote", "--token", "tls-token", "--wbc", services.address("wbc")]
+        connection += ["--policy-server", services.address("policy"), "--keypoints", services.address("keypoints")]
+        summary = evaluate(eval_args(*episode, *connection, "--tls-ca", str(cert)))[0]
+        (result,) = summary.results
+        assert result.error == "" and 1 <= result.steps <= 3
+        # The same servers refuse a client that does not speak TLS ...
+        with pytest.raises(ServiceError):
+            RemoteStack.connect(eval_args(*episode, *connection).remote)
+        # ... and a root certificate that is not there is named before anything connects.
+        assert main(["eval", *episode, *connection, "--tls-ca", str(tmp_path / "missing.pem")]) == 2
+        assert f"--tls-ca {tmp_path / 'missing.pem'}: no such file" in capsys.readouterr().err

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import datetime
-import ipaddress
 import math
 import os
 import pathlib
@@ -30,6 +28,7 @@ from homer_client.channel import open_channel, wait_for_health
 from homer_client.v1 import common_pb2, wbc_pb2, wbc_pb2_grpc
 from homer_client.wbc import WbcClient
 
+from homer.certificates import write_self_signed
 from homer_wbc.controller import WholeBodyController
 from homer_wbc.robot_model import CONTROLLED_JOINTS, EE_SITE, RETRACT_Q, load_robot_model
 
@@ -389,40 +388,8 @@ def test_token_authentication(servicer, controller) -> None:
         running.stop(grace=None)
 
 
-def _self_signed_certificate(directory: pathlib.Path) -> tuple[pathlib.Path, pathlib.Path]:
-    x509 = pytest.importorskip("cryptography.x509")
-    from cryptography.hazmat.primitives import hashes, serialization
-    from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import NameOID
-
-    key = ec.generate_private_key(ec.SECP256R1())
-    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "localhost")])
-    now = datetime.datetime.now(datetime.UTC)
-    certificate = (
-        x509.CertificateBuilder()
-        .subject_name(name)
-        .issuer_name(name)
-        .public_key(key.public_key())
-        .serial_number(x509.random_serial_number())
-        .not_valid_before(now - datetime.timedelta(minutes=5))
-        .not_valid_after(now + datetime.timedelta(days=1))
-        .add_extension(
-            x509.SubjectAlternativeName([x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]),
-            critical=False,
-        )
-        .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
-        .sign(key, hashes.SHA256())
-    )
-    cert_path, key_path = directory / "server.crt", directory / "server.key"
-    cert_path.write_bytes(certificate.public_bytes(serialization.Encoding.PEM))
-    key_path.write_bytes(
-        key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
-    )
-    return cert_path, key_path
-
-
 def test_tls(servicer, controller, tmp_path: pathlib.Path, capsys) -> None:
-    cert_path, key_path = _self_signed_certificate(tmp_path)
+    cert_path, key_path = write_self_signed(tmp_path)
     running = _serve(servicer, token=TOKEN, tls_cert_path=cert_path, tls_key_path=key_path)
     try:
         assert running.tls
@@ -446,9 +413,9 @@ def test_tls(servicer, controller, tmp_path: pathlib.Path, capsys) -> None:
 
 
 def test_tls_files_that_are_swapped_missing_or_mismatched_are_named(servicer, tmp_path: pathlib.Path) -> None:
-    cert_path, key_path = _self_signed_certificate(tmp_path)
+    cert_path, key_path = write_self_signed(tmp_path)
     (tmp_path / "other").mkdir()
-    _, other_key = _self_signed_certificate(tmp_path / "other")
+    _, other_key = write_self_signed(tmp_path / "other")
     cases = [
         ((key_path, cert_path), "the two are swapped"),
         ((tmp_path / "absent.pem", key_path), "no such file"),

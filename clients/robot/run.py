@@ -26,7 +26,7 @@ from homer.clients.remote import RemoteConfig, RemoteStack, ServiceAddresses
 from homer.clients.robot.camera_specs import open_cameras, parse_camera_specs
 from homer.clients.robot.loop import LateChunkTrimmer, RobotLoop, RunReport
 from homer.clients.robot.observe import CROP_BOXES, POINT_CLOUD_CAMERAS, ObserveConfig, RobotObserver
-from homer_client.channel import ServiceError, token_or_env
+from homer_client.channel import ServiceError
 from homer_client.wbc import WbcClient
 
 from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option, whole_number
@@ -162,7 +162,7 @@ def _run_with(config: RunConfig, stack: RemoteStack, cameras: Mapping[str, Camer
             num_points=observer.config.num_points,
             metadata={"robot": config.robot, "policy": info.keypose_checkpoint or info.dense_checkpoint},
         )
-    track_client = WbcClient(services.wbc, token=token_or_env(services.token), timeout_s=services.track_timeout_s)
+    track_client = WbcClient(services.wbc, timeout_s=services.track_timeout_s, **services.channel_options())
     try:
         loop = RobotLoop(track_client, observer, agent, config.control_hz, trimmer)
         episode_id = f"{config.task}-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}"
