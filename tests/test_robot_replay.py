@@ -139,8 +139,8 @@ def test_homer_robot_replay_prints_each_step_and_a_summary_of_the_largest_error(
     steps, summary = lines[:-1], lines[-1]
     assert [step["step"] for step in steps] == list(range(STEPS))
     np.testing.assert_allclose([step["sent"]["position"] for step in steps], targets[:, :3], atol=1e-6)
-    errors = [step["position_error_m"] for step in steps if step["position_error_m"] is not None]
-    assert len(errors) == STEPS - 1
+    errors = [step["position_error_m"] for step in steps]
+    assert len(errors) == STEPS and all(error is not None for error in errors)
     assert summary["max_position_error_m"] >= max(errors) - 1e-6  # also the start's error
     assert summary["held"] and summary["sent"] == STEPS and summary["episode_id"] == "replay-cube-recorded"
 

@@ -40,13 +40,14 @@ CAMERAS = ("base1", "base2", "wrist")
 
 
 class FakeWbc(wbc_pb2_grpc.WholeBodyControllerServicer):
-    """A robot that never moves: records StartEpisode, Track and Stop, answers the retract posture."""
+    """A robot that never moves: records StartEpisode, Track, Stop and Measure, answers the retract posture."""
 
     def __init__(self) -> None:
         self.starts: list[str] = []
         self.targets: list[np.ndarray] = []
         self.grippers: list[float] = []
         self.stops: list[str] = []
+        self.measures = 0
         self.episode: str | None = None
 
     def _state(self) -> wbc_pb2.RobotState:
@@ -75,6 +76,10 @@ class FakeWbc(wbc_pb2_grpc.WholeBodyControllerServicer):
         self.stops.append(request.reason)
         self.episode = None
         return wbc_pb2.StopResponse(measured=self._state())
+
+    def Measure(self, request, context):
+        self.measures += 1
+        return wbc_pb2.MeasureResponse(measured=self._state())
 
 
 @pytest.fixture
@@ -225,6 +230,7 @@ def test_a_stale_frame_holds_the_robot_and_ends_the_episode_with_the_reason(fake
     assert report.ended == "error" and StaleFrameError.__name__ in report.error
     assert "base2" in report.error and "stale camera frame" in report.error
     assert report.steps == 3 and len(servicer.targets) == 3
+    assert servicer.measures == 3  # a fresh state for every observation after StartEpisode's (the 4th went stale)
     assert report.held and len(servicer.stops) == 1 and "error" in servicer.stops[0]
 
 

@@ -186,6 +186,24 @@ def test_silence_for_more_than_two_and_a_half_periods_holds_the_robot_at_its_mea
     assert held_gripper == 1.0, "a hold keeps the last gripper command (the measured opening would let go)"
 
 
+def test_measure_reads_the_robot_now_commands_nothing_and_does_not_keep_it_from_holding(robot, wbc, controller) -> None:
+    base, arm, _, _ = robot
+    wbc.start_episode("measure", reset=False)
+    wbc.track("measure", *_target_ahead(controller), gripper=0.0)
+    base.base_pose = base.base_pose + np.array([0.02, -0.01, 0.05])  # the robot moved since the Track
+    arm.q = frames.wrap_to_pi(arm.q + 0.03)
+    count = len(base.actions), len(arm.actions)
+    measured = wbc.measure()
+    np.testing.assert_allclose(measured.base_pose_odom, base.base_pose)
+    np.testing.assert_allclose(measured.arm_q, arm.q)
+    assert (len(base.actions), len(arm.actions)) == count, "Measure sends no command"
+    for _ in range(10):  # Measures alone for 5 periods: the watchdog still holds (it checks once a period)
+        wbc.measure()
+        time.sleep(0.5 * PERIOD_S)
+    assert len(base.actions) == count[0] + 1
+    np.testing.assert_allclose(base.actions[-1], base.base_pose)
+
+
 def test_an_arm_server_error_is_reported_and_holds_the_robot_and_the_server_keeps_serving(
     robot, wbc, controller
 ) -> None:

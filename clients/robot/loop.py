@@ -39,6 +39,8 @@ class RobotWbc(Protocol):
 
     def stop(self, reason: str = "") -> RobotState: ...
 
+    def measure(self) -> RobotState: ...
+
 
 @dataclass(frozen=True)
 class TrimmedChunk:
@@ -213,6 +215,8 @@ class RobotLoop:
                 return "stopped"
             if self.trimmer is not None:
                 self.trimmer.period_start_s = t0 + k * self.period_s
+            if report.steps:  # StartEpisode's state is fresh for the first period; later ones measure anew
+                measured = self.wbc.measure()
             timed: TimedObservation = self.observer.observe(measured, report.steps)
             action, info = self.agent.act(timed.obs)
             if action is None:
@@ -221,8 +225,7 @@ class RobotLoop:
                 return "stopped"
             target = np.asarray(action["ee_target_world"], np.float64)
             gripper = float(np.clip(action["gripper"], 0.0, 1.0))
-            result = self.wbc.track(episode_id, target[:3], target[3:], gripper)
-            measured = result.measured
+            self.wbc.track(episode_id, target[:3], target[3:], gripper)
             keypose = None
             if info.decision and info.mode == PolicyMode.KEYPOSE and self.agent.decisions:
                 keypose = dict(self.agent.decisions[-1])

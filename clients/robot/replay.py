@@ -4,7 +4,8 @@ The episode is one ``homer run`` recorded (``homer_policy.data.store``): each st
 end-effector target (world = the base at ``StartEpisode``) and gripper, its policy mode and its
 observation time. Replay sends ``StartEpisode``, then each target by ``Track`` at the recorded times
 (or ``--speed`` times faster), then ``Stop``, so the robot holds. Each measured state is set against
-the one recorded: ``Track`` ``k`` answers the state the recorded observation ``k + 1`` was made from.
+the one recorded: ``Track`` ``k`` solves from the state measured just before it, as ``homer run``
+measured the state observation ``k`` was made from.
 """
 
 from __future__ import annotations
@@ -130,10 +131,9 @@ class Replayer:
                 gripper = float(commands["grippers"][k])
                 result = self.wbc.track(report.episode_id, target[:3], target[3:], gripper)
                 report.sent += 1
-                ee = self.ee_position_world(result.measured)
-                error = float(np.linalg.norm(ee - recorded_ee[k + 1])) if k + 1 < len(targets) else None
-                if error is not None:
-                    errors.append(error)
+                ee = self.ee_position_world(result.measured)  # measured just before command k, as observation k was
+                error = float(np.linalg.norm(ee - recorded_ee[k]))
+                errors.append(error)
                 if self.out is not None:
                     step = {
                         "step": k,
@@ -143,9 +143,7 @@ class Replayer:
                     step["sent"] = {"position": target[:3], "quaternion": target[3:], "gripper": gripper}
                     step["command"] = {"base_pose_odom": result.base_pose_odom_command, "arm_q": result.arm_q_command}
                     step["measured"] = {**dataclasses.asdict(result.measured), "ee_position_world": ee}
-                    step["position_error_m"] = (
-                        error  # vs the recorded observation after this step (none after the last)
-                    )
+                    step["position_error_m"] = error  # vs the recorded observation this step was decided from
                     print(json.dumps(_jsonable(step)), file=self.out, flush=True)
         except (ServiceError, RuntimeError, OSError) as exc:
             report.ended, report.error = "error", f"{type(exc).__name__}: {exc}"

@@ -225,6 +225,14 @@ class TidybotServicer(WholeBodyControllerServicer):
                 self._fail(context, exc, "Stop")
 
     @translate_errors
+    def Measure(self, request: wbc_pb2.MeasureRequest, context: grpc.ServicerContext) -> wbc_pb2.MeasureResponse:
+        with self._lock:
+            try:
+                return wbc_pb2.MeasureResponse(measured=self._measure().to_proto())
+            except RobotLinkError as exc:
+                self._fail(context, exc, "Measure")
+
+    @translate_errors
     def Track(self, request: wbc_pb2.TrackRequest, context: grpc.ServicerContext) -> wbc_pb2.TrackResponse:
         if not request.HasField("target"):
             raise ValueError("target: missing (the desired end-effector pose in the world frame)")

@@ -166,6 +166,15 @@ class WbcClient(ServiceClient):
             solve_time_ms=reply.solve_time_ms,
         )
 
+    def measure(self) -> RobotState:
+        """The robot's state measured now (one attempt with the deadline ``timeout_s``); commands nothing."""
+        if self._closed:
+            raise RuntimeError(f"{type(self).__name__}({self.address!r}) is closed")
+        reply: wbc_pb2.MeasureResponse = call_with_retry(
+            self._stub.Measure, wbc_pb2.MeasureRequest(), self.service, self.address, "Measure", self.timeout_s, 0.0
+        )
+        return _robot_state(reply.measured)
+
     def stop(self, reason: str = "") -> RobotState:
         """Hold the robot where it is; ``track`` is refused until the next ``start_episode``."""
         reply: wbc_pb2.StopResponse = self._call(self._stub.Stop, wbc_pb2.StopRequest(reason=reason), "Stop")

@@ -132,3 +132,13 @@ class StopResponse(_message.Message):
     MEASURED_FIELD_NUMBER: _ClassVar[int]
     measured: RobotState
     def __init__(self, measured: _Optional[_Union[RobotState, _Mapping]] = ...) -> None: ...
+
+class MeasureRequest(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class MeasureResponse(_message.Message):
+    __slots__ = ("measured",)
+    MEASURED_FIELD_NUMBER: _ClassVar[int]
+    measured: RobotState
+    def __init__(self, measured: _Optional[_Union[RobotState, _Mapping]] = ...) -> None: ...

@@ -59,6 +59,11 @@ class WholeBodyControllerStub:
                 request_serializer=homer_dot_v1_dot_wbc__pb2.StopRequest.SerializeToString,
                 response_deserializer=homer_dot_v1_dot_wbc__pb2.StopResponse.FromString,
                 _registered_method=True)
+        self.Measure = channel.unary_unary(
+                '/homer.v1.WholeBodyController/Measure',
+                request_serializer=homer_dot_v1_dot_wbc__pb2.MeasureRequest.SerializeToString,
+                response_deserializer=homer_dot_v1_dot_wbc__pb2.MeasureResponse.FromString,
+                _registered_method=True)
 
 
 class WholeBodyControllerServicer:
@@ -102,6 +107,14 @@ class WholeBodyControllerServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def Measure(self, request, context):
+        """Robot mode only: the robot's state measured now, for the observation the next target is
+        decided from. Commands nothing, so it does not keep the robot from holding (only Track does).
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_WholeBodyControllerServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -129,6 +142,11 @@ def add_WholeBodyControllerServicer_to_server(servicer, server):
                     servicer.Stop,
                     request_deserializer=homer_dot_v1_dot_wbc__pb2.StopRequest.FromString,
                     response_serializer=homer_dot_v1_dot_wbc__pb2.StopResponse.SerializeToString,
+            ),
+            'Measure': grpc.unary_unary_rpc_method_handler(
+                    servicer.Measure,
+                    request_deserializer=homer_dot_v1_dot_wbc__pb2.MeasureRequest.FromString,
+                    response_serializer=homer_dot_v1_dot_wbc__pb2.MeasureResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -266,6 +284,33 @@ class WholeBodyController:
             '/homer.v1.WholeBodyController/Stop',
             homer_dot_v1_dot_wbc__pb2.StopRequest.SerializeToString,
             homer_dot_v1_dot_wbc__pb2.StopResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def Measure(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/homer.v1.WholeBodyController/Measure',
+            homer_dot_v1_dot_wbc__pb2.MeasureRequest.SerializeToString,
+            homer_dot_v1_dot_wbc__pb2.MeasureResponse.FromString,
             options,
             channel_credentials,
             insecure,
