@@ -84,6 +84,7 @@ MOLMO = "the molmo extra (torch, transformers, huggingface_hub): imported when t
 ROBOT_EXTRA = "cv2, the robot extra: every `homer` command imports the calibrate command to build the parser"
 PILLOW = "pillow, homer-client's optional images extra: raw images need nothing more"
 REALSENSE = "pyrealsense2, the realsense extra: only a robot with RealSense cameras installs it; a clear error names it"
+VISER = "viser, the annotate extra: every `homer` command imports the annotate command to build the parser"
 
 DEFERRED_IMPORTS: dict[tuple[str, str], str] = {
     # (importing module, imported module or package): why the import waits inside a function.
@@ -110,6 +111,7 @@ DEFERRED_IMPORTS: dict[tuple[str, str], str] = {
     ("homer.services.policy.cli", "torch"): TORCH,
     ("homer.services.policy.cli", "homer.services.policy.server"): TORCH_CARRIER,
     ("homer.clients.evaluate", "homer.clients.sim.env"): SIMULATOR,
+    ("homer.clients.annotate.cli", "homer.clients.annotate.gui"): VISER,
     ("homer.clients.bench.serve", "homer.clients.sim.env"): SIMULATOR,
     ("homer.clients.bench.serve", "torch"): TORCH,
     ("homer.clients.bench.serve", "homer_policy.tiny"): TORCH_CARRIER,

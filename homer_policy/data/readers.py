@@ -18,7 +18,7 @@ from homer_client.vocabulary import ObsKey, PolicyMode, proprio_vector
 
 from homer_policy.data.store import Dataset, DatasetError, Episode, open_dataset
 
-__all__ = ["KEYPOSE", "DENSE", "TERMINATE", "KeyposeSamples", "DenseSamples", "array_stats"]
+__all__ = ["KEYPOSE", "DENSE", "TERMINATE", "KeyposeSamples", "DenseSamples", "array_stats", "check_annotated"]
 
 # The modes' labels, as the dataset stores them (``action/mode``) and the models' mode heads predict them.
 KEYPOSE, DENSE, TERMINATE = PolicyMode.KEYPOSE.label, PolicyMode.DENSE.label, PolicyMode.TERMINATE.label
@@ -75,8 +75,8 @@ class _EpisodeArrays:
             gripper_opening=np.asarray(episode[ObsKey.GRIPPER_OPENING][:], dtype=np.float64),
             ee_target_world=np.asarray(episode["action/ee_target_world"][:], dtype=np.float64),
             action_gripper=np.asarray(episode["action/gripper"][:], dtype=np.float64),
-            mode=np.asarray(episode["action/mode"][:], dtype=np.int64),
-            segment=np.asarray(episode["action/segment"][:], dtype=np.int64),
+            mode=np.asarray(episode.modes(), dtype=np.int64),
+            segment=np.asarray(episode.segments(), dtype=np.int64),
             keyposes=episode.keyposes(),
             prompted_point_world=(
                 np.full((T, 3), np.nan) if prompted is None else np.asarray(prompted[:], dtype=np.float64)
@@ -106,6 +106,32 @@ def _resolve(source: str | os.PathLike[str] | Dataset, episodes: list[int] | Non
         if bad:
             raise IndexError(f"episodes {bad} out of range: dataset {dataset.path} has {len(dataset)} episodes")
     return dataset, chosen
+
+
+def check_annotated(dataset: Dataset, episodes: list[int], salient_points: bool = True) -> None:
+    """Raise ``DatasetError`` naming the episodes a policy cannot learn from yet: recordings never
+    annotated (``Episode.needs_annotation``: teleoperation is all dense until a person marks its
+    keyposes) and, with ``salient_points``, keypose segments without a salient point (NaN)."""
+    never: list[str] = []
+    lacking: list[str] = []
+    for episode in (dataset.episode(i) for i in episodes):
+        if episode.needs_annotation():
+            never.append(episode.name)
+        elif salient_points:
+            salient = episode.keyposes()["salient_point_world"]
+            rows = np.flatnonzero(~np.isfinite(salient).all(axis=1))
+            if rows.size:
+                lacking.append(f"{episode.name} (keyposes {', '.join(str(int(k)) for k in rows)})")
+    problems = []
+    if never:
+        problems.append(f"episodes never annotated: {', '.join(never)}")
+    if lacking:
+        problems.append(f"keypose segments without a salient point: {'; '.join(lacking)}")
+    if problems:
+        raise DatasetError(
+            f"dataset {dataset.path} is not ready for training: {'; and '.join(problems)}; "
+            f"mark the segments and click the salient points with `homer annotate {dataset.path}`"
+        )
 
 
 def _relative_rotvec(q_to: np.ndarray, q_from: np.ndarray) -> np.ndarray:
@@ -161,6 +187,7 @@ class KeyposeSamples:
         if not 0.0 <= temporal_augmentation <= 1.0:
             raise ValueError(f"temporal_augmentation is a fraction in [0, 1], got {temporal_augmentation}")
         self.dataset, self.episode_indices = _resolve(source, episodes)
+        check_annotated(self.dataset, self.episode_indices)
         self.temporal_augmentation = float(temporal_augmentation)
         self._episodes = [_EpisodeArrays.load(self.dataset.episode(i)) for i in self.episode_indices]
         # (position in self._episodes, step, keypose row)
@@ -276,6 +303,8 @@ class DenseSamples:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
         self.all_steps = bool(all_steps)
         self.dataset, self.episode_indices = _resolve(source, episodes)
+        if not self.all_steps:  # the DP baseline reads whole episodes, whatever their labels
+            check_annotated(self.dataset, self.episode_indices, salient_points=False)
         self.cameras = tuple(cameras)
         missing = [c for c in self.cameras if c not in self.dataset.meta.cameras]
         if not self.cameras or missing:

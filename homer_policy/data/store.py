@@ -9,6 +9,7 @@ only listed ones. The schema (shapes, dtypes, frames) and the crash-safety proto
 from __future__ import annotations
 
 import contextlib
+import datetime
 import fcntl
 import json
 import os
@@ -209,13 +210,54 @@ class Episode:
         arr = self[f"intrinsics/{camera}"]
         return np.asarray(arr[:] if arr.ndim == 2 else arr[step])
 
+    def annotation_versions(self) -> list[int]:
+        """The episode's annotation versions (groups ``annotation_v<n>``), ascending; empty if none."""
+        found = (_ANNOTATION_NAME.match(name) for name in self._group.group_keys())
+        return sorted(int(m.group(1)) for m in found if m)
+
+    @property
+    def annotation_version(self) -> int | None:
+        """The newest annotation version, the one ``modes``/``segments``/``keyposes`` read; ``None`` if none."""
+        versions = self.annotation_versions()
+        return versions[-1] if versions else None
+
+    def annotation_attrs(self, version: int | None = None) -> dict[str, Any]:
+        """The attrs of annotation ``version`` (default the newest); ``KeyError`` if there is none."""
+        version = self.annotation_version if version is None else version
+        if version is None:
+            raise KeyError(f"episode {self.name} has no annotation version")
+        return self.group_attrs(annotation_group(version))
+
+    def _labels_prefix(self) -> str | None:
+        version = self.annotation_version
+        return None if version is None else annotation_group(version)
+
     def keyposes(self) -> dict[str, np.ndarray]:
-        """The keypose table as numpy arrays (K rows; K may be 0)."""
-        return {name: np.asarray(self[f"keyposes/{name}"][:]) for name in _KEYPOSE_FIELDS}
+        """The keypose table as numpy arrays (K rows; K may be 0), ``kind`` included (0 arm, 1 base).
+
+        Read from the newest annotation version if the episode has one, else from the recording
+        (``keyposes/``, whose segments are all ``arm``)."""
+        prefix = self._labels_prefix()
+        if prefix is not None:
+            return {name: np.asarray(self[f"{prefix}/{name}"][:]) for name in ANNOTATION_KEYPOSE_FIELDS}
+        table = {name: np.asarray(self[f"keyposes/{name}"][:]) for name in _KEYPOSE_FIELDS}
+        table["kind"] = np.zeros(table["start_step"].shape[0], dtype=np.int8)
+        return table
 
     def modes(self) -> np.ndarray:
-        """(T,) int8 mode per step: its ``PolicyMode.label``."""
-        return np.asarray(self["action/mode"][:])
+        """(T,) int8 mode per step, its ``PolicyMode.label``: the newest annotation's, else ``action/mode``."""
+        prefix = self._labels_prefix()
+        return np.asarray(self["action/mode" if prefix is None else f"{prefix}/mode"][:])
+
+    def segments(self) -> np.ndarray:
+        """(T,) int32 segment index per step: the newest annotation's, else ``action/segment``."""
+        prefix = self._labels_prefix()
+        return np.asarray(self["action/segment" if prefix is None else f"{prefix}/segment"][:])
+
+    def needs_annotation(self) -> bool:
+        """Whether the recording says it was never annotated (``annotated: False``, e.g. teleoperation)
+        and no annotation version was added since."""
+        return self.attrs.get("annotated", True) is False and self.annotation_version is None
 
 
 class Dataset:
@@ -259,6 +301,20 @@ CORE_GROUPS = frozenset({"rgb", "depth", "intrinsics", "world_from_camera", "act
 """Groups every episode has from recording; annotations may not replace them."""
 
 _KEYPOSE_FIELDS = ("start_step", "end_step", "target_pose_world", "gripper", "salient_point_world")
+
+ANNOTATION_PREFIX = "annotation_v"
+"""An annotation version is the episode group ``annotation_v<n>`` (n = 1, 2, ...), see SCHEMA.md."""
+_ANNOTATION_NAME = re.compile(rf"^{ANNOTATION_PREFIX}([1-9][0-9]*)$")
+ANNOTATION_KEYPOSE_FIELDS = (*_KEYPOSE_FIELDS, "kind")
+KEYPOSE_KINDS = ("arm", "base")
+"""A keypose segment's ``kind`` label is its index here: which part of the robot the segment moves."""
+
+
+def annotation_group(version: int) -> str:
+    """The episode group name of annotation ``version`` (>= 1)."""
+    if version < 1:
+        raise DatasetError(f"annotation versions start at 1, got {version}")
+    return f"{ANNOTATION_PREFIX}{version}"
 
 
 def _vector(value: Any, shape: tuple[int, ...], what: str, dtype: type = np.float64) -> np.ndarray:
@@ -535,7 +591,11 @@ def write_annotation(
             raise
     try:
         for key, values in arrays.items():
-            tmp.create_array(key, data=np.asarray(values))
+            data = np.asarray(values)
+            if data.size == 0:  # zarr needs a non-empty chunk shape
+                tmp.create_array(key, shape=data.shape, chunks=(1, *data.shape[1:]), dtype=data.dtype)
+            else:
+                tmp.create_array(key, data=data)
         tmp.attrs.update(_jsonable(dict(attrs or {}), f"{group} attrs"))
         old: Path | None = None
         with _locked(root / LOCK_FILE):
@@ -557,6 +617,74 @@ def write_annotation(
         raise
     finally:
         os.close(owner_fd)
+
+
+def write_annotation_version(
+    path: str | os.PathLike[str],
+    episode: str,
+    mode: np.ndarray,
+    segment: np.ndarray,
+    keyposes: Mapping[str, np.ndarray],
+    attrs: Mapping[str, Any] | None = None,
+    created_by: str = "homer annotate",
+) -> int:
+    """Write the episode's next annotation version ``annotation_v<n+1>`` (with ``write_annotation``,
+    atomic); returns ``n + 1``. The recording and older versions stay as they are.
+
+    ``mode`` (T,) labels 0 keypose, 1 dense, 2 terminate; ``segment`` (T,) indices; ``keyposes``
+    the table of ``ANNOTATION_KEYPOSE_FIELDS`` (K rows), each row a keypose segment
+    ``[start_step, end_step)`` whose steps are all keypose, ``salient_point_world`` NaN where not
+    yet given. ``attrs`` (e.g. per-keypose done flags) are stored beside ``created_by``,
+    ``created`` (UTC, ISO 8601) and ``based_on`` (the version it replaces, 0 for the recording).
+    """
+    dataset = Dataset(path)
+    ep = dataset.episode(episode)
+    T = ep.num_steps
+    mode = np.asarray(mode)
+    segment = np.asarray(segment)
+    if mode.shape != (T,) or not np.isin(mode, (0, 1, 2)).all():
+        raise DatasetError(f"episode {episode}: mode must be ({T},) labels in {{0, 1, 2}}, got shape {mode.shape}")
+    if segment.shape != (T,) or (segment < 0).any():
+        raise DatasetError(f"episode {episode}: segment must be ({T},) non-negative indices, got shape {segment.shape}")
+    missing = [name for name in ANNOTATION_KEYPOSE_FIELDS if name not in keyposes]
+    if missing:
+        raise DatasetError(f"episode {episode}: the keypose table is missing {missing}")
+    K = np.asarray(keyposes["start_step"]).shape[0]
+    shapes = {"start_step": (K,), "end_step": (K,), "target_pose_world": (K, 7), "gripper": (K,)}
+    table: dict[str, np.ndarray] = {
+        "start_step": np.asarray(keyposes["start_step"], dtype=np.int64),
+        "end_step": np.asarray(keyposes["end_step"], dtype=np.int64),
+        "target_pose_world": np.asarray(keyposes["target_pose_world"], dtype=np.float64).reshape(-1, 7),
+        "gripper": np.asarray(keyposes["gripper"], dtype=np.float64),
+        "salient_point_world": np.asarray(keyposes["salient_point_world"], dtype=np.float64).reshape(-1, 3),
+        "kind": np.asarray(keyposes["kind"], dtype=np.int8),
+    }
+    for name, shape in {**shapes, "salient_point_world": (K, 3), "kind": (K,)}.items():
+        if table[name].shape != shape:
+            raise DatasetError(f"episode {episode}: keyposes {name} must have shape {shape}, got {table[name].shape}")
+    for k in range(K):
+        start, end = int(table["start_step"][k]), int(table["end_step"][k])
+        what = f"episode {episode}: keypose {k} [{start}, {end})"
+        if not 0 <= start < end <= T or (mode[start:end] != 0).any():
+            raise DatasetError(f"{what} must lie in [0, {T}) on keypose steps only")
+        if (
+            not np.isfinite(table["target_pose_world"][k]).all()
+            or np.linalg.norm(table["target_pose_world"][k, 3:]) < 1e-9
+        ):
+            raise DatasetError(f"{what} needs a finite target pose with a non-zero quaternion")
+        _scalar(table["gripper"][k], f"{what} gripper", 0.0, 1.0)
+        if not 0 <= table["kind"][k] < len(KEYPOSE_KINDS):
+            raise DatasetError(f"{what} kind must be one of {list(range(len(KEYPOSE_KINDS)))} {KEYPOSE_KINDS}")
+    version = (ep.annotation_version or 0) + 1
+    arrays = {"mode": mode.astype(np.int8), "segment": segment.astype(np.int32), **table}
+    meta = {
+        **dict(attrs or {}),
+        "created_by": created_by,
+        "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "based_on": version - 1,
+    }
+    write_annotation(path, episode, annotation_group(version), arrays, meta)
+    return version
 
 
 def _clean_up_store(path: Path) -> None:

@@ -28,6 +28,7 @@ from homer_policy.config import (
     train_preset,
 )
 from homer_policy.data.readers import DenseSamples, KeyposeSamples
+from homer_policy.data.store import DatasetError
 
 _LOGGER = logging.getLogger(__name__)
 
@@ -207,7 +208,7 @@ def _override_train(train: TrainConfig, run: TrainRunConfig) -> TrainConfig:
 
 
 def train(config: PolicyTrainConfig) -> int:
-    """Train the policy ``config`` names; 0 when done, 2 on a missing dataset or missing prompted points."""
+    """Train the policy ``config`` names; 0 when done, 2 on a missing or unannotated dataset or missing prompted points."""
     # torch: ``homer --help`` and the light commands import this module.
     from homer_policy.train import loop
 
@@ -239,15 +240,29 @@ def train(config: PolicyTrainConfig) -> int:
         preset = str(meta.get("preset", preset))
 
     episodes = list(run.episodes) if run.episodes is not None else None
+    try:  # refuses episodes not annotated for the policy (homer annotate)
+        if isinstance(model_cfg, KeyposeConfig):
+            dataset: Any = KeyposeSamples(
+                run.data,
+                episodes=episodes,
+                temporal_augmentation=model_cfg.temporal_augmentation,
+                preload=train_cfg.preload_data,
+            )
+        else:
+            dataset = DenseSamples(
+                run.data,
+                episodes=episodes,
+                cameras=model_cfg.cameras,
+                horizon=model_cfg.horizon,
+                all_steps=model_cfg.train_on_all_steps,
+                preload=train_cfg.preload_data,
+            )
+    except DatasetError as exc:
+        print(f"homer train: {exc}", file=sys.stderr)
+        return 2
     if isinstance(model_cfg, KeyposeConfig):
         from homer_policy.keypose.training import KeyposeTraining  # torch, as above
 
-        dataset: Any = KeyposeSamples(
-            run.data,
-            episodes=episodes,
-            temporal_augmentation=model_cfg.temporal_augmentation,
-            preload=train_cfg.preload_data,
-        )
         if model_cfg.conditioned and model_cfg.cond_point_prompted:
             share = dataset.prompted_fraction()
             if share == 0.0:
@@ -263,14 +278,6 @@ def train(config: PolicyTrainConfig) -> int:
     else:
         from homer_policy.dense.training import DenseTraining  # torch, as above
 
-        dataset = DenseSamples(
-            run.data,
-            episodes=episodes,
-            cameras=model_cfg.cameras,
-            horizon=model_cfg.horizon,
-            all_steps=model_cfg.train_on_all_steps,
-            preload=train_cfg.preload_data,
-        )
         training = DenseTraining.from_dataset(model_cfg, dataset)
     held = f", {dataset.preload_bytes() / 2**20:.0f} MiB preloaded" if train_cfg.preload_data else ""
     _LOGGER.info(
