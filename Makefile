@@ -11,9 +11,9 @@ STAMP := $(VENV)/.installed
 TORCH_PIP_ARGS ?=
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test lint setup protos
+.PHONY: demo test lint setup protos browser
 
-setup: $(STAMP)
+setup: $(STAMP) browser
 
 $(STAMP): pyproject.toml packages/homer-client/pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -23,10 +23,19 @@ $(STAMP): pyproject.toml packages/homer-client/pyproject.toml
 	$(BIN)/pip install -q -e packages/homer-client -e '.[policy,molmo,teleop,annotate,dev]'
 	touch $(STAMP)
 
+# Headless Chromium for the browser tests of `homer teleop` and `homer annotate` (Debian's packages,
+# as root); where it cannot be installed those tests are skipped, and say so.
+browser:
+	@command -v chromium >/dev/null && command -v chromedriver >/dev/null || \
+	  { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && \
+	    { apt-get install -y -q chromium chromium-driver >/dev/null 2>&1 || \
+	      { apt-get update -q >/dev/null 2>&1 && apt-get install -y -q chromium chromium-driver >/dev/null 2>&1; }; }; } || \
+	  echo "chromium and chromedriver are not installed: the browser tests will be skipped"
+
 demo: $(STAMP)
 	$(BIN)/homer demo
 
-test: $(STAMP)
+test: $(STAMP) browser
 	$(BIN)/python -m pytest -q
 
 lint: $(STAMP)
