@@ -232,4 +232,8 @@ setInterval(() => {
 }, SEND_PERIOD_MS);
 
 // For tests and scripts: the same message path as the sources above.
-window.homerTeleop = { deviceId, sendPose, sendIdle, sendState, stats: () => ({ sent, echoes, rtts: [...rtts] }) };
+window.homerTeleop = {
+  deviceId, sendPose, sendIdle, sendState,
+  // the keyboard's and gamepad's phone centre (robot axes, m): how far they asked the robot to move
+  stats: () => ({ sent, echoes, rtts: [...rtts], keyboardPosition: [...virtualPhone.position] }),
+};
