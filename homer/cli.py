@@ -49,6 +49,8 @@ COMMANDS: dict[str, str | Group] = {
     "benchmark": "homer.clients.benchmark",
     "calibrate": "homer.clients.robot.calibrate",
     "run": "homer.clients.robot.run",
+    "annotate": "homer.clients.annotate.cli",
+    "teleop": "homer.clients.teleop.cli",
 }
 
 # homer bench <part> -> module with register_bench(parser)
@@ -59,6 +61,7 @@ BENCHES: dict[str, str] = {
     "serve": "homer.clients.bench.serve",
     "keypoints": "homer.clients.keypoints.bench",
     "standin": "homer.clients.robot.bench_standin",
+    "teleop": "homer.clients.teleop.bench",
 }
 
 
