@@ -52,6 +52,7 @@ def test_the_keyboard_drives_the_simulator_and_an_episode_is_recorded(tmp_path: 
         start = np.asarray(app.session.observation[ObsKey.EE_POSE_WORLD][:3]).copy()
 
         browser.find_element(By.ID, "start").click()
+        wait.until(lambda d: d.find_element(By.ID, "recording").text.startswith("recording cube"))
         page = browser.find_element(By.TAG_NAME, "body")
         ActionChains(browser).key_down("w", page).pause(0.6).key_up("w", page).perform()  # 0.2 m/s forward
         ActionChains(browser).key_down("r", page).pause(0.4).key_up("r", page).perform()  # then up
@@ -66,6 +67,7 @@ def test_the_keyboard_drives_the_simulator_and_an_episode_is_recorded(tmp_path: 
         np.testing.assert_allclose(moved, commanded, atol=0.025)
         assert stats["echoes"] > 10 and stats["sent"] >= stats["echoes"]
         assert browser.find_element(By.ID, "rtt").text.count("/") == 3
+        wait.until(lambda d: "episodes saved: 1" in d.find_element(By.ID, "recording").text)
         SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
         browser.save_screenshot(str(SCREENSHOT))
 

@@ -28,8 +28,10 @@ class Phone:
     def __init__(self, url: str, device_id: str) -> None:
         self.device_id = device_id
         self.echoes: list[float] = []
+        self.statuses: list[dict] = []
         self.client = socketio.Client()
         self.client.on("echo", self.echoes.append)
+        self.client.on("status", self.statuses.append)
         self.client.connect(url, transports=["websocket"])
 
     def send(self, data: dict) -> None:
@@ -203,6 +205,7 @@ def test_an_episode_between_start_and_end_is_recorded(app: TeleopApp, phone: Pho
     steps_before = app.session.counts.recorded_steps
     phone.state("episode_started")
     phone.stream("arm", 1.0, lambda f: (0.05 * f, 0.0, 0.0))
+    assert phone.statuses[-1]["recording"] is True  # the page shows it
     phone.state("episode_ended")
     wait_until(lambda: app.session.counts.episodes_recorded == recorded + 1)
     dataset = open_dataset(out)

@@ -101,7 +101,7 @@ class TeleopApp:
         self.session = TeleopSession(self.sink, self.writer, SessionConfig(seed_start=config.seed_start))
         self.hosts = served_hosts(config.host)
         context = tls_context(config.tls_dir, self.hosts) if config.https else None
-        self.server = TeleopServer(self.session.receive, config.host, config.port, context)
+        self.server = TeleopServer(self.session.receive, self.session.status, config.host, config.port, context)
         self._stop = threading.Event()
         self._loop = threading.Thread(target=self._run_loop, name="homer-teleop-loop", daemon=True)
         self.failed = threading.Event()

@@ -2,7 +2,8 @@
 
 ``GET /`` is the page (``static/index.html``), ``/static/`` its scripts. Each Socket.IO ``message``
 is answered at once with an ``echo`` of its ``timestamp`` (the page shows the round-trip time)
-and handed to ``receive`` (the session), which never raises on bad input.
+and handed to ``receive`` (the session), which never raises on bad input. Every
+``STATUS_PERIOD_S`` every page gets a ``status`` event with ``status()`` (recording or not, ...).
 """
 
 from __future__ import annotations
@@ -20,13 +21,26 @@ from aiohttp import web
 
 STATIC_DIR = Path(__file__).resolve().parent / "static"
 START_TIMEOUT_S = 10.0
+STATUS_PERIOD_S = 0.5
 
 
-def build_app(receive: Callable[[Any], None]) -> web.Application:
+def build_app(receive: Callable[[Any], None], status: Callable[[], dict[str, Any]]) -> web.Application:
     """The aiohttp application: page, scripts and the Socket.IO server."""
     sio = socketio.AsyncServer(async_mode="aiohttp")
     app = web.Application()
     sio.attach(app)
+
+    async def broadcast_status(_app: web.Application) -> Any:
+        async def loop() -> None:
+            while True:
+                await sio.emit("status", status())
+                await asyncio.sleep(STATUS_PERIOD_S)
+
+        task = asyncio.create_task(loop())
+        yield
+        task.cancel()
+
+    app.cleanup_ctx.append(broadcast_status)
 
     @sio.on("message")
     async def message(sid: str, data: Any) -> None:
@@ -47,9 +61,15 @@ class TeleopServer:
     """Serves :func:`build_app` on ``host:port`` (``port`` 0 picks a free one) until :meth:`stop`."""
 
     def __init__(
-        self, receive: Callable[[Any], None], host: str, port: int, ssl_context: ssl.SSLContext | None = None
+        self,
+        receive: Callable[[Any], None],
+        status: Callable[[], dict[str, Any]],
+        host: str,
+        port: int,
+        ssl_context: ssl.SSLContext | None = None,
     ) -> None:
-        self.receive, self.host, self.port, self.ssl_context = receive, host, port, ssl_context
+        self.receive, self.status = receive, status
+        self.host, self.port, self.ssl_context = host, port, ssl_context
         self._loop: asyncio.AbstractEventLoop | None = None
         self._runner: web.AppRunner | None = None
         self._thread: threading.Thread | None = None
@@ -90,7 +110,7 @@ class TeleopServer:
         loop.close()
 
     async def _start_site(self) -> None:
-        self._runner = web.AppRunner(build_app(self.receive), access_log=None)
+        self._runner = web.AppRunner(build_app(self.receive, self.status), access_log=None)
         await self._runner.setup()
         site = web.TCPSite(self._runner, self.host, self.port, ssl_context=self.ssl_context)
         await site.start()

@@ -189,6 +189,15 @@ class TeleopSession:
     def recording(self) -> bool:
         return self._recorder is not None
 
+    def status(self) -> dict[str, Any]:
+        """What the page shows: recording or not, the scene's seed, episodes recorded so far."""
+        return {
+            "recording": self._recorder is not None,
+            "seed": self.seed,
+            "episodes_recorded": self.counts.episodes_recorded,
+            "task": self.sink.task_name,
+        }
+
     @property
     def observation(self) -> Observation:
         """The latest observation (after the last step or reset)."""

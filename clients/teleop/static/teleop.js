@@ -27,8 +27,19 @@ function onEcho(timestamp) {
     `${Math.min(...rtts)}/${mean.toFixed(1)}/${Math.max(...rtts)}/${std.toFixed(1)} ms`;
 }
 
+function onStatus(status) {
+  const recording = document.getElementById('recording');
+  recording.innerText = status.recording
+    ? `recording ${status.task}, seed ${status.seed}`
+    : `not recording; episodes saved: ${status.episodes_recorded}, scene seed ${status.seed}`;
+  recording.className = status.recording ? 'recording' : '';
+}
+
 const link = new SocketLink(
-  (name, data) => { if (name === 'echo') onEcho(data); },
+  (name, data) => {
+    if (name === 'echo') onEcho(data);
+    else if (name === 'status') onStatus(data);
+  },
   (status) => { document.getElementById('status').innerText = status; },
 );
 let sent = 0;
