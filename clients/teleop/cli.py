@@ -34,9 +34,8 @@ def teleop(config: TeleopConfig) -> int:
     previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
     print(f"homer teleop: {config.task} ({config.control}), recording into {config.out}")
     for url in app.urls():
-        print(f"  open {url}")
-    if config.host in ("0.0.0.0", "::"):
-        print("  a phone on the same network opens the address above that is not localhost")
+        local = "//localhost:" in url or "//127.0.0.1:" in url
+        print(f"  open {url}" + ("" if local else "   (a phone or another computer on the same network)"))
     if config.https:
         print(f"  the certificate is self-signed ({config.tls_dir}): accept it once in the browser")
     print("Ctrl-C stops (an episode without End episode is discarded).")
