@@ -19,7 +19,9 @@ from homer.clients.annotate.session import AnnotationSession
 from homer_policy.data.store import KEYPOSE_KINDS
 
 SALIENT_RADIUS_M = 0.012
-POINT_SIZE_M = 0.006
+POINT_SIZE_M = 0.01
+VIEW_OFFSET_M = np.array([-0.7, 0.0, 0.6])
+"""Where the 3D view's camera starts, from the cloud's centre (world, m): behind and above it."""
 
 
 def _keypose_option(k: int, start: int, end: int, kind: int, done: bool) -> str:
@@ -33,11 +35,16 @@ class AnnotatorGui:
         self.server = server
         self.session = session
         self._lock = threading.Lock()
+        self._cloud_shown: tuple[str, int] | None = None  # (episode, first step) of the cloud on screen
         gui = server.gui
         self.status = gui.add_markdown("")
         self.episode = gui.add_dropdown("Episode", options=list(session.dataset.episodes))
         self.frame = gui.add_slider("Frame", min=0, max=max(1, session.labels.num_steps - 1), step=1, initial_value=0)
         self.timeline = gui.add_image(session.timeline(), label="Timeline")
+        with gui.add_folder("Cameras"):
+            self.views = {
+                camera: gui.add_image(image, label=camera) for camera, image in session.camera_views().items()
+            }
         with gui.add_folder("Mark the range"):
             self.range_text = gui.add_markdown("")
             self._button("Range starts here", session.range_from_frame)
@@ -54,7 +61,6 @@ class AnnotatorGui:
             self._button("Accept the points shown", session.accept)
         self._button("Save episode", session.save, color="green")
         self._button("Next episode", session.next_episode)
-        self.views = {camera: gui.add_image(image, label=camera) for camera, image in session.camera_views().items()}
         # Viser calls these for the GUI's own assignments too (no client then): only a person's count.
         self.episode.on_update(lambda event: event.client and self._act(self._select_episode))
         self.frame.on_update(
@@ -62,6 +68,7 @@ class AnnotatorGui:
         )
         self.keypose.on_update(lambda event: event.client and self._act(self._select_keypose))
         server.scene.on_click()(self._on_click)
+        server.scene.set_up_direction("+z")
         self._redraw(scene=True)
 
     def _button(self, label: str, action: Callable[[], object], color: str | None = None) -> None:
@@ -122,18 +129,26 @@ class AnnotatorGui:
                 self.views[camera].image = image
         if scene:
             self._redraw_scene()
+        self.server.flush()  # now, not at the end of viser's batching window
 
     def _redraw_scene(self) -> None:
         session = self.session
         if session.keypose is None:
+            self._cloud_shown = None
             self.server.scene.add_point_cloud("/cloud", np.zeros((0, 3)), np.zeros((0, 3)), visible=False)
             self.server.scene.add_icosphere("/salient", radius=SALIENT_RADIUS_M, visible=False)
             return
-        cloud = session.keypose_cloud()
-        colours = (np.clip(cloud[:, 3:6], 0.0, 1.0) * 255).astype(np.uint8)
-        self.server.scene.add_point_cloud(
-            "/cloud", cloud[:, :3].astype(np.float32), colours, point_size=POINT_SIZE_M, precision="float32"
-        )
+        shown = (session.episode.name, session.keyposes[session.keypose].start)
+        if shown != self._cloud_shown:  # the cloud is sent again only when it changes
+            self._cloud_shown = shown
+            cloud = session.keypose_cloud()
+            centre = cloud[:, :3].mean(axis=0)
+            self.server.initial_camera.look_at = tuple(centre)
+            self.server.initial_camera.position = tuple(centre + VIEW_OFFSET_M)
+            colours = (np.clip(cloud[:, 3:6], 0.0, 1.0) * 255).astype(np.uint8)
+            self.server.scene.add_point_cloud(
+                "/cloud", cloud[:, :3].astype(np.float32), colours, point_size=POINT_SIZE_M, precision="float32"
+            )
         point = np.asarray(session.keyposes[session.keypose].salient_point_world)
         self.server.scene.add_icosphere(
             "/salient",
