@@ -42,7 +42,7 @@ class ServiceAddresses:
     image_format: Literal["auto", "png", "raw", "jpeg"] = field(default="auto", metadata=option(metavar="FMT"))
     """frame encoding: png, raw, jpeg; auto: raw on loopback"""
     tls_ca: Path | None = field(default=None, metadata=option(metavar="PEM"))
-    """root certificate to verify the services' TLS with (turns TLS on; servers: --tls-cert/--tls-key)"""
+    """root certificate to verify the services with (turns TLS on)"""
 
     def channel_options(self) -> dict[str, Any]:
         """The token (``--token`` or ``HOMER_TOKEN``) and TLS root every client of these services opens

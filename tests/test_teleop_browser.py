@@ -1,9 +1,11 @@
 """The teleop page in headless Chromium against the real server and simulator: the keyboard's
 messages (the page's own path; WebXR cannot run headless) move the end effector, Start/End record
-an episode, the RTT display updates. Saves docs/images/teleop_page.png."""
+an episode, the RTT display updates. ``HOMER_UPDATE_DOCS_IMAGES=1`` also writes the page's screenshot
+to docs/images/teleop_page.png."""
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -68,8 +70,8 @@ def test_the_keyboard_drives_the_simulator_and_an_episode_is_recorded(tmp_path: 
         assert stats["echoes"] > 10 and stats["sent"] >= stats["echoes"]
         assert browser.find_element(By.ID, "rtt").text.count("/") == 3
         wait.until(lambda d: "episodes saved: 1" in d.find_element(By.ID, "recording").text)
-        SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
-        browser.save_screenshot(str(SCREENSHOT))
+        shot = SCREENSHOT if os.environ.get("HOMER_UPDATE_DOCS_IMAGES") == "1" else tmp_path / "teleop_page.png"
+        assert browser.save_screenshot(str(shot)) and shot.stat().st_size > 0
 
     dataset = open_dataset(config.out)
     assert len(dataset) == 1
