@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -18,6 +19,7 @@ import mujoco
 import numpy as np
 import pytest
 from homer.clients.robot.calibrate import MujocoArmKinematics, calibrate, default_poses, load_poses, write_results
+from homer.clients.robot.standin_sim import GRIPPER_FROM_MARKER as STANDIN_GRIPPER_FROM_MARKER
 from homer.clients.sim.cameras import MUJOCO_FROM_OPENCV, intrinsics_from_fovy, world_from_camera_opencv
 from PIL import Image
 from scipy.spatial.transform import Rotation
@@ -30,12 +32,14 @@ from homer_robot.calibration import (
     detect_marker,
     icp_point_to_point,
     load_extrinsics,
+    marker_corners_m,
     pose_matrix,
     save_extrinsics,
     solve_ax_yb_linear,
     solve_eye_to_hand,
 )
 from homer_robot.cameras.base import load_base_from_camera
+from homer_wbc.robot_model import BASE_CAMERA_FOVY_DEG
 
 HEIGHT, WIDTH, FOVY_DEG = 480, 640, 42.0
 MARKER_PX, BORDER_PX = 240, 60  # the printed square and its white margin (the margin is needed to detect it)
@@ -281,18 +285,49 @@ def test_icp_recovers_a_small_rigid_offset_between_two_clouds() -> None:
     assert result.fitness > 0.99 and result.inlier_rmse_m < 0.001
 
 
-def test_homer_calibrate_without_a_robot_says_it_is_not_connected_and_what_to_pass(capsys) -> None:
+def test_homer_calibrate_without_cameras_says_what_to_pass(capsys) -> None:
     assert main(["calibrate"]) == 2
     error = capsys.readouterr().err
-    assert "not connected" in error and "calibrate(poses, arm, cameras" in error
+    assert error.startswith("homer calibrate: no cameras") and "--cameras" in error and "base1=realsense:" in error
 
 
-def test_the_default_poses_move_the_gripper_of_the_robot_model_to_distinct_places() -> None:
+def test_homer_calibrate_names_the_arm_server_it_cannot_reach(capsys, monkeypatch) -> None:
+    monkeypatch.setenv("HOMER_RPC_AUTHKEY", "test key")
+    with socket.socket() as probe:  # a port nobody listens on
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    assert main(["calibrate", "--cameras", "base1=standin:1", "--arm-server", f"127.0.0.1:{port}"]) == 2
+    error = capsys.readouterr().err
+    assert error.startswith("homer calibrate: ") and f"127.0.0.1:{port}" in error
+
+
+def test_homer_calibrate_without_the_authkey_names_the_variable(capsys, monkeypatch) -> None:
+    monkeypatch.delenv("HOMER_RPC_AUTHKEY", raising=False)
+    assert main(["calibrate", "--cameras", "base1=standin:1"]) == 2
+    assert "HOMER_RPC_AUTHKEY" in capsys.readouterr().err
+
+
+def test_the_default_poses_show_the_marker_face_on_inside_both_base_cameras_views() -> None:
     poses = default_poses()
-    assert len(poses) == 8 and all(q.shape == (7,) for q in poses)
-    gripper = np.stack([MujocoArmKinematics().base_from_gripper(q)[:3, 3] for q in poses])
-    distances = np.linalg.norm(gripper[:, None] - gripper[None], axis=-1)
-    assert distances[~np.eye(len(poses), dtype=bool)].min() > 0.01
+    assert len(poses) >= 8 and all(q.shape == (7,) for q in poses)
+    kinematics = MujocoArmKinematics()
+    mujoco.mj_forward(kinematics.model, kinematics.data)  # the cameras ride the base, at the origin
+    base_from_marker = [kinematics.base_from_gripper(q) @ STANDIN_GRIPPER_FROM_MARKER for q in poses]
+    centres = np.stack([pose[:3, 3] for pose in base_from_marker])
+    distances = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
+    assert distances[~np.eye(len(poses), dtype=bool)].min() > 0.01  # distinct places
+    for name in ("base1", "base2"):
+        base_from_camera = world_from_camera_opencv(kinematics.data, name)
+        intrinsics = intrinsics_from_fovy(BASE_CAMERA_FOVY_DEG, HEIGHT, WIDTH)
+        for pose in base_from_marker:
+            corners = np.hstack([marker_corners_m(), np.ones((4, 1))]) @ pose.T
+            camera_points = (corners[:, :3] - base_from_camera[:3, 3]) @ base_from_camera[:3, :3]
+            pixels = camera_points[:, :2] / camera_points[:, 2:] * intrinsics[[0, 1], [0, 1]] + intrinsics[:2, 2]
+            assert (camera_points[:, 2] > 0.2).all() and (pixels > 40).all(), name
+            assert (pixels < [WIDTH - 40, HEIGHT - 40]).all(), name
+            to_camera = base_from_camera[:3, 3] - pose[:3, 3]
+            facing = np.degrees(np.arccos(pose[:3, 2] @ to_camera / np.linalg.norm(to_camera)))
+            assert facing < 50.0, (name, facing)  # the printed face towards the camera
 
 
 def test_a_poses_file_that_is_not_a_list_of_seven_joint_poses_is_refused(tmp_path: Path, capsys) -> None:

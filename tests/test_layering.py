@@ -124,6 +124,8 @@ DEFERRED_IMPORTS: dict[tuple[str, str], str] = {
     ("homer.clients.sim.collect", "homer.clients.sim.env"): SIMULATOR,
     ("homer.clients.breakdown", "matplotlib"): MATPLOTLIB,
     ("homer.clients.robot.calibrate", "homer_robot.calibration"): ROBOT_EXTRA,
+    ("homer.clients.robot.standin_sim", "cv2"): ROBOT_EXTRA,
+    ("homer.clients.robot.standin_sim", "homer_robot.calibration"): ROBOT_EXTRA,
     ("homer_robot.cameras.realsense", "pyrealsense2"): REALSENSE,
     ("homer.clients.benchmark.report", "matplotlib"): MATPLOTLIB,
 }

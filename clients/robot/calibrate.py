@@ -17,11 +17,13 @@ import sys
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from multiprocessing.managers import RemoteError
 from pathlib import Path
 from typing import Any, Protocol
 
 import mujoco
 import numpy as np
+from homer.clients.robot.calibrate_robot import connect_robot
 from PIL import Image
 
 from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
@@ -70,12 +72,29 @@ class MujocoArmKinematics:
         return transform
 
 
+DEFAULT_POSES = np.array([
+    (0.0003, 1.2056, 3.1479, -2.4491, 0.0066, 1.2113, 1.5667),
+    (0.2369, 1.2221, 3.0764, -2.3149, 0.1533, 0.9727, 1.7830),
+    (0.0038, 1.2746, 3.0650, -2.4208, -0.0063, 1.3409, 1.5089),
+    (0.3625, 1.0246, 2.9830, -2.3269, 0.1711, 0.7954, 1.7685),
+    (0.1111, 1.3065, 3.1216, -2.4209, 0.0844, 1.2030, 1.6686),
+    (0.1575, 1.1297, 3.0865, -2.4810, 0.1037, 1.2517, 1.6965),
+    (0.0498, 1.3309, 3.1299, -2.3358, 0.0290, 1.2668, 1.5664),
+    (-0.1694, 1.0196, 3.1649, -2.4923, -0.0779, 1.0364, 1.4394),
+    (-0.0326, 1.3082, 3.2009, -2.4039, -0.0253, 1.3446, 1.5508),
+    (0.0326, 1.3198, 3.1640, -2.4812, -0.0146, 1.4152, 1.4979),
+    (0.0645, 1.3650, 3.1832, -2.4030, 0.0397, 1.3428, 1.6249),
+    (-0.1504, 1.2110, 3.1727, -2.5007, -0.0374, 1.1856, 1.5407),
+])  # fmt: skip
+"""Arm joint poses (rad) that show a marker at ``GRIPPER_FROM_MARKER`` to both base cameras: inverse
+kinematics of ``MujocoArmKinematics`` for the marker's centre within 5 cm of (0.62, 0, 0.40) m in the base
+frame, its face tilted 50 degrees up from facing straight back (-x), turned by up to 0.1 rad about each axis
+(as HoMeR's calib_scripts/move_calib.py samples around its reference)."""
+
+
 def default_poses() -> list[np.ndarray]:
-    """Eight arm poses around the retract pose (joints turned by up to 0.4 rad from it)."""
-    offsets = [(0, 0, 0, 0, 0, 0, 0), (0.3, 0, 0, 0, 0, 0, 0.4), (-0.3, 0, 0, 0, 0, 0, -0.4), (0, 0.2, 0, 0.2, 0, 0, 0)]
-    offsets += [(0, -0.1, 0, -0.2, 0, 0.3, 0), (0.2, 0.1, 0, 0, 0.3, -0.2, 0), (-0.2, 0.1, 0, 0, -0.3, 0.2, 0)]
-    offsets += [(0.1, 0.2, 0.2, 0.1, 0, -0.3, 0.3)]
-    return [ARM_RETRACT_Q + np.array(offset) for offset in offsets]
+    """``DEFAULT_POSES`` as a list of (7,) arrays."""
+    return [q.copy() for q in DEFAULT_POSES]
 
 
 def load_poses(path: str | Path) -> list[np.ndarray]:
@@ -88,17 +107,36 @@ def load_poses(path: str | Path) -> list[np.ndarray]:
 
 
 def move_arm(arm: Arm, arm_qpos: np.ndarray, gripper_pos: float, tolerance_rad: float, timeout_s: float) -> None:
-    """Command the joint target (sent as ``qpos % 2 pi``, as HoMeR does) and wait until the arm is there."""
+    """Command the joint target (sent as ``qpos % 2 pi``, as HoMeR does) every 50 ms, as a policy streams
+    it (tidybot2's arm holds still 0.25 s after the last command), until the arm is there."""
     target = np.asarray(arm_qpos, dtype=np.float64)
-    arm.execute_action({"arm_qpos": np.mod(target, 2 * math.pi), "gripper_pos": np.array([gripper_pos])})
+    action = {"arm_qpos": np.mod(target, 2 * math.pi), "gripper_pos": np.array([gripper_pos])}
     deadline = time.monotonic() + timeout_s
     while True:
+        arm.execute_action(action)
         error = np.abs((np.asarray(arm.get_qpos()) - target + math.pi) % (2 * math.pi) - math.pi)
         if error.max() <= tolerance_rad:
             return
         if time.monotonic() > deadline:
             raise TimeoutError(f"the arm did not reach {np.round(target, 3).tolist()} (error {error.max():.3f} rad)")
         time.sleep(0.05)
+
+
+def read_while_still(
+    arm: Arm, cameras: Mapping[str, Camera], still_rad: float = 1e-3, timeout_s: float = 20.0
+) -> tuple[np.ndarray, dict[str, tuple[np.ndarray, np.ndarray | None, np.ndarray]]]:
+    """The arm's 7 joint angles (rad) and one frame per camera, read again until the joints moved at most
+    ``still_rad`` while the cameras were read (so the frames show the arm where the angles put it)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        before = np.asarray(arm.get_qpos(), dtype=np.float64)
+        readings = {name: camera.read() for name, camera in cameras.items()}
+        after = np.asarray(arm.get_qpos(), dtype=np.float64)
+        moved = float(np.abs((after - before + math.pi) % (2 * math.pi) - math.pi).max())
+        if moved <= still_rad:
+            return after, readings
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"the arm did not hold still while the cameras were read (it moved {moved:.4f} rad)")
 
 
 @dataclass
@@ -145,9 +183,10 @@ def calibrate(
     for index, arm_qpos in enumerate(poses):
         move_arm(arm, arm_qpos, gripper_pos, tolerance_rad, timeout_s)
         time.sleep(settle_s)
-        base_from_gripper = robot_model.base_from_gripper(np.asarray(arm.get_qpos(), dtype=np.float64))
-        for name, camera in cameras.items():
-            frames[name] = camera.read()
+        measured_qpos, readings = read_while_still(arm, cameras, timeout_s=timeout_s)
+        base_from_gripper = robot_model.base_from_gripper(measured_qpos)
+        for name in cameras:
+            frames[name] = readings[name]
             detection = calibration.detect_marker(frames[name][0], frames[name][2], marker_length_m)
             log.info("pose %d, camera %s: marker %s", index, name, "seen" if detection else "not seen")
             if detection is not None:
@@ -241,20 +280,19 @@ def write_results(result: CalibrationResult, out_dir: str | Path) -> list[Path]:
     return written
 
 
-class RobotNotConnectedError(RuntimeError):
-    """The command has no real-device wiring yet."""
-
-
 @dataclass(frozen=True)
 class CalibrateConfig:
-    """What ``homer calibrate`` moves through, and where it writes."""
+    """The robot ``homer calibrate`` drives, what it moves through, and where it writes."""
 
+    cameras: str = field(default="", metadata=option(metavar="SPEC"))
+    """base cameras to calibrate, NAME=KIND:ARG[,...] as homer run --cameras (base1=realsense:SERIAL1,
+    base2=realsense:SERIAL2; base1=standin:50002,... on the stand-in); the second is ICP-refined against the first"""
+    arm_server: str = field(default="localhost:50001", metadata=option(metavar="HOST:PORT"))
+    """tidybot2's arm server (the authkey from HOMER_RPC_AUTHKEY)"""
     out: Path = field(default=Path("calib"), metadata=option(metavar="DIR"))
     """directory for <camera>_extrinsics.json and fused_cloud_top.png"""
     poses: Path | None = field(default=None, metadata=option(metavar="JSON"))
-    """JSON list of 7-joint arm poses (rad); default: 8 poses around the retract pose"""
-    cameras: tuple[str, ...] = field(default=("base1", "base2"), metadata=option(repeat=True, metavar="NAME"))
-    """base cameras to calibrate (repeatable); the second is ICP-refined against the first"""
+    """JSON list of 7-joint arm poses (rad); default: 12 poses that show the marker to both base cameras"""
     marker_length_m: float = 0.05
     """side of the printed ArUco marker (id 0, DICT_4X4_50)"""
     gripper_pos: float = 1.0
@@ -267,38 +305,51 @@ class CalibrateConfig:
     """apply the ICP only when this share of the second cloud's points found a partner"""
 
 
-def connect_robot(config: CalibrateConfig) -> tuple[Arm, dict[str, Camera]]:
-    """The real arm and cameras; not wired yet."""
-    raise RobotNotConnectedError(
-        "not connected: homer calibrate has no real-device wiring yet (tidybot2's arm server on localhost:50001, "
-        f"RealSense cameras {', '.join(config.cameras)}). From Python, pass an arm (execute_action, get_qpos) "
-        "and cameras (read() -> (rgb, depth_m, intrinsics)) to homer.clients.robot.calibrate.calibrate("
-        "poses, arm, cameras, MujocoArmKinematics()), then write_results(result, out_dir)"
-    )
+ROBOT_ERRORS = (ValueError, RuntimeError, OSError, EOFError, RemoteError)
+"""What a bad setting, a server that is down or refuses the authkey, or a camera that fails raises."""
+
+
+def retract(arm: Arm, gripper_pos: float) -> bool:
+    """Move the arm to ``ARM_RETRACT_Q``, still holding the marker; False (the error printed) if it fails."""
+    try:
+        move_arm(arm, ARM_RETRACT_Q, gripper_pos, tolerance_rad=0.02, timeout_s=20.0)
+    except ROBOT_ERRORS as exc:
+        print(f"homer calibrate: retracting the arm: {exc}", file=sys.stderr)
+        return False
+    return True
 
 
 def run(config: CalibrateConfig) -> int:
-    """Calibrate on the real robot; 0 on success, 2 when the robot is not connected or the poses are bad."""
+    """Calibrate on the robot; 0 on success, 2 (the error printed) when the settings are bad, the robot
+    cannot be reached or a camera saw too little of the marker. The arm retracts after the last pose."""
     try:
         poses = load_poses(config.poses) if config.poses is not None else default_poses()
-        arm, cameras = connect_robot(config)
+        robot = connect_robot(config.arm_server, config.cameras)
+    except ROBOT_ERRORS as exc:
+        print(f"homer calibrate: {exc}", file=sys.stderr)
+        return 2
+    written: list[Path] = []
+    try:
         result = calibrate(
-            poses, arm, cameras, MujocoArmKinematics(), marker_length_m=config.marker_length_m,
+            poses, robot.arm, robot.cameras, MujocoArmKinematics(), marker_length_m=config.marker_length_m,
             gripper_pos=config.gripper_pos, settle_s=config.settle_s, icp=config.icp,
             icp_min_fitness=config.icp_min_fitness,
         )  # fmt: skip
-    except (RobotNotConnectedError, ValueError, OSError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    for path in write_results(result, config.out):
+        written = write_results(result, config.out)
+    except ROBOT_ERRORS as exc:
+        print(f"homer calibrate: {exc}", file=sys.stderr)
+    finally:
+        retracted = retract(robot.arm, config.gripper_pos)
+        robot.close()
+    for path in written:
         print(path)
-    return 0
+    return 0 if written and retracted else 2
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "calibrate",
-        help="base-camera extrinsics from an ArUco marker held in the gripper (real robot)",
+        help="base-camera extrinsics from an ArUco marker held in the gripper (the robot or its stand-in)",
         description="Move the arm through joint poses holding ArUco marker 0 (50 mm, DICT_4X4_50), solve each "
         "base camera's base_from_camera, write one JSON per camera and a top view of the fused cloud.",
         formatter_class=HelpFormatter,

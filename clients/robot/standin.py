@@ -50,6 +50,8 @@ class StandinConfig:
     """rendered image side, pixels"""
     fps: float = 15.0
     """camera frames rendered per second"""
+    marker: bool = False
+    """the gripper holds homer calibrate's ArUco marker (id 0, DICT_4X4_50, 50 mm)"""
 
 
 class Base:
@@ -124,7 +126,7 @@ class StandinServers:
     """Both servers in this process, each serving in a thread; ``close()`` stops them and the physics."""
 
     def __init__(self, config: StandinConfig, authkey: bytes) -> None:
-        self.robot = SimRobot(config.task, config.seed, config.control_hz)
+        self.robot = SimRobot(config.task, config.seed, config.control_hz, config.marker)
         faults: dict[str, str | None] = {"kind": None}
         host = tidybot.DEFAULT_HOST
 

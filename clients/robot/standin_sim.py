@@ -5,6 +5,7 @@ per-axis velocity and acceleration limits (tidybot2's Vehicle); the arm moves it
 toward the target within ``ARM_MAX_VEL_RAD_S``, each target unwrapped to the 2 pi-equivalent
 nearest the measured joints (HoMeR's JointCompliantController); the gripper actuator takes
 ``gripper_pos``. Both hold still when no command came for ``COMMAND_TIMEOUT_S``, as on the robot.
+With ``marker``, the gripper carries ``homer calibrate``'s ArUco marker (:func:`add_marker_plate`).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from homer_wbc.robot_model import (
     ARM_RETRACT_Q,
     EE_SITE,
     GRIPPER_ACTUATOR,
+    PINCH_OFFSET_M,
     RETRACT_Q,
     TIDYBOT_ARM_MOUNT,
     build_robot_spec,
@@ -31,15 +33,60 @@ from homer_wbc.robot_model import (
 
 RETRACT_TOLERANCE_RAD = 0.005
 RETRACT_TIMEOUT_S = 15.0
+MARKER_TEXTURE_PX = 240  # the printed square; a white border of a quarter of it on each side
+MARKER_BORDER_PX = 60
+GRIPPER_FROM_MARKER = np.array([[-1.0, 0, 0, 0], [0, 1, 0, 0.1], [0, 0, -1, 0], [0, 0, 0, 1]])
+"""Where the stand-in's ``--marker`` plate holds the marker, in the gripper frame (the pinch site: z along
+the approach, x across the fingers): 0.1 m beside the pinch point along +y, facing back along -z, its up
+along +y. ``homer calibrate``'s default poses show a marker there to both base cameras; the solve
+estimates the real offset."""
+
+
+def add_marker_plate(spec: mujoco.MjSpec, marker_length_m: float = 0.05) -> None:
+    """ArUco marker 0 (DICT_4X4_50, ``marker_length_m`` black square in a white border) on a thin plate fixed
+    to the gripper's ``tool`` body at ``GRIPPER_FROM_MARKER`` (the marker frame of ``homer_robot.calibration``:
+    the plate's +z face shows the marker); no collision and 1 g of mass."""
+    import cv2  # the robot extra: every `homer` command imports this module (camera_specs)
+
+    from homer_robot.calibration import MARKER_DICTIONARY, MARKER_ID
+
+    marker = cv2.aruco.generateImageMarker(
+        cv2.aruco.getPredefinedDictionary(MARKER_DICTIONARY), MARKER_ID, MARKER_TEXTURE_PX
+    )
+    image = np.repeat(np.pad(marker, MARKER_BORDER_PX, constant_values=255)[:, :, None], 3, axis=2)
+    texture = spec.add_texture(name="calibration_marker", type=mujoco.mjtTexture.mjTEXTURE_2D)
+    texture.width, texture.height, texture.nchannel = image.shape[1], image.shape[0], 3
+    texture.data = image.tobytes()
+    material = spec.add_material(name="calibration_marker", specular=0.0, shininess=0.0)
+    material.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "calibration_marker"
+    half_m = 0.5 * marker_length_m * (MARKER_TEXTURE_PX + 2 * MARKER_BORDER_PX) / MARKER_TEXTURE_PX
+    tool_from_marker = GRIPPER_FROM_MARKER.copy()
+    tool_from_marker[2, 3] += PINCH_OFFSET_M  # the gripper frame is the pinch site, PINCH_OFFSET_M along tool z
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, tool_from_marker[:3, :3].reshape(-1))
+    spec.body("tool").add_geom(
+        name="calibration_marker",
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=[half_m, half_m, 0.001],
+        pos=tool_from_marker[:3, 3] - 0.001 * tool_from_marker[:3, 2],  # the +z face on the marker frame
+        quat=quat,
+        material="calibration_marker",
+        mass=0.001,
+        contype=0,
+        conaffinity=0,
+    )
 
 
 class SimRobot:
-    """One simulated TidyBot++ in the task's scene, stepped by a background thread at ``control_hz``."""
+    """One simulated TidyBot++ in the task's scene, stepped by a background thread at ``control_hz``;
+    with ``marker``, holding ``homer calibrate``'s ArUco marker (:func:`add_marker_plate`)."""
 
-    def __init__(self, task: str = "cube", seed: int = 0, control_hz: float = 100.0) -> None:
+    def __init__(self, task: str = "cube", seed: int = 0, control_hz: float = 100.0, marker: bool = False) -> None:
         rng = np.random.default_rng(seed)
         scene = self.task = make_task(task)
         spec = build_robot_spec(floor=True, keyframes=False, arm_mount=TIDYBOT_ARM_MOUNT)  # the real robot's
+        if marker:
+            add_marker_plate(spec)
         scene.build_scene(spec, rng)
         self.model = spec.compile()
         self.data = mujoco.MjData(self.model)
