@@ -86,8 +86,9 @@ def test_the_marker_plate_rides_the_gripper_without_collision_or_mass_worth_ment
 def test_homer_calibrate_on_the_standin_finds_both_base_cameras_within_5_mm_and_1_degree(
     standin_with_marker: Standin, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    # ICP off for the accuracy check: on the rendered scene (a bare floor, the arm and a cube) the ICP of
-    # base2 onto base1 passes the fitness gate (about 0.67) yet moves base2 some 4 cm and 6 degrees off.
+    # The marker's solve alone: on the rendered scene (a bare floor, the arm and a cube) ICP slides base2's
+    # cloud along the floor (fitness about 0.67, some 4 cm and 6 degrees), a correction calibrate refuses
+    # as more than a refinement (tests/test_calibration.py checks that guard).
     code = main(standin_with_marker.arguments(tmp_path) + ["--settle-s", "0.2", "--no-icp"])
     captured = capsys.readouterr()
     assert code == 0, captured.err

@@ -264,6 +264,20 @@ def test_calibrate_refines_the_second_camera_by_icp_and_reports_its_fitness(scen
     assert rotation_error_deg(base_from_camera2, truth) < 1.0
 
 
+def test_an_icp_correction_larger_than_a_refinement_is_reported_and_not_applied(scene, gripper_poses, tmp_path) -> None:
+    arm = StandInArm()
+    cameras = {"base1": SceneCamera(scene, arm), "base2": SceneCamera(scene, arm, camera="base_cam2")}
+    poses = joint_poses(gripper_poses)
+    marker_only = calibrate(poses, arm, cameras, PoseKinematics())
+    bounded = calibrate(poses, arm, cameras, PoseKinematics(), icp=True, icp_max_correction=(0.0, 0.0))
+    assert bounded.icp is not None and not bounded.icp_applied and "more than a refinement" in bounded.icp_rejected
+    np.testing.assert_array_equal(
+        bounded.solutions["base2"].base_from_camera, marker_only.solutions["base2"].base_from_camera
+    )
+    _, _, record = load_extrinsics(write_results(bounded, tmp_path)[1])
+    assert record["icp_applied"] is False and "more than a refinement" in record["icp_rejected"]
+
+
 def test_calibrate_names_the_camera_that_saw_the_marker_in_fewer_than_three_poses(scene, gripper_poses) -> None:
     arm = StandInArm()
     with pytest.raises(ValueError, match="camera 'base2' saw marker 0 in 2 of 4 poses"):

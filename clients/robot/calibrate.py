@@ -150,6 +150,7 @@ class CalibrationResult:
     frames: dict[str, tuple[np.ndarray, np.ndarray | None, np.ndarray]] = field(repr=False)
     icp: Any = None
     icp_applied: bool = False
+    icp_rejected: str = ""  # why the ICP was not applied, if it ran
     base_from_camera_before_icp: np.ndarray | None = None
 
 
@@ -166,13 +167,15 @@ def calibrate(
     timeout_s: float = 20.0,
     icp: bool = False,
     icp_min_fitness: float = 0.5,
+    icp_max_correction: tuple[float, float] = (0.01, 2.0),
 ) -> CalibrationResult:
     """Move through ``poses``, detect the marker in every camera at each, solve each camera's extrinsics.
 
     With ``icp``, the second camera's cloud (from its last frame) is aligned to the first's and, where at
-    least ``icp_min_fitness`` of its points found a partner, its ``base_from_camera`` becomes
-    ``target_from_source @ base_from_camera``. Raises ``ValueError`` naming the camera when it saw the
-    marker in fewer than 3 poses.
+    least ``icp_min_fitness`` of its points found a partner and the correction is a refinement (within
+    ``icp_max_correction`` = (metres, degrees): ICP slides along a scene that is mostly one plane), its
+    ``base_from_camera`` becomes ``target_from_source @ base_from_camera``. Raises ``ValueError`` naming
+    the camera when it saw the marker in fewer than 3 poses.
     """
     # cv2 is the robot extra: `homer --help` and every other command run without it.
     from homer_robot import calibration
@@ -208,13 +211,25 @@ def calibrate(
     if icp and len(names) >= 2:
         first, second = (points_in_base(frames[n], solutions[n].base_from_camera)[0] for n in names[:2])
         result.icp = calibration.icp_point_to_point(second, first)
-        result.icp_applied = result.icp.fitness >= icp_min_fitness
+        correction = result.icp.target_from_source
+        shift_m = float(np.linalg.norm(correction[:3, 3]))
+        turn_deg = math.degrees(math.acos(np.clip((np.trace(correction[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+        if result.icp.fitness < icp_min_fitness:
+            result.icp_rejected = f"fitness {result.icp.fitness:.3f} < {icp_min_fitness}"
+        elif shift_m > icp_max_correction[0] or turn_deg > icp_max_correction[1]:
+            result.icp_rejected = (
+                f"a correction of {1000 * shift_m:.1f} mm / {turn_deg:.2f} deg is more than a refinement "
+                f"({1000 * icp_max_correction[0]:.0f} mm / {icp_max_correction[1]:g} deg)"
+            )
+        result.icp_applied = not result.icp_rejected
         log.info(
-            "ICP of %s onto %s: fitness %.3f%s",
+            "ICP of %s onto %s: fitness %.3f, correction %.1f mm / %.2f deg: %s",
             names[1],
             names[0],
             result.icp.fitness,
-            "" if result.icp_applied else f" < {icp_min_fitness}: not applied",
+            1000 * shift_m,
+            turn_deg,
+            "applied" if result.icp_applied else f"not applied ({result.icp_rejected})",
         )
         if result.icp_applied:
             solution = solutions[names[1]]
@@ -268,6 +283,8 @@ def write_results(result: CalibrationResult, out_dir: str | Path) -> list[Path]:
         if index == 1 and result.icp is not None:
             extra = {"icp_fitness": result.icp.fitness, "icp_inlier_rmse_m": result.icp.inlier_rmse_m}
             extra["icp_applied"] = result.icp_applied
+            if result.icp_rejected:
+                extra["icp_rejected"] = result.icp_rejected
             if result.base_from_camera_before_icp is not None:
                 extra["base_from_camera_before_icp"] = result.base_from_camera_before_icp.tolist()
         written.append(out_dir / f"{name}_extrinsics.json")
@@ -303,6 +320,10 @@ class CalibrateConfig:
     """refine the second camera against the first by ICP of their point clouds"""
     icp_min_fitness: float = 0.5
     """apply the ICP only when this share of the second cloud's points found a partner"""
+    icp_max_correction_mm: float = 10.0
+    """apply the ICP only when it moves the second camera by at most this, mm"""
+    icp_max_correction_deg: float = 2.0
+    """... and turns it by at most this, degrees"""
 
 
 ROBOT_ERRORS = (ValueError, RuntimeError, OSError, EOFError, RemoteError)
@@ -334,6 +355,7 @@ def run(config: CalibrateConfig) -> int:
             poses, robot.arm, robot.cameras, MujocoArmKinematics(), marker_length_m=config.marker_length_m,
             gripper_pos=config.gripper_pos, settle_s=config.settle_s, icp=config.icp,
             icp_min_fitness=config.icp_min_fitness,
+            icp_max_correction=(config.icp_max_correction_mm / 1000.0, config.icp_max_correction_deg),
         )  # fmt: skip
         written = write_results(result, config.out)
     except ROBOT_ERRORS as exc:
