@@ -21,7 +21,7 @@ from homer.clients.sim.collect import CollectConfig, collect
 
 from homer.cli import main
 from homer_policy.data.readers import DENSE, KEYPOSE, TERMINATE, KeyposeSamples
-from homer_policy.data.store import DatasetError, DatasetWriter, open_dataset
+from homer_policy.data.store import DatasetError, DatasetWriter, open_dataset, write_annotation_version
 
 HZ = 10.0
 CAMERA_POSITION_WORLD = np.array([0.6, 0.0, 1.0])
@@ -272,3 +272,19 @@ def test_training_refuses_a_keypose_without_its_point_then_trains_on_the_annotat
 def _ray_through(point_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     origin = np.asarray(point_world) + [0.0, 0.0, 1.0]
     return origin, np.asarray(point_world) - origin
+
+
+def test_an_annotation_version_with_bad_labels_is_refused_and_nothing_is_written(teleop) -> None:
+    episode = open_dataset(teleop).episode(0)
+    labels = initial_labels(episode).mark(0, 5, "keypose")
+    arrays = labels.arrays(episode["action/ee_target_world"][:], episode["action/gripper"][:])
+    mode, segment = arrays.pop("mode"), arrays.pop("segment")
+    with pytest.raises(DatasetError, match=r"mode must be \(40,\)"):
+        write_annotation_version(teleop, "ep_000000", mode[:-1], segment, arrays)
+    dense = mode.copy()
+    dense[:5] = DENSE
+    with pytest.raises(DatasetError, match=r"keypose 0 \[0, 5\) must lie in \[0, 40\) on keypose steps only"):
+        write_annotation_version(teleop, "ep_000000", dense, segment, arrays)
+    with pytest.raises(DatasetError, match="kind must be one of"):
+        write_annotation_version(teleop, "ep_000000", mode, segment, {**arrays, "kind": arrays["kind"] + 3})
+    assert open_dataset(teleop).episode(0).annotation_versions() == []
