@@ -85,6 +85,7 @@ ROBOT_EXTRA = "cv2, the robot extra: every `homer` command imports the calibrate
 PILLOW = "pillow, homer-client's optional images extra: raw images need nothing more"
 REALSENSE = "pyrealsense2, the realsense extra: only a robot with RealSense cameras installs it; a clear error names it"
 VISER = "viser, the annotate extra: every `homer` command imports the annotate command to build the parser"
+TELEOP = "the teleop extra (python-socketio, aiohttp) and the simulator: loaded where the command runs"
 
 DEFERRED_IMPORTS: dict[tuple[str, str], str] = {
     # (importing module, imported module or package): why the import waits inside a function.
@@ -112,6 +113,8 @@ DEFERRED_IMPORTS: dict[tuple[str, str], str] = {
     ("homer.services.policy.cli", "homer.services.policy.server"): TORCH_CARRIER,
     ("homer.clients.evaluate", "homer.clients.sim.env"): SIMULATOR,
     ("homer.clients.annotate.cli", "homer.clients.annotate.gui"): VISER,
+    ("homer.clients.teleop.cli", "homer.clients.teleop.app"): TELEOP,
+    ("homer.clients.teleop.bench", "homer.clients.teleop.latency"): TELEOP,
     ("homer.clients.bench.serve", "homer.clients.sim.env"): SIMULATOR,
     ("homer.clients.bench.serve", "torch"): TORCH,
     ("homer.clients.bench.serve", "homer_policy.tiny"): TORCH_CARRIER,
