@@ -45,11 +45,16 @@ class ServiceAddresses:
     """root certificate to verify the services with (turns TLS on)"""
 
     def channel_options(self) -> dict[str, Any]:
-        """The token (``--token`` or ``HOMER_TOKEN``) and TLS root every client of these services opens
-        its channel with; a ``--tls-ca`` that is not a readable file is refused by name."""
-        if self.tls_ca is not None and not Path(self.tls_ca).is_file():
-            raise ValueError(f"--tls-ca {self.tls_ca}: no such file (a PEM root certificate)")
-        return {"token": token_or_env(self.token), "tls_ca_path": self.tls_ca}
+        """What every client of these services opens its channel with (:func:`channel_options`)."""
+        return channel_options(self.token, self.tls_ca)
+
+
+def channel_options(token: str | None, tls_ca: Path | None) -> dict[str, Any]:
+    """A client's ``token`` (``--token``, else ``HOMER_TOKEN``) and ``tls_ca_path``; a ``--tls-ca`` that is
+    not a file is refused by name."""
+    if tls_ca is not None and not Path(tls_ca).is_file():
+        raise ValueError(f"--tls-ca {tls_ca}: no such file (a PEM root certificate)")
+    return {"token": token_or_env(token), "tls_ca_path": tls_ca}
 
 
 @dataclass(frozen=True)

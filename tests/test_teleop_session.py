@@ -36,11 +36,15 @@ class FakeSink:
 
     def reset(self, seed: int):
         self.resets.append(seed)
-        return self._obs(EE_START.copy(), np.zeros(3), 0.0)
+        self.current = self._obs(EE_START.copy(), np.zeros(3), 0.0)
+        return self.current
 
-    def step(self, targets: Targets):
+    def observe(self):
+        return self.current
+
+    def step(self, targets: Targets) -> None:
         self.sent.append(targets)
-        return self._obs(targets.ee_target_world, targets.base_target_world, targets.gripper)
+        self.current = self._obs(targets.ee_target_world, targets.base_target_world, targets.gripper)
 
     def close(self) -> None:
         pass

@@ -14,18 +14,21 @@ import logging
 import socket
 import ssl
 import threading
+from collections.abc import Mapping
 from pathlib import Path
 
 import mujoco
 from cryptography import x509
 from homer.clients.sim.env import EnvConfig, HomerEnv
 from homer.clients.teleop.config import TeleopConfig
+from homer.clients.teleop.robot_sink import RobotSink, robot_sink
 from homer.clients.teleop.server import TeleopServer
 from homer.clients.teleop.session import SessionConfig, TeleopSession
 from homer.clients.teleop.sink import SimulatorSink
 
 from homer.certificates import write_self_signed
 from homer_policy.data.store import DatasetWriter
+from homer_robot.cameras.base import Camera
 
 LOG = logging.getLogger(__name__)
 CERTIFICATE_NAME = "teleop"
@@ -79,24 +82,41 @@ def _is_ip(host: str) -> bool:
     return True
 
 
+def simulator_sink(config: TeleopConfig) -> SimulatorSink:
+    """The simulated task's scene, cameras and whole-body controller as ``config`` says."""
+    env_defaults = EnvConfig()
+    env = HomerEnv(
+        config.task,
+        EnvConfig(
+            image_size=(config.image_size, config.image_size),
+            num_points=config.num_points,
+            fps_max_candidates=max(env_defaults.fps_max_candidates, config.num_points),
+            wbc=dataclasses.replace(env_defaults.wbc, collision_avoidance=config.collision_avoidance),
+        ),
+    )
+    return SimulatorSink(env, config.control)
+
+
+def tidybot_sink(config: TeleopConfig, cameras: Mapping[str, Camera] | None) -> RobotSink:
+    """The robot through its WBC service; whole-body control only (``Track`` takes no base target), and
+    collision avoidance is the WBC server's own setting."""
+    if config.control != "whole_body":
+        raise ValueError(
+            f"--control {config.control}: on the robot teleoperation is whole-body (the WBC's Track takes "
+            "an end-effector target only)"
+        )
+    return robot_sink(config.tidybot, config.task, config.image_size, config.num_points, cameras)
+
+
 class TeleopApp:
     """Simulator, dataset, session and server for one ``homer teleop``."""
 
-    def __init__(self, config: TeleopConfig) -> None:
+    def __init__(self, config: TeleopConfig, cameras: Mapping[str, Camera] | None = None) -> None:
+        """``cameras``: already open robot cameras instead of ``--cameras`` (with ``--robot tidybot``)."""
         self.config = config
-        env_defaults = EnvConfig()
-        env = HomerEnv(
-            config.task,
-            EnvConfig(
-                image_size=(config.image_size, config.image_size),
-                num_points=config.num_points,
-                fps_max_candidates=max(env_defaults.fps_max_candidates, config.num_points),
-                wbc=dataclasses.replace(env_defaults.wbc, collision_avoidance=config.collision_avoidance),
-            ),
-        )
-        self.sink = SimulatorSink(env, config.control)
+        self.sink = simulator_sink(config) if config.robot == "sim" else tidybot_sink(config, cameras)
         self.writer = DatasetWriter(
-            config.out, **self.sink.dataset_layout, metadata={"mujoco_version": mujoco.__version__}
+            config.out, **self.sink.dataset_layout, metadata={"mujoco_version": mujoco.__version__, "robot": config.robot}
         )
         self.session = TeleopSession(self.sink, self.writer, SessionConfig(seed_start=config.seed_start))
         self.hosts = served_hosts(config.host)

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Literal
 
 from homer.clients.sim.tasks import TASK_NAMES
+from homer.clients.teleop.robot_sink import TeleopRobotConfig
 
 from homer.config_cli import option, whole_number
 
@@ -19,7 +20,7 @@ class TeleopConfig:
     """What ``homer teleop`` serves, simulates and records."""
 
     task: TaskName
-    """which simulated task to teleoperate"""
+    """which task to teleoperate (the simulated scene; on the robot, the name recorded)"""
     out: Path = field(metadata=option(metavar="DIR"))
     """dataset directory (created, or appended to)"""
     host: str = field(default="127.0.0.1", metadata=option(metavar="ADDR"))
@@ -41,3 +42,6 @@ class TeleopConfig:
     """square camera image side in pixels"""
     num_points: int = field(default=1024, metadata=option(parse=whole_number(1), metavar="N"))
     """points per fused point cloud"""
+    robot: Literal["sim", "tidybot"] = field(default="sim", metadata=option(metavar="ROBOT"))
+    """sim: the simulator; tidybot: TidyBot++ through homer wbc serve --robot tidybot (whole-body control)"""
+    tidybot: TeleopRobotConfig = field(default_factory=TeleopRobotConfig)

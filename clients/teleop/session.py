@@ -40,7 +40,7 @@ LATENCY_SAMPLES = 10_000
 
 
 class Sink(Protocol):
-    """What the session drives: the simulator (``SimulatorSink``) or, later, a robot."""
+    """What the session drives: the simulator (``SimulatorSink``) or the robot (``RobotSink``)."""
 
     success: bool
     task_name: str
@@ -49,7 +49,9 @@ class Sink(Protocol):
 
     def reset(self, seed: int) -> Observation: ...
 
-    def step(self, targets: Targets) -> Observation: ...
+    def observe(self) -> Observation: ...
+
+    def step(self, targets: Targets) -> None: ...
 
     def close(self) -> None: ...
 
@@ -149,6 +151,8 @@ class TeleopSession:
         if self._obs is None:
             self._obs = self._reset_scene(self.seed)
             self.ready.set()
+        else:
+            self._obs = self.sink.observe()
         with self._lock:
             states, self._states = self._states, []
         for state in states:
@@ -167,7 +171,7 @@ class TeleopSession:
                 self._obs,
                 {"ee_target_world": targets.ee_target_world, "gripper": targets.gripper, "mode": "dense", "segment": 0},
             )
-        self._obs = self.sink.step(targets)
+        self.sink.step(targets)
         self.counts.steps += 1
         return targets
 

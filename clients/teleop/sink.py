@@ -1,6 +1,7 @@
-"""Where targets go: the simulator. A sink turns :class:`~homer.clients.teleop.mapping.Targets` into
-its own commands and observes; the session needs only ``reset(seed)``, ``step(targets)``,
-``success`` and the dataset layout below, so a robot can stand where the simulator stands.
+"""Where targets go: the simulator (the robot: ``homer.clients.teleop.robot_sink``). A sink turns
+:class:`~homer.clients.teleop.mapping.Targets` into its own commands and observes; the session needs
+only ``reset(seed)``, ``observe()`` (the state the next targets are decided from, at the period's
+start), ``step(targets)``, ``success`` and the dataset layout below.
 
 Simulator actions (``HomerEnv.step``): whole-body control sends ``{ee_target_world, gripper,
 wbc_mode: "whole_body"}`` (the WBC moves base and arm together toward the world pose) except
@@ -40,6 +41,7 @@ class SimulatorSink:
             raise ValueError(f"control must be one of {list(CONTROLS)}, got {control!r}")
         self.env, self.control = env, control
         self.success = False
+        self._obs: Observation | None = None
 
     @property
     def task_name(self) -> str:
@@ -62,12 +64,18 @@ class SimulatorSink:
 
     def reset(self, seed: int) -> Observation:
         self.success = False
-        return self.env.reset(seed)
+        self._obs = self.env.reset(seed)
+        return self._obs
 
-    def step(self, targets: Targets) -> Observation:
-        obs, success, _done, _info = self.env.step(simulator_action(targets, self.control))
+    def observe(self) -> Observation:
+        """The observation after the last step (the simulated robot does not move between steps)."""
+        if self._obs is None:
+            raise RuntimeError("reset the simulator before observing it")
+        return self._obs
+
+    def step(self, targets: Targets) -> None:
+        self._obs, success, _done, _info = self.env.step(simulator_action(targets, self.control))
         self.success = self.success or success
-        return obs
 
     def close(self) -> None:
         self.env.close()

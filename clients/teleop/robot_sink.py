@@ -1,0 +1,132 @@
+"""TidyBot++ as the teleoperation sink: targets to ``homer wbc serve --robot tidybot``, observations
+from the robot's cameras and its measured state, as ``homer run`` builds them.
+
+Each scene is one WBC episode: ``reset(seed)`` stops the previous one (the robot holds), starts the
+next (``StartEpisode``; with ``reset_robot``, arm to retract and gripper open first) and observes;
+every period the session ``observe()``\\ s (``Measure`` and the cameras, at the period's start) and
+``step()``\\ s (one ``Track`` toward the world end-effector target, whole-body control). The world
+frame is the base's pose at ``StartEpisode``. Between periods the WBC's watchdog holds the robot
+when no ``Track`` comes for 2.5 periods (a stalled loop, a closed laptop), whatever this side does.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from homer.clients.remote import channel_options
+from homer.clients.robot.camera_specs import open_cameras, parse_camera_specs
+from homer.clients.robot.observe import CROP_BOXES, ObserveConfig, RobotObserver
+from homer.clients.teleop.mapping import Targets
+from homer_client.vocabulary import ControlMode, Observation
+from homer_client.wbc import WbcClient
+
+from homer.config_cli import option
+from homer_robot.cameras.base import Camera
+
+
+@dataclass(frozen=True)
+class TeleopRobotConfig:
+    """the robot (with --robot tidybot)"""
+
+    wbc: str = field(default="127.0.0.1:50051", metadata=option(metavar="ADDR"))
+    """WBC service in robot mode (homer wbc serve --robot tidybot)"""
+    token: str | None = field(default=None, metadata=option(metavar="TOKEN"))
+    """the WBC service's token (or HOMER_TOKEN)"""
+    tls_ca: Path | None = field(default=None, metadata=option(metavar="PEM"))
+    """root certificate to verify the WBC service with (turns TLS on)"""
+    prompt: str | None = field(default=None, metadata=option(metavar="TEXT"))
+    """object prompt recorded with each episode (default: the task's name)"""
+    cameras: str = field(default="", metadata=option(metavar="SPECS"))
+    """NAME=KIND:ARG,... as homer run --cameras (base1, base2 and wrist)"""
+    calibration: Path | None = field(default=None, metadata=option(metavar="DIR"))
+    """folder of <camera>_extrinsics.json (homer calibrate)"""
+    crop: Literal["homer", "sim"] = field(default="homer", metadata=option(metavar="BOX"))
+    """point-cloud crop: homer (the robot's table box) or sim (the stand-in's scenes)"""
+    reset_robot: bool = True
+    """start each scene with the arm retracted and the gripper open"""
+    track_timeout_s: float = field(default=0.5, metadata=option(metavar="S"))
+    """deadline of each Track and Measure, s"""
+
+
+class RobotSink:
+    """Teleoperation targets to the robot through the WBC service; observations from ``cameras``."""
+
+    control = ControlMode.WHOLE_BODY.value
+
+    def __init__(self, wbc: WbcClient, observer: RobotObserver, task: str, prompt: str, reset_robot: bool) -> None:
+        self.wbc, self.observer = wbc, observer
+        self.task_name, self.prompt, self.reset_robot = task, prompt, reset_robot
+        self.success = False  # the robot has no success test: recorded as False
+        self._episode_id: str | None = None
+        self._step = 0
+
+    @property
+    def dataset_layout(self) -> dict[str, Any]:
+        """``DatasetWriter``'s cameras, image_size, control_hz, num_points for these observations."""
+        config = self.observer.config
+        return {
+            "cameras": config.cameras,
+            "image_size": config.image_hw,
+            "control_hz": 10.0,
+            "num_points": config.num_points,
+        }
+
+    def reset(self, seed: int) -> Observation:
+        self._stop("teleop: next scene")
+        self._episode_id = f"teleop-{self.task_name}-{seed}-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}"
+        measured = self.wbc.start_episode(self._episode_id, reset=self.reset_robot)
+        self.observer.start_episode(measured)
+        self._step = 0
+        return self.observer.observe(measured, 0).obs
+
+    def observe(self) -> Observation:
+        """The cameras' newest frames with the state measured now (``StaleFrameError`` if a frame is old)."""
+        return self.observer.observe(self.wbc.measure(), self._step).obs
+
+    def step(self, targets: Targets) -> None:
+        if self._episode_id is None:
+            raise RuntimeError("reset the robot sink before stepping it")
+        target = targets.ee_target_world
+        self.wbc.track(self._episode_id, target[:3], target[3:], float(targets.gripper), self.control)
+        self._step += 1
+
+    def _stop(self, reason: str) -> None:
+        if self._episode_id is not None:
+            self.wbc.stop(reason=reason)
+            self._episode_id = None
+
+    def close(self) -> None:
+        """Hold the robot (``Stop``), close the cameras and the channel."""
+        try:
+            self._stop("teleop stopped")
+        finally:
+            for camera in self.observer.cameras.values():
+                camera.close()
+            self.wbc.close()
+
+
+def robot_sink(
+    config: TeleopRobotConfig,
+    task: str,
+    image_size: int,
+    num_points: int,
+    cameras: Mapping[str, Camera] | None = None,
+) -> RobotSink:
+    """The sink ``homer teleop --robot tidybot`` drives: the WBC client and the observer of its cameras
+    (``cameras``: already open ones instead of ``config.cameras``)."""
+    if cameras is None:
+        if not config.cameras:
+            raise ValueError("--cameras: name the robot's cameras, e.g. base1=realsense:SERIAL1,...,wrist=rtsp:ARM_IP")
+        cameras = open_cameras(parse_camera_specs(config.cameras), config.calibration)
+    observer = RobotObserver(
+        cameras,
+        ObserveConfig(
+            image_hw=(image_size, image_size), num_points=num_points, crop_box_arm_mount=CROP_BOXES[config.crop]
+        ),
+    )
+    wbc = WbcClient(config.wbc, timeout_s=config.track_timeout_s, **channel_options(config.token, config.tls_ca))
+    return RobotSink(wbc, observer, task, prompt=config.prompt or task, reset_robot=config.reset_robot)
