@@ -1,7 +1,8 @@
 """``homer eval``: the hybrid agent in the simulator on held-out seeds, in-process or ``--remote``.
 
 Both run the same ``homer_policy.agent.HybridAgent`` (remote: through the three services), so they
-give the same episodes for the same seeds. Seeds, salient points, outputs, failures: docs/evaluation.md.
+give the same episodes for the same seeds; in-process, ``--workers N`` spreads them over processes
+(:mod:`homer.clients.eval_workers`). Seeds, salient points, outputs, failures: docs/evaluation.md.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+from homer.clients.eval_workers import WORKER_TORCH_THREADS, map_in_workers, worker_count
 from homer.clients.remote import RemoteConfig, RemoteStack
 from homer.clients.sim.tasks import EVALUATION_SEED_START, TASK_NAMES
 from homer.clients.sim.video import compose_frame, default_font, open_video
@@ -88,6 +90,8 @@ class EvalConfig:
     """count a crashing episode as a failure and go on"""
     json: bool = False
     """print the summary as JSON instead of a table"""
+    workers: int = field(default=1, metadata=option(metavar="N"))
+    """worker processes for the episodes, each with one torch thread (0: the cores available)"""
     agent: AgentConfig = field(default_factory=AgentConfig)
     remote: RemoteConfig = field(default_factory=RemoteConfig)
 
@@ -310,11 +314,10 @@ def evaluate(config: EvalConfig, remote: RemoteStack | None = None) -> list[Eval
 
     With ``config.remote.remote``, ``remote`` may be a connected :class:`RemoteStack` to use
     instead of connecting from ``config.remote`` (it stays open: the caller closes it). The
-    environment and a stack connected here are closed however the evaluation ends.
+    environment and a stack connected here are closed however the evaluation ends. In-process,
+    ``config.workers`` > 1 runs the episodes on that many processes (:func:`_evaluate_in_workers`).
     """
-    # the simulator (MuJoCo rendering) loads where an evaluation runs, not with `homer --help`
-    from homer.clients.sim.env import EnvConfig, HomerEnv
-
+    workers = resolve_workers(config)
     keypose_dir, dense_dir = resolve_checkpoints(config)
     overrides = [
         flag
@@ -329,35 +332,94 @@ def evaluate(config: EvalConfig, remote: RemoteStack | None = None) -> list[Eval
             f"{', '.join(overrides)}: in-process only; with --remote the policy server's dense checkpoint "
             "decides (its config.json's model_config)"
         )
-    task_options = {"target": config.target} if config.target else {}
-    size = (config.image_size, config.image_size)
-    env_kwargs: dict[str, Any] = {}
+    if workers > 1:
+        return [_evaluate_in_workers(keypose_dir, dense_dir, config, workers)]
     owns_remote = False
     if not config.remote.remote:
         remote = None
     elif remote is None:
         remote = RemoteStack.connect(config.remote, keypoints=config.salient_point in ("auto", "keypoints"))
         owns_remote = True
-    if remote is not None:
-        env_kwargs["wbc_factory"] = remote.wbc_factory
     try:
-        env = HomerEnv(config.task, EnvConfig(image_size=size), **env_kwargs, **task_options)
+        env = make_env(config, remote)
     except BaseException:
         if owns_remote:
             remote.close()
         raise
     try:
-        return [_evaluate_in(env, remote, keypose_dir, dense_dir, config)]
+        runner = prepare_runner(env, remote, keypose_dir, dense_dir, config)
+        results: list[EpisodeResult] = []
+        bar = tqdm(range(config.episodes), desc=f"eval {config.task}", unit="episode", file=sys.stderr)
+        for i in bar:
+            results.append(runner.episode(i))
+            bar.set_postfix(success=f"{sum(r.success for r in results)}/{len(results)}")
+        return [summarize(_task_label(config), runner.label, results)]
     finally:
         env.close()
         if owns_remote:
             remote.close()
 
 
-def _evaluate_in(
+def resolve_workers(config: EvalConfig) -> int:
+    """The processes ``config``'s episodes run on: ``--workers`` (0: the cores available), at most
+    one per episode; one with ``--remote``, whose episodes run one after another."""
+    if config.workers < 0:
+        raise ValueError(f"--workers {config.workers}: expected a whole number >= 0 (0: the cores available)")
+    if config.remote.remote:
+        if config.workers > 1:
+            raise ValueError("--workers: in-process only; with --remote the episodes run one after another")
+        return 1
+    return worker_count(config.workers, config.episodes)
+
+
+def make_env(config: EvalConfig, remote: RemoteStack | None) -> Any:
+    """The simulated task ``config`` names, its whole-body control through ``remote`` if given."""
+    # the simulator (MuJoCo rendering) loads where an evaluation runs, not with `homer --help`
+    from homer.clients.sim.env import EnvConfig, HomerEnv
+
+    task_options = {"target": config.target} if config.target else {}
+    env_kwargs: dict[str, Any] = {"wbc_factory": remote.wbc_factory} if remote is not None else {}
+    size = (config.image_size, config.image_size)
+    return HomerEnv(config.task, EnvConfig(image_size=size), **env_kwargs, **task_options)
+
+
+@dataclass
+class EpisodeRunner:
+    """An evaluation's agent, prepared in its environment: runs the evaluation's episode ``i``."""
+
+    env: Any
+    agent: HybridAgent
+    on_reset: Callable[[int], None]
+    config: EvalConfig
+    label: str  # the policy's name in the table
+
+    def episode(self, i: int) -> EpisodeResult:
+        """Episode ``i`` (seed ``seed_start + i``); with ``keep_going`` a crash is a failed episode."""
+        config = self.config
+        seed = (EVALUATION_SEED_START if config.seed_start is None else config.seed_start) + i
+        video = None
+        if config.video_dir is not None and i < config.video_episodes:
+            video = str(Path(config.video_dir) / f"{config.task}_seed{seed}.mp4")
+        try:
+            return run_episode(self.env, self.agent, seed, self.on_reset, video, max_steps=config.max_steps)
+        except Exception as exc:  # an episode that crashes is a failure with its reason, not a lost run
+            if not config.keep_going:
+                raise
+            return EpisodeResult(
+                seed=seed,
+                success=False,
+                steps=0,
+                terminated_by_policy=False,
+                decisions=0,
+                error=f"{type(exc).__name__}: {exc}",
+            )
+
+
+def prepare_runner(
     env: Any, remote: RemoteStack | None, keypose_dir: str | None, dense_dir: str | None, config: EvalConfig
-) -> EvalSummary:
-    """The episodes of :func:`evaluate` in the environment it made."""
+) -> EpisodeRunner:
+    """The policies (local checkpoints, or ``remote``'s services), salient points and agent of
+    :func:`evaluate` in the environment it made."""
     prompt = config.prompt or env.task.prompt()
 
     if remote is not None:
@@ -396,31 +458,45 @@ def _evaluate_in(
     agent = HybridAgent(keypose, dense, agent_config, salient_point_fn=salient_fn)
     if remote is not None:
         remote.solve_ahead_with(agent.upcoming_target if config.remote.solve_ahead else None)
-    seed_start = EVALUATION_SEED_START if config.seed_start is None else config.seed_start
     label = config.label or _default_label(conditioned, source, config.dense_only)
-    results: list[EpisodeResult] = []
-    bar = tqdm(range(config.episodes), desc=f"eval {config.task}", unit="episode", file=sys.stderr)
-    for i in bar:
-        seed = seed_start + i
-        video = None
-        if config.video_dir is not None and i < config.video_episodes:
-            video = str(Path(config.video_dir) / f"{config.task}_seed{seed}.mp4")
-        try:
-            result = run_episode(env, agent, seed, on_reset, video, max_steps=config.max_steps)
-        except Exception as exc:  # an episode that crashes is a failure with its reason, not a lost run
-            if not config.keep_going:
-                raise
-            result = EpisodeResult(
-                seed=seed,
-                success=False,
-                steps=0,
-                terminated_by_policy=False,
-                decisions=0,
-                error=f"{type(exc).__name__}: {exc}",
-            )
-        results.append(result)
-        bar.set_postfix(success=f"{sum(r.success for r in results)}/{len(results)}")
-    return summarize(config.task + (f"[{config.target}]" if config.target else ""), label, results)
+    return EpisodeRunner(env=env, agent=agent, on_reset=on_reset, config=config, label=label)
+
+
+def _evaluate_in_workers(
+    keypose_dir: str | None, dense_dir: str | None, config: EvalConfig, workers: int
+) -> EvalSummary:
+    """The in-process episodes of :func:`evaluate` on ``workers`` processes, in seed order."""
+    bar = tqdm(total=config.episodes, desc=f"eval {config.task}", unit="episode", file=sys.stderr)
+    done: list[EpisodeResult] = []
+
+    def on_result(item: tuple[str, EpisodeResult]) -> None:
+        done.append(item[1])
+        bar.set_postfix(success=f"{sum(r.success for r in done)}/{len(done)}", refresh=False)
+        bar.update()
+
+    setup_args = (keypose_dir, dense_dir, config)
+    try:
+        items = map_in_workers(_prepare_in_worker, setup_args, _episode_in_worker, config.episodes, workers, on_result)
+    finally:
+        bar.close()
+    summary = summarize(_task_label(config), items[0][0], [result for _, result in items])
+    return dataclasses.replace(summary, software={**summary.software, "torch_threads": WORKER_TORCH_THREADS})
+
+
+def _prepare_in_worker(keypose_dir: str | None, dense_dir: str | None, config: EvalConfig) -> EpisodeRunner:
+    """A worker's environment and agent, made once for the episodes it runs."""
+    env = make_env(config, None)
+    return prepare_runner(env, None, keypose_dir, dense_dir, config)
+
+
+def _episode_in_worker(runner: EpisodeRunner, i: int) -> tuple[str, EpisodeResult]:
+    """A worker's episode ``i``, with the policy's label (the parent has no agent to ask)."""
+    return runner.label, runner.episode(i)
+
+
+def _task_label(config: EvalConfig) -> str:
+    """The task's name in the summary (with its target cube, if named)."""
+    return config.task + (f"[{config.target}]" if config.target else "")
 
 
 def _default_label(conditioned: bool, source: str, dense_only: bool) -> str:
@@ -462,7 +538,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "eval",
         help="evaluate a policy in simulation (in-process or --remote)",
-        description="Run the hybrid agent in the simulator on held-out seeds and report its success rate.",
         usage="homer eval --task TASK [options]",
         formatter_class=HelpFormatter,
     )

@@ -112,6 +112,7 @@ DEFERRED_IMPORTS: dict[tuple[str, str], str] = {
     ("homer.services.policy.cli", "torch"): TORCH,
     ("homer.services.policy.cli", "homer.services.policy.server"): TORCH_CARRIER,
     ("homer.clients.evaluate", "homer.clients.sim.env"): SIMULATOR,
+    ("homer.clients.eval_workers", "torch"): TORCH,
     ("homer.clients.annotate.cli", "homer.clients.annotate.gui"): VISER,
     ("homer.clients.teleop.cli", "homer.clients.teleop.app"): TELEOP,
     ("homer.clients.teleop.bench", "homer.clients.teleop.latency"): TELEOP,
