@@ -59,3 +59,14 @@ def keypose_reached(
     return bool(
         np.linalg.norm(goal[:3] - now[:3]) <= tolerance_m and quat_angle_between(now[3:], goal[3:]) <= tolerance_rad
     )
+
+
+def base_step_toward(base_now: ArrayLike, base_target: ArrayLike, max_step: ArrayLike) -> NDArray[np.float64]:
+    """The planar base pose one control period later, moving from ``base_now`` toward ``base_target``
+    (both ``(x m, y m, theta rad)`` in one frame) by at most ``max_step`` per axis (velocity limit x
+    period), the heading the shorter way round: ``base_now + clip(wrap(base_target - base_now), -max_step, max_step)``."""
+    now = np.asarray(base_now, dtype=np.float64)
+    delta = np.asarray(base_target, dtype=np.float64) - now
+    delta[2] = (delta[2] + np.pi) % (2.0 * np.pi) - np.pi
+    bound = np.asarray(max_step, dtype=np.float64)
+    return now + np.clip(delta, -bound, bound)

@@ -1,6 +1,7 @@
 """``homer teleop --robot tidybot`` on the stand-in robot: the phone's messages become ``Track`` targets
 of the WBC service in robot mode, observations come from the stand-in's cameras and ``Measure``, an
-episode is recorded, and the robot holds when the messages stop and when teleop ends."""
+episode is recorded, base mode moves the base through the decoupled Track, and the robot holds when
+teleop ends."""
 
 from __future__ import annotations
 
@@ -54,16 +55,23 @@ def test_the_phone_drives_the_stand_in_robot_through_the_wbc_and_the_episode_is_
                 try:
                     start = np.asarray(app.session.observation[ObsKey.EE_POSE_WORLD][:3]).copy()
                     phone.state("episode_started")
+                    wait_until(lambda: app.session.recording, timeout_s=5.0)  # applied at the next period
                     # 8 cm forward (WebXR -z) over 1.5 s, then the finger lifts
                     phone.stream("arm", 1.5, lambda f: (0.0, 0.0, -0.08 * min(1.0, 1.5 * f)))
                     time.sleep(1.5)  # the robot reaches the target and holds it
                     moved = np.asarray(app.session.observation[ObsKey.EE_POSE_WORLD][:3]) - start
+                    base_start = np.asarray(app.session.observation[ObsKey.BASE_POSE]).copy()
+                    # base mode: 10 cm to the robot's left (WebXR -x), the decoupled Track's base target
+                    phone.stream("base", 1.5, lambda f: (-0.10 * min(1.0, 1.5 * f), 0.0, 0.0))
+                    time.sleep(1.5)
+                    base_moved = np.asarray(app.session.observation[ObsKey.BASE_POSE]) - base_start
                     phone.state("episode_ended")
                     wait_until(lambda: app.session.counts.episodes_recorded == 1, timeout_s=10.0)
                 finally:
                     phone.close()
                 # forward along the world's x (the base's heading at StartEpisode), within the robot's tracking
                 assert moved[0] == pytest.approx(0.08, abs=0.03) and abs(moved[1]) < 0.03, moved
+                assert base_moved[1] == pytest.approx(0.10, abs=0.03) and abs(base_moved[0]) < 0.03, base_moved
                 assert app.session.counts.malformed == 0 and app.session.counts.silences >= 0
             assert_held(standin, duration_s=0.5, atol=1e-3)  # teleop ended: Stop held the robot
     dataset = open_dataset(tmp_path / "demos")
@@ -73,12 +81,6 @@ def test_the_phone_drives_the_stand_in_robot_through_the_wbc_and_the_episode_is_
     assert episode.num_steps >= 15 and episode["rgb/base1"].shape[1:] == (64, 64, 3)
     targets = np.asarray(episode["action/ee_target_world"][:])
     assert targets[-1, 0] - targets[0, 0] == pytest.approx(0.08, abs=0.01)  # the commanded targets were recorded
-
-
-def test_base_and_arm_control_is_refused_on_the_robot_naming_the_option(tmp_path: Path) -> None:
-    config = TeleopConfig(task="cube", out=tmp_path / "demos", port=0, robot="tidybot", control="base_arm")
-    with pytest.raises(ValueError, match="--control base_arm"):
-        TeleopApp(config)
 
 
 def test_the_robot_needs_its_cameras_named(tmp_path: Path) -> None:

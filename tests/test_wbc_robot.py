@@ -167,6 +167,27 @@ def test_track_sends_joint_targets_within_the_limits_and_a_base_step_within_the_
     assert sent_gripper == result.gripper_command == 1.0
 
 
+def test_a_decoupled_track_steps_the_base_toward_its_target_and_solves_the_arm_around_that_step(
+    robot, wbc, controller
+) -> None:
+    base, _, _, _ = robot
+    measured = wbc.start_episode("decoupled", reset=False)
+    position, quaternion = _target_ahead(controller, ahead_m=0.0)  # the arm where it is
+    world_target = np.array([0.0, 1.0, 0.5])  # 1 m to the left of the episode's start, turned 0.5 rad
+    result = wbc.track("decoupled", position, quaternion, 0.0, mode="arm_only", base_target_world=world_target)
+    step = controller.velocity_limit[:3] * controller.dt
+    base_step = result.base_pose_odom_command - measured.base_pose_odom
+    world_step = frames.planar_pose_to_matrix([0, 0, measured.base_pose_odom[2]])[:3, :3].T @ base_step
+    # every axis toward the target by exactly its bound (the target is further than one step), in the world
+    np.testing.assert_allclose(world_step[:2], [0.0, step[1]], atol=1e-9)
+    assert world_step[2] == pytest.approx(step[2], abs=1e-9)
+    with pytest.raises(ServiceError, match="control_mode must be ARM_ONLY"):
+        wbc.track("decoupled", position, quaternion, 0.0, mode="whole_body", base_target_world=world_target)
+    with pytest.raises(ServiceError, match="base_target_world"):
+        wbc.track("decoupled", position, quaternion, 0.0, mode="arm_only", base_target_world=[0.0, np.nan, 0.0])
+    np.testing.assert_allclose(base.actions[-1], result.base_pose_odom_command)  # the refused ones sent nothing
+
+
 def test_silence_for_more_than_two_and_a_half_periods_holds_the_robot_at_its_measured_state(
     robot, wbc, controller
 ) -> None:

@@ -31,6 +31,7 @@ from homer_client.vocabulary import ControlMode, Observation, ObsKey
 
 from homer_wbc.config import WbcConfig
 from homer_wbc.controller import SolveResult, WholeBodyController
+from homer_wbc.interpolation import base_step_toward
 from homer_wbc.robot_model import (
     CAMERAS,
     EE_SITE,
@@ -139,10 +140,6 @@ def _check_pose(name: str, value: object) -> np.ndarray:
     if np.linalg.norm(pose[3:]) < 1e-9:
         raise ValueError(f"action[{name!r}] has a zero quaternion")
     return pose
-
-
-def _wrap_angle(angle_rad: float) -> float:
-    return float((angle_rad + math.pi) % (2.0 * math.pi) - math.pi)
 
 
 class HomerEnv:
@@ -296,10 +293,9 @@ class HomerEnv:
 
     def _base_step_toward(self, base_now: np.ndarray, base_target: np.ndarray) -> np.ndarray:
         """Base command one control period later: toward the target, each axis within ``v_max / control_hz``."""
-        bound = np.asarray(self.config.wbc.base_velocity_limit) / self.config.control_hz
-        delta = base_target - base_now
-        delta[2] = _wrap_angle(delta[2])
-        return base_now + np.clip(delta, -bound, bound)
+        return base_step_toward(
+            base_now, base_target, np.asarray(self.config.wbc.base_velocity_limit) / self.config.control_hz
+        )
 
     # Observation -----------------------------------------------------------------------------
 

@@ -98,14 +98,8 @@ def simulator_sink(config: TeleopConfig) -> SimulatorSink:
 
 
 def tidybot_sink(config: TeleopConfig, cameras: Mapping[str, Camera] | None) -> RobotSink:
-    """The robot through its WBC service; whole-body control only (``Track`` takes no base target), and
-    collision avoidance is the WBC server's own setting."""
-    if config.control != "whole_body":
-        raise ValueError(
-            f"--control {config.control}: on the robot teleoperation is whole-body (the WBC's Track takes "
-            "an end-effector target only)"
-        )
-    return robot_sink(config.tidybot, config.task, config.image_size, config.num_points, cameras)
+    """The robot through its WBC service (collision avoidance is the WBC server's own setting)."""
+    return robot_sink(config.tidybot, config.control, config.task, config.image_size, config.num_points, cameras)
 
 
 class TeleopApp:
@@ -116,7 +110,9 @@ class TeleopApp:
         self.config = config
         self.sink = simulator_sink(config) if config.robot == "sim" else tidybot_sink(config, cameras)
         self.writer = DatasetWriter(
-            config.out, **self.sink.dataset_layout, metadata={"mujoco_version": mujoco.__version__, "robot": config.robot}
+            config.out,
+            **self.sink.dataset_layout,
+            metadata={"mujoco_version": mujoco.__version__, "robot": config.robot},
         )
         self.session = TeleopSession(self.sink, self.writer, SessionConfig(seed_start=config.seed_start))
         self.hosts = served_hosts(config.host)

@@ -2,11 +2,11 @@
 from the robot's cameras and its measured state, as ``homer run`` builds them.
 
 Each scene is one WBC episode: ``reset(seed)`` stops the previous one (the robot holds), starts the
-next (``StartEpisode``; with ``reset_robot``, arm to retract and gripper open first) and observes;
-every period the session ``observe()``\\ s (``Measure`` and the cameras, at the period's start) and
-``step()``\\ s (one ``Track`` toward the world end-effector target, whole-body control). The world
-frame is the base's pose at ``StartEpisode``. Between periods the WBC's watchdog holds the robot
-when no ``Track`` comes for 2.5 periods (a stalled loop, a closed laptop), whatever this side does.
+next (``StartEpisode``; with ``reset_robot``, arm to retract and gripper open first) and observes.
+Every period the session calls ``observe()`` (``Measure`` and the cameras, at the period's start),
+then ``step()`` (one ``Track`` toward the targets, see :class:`RobotSink`). The world frame is the
+base's pose at ``StartEpisode``. The WBC's watchdog holds the robot when no ``Track`` comes for 2.5
+periods (a stalled loop, a closed laptop), whatever this side does.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from homer.clients.remote import channel_options
 from homer.clients.robot.camera_specs import open_cameras, parse_camera_specs
 from homer.clients.robot.observe import CROP_BOXES, ObserveConfig, RobotObserver
 from homer.clients.teleop.mapping import Targets
+from homer.clients.teleop.sink import CONTROLS
 from homer_client.vocabulary import ControlMode, Observation
 from homer_client.wbc import WbcClient
 
@@ -53,11 +54,20 @@ class TeleopRobotConfig:
 
 
 class RobotSink:
-    """Teleoperation targets to the robot through the WBC service; observations from ``cameras``."""
+    """Teleoperation targets to the robot through the WBC service; observations from ``cameras``.
 
-    control = ControlMode.WHOLE_BODY.value
+    As the simulator's sink: ``whole_body`` control sends the end-effector target alone (the WBC moves
+    base and arm together) except while a finger drives the base, when it sends the decoupled form
+    (``base_target_world`` with ``arm_only``: the base steps toward its target, the arm is solved
+    around it); ``base_arm`` control always sends the decoupled form, so in arm mode the base holds.
+    """
 
-    def __init__(self, wbc: WbcClient, observer: RobotObserver, task: str, prompt: str, reset_robot: bool) -> None:
+    def __init__(
+        self, wbc: WbcClient, observer: RobotObserver, task: str, prompt: str, reset_robot: bool, control: str
+    ) -> None:
+        if control not in CONTROLS:
+            raise ValueError(f"control must be one of {list(CONTROLS)}, got {control!r}")
+        self.control = control
         self.wbc, self.observer = wbc, observer
         self.task_name, self.prompt, self.reset_robot = task, prompt, reset_robot
         self.success = False  # the robot has no success test: recorded as False
@@ -91,7 +101,13 @@ class RobotSink:
         if self._episode_id is None:
             raise RuntimeError("reset the robot sink before stepping it")
         target = targets.ee_target_world
-        self.wbc.track(self._episode_id, target[:3], target[3:], float(targets.gripper), self.control)
+        if self.control == "base_arm" or targets.base_driven:
+            self.wbc.track(
+                self._episode_id, target[:3], target[3:], float(targets.gripper), ControlMode.ARM_ONLY,
+                base_target_world=targets.base_target_world,
+            )  # fmt: skip
+        else:
+            self.wbc.track(self._episode_id, target[:3], target[3:], float(targets.gripper), ControlMode.WHOLE_BODY)
         self._step += 1
 
     def _stop(self, reason: str) -> None:
@@ -111,6 +127,7 @@ class RobotSink:
 
 def robot_sink(
     config: TeleopRobotConfig,
+    control: str,
     task: str,
     image_size: int,
     num_points: int,
@@ -129,4 +146,4 @@ def robot_sink(
         ),
     )
     wbc = WbcClient(config.wbc, timeout_s=config.track_timeout_s, **channel_options(config.token, config.tls_ca))
-    return RobotSink(wbc, observer, task, prompt=config.prompt or task, reset_robot=config.reset_robot)
+    return RobotSink(wbc, observer, task, config.prompt or task, config.reset_robot, control)

@@ -22,10 +22,12 @@ from homer.services.wbc.server import WholeBodyControllerServicer
 from homer_client import wire
 from homer_client.channel import is_loopback
 from homer_client.v1 import wbc_pb2
+from homer_client.vocabulary import ControlMode
 
 from homer.config_cli import option
 from homer_robot import frames, tidybot
 from homer_wbc.controller import WholeBodyController
+from homer_wbc.interpolation import base_step_toward
 from homer_wbc.robot_model import BASE_JOINTS
 
 _LOGGER = logging.getLogger(__name__)
@@ -241,6 +243,7 @@ class TidybotServicer(WholeBodyControllerServicer):
         gripper = float(request.gripper)
         if not 0.0 <= gripper <= 1.0:
             raise ValueError(f"gripper: expected 0 (open) .. 1 (closed), got {gripper}")
+        base_target = _base_target(request, mode)
         with self._lock:
             if self._episode_id is None:
                 why = (
@@ -255,7 +258,7 @@ class TidybotServicer(WholeBodyControllerServicer):
                     f"episode_id {request.episode_id!r} is not the running episode {self._episode_id!r}",
                 )
             try:
-                return self._track(position, quaternion, mode, gripper)
+                return self._track(position, quaternion, mode, gripper, base_target)
             except RobotLinkError as exc:
                 self._fail(context, exc, "Track")
             except ValueError:
@@ -264,12 +267,17 @@ class TidybotServicer(WholeBodyControllerServicer):
                 self._hold(f"Track failed ({type(exc).__name__}: {exc})")
                 raise
 
-    def _track(self, position: np.ndarray, quaternion: np.ndarray, mode: str, gripper: float) -> wbc_pb2.TrackResponse:
+    def _track(
+        self, position: np.ndarray, quaternion: np.ndarray, mode: str, gripper: float, base_target: np.ndarray | None
+    ) -> wbc_pb2.TrackResponse:
         measured = self._measure()
         base_pose_world = frames.base_pose_world_from_odom(measured.base_pose_odom, self._world_from_odom)
         arm_model = frames.arm_q_to_model(measured.arm_q, self._model_arm_q)
         q = np.concatenate([base_pose_world, arm_model])
         self.check_target_distance(position, q)
+        if base_target is not None:  # decoupled: the base's own step, then the arm alone around it
+            base_step = self._track_controller.velocity_limit[:_N_BASE] * self._track_controller.dt
+            q[:_N_BASE] = base_step_toward(base_pose_world, base_target, base_step)
         start = time.perf_counter()
         result = self._track_controller.solve(q, (position, quaternion), mode=mode)
         solve_time_ms = (time.perf_counter() - start) * 1e3
@@ -299,6 +307,20 @@ class TidybotServicer(WholeBodyControllerServicer):
         controller = self._track_controller
         step = controller.velocity_limit * controller.dt
         return np.clip(np.clip(q_command, q_measured - step, q_measured + step), controller.lower, controller.upper)
+
+
+def _base_target(request: wbc_pb2.TrackRequest, mode: str) -> np.ndarray | None:
+    """The request's decoupled base target (world x, y, theta), checked; ``None`` when it has none."""
+    if not request.base_target_world:
+        return None
+    base_target = np.asarray(request.base_target_world, np.float64)
+    if base_target.shape != (_N_BASE,) or not np.isfinite(base_target).all():
+        raise ValueError(f"base_target_world: expected 3 finite numbers (x, y, theta), got {list(base_target)}")
+    if mode != ControlMode.ARM_ONLY.value:
+        raise ValueError(
+            f"base_target_world: decoupled control solves the arm alone; control_mode must be ARM_ONLY, got {mode}"
+        )
+    return base_target
 
 
 def tidybot_servicer(

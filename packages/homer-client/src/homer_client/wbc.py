@@ -139,10 +139,13 @@ class WbcClient(ServiceClient):
         quaternion: ArrayLike,
         gripper: float,
         mode: ControlMode | str = ControlMode.WHOLE_BODY,
+        base_target_world: ArrayLike | None = None,
     ) -> TrackResult:
         """Move the robot one control step toward the end-effector target (world frame; w, x, y, z).
 
-        One attempt with the deadline ``timeout_s``: a failure raises ``ServiceError`` at once.
+        ``base_target_world`` (x, y, theta; with ``mode`` ``arm_only``): decoupled control, the base
+        steps toward it and the arm is solved around that step. One attempt with the deadline
+        ``timeout_s``: a failure raises ``ServiceError`` at once.
         """
         request = wbc_pb2.TrackRequest(
             episode_id=episode_id,
@@ -150,6 +153,8 @@ class WbcClient(ServiceClient):
             gripper=float(gripper),
             control_mode=wire.control_mode_to_proto(mode),
         )
+        if base_target_world is not None:
+            request.base_target_world.extend(np.asarray(base_target_world, dtype=np.float64).reshape(-1).tolist())
         if self._closed:
             raise RuntimeError(f"{type(self).__name__}({self.address!r}) is closed")
         reply: wbc_pb2.TrackResponse = call_with_retry(

@@ -25,15 +25,15 @@ _sym_db = _symbol_database.Default()
 from homer_client.v1 import common_pb2 as homer_dot_v1_dot_common__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x12homer/v1/wbc.proto\x12\x08homer.v1\x1a\x15homer/v1/common.proto\"r\n\x0cSolveRequest\x12\t\n\x01q\x18\x01 \x03(\x01\x12\x1e\n\x06target\x18\x02 \x01(\x0b\x32\x0e.homer.v1.Pose\x12+\n\x0c\x63ontrol_mode\x18\x04 \x01(\x0e\x32\x15.homer.v1.ControlModeJ\x04\x08\x03\x10\x04R\x04mode\"\x99\x01\n\rSolveResponse\x12\x11\n\tq_command\x18\x01 \x03(\x01\x12\x11\n\tconverged\x18\x02 \x01(\x08\x12\x18\n\x10position_error_m\x18\x03 \x01(\x01\x12\x1d\n\x15orientation_error_rad\x18\x04 \x01(\x01\x12\x12\n\niterations\x18\x05 \x01(\x05\x12\x15\n\rsolve_time_ms\x18\x06 \x01(\x01\"\x10\n\x0eGetInfoRequest\"\x86\x01\n\tRobotInfo\x12\x13\n\x0bjoint_names\x18\x01 \x03(\t\x12\r\n\x05lower\x18\x02 \x03(\x01\x12\r\n\x05upper\x18\x03 \x03(\x01\x12\x11\n\tretract_q\x18\x04 \x03(\x01\x12\x0f\n\x07\x65\x65_site\x18\x05 \x01(\t\x12\x16\n\x0evelocity_limit\x18\x06 \x03(\x01\x12\n\n\x02\x64t\x18\x07 \x01(\x01\"D\n\nRobotState\x12\x16\n\x0e\x62\x61se_pose_odom\x18\x01 \x03(\x01\x12\r\n\x05\x61rm_q\x18\x02 \x03(\x01\x12\x0f\n\x07gripper\x18\x03 \x01(\x01\"8\n\x13StartEpisodeRequest\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\r\n\x05reset\x18\x02 \x01(\x08\">\n\x14StartEpisodeResponse\x12&\n\x08measured\x18\x01 \x01(\x0b\x32\x14.homer.v1.RobotState\"\x80\x01\n\x0cTrackRequest\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\x1e\n\x06target\x18\x02 \x01(\x0b\x32\x0e.homer.v1.Pose\x12\x0f\n\x07gripper\x18\x03 \x01(\x01\x12+\n\x0c\x63ontrol_mode\x18\x04 \x01(\x0e\x32\x15.homer.v1.ControlMode\"\xea\x01\n\rTrackResponse\x12\x1e\n\x16\x62\x61se_pose_odom_command\x18\x01 \x03(\x01\x12\x15\n\rarm_q_command\x18\x02 \x03(\x01\x12\x17\n\x0fgripper_command\x18\x03 \x01(\x01\x12&\n\x08measured\x18\x04 \x01(\x0b\x32\x14.homer.v1.RobotState\x12\x11\n\tconverged\x18\x05 \x01(\x08\x12\x18\n\x10position_error_m\x18\x06 \x01(\x01\x12\x1d\n\x15orientation_error_rad\x18\x07 \x01(\x01\x12\x15\n\rsolve_time_ms\x18\x08 \x01(\x01\"\x1d\n\x0bStopRequest\x12\x0e\n\x06reason\x18\x01 \x01(\t\"6\n\x0cStopResponse\x12&\n\x08measured\x18\x01 \x01(\x0b\x32\x14.homer.v1.RobotState\"\x10\n\x0eMeasureRequest\"9\n\x0fMeasureResponse\x12&\n\x08measured\x18\x01 \x01(\x0b\x32\x14.homer.v1.RobotState*c\n\x0b\x43ontrolMode\x12\x1c\n\x18\x43ONTROL_MODE_UNSPECIFIED\x10\x00\x12\x1b\n\x17\x43ONTROL_MODE_WHOLE_BODY\x10\x01\x12\x19\n\x15\x43ONTROL_MODE_ARM_ONLY\x10\x02\x32\x89\x03\n\x13WholeBodyController\x12\x38\n\x05Solve\x12\x16.homer.v1.SolveRequest\x1a\x17.homer.v1.SolveResponse\x12\x38\n\x07GetInfo\x12\x18.homer.v1.GetInfoRequest\x1a\x13.homer.v1.RobotInfo\x12M\n\x0cStartEpisode\x12\x1d.homer.v1.StartEpisodeRequest\x1a\x1e.homer.v1.StartEpisodeResponse\x12\x38\n\x05Track\x12\x16.homer.v1.TrackRequest\x1a\x17.homer.v1.TrackResponse\x12\x35\n\x04Stop\x12\x15.homer.v1.StopRequest\x1a\x16.homer.v1.StopResponse\x12>\n\x07Measure\x12\x18.homer.v1.MeasureRequest\x1a\x19.homer.v1.MeasureResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x12homer/v1/wbc.proto\x12\x08homer.v1\x1a\x15homer/v1/common.proto\"r\n\x0cSolveRequest\x12\t\n\x01q\x18\x01 \x03(\x01\x12\x1e\n\x06target\x18\x02 \x01(\x0b\x32\x0e.homer.v1.Pose\x12+\n\x0c\x63ontrol_mode\x18\x04 \x01(\x0e\x32\x15.homer.v1.ControlModeJ\x04\x08\x03\x10\x04R\x04mode\"\x99\x01\n\rSolveResponse\x12\x11\n\tq_command\x18\x01 \x03(\x01\x12\x11\n\tconverged\x18\x02 \x01(\x08\x12\x18\n\x10position_error_m\x18\x03 \x01(\x01\x12\x1d\n\x15orientation_error_rad\x18\x04 \x01(\x01\x12\x12\n\niterations\x18\x05 \x01(\x05\x12\x15\n\rsolve_time_ms\x18\x06 \x01(\x01\"\x10\n\x0eGetInfoRequest\"\x86\x01\n\tRobotInfo\x12\x13\n\x0bjoint_names\x18\x01 \x03(\t\x12\r\n\x05lower\x18\x02 \x03(\x01\x12\r\n\x05upper\x18\x03 \x03(\x01\x12\x11\n\tretract_q\x18\x04 \x03(\x01\x12\x0f\n\x07\x65\x65_site\x18\x05 \x01(\t\x12\x16\n\x0evelocity_limit\x18\x06 \x03(\x01\x12\n\n\x02\x64t\x18\x07 \x01(\x01\"D\n\nRobotState\x12\x16\n\x0e\x62\x61se_pose_odom\x18\x01 \x03(\x01\x12\r\n\x05\x61rm_q\x18\x02 \x03(\x01\x12\x0f\n\x07gripper\x18\x03 \x01(\x01\"8\n\x13StartEpisodeRequest\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\r\n\x05reset\x18\x02 \x01(\x08\">\n\x14StartEpisodeResponse\x12&\n\x08measured\x18\x01 \x01(\x0b\x32\x14.homer.v1.RobotState\"\x9b\x01\n\x0cTrackRequest\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\x1e\n\x06target\x18\x02 \x01(\x0b\x32\x0e.homer.v1.Pose\x12\x0f\n\x07gripper\x18\x03 \x01(\x01\x12+\n\x0c\x63ontrol_mode\x18\x04 \x01(\x0e\x32\x15.homer.v1.ControlMode\x12\x19\n\x11\x62\x61se_target_world\x18\x05 \x03(\x01\"\xea\x01\n\rTrackResponse\x12\x1e\n\x16\x62\x61se_pose_odom_command\x18\x01 \x03(\x01\x12\x15\n\rarm_q_command\x18\x02 \x03(\x01\x12\x17\n\x0fgripper_command\x18\x03 \x01(\x01\x12&\n\x08measured\x18\x04 \x01(\x0b\x32\x14.homer.v1.RobotState\x12\x11\n\tconverged\x18\x05 \x01(\x08\x12\x18\n\x10position_error_m\x18\x06 \x01(\x01\x12\x1d\n\x15orientation_error_rad\x18\x07 \x01(\x01\x12\x15\n\rsolve_time_ms\x18\x08 \x01(\x01\"\x1d\n\x0bStopRequest\x12\x0e\n\x06reason\x18\x01 \x01(\t\"6\n\x0cStopResponse\x12&\n\x08measured\x18\x01 \x01(\x0b\x32\x14.homer.v1.RobotState\"\x10\n\x0eMeasureRequest\"9\n\x0fMeasureResponse\x12&\n\x08measured\x18\x01 \x01(\x0b\x32\x14.homer.v1.RobotState*c\n\x0b\x43ontrolMode\x12\x1c\n\x18\x43ONTROL_MODE_UNSPECIFIED\x10\x00\x12\x1b\n\x17\x43ONTROL_MODE_WHOLE_BODY\x10\x01\x12\x19\n\x15\x43ONTROL_MODE_ARM_ONLY\x10\x02\x32\x89\x03\n\x13WholeBodyController\x12\x38\n\x05Solve\x12\x16.homer.v1.SolveRequest\x1a\x17.homer.v1.SolveResponse\x12\x38\n\x07GetInfo\x12\x18.homer.v1.GetInfoRequest\x1a\x13.homer.v1.RobotInfo\x12M\n\x0cStartEpisode\x12\x1d.homer.v1.StartEpisodeRequest\x1a\x1e.homer.v1.StartEpisodeResponse\x12\x38\n\x05Track\x12\x16.homer.v1.TrackRequest\x1a\x17.homer.v1.TrackResponse\x12\x35\n\x04Stop\x12\x15.homer.v1.StopRequest\x1a\x16.homer.v1.StopResponse\x12>\n\x07Measure\x12\x18.homer.v1.MeasureRequest\x1a\x19.homer.v1.MeasureResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'homer.v1.wbc_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_CONTROLMODE']._serialized_start=1206
-  _globals['_CONTROLMODE']._serialized_end=1305
+  _globals['_CONTROLMODE']._serialized_start=1233
+  _globals['_CONTROLMODE']._serialized_end=1332
   _globals['_SOLVEREQUEST']._serialized_start=55
   _globals['_SOLVEREQUEST']._serialized_end=169
   _globals['_SOLVERESPONSE']._serialized_start=172
@@ -49,17 +49,17 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_STARTEPISODERESPONSE']._serialized_start=610
   _globals['_STARTEPISODERESPONSE']._serialized_end=672
   _globals['_TRACKREQUEST']._serialized_start=675
-  _globals['_TRACKREQUEST']._serialized_end=803
-  _globals['_TRACKRESPONSE']._serialized_start=806
-  _globals['_TRACKRESPONSE']._serialized_end=1040
-  _globals['_STOPREQUEST']._serialized_start=1042
-  _globals['_STOPREQUEST']._serialized_end=1071
-  _globals['_STOPRESPONSE']._serialized_start=1073
-  _globals['_STOPRESPONSE']._serialized_end=1127
-  _globals['_MEASUREREQUEST']._serialized_start=1129
-  _globals['_MEASUREREQUEST']._serialized_end=1145
-  _globals['_MEASURERESPONSE']._serialized_start=1147
-  _globals['_MEASURERESPONSE']._serialized_end=1204
-  _globals['_WHOLEBODYCONTROLLER']._serialized_start=1308
-  _globals['_WHOLEBODYCONTROLLER']._serialized_end=1701
+  _globals['_TRACKREQUEST']._serialized_end=830
+  _globals['_TRACKRESPONSE']._serialized_start=833
+  _globals['_TRACKRESPONSE']._serialized_end=1067
+  _globals['_STOPREQUEST']._serialized_start=1069
+  _globals['_STOPREQUEST']._serialized_end=1098
+  _globals['_STOPRESPONSE']._serialized_start=1100
+  _globals['_STOPRESPONSE']._serialized_end=1154
+  _globals['_MEASUREREQUEST']._serialized_start=1156
+  _globals['_MEASUREREQUEST']._serialized_end=1172
+  _globals['_MEASURERESPONSE']._serialized_start=1174
+  _globals['_MEASURERESPONSE']._serialized_end=1231
+  _globals['_WHOLEBODYCONTROLLER']._serialized_start=1335
+  _globals['_WHOLEBODYCONTROLLER']._serialized_end=1728
 # @@protoc_insertion_point(module_scope)

@@ -90,16 +90,18 @@ class StartEpisodeResponse(_message.Message):
     def __init__(self, measured: _Optional[_Union[RobotState, _Mapping]] = ...) -> None: ...
 
 class TrackRequest(_message.Message):
-    __slots__ = ("episode_id", "target", "gripper", "control_mode")
+    __slots__ = ("episode_id", "target", "gripper", "control_mode", "base_target_world")
     EPISODE_ID_FIELD_NUMBER: _ClassVar[int]
     TARGET_FIELD_NUMBER: _ClassVar[int]
     GRIPPER_FIELD_NUMBER: _ClassVar[int]
     CONTROL_MODE_FIELD_NUMBER: _ClassVar[int]
+    BASE_TARGET_WORLD_FIELD_NUMBER: _ClassVar[int]
     episode_id: str
     target: _common_pb2.Pose
     gripper: float
     control_mode: ControlMode
-    def __init__(self, episode_id: _Optional[str] = ..., target: _Optional[_Union[_common_pb2.Pose, _Mapping]] = ..., gripper: _Optional[float] = ..., control_mode: _Optional[_Union[ControlMode, str]] = ...) -> None: ...
+    base_target_world: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, episode_id: _Optional[str] = ..., target: _Optional[_Union[_common_pb2.Pose, _Mapping]] = ..., gripper: _Optional[float] = ..., control_mode: _Optional[_Union[ControlMode, str]] = ..., base_target_world: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class TrackResponse(_message.Message):
     __slots__ = ("base_pose_odom_command", "arm_q_command", "gripper_command", "measured", "converged", "position_error_m", "orientation_error_rad", "solve_time_ms")
