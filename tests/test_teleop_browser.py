@@ -44,7 +44,7 @@ def browser():
         driver.quit()
 
 
-def test_the_keyboard_drives_the_simulator_and_an_episode_is_recorded(tmp_path: Path, browser) -> None:
+def test_the_keyboard_and_the_mouse_drive_the_simulator_and_an_episode_is_recorded(tmp_path: Path, browser) -> None:
     config = TeleopConfig(task="cube", out=tmp_path / "demos", port=0, image_size=64, num_points=128)
     with TeleopApp(config) as app:
         browser.get(app.urls()[0])
@@ -58,14 +58,17 @@ def test_the_keyboard_drives_the_simulator_and_an_episode_is_recorded(tmp_path: 
         page = browser.find_element(By.TAG_NAME, "body")
         ActionChains(browser).key_down("w", page).pause(0.6).key_up("w", page).perform()  # 0.2 m/s forward
         ActionChains(browser).key_down("r", page).pause(0.4).key_up("r", page).perform()  # then up
+        pad = browser.find_element(By.ID, "pad")  # then 5 cm to the left, dragging the mouse 50 px
+        drag = ActionChains(browser).click_and_hold(pad).pause(0.2).move_by_offset(-25, 0).pause(0.2)
+        drag.move_by_offset(-25, 0).pause(0.3).release().perform()
         time.sleep(1.2)
         browser.find_element(By.ID, "end").click()
         wait.until(lambda _: app.session.counts.episodes_recorded == 1)
 
         moved = np.asarray(app.session.observation[ObsKey.EE_POSE_WORLD][:3]) - start
         stats = browser.execute_script("return window.homerTeleop.stats()")
-        commanded = np.asarray(stats["keyboardPosition"])  # the keys' motion, robot axes
-        assert commanded[0] > 0.06 and commanded[2] > 0.04 and commanded[1] == 0.0
+        commanded = np.asarray(stats["keyboardPosition"])  # the keys' and the mouse's motion, robot axes
+        assert commanded[0] > 0.06 and commanded[2] > 0.04 and commanded[1] == pytest.approx(0.05, abs=1e-6)
         np.testing.assert_allclose(moved, commanded, atol=0.025)
         assert stats["echoes"] > 10 and stats["sent"] >= stats["echoes"]
         assert browser.find_element(By.ID, "rtt").text.count("/") == 3

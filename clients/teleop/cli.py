@@ -58,9 +58,9 @@ def teleop(config: TeleopConfig) -> int:
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "teleop",
-        help="teleoperate the simulator from TidyBot++'s phone app (or keyboard, gamepad) and record demonstrations",
-        description="Serve TidyBot++'s phone teleoperation page (WebXR over Socket.IO, with keyboard and gamepad "
-        "fallbacks) and drive the simulated robot at 10 Hz; every episode between Start episode and End "
+        help="teleoperate the simulator or the robot from TidyBot++'s phone app (or keyboard, mouse, gamepad); record demonstrations",
+        description="Serve TidyBot++'s phone teleoperation page (WebXR over Socket.IO, with keyboard, mouse and gamepad "
+        "fallbacks) and drive the simulated robot (or, with --robot tidybot, the robot) at 10 Hz; every episode between Start episode and End "
         "episode is recorded into the dataset.",
         usage="%(prog)s --task TASK --out DIR [options]",
         formatter_class=HelpFormatter,

@@ -1,4 +1,4 @@
-// homer teleop's page: sends TidyBot++'s `message` events from a WebXR phone, a keyboard or a gamepad.
+// homer teleop's page: sends TidyBot++'s `message` events from a WebXR phone, a keyboard, a mouse or a gamepad.
 // Every source ends in the same three messages (see homer/clients/teleop/messages.py):
 //   {timestamp, device_id, teleop_mode, position, orientation, gripper_delta} while a finger is down,
 //   {timestamp, device_id} while none is, {timestamp, state_update} for the buttons.
@@ -10,6 +10,7 @@ const LINGER_MS = 400; // the keyboard or gamepad stays "touching" this long aft
 const LINEAR_SPEED_M_S = 0.2;
 const ANGULAR_SPEED_RAD_S = 0.8;
 const DEAD_ZONE = 0.15;
+const MOUSE_M_PER_PX = 0.001; // a drag on the pad moves the virtual phone 1 mm per pixel
 // The server moves a pose from the phone's camera to its centre by R(q) @ offset (robot axes);
 // the desktop sources send their pose already shifted back, so their motion is exactly the keys'.
 const DEVICE_CAMERA_OFFSET_M = [0.0, 0.02, -0.04];
@@ -148,6 +149,30 @@ function keyboardInput(dtS) {
   virtualPhone.lastInputMs = Date.now();
 }
 
+// Mouse: dragging on the pad moves the virtual phone (up = forward, sideways = sideways; with Shift,
+// up = up), the wheel over it turns it; engaged while the button is down. ----------------------
+const pad = document.getElementById('pad');
+let drag = null;
+pad.addEventListener('mousedown', (event) => {
+  drag = { x: event.clientX, y: event.clientY };
+  virtualPhone.lastInputMs = Date.now();
+  event.preventDefault();
+});
+window.addEventListener('mouseup', () => { drag = null; });
+window.addEventListener('mousemove', (event) => {
+  if (!drag) return;
+  const dx = (event.clientX - drag.x) * MOUSE_M_PER_PX; const dy = (event.clientY - drag.y) * MOUSE_M_PER_PX;
+  drag = { x: event.clientX, y: event.clientY };
+  virtualPhone.position[event.shiftKey ? 2 : 0] -= dy;
+  virtualPhone.position[1] -= dx;
+  virtualPhone.lastInputMs = Date.now();
+});
+pad.addEventListener('wheel', (event) => {
+  virtualMove([0, 0, 0], [0, 0, -Math.sign(event.deltaY)], 0.05);
+  virtualPhone.lastInputMs = Date.now();
+  event.preventDefault();
+}, { passive: false });
+
 // Gamepad (the browser's Gamepad API, standard mapping) ------------------------------------------
 const padPressed = {};
 function gamepadInput(dtS) {
@@ -239,12 +264,13 @@ setInterval(() => {
   if (xrSession) return;
   keyboardInput(dtS);
   gamepadInput(dtS);
+  if (drag) virtualPhone.lastInputMs = now; // a held button keeps the virtual finger down
   sendVirtualPhone();
 }, SEND_PERIOD_MS);
 
 // For tests and scripts: the same message path as the sources above.
 window.homerTeleop = {
   deviceId, sendPose, sendIdle, sendState,
-  // the keyboard's and gamepad's phone centre (robot axes, m): how far they asked the robot to move
+  // the keyboard's, mouse's and gamepad's phone centre (robot axes, m): how far they asked the robot to move
   stats: () => ({ sent, echoes, rtts: [...rtts], keyboardPosition: [...virtualPhone.position] }),
 };
