@@ -13,6 +13,7 @@ import copy
 import json
 import pathlib
 import re
+import tomllib
 
 import jsonschema
 import pytest
@@ -253,3 +254,13 @@ def test_eval_entry_point_runs_the_command_when_out_is_writable(tmp_path: pathli
     )
     assert done.returncode == 3, done.stderr  # the command's own exit status
     assert (tmp_path / "results.json").stat().st_uid == os.getuid()
+
+
+def test_the_images_copy_the_source_folder_of_every_installed_package() -> None:
+    """``pip install .`` in the image fails on a package folder the Dockerfile did not copy."""
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    folders = {package.split(".")[0] for package in project["packages"]} | set(project["package-dir"].values())
+    folders.discard(".")
+    for name in ("cpu.Dockerfile", "gpu.Dockerfile"):
+        copied = set(re.findall(r"^COPY (\S+) \./\S*$", (ROOT / "services" / "docker" / name).read_text(), re.M))
+        assert folders <= copied, (name, sorted(folders - copied))

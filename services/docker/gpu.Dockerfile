@@ -40,6 +40,7 @@ COPY homer ./homer
 COPY homer_keypoints ./homer_keypoints
 COPY homer_wbc ./homer_wbc
 COPY homer_policy ./homer_policy
+COPY homer_robot ./homer_robot
 COPY services ./services
 COPY clients ./clients
 COPY protos ./protos
