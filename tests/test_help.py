@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import subprocess
+import sys
 from collections.abc import Iterator
 
 import pytest
@@ -42,3 +44,18 @@ def test_every_help_fits_on_one_screen(monkeypatch: pytest.MonkeyPatch) -> None:
         if len(lines) > MAX_LINES:
             too_long[" ".join(("homer", *path))] = len(lines)
     assert not too_long, f"--help longer than {MAX_LINES} lines: {too_long}"
+
+
+def test_homer_help_runs_without_the_optional_extras() -> None:
+    """Every command module is imported to build the parser: none may need an extra at import time
+    (OpenCV, RealSense, viser, python-socketio, aiohttp, MolMo's transformers, torch)."""
+    blocked = ["cv2", "pyrealsense2", "viser", "socketio", "engineio", "aiohttp", "transformers", "torch"]
+    code = (
+        "import sys\n"
+        f"for name in {blocked!r}: sys.modules[name] = None  # importing it raises ImportError\n"
+        "from homer.cli import main\n"
+        "sys.exit(main(['--help']))\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "teleop" in result.stdout and "annotate" in result.stdout and "calibrate" in result.stdout

@@ -131,6 +131,7 @@ DEFERRED_IMPORTS: dict[tuple[str, str], str] = {
     ("homer.clients.robot.standin_sim", "cv2"): ROBOT_EXTRA,
     ("homer.clients.robot.standin_sim", "homer_robot.calibration"): ROBOT_EXTRA,
     ("homer_robot.cameras.realsense", "pyrealsense2"): REALSENSE,
+    ("homer_robot.cameras.rtsp", "cv2"): ROBOT_EXTRA,
     ("homer.clients.benchmark.report", "matplotlib"): MATPLOTLIB,
 }
 """The imports that may sit inside a function in the shipped code (everything but tests/): an

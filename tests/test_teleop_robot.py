@@ -12,8 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from homer.clients.teleop.app import TeleopApp
-from homer.clients.teleop.config import TeleopConfig
-from homer.clients.teleop.robot_sink import TeleopRobotConfig
+from homer.clients.teleop.config import TeleopConfig, TeleopRobotConfig
 from homer.services.launcher import service_process
 from homer_client.vocabulary import ObsKey
 

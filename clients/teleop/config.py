@@ -7,12 +7,37 @@ from pathlib import Path
 from typing import Literal
 
 from homer.clients.sim.tasks import TASK_NAMES
-from homer.clients.teleop.robot_sink import TeleopRobotConfig
 
 from homer.config_cli import option, whole_number
 
 TaskName = Literal[TASK_NAMES]  # type: ignore[valid-type]
+Control = Literal["whole_body", "base_arm"]
+CONTROLS: tuple[str, ...] = ("whole_body", "base_arm")
 DEFAULT_TLS_DIR = Path.home() / ".cache" / "homer" / "teleop-tls"
+
+
+@dataclass(frozen=True)
+class TeleopRobotConfig:
+    """the robot (with --robot tidybot)"""
+
+    wbc: str = field(default="127.0.0.1:50051", metadata=option(metavar="ADDR"))
+    """WBC service in robot mode (homer wbc serve --robot tidybot)"""
+    token: str | None = field(default=None, metadata=option(metavar="TOKEN"))
+    """the WBC service's token (or HOMER_TOKEN)"""
+    tls_ca: Path | None = field(default=None, metadata=option(metavar="PEM"))
+    """root certificate to verify the WBC service with (turns TLS on)"""
+    prompt: str | None = field(default=None, metadata=option(metavar="TEXT"))
+    """object prompt recorded with each episode (default: the task's name)"""
+    cameras: str = field(default="", metadata=option(metavar="SPECS"))
+    """NAME=KIND:ARG,... as homer run --cameras (base1, base2 and wrist)"""
+    calibration: Path | None = field(default=None, metadata=option(metavar="DIR"))
+    """folder of <camera>_extrinsics.json (homer calibrate)"""
+    crop: Literal["homer", "sim"] = field(default="homer", metadata=option(metavar="BOX"))
+    """point-cloud crop: homer (the robot's table box) or sim (the stand-in's scenes)"""
+    reset_robot: bool = True
+    """start each scene with the arm retracted and the gripper open"""
+    track_timeout_s: float = field(default=0.5, metadata=option(metavar="S"))
+    """deadline of each Track and Measure, s"""
 
 
 @dataclass(frozen=True)
@@ -31,7 +56,7 @@ class TeleopConfig:
     """serve HTTPS with a self-signed certificate (Chrome on Android needs a secure context for WebXR)"""
     tls_dir: Path = field(default=DEFAULT_TLS_DIR, metadata=option(metavar="DIR"))
     """where --https keeps its certificate (written once, again when the addresses change)"""
-    control: Literal["whole_body", "base_arm"] = "whole_body"
+    control: Control = "whole_body"
     """whole_body: arm mode's world pose goes to the WBC, base and arm move together; base_arm: the base
     holds in arm mode (decoupled baselines)"""
     collision_avoidance: bool = True

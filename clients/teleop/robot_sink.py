@@ -13,44 +13,17 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 from homer.clients.remote import channel_options
 from homer.clients.robot.camera_specs import open_cameras, parse_camera_specs
 from homer.clients.robot.observe import CROP_BOXES, ObserveConfig, RobotObserver
+from homer.clients.teleop.config import CONTROLS, TeleopRobotConfig
 from homer.clients.teleop.mapping import Targets
-from homer.clients.teleop.sink import CONTROLS
 from homer_client.vocabulary import ControlMode, Observation
 from homer_client.wbc import WbcClient
 
-from homer.config_cli import option
 from homer_robot.cameras.base import Camera
-
-
-@dataclass(frozen=True)
-class TeleopRobotConfig:
-    """the robot (with --robot tidybot)"""
-
-    wbc: str = field(default="127.0.0.1:50051", metadata=option(metavar="ADDR"))
-    """WBC service in robot mode (homer wbc serve --robot tidybot)"""
-    token: str | None = field(default=None, metadata=option(metavar="TOKEN"))
-    """the WBC service's token (or HOMER_TOKEN)"""
-    tls_ca: Path | None = field(default=None, metadata=option(metavar="PEM"))
-    """root certificate to verify the WBC service with (turns TLS on)"""
-    prompt: str | None = field(default=None, metadata=option(metavar="TEXT"))
-    """object prompt recorded with each episode (default: the task's name)"""
-    cameras: str = field(default="", metadata=option(metavar="SPECS"))
-    """NAME=KIND:ARG,... as homer run --cameras (base1, base2 and wrist)"""
-    calibration: Path | None = field(default=None, metadata=option(metavar="DIR"))
-    """folder of <camera>_extrinsics.json (homer calibrate)"""
-    crop: Literal["homer", "sim"] = field(default="homer", metadata=option(metavar="BOX"))
-    """point-cloud crop: homer (the robot's table box) or sim (the stand-in's scenes)"""
-    reset_robot: bool = True
-    """start each scene with the arm retracted and the gripper open"""
-    track_timeout_s: float = field(default=0.5, metadata=option(metavar="S"))
-    """deadline of each Track and Measure, s"""
 
 
 class RobotSink:

@@ -12,14 +12,12 @@ target and the arm alone (``arm_only``) reaches.
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Any
 
 from homer.clients.sim.env import HomerEnv
+from homer.clients.teleop.config import CONTROLS, Control
 from homer.clients.teleop.mapping import Targets
 from homer_client.vocabulary import Observation
-
-Control = Literal["whole_body", "base_arm"]
-CONTROLS: tuple[str, ...] = ("whole_body", "base_arm")
 
 
 def simulator_action(targets: Targets, control: Control) -> dict[str, Any]:

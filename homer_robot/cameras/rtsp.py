@@ -13,7 +13,6 @@ import threading
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -61,6 +60,10 @@ class RtspCamera:
         self.intrinsics = None if intrinsics is None else load_intrinsics(intrinsics)
         self.base_from_camera = None if base_from_camera is None else as_transform(base_from_camera, "base_from_camera")
         self._min_period_s = 0.0 if not max_fps else 1.0 / max_fps
+        try:
+            import cv2  # the robot extra: every `homer` command imports this module (through camera_specs)
+        except ImportError as exc:
+            raise CameraError(f"camera {name!r}: reading an RTSP stream needs OpenCV, the robot extra ({exc})") from exc
         if gstreamer:
             pipeline = self.source if "!" in self.source else gstreamer_pipeline(self.source)
             self._capture = cv2.VideoCapture(pipeline, cv2.CAP_GSTREAMER)
