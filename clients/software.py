@@ -1,4 +1,4 @@
-"""What software produced a result: package versions, the source commit, torch's thread count.
+"""What produced a result: the CPU, package versions, the source commit, torch's thread count.
 
 Evaluation numbers move with the physics engine, the solver and torch's kernels, so ``homer eval``
 and ``homer benchmark`` store this next to every result.
@@ -7,6 +7,7 @@ and ``homer benchmark`` store this next to every result.
 from __future__ import annotations
 
 import importlib.metadata
+import os
 import platform
 import subprocess
 import sys
@@ -14,6 +15,22 @@ from pathlib import Path
 
 PACKAGES: tuple[str, ...] = ("homer", "mujoco", "mink", "daqp", "numpy", "torch", "grpcio", "pillow")
 SOURCE_ROOT = Path(__file__).resolve().parents[1]
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), or what ``platform`` knows where there is none."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def cpu_cores() -> int:
+    """The cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def git_commit(root: Path = SOURCE_ROOT) -> str | None:

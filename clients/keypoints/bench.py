@@ -7,8 +7,6 @@ from __future__ import annotations
 import argparse
 import io
 import json
-import pathlib
-import platform
 import threading
 import time
 from collections.abc import Callable
@@ -18,6 +16,7 @@ from typing import Any
 import grpc
 import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
+from homer.clients.software import cpu_model
 from homer.services.keypoints.server import SERVICE_NAME, KeypointServicer, add_to_server
 from homer.services.server import build_server
 from homer_client.channel import open_channel
@@ -67,16 +66,6 @@ def register_bench(subparsers: argparse._SubParsersAction) -> None:
     )
     add_config_arguments(parser, KeypointBenchConfig)
     parser.set_defaults(func=lambda args: run_bench(config_from_args(KeypointBenchConfig, args)))
-
-
-def _cpu() -> str:
-    try:
-        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def _scene(height: int, width: int) -> tuple[dict[str, Any], str]:
@@ -251,7 +240,7 @@ def run_bench(config: KeypointBenchConfig) -> int:
     print(
         json.dumps(
             {
-                "cpu": _cpu(),
+                "cpu": cpu_model(),
                 "frame": f"{height}x{width}",
                 "scene_source": source,
                 "prompt": "red cube",

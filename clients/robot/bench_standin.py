@@ -14,7 +14,6 @@ import argparse
 import contextlib
 import json
 import os
-import platform
 import secrets
 import socket
 import threading
@@ -28,7 +27,7 @@ from homer.clients.robot.run import RobotServices, RunConfig, run
 from homer.clients.robot.standin import StandinConfig, StandinServers
 from homer.clients.robot.standin_cameras import StandinCameraServer
 from homer.clients.sim.tasks import make_task
-from homer.clients.software import software_versions
+from homer.clients.software import cpu_cores, cpu_model, software_versions
 from homer.services.launcher import service_process
 
 from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option, whole_number
@@ -61,16 +60,6 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 class _SuccessWatch:
@@ -183,8 +172,8 @@ def run_bench(config: StandinBenchConfig) -> dict[str, Any]:
         }
     result["provenance"] = {
         "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "cpu_model": _cpu_model(),
-        "cpu_cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "cpu_model": cpu_model(),
+        "cpu_cores": cpu_cores(),
         "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
         "config": {k: str(v) for k, v in asdict(config).items()},
         **software_versions(),

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import math
-import os
-import platform
 import sys
 import tempfile
 import threading
@@ -15,7 +13,7 @@ from typing import Any
 
 import numpy as np
 import socketio
-from homer.clients.software import software_versions
+from homer.clients.software import cpu_cores, cpu_model, software_versions
 from homer.clients.teleop.app import TeleopApp
 from homer.clients.teleop.bench import TeleopBenchConfig
 from homer.clients.teleop.config import TeleopConfig
@@ -23,16 +21,6 @@ from homer.clients.teleop.config import TeleopConfig
 CIRCLE_RADIUS_M = 0.05
 CIRCLE_PERIOD_S = 4.0
 ECHO_WAIT_S = 1.0
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _percentiles_ms(samples_s: list[float]) -> dict[str, float | int | None]:
@@ -113,8 +101,8 @@ def measure_latency(config: TeleopBenchConfig) -> dict[str, Any]:
             }
     result["provenance"] = {
         "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "cpu_model": _cpu_model(),
-        "cpu_cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "cpu_model": cpu_model(),
+        "cpu_cores": cpu_cores(),
         "command": "homer " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("homer") else " ".join(sys.argv),
         "config": {k: str(v) for k, v in asdict(config).items()},
         **software_versions(),
