@@ -320,10 +320,10 @@ class CalibrateConfig:
     """refine the second camera against the first by ICP of their point clouds"""
     icp_min_fitness: float = 0.5
     """apply the ICP only when this share of the second cloud's points found a partner"""
-    icp_max_correction_mm: float = 10.0
-    """apply the ICP only when it moves the second camera by at most this, mm"""
-    icp_max_correction_deg: float = 2.0
-    """... and turns it by at most this, degrees"""
+    icp_max_correction_mm: float = field(default=10.0, metadata=option(metavar="MM"))
+    """apply the ICP only when it moves the second camera by at most this"""
+    icp_max_correction_deg: float = field(default=2.0, metadata=option(metavar="DEG"))
+    """apply the ICP only when it turns the second camera by at most this"""
 
 
 ROBOT_ERRORS = (ValueError, RuntimeError, OSError, EOFError, RemoteError)
