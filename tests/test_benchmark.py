@@ -86,7 +86,7 @@ def test_a_run_folder_is_identified_by_its_train_config_without_how_it_runs(tmp_
         build_parser().parse_args(["benchmark", "generalization", *folders(tmp_path)])
     )
     data = training.DataInfo(path=tmp_path / "data", episodes=20, image_size=64, seeds=list(range(20)))
-    train = training.train_config("keypose_cond_noaugs", config, data)
+    train = settings.train_config("keypose_cond_noaugs", config, data)
     assert train.cond and not train.augmentations and train.run.episodes == tuple(range(config.demos))
     identity = training.train_identity(train)
     faster = dataclasses.replace(train, run=dataclasses.replace(train.run, threads=7, num_workers=3, resume=True))
@@ -96,7 +96,7 @@ def test_a_run_folder_is_identified_by_its_train_config_without_how_it_runs(tmp_
 
     run_dir = tmp_path / "runs" / "keypose_cond_noaugs"
     run_dir.mkdir(parents=True)
-    (run_dir / settings.STAMP_FILE).write_text(json.dumps({"train_argv": ["keypose"], "data": "d", "seeds": []}))
+    (run_dir / training.STAMP_FILE).write_text(json.dumps({"train_argv": ["keypose"], "data": "d", "seeds": []}))
     state, why = training.run_state(run_dir, {"train": identity}, train)
     assert state == "other" and "homer train arguments" in why
 
@@ -167,7 +167,7 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(
 
     # one demonstration first, so that the benchmark has to append the second (seed 1)
     one = parse(["benchmark", "generalization", *folders(tmp_path), *TINY, "--demos", "1"])
-    assert training.ensure_data(one).seeds == [0]
+    assert settings.ensure_data(one).seeds == [0]
 
     argv = ["benchmark", "generalization", *folders(tmp_path), *TINY]
     assert main(argv) == 0
@@ -214,9 +214,9 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(
     # HoMeR-Cond trained on the colour backend's points, which the benchmark stored in the data first
     from homer_policy.data.store import open_dataset
 
-    stamp = json.loads((tmp_path / "runs" / "keypose_cond" / settings.STAMP_FILE).read_text())
+    stamp = json.loads((tmp_path / "runs" / "keypose_cond" / training.STAMP_FILE).read_text())
     assert stamp["prompted_points"] == "color"
-    assert "prompted_points" not in json.loads((tmp_path / "runs" / "keypose" / settings.STAMP_FILE).read_text())
+    assert "prompted_points" not in json.loads((tmp_path / "runs" / "keypose" / training.STAMP_FILE).read_text())
     assert {ep.group_attrs("keypoints")["backend"] for ep in open_dataset(tmp_path / "data")} == {"color"}
 
     # PNG: a real, non-blank image
@@ -326,19 +326,19 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(
 
     # an interrupted training run is resumed; --retrain trains it from scratch
     longer = parse([*argv, "--steps", "4"])
-    data = training.ensure_data(longer)
+    data = settings.ensure_data(longer)
     keypose_dir = tmp_path / "runs" / "keypose"
-    stamp = json.loads((keypose_dir / settings.STAMP_FILE).read_text())
+    stamp = json.loads((keypose_dir / training.STAMP_FILE).read_text())
     stamp["train"]["run"]["steps"] = 4  # as if a 4-step run stopped at step 2
-    (keypose_dir / settings.STAMP_FILE).write_text(json.dumps(stamp))
+    (keypose_dir / training.STAMP_FILE).write_text(json.dumps(stamp))
     meta = json.loads((keypose_dir / "config.json").read_text())
     meta["train_config"]["steps"] = 4
     (keypose_dir / "config.json").write_text(json.dumps(meta))
-    assert training.ensure_runs(longer, data, ["keypose"])["keypose"]["step"] == 4
+    assert settings.ensure_runs(longer, data, ["keypose"])["keypose"]["step"] == 4
     assert json.loads((keypose_dir / "metrics.jsonl").read_text().splitlines()[-1])["step"] == 4
     longer = dataclasses.replace(longer, reuse=False)
     before = (keypose_dir / "model.safetensors").stat().st_mtime_ns
-    assert training.ensure_runs(longer, data, ["keypose"])["keypose"]["step"] == 4
+    assert settings.ensure_runs(longer, data, ["keypose"])["keypose"]["step"] == 4
     assert (keypose_dir / "model.safetensors").stat().st_mtime_ns != before
 
     # data annotated with another keypoint backend than the cells use: refused, points kept
@@ -346,5 +346,5 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(
 
     annotate_dataset(str(tmp_path / "data"), lambda prompt, obs: None, "oracle", overwrite=True, progress=False)
     with pytest.raises(settings.BenchmarkError, match="from the 'oracle' keypoint backend"):
-        training.ensure_runs(longer, data, ["keypose_cond"])
+        settings.ensure_runs(longer, data, ["keypose_cond"])
     assert {ep.group_attrs("keypoints")["backend"] for ep in open_dataset(tmp_path / "data")} == {"oracle"}

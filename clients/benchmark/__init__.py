@@ -1,12 +1,13 @@
 """``homer benchmark <name>``: whole experiments of the paper (data, training, evaluation, report),
-unlike ``homer bench``'s micro-benchmarks; ``generalization`` writes markdown, JSON and a chart.
+unlike ``homer bench``'s micro-benchmarks; ``generalization`` (the Cube variants) and ``paper`` (the main
+table) write markdown, JSON and a chart.
 """
 
 from __future__ import annotations
 
 import argparse
 
-from homer.clients.benchmark import generalization
+from homer.clients.benchmark import generalization, paper
 
 from homer.config_cli import HelpFormatter
 
@@ -22,3 +23,4 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     benchmarks = parser.add_subparsers(dest="benchmark", metavar="BENCHMARK")
     benchmarks.required = True
     generalization.register_benchmark(benchmarks)
+    paper.register_benchmark(benchmarks)

@@ -36,10 +36,12 @@ from homer.clients.benchmark.settings import (
     add_arguments,
     check_config,
     config_from_namespace,
+    ensure_data,
+    ensure_runs,
     policy_runs,
     runs_needed,
 )
-from homer.clients.benchmark.training import DataInfo, ensure_data, ensure_runs, json_equal
+from homer.clients.benchmark.training import DataInfo, json_equal
 from homer.clients.evaluate import EvalConfig, evaluate
 from homer.clients.remote import RemoteConfig
 from homer.clients.sim.tasks import EVALUATION_SEED_START, make_task

@@ -1,7 +1,8 @@
-"""The generalization benchmark's outputs: a markdown table and a grouped bar chart of a :class:`Table`.
+"""The benchmarks' outputs: a markdown table and a grouped bar chart of a :class:`Table`.
 
 A goal figure ``g`` of 20 episodes is met by ``k`` of ``N`` when ``k >= ceil(g N / 20)``; the paper's
-figures are drawn scaled by ``N / 20``.
+figures are drawn scaled by ``N / 20``. With several training seeds a cell shows their mean and
+each seed's figure, and the goal is checked on the mean.
 """
 
 from __future__ import annotations
@@ -19,13 +20,22 @@ class Table:
     methods: Sequence[tuple[str, str]]
     variants: Sequence[tuple[str, str]]
     episodes: int
-    successes: Mapping[str, Mapping[str, int]]  # method -> variant -> successes out of ``episodes``
+    successes: Mapping[str, Mapping[str, float]]  # method -> variant -> successes out of ``episodes`` (seeds' mean)
     paper: Mapping[str, Mapping[str, int]]  # method -> variant -> successes out of ``paper_episodes``
     paper_episodes: int
     goal_method: str
     goal: Mapping[str, int]  # variant -> successes out of ``paper_episodes``
     errors: Mapping[str, Mapping[str, int]] = field(default_factory=dict)  # crashed episodes per cell
     notes: Sequence[str] = ()
+    per_seed: Mapping[str, Mapping[str, Sequence[int]]] = field(default_factory=dict)  # each training seed's
+
+    def cell(self, method: str, variant: str) -> str | None:
+        """``k/N``, with each seed's figure where there are several (``19/20 (18, 20, 19)``); None: not run."""
+        k = self.successes.get(method, {}).get(variant)
+        if k is None:
+            return None
+        seeds = self.per_seed.get(method, {}).get(variant, ())
+        return f"{count(k)}/{self.episodes}" + (f" ({', '.join(map(str, seeds))})" if len(seeds) > 1 else "")
 
     def needed(self, variant: str) -> int:
         """Successes out of ``episodes`` that meet the goal of ``variant``."""
@@ -39,37 +49,61 @@ class Table:
         return row[variant] >= self.needed(variant)
 
 
+def count(k: float) -> str:
+    """A success count or a mean of them: ``19``, ``18.7``."""
+    return str(round(k)) if float(k).is_integer() else f"{k:.1f}"
+
+
 def _label(table: Table, method: str) -> str:
     return dict(table.methods).get(method, method)
 
 
-def markdown(table: Table, title: str, description: str) -> str:
-    """Results table, the paper's table and the goal check, as one markdown document."""
+def _paper(table: Table, method: str, variant: str) -> str:
+    row = table.paper.get(method, {})
+    return f"{row[variant]}/{table.paper_episodes}" if variant in row else "—"
+
+
+def _ours(table: Table, method: str, variant: str) -> str:
+    crashed = table.errors.get(method, {}).get(variant, 0)
+    return (table.cell(method, variant) or "—") + (f" ({crashed} crashed)" if crashed else "")
+
+
+def markdown(
+    table: Table, title: str, description: str, goal_title: str | None = None, paper_beside: bool = False
+) -> str:
+    """Results table, the paper's figures and the goal check, as one markdown document.
+
+    ``paper_beside``: one table with the paper's column beside each of ours (else a table of its
+    own); ``goal_title`` heads the goal section (default: above the best paper figure)."""
+    paper_source = "Sundaresan et al., CoRL 2025"
     header = "| method | " + " | ".join(label for _, label in table.variants) + " |"
     rule = "|---|" + "---|" * len(table.variants)
-    lines = [f"# {title}", "", description, "", f"## This run (successes out of {table.episodes})", "", header, rule]
-    for method, label in table.methods:
-        cells = []
-        for variant, _ in table.variants:
-            k = table.successes.get(method, {}).get(variant)
-            crashed = table.errors.get(method, {}).get(variant, 0)
-            cell = "—" if k is None else f"{k}/{table.episodes}"
-            cells.append(cell + (f" ({crashed} crashed)" if crashed else ""))
-        lines.append(f"| {label} | " + " | ".join(cells) + " |")
-
-    lines += ["", f"## Paper (Sundaresan et al., CoRL 2025; successes out of {table.paper_episodes})", "", header, rule]
-    for method, label in table.methods:
-        row = table.paper.get(method, {})
-        lines.append(
-            f"| {label} (paper) | "
-            + " | ".join(f"{row[v]}/{table.paper_episodes}" if v in row else "—" for v, _ in table.variants)
-            + " |"
-        )
+    lines = [f"# {title}", "", description, ""]
+    if paper_beside:
+        lines += [
+            f"## This run (successes out of {table.episodes}) beside the paper ({paper_source}; out of "
+            f"{table.paper_episodes})",
+            "",
+            "| method | " + " | ".join(f"{label} | {label} (paper)" for _, label in table.variants) + " |",
+            "|---|" + "---|---|" * len(table.variants),
+        ]
+        for method, label in table.methods:
+            cells = [f"{_ours(table, method, v)} | {_paper(table, method, v)}" for v, _ in table.variants]
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    else:
+        lines += [f"## This run (successes out of {table.episodes})", "", header, rule]
+        for method, label in table.methods:
+            lines.append(f"| {label} | " + " | ".join(_ours(table, method, v) for v, _ in table.variants) + " |")
+        lines += ["", f"## Paper ({paper_source}; successes out of {table.paper_episodes})", "", header, rule]
+        for method, label in table.methods:
+            lines.append(
+                f"| {label} (paper) | " + " | ".join(_paper(table, method, v) for v, _ in table.variants) + " |"
+            )
 
     goal_label = _label(table, table.goal_method)
     lines += [
         "",
-        f"## Goal: {goal_label} above the best paper figure in every column",
+        f"## Goal: {goal_title or f'{goal_label} above the best paper figure in every column'}",
         "",
         "| | " + " | ".join(label for _, label in table.variants) + " |",
         rule,
@@ -83,10 +117,9 @@ def markdown(table: Table, title: str, description: str) -> str:
         )
         + " |"
     )
-    measured = table.successes.get(table.goal_method, {})
     lines.append(
         f"| {goal_label} (this run) | "
-        + " | ".join(f"{measured[v]}/{table.episodes}" if v in measured else "not evaluated" for v, _ in table.variants)
+        + " | ".join(table.cell(table.goal_method, v) or "not evaluated" for v, _ in table.variants)
         + " |"
     )
     verdicts = {True: "**met**", False: "not met", None: "—"}
@@ -96,9 +129,12 @@ def markdown(table: Table, title: str, description: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def bar_chart(table: Table, path: str | Path, title: str) -> Path:
-    """Grouped bars (x = variants, one bar per method, y = successes out of N) with the paper's
-    figures as hollow diamonds on each bar and the goal as a dashed tick on the goal method's bar."""
+def bar_chart(
+    table: Table, path: str | Path, title: str, xlabel: str = "Cube variant (training: green cube only)"
+) -> Path:
+    """Grouped bars (x = variants, one bar per method, y = successes out of N, the seeds' mean) with
+    each seed's figure as a dot where there are several, the paper's figures as hollow diamonds on
+    each bar and the goal as a dashed tick on the goal method's bar."""
     import matplotlib  # only where a chart is drawn: it takes a second to import
 
     matplotlib.use("Agg")
@@ -120,7 +156,7 @@ def bar_chart(table: Table, path: str | Path, title: str) -> Path:
             ax.text(
                 bar.get_x() + bar.get_width() / 2,
                 y / 2 if inside else y + 0.01 * table.episodes,
-                str(y),
+                count(y),
                 ha="center",
                 va="center" if inside else "bottom",
                 fontsize=9,
@@ -128,6 +164,10 @@ def bar_chart(table: Table, path: str | Path, title: str) -> Path:
                 fontweight="bold" if inside else "normal",
                 zorder=5,
             )
+        for x, (v, _) in zip(xs, table.variants):
+            seeds = table.per_seed.get(method, {}).get(v, ())
+            if len(seeds) > 1:
+                ax.scatter([x] * len(seeds), seeds, s=12, color="black", alpha=0.6, zorder=4)
         paper = table.paper.get(method, {})
         px = [x for x, (v, _) in zip(xs, table.variants) if v in paper]
         py = [paper[v] * scale for v, _ in table.variants if v in paper]
@@ -139,7 +179,7 @@ def bar_chart(table: Table, path: str | Path, title: str) -> Path:
     ax.set_xlim(-0.5, n_variants - 0.5)
     ax.set_ylim(0, table.episodes * 1.15)
     ax.yaxis.set_major_locator(MaxNLocator(integer=True))
-    ax.set_xlabel("Cube variant (training: green cube only)")
+    ax.set_xlabel(xlabel)
     ax.set_ylabel(f"successes out of {table.episodes}")
     ax.set_title(title)
     ax.grid(axis="y", alpha=0.3, zorder=0)

@@ -1,5 +1,6 @@
-"""What the generalization benchmark compares (methods, Cube variants, the goal) and
-:class:`GeneralizationConfig`, from which ``homer benchmark generalization``'s options are derived.
+"""What the generalization benchmark compares (methods, Cube variants, the goal),
+:class:`GeneralizationConfig`, from which ``homer benchmark generalization``'s options are derived,
+and its data and run folders in the terms of :mod:`.training`.
 """
 
 from __future__ import annotations
@@ -10,15 +11,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from homer.clients.benchmark import training
+from homer.clients.benchmark.training import BenchmarkError, DataInfo, PolicyTrainConfig, TrainingConfig
 from homer.clients.remote import RemoteConfig
 from homer.clients.sim.tasks import EVALUATION_SEED_START
 
 from homer.config_cli import add_config_arguments, config_from_args, option, whole_number
 from homer_policy.agent import AgentConfig
-from homer_policy.config import PRESETS
+from homer_policy.config import PRESETS, KeyposeConfig
+from homer_policy.train.cli import build_configs
 
 PAPER_EPISODES = 20
-STAMP_FILE = "benchmark_run.json"
 RESULTS_FILE = "generalization.json"
 TABLE_FILE = "generalization.md"
 CHART_FILE = "generalization.png"
@@ -75,12 +78,8 @@ RUNS: dict[str, tuple[str, dict[str, Any]]] = {
 }
 
 
-class BenchmarkError(Exception):
-    """Input or on-disk state the user has to change (exit code 2)."""
-
-
 # -- configuration ---------------------------------------------------------------------------------
-def _names(kind: str, table: dict[str, Any]) -> Callable[[str], tuple[str, ...]]:
+def names_option(kind: str, table: dict[str, Any]) -> Callable[[str], tuple[str, ...]]:
     """An ``option(parse=...)`` for a comma-separated list of names from ``table``."""
 
     def parse(text: str) -> tuple[str, ...]:
@@ -97,22 +96,6 @@ def _names(kind: str, table: dict[str, Any]) -> Callable[[str], tuple[str, ...]]
 
 _positive = whole_number(1)
 PresetName = Literal[PRESETS]  # type: ignore[valid-type]
-
-
-@dataclass(frozen=True)
-class TrainingConfig:
-    """small runs (quick checks; unset: the preset's)"""
-
-    steps: int | None = field(default=None, metadata=option(parse=_positive, metavar="N"))
-    """training steps of every policy"""
-    train_batch_size: int | None = field(default=None, metadata=option(parse=_positive, metavar="N"))
-    """training batch size"""
-    train_workers: int | None = field(default=None, metadata=option(metavar="N"))
-    """DataLoader workers while training"""
-    threads: int = field(default=0, metadata=option(metavar="N"))
-    """torch CPU threads for training; 0: torch's choice"""
-    image_size: int = field(default=128, metadata=option(parse=_positive, metavar="PX"))
-    """image side of newly collected data, px"""
 
 
 @dataclass(frozen=True)
@@ -148,11 +131,11 @@ class GeneralizationConfig:
     preset: PresetName = "cpu"
     """model and training sizes of every policy"""
     methods: tuple[str, ...] = field(
-        default=tuple(METHODS), metadata=option(parse=_names("method", METHODS), metavar="A,B")
+        default=tuple(METHODS), metadata=option(parse=names_option("method", METHODS), metavar="A,B")
     )
     """methods to run"""
     variants: tuple[str, ...] = field(
-        default=tuple(VARIANTS), metadata=option(parse=_names("variant", VARIANTS), metavar="A,B")
+        default=tuple(VARIANTS), metadata=option(parse=names_option("variant", VARIANTS), metavar="A,B")
     )
     """variants"""
     seed_start: int | None = field(default=None, metadata=option(metavar="SEED"))
@@ -199,8 +182,7 @@ def check_config(config: GeneralizationConfig) -> None:
             f"--seed-start {config.seed_start} is below the held-out evaluation seeds (>= {EVALUATION_SEED_START}); "
             "lower seeds are the training scenes"
         )
-    if config.training.train_workers is not None and config.training.train_workers < 0:
-        raise BenchmarkError(f"--train-workers must be >= 0, got {config.training.train_workers}")
+    training.check_training(config.training)
     if config.services.timeout_s <= 0:
         raise BenchmarkError(f"--timeout-s must be positive, got {config.services.timeout_s}")
 
@@ -218,3 +200,52 @@ def runs_needed(methods: Sequence[str], remote: bool) -> list[str]:
             if run not in runs:
                 runs.append(run)
     return runs
+
+
+# -- data and run folders --------------------------------------------------------------------------
+def ensure_data(config: GeneralizationConfig) -> DataInfo:
+    """``--demos`` cube demonstrations at ``--data``, collecting the missing ones."""
+    return training.ensure_data(
+        Path(config.data),
+        TRAIN_TASK,
+        config.demos,
+        image_size=config.training.image_size,
+        no_collect=config.no_collect,
+    )
+
+
+def train_config(run: str, config: GeneralizationConfig, data: DataInfo) -> PolicyTrainConfig:
+    """The ``homer train`` config of run folder ``run``."""
+    policy, options = RUNS[run]
+    return training.train_config(
+        policy,
+        options,
+        data=data,
+        out=Path(config.runs) / run,
+        preset=config.preset,
+        demos=config.demos,
+        training=config.training,
+    )
+
+
+def runs_on_prompted_points(config: GeneralizationConfig, data: DataInfo, runs: Sequence[str]) -> list[str]:
+    """The runs whose keypose config trains on the dataset's prompted points."""
+    models = {run: build_configs(train_config(run, config, data))[0] for run in runs}
+    return [run for run, model in models.items() if isinstance(model, KeyposeConfig) and model.cond_point_prompted]
+
+
+def ensure_runs(config: GeneralizationConfig, data: DataInfo, runs: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """Train, resume or reuse each run folder; returns ``{run: {path, step, sha256, ...}}``.
+
+    A run folder's identity, which ``benchmark_run.json`` records, is its train config
+    (``train_identity``), the dataset and its seeds, and the prompted points' backend."""
+    prompted = runs_on_prompted_points(config, data, runs)
+    backend = training.ensure_prompted_points(data, config.keypoint_backend, config.services) if prompted else None
+    out: dict[str, dict[str, Any]] = {}
+    for run in runs:
+        train = train_config(run, config, data)
+        stamp = training.run_stamp(train, data)
+        if run in prompted:
+            stamp["prompted_points"] = backend
+        out[run] = training.ensure_run(train, stamp, config.reuse)
+    return out

@@ -1,6 +1,7 @@
-"""The generalization benchmark's data and run folders: demonstrations collected where missing,
-annotated with a keypoint backend's points where a run trains on them, and each run folder trained,
-resumed or reused (``benchmark_run.json`` records what it was trained with).
+"""The benchmarks' shared stages: demonstrations collected where missing, annotated with a keypoint
+backend's points where a run trains on them, and each run folder trained, resumed or reused
+(``benchmark_run.json`` records what it was trained with). ``homer benchmark generalization`` and
+``homer benchmark paper`` both build on these.
 """
 
 from __future__ import annotations
@@ -9,28 +10,60 @@ import hashlib
 import json
 import logging
 import shutil
-from collections.abc import Sequence
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import grpc
-from homer.clients.benchmark.settings import RUNS, STAMP_FILE, TRAIN_TASK, BenchmarkError, GeneralizationConfig
 from homer.clients.evaluate import local_keypoint_locator
 from homer.clients.keypoints.annotate import ANNOTATION_GROUP, annotate_dataset, server_locator, summary
 from homer.clients.sim.collect import CollectConfig, collect
 from homer_client.channel import token_or_env
 from homer_client.keypoints import KeypointClient
 
-from homer.config_cli import config_key
+from homer.config_cli import config_key, option, whole_number
 from homer_policy.checkpoint import CONFIG_FILE, MODEL_FILE, read_config
-from homer_policy.config import KeyposeConfig, TrainConfig, config_from_json
+from homer_policy.config import TrainConfig, config_from_json
 from homer_policy.data.readers import PROMPTED_POINT_KEY
 from homer_policy.data.store import DatasetError, open_dataset
 from homer_policy.train.cli import DenseTrainConfig, KeyposeTrainConfig, TrainRunConfig, build_configs
 from homer_policy.train.cli import train as train_policy
 
+if TYPE_CHECKING:
+    from homer.clients.benchmark.settings import ServicesConfig
+
 _LOGGER = logging.getLogger(__name__)
+
+STAMP_FILE = "benchmark_run.json"
+PolicyTrainConfig = KeyposeTrainConfig | DenseTrainConfig
+
+
+class BenchmarkError(Exception):
+    """Input or on-disk state the user has to change (exit code 2)."""
+
+
+_positive = whole_number(1)
+
+
+@dataclass(frozen=True)
+class TrainingConfig:
+    """small runs (quick checks; unset: the preset's)"""
+
+    steps: int | None = field(default=None, metadata=option(parse=_positive, metavar="N"))
+    """training steps of every policy"""
+    train_batch_size: int | None = field(default=None, metadata=option(parse=_positive, metavar="N"))
+    """training batch size"""
+    train_workers: int | None = field(default=None, metadata=option(metavar="N"))
+    """DataLoader workers while training"""
+    threads: int = field(default=0, metadata=option(metavar="N"))
+    """torch CPU threads for training; 0: torch's choice"""
+    image_size: int = field(default=128, metadata=option(parse=_positive, metavar="PX"))
+    """image side of newly collected data, px"""
+
+
+def check_training(training: TrainingConfig) -> None:
+    if training.train_workers is not None and training.train_workers < 0:
+        raise BenchmarkError(f"--train-workers must be >= 0, got {training.train_workers}")
 
 
 # -- 1. data ---------------------------------------------------------------------------------------
@@ -42,8 +75,8 @@ class DataInfo:
     seeds: list[int]
 
 
-def _open_demos(path: Path, demos: int) -> Any:
-    """The dataset at ``path`` (None if absent), checked to start with ``demos`` cube episodes."""
+def _open_demos(path: Path, demos: int, task: str) -> Any:
+    """The dataset at ``path`` (None if absent), checked to start with ``demos`` episodes of ``task``."""
     if not path.exists():
         return None
     try:
@@ -51,71 +84,85 @@ def _open_demos(path: Path, demos: int) -> Any:
     except DatasetError as exc:
         raise BenchmarkError(f"--data {path}: {exc}") from None
     for episode in list(dataset)[:demos]:
-        if episode.task != TRAIN_TASK:
+        if episode.task != task:
             raise BenchmarkError(
-                f"--data {path}: episode {episode.name} is a {episode.task!r} demonstration; the benchmark trains on "
-                f"{TRAIN_TASK!r} demonstrations only (choose another --data)"
+                f"--data {path}: episode {episode.name} is a {episode.task!r} demonstration; this folder is for "
+                f"{task!r} demonstrations only (choose another --data)"
             )
     return dataset
 
 
-def ensure_data(config: GeneralizationConfig) -> DataInfo:
-    """``--demos`` cube demonstrations at ``--data``, collecting the missing ones."""
-    path = Path(config.data)
-    dataset = _open_demos(path, config.demos)
+def ensure_data(
+    path: Path, task: str, demos: int, *, image_size: int, no_collect: bool, control: str = "whole_body"
+) -> DataInfo:
+    """``demos`` demonstrations of ``task`` at ``path``, collecting the missing ones from scene seed 0
+    up (``homer collect`` skips the seeds the store holds); ``control`` is the expert's control."""
+    dataset = _open_demos(path, demos, task)
     have = len(dataset) if dataset is not None else 0
-    next_seed = max(e.seed for e in dataset) + 1 if have else 0
-    if have < config.demos:
-        if config.no_collect:
+    if have < demos:
+        flag = f" --control {control}" if control != "whole_body" else ""
+        if no_collect:
             raise BenchmarkError(
-                f"--data {path} holds {have} demonstrations, {config.demos} needed, and --no-collect forbids collecting "
-                f"(run `homer collect --task {TRAIN_TASK} --episodes {config.demos - have} --seed-start {next_seed} --out {path}` "
+                f"--data {path} holds {have} demonstrations, {demos} needed, and --no-collect forbids collecting "
+                f"(run `homer collect --task {task}{flag} --episodes {demos} --seed-start 0 --out {path}` "
                 "or drop --no-collect)"
             )
-        collection = CollectConfig(
-            task=TRAIN_TASK,
-            out=path,
-            episodes=config.demos - have,
-            seed_start=next_seed,
-            image_size=config.training.image_size,
-        )
+        options: dict[str, Any] = {"image_size": image_size}
+        if control != "whole_body":
+            if "control" not in {f.name for f in fields(CollectConfig)}:
+                raise BenchmarkError(f"{path}: collecting {control} demonstrations needs `homer collect --control`")
+            options["control"] = control
         if dataset is not None:  # more of the same: the store's image size and cloud size
-            collection = replace(
-                collection, image_size=int(dataset.meta.image_size[0]), num_points=int(dataset.meta.num_points)
-            )
-        code = collect(collection)
-        dataset = _open_demos(path, config.demos)
-        if code != 0 or dataset is None or len(dataset) < config.demos:
-            raise RuntimeError(
-                f"collecting {config.demos - have} cube demonstrations into {path} failed (exit code {code})"
-            )
+            options.update(image_size=int(dataset.meta.image_size[0]), num_points=int(dataset.meta.num_points))
+        code = collect(CollectConfig(task=task, out=path, episodes=demos, seed_start=0, **options))
+        dataset = _open_demos(path, demos, task)
+        if code != 0 or dataset is None or len(dataset) < demos:
+            raise RuntimeError(f"collecting {demos - have} {task} demonstrations into {path} failed (exit code {code})")
     assert dataset is not None
-    return DataInfo(
-        path, len(dataset), int(dataset.meta.image_size[0]), [e.seed for e in list(dataset)[: config.demos]]
-    )
+    return DataInfo(path, len(dataset), int(dataset.meta.image_size[0]), [e.seed for e in list(dataset)[:demos]])
 
 
 # -- 2. training -----------------------------------------------------------------------------------
+def seed_suffix(seed: int) -> str:
+    """A run folder's suffix for training seed ``seed``: none for seed 0, ``_seed<k>`` otherwise."""
+    return f"_seed{seed}" if seed else ""
+
+
 def train_config(
-    run: str, config: GeneralizationConfig, data: DataInfo, resume: bool = False
-) -> KeyposeTrainConfig | DenseTrainConfig:
-    """The ``homer train`` config of run folder ``run``: what defines its weights (data, preset,
-    episodes, steps, batch size, the run's own options) and how this machine runs it."""
-    policy, options = RUNS[run]
-    training = config.training
+    policy: str,
+    options: dict[str, Any],
+    *,
+    data: DataInfo,
+    out: Path,
+    preset: str,
+    demos: int,
+    training: TrainingConfig,
+    seed: int = 0,
+    steps: int | None = None,
+) -> PolicyTrainConfig:
+    """The ``homer train`` config of one run folder: what defines its weights (data, preset, the
+    first ``demos`` episodes, steps, batch size, seed, the run's ``options``) and how this machine
+    runs it. ``steps`` overrides ``--steps``; both unset: the preset's."""
     run_config = TrainRunConfig(
         data=data.path,
-        out=Path(config.runs) / run,
-        preset=config.preset,
-        episodes=tuple(range(config.demos)),
-        steps=training.steps,
+        out=out,
+        preset=preset,
+        episodes=tuple(range(demos)),
+        steps=steps if steps is not None else training.steps,
         batch_size=training.train_batch_size,
         threads=training.threads,
         num_workers=training.train_workers,
-        resume=resume,
+        resume=False,
+        seed=seed,
     )
     cls = KeyposeTrainConfig if policy == "keypose" else DenseTrainConfig
     return cls(run=run_config, **options)
+
+
+def samples_seen(train: PolicyTrainConfig) -> int:
+    """Training samples a run sees: its steps times its batch size (the preset's where unset)."""
+    schedule = build_configs(train)[1]
+    return schedule.steps * schedule.batch_size
 
 
 # How a run is executed, not what it learns: left out of its identity.
@@ -195,16 +242,8 @@ def _looks_like_run(run_dir: Path) -> bool:
     return any((run_dir / name).exists() for name in (STAMP_FILE, "config.json", "checkpoints", "metrics.jsonl"))
 
 
-def runs_on_prompted_points(config: GeneralizationConfig, data: DataInfo, runs: Sequence[str]) -> list[str]:
-    """The runs whose keypose config trains on the dataset's prompted points."""
-    models = {run: build_configs(train_config(run, config, data))[0] for run in runs}
-    return [run for run, model in models.items() if isinstance(model, KeyposeConfig) and model.cond_point_prompted]
-
-
-def ensure_prompted_points(config: GeneralizationConfig, data: DataInfo) -> str:
-    """Annotate ``--data`` with ``--keypoint-backend``'s points unless it already is; the backend."""
-    backend = config.keypoint_backend
-    services = config.services
+def ensure_prompted_points(data: DataInfo, backend: str, services: ServicesConfig) -> str:
+    """Annotate ``data`` with ``backend``'s points unless it already is; the backend."""
     episodes = list(open_dataset(data.path))
     have = {
         ep.group_attrs(ANNOTATION_GROUP).get("backend") if ep.get(PROMPTED_POINT_KEY) is not None else None
@@ -244,41 +283,42 @@ def ensure_prompted_points(config: GeneralizationConfig, data: DataInfo) -> str:
     return backend
 
 
-def ensure_runs(config: GeneralizationConfig, data: DataInfo, runs: Sequence[str]) -> dict[str, dict[str, Any]]:
-    """Train, resume or reuse each run folder; returns ``{run: {path, step, fingerprint, ...}}``.
+def run_stamp(train: PolicyTrainConfig, data: DataInfo) -> dict[str, Any]:
+    """What ``benchmark_run.json`` records of a run: its train config, the dataset and its seeds."""
+    return {"train": train_identity(train), "data": str(data.path.resolve()), "seeds": data.seeds}
 
-    A run folder's identity, which ``benchmark_run.json`` records, is its train config
-    (``train_identity``), the dataset and its seeds, and the prompted points' backend."""
-    prompted = runs_on_prompted_points(config, data, runs)
-    backend = ensure_prompted_points(config, data) if prompted else None
-    out: dict[str, dict[str, Any]] = {}
-    for run in runs:
-        run_dir = Path(config.runs) / run
-        train = train_config(run, config, data)
-        stamp = {"train": train_identity(train), "data": str(data.path.resolve()), "seeds": data.seeds}
-        if run in prompted:
-            stamp["prompted_points"] = backend
-        state, why = run_state(run_dir, stamp, train)
-        if not config.reuse and state != "train":
-            if run_dir.exists() and not _looks_like_run(run_dir):
-                raise BenchmarkError(f"--retrain: {run_dir} does not look like a training run; refusing to delete it")
-            shutil.rmtree(run_dir, ignore_errors=False)
-            state, why = "train", "--retrain"
-        if state == "other":
-            raise BenchmarkError(f"{why}; pass --retrain to replace it, or choose another --runs")
-        _LOGGER.info("homer benchmark: %s: %s (%s)", run, state, why)
-        if state in ("train", "resume"):
-            run_dir.mkdir(parents=True, exist_ok=True)
-            (run_dir / STAMP_FILE).write_text(json.dumps(stamp, indent=2) + "\n")
-            code = train_policy(train_config(run, config, data, resume=state == "resume"))
-            if code != 0:
-                raise RuntimeError(f"training {run} in {run_dir} failed with exit code {code}")
-        out[run] = run_record(run_dir)
-    return out
+
+def ensure_run(train: PolicyTrainConfig, stamp: dict[str, Any], reuse: bool) -> dict[str, Any]:
+    """Train, resume or reuse the run folder ``train.run.out`` (``reuse`` False: train it again);
+    returns :func:`run_record` with ``state``, what was done."""
+    run_dir = Path(train.run.out)
+    state, why = run_state(run_dir, stamp, train)
+    if not reuse and state != "train":
+        if run_dir.exists() and not _looks_like_run(run_dir):
+            raise BenchmarkError(f"--retrain: {run_dir} does not look like a training run; refusing to delete it")
+        shutil.rmtree(run_dir, ignore_errors=False)
+        state, why = "train", "--retrain"
+    if state == "other":
+        raise BenchmarkError(f"{why}; pass --retrain to replace it, or choose another --runs")
+    _LOGGER.info("homer benchmark: %s: %s (%s)", run_dir, state, why)
+    if state in ("train", "resume"):
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / STAMP_FILE).write_text(json.dumps(stamp, indent=2) + "\n")
+        code = train_policy(replace(train, run=replace(train.run, resume=state == "resume")))
+        if code != 0:
+            raise RuntimeError(f"training {run_dir} failed with exit code {code}")
+    return {**run_record(run_dir), "state": state}
 
 
 def run_record(run_dir: Path) -> dict[str, Any]:
-    """Identity of a finished run folder: its step, preset and the SHA-256 of its weights."""
+    """Identity of a finished run folder: its step, preset, the SHA-256 of its weights and the
+    training samples it saw (steps times batch size)."""
     meta = read_config(run_dir)
     digest = hashlib.sha256((run_dir / MODEL_FILE).read_bytes()).hexdigest()
-    return {"path": str(run_dir), "step": int(meta["step"]), "preset": meta.get("preset", ""), "sha256": digest}
+    return {
+        "path": str(run_dir),
+        "step": int(meta["step"]),
+        "preset": meta.get("preset", ""),
+        "sha256": digest,
+        "samples_seen": int(meta["step"]) * int(meta["train_config"]["batch_size"]),
+    }
