@@ -20,7 +20,7 @@ $(STAMP): pyproject.toml packages/homer-client/pyproject.toml
 	# torch first. Where pip finds a local CPU wheel of torch 2.13.0 it takes that; elsewhere PyPI's
 	# build (CUDA on Linux) comes, unless TORCH_PIP_ARGS names another index (see the README).
 	$(BIN)/pip install -q $(TORCH_PIP_ARGS) torch==2.13.0 || $(BIN)/pip install -q $(TORCH_PIP_ARGS) torch
-	$(BIN)/pip install -q -e packages/homer-client -e '.[policy,molmo,teleop,annotate,dev]'
+	$(BIN)/pip install -q -e packages/homer-client -e '.[policy,molmo,teleop,annotate,dev,ray]'
 	touch $(STAMP)
 
 # Headless Chromium for the browser tests of `homer teleop` and `homer annotate` (Debian's packages,

@@ -34,14 +34,19 @@ def worker_count(requested: int, episodes: int) -> int:
     return max(1, min(cores, episodes))
 
 
-def _initialize(setup: Callable[..., Any], setup_args: tuple[Any, ...]) -> None:
-    """A worker's start: one torch thread, then ``setup(*setup_args)`` kept for its episodes."""
-    global _state
+def limit_torch_threads() -> None:
+    """Run torch in this process on ``WORKER_TORCH_THREADS`` threads (its pools too, if not yet started)."""
     for name in THREAD_VARIABLES:
         os.environ[name] = str(WORKER_TORCH_THREADS)
     import torch
 
     torch.set_num_threads(WORKER_TORCH_THREADS)
+
+
+def _initialize(setup: Callable[..., Any], setup_args: tuple[Any, ...]) -> None:
+    """A worker's start: one torch thread, then ``setup(*setup_args)`` kept for its episodes."""
+    global _state
+    limit_torch_threads()
     _state = setup(*setup_args)
 
 

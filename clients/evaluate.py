@@ -2,7 +2,9 @@
 
 Both run the same ``homer_policy.agent.HybridAgent`` (remote: through the three services), so they
 give the same episodes for the same seeds; in-process, ``--workers N`` spreads them over processes
-(:mod:`homer.clients.eval_workers`). Seeds, salient points, outputs, failures: docs/evaluation.md.
+(:mod:`homer.clients.eval_workers`, by default one per core) and ``--ray ADDRESS`` over the machines
+of a Ray cluster (:mod:`homer.clients.eval_ray`). Seeds, salient points, outputs, failures:
+docs/evaluation.md.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+from homer.clients.eval_ray import map_on_ray
 from homer.clients.eval_workers import WORKER_TORCH_THREADS, map_in_workers, worker_count
 from homer.clients.remote import RemoteConfig, RemoteStack
 from homer.clients.sim.tasks import EVALUATION_SEED_START, TASK_NAMES
@@ -90,8 +93,10 @@ class EvalConfig:
     """count a crashing episode as a failure and go on"""
     json: bool = False
     """print the summary as JSON instead of a table"""
-    workers: int = field(default=1, metadata=option(metavar="N"))
-    """worker processes for the episodes, each with one torch thread (0: the cores available)"""
+    workers: int = field(default=0, metadata=option(metavar="N"))
+    """episode processes (--ray: actors); 0: all cores"""
+    ray: str | None = field(default=None, metadata=option(metavar="ADDRESS"))
+    """run the episodes on the Ray cluster at HOST:PORT (in-process only)"""
     agent: AgentConfig = field(default_factory=AgentConfig)
     remote: RemoteConfig = field(default_factory=RemoteConfig)
 
@@ -315,7 +320,8 @@ def evaluate(config: EvalConfig, remote: RemoteStack | None = None) -> list[Eval
     With ``config.remote.remote``, ``remote`` may be a connected :class:`RemoteStack` to use
     instead of connecting from ``config.remote`` (it stays open: the caller closes it). The
     environment and a stack connected here are closed however the evaluation ends. In-process,
-    ``config.workers`` > 1 runs the episodes on that many processes (:func:`_evaluate_in_workers`).
+    ``config.workers`` > 1 runs the episodes on that many processes, and ``config.ray`` on the
+    actors of a Ray cluster (:func:`_evaluate_in_workers`).
     """
     workers = resolve_workers(config)
     keypose_dir, dense_dir = resolve_checkpoints(config)
@@ -332,7 +338,7 @@ def evaluate(config: EvalConfig, remote: RemoteStack | None = None) -> list[Eval
             f"{', '.join(overrides)}: in-process only; with --remote the policy server's dense checkpoint "
             "decides (its config.json's model_config)"
         )
-    if workers > 1:
+    if workers > 1 or config.ray is not None:
         return [_evaluate_in_workers(keypose_dir, dense_dir, config, workers)]
     owns_remote = False
     if not config.remote.remote:
@@ -362,13 +368,20 @@ def evaluate(config: EvalConfig, remote: RemoteStack | None = None) -> list[Eval
 
 def resolve_workers(config: EvalConfig) -> int:
     """The processes ``config``'s episodes run on: ``--workers`` (0: the cores available), at most
-    one per episode; one with ``--remote``, whose episodes run one after another."""
+    one per episode; one with ``--remote``, whose episodes run one after another. With ``--ray``
+    the Ray actors asked for, as given (0: the cluster's CPUs, known once connected)."""
     if config.workers < 0:
         raise ValueError(f"--workers {config.workers}: expected a whole number >= 0 (0: the cores available)")
     if config.remote.remote:
+        if config.ray is not None:
+            raise ValueError("--ray: in-process only; with --remote the services run the policies")
         if config.workers > 1:
             raise ValueError("--workers: in-process only; with --remote the episodes run one after another")
         return 1
+    if config.ray is not None:
+        if config.video_dir is not None:
+            raise ValueError("--video-dir: not with --ray, whose episodes run on the cluster's machines")
+        return config.workers
     return worker_count(config.workers, config.episodes)
 
 
@@ -465,7 +478,8 @@ def prepare_runner(
 def _evaluate_in_workers(
     keypose_dir: str | None, dense_dir: str | None, config: EvalConfig, workers: int
 ) -> EvalSummary:
-    """The in-process episodes of :func:`evaluate` on ``workers`` processes, in seed order."""
+    """The in-process episodes of :func:`evaluate` on ``workers`` processes, or with ``config.ray``
+    on that many Ray actors (0: the cluster's CPUs), in seed order."""
     bar = tqdm(total=config.episodes, desc=f"eval {config.task}", unit="episode", file=sys.stderr)
     done: list[EpisodeResult] = []
 
@@ -474,9 +488,12 @@ def _evaluate_in_workers(
         bar.set_postfix(success=f"{sum(r.success for r in done)}/{len(done)}", refresh=False)
         bar.update()
 
-    setup_args = (keypose_dir, dense_dir, config)
     try:
-        items = map_in_workers(_prepare_in_worker, setup_args, _episode_in_worker, config.episodes, workers, on_result)
+        episodes = (_episode_in_worker, config.episodes, workers, on_result)
+        if config.ray is not None:  # the checkpoints travel by content: the cluster cannot read these paths
+            items = map_on_ray(config.ray, _prepare_in_worker, (keypose_dir, dense_dir), (config,), *episodes)
+        else:
+            items = map_in_workers(_prepare_in_worker, (keypose_dir, dense_dir, config), *episodes)
     finally:
         bar.close()
     summary = summarize(_task_label(config), items[0][0], [result for _, result in items])

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from homer.clients.evaluate import EpisodeResult, evaluate, parse_config
+from homer.clients.evaluate import EpisodeResult, evaluate, parse_config, resolve_workers
 
 from homer.cli import main
 from tests.tiny_policies import save_tiny_policies
@@ -59,7 +59,7 @@ def episode_floats(result: EpisodeResult) -> list[float]:
 
 @pytest.mark.slow
 def test_workers_give_the_serial_episodes_in_seed_order(run: Path, one_torch_thread: None, tmp_path: Path) -> None:
-    serial = evaluate(parse_config([*EPISODE, "--policy", str(run)]))[0]
+    serial = evaluate(parse_config([*EPISODE, "--policy", str(run), "--workers", "1"]))[0]
     out, videos = tmp_path / "out", tmp_path / "videos"
     pooled_flags = ["--workers", "2", "--out", str(out), "--video-dir", str(videos), "--video-episodes", "2"]
     assert main(["eval", *EPISODE, "--policy", str(run), *pooled_flags]) == 0
@@ -85,7 +85,7 @@ def test_workers_keep_going_and_raise_as_a_serial_run(run: Path, tmp_path: Path)
     not_a_folder.write_text("")
     crashing = ["--task", "cube", "--episodes", "3", "--max-steps", "2", "--policy", str(run)]
     crashing += ["--video-dir", str(not_a_folder), "--video-episodes", "2"]
-    serial = evaluate(parse_config([*crashing, "--keep-going"]))[0].results
+    serial = evaluate(parse_config([*crashing, "--keep-going", "--workers", "1"]))[0].results
     pooled = evaluate(parse_config([*crashing, "--keep-going", "--workers", "2"]))[0].results
     assert [(r.seed, r.error) for r in pooled] == [(r.seed, r.error) for r in serial]
     assert [bool(r.error) for r in pooled] == [True, True, False]
@@ -97,3 +97,11 @@ def test_workers_keep_going_and_raise_as_a_serial_run(run: Path, tmp_path: Path)
 def test_bad_workers_exit_2_naming_the_flag(flags: list[str], capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["eval", "--task", "cube", *flags]) == 2
     assert "--workers" in capsys.readouterr().err
+
+
+def test_workers_default_to_the_cores_available_and_to_one_with_remote() -> None:
+    many = ["--task", "cube", "--episodes", "1000"]
+    assert resolve_workers(parse_config(many)) == len(os.sched_getaffinity(0))
+    assert resolve_workers(parse_config([*many[:3], "3"])) == min(3, len(os.sched_getaffinity(0)))
+    assert resolve_workers(parse_config([*many, "--remote"])) == 1
+    assert resolve_workers(parse_config([*many, "--workers", "1"])) == 1

@@ -48,8 +48,8 @@ def test_every_help_fits_on_one_screen(monkeypatch: pytest.MonkeyPatch) -> None:
 
 def test_homer_help_runs_without_the_optional_extras() -> None:
     """Every command module is imported to build the parser: none may need an extra at import time
-    (OpenCV, RealSense, viser, python-socketio, aiohttp, MolMo's transformers, torch)."""
-    blocked = ["cv2", "pyrealsense2", "viser", "socketio", "engineio", "aiohttp", "transformers", "torch"]
+    (OpenCV, RealSense, viser, python-socketio, aiohttp, MolMo's transformers, torch, Ray)."""
+    blocked = ["cv2", "pyrealsense2", "viser", "socketio", "engineio", "aiohttp", "transformers", "torch", "ray"]
     code = (
         "import sys\n"
         f"for name in {blocked!r}: sys.modules[name] = None  # importing it raises ImportError\n"

@@ -46,7 +46,7 @@ def test_remote_evaluation_needs_no_local_checkpoint_and_matches_in_process(tmp_
     dense_only = ["--task", "cube", "--episodes", "1", "--max-steps", "20", "--dense-only"]
     # Same torch thread count on both sides: float reductions differ between thread counts.
     threads = torch.get_num_threads()
-    local = evaluate(eval_args(*hybrid, "--policy", str(run)))[0]
+    local = evaluate(eval_args(*hybrid, "--policy", str(run), "--workers", "1"))[0]  # serial, at `threads`
     local_dense = evaluate(eval_args(*dense_only, "--policy", str(run)))[0]
     with launch_services(["--policy", str(run), "--threads", str(threads)], token="e2e-token") as services:
         # The robot's side names no checkpoint: the policy server's GetInfo says the rest.
