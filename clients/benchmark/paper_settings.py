@@ -10,11 +10,11 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
 from homer.clients.benchmark.settings import PresetName, names_option
 from homer.clients.benchmark.training import (
     BenchmarkError,
+    Control,
     DataInfo,
     PolicyTrainConfig,
     TrainingConfig,
@@ -33,7 +33,6 @@ PAPER_EPISODES = 20
 RESULTS_FILE = "paper.json"
 TABLE_FILE = "paper.md"
 CHART_FILE = "paper.png"
-Control = Literal["whole_body", "base_arm"]
 
 TASKS: dict[str, str] = {"cube": "Cube", "dishwasher": "Dishwasher", "cabinet": "Cabinet"}
 # run folder -> (policy, its train config's options beyond the shared data, preset and steps)

@@ -12,7 +12,7 @@ import logging
 import shutil
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import grpc
 from homer.clients.evaluate import local_keypoint_locator
@@ -35,6 +35,7 @@ if TYPE_CHECKING:
 _LOGGER = logging.getLogger(__name__)
 
 STAMP_FILE = "benchmark_run.json"
+Control = Literal["whole_body", "base_arm"]  # the demonstrations' control (``homer collect --control``)
 PolicyTrainConfig = KeyposeTrainConfig | DenseTrainConfig
 
 
@@ -75,29 +76,35 @@ class DataInfo:
     seeds: list[int]
 
 
-def _open_demos(path: Path, demos: int, task: str) -> Any:
-    """The dataset at ``path`` (None if absent), checked to start with ``demos`` episodes of ``task``."""
+def _open_demos(path: Path, demos: int, task: str, control: str) -> Any:
+    """The dataset at ``path`` (None if absent), checked to start with ``demos`` episodes of ``task``
+    recorded with ``control``."""
     if not path.exists():
         return None
     try:
         dataset = open_dataset(path)
+        for episode in list(dataset)[:demos]:
+            if episode.task != task:
+                raise BenchmarkError(
+                    f"--data {path}: episode {episode.name} is a {episode.task!r} demonstration; this folder is for "
+                    f"{task!r} demonstrations only (choose another --data)"
+                )
+            if episode.control() != control:
+                raise BenchmarkError(
+                    f"--data {path}: episode {episode.name} is a {episode.control()} demonstration; this folder is "
+                    f"for {control} demonstrations only (choose another --data)"
+                )
     except DatasetError as exc:
         raise BenchmarkError(f"--data {path}: {exc}") from None
-    for episode in list(dataset)[:demos]:
-        if episode.task != task:
-            raise BenchmarkError(
-                f"--data {path}: episode {episode.name} is a {episode.task!r} demonstration; this folder is for "
-                f"{task!r} demonstrations only (choose another --data)"
-            )
     return dataset
 
 
 def ensure_data(
-    path: Path, task: str, demos: int, *, image_size: int, no_collect: bool, control: str = "whole_body"
+    path: Path, task: str, demos: int, *, image_size: int, no_collect: bool, control: Control = "whole_body"
 ) -> DataInfo:
     """``demos`` demonstrations of ``task`` at ``path``, collecting the missing ones from scene seed 0
     up (``homer collect`` skips the seeds the store holds); ``control`` is the expert's control."""
-    dataset = _open_demos(path, demos, task)
+    dataset = _open_demos(path, demos, task, control)
     have = len(dataset) if dataset is not None else 0
     if have < demos:
         flag = f" --control {control}" if control != "whole_body" else ""
@@ -107,15 +114,15 @@ def ensure_data(
                 f"(run `homer collect --task {task}{flag} --episodes {demos} --seed-start 0 --out {path}` "
                 "or drop --no-collect)"
             )
-        options: dict[str, Any] = {"image_size": image_size}
-        if control != "whole_body":
-            if "control" not in {f.name for f in fields(CollectConfig)}:
-                raise BenchmarkError(f"{path}: collecting {control} demonstrations needs `homer collect --control`")
-            options["control"] = control
+        collection = CollectConfig(
+            task=task, out=path, episodes=demos, seed_start=0, image_size=image_size, control=control
+        )
         if dataset is not None:  # more of the same: the store's image size and cloud size
-            options.update(image_size=int(dataset.meta.image_size[0]), num_points=int(dataset.meta.num_points))
-        code = collect(CollectConfig(task=task, out=path, episodes=demos, seed_start=0, **options))
-        dataset = _open_demos(path, demos, task)
+            collection = replace(
+                collection, image_size=int(dataset.meta.image_size[0]), num_points=int(dataset.meta.num_points)
+            )
+        code = collect(collection)
+        dataset = _open_demos(path, demos, task, control)
         if code != 0 or dataset is None or len(dataset) < demos:
             raise RuntimeError(f"collecting {demos - have} {task} demonstrations into {path} failed (exit code {code})")
     assert dataset is not None
