@@ -119,10 +119,13 @@ class EpisodeActor:
 
 
 def _probe(address: str) -> None:
-    """Raise :class:`RayClusterError` naming ``address`` unless it is ``host:port`` and answers TCP."""
+    """Raise :class:`RayClusterError` naming ``address`` unless it is ``host:port`` and answers TCP
+    (``auto``, the cluster ``ray start`` began on this machine, is left to Ray to find)."""
+    if address == "auto":
+        return
     host, _, port = address.rpartition(":")
     if not host or not port.isdigit():
-        raise RayClusterError(f"--ray {address}: expected HOST:PORT of a Ray head (e.g. 10.0.0.5:6379)")
+        raise RayClusterError(f"--ray {address}: expected HOST:PORT of a Ray head (e.g. 10.0.0.5:6379) or auto")
     try:
         socket.create_connection((host, int(port)), timeout=5).close()
     except OSError as exc:

@@ -12,9 +12,13 @@ from pathlib import Path
 
 import pytest
 import torch
+from homer.clients.benchmark import generalization as gen
+from homer.clients.benchmark import settings
+from homer.clients.benchmark.training import DataInfo
+from homer.clients.eval_workers import WORKER_TORCH_THREADS
 from homer.clients.evaluate import EpisodeResult, evaluate, parse_config, resolve_workers
 
-from homer.cli import main
+from homer.cli import build_parser, main
 from tests.tiny_policies import save_tiny_policies
 
 EPISODE = ["--task", "cube_distractor", "--episodes", "4", "--max-steps", "25", "--regrasps", "1"]
@@ -105,3 +109,23 @@ def test_workers_default_to_the_cores_available_and_to_one_with_remote() -> None
     assert resolve_workers(parse_config([*many[:3], "3"])) == min(3, len(os.sched_getaffinity(0)))
     assert resolve_workers(parse_config([*many, "--remote"])) == 1
     assert resolve_workers(parse_config([*many, "--workers", "1"])) == 1
+
+
+def test_a_benchmark_cells_key_ignores_where_it_runs_but_counts_the_workers_one_thread(tmp_path: Path) -> None:
+    """``--workers`` and ``--ray`` do not change a generalization cell's episodes, but the torch
+    thread count they run at does: one on workers or Ray, torch's own serially."""
+    data = DataInfo(tmp_path / "data", 2, 64, [0, 1])
+    runs = {run: {"path": str(tmp_path / run), "sha256": f"sha-{run}", "step": 2} for run in settings.RUNS}
+    method, variant = settings.METHODS["homer_cond"], settings.VARIANTS["cube"]
+
+    def key(*argv: str) -> dict:
+        config = settings.config_from_namespace(build_parser().parse_args(["benchmark", "generalization", *argv]))
+        cell = gen.cell_config(method, variant, config, data, runs, None)
+        assert (cell.workers, cell.ray) == (config.workers, config.ray)
+        return gen.cell_key(method.name, variant.name, cell, runs)
+
+    pooled = key("--workers", "2", "--episodes", "4")
+    assert pooled == key("--ray", "10.0.0.5:6379", "--episodes", "4") == key("--workers", "3", "--episodes", "4")
+    assert pooled["inference_threads"] == WORKER_TORCH_THREADS
+    serial = key("--workers", "1", "--episodes", "4")
+    assert serial == {**pooled, "inference_threads": torch.get_num_threads()}

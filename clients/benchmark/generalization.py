@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import itertools
 import json
 import logging
 import os
+import statistics
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -41,8 +43,9 @@ from homer.clients.benchmark.settings import (
     policy_runs,
     runs_needed,
 )
-from homer.clients.benchmark.training import DataInfo, json_equal
-from homer.clients.evaluate import EvalConfig, evaluate
+from homer.clients.benchmark.training import DataInfo, json_equal, seed_suffix
+from homer.clients.eval_workers import WORKER_TORCH_THREADS
+from homer.clients.evaluate import EvalConfig, evaluate, resolve_workers
 from homer.clients.remote import RemoteConfig
 from homer.clients.sim.tasks import EVALUATION_SEED_START, make_task
 from homer.services.launcher import service_process
@@ -55,8 +58,9 @@ _LOGGER = logging.getLogger(__name__)
 
 
 # -- 3. evaluation ---------------------------------------------------------------------------------
-def cell_name(method: str, variant: str) -> str:
-    return f"{method}/{variant}"
+def cell_name(method: str, variant: str, seed: int = 0) -> str:
+    """``method/variant``, and ``/seed<k>`` for training seed k > 0."""
+    return f"{method}/{variant}" + (f"/seed{seed}" if seed else "")
 
 
 def cell_config(
@@ -97,6 +101,8 @@ def cell_config(
         keypoint_backend=config.keypoint_backend if points else EvalConfig.keypoint_backend,
         label=method.label,
         keep_going=True,
+        workers=config.workers,
+        ray=config.ray,
         agent=config.agent,
         remote=remote,
     )
@@ -109,22 +115,26 @@ _CONNECTION_FIELDS = ("wbc", "policy_server", "keypoints", "token", "timeout_s",
 def cell_key(method: str, variant: str, cell: EvalConfig, runs: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """What a cell's episodes depend on; a cached cell is reused only when its key is equal.
 
-    The cell's evaluation config (every agent option included) without the connection details,
-    its checkpoints by the SHA-256 of their weights, and, in-process, torch's thread count: it
-    rounds the policies' arithmetic differently, and close episodes go the other way."""
+    The cell's evaluation config (every agent option included) without the connection details
+    and where its episodes run, its checkpoints by the SHA-256 of their weights, and, in-process,
+    the torch thread count the policies run at (one on workers or Ray): it rounds their arithmetic
+    differently, and close episodes go the other way."""
     import torch  # the policy extra; `homer --help` stays without it
 
     settings = config_key(cell)
     del settings["keypose"], settings["dense"]  # the checkpoints count by their weights, below
+    del settings["workers"], settings["ray"]  # the episodes equal a serial run's at the same threads
     for name in _CONNECTION_FIELDS:
         del settings["remote"][name]
     remote = cell.remote.remote
+    parallel = cell.ray is not None or resolve_workers(cell) > 1
+    threads = WORKER_TORCH_THREADS if parallel else torch.get_num_threads()
     return {
         "method": method,
         "variant": variant,
         "eval": settings,
         "checkpoints": {run: runs[run]["sha256"] for run in policy_runs(METHODS[method], remote)},
-        "inference_threads": 0 if remote else torch.get_num_threads(),
+        "inference_threads": 0 if remote else threads,
     }
 
 
@@ -166,22 +176,24 @@ def write_json(path: Path, document: dict[str, Any]) -> None:
 def run_cells(
     config: GeneralizationConfig,
     data: DataInfo,
-    runs: dict[str, dict[str, Any]],
+    runs_by_seed: dict[int, dict[str, dict[str, Any]]],
     document: dict[str, Any],
     results_path: Path,
 ) -> tuple[int, int]:
-    """Evaluate every selected cell not cached with an equal key; returns (evaluated, reused)."""
+    """Evaluate every selected cell (per training seed) not cached with an equal key; returns
+    (evaluated, reused)."""
     cells: dict[str, Any] = document.setdefault("cells", {})
     evaluated = reused = 0
-    bar = tqdm(total=len(config.methods) * len(config.variants), desc="generalization", unit="cell", file=sys.stderr)
-    for method_name in config.methods:
+    total = len(config.methods) * len(config.variants) * len(runs_by_seed)
+    bar = tqdm(total=total, desc="generalization", unit="cell", file=sys.stderr)
+    for (seed, runs), method_name in itertools.product(runs_by_seed.items(), config.methods):
         method = METHODS[method_name]
         todo = []
         for variant_name in config.variants:
             variant = VARIANTS[variant_name]
             # the key does not depend on the policy server's address, so any stands in for it here
             key = cell_key(method_name, variant_name, cell_config(method, variant, config, data, runs, ""), runs)
-            cached = cells.get(cell_name(method_name, variant_name))
+            cached = cells.get(cell_name(method_name, variant_name, seed))
             if config.reuse and cached is not None and json_equal(cached.get("key"), key):
                 reused += 1
                 bar.update(1)
@@ -194,10 +206,11 @@ def run_cells(
                 bar.set_description(f"generalization {method.label} / {variant.label}")
                 summary = evaluate(cell_config(method, variant, config, data, runs, address))[0]
                 options = {"target": variant.target} if variant.target else {}
-                cells[cell_name(method.name, variant.name)] = {
+                cells[cell_name(method.name, variant.name, seed)] = {
                     "key": key,
                     "method": method.name,
                     "variant": variant.name,
+                    "seed": seed,
                     "task": variant.task,
                     "task_options": options,
                     "prompt": make_task(variant.task, **options).prompt(),
@@ -225,19 +238,29 @@ def build_table(config: GeneralizationConfig, document: dict[str, Any]) -> Table
     cells = document["cells"]
     methods = [(m, METHODS[m].label) for m in config.methods]
     variants = [(v, VARIANTS[v].label) for v in config.variants]
-    successes = {m: {v: cells[cell_name(m, v)]["successes"] for v in config.variants} for m in config.methods}
-    errors = {m: {v: cells[cell_name(m, v)]["errors"] for v in config.variants} for m in config.methods}
+    seeds = config.train_seeds
+    per_seed = {
+        m: {v: [cells[cell_name(m, v, s)]["successes"] for s in seeds] for v in config.variants} for m in config.methods
+    }
+    successes = {m: {v: statistics.mean(ks) for v, ks in row.items()} for m, row in per_seed.items()}
+    errors = {
+        m: {v: sum(cells[cell_name(m, v, s)]["errors"] for s in seeds) for v in config.variants} for m in config.methods
+    }
     paper = {m: dict(zip(VARIANTS, METHODS[m].paper)) for m in config.methods}
     notes = []
-    crashed = [(m, v) for m in config.methods for v in config.variants if errors[m][v]]
+    crashed = [
+        (m, v, s) for m in config.methods for v in config.variants for s in seeds if cells[cell_name(m, v, s)]["errors"]
+    ]
     if crashed:
-        m, v = crashed[0]
-        first = next(r["error"] for r in cells[cell_name(m, v)]["results"] if r["error"])
+        m, v, s = crashed[0]
+        first = next(r["error"] for r in cells[cell_name(m, v, s)]["results"] if r["error"])
         notes.append(
-            f"{sum(errors[m][v] for m, v in crashed)} episode(s) crashed and count as failures "
+            f"{sum(cells[cell_name(*c)]['errors'] for c in crashed)} episode(s) crashed and count as failures "
             f"(first: {METHODS[m].label} on {VARIANTS[v].label}: `{first[:160]}`); see {RESULTS_FILE}."
         )
-    return Table(methods, variants, config.episodes, successes, paper, PAPER_EPISODES, GOAL_METHOD, GOAL, errors, notes)
+    return Table(
+        methods, variants, config.episodes, successes, paper, PAPER_EPISODES, GOAL_METHOD, GOAL, errors, notes, per_seed
+    )
 
 
 def describe(config: GeneralizationConfig, document: dict[str, Any]) -> str:
@@ -249,11 +272,12 @@ def describe(config: GeneralizationConfig, document: dict[str, Any]) -> str:
         if config.salient_point == "keypoints"
         else "the true object centre (oracle)"
     )
+    seeds = "" if config.train_seeds == (0,) else f", training seeds {', '.join(map(str, config.train_seeds))}"
     return (
         f"{config.episodes} episode{'s' if config.episodes != 1 else ''} per cell on the held-out seeds {seed_start}..{seed_start + config.episodes - 1}"
         + (f", at most {config.max_steps} steps each" if config.max_steps else "")
         + f"; every policy trained with preset `{config.preset}` on {config.demos} scripted `cube` demonstrations "
-        f"(green cube only) from `{config.data}`; evaluation {where}; the Cond methods' salient point from {point}, "
+        f"(green cube only) from `{config.data}`{seeds}; evaluation {where}; the Cond methods' salient point from {point}, "
         'prompted with the task\'s object ("green cube", "red cube").'
     )
 
@@ -265,7 +289,8 @@ def run(config: GeneralizationConfig) -> int:
         results_path = out / RESULTS_FILE
         document = load_results(results_path) if config.reuse else {}
         data = ensure_data(config)
-        runs = ensure_runs(config, data, runs_needed(config.methods, config.services.remote))
+        needed = runs_needed(config.methods, config.services.remote)
+        runs_by_seed = {seed: ensure_runs(config, data, needed, seed) for seed in config.train_seeds}
     except BenchmarkError as exc:
         print(f"homer benchmark generalization: {exc}", file=sys.stderr)
         return 2
@@ -276,6 +301,7 @@ def run(config: GeneralizationConfig) -> int:
             "episodes_in_data": data.episodes,
             "demos": config.demos,
             "train_seeds": data.seeds,
+            "training_seeds": list(config.train_seeds),
             "preset": config.preset,
             "episodes": config.episodes,
             "max_steps": config.max_steps,
@@ -286,7 +312,7 @@ def run(config: GeneralizationConfig) -> int:
             "methods": list(config.methods),
             "variants": list(config.variants),
         },
-        runs=runs,
+        runs={run + seed_suffix(seed): r for seed, runs in runs_by_seed.items() for run, r in runs.items()},
         paper={
             "episodes": PAPER_EPISODES,
             "successes": {m.name: dict(zip(VARIANTS, m.paper)) for m in METHODS.values()},
@@ -294,7 +320,7 @@ def run(config: GeneralizationConfig) -> int:
         goal={"method": GOAL_METHOD, "successes_of_20": GOAL},
     )
     document.setdefault("cells", {})
-    evaluated, reused = run_cells(config, data, runs, document, results_path)
+    evaluated, reused = run_cells(config, data, runs_by_seed, document, results_path)
     table = build_table(config, document)
     document["goal"]["met"] = {v: table.goal_met(v) for v in config.variants}
     write_json(results_path, document)

@@ -94,6 +94,17 @@ def names_option(kind: str, table: dict[str, Any]) -> Callable[[str], tuple[str,
     return parse
 
 
+def parse_seeds(text: str) -> tuple[int, ...]:
+    """'0,1,2' -> (0, 1, 2): training seeds, whole numbers >= 0."""
+    try:
+        seeds = tuple(dict.fromkeys(int(s) for s in text.split(",") if s.strip()))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seeds like 0,1,2, got {text!r}") from None
+    if not seeds or min(seeds) < 0:
+        raise argparse.ArgumentTypeError(f"expected seeds >= 0 like 0,1,2, got {text!r}")
+    return seeds
+
+
 _positive = whole_number(1)
 PresetName = Literal[PRESETS]  # type: ignore[valid-type]
 
@@ -128,6 +139,8 @@ class GeneralizationConfig:
     """cube demonstrations to train on"""
     episodes: int = field(default=20, metadata=option(parse=_positive, metavar="N"))
     """evaluation episodes per (method, variant) cell"""
+    train_seeds: tuple[int, ...] = field(default=(0,), metadata=option(parse=parse_seeds, metavar="A,B"))
+    """training seeds (a cell each; the table: their mean)"""
     preset: PresetName = "cpu"
     """model and training sizes of every policy"""
     methods: tuple[str, ...] = field(
@@ -150,6 +163,10 @@ class GeneralizationConfig:
     """the Cond methods' point: keypoints or oracle"""
     keypoint_backend: str = field(default="color", metadata=option(metavar="NAME"))
     """keypoint backend of the salient points"""
+    workers: int = field(default=0, metadata=option(parse=whole_number(0), metavar="N"))
+    """evaluation processes (--ray: actors); 0: all cores"""
+    ray: str | None = field(default=None, metadata=option(metavar="ADDRESS"))
+    """evaluate on the Ray cluster at HOST:PORT (in-process only)"""
     agent: AgentConfig = field(default_factory=AgentConfig)
     training: TrainingConfig = field(default_factory=TrainingConfig)
     services: ServicesConfig = field(default_factory=ServicesConfig)
@@ -185,6 +202,8 @@ def check_config(config: GeneralizationConfig) -> None:
     training.check_training(config.training)
     if config.services.timeout_s <= 0:
         raise BenchmarkError(f"--timeout-s must be positive, got {config.services.timeout_s}")
+    if config.services.remote and (config.ray is not None or config.workers > 1):
+        raise BenchmarkError("--workers and --ray: in-process only; with --remote the episodes run one after another")
 
 
 def policy_runs(method: Method, remote: bool) -> list[str]:
@@ -214,17 +233,18 @@ def ensure_data(config: GeneralizationConfig) -> DataInfo:
     )
 
 
-def train_config(run: str, config: GeneralizationConfig, data: DataInfo) -> PolicyTrainConfig:
-    """The ``homer train`` config of run folder ``run``."""
+def train_config(run: str, config: GeneralizationConfig, data: DataInfo, seed: int = 0) -> PolicyTrainConfig:
+    """The ``homer train`` config of run folder ``run`` for training seed ``seed``."""
     policy, options = RUNS[run]
     return training.train_config(
         policy,
         options,
         data=data,
-        out=Path(config.runs) / run,
+        out=Path(config.runs) / (run + training.seed_suffix(seed)),
         preset=config.preset,
         demos=config.demos,
         training=config.training,
+        seed=seed,
     )
 
 
@@ -234,8 +254,11 @@ def runs_on_prompted_points(config: GeneralizationConfig, data: DataInfo, runs: 
     return [run for run, model in models.items() if isinstance(model, KeyposeConfig) and model.cond_point_prompted]
 
 
-def ensure_runs(config: GeneralizationConfig, data: DataInfo, runs: Sequence[str]) -> dict[str, dict[str, Any]]:
-    """Train, resume or reuse each run folder; returns ``{run: {path, step, sha256, ...}}``.
+def ensure_runs(
+    config: GeneralizationConfig, data: DataInfo, runs: Sequence[str], seed: int = 0
+) -> dict[str, dict[str, Any]]:
+    """Train, resume or reuse each run folder of training seed ``seed`` (folders ``<run>_seed<k>``
+    for k > 0); returns ``{run: {path, step, sha256, ...}}``.
 
     A run folder's identity, which ``benchmark_run.json`` records, is its train config
     (``train_identity``), the dataset and its seeds, and the prompted points' backend."""
@@ -243,7 +266,7 @@ def ensure_runs(config: GeneralizationConfig, data: DataInfo, runs: Sequence[str
     backend = training.ensure_prompted_points(data, config.keypoint_backend, config.services) if prompted else None
     out: dict[str, dict[str, Any]] = {}
     for run in runs:
-        train = train_config(run, config, data)
+        train = train_config(run, config, data, seed)
         stamp = training.run_stamp(train, data)
         if run in prompted:
             stamp["prompted_points"] = backend
