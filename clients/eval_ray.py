@@ -12,6 +12,7 @@ in episode order.
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import logging
 import os
 import secrets
@@ -134,14 +135,18 @@ def _probe(address: str) -> None:
         ) from None
 
 
+def _require_ray() -> None:
+    if importlib.util.find_spec("ray") is None:
+        raise RayClusterError("--ray needs the ray extra: pip install 'homer[ray]'")
+
+
 @contextmanager
 def connected(address: str) -> Iterator[Any]:
     """The ``ray`` module connected to the cluster at ``address`` as a driver, disconnected after."""
     _probe(address)
-    try:
-        import ray
-    except ImportError:
-        raise RayClusterError("--ray needs the ray extra: pip install 'homer[ray]'") from None
+    _require_ray()
+    import ray
+
     try:
         ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)
     except Exception as exc:  # a version mismatch, a missing auth token, a port that is not Ray's
@@ -208,6 +213,7 @@ def local_cluster(cpus: int, env: dict[str, str] | None = None) -> Iterator[str]
     Its processes start in a session of their own and end with it (SIGTERM, then SIGKILL), so no
     other Ray on this machine is touched. The cluster gets a fresh token (``RAY_AUTH_TOKEN``), set
     for this process too while it runs; ``env`` adds variables to the head's (and actors') environment."""
+    _require_ray()
     port, token = _free_port(), secrets.token_hex(32)
     temp_dir = tempfile.mkdtemp(prefix="homer-ray-", dir="/tmp")  # short: Ray's socket paths must fit 107 bytes
     command = [sys.executable, "-m", "ray.scripts.scripts", "start", "--head", "--node-ip-address", "127.0.0.1"]

@@ -59,6 +59,7 @@ BENCHES: dict[str, str] = {
     "sim": "homer.clients.sim.bench",
     "policy": "homer_policy.bench",
     "serve": "homer.clients.bench.serve",
+    "evaluation": "homer.clients.bench.evaluation",
     "keypoints": "homer.clients.keypoints.bench",
     "standin": "homer.clients.robot.bench_standin",
     "teleop": "homer.clients.teleop.bench",
