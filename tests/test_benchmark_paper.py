@@ -262,3 +262,22 @@ def test_the_base_arm_methods_train_on_decoupled_demonstrations_and_evaluate(tmp
     document = json.loads((tmp_path / "out" / "paper.json").read_text())
     assert document["runs"]["cube/dense_all_steps_base_arm"]["step"] == 4
     assert all(cell["errors"] == 0 for cell in document["cells"].values())
+
+
+def test_generalization_trains_a_run_folder_per_training_seed_and_reports_their_mean(tmp_path) -> None:
+    from homer.clients.benchmark import generalization, settings
+
+    argv = ["benchmark", "generalization", *folders(tmp_path), "--train-seeds", "0,2", "--methods", "homer"]
+    config = settings.config_from_namespace(build_parser().parse_args(argv))
+    data = info(tmp_path / "data")
+    assert settings.train_config("keypose", config, data).run.out == tmp_path / "runs" / "keypose"
+    second = settings.train_config("keypose", config, data, seed=2)
+    assert second.run.out == tmp_path / "runs" / "keypose_seed2" and second.run.seed == 2
+    cells = {
+        generalization.cell_name("homer", v, s): {"successes": k, "errors": 0}
+        for v in settings.VARIANTS
+        for s, k in ((0, 17), (2, 20))
+    }
+    assert set(cells) >= {"homer/cube", "homer/cube/seed2"}
+    text = markdown(generalization.build_table(config, {"cells": cells}), "t", "d")
+    assert "| HoMeR | 18.5/20 (17, 20) |" in text

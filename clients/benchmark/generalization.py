@@ -119,16 +119,13 @@ def cell_key(method: str, variant: str, cell: EvalConfig, runs: dict[str, dict[s
     and where its episodes run, its checkpoints by the SHA-256 of their weights, and, in-process,
     the torch thread count the policies run at (one on workers or Ray): it rounds their arithmetic
     differently, and close episodes go the other way."""
-    import torch  # the policy extra; `homer --help` stays without it
-
     settings = config_key(cell)
     del settings["keypose"], settings["dense"]  # the checkpoints count by their weights, below
     del settings["workers"], settings["ray"]  # the episodes equal a serial run's at the same threads
     for name in _CONNECTION_FIELDS:
         del settings["remote"][name]
     remote = cell.remote.remote
-    parallel = cell.ray is not None or resolve_workers(cell) > 1
-    threads = WORKER_TORCH_THREADS if parallel else torch.get_num_threads()
+    threads = policy_threads(cell)
     return {
         "method": method,
         "variant": variant,
@@ -136,6 +133,13 @@ def cell_key(method: str, variant: str, cell: EvalConfig, runs: dict[str, dict[s
         "checkpoints": {run: runs[run]["sha256"] for run in policy_runs(METHODS[method], remote)},
         "inference_threads": 0 if remote else threads,
     }
+
+
+def policy_threads(cell: EvalConfig) -> int:
+    """The torch threads an in-process cell's policies run at: one on workers or Ray, else this process's."""
+    import torch  # the policy extra; `homer --help` stays without it
+
+    return WORKER_TORCH_THREADS if cell.ray is not None or resolve_workers(cell) > 1 else torch.get_num_threads()
 
 
 @contextmanager

@@ -21,7 +21,7 @@ from pathlib import Path
 from statistics import mean
 from typing import Any
 
-from homer.clients.benchmark.generalization import write_json
+from homer.clients.benchmark.generalization import policy_threads, write_json
 from homer.clients.benchmark.paper_settings import (
     CHART_FILE,
     GOAL,
@@ -43,8 +43,7 @@ from homer.clients.benchmark.paper_settings import (
 )
 from homer.clients.benchmark.report import Table, bar_chart, markdown
 from homer.clients.benchmark.training import BenchmarkError, DataInfo, ensure_data, ensure_run, json_equal, run_stamp
-from homer.clients.eval_workers import WORKER_TORCH_THREADS
-from homer.clients.evaluate import EvalConfig, evaluate, resolve_workers
+from homer.clients.evaluate import EvalConfig, evaluate
 from homer.clients.sim.tasks import EVALUATION_SEED_START
 
 from homer.config_cli import HelpFormatter, config_key
@@ -159,13 +158,10 @@ def cell_key(row: str, task: str, seed: int, cell: EvalConfig, checkpoints: dict
     """What a cell's episodes depend on: its evaluation config without the checkpoints' paths and
     where the episodes run, the checkpoints' SHA-256 and the torch thread count the policies ran at
     (it rounds their arithmetic differently, and close episodes go the other way)."""
-    import torch  # the policy extra; `homer --help` stays without it
-
     settings = config_key(cell)
     for name in ("keypose", "dense", "workers", "ray"):
         del settings[name]
-    parallel = cell.ray is not None or resolve_workers(cell) > 1
-    threads = WORKER_TORCH_THREADS if parallel else torch.get_num_threads()
+    threads = policy_threads(cell)
     return {"row": row, "task": task, "seed": seed, "eval": settings, "checkpoints": checkpoints, "threads": threads}
 
 

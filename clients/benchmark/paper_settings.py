@@ -11,7 +11,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from homer.clients.benchmark.settings import PresetName, names_option
+from homer.clients.benchmark.settings import PresetName, names_option, parse_seeds
 from homer.clients.benchmark.training import (
     BenchmarkError,
     Control,
@@ -90,17 +90,6 @@ def rows(method: Method) -> tuple[Row, ...]:
 
 
 # -- configuration ---------------------------------------------------------------------------------
-def parse_seeds(text: str) -> tuple[int, ...]:
-    """'0,1,2' -> (0, 1, 2): training seeds, whole numbers >= 0."""
-    try:
-        seeds = tuple(dict.fromkeys(int(s) for s in text.split(",") if s.strip()))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected seeds like 0,1,2, got {text!r}") from None
-    if not seeds or min(seeds) < 0:
-        raise argparse.ArgumentTypeError(f"expected seeds >= 0 like 0,1,2, got {text!r}")
-    return seeds
-
-
 _positive = whole_number(1)
 
 
