@@ -13,10 +13,7 @@ import datetime
 import json
 import logging
 import sys
-import time
-from collections.abc import Iterator
-from contextlib import contextmanager
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, replace
 from pathlib import Path
 from statistics import mean
 from typing import Any
@@ -42,40 +39,21 @@ from homer.clients.benchmark.paper_settings import (
     rows,
 )
 from homer.clients.benchmark.report import Table, bar_chart, markdown
-from homer.clients.benchmark.training import BenchmarkError, DataInfo, ensure_data, ensure_run, json_equal, run_stamp
+from homer.clients.benchmark.training import (
+    BenchmarkError,
+    DataInfo,
+    Stages,
+    ensure_data,
+    ensure_run,
+    json_equal,
+    run_stamp,
+)
 from homer.clients.evaluate import EvalConfig, evaluate
 from homer.clients.sim.tasks import EVALUATION_SEED_START
 
 from homer.config_cli import HelpFormatter, config_key
 
 _LOGGER = logging.getLogger(__name__)
-
-
-@dataclass
-class Stage:
-    name: str
-    outcome: str = "done"
-    seconds: float = 0.0
-
-
-class Stages:
-    """Each stage's name, outcome and wall time: logged as it ends, summarised at the end."""
-
-    def __init__(self) -> None:
-        self.done: list[Stage] = []
-
-    @contextmanager
-    def stage(self, name: str) -> Iterator[Stage]:
-        stage, start = Stage(name), time.monotonic()
-        yield stage
-        stage.seconds = time.monotonic() - start
-        self.done.append(stage)
-        _LOGGER.info("homer benchmark paper: %s: %s in %.1f s", name, stage.outcome, stage.seconds)
-
-    def summary(self) -> str:
-        total = sum(s.seconds for s in self.done)
-        lines = [f"homer benchmark paper: {len(self.done)} stage(s) in {total:.1f} s"]
-        return "\n".join(lines + [f"  {s.name}: {s.outcome}, {s.seconds:.1f} s" for s in self.done])
 
 
 # -- 1. data and 2. training -----------------------------------------------------------------------
@@ -272,13 +250,20 @@ def describe(config: PaperConfig, runs: dict[str, dict[str, Any]], data: dict[st
         f"{'s' if len(config.train_seeds) > 1 else ''} {seeds}"
         + (" (a cell: the seeds' mean, then each seed's)" if len(config.train_seeds) > 1 else "")
         + ". The DP baselines see as many training samples (steps × batch) as the HoMeR they are compared with; "
-        f"samples seen on {TASKS[task]}, seed {seed}: " + "; ".join(samples) + ". HoMeR runs with the agent's "
-        f"missed-grasp retries (`--regrasps {config.agent.regrasps}`) and without (the paper's agent has none)."
+        f"samples seen on {TASKS[task]}, seed {seed}: "
+        + "; ".join(samples)
+        + "."
+        + (
+            f" HoMeR runs with the agent's missed-grasp retries (`--regrasps {config.agent.regrasps}`) and without "
+            "(the paper's agent has none)."
+            if "homer" in config.methods
+            else ""
+        )
     )
 
 
 def run(config: PaperConfig) -> int:
-    stages = Stages()
+    stages = Stages("homer benchmark paper")
     out = Path(config.out)
     results_path = out / RESULTS_FILE
     try:

@@ -1,7 +1,7 @@
 """The benchmarks' shared stages: demonstrations collected where missing, annotated with a keypoint
 backend's points where a run trains on them, and each run folder trained, resumed or reused
-(``benchmark_run.json`` records what it was trained with). ``homer benchmark generalization`` and
-``homer benchmark paper`` both build on these.
+(``benchmark_run.json`` records what it was trained with), each stage timed by :class:`Stages`.
+``homer benchmark generalization`` and ``homer benchmark paper`` both build on these.
 """
 
 from __future__ import annotations
@@ -10,6 +10,9 @@ import hashlib
 import json
 import logging
 import shutil
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -65,6 +68,35 @@ class TrainingConfig:
 def check_training(training: TrainingConfig) -> None:
     if training.train_workers is not None and training.train_workers < 0:
         raise BenchmarkError(f"--train-workers must be >= 0, got {training.train_workers}")
+
+
+# -- stages ---------------------------------------------------------------------------------------
+@dataclass
+class Stage:
+    name: str
+    outcome: str = "done"
+    seconds: float = 0.0
+
+
+class Stages:
+    """Each stage's name, outcome and wall time: logged as it ends, summarised at the end."""
+
+    def __init__(self, command: str) -> None:
+        self.command = command  # "homer benchmark paper"
+        self.done: list[Stage] = []
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[Stage]:
+        stage, start = Stage(name), time.monotonic()
+        yield stage
+        stage.seconds = time.monotonic() - start
+        self.done.append(stage)
+        _LOGGER.info("%s: %s: %s in %.1f s", self.command, name, stage.outcome, stage.seconds)
+
+    def summary(self) -> str:
+        total = sum(s.seconds for s in self.done)
+        lines = [f"{self.command}: {len(self.done)} stage(s) in {total:.1f} s"]
+        return "\n".join(lines + [f"  {s.name}: {s.outcome}, {s.seconds:.1f} s" for s in self.done])
 
 
 # -- 1. data ---------------------------------------------------------------------------------------
