@@ -29,7 +29,7 @@ from homer.clients.sim.video import compose_frame, default_font, open_video
 from homer.clients.software import software_versions
 from homer_client.channel import ServiceError
 from homer_client.keypoints import first_point_world, observation_frames
-from homer_client.vocabulary import ObsKey
+from homer_client.vocabulary import ControlForm, ObsKey
 from tqdm import tqdm
 
 from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
@@ -37,6 +37,7 @@ from homer_keypoints.backends import BackendOptions, BackendRegistry, Frame
 from homer_keypoints.locate import locate
 from homer_policy.agent import AgentConfig, HybridAgent
 from homer_policy.checkpoint import load_policy  # torch loads with a checkpoint, not with this module
+from homer_policy.decoupled_agent import DecoupledAgent
 
 SalientSource = Literal["auto", "none", "oracle", "keypoints"]
 
@@ -435,6 +436,7 @@ def prepare_runner(
     :func:`evaluate` in the environment it made."""
     prompt = config.prompt or env.task.prompt()
 
+    control = ControlForm.WHOLE_BODY
     if remote is not None:
         keypose, dense = (None if config.dense_only else remote.keypose), remote.dense
         conditioned, cameras, execute_steps = remote.conditioned, remote.cameras, remote.execute_steps
@@ -442,6 +444,7 @@ def prepare_runner(
     else:
         keypose = load_policy(keypose_dir) if keypose_dir else None
         dense = load_policy(dense_dir) if dense_dir else None
+        control = checkpoints_control(keypose, dense)
         if dense is not None:
             dense.set_inference(config.execute_steps, config.inference_samples)
         conditioned = bool(keypose is not None and keypose.config.conditioned)
@@ -468,11 +471,27 @@ def prepare_runner(
         execute_steps=execute_steps,
         start_mode="dense" if config.dense_only else "keypose",
     )
-    agent = HybridAgent(keypose, dense, agent_config, salient_point_fn=salient_fn)
+    agent_class = DecoupledAgent if control is ControlForm.BASE_ARM else HybridAgent
+    agent = agent_class(keypose, dense, agent_config, salient_point_fn=salient_fn)
     if remote is not None:
         remote.solve_ahead_with(agent.upcoming_target if config.remote.solve_ahead else None)
-    label = config.label or _default_label(conditioned, source, config.dense_only)
+    label = config.label or _default_label(conditioned, source, config.dense_only, control)
     return EpisodeRunner(env=env, agent=agent, on_reset=on_reset, config=config, label=label)
+
+
+def checkpoints_control(keypose: Any, dense: Any) -> ControlForm:
+    """The control form the loaded policies were trained for (``ValueError`` where they differ)."""
+    forms = {
+        name: ControlForm.parse(policy.config.control)
+        for name, policy in (("keypose", keypose), ("dense", dense))
+        if policy is not None
+    }
+    if len(set(forms.values())) > 1:
+        raise ValueError(
+            f"the keypose checkpoint is {forms['keypose']} and the dense one {forms['dense']}: "
+            "pair checkpoints trained on one control form"
+        )
+    return next(iter(forms.values()), ControlForm.WHOLE_BODY)
 
 
 def _evaluate_in_workers(
@@ -516,10 +535,13 @@ def _task_label(config: EvalConfig) -> str:
     return config.task + (f"[{config.target}]" if config.target else "")
 
 
-def _default_label(conditioned: bool, source: str, dense_only: bool) -> str:
+def _default_label(conditioned: bool, source: str, dense_only: bool, control: ControlForm) -> str:
+    control_label = "B+A" if control is ControlForm.BASE_ARM else "WBC"
     if dense_only:
-        return "DP (WBC)"
+        return f"DP ({control_label})"
     name = "HoMeR-Cond" if conditioned else "HoMeR"
+    if control is ControlForm.BASE_ARM:
+        name += " (B+A)"
     return f"{name} ({source})" if conditioned else name
 
 

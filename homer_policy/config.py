@@ -13,6 +13,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from homer_client.vocabulary import ControlForm, num_policy_modes
+
 from homer_policy.train import precision
 
 PRESETS: tuple[str, ...] = ("cpu", "paper")
@@ -75,8 +77,17 @@ class KeyposeConfig:
     # keypose lies relative to the point the backend it will be run with really gives. Samples
     # without a prompted point fall back to ``cond_point_surface_m`` around the annotation.
     cond_point_prompted: bool = False
+    # The demonstrations' control form (``ControlForm``): ``base_arm`` adds the ``base_keypose``
+    # class to the mode head, and the agent drives the base to the keypose with the arm held.
+    control: str = "whole_body"
+
+    @property
+    def num_modes(self) -> int:
+        """Classes of the next-mode head (``num_policy_modes``)."""
+        return num_policy_modes(self.control)
 
     def __post_init__(self) -> None:
+        ControlForm.parse(self.control, "KeyposeConfig.control")
         if self.hidden_dim % self.num_heads != 0:
             raise ValueError(f"hidden_dim {self.hidden_dim} must be divisible by num_heads {self.num_heads}")
         if self.top_k < 1 or self.top_k > self.num_points:
@@ -118,8 +129,9 @@ class DenseConfig:
     Condition: concat(camera features, normalised proprio (8)). Actions: ``horizon`` x 7
     (delta position world, delta rotation vector world, absolute gripper), normalised per
     dimension to [-1, 1], denoised by a FiLM-conditioned 1D UNet predicting the noise.
-    Modes (the mode after each action, 0 keypose / 1 dense / 2 terminate) come from a small
-    MLP classification head on the same condition, one 3-way logit vector per step.
+    Modes (the mode after each action, 0 keypose / 1 dense / 2 terminate [/ 3 base keypose])
+    come from a small MLP classification head on the same condition, one ``num_modes``-way logit
+    vector per step.
     """
 
     cameras: tuple[str, ...] = ("base1", "base2", "wrist")
@@ -157,8 +169,22 @@ class DenseConfig:
     # normalised proprio entries: a grasp is steered by what the cameras see, and 20
     # demonstrations' world positions are few enough to be memorised.
     proprio_world_xy: bool = True
+    # The demonstrations' control form (``ControlForm``): ``base_arm`` rows are 10 wide (a base
+    # pose delta, the end effector's delta in the base frame, the gripper) and the mode head
+    # has the ``base_keypose`` class.
+    control: str = "whole_body"
+
+    @property
+    def num_modes(self) -> int:
+        """Classes of the per-step mode head (``num_policy_modes``)."""
+        return num_policy_modes(self.control)
 
     def __post_init__(self) -> None:
+        ControlForm.parse(self.control, "DenseConfig.control")
+        if self.action_dim != (7 if self.control == "whole_body" else 10):
+            raise ValueError(
+                f"a {self.control} dense policy has {7 if self.control == 'whole_body' else 10}-wide actions, got action_dim {self.action_dim}"
+            )
         if len(self.cameras) == 0:
             raise ValueError("the dense policy needs at least one camera")
         if any(c > r for c, r in zip(self.crop_hw, self.resize_hw)):

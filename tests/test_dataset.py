@@ -573,7 +573,9 @@ def test_info_prints_counts(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
     assert summary["steps_total"] == 12 and summary["steps_mean"] == 6.0
     assert summary["tasks"] == {"cube": 1, "drawer": 1} and summary["success_share"] == 0.5
     # modes cycle keypose, dense, terminate: 7 steps -> 3/2/2, 5 steps -> 2/2/1
-    assert summary["mode_shares"] == pytest.approx({"keypose": 5 / 12, "dense": 4 / 12, "terminate": 3 / 12})
+    assert summary["mode_shares"] == pytest.approx(
+        {"keypose": 5 / 12, "dense": 4 / 12, "terminate": 3 / 12, "base_keypose": 0.0}
+    )
     assert summary["keyposes_per_episode"] == {"mean": 2.0, "min": 2, "max": 2}
     assert run_cli(["info", str(path)]) == 0
     text = capsys.readouterr().out

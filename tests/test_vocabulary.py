@@ -23,14 +23,24 @@ from homer_client.vocabulary import (
     Observation,
     ObsKey,
     PolicyMode,
+    num_policy_modes,
     proprio_from_obs,
 )
 
 
 def test_policy_mode_labels_keep_the_order_checkpoints_and_datasets_were_made_with() -> None:
-    assert [(mode.value, mode.label) for mode in PolicyMode] == [("keypose", 0), ("dense", 1), ("terminate", 2)]
-    assert POLICY_MODE_NAMES == ("keypose", "dense", "terminate") and NUM_POLICY_MODES == 3
-    assert [PolicyMode.from_label(np.int64(i)) for i in range(3)] == list(PolicyMode)
+    assert [(mode.value, mode.label) for mode in PolicyMode] == [
+        ("keypose", 0),
+        ("dense", 1),
+        ("terminate", 2),
+        ("base_keypose", 3),
+    ]
+    assert POLICY_MODE_NAMES == ("keypose", "dense", "terminate", "base_keypose") and NUM_POLICY_MODES == 4
+    assert [PolicyMode.from_label(np.int64(i)) for i in range(4)] == list(PolicyMode)
+    # whole-body checkpoints' mode heads have the first three classes, decoupled (base + arm) ones all four
+    assert num_policy_modes("whole_body") == 3 and num_policy_modes("base_arm") == 4
+    with pytest.raises(ValueError, match="control must be one of"):
+        num_policy_modes("wheels")
     assert PolicyMode.DENSE == "dense" and f"{PolicyMode.TERMINATE}" == "terminate"  # plain strings where read
 
 
@@ -38,10 +48,12 @@ def test_policy_modes_parse_from_names_and_labels_and_refuse_anything_else() -> 
     assert PolicyMode.parse("dense") is PolicyMode.DENSE
     assert PolicyMode.parse(np.int8(0)) is PolicyMode.KEYPOSE
     assert PolicyMode.parse(PolicyMode.TERMINATE) is PolicyMode.TERMINATE
-    with pytest.raises(ValueError, match=r"unknown mode 'sprint'; expected one of \['keypose', 'dense', 'terminate'\]"):
+    with pytest.raises(
+        ValueError, match=r"unknown mode 'sprint'; expected one of \['keypose', 'dense', 'terminate', 'base_keypose'\]"
+    ):
         PolicyMode.parse("sprint")
-    with pytest.raises(ValueError, match="mode index 3 out of range"):
-        PolicyMode.parse(3)
+    with pytest.raises(ValueError, match="mode index 4 out of range"):
+        PolicyMode.parse(4)
     with pytest.raises(ValueError, match="mode index -1 out of range"):
         PolicyMode.from_label(-1)
 

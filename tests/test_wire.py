@@ -337,6 +337,7 @@ def test_modes_map_to_their_enum_values_and_back() -> None:
         policy_pb2.MODE_KEYPOSE,
         policy_pb2.MODE_DENSE,
         policy_pb2.MODE_TERMINATE,
+        policy_pb2.MODE_BASE_KEYPOSE,
     ]
     for mode in PolicyMode:
         assert wire.policy_mode_from_proto(wire.policy_mode_to_proto(mode.value)) is mode

@@ -12,13 +12,16 @@ import json
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any, Literal
 
 import mujoco
 import numpy as np
 from homer.clients.sim import expert
+from homer.clients.sim.expert_decoupled import STANDOFF_CHANGES_M, decoupled_plan
 from homer.clients.sim.tasks import EVALUATION_SEED_START, TASK_NAMES
+from homer_client.vocabulary import ControlForm
 from tqdm import tqdm
 
 from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
@@ -51,6 +54,8 @@ class CollectConfig:
     """a task option for make_task (repeatable), e.g. target=red"""
     max_attempts: int | None = None
     """give up after this many attempts (default 3 x episodes + 10)"""
+    control: Literal["whole_body", "base_arm"] = "whole_body"
+    """the experts' form: whole-body, or base + arm (park the base, then the arm alone)"""
 
 
 class _DiscardEpisode(Exception):
@@ -71,14 +76,15 @@ def parse_variant(items: Sequence[str]) -> dict[str, Any]:
     return options
 
 
-def recorded_seeds(path: str | Path, task: str, options: dict[str, Any]) -> set[int]:
-    """Seeds of the episodes of ``task`` with ``options`` already in the dataset at ``path`` (none if new)."""
+def recorded_seeds(path: str | Path, task: str, options: dict[str, Any], control: str = "whole_body") -> set[int]:
+    """Seeds of the episodes of ``task`` with ``options`` and ``control`` already in the dataset at
+    ``path`` (none if new)."""
     if not Path(path).exists():
         return set()
     return {
         episode.seed
         for episode in open_dataset(path)
-        if episode.task == task and episode.attrs.get("task_options", {}) == options
+        if episode.task == task and episode.attrs.get("task_options", {}) == options and episode.control() == control
     }
 
 
@@ -119,7 +125,7 @@ def collect(config: CollectConfig) -> int:
         metadata={"source": "homer collect (scripted experts)", "mujoco_version": mujoco.__version__},
     )
     task = env.task
-    already = recorded_seeds(config.out, task.name, options)
+    already = recorded_seeds(config.out, task.name, options, config.control)
     successes = attempts = 0
     skipped: list[int] = []
     failures: list[dict[str, Any]] = []
@@ -133,20 +139,33 @@ def collect(config: CollectConfig) -> int:
                 successes += 1
                 progress.update(1)
                 continue
-            rng = np.random.default_rng([seed, EXPERT_STREAM])
-            attrs = {"prompt": task.prompt(), "target_object": task.target_body, "task_options": options}
-            try:
-                with writer.episode(task=task.name, seed=seed, attrs=attrs) as recorder:
-                    episode = expert.run_expert_episode(env, seed, rng, on_step=recorder.add_step)
-                    if not episode.success:
-                        raise _DiscardEpisode(episode.failure)
-                    for k in episode.keyposes:
-                        recorder.add_keypose(
-                            k.start_step, k.end_step, k.target_pose_world, k.gripper, k.salient_point_world
-                        )
-                    recorder.set_success(True)
-            except _DiscardEpisode as exc:
-                failures.append({"seed": seed, "reason": str(exc)})
+            attrs = {
+                "prompt": task.prompt(),
+                "target_object": task.target_body,
+                "task_options": options,
+                "control": config.control,
+            }
+            reasons = []
+            # A decoupled expert whose arm alone falls short on a seed parks elsewhere and tries again.
+            for change_m in STANDOFF_CHANGES_M if config.control == ControlForm.BASE_ARM else (None,):
+                rng = np.random.default_rng([seed, EXPERT_STREAM])
+                plan_fn = None if change_m is None else partial(decoupled_plan, standoff_change_m=change_m)
+                extra = {} if change_m is None else {"base_standoff_change_m": change_m}
+                try:
+                    with writer.episode(task=task.name, seed=seed, attrs={**attrs, **extra}) as recorder:
+                        episode = expert.run_expert_episode(env, seed, rng, on_step=recorder.add_step, plan_fn=plan_fn)
+                        if not episode.success:
+                            raise _DiscardEpisode(episode.failure)
+                        for k in episode.keyposes:
+                            recorder.add_keypose(
+                                k.start_step, k.end_step, k.target_pose_world, k.gripper, k.salient_point_world
+                            )
+                        recorder.set_success(True)
+                    break
+                except _DiscardEpisode as exc:
+                    reasons.append(str(exc) if change_m is None else f"{exc} (standoff {change_m:+.2f} m)")
+            else:
+                failures.append({"seed": seed, "reason": "; ".join(reasons)})
                 progress.set_postfix(attempts=attempts, failed=len(failures))
                 continue
             successes += 1

@@ -26,7 +26,14 @@ from homer.clients.sim.cameras import CameraFrame, CameraRenderer, SegmentLabele
 from homer.clients.sim.pointcloud import WorkspaceCrop, fuse_frames, sample_point_cloud
 from homer.clients.sim.tasks import make_task
 from homer.clients.sim.tasks.base import Task
-from homer_client.geometry import invert_transform, matrix_to_quat, pose_to_matrix
+from homer_client.geometry import (
+    invert_transform,
+    matrix_to_pose_vector,
+    matrix_to_quat,
+    planar_pose_to_matrix,
+    pose_to_matrix,
+    pose_vector_to_matrix,
+)
 from homer_client.vocabulary import ControlMode, Observation, ObsKey
 
 from homer_wbc.config import WbcConfig
@@ -45,7 +52,7 @@ from homer_wbc.robot_model import (
 
 POINT_CLOUD_CAMERAS: tuple[str, ...] = ("base1", "base2")
 _WHOLE_BODY_KEYS = frozenset({"ee_target_world", "gripper", "wbc_mode"})
-_DECOUPLED_KEYS = frozenset({"base_target", "ee_target_world", "gripper"})
+_DECOUPLED_KEYS = frozenset({"base_target", "ee_target_world", "ee_target_base", "gripper"})
 
 
 @dataclass(frozen=True)
@@ -210,9 +217,11 @@ class HomerEnv:
         """One control step; returns ``(obs, success, done, info)``.
 
         ``action``: ``{ee_target_world (7,), gripper[, wbc_mode]}`` (``whole_body``, the default, or
-        ``arm_only``), or the decoupled ``{base_target (x, y, theta), ee_target_world, gripper}``: the
-        base command first moves toward ``base_target`` by at most its velocity limit per control
-        period (theta the shorter way round), then the arm solves ``arm_only`` around it.
+        ``arm_only``), or the decoupled ``{base_target (x, y, theta), ee_target_world | ee_target_base,
+        gripper}``: the base command first moves toward ``base_target`` by at most its velocity limit
+        per control period (theta the shorter way round), then the arm solves ``arm_only`` around it.
+        ``ee_target_base`` is the target in the base frame of that stepped base command
+        (:meth:`decoupled_target_world`), so an arm held at one ``ee_target_base`` rides the base.
         """
         model, data = self._require_reset()
         start = time.perf_counter()
@@ -220,6 +229,8 @@ class HomerEnv:
         q_start = self._q_command.copy()
         if base_target is not None:
             q_start[:3] = self._base_step_toward(q_start[:3], base_target)
+            if "ee_target_base" in action:
+                ee_target = matrix_to_pose_vector(planar_pose_to_matrix(q_start[:3]) @ pose_vector_to_matrix(ee_target))
         result: SolveResult = self.wbc.solve(q_start, (ee_target[:3], ee_target[3:]), mode=mode)  # type: ignore[union-attr]
         self._q_command = result.q_command.copy()
         data.ctrl[self._actuator_index] = self._q_command
@@ -267,14 +278,16 @@ class HomerEnv:
         keys = set(action)
         decoupled = "base_target" in keys
         allowed = _DECOUPLED_KEYS if decoupled else _WHOLE_BODY_KEYS
-        if keys - allowed or not {"ee_target_world", "gripper"} <= keys:
+        targets = keys & {"ee_target_world", "ee_target_base"}
+        if keys - allowed or len(targets) != 1 or "gripper" not in keys:
             form = (
-                "decoupled {base_target, ee_target_world, gripper}"
+                "decoupled {base_target, ee_target_world or ee_target_base, gripper}"
                 if decoupled
                 else "{ee_target_world, gripper[, wbc_mode]}"
             )
             raise ValueError(f"action keys {sorted(keys)} do not match the {form} form")
-        ee_target = _check_pose("ee_target_world", action["ee_target_world"])
+        (target_key,) = targets
+        ee_target = _check_pose(target_key, action[target_key])
         gripper = float(action["gripper"])
         if not 0.0 <= gripper <= 1.0:
             raise ValueError(f"action['gripper'] must be in [0, 1] (0 open, 1 closed), got {action['gripper']!r}")
@@ -290,6 +303,12 @@ class HomerEnv:
             mode = action.get("wbc_mode", ControlMode.WHOLE_BODY.value)
             ControlMode.parse(mode, "action['wbc_mode']")
         return ee_target, gripper, mode, base_target
+
+    def decoupled_target_world(self, base_target: np.ndarray, ee_target_base: np.ndarray) -> np.ndarray:
+        """The world-frame target (7,) a decoupled step with ``ee_target_base`` solves for:
+        ``world_from_base' @ ee_target_base``, with ``base'`` the base command after this step."""
+        base_next = self._base_step_toward(self._q_command[:3], np.asarray(base_target, np.float64))
+        return matrix_to_pose_vector(planar_pose_to_matrix(base_next) @ pose_vector_to_matrix(ee_target_base))
 
     def _base_step_toward(self, base_now: np.ndarray, base_target: np.ndarray) -> np.ndarray:
         """Base command one control period later: toward the target, each axis within ``v_max / control_hz``."""

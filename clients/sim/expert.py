@@ -31,7 +31,7 @@ from homer_client.vocabulary import ObsKey
 from homer_wbc.interpolation import interpolation_step, keypose_reached
 from homer_wbc.robot_model import FINGER_OPEN_GAP_M
 
-KEYPOSE, DENSE, TERMINATE = "keypose", "dense", "terminate"
+KEYPOSE, DENSE, TERMINATE, BASE_KEYPOSE = "keypose", "dense", "terminate", "base_keypose"
 TERMINATE_STEPS = 3
 FINISH_HOLD_STEPS = 3  # steps a plan keeps going after its motion is done, before it ends
 ALIGNED_RAD = np.deg2rad(3.0)  # the descent ends once the gripper is this close to the grasp yaw
@@ -74,8 +74,12 @@ class PlannedAction:
 
     ee_target_world: np.ndarray  # (7,) position + quaternion, world
     gripper: float
-    mode: str  # KEYPOSE or DENSE
+    mode: str  # KEYPOSE, DENSE or (decoupled) BASE_KEYPOSE
     keypose: KeyposeGoal | None = None
+    # Decoupled form (``homer.clients.sim.expert_decoupled``): the base's target (x, y, theta)
+    # world and the end-effector target in the frame of the base command.
+    base_target: np.ndarray | None = None
+    ee_target_base: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -375,19 +379,24 @@ def run_expert_episode(
     rng: np.random.Generator,
     on_step: Callable[[dict[str, Any], dict[str, Any]], None] | None = None,
     keep_observations: bool = False,
+    plan_fn: Callable[[StepEnv, dict[str, Any], np.random.Generator], Plan] | None = None,
 ) -> ExpertEpisode:
     """Reset ``env`` with ``seed`` and run the task's scripted expert to the end of its plan
     (+ terminate steps, if the task succeeded), a failure or ``task.max_steps``.
 
     Every step calls ``on_step(obs, action)`` with the observation at step t and the action
     executed from it: ``{"ee_target_world" (7,), "gripper", "mode", "segment"}`` (only the first
-    two go to ``env.step``). A segment is a maximal run of one mode, or one keypose. ``rng``
-    draws the expert's variety (not the scene, which ``seed`` fixes).
+    two go to ``env.step``); a decoupled plan (``plan_fn``, e.g.
+    ``expert_decoupled.decoupled_plan``; default :func:`expert_plan`) adds ``base_target`` and
+    ``ee_target_base``, which go to ``env.step`` instead of the world target (then the world
+    target the step solves for). A segment is a maximal run of one mode, or one keypose.
+    ``rng`` draws the expert's variety (not the scene, which ``seed`` fixes).
     """
     obs = env.reset(seed)
     task = env.task
     episode = ExpertEpisode(task=task.name, seed=int(seed))
-    plan = expert_plan(env, obs, rng)
+    plan = (plan_fn or expert_plan)(env, obs, rng)
+    last_decoupled: dict[str, np.ndarray] | None = None
     segment = -1
     previous: tuple[str, int | None] | None = None
     keypose_start = 0
@@ -418,25 +427,34 @@ def run_expert_episode(
                     break
                 assert last_target is not None
                 mode, target, gripper, key = TERMINATE, last_target, last_gripper, (TERMINATE, None)
+                decoupled = last_decoupled
                 terminate_steps += 1
             else:
                 mode, target, gripper = planned.mode, planned.ee_target_world, planned.gripper
                 key = (mode, id(planned.keypose) if planned.keypose is not None else None)
+                decoupled = None
+                if planned.base_target is not None and planned.ee_target_base is not None:
+                    decoupled = {"base_target": planned.base_target, "ee_target_base": planned.ee_target_base}
             if key != previous:
                 close_keypose(step)
                 segment += 1
                 previous = key
                 keypose_start = step
-                current_goal = planned.keypose if mode == KEYPOSE else None
+                current_goal = planned.keypose if mode in (KEYPOSE, BASE_KEYPOSE) else None
+            command: dict[str, Any] = {"ee_target_world": np.array(target), "gripper": float(gripper)}
+            if decoupled is not None:  # the world target is the one the step will solve for
+                target = env.decoupled_target_world(decoupled["base_target"], decoupled["ee_target_base"])
+                command = {**{k: np.array(v) for k, v in decoupled.items()}, "gripper": float(gripper)}
             action = {"ee_target_world": np.array(target), "gripper": float(gripper), "mode": mode, "segment": segment}
+            if decoupled is not None:
+                action.update(base_target=command["base_target"], ee_target_base=command["ee_target_base"])
             if on_step is not None:
                 on_step(obs, action)
             if keep_observations:
                 episode.observations.append(obs)
             episode.actions.append(action)
-            obs, success_now, _, _ = env.step(
-                {"ee_target_world": action["ee_target_world"], "gripper": action["gripper"]}
-            )
+            obs, success_now, _, _ = env.step(command)
+            last_decoupled = decoupled
             last_target, last_gripper = action["ee_target_world"], action["gripper"]
             success = bool(success_now)
             if not plan_done:
@@ -463,6 +481,7 @@ def run_expert_episode(
 
 
 __all__ = [
+    "BASE_KEYPOSE",
     "DENSE",
     "KEYPOSE",
     "TERMINATE",

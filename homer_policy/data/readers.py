@@ -14,20 +14,34 @@ from typing import Any
 
 import numpy as np
 from homer_client.geometry import quat_canonical, quat_conjugate, quat_multiply, quat_normalize, quat_to_rotvec
-from homer_client.vocabulary import ObsKey, PolicyMode, proprio_vector
+from homer_client.vocabulary import ControlForm, ObsKey, PolicyMode, proprio_vector
 
-from homer_policy.data.store import Dataset, DatasetError, Episode, open_dataset
+from homer_policy.data.store import Dataset, DatasetError, Episode, episodes_control, open_dataset
 
 __all__ = ["KEYPOSE", "DENSE", "TERMINATE", "KeyposeSamples", "DenseSamples", "array_stats", "check_annotated"]
 
 # The modes' labels, as the dataset stores them (``action/mode``) and the models' mode heads predict them.
 KEYPOSE, DENSE, TERMINATE = PolicyMode.KEYPOSE.label, PolicyMode.DENSE.label, PolicyMode.TERMINATE.label
+BASE_KEYPOSE = PolicyMode.BASE_KEYPOSE.label
 
 PROMPTED_POINT_KEY = "keypoints/prompted_point_world"
 """Optional (T, 3) array written by ``homer keypoints annotate``: the point a keypoint backend
 gave for the episode's prompt at each keypose step, world (m); NaN where it gave none."""
 
 ACTION_DIM = 7  # delta position world (3) + delta rotation vector world (3) + absolute gripper (1)
+DECOUPLED_ACTION_DIM = 10  # delta base pose (x, y, theta) (3) + delta ee pose in the base frame (6) + gripper (1)
+
+
+def action_dim(control: ControlForm | str) -> int:
+    """Width of a dense action row for a control form: 7 whole-body, 10 base + arm."""
+    return ACTION_DIM if ControlForm.parse(control) is ControlForm.WHOLE_BODY else DECOUPLED_ACTION_DIM
+
+
+def planar_delta(to: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """``to`` (x, y, theta) seen from the planar pose ``origin``: ``(R(-theta_o) (xy - xy_o), wrap(theta - theta_o))``."""
+    c, s = np.cos(origin[2]), np.sin(origin[2])
+    dx, dy = to[0] - origin[0], to[1] - origin[1]
+    return np.array([c * dx + s * dy, -s * dx + c * dy, np.remainder(to[2] - origin[2] + np.pi, 2 * np.pi) - np.pi])
 
 
 def array_stats(values: np.ndarray) -> dict[str, np.ndarray]:
@@ -59,6 +73,10 @@ class _EpisodeArrays:
     segment: np.ndarray  # (T,) int64
     keyposes: dict[str, np.ndarray]
     prompted_point_world: np.ndarray  # (T, 3), NaN where the dataset has no prompted point
+    base_pose: np.ndarray  # (T, 3) measured, world
+    ee_pose_base: np.ndarray  # (T, 7) measured
+    base_target: np.ndarray | None  # (T, 3) commanded, world (decoupled episodes)
+    ee_target_base: np.ndarray | None  # (T, 7) commanded, base frame (decoupled episodes)
 
     @classmethod
     def load(cls, episode: Episode) -> _EpisodeArrays:
@@ -69,6 +87,12 @@ class _EpisodeArrays:
                 f"episode {episode.name}: {PROMPTED_POINT_KEY} has shape {tuple(prompted.shape)}, expected ({T}, 3); "
                 "annotate it again (homer keypoints annotate --overwrite)"
             )
+        decoupled: dict[str, np.ndarray | None] = {"action/base_target": None, "action/ee_target_base": None}
+        if episode.control() is ControlForm.BASE_ARM:
+            for key in decoupled:
+                if episode.get(key) is None:
+                    raise DatasetError(f"episode {episode.name} is a base_arm recording without {key}")
+                decoupled[key] = np.asarray(episode[key][:], dtype=np.float64)
         return cls(
             episode=episode,
             ee_pose_world=np.asarray(episode[ObsKey.EE_POSE_WORLD][:], dtype=np.float64),
@@ -81,6 +105,10 @@ class _EpisodeArrays:
             prompted_point_world=(
                 np.full((T, 3), np.nan) if prompted is None else np.asarray(prompted[:], dtype=np.float64)
             ),
+            base_pose=np.asarray(episode[ObsKey.BASE_POSE][:], dtype=np.float64),
+            ee_pose_base=np.asarray(episode[ObsKey.EE_POSE_BASE][:], dtype=np.float64),
+            base_target=decoupled["action/base_target"],
+            ee_target_base=decoupled["action/ee_target_base"],
         )
 
     @property
@@ -188,6 +216,7 @@ class KeyposeSamples:
             raise ValueError(f"temporal_augmentation is a fraction in [0, 1], got {temporal_augmentation}")
         self.dataset, self.episode_indices = _resolve(source, episodes)
         check_annotated(self.dataset, self.episode_indices)
+        self.control = episodes_control(self.dataset.episode(i) for i in self.episode_indices)
         self.temporal_augmentation = float(temporal_augmentation)
         self._episodes = [_EpisodeArrays.load(self.dataset.episode(i)) for i in self.episode_indices]
         # (position in self._episodes, step, keypose row)
@@ -285,6 +314,11 @@ class DenseSamples:
     A sample is a dict: ``images`` uint8 (n_cams, H, W, 3), ``proprio`` float32 (8,) (as in
     ``KeyposeSamples``), ``actions`` float32 (horizon, 7), ``modes`` int64 (horizon,).
 
+    Decoupled (``base_arm``) recordings give rows of 10 (``control``, ``action_dim``): the base
+    target's :func:`planar_delta` from the previous one (x, y in its frame, theta), then the
+    deltas above of ``action/ee_target_base`` in the base frame (the previous *measured* base
+    pose and ``ee_pose_base`` before a segment), then the gripper.
+
     ``all_steps=True`` is the DP (WBC) baseline's view of a demonstration: a sample at *every*
     step, the whole episode as one run of per-step deltas (keypose interpolation steps included),
     and ``keypose`` mode labels read as ``dense`` (the baseline has no keypose policy to hand to).
@@ -312,17 +346,17 @@ class DenseSamples:
                 f"cameras {missing or list(self.cameras)} are not in dataset cameras {self.dataset.meta.cameras}"
             )
         self.horizon = int(horizon)
+        self.control = episodes_control(self.dataset.episode(i) for i in self.episode_indices)
+        self.action_dim = action_dim(self.control)
         self._episodes = [_EpisodeArrays.load(self.dataset.episode(i)) for i in self.episode_indices]
-        self._deltas: list[np.ndarray] = []  # per episode (T, 6): row s = target s relative to target s-1
+        self._deltas: list[np.ndarray] = []  # per episode (T, action_dim - 1): row s = targets s relative to s-1
         self._segment_start: list[np.ndarray] = []  # per episode (T,): first step of the step's (segment, mode) run
         index: list[tuple[int, int]] = []
         for e, arrays in enumerate(self._episodes):
             T = arrays.num_steps
-            targets = arrays.ee_target_world
-            deltas = np.zeros((T, 6))
+            deltas = np.zeros((T, self.action_dim - 1))
             for s in range(1, T):
-                deltas[s, :3] = targets[s, :3] - targets[s - 1, :3]
-                deltas[s, 3:] = _relative_rotvec(targets[s, 3:], targets[s - 1, 3:])
+                deltas[s] = self._delta(arrays, s, previous=None)
             starts = np.zeros(T, dtype=np.int64)
             for s in range(1, T):
                 same_run = self.all_steps or (
@@ -353,22 +387,39 @@ class DenseSamples:
     def __len__(self) -> int:
         return len(self._index)
 
+    def _delta(self, arrays: _EpisodeArrays, s: int, previous: int | None) -> np.ndarray:
+        """Step ``s``'s commanded targets relative to step ``s - 1``'s (``previous=None``) or, with
+        ``previous=s``, to what was measured at ``s``: whole-body ``(dp, drotvec)`` world; base +
+        arm ``(planar_delta of the base target, dp, drotvec of ee_target_base)``, base frame."""
+        if self.control is ControlForm.WHOLE_BODY:
+            target = arrays.ee_target_world[s]
+            before = arrays.ee_target_world[s - 1] if previous is None else arrays.ee_pose_world[previous]
+            return np.concatenate([target[:3] - before[:3], _relative_rotvec(target[3:], before[3:])])
+        assert arrays.base_target is not None and arrays.ee_target_base is not None
+        target, base = arrays.ee_target_base[s], arrays.base_target[s]
+        if previous is None:
+            before, base_before = arrays.ee_target_base[s - 1], arrays.base_target[s - 1]
+        else:
+            before, base_before = arrays.ee_pose_base[previous], arrays.base_pose[previous]
+        return np.concatenate(
+            [planar_delta(base, base_before), target[:3] - before[:3], _relative_rotvec(target[3:], before[3:])]
+        )
+
     def _actions(self, e: int, t: int) -> tuple[np.ndarray, np.ndarray]:
         arrays = self._episodes[e]
         T = arrays.num_steps
-        actions = np.zeros((self.horizon, ACTION_DIM))
+        grip = self.action_dim - 1
+        actions = np.zeros((self.horizon, self.action_dim))
         steps = t + np.arange(self.horizon)
         inside = steps < T
-        actions[inside, :6] = self._deltas[e][steps[inside]]
-        actions[inside, 6] = arrays.action_gripper[steps[inside]]
-        actions[~inside, 6] = arrays.action_gripper[T - 1]
+        actions[inside, :grip] = self._deltas[e][steps[inside]]
+        actions[inside, grip] = arrays.action_gripper[steps[inside]]
+        actions[~inside, grip] = arrays.action_gripper[T - 1]
         if t == self._segment_start[e][t]:  # k = 0: step t - 1 precedes the segment
-            measured, target = arrays.ee_pose_world[t], arrays.ee_target_world[t]
-            actions[0, :3] = target[:3] - measured[:3]
-            actions[0, 3:6] = _relative_rotvec(target[3:], measured[3:])
+            actions[0, :grip] = self._delta(arrays, t, previous=t)
         modes = np.array([arrays.mode_after(int(s) + 1) for s in steps], dtype=np.int64)
         if self.all_steps:
-            modes[modes == KEYPOSE] = DENSE
+            modes[(modes == KEYPOSE) | (modes == BASE_KEYPOSE)] = DENSE
         return actions.astype(np.float32), modes
 
     def __getitem__(self, i: int) -> dict[str, Any]:
@@ -392,5 +443,5 @@ class DenseSamples:
         return {"actions": array_stats(actions), "proprio": array_stats(proprio)}
 
     def action_stats(self) -> dict[str, np.ndarray]:
-        """``array_stats`` of the (7,) action rows, over every row of every sample (padding included)."""
+        """``array_stats`` of the action rows, over every row of every sample (padding included)."""
         return self.stats()["actions"]

@@ -16,14 +16,14 @@ import os
 import re
 import shutil
 import uuid
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import zarr
-from homer_client.vocabulary import POLICY_MODE_NAMES, ObsKey, PolicyMode
+from homer_client.vocabulary import POLICY_MODE_NAMES, ControlForm, ObsKey, PolicyMode
 from zarr.storage import LocalStore
 
 FORMAT_VERSION = 1
@@ -38,6 +38,9 @@ _EPISODE_NAME = re.compile(r"^ep_(\d{6})$")
 
 # Episode attrs written by the store; user attrs may not use these names.
 RESERVED_EPISODE_ATTRS = frozenset({"task", "seed", "num_steps", "num_keyposes", "success"})
+DECOUPLED_ACTION_KEYS = frozenset({"base_target", "ee_target_base"})
+"""A decoupled (base + arm) step's action keys, stored as ``action/base_target`` (3,) world and
+``action/ee_target_base`` (7,) in the frame of the base command (SCHEMA.md)."""
 
 
 class DatasetError(ValueError):
@@ -259,6 +262,22 @@ class Episode:
         and no annotation version was added since."""
         return self.attrs.get("annotated", True) is False and self.annotation_version is None
 
+    def control(self) -> ControlForm:
+        """How the episode's actions moved the robot (attr ``control``; ``whole_body`` where absent).
+        A ``base_arm`` episode has ``action/base_target`` and ``action/ee_target_base``."""
+        return ControlForm.parse(self.attrs.get("control", ControlForm.WHOLE_BODY.value), f"{self.name}'s control")
+
+
+def episodes_control(episodes: Iterable[Episode]) -> ControlForm:
+    """The one control form of ``episodes`` (a policy learns one action space); ``DatasetError``
+    naming the mix where they differ."""
+    forms = {episode.name: episode.control() for episode in episodes}
+    distinct = sorted(set(forms.values()))
+    if len(distinct) > 1:
+        examples = ", ".join(f"{next(n for n, f in forms.items() if f is form)} is {form}" for form in distinct)
+        raise DatasetError(f"the episodes mix control forms ({examples}); train on one form at a time")
+    return distinct[0] if distinct else ControlForm.WHOLE_BODY
+
 
 class Dataset:
     """A read-only view of a HoMeR dataset: the complete episodes listed when it was opened."""
@@ -447,11 +466,25 @@ class EpisodeRecorder:
         if isinstance(segment, bool) or not isinstance(segment, (int, np.integer)) or segment < 0:
             raise DatasetError(f"action['segment'] at {where} must be a non-negative int, got {segment!r}")
         small["action/segment"] = np.int32(segment)
+        decoupled = DECOUPLED_ACTION_KEYS.intersection(action)
+        if decoupled and decoupled != DECOUPLED_ACTION_KEYS:
+            raise DatasetError(
+                f"action at {where} has {sorted(decoupled)} but a decoupled action has both of {sorted(DECOUPLED_ACTION_KEYS)}"
+            )
+        if t > 0 and bool(decoupled) != ("action/base_target" in self._small):
+            raise DatasetError(
+                f"action at {where}: an episode's steps are all decoupled (base_target, ee_target_base) or none"
+            )
+        if decoupled:
+            small["action/base_target"] = _vector(action["base_target"], (3,), f"action['base_target'] at {where}")
+            small["action/ee_target_base"] = _vector(
+                action["ee_target_base"], (7,), f"action['ee_target_base'] at {where}"
+            )
 
         for key, value in big.items():
             self._big[key].append(value)
         for key, value in small.items():
-            self._small[key].append(value)
+            self._small.setdefault(key, []).append(value)
         self._num_steps += 1
         if len(self._big[ObsKey.POINT_CLOUD]) >= self._writer.flush_every:
             self._flush()

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
-from homer_client.vocabulary import NUM_POLICY_MODES
 from torch import nn
 
 from homer_policy.config import DenseConfig
@@ -58,7 +57,7 @@ class DenseDiffusionModel(nn.Module):
         self.mode_head = nn.Sequential(
             nn.Linear(cond_dim, config.mode_head_hidden),
             nn.Mish(),
-            nn.Linear(config.mode_head_hidden, config.horizon * NUM_POLICY_MODES),
+            nn.Linear(config.mode_head_hidden, config.horizon * config.num_modes),
         )
         self.schedule = DiffusionSchedule(config.num_train_timesteps, config.beta_schedule)
 
@@ -104,8 +103,8 @@ class DenseDiffusionModel(nn.Module):
         steps = torch.randint(0, self.config.num_train_timesteps, (actions_n.shape[0],), device=actions_n.device)
         noisy = self.schedule.add_noise(actions_n, noise, steps)
         diffusion = F.mse_loss(self.unet(noisy, steps, cond), noise)
-        mode_logits = self.mode_head(cond).reshape(-1, self.config.horizon, NUM_POLICY_MODES)
-        mode = F.cross_entropy(mode_logits.reshape(-1, NUM_POLICY_MODES), modes.reshape(-1))
+        mode_logits = self.mode_head(cond).reshape(-1, self.config.horizon, self.config.num_modes)
+        mode = F.cross_entropy(mode_logits.reshape(-1, self.config.num_modes), modes.reshape(-1))
         return diffusion + mode, {"diffusion": float(diffusion.detach()), "mode": float(mode.detach())}
 
     def sample(
@@ -132,4 +131,4 @@ class DenseDiffusionModel(nn.Module):
             device=cond.device,
         )
         actions = actions.reshape(cond.shape[0], samples, cfg.horizon, cfg.action_dim).mean(dim=1)
-        return actions, self.mode_head(cond).reshape(-1, cfg.horizon, NUM_POLICY_MODES)
+        return actions, self.mode_head(cond).reshape(-1, cfg.horizon, cfg.num_modes)

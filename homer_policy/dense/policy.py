@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from homer_client.vocabulary import NUM_POLICY_MODES, PROPRIO_DIM
+from homer_client.vocabulary import PROPRIO_DIM
 from numpy.typing import NDArray
 
 from homer_policy.checkpoint import load_model
@@ -27,7 +27,7 @@ from homer_policy.normalize import RangeNormalizer
 class DensePrediction:
     actions: NDArray[np.float64]  # (horizon, 7)
     modes: NDArray[np.int64]  # (horizon,) PolicyMode.label of the mode after each action
-    mode_probs: NDArray[np.float64]  # (horizon, NUM_POLICY_MODES), in label order
+    mode_probs: NDArray[np.float64]  # (horizon, num_modes), in label order
 
 
 class DensePolicy:
@@ -169,7 +169,7 @@ class DensePolicy:
         )
         actions_n = self._denoise(noise, cond.repeat_interleave(samples, dim=0))
         actions_n = actions_n.reshape(len(images), samples, cfg.horizon, cfg.action_dim).mean(dim=1)
-        mode_logits = self.model.mode_head(cond).reshape(-1, cfg.horizon, NUM_POLICY_MODES)
+        mode_logits = self.model.mode_head(cond).reshape(-1, cfg.horizon, cfg.num_modes)
         return [self._prediction(a, m) for a, m in zip(actions_n, mode_logits)]
 
     def _denoise(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
@@ -178,7 +178,7 @@ class DensePolicy:
         return self.model.schedule.ddim_denoise(lambda x_t, t: unet(x_t, t, cond), x, self.config.num_inference_steps)
 
     def _prediction(self, actions_n: torch.Tensor, mode_logits: torch.Tensor) -> DensePrediction:
-        """One chunk from its normalised actions (horizon, 7) and mode logits (horizon, NUM_POLICY_MODES)."""
+        """One chunk from its normalised actions (horizon, action_dim) and mode logits (horizon, num_modes)."""
         mode_probs = torch.softmax(mode_logits.float(), dim=-1).cpu().numpy().astype(np.float64)
         return DensePrediction(
             actions=self.actions.denormalize(actions_n.float().cpu().numpy()),

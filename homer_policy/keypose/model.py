@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
-from homer_client.vocabulary import NUM_POLICY_MODES, PROPRIO_DIM
+from homer_client.vocabulary import PROPRIO_DIM
 from torch import nn
 
 from homer_policy.config import KeyposeConfig
@@ -27,7 +27,7 @@ class KeyposeOutput:
     offsets: torch.Tensor  # (B, N, 3), target_n - xyz_n
     quaternion: torch.Tensor  # (B, 4), unnormalised (w, x, y, z)
     gripper_logit: torch.Tensor  # (B,)
-    mode_logits: torch.Tensor  # (B, NUM_POLICY_MODES)
+    mode_logits: torch.Tensor  # (B, config.num_modes)
 
 
 def _mlp(in_dim: int, hidden_dim: int) -> nn.Sequential:
@@ -65,7 +65,7 @@ class KeyposeTransformer(nn.Module):
 
     Heads: per point a saliency logit and an offset (3, normalised units); orientation token -> raw
     quaternion (4, normalised by the consumer); gripper token -> logit of "closed"; mode token ->
-    ``NUM_POLICY_MODES`` logits in ``PolicyMode.label`` order (keypose, dense, terminate).
+    ``config.num_modes`` logits in ``PolicyMode.label`` order (keypose, dense, terminate[, base keypose]).
     """
 
     def __init__(self, config: KeyposeConfig) -> None:
@@ -84,7 +84,7 @@ class KeyposeTransformer(nn.Module):
         self.offset_head = nn.Linear(d, 3)
         self.quaternion_head = nn.Linear(d, 4)
         self.gripper_head = nn.Linear(d, 1)
-        self.mode_head = nn.Linear(d, NUM_POLICY_MODES)
+        self.mode_head = nn.Linear(d, config.num_modes)
 
     def forward(self, points: torch.Tensor, proprio: torch.Tensor) -> KeyposeOutput:
         """``points`` (B, N, point_channels) normalised features, ``proprio`` (B, 8) normalised."""

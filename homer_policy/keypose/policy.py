@@ -31,7 +31,7 @@ class KeyposePrediction:
     quaternion: NDArray[np.float64]  # (4,) wxyz, w >= 0, world frame
     gripper: float  # probability that the gripper is closed at the target, in [0, 1]
     next_mode: int  # the PolicyMode.label of the mode after the keypose
-    mode_probs: NDArray[np.float64]  # (NUM_POLICY_MODES,), in label order
+    mode_probs: NDArray[np.float64]  # (num_modes,), in label order
     saliency: NDArray[np.float64]  # (N,) per input point, sums to 1
 
 

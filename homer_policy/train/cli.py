@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from homer_client.vocabulary import ControlForm
+
 from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
 from homer_policy.checkpoint import read_config
 from homer_policy.config import (
@@ -27,8 +29,8 @@ from homer_policy.config import (
     keypose_preset,
     train_preset,
 )
-from homer_policy.data.readers import DenseSamples, KeyposeSamples
-from homer_policy.data.store import DatasetError
+from homer_policy.data.readers import DenseSamples, KeyposeSamples, action_dim
+from homer_policy.data.store import DatasetError, episodes_control, open_dataset
 
 _LOGGER = logging.getLogger(__name__)
 
@@ -187,7 +189,20 @@ def build_configs(
         if config.all_steps:
             model = dataclasses.replace(model, train_on_all_steps=True)
         policy = "dense"
+    control = data_control(run.data, run.episodes)
+    if control is not ControlForm.WHOLE_BODY:  # the demonstrations' action space decides the model's
+        widths = {"action_dim": action_dim(control)} if isinstance(model, DenseConfig) else {}
+        model = dataclasses.replace(model, control=control.value, **widths)
     return model, _override_train(train_preset(run.preset, policy), run)
+
+
+def data_control(data: Path, episodes: tuple[int, ...] | None) -> ControlForm:
+    """The control form of the training episodes (whole-body where the dataset does not exist yet)."""
+    if not Path(data).exists():
+        return ControlForm.WHOLE_BODY
+    dataset = open_dataset(data)
+    chosen = range(len(dataset)) if episodes is None else [i for i in episodes if 0 <= i < len(dataset)]
+    return episodes_control(dataset.episode(i) for i in chosen)
 
 
 def _override_train(train: TrainConfig, run: TrainRunConfig) -> TrainConfig:

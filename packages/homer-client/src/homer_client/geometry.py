@@ -153,6 +153,25 @@ def pose_to_matrix(position: ArrayLike, quaternion: ArrayLike) -> FloatArray:
     return T
 
 
+def pose_vector_to_matrix(pose: ArrayLike) -> FloatArray:
+    """4x4 transform of a pose vector (7,) ``[x y z qw qx qy qz]``."""
+    pose = np.asarray(pose, dtype=np.float64)
+    return pose_to_matrix(pose[:3], pose[3:])
+
+
+def matrix_to_pose_vector(T: ArrayLike) -> FloatArray:
+    """The pose vector (7,) ``[x y z qw qx qy qz]`` of a rigid 4x4 transform."""
+    T = np.asarray(T, dtype=np.float64)
+    return np.concatenate([T[:3, 3], matrix_to_quat(T[:3, :3])])
+
+
+def planar_pose_to_matrix(pose: ArrayLike) -> FloatArray:
+    """``P(x, y, theta)``: the 4x4 transform of a planar pose (a rotation about z, on the floor)."""
+    x, y, theta = (float(v) for v in np.asarray(pose, dtype=np.float64).reshape(3))
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s, 0.0, x], [s, c, 0.0, y], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+
+
 def invert_transform(T: ArrayLike) -> FloatArray:
     """Inverse of a rigid 4x4 transform: ``b_from_a`` from ``a_from_b``."""
     T = np.asarray(T, dtype=np.float64)

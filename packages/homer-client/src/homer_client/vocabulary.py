@@ -20,16 +20,19 @@ from numpy.typing import ArrayLike, NDArray
 
 class PolicyMode(StrEnum):
     """What the hybrid agent does at a decision: an absolute keypose, a chunk of dense deltas,
-    or end the episode.
+    or end the episode; with decoupled control (base + arm) also a base keypose, where the base
+    drives to a pose with the arm held still on it (``KEYPOSE`` then moves the arm alone).
 
     The members' order is the mode's ``label``: the class index of the keypose and dense
     models' mode heads and of a dataset's ``action/mode`` (int8). Trained checkpoints and
-    recorded datasets depend on it, so it never changes.
+    recorded datasets depend on it, so it never changes: whole-body models have the first
+    three classes (``WHOLE_BODY_MODES``), decoupled ones all four.
     """
 
     KEYPOSE = "keypose"
     DENSE = "dense"
     TERMINATE = "terminate"
+    BASE_KEYPOSE = "base_keypose"
 
     @property
     def label(self) -> int:
@@ -57,7 +60,13 @@ class PolicyMode(StrEnum):
 
 POLICY_MODES: Final[tuple[PolicyMode, ...]] = tuple(PolicyMode)
 POLICY_MODE_NAMES: Final[tuple[str, ...]] = tuple(mode.value for mode in PolicyMode)
-NUM_POLICY_MODES: Final = len(POLICY_MODES)  # the width of the models' mode heads
+NUM_POLICY_MODES: Final = len(POLICY_MODES)  # the width of a decoupled model's mode heads
+WHOLE_BODY_MODES: Final[tuple[PolicyMode, ...]] = POLICY_MODES[:3]  # a whole-body model's classes
+
+
+def num_policy_modes(control: str) -> int:
+    """The width of a model's mode heads for its control (``ControlForm``): 3 or 4 classes."""
+    return len(WHOLE_BODY_MODES) if ControlForm.parse(control) is ControlForm.WHOLE_BODY else NUM_POLICY_MODES
 
 
 class ControlMode(StrEnum):
@@ -76,6 +85,25 @@ class ControlMode(StrEnum):
 
 
 CONTROL_MODE_NAMES: Final[tuple[str, ...]] = tuple(mode.value for mode in ControlMode)
+
+
+class ControlForm(StrEnum):
+    """How a policy's actions move the robot: ``whole_body`` (end-effector targets in the world,
+    base and arm solved together) or ``base_arm`` (decoupled: a base target ``(x, y, theta)`` in
+    the world and an end-effector target in the base frame, the arm solved with the base still;
+    TidyBot++'s base + arm teleoperation). Demonstrations, checkpoints and agents carry one."""
+
+    WHOLE_BODY = "whole_body"
+    BASE_ARM = "base_arm"
+
+    @classmethod
+    def parse(cls, form: str, field: str = "control") -> ControlForm:
+        """The form named ``form``; a ``ValueError`` naming ``field`` otherwise."""
+        names = [f.value for f in cls]
+        if not isinstance(form, str) or form not in names:
+            raise ValueError(f"{field} must be one of {names}, got {form!r}")
+        return cls(form)
+
 
 # --------------------------------------------------------------------------- proprioception
 

@@ -361,6 +361,7 @@ _POLICY_MODE_TO_PROTO: dict[PolicyMode, int] = {
     PolicyMode.KEYPOSE: policy_pb2.MODE_KEYPOSE,
     PolicyMode.DENSE: policy_pb2.MODE_DENSE,
     PolicyMode.TERMINATE: policy_pb2.MODE_TERMINATE,
+    PolicyMode.BASE_KEYPOSE: policy_pb2.MODE_BASE_KEYPOSE,
 }
 _POLICY_MODE_FROM_PROTO: dict[int, PolicyMode] = {number: mode for mode, number in _POLICY_MODE_TO_PROTO.items()}
 _CONTROL_MODE_TO_PROTO: dict[ControlMode, int] = {

@@ -14,10 +14,12 @@ class Mode(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     MODE_KEYPOSE: _ClassVar[Mode]
     MODE_DENSE: _ClassVar[Mode]
     MODE_TERMINATE: _ClassVar[Mode]
+    MODE_BASE_KEYPOSE: _ClassVar[Mode]
 MODE_UNSPECIFIED: Mode
 MODE_KEYPOSE: Mode
 MODE_DENSE: Mode
 MODE_TERMINATE: Mode
+MODE_BASE_KEYPOSE: Mode
 
 class ResetRequest(_message.Message):
     __slots__ = ("session_id", "prompt", "seed")
