@@ -86,6 +86,7 @@ PILLOW = "pillow, homer-client's optional images extra: raw images need nothing 
 REALSENSE = "pyrealsense2, the realsense extra: only a robot with RealSense cameras installs it; a clear error names it"
 VISER = "viser, the annotate extra: every `homer` command imports the annotate command to build the parser"
 TELEOP = "the teleop extra (python-socketio, aiohttp) and the simulator: loaded where the command runs"
+RAY = "ray, the ray extra: only `homer eval --ray` and `homer bench evaluation` need it; a clear error names it"
 
 DEFERRED_IMPORTS: dict[tuple[str, str], str] = {
     # (importing module, imported module or package): why the import waits inside a function.
@@ -113,6 +114,8 @@ DEFERRED_IMPORTS: dict[tuple[str, str], str] = {
     ("homer.services.policy.cli", "homer.services.policy.server"): TORCH_CARRIER,
     ("homer.clients.evaluate", "homer.clients.sim.env"): SIMULATOR,
     ("homer.clients.eval_workers", "torch"): TORCH,
+    ("homer.clients.eval_ray", "ray"): RAY,
+    ("homer.clients.bench.evaluation", "torch"): TORCH,
     ("homer.clients.annotate.cli", "homer.clients.annotate.gui"): VISER,
     ("homer.clients.teleop.cli", "homer.clients.teleop.app"): TELEOP,
     ("homer.clients.teleop.bench", "homer.clients.teleop.latency"): TELEOP,
