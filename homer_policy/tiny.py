@@ -71,12 +71,16 @@ def save_dense(directory: pathlib.Path, config: DenseConfig = DENSE) -> pathlib.
     """A dense checkpoint (weights from ``torch.manual_seed(1)``): keypose after ``SWITCH_STEP``, gripper closed."""
     torch.manual_seed(1)
     model = DenseDiffusionModel(config)
-    bias = torch.zeros(config.horizon, 3)
+    bias = torch.zeros(config.horizon, config.num_modes)
     bias[:, 1] = 6.0  # dense ...
-    bias[SWITCH_STEP] = torch.tensor([6.0, 0.0, 0.0])  # ... except keypose after action SWITCH_STEP
+    bias[SWITCH_STEP] = 0.0
+    bias[SWITCH_STEP, 0] = 6.0  # ... except keypose after action SWITCH_STEP
     with torch.no_grad():
         model.mode_head[-1].bias.copy_(bias.reshape(-1))
-    actions = RangeNormalizer(low=(-0.02,) * 3 + (-0.1,) * 3 + (0.9,), high=(0.02,) * 3 + (0.1,) * 3 + (1.0,))
+    base = ((-0.02,) * 3, (0.02,) * 3) if config.action_dim == 10 else ((), ())  # a base + arm row's base delta
+    actions = RangeNormalizer(
+        low=base[0] + (-0.02,) * 3 + (-0.1,) * 3 + (0.9,), high=base[1] + (0.02,) * 3 + (0.1,) * 3 + (1.0,)
+    )
     proprio = RangeNormalizer(
         low=(0.0, -0.5, 0.0, -1.0, -1.0, -1.0, -1.0, 0.0), high=(1.0, 0.5, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
     )
