@@ -32,7 +32,7 @@ from typing import Any, TypeVar
 
 from homer.clients.eval_workers import THREAD_VARIABLES, WORKER_TORCH_THREADS, limit_torch_threads
 
-from homer_policy.checkpoint import CONFIG_FILE, MODEL_FILE
+from homer_policy.checkpoint import CONFIG_FILE, MODEL_FILE, check_safetensors_file, read_config
 
 S = TypeVar("S")
 R = TypeVar("R")
@@ -56,7 +56,10 @@ def checkpoint_digest(files: dict[str, bytes]) -> str:
 
 
 def read_checkpoint(directory: str | Path) -> dict[str, bytes]:
-    """The files of checkpoint ``directory`` that loading it reads, by name."""
+    """The files of checkpoint ``directory`` that loading it reads, by name; a folder that is no
+    checkpoint is refused here, as loading it would (:class:`CheckpointError`)."""
+    read_config(directory)
+    check_safetensors_file(Path(directory) / MODEL_FILE)
     return {name: (Path(directory) / name).read_bytes() for name in CHECKPOINT_FILES}
 
 
@@ -180,9 +183,9 @@ def map_on_ray(
         actor_class = ray.remote(num_cpus=1, runtime_env={"env_vars": env_vars})(EpisodeActor)
         actors = [actor_class.remote(setup, shipped, tuple(setup_args)) for _ in range(count_actors)]
         results: dict[int, R] = {}
-        running: dict[Any, tuple[Any, int]] = {}
+        running: dict[Any, tuple[Any, int]] = {}  # an episode's result reference -> (its actor, its index)
+        pending = iter(range(count))
         try:
-            pending = iter(range(count))
             for actor, index in zip(actors, pending):
                 running[actor.run.remote(task, index)] = (actor, index)
             while running:
@@ -190,9 +193,8 @@ def map_on_ray(
                 actor, index = running.pop(ref)
                 results[index] = ray.get(ref)
                 on_result(results[index])
-                for next_index in pending:
+                if (next_index := next(pending, None)) is not None:  # the actor that finished takes the next
                     running[actor.run.remote(task, next_index)] = (actor, next_index)
-                    break
         finally:
             for actor in actors:
                 ray.kill(actor)
