@@ -102,6 +102,14 @@ def turn_top_down_jaws(quaternion_world: NDArray, angle_rad: float, max_tilt_rad
     return quat_normalize(quat_multiply(yaw_to_quat(angle_rad), q))
 
 
+def gripper_command(value: float, threshold: float | None) -> float:
+    """A predicted gripper value as a command: 1 (closed) above ``threshold``, else 0 (open);
+    with no threshold the value itself, clipped to [0, 1]."""
+    if threshold is None:
+        return float(np.clip(value, 0.0, 1.0))
+    return 1.0 if value > threshold else 0.0
+
+
 def _threshold_or_none(text: str) -> float | None:
     """``--gripper-threshold``: a finite number, or ``none``."""
     if text.lower() == "none":
@@ -427,10 +435,7 @@ class HybridAgent:
         self.decisions.append({"mode": "regrasp", "target": self._goal.copy(), "next_mode": self._goal_next_mode})
 
     def _gripper_command(self, value: float) -> float:
-        threshold = self.config.gripper_threshold
-        if threshold is None:
-            return float(np.clip(value, 0.0, 1.0))
-        return 1.0 if value > threshold else 0.0
+        return gripper_command(value, self.config.gripper_threshold)
 
     def _switch(self, mode: PolicyMode, measured: NDArray | None) -> None:
         self.mode = mode

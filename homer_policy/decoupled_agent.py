@@ -24,7 +24,15 @@ from homer_client.geometry import invert_transform, matrix_to_pose_vector, plana
 from homer_client.vocabulary import NUM_POLICY_MODES, ObsKey, PolicyMode, proprio_from_obs
 from numpy.typing import NDArray
 
-from homer_policy.agent import AgentConfig, AgentStep, DensePredictor, KeyposePredictor, apply_delta, chunk_plan
+from homer_policy.agent import (
+    AgentConfig,
+    AgentStep,
+    DensePredictor,
+    KeyposePredictor,
+    apply_delta,
+    chunk_plan,
+    gripper_command,
+)
 from homer_wbc.interpolation import interpolation_step, keypose_reached
 
 BASE_REACHED_M = 0.02  # a base keypose is reached within this distance ...
@@ -189,10 +197,7 @@ class DecoupledAgent:
         return 2 * budget if self.mode is PolicyMode.BASE_KEYPOSE else budget
 
     def _gripper_command(self, value: float) -> float:
-        threshold = self.config.gripper_threshold
-        if threshold is None:
-            return float(np.clip(value, 0.0, 1.0))
-        return 1.0 if value > threshold else 0.0
+        return gripper_command(value, self.config.gripper_threshold)
 
     def _switch(self, mode: PolicyMode, base_now: NDArray | None, arm_now: NDArray | None) -> None:
         """Enter ``mode``; dense deltas start from where the base and the arm really are."""

@@ -21,6 +21,7 @@ its controller unwraps each target to the equivalent nearest the measured joint)
 from __future__ import annotations
 
 import numpy as np
+from homer_client import geometry
 from numpy.typing import ArrayLike, NDArray
 
 from homer_wbc.robot_model import ARM_JOINTS, ARM_LINKS, TIDYBOT_ARM_MOUNT
@@ -37,9 +38,7 @@ ARM_JOINT_CONTINUOUS: tuple[bool, ...] = tuple(link.limit_rad is None for link i
 
 def planar_pose_to_matrix(pose: ArrayLike) -> FloatArray:
     """``P(x, y, theta)``: the 4x4 transform of a planar pose."""
-    x, y, theta = _vector(pose, 3, "planar pose (x, y, theta)")
-    c, s = np.cos(theta), np.sin(theta)
-    return np.array([[c, -s, 0.0, x], [s, c, 0.0, y], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+    return geometry.planar_pose_to_matrix(_vector(pose, 3, "planar pose (x, y, theta)"))
 
 
 def matrix_to_planar_pose(transform: ArrayLike, theta_reference: float = 0.0) -> FloatArray:

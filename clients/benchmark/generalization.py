@@ -10,9 +10,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import itertools
-import json
 import logging
-import os
 import statistics
 import sys
 from collections.abc import Iterator
@@ -43,7 +41,7 @@ from homer.clients.benchmark.settings import (
     policy_runs,
     runs_needed,
 )
-from homer.clients.benchmark.training import DataInfo, json_equal, seed_suffix
+from homer.clients.benchmark.training import DataInfo, json_equal, load_results, seed_suffix, write_json
 from homer.clients.eval_workers import WORKER_TORCH_THREADS
 from homer.clients.evaluate import EvalConfig, evaluate, resolve_workers
 from homer.clients.remote import RemoteConfig
@@ -155,26 +153,6 @@ def policy_server(
     arguments = ["--keypose", runs[keypose]["path"], "--dense", runs[dense]["path"], "--device", "cpu"]
     with service_process("policy", arguments, token=token) as service:
         yield service.address
-
-
-def load_results(path: Path) -> dict[str, Any]:
-    if not path.is_file():
-        return {}
-    try:
-        document = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise BenchmarkError(f"{path} is not valid JSON ({exc}); delete it or pass --retrain") from None
-    if document.get("benchmark") != "generalization":
-        raise BenchmarkError(f"{path} is not a generalization benchmark result; choose another --out")
-    return document
-
-
-def write_json(path: Path, document: dict[str, Any]) -> None:
-    """Write ``document`` atomically (a crash never leaves half a file)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(document, indent=2) + "\n")
-    os.replace(tmp, path)
 
 
 def run_cells(
@@ -291,7 +269,7 @@ def run(config: GeneralizationConfig) -> int:
         check_config(config)
         out = Path(config.out)
         results_path = out / RESULTS_FILE
-        document = load_results(results_path) if config.reuse else {}
+        document = load_results(results_path, "generalization") if config.reuse else {}
         data = ensure_data(config)
         needed = runs_needed(config.methods, config.services.remote)
         runs_by_seed = {seed: ensure_runs(config, data, needed, seed) for seed in config.train_seeds}

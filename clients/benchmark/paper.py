@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import logging
 import sys
 from dataclasses import asdict, replace
@@ -18,7 +17,7 @@ from pathlib import Path
 from statistics import mean
 from typing import Any
 
-from homer.clients.benchmark.generalization import policy_threads, write_json
+from homer.clients.benchmark.generalization import policy_threads
 from homer.clients.benchmark.paper_settings import (
     CHART_FILE,
     GOAL,
@@ -46,7 +45,9 @@ from homer.clients.benchmark.training import (
     ensure_data,
     ensure_run,
     json_equal,
+    load_results,
     run_stamp,
+    write_json,
 )
 from homer.clients.evaluate import EvalConfig, evaluate
 from homer.clients.sim.tasks import EVALUATION_SEED_START
@@ -141,18 +142,6 @@ def cell_key(row: str, task: str, seed: int, cell: EvalConfig, checkpoints: dict
         del settings[name]
     threads = policy_threads(cell)
     return {"row": row, "task": task, "seed": seed, "eval": settings, "checkpoints": checkpoints, "threads": threads}
-
-
-def load_results(path: Path) -> dict[str, Any]:
-    if not path.is_file():
-        return {}
-    try:
-        document = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise BenchmarkError(f"{path} is not valid JSON ({exc}); delete it or pass --retrain") from None
-    if document.get("benchmark") != "paper":
-        raise BenchmarkError(f"{path} is not a paper benchmark result; choose another --out")
-    return document
 
 
 def run_cells(config: PaperConfig, data: dict, runs: dict, document: dict, path: Path, stages: Stages) -> None:
@@ -268,7 +257,7 @@ def run(config: PaperConfig) -> int:
     results_path = out / RESULTS_FILE
     try:
         check_config(config)
-        document = load_results(results_path) if config.reuse else {}
+        document = load_results(results_path, "paper") if config.reuse else {}
         data = ensure_all_data(config, stages)
         runs = ensure_all_runs(config, data, stages)
     except BenchmarkError as exc:

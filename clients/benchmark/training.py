@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 import shutil
 import time
 from collections.abc import Iterator
@@ -361,3 +362,25 @@ def run_record(run_dir: Path) -> dict[str, Any]:
         "sha256": digest,
         "samples_seen": int(meta["step"]) * int(meta["train_config"]["batch_size"]),
     }
+
+
+def load_results(path: Path, benchmark: str) -> dict[str, Any]:
+    """The results document of ``benchmark`` at ``path`` ({} if none); ``BenchmarkError`` if it is
+    not valid JSON or another benchmark's."""
+    if not path.is_file():
+        return {}
+    try:
+        document = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise BenchmarkError(f"{path} is not valid JSON ({exc}); delete it or pass --retrain") from None
+    if document.get("benchmark") != benchmark:
+        raise BenchmarkError(f"{path} is not a {benchmark} benchmark result; choose another --out")
+    return document
+
+
+def write_json(path: Path, document: dict[str, Any]) -> None:
+    """Write ``document`` atomically (a crash never leaves half a file)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(document, indent=2) + "\n")
+    os.replace(tmp, path)

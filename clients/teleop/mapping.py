@@ -32,12 +32,12 @@ from homer.clients.teleop.messages import IdleMessage, PoseMessage
 from homer_client.geometry import (
     invert_transform,
     matrix_to_quat,
+    planar_pose_to_matrix,
     pose_to_matrix,
     quat_conjugate,
     quat_multiply,
     quat_normalize,
     quat_to_matrix,
-    yaw_to_quat,
 )
 
 DEVICE_CAMERA_OFFSET_M = np.array([0.0, 0.02, -0.04])
@@ -54,12 +54,6 @@ def robot_pose_from_webxr(
     qw, qx, qy, qz = np.asarray(quat_xr_wxyz, dtype=np.float64)
     quat = quat_normalize([qw, -qz, -qx, qy])
     return np.array([-z, -x, y]) + quat_to_matrix(quat) @ camera_offset_m, quat
-
-
-def planar_transform(base_pose_world: np.ndarray) -> np.ndarray:
-    """(x, y, theta) -> world_from_base (4, 4), on the floor."""
-    x, y, theta = np.asarray(base_pose_world, dtype=np.float64)
-    return pose_to_matrix([x, y, 0.0], yaw_to_quat(theta))
 
 
 def heading_change(dq_wxyz: np.ndarray) -> float:
@@ -183,7 +177,7 @@ class PhoneMapping:
             [touch.base_target_world[0] + dp[0], touch.base_target_world[1] + dp[1], theta_now]
         )
         if not self._arm_driven():
-            carried = planar_transform(self._base_target_world) @ pose_to_matrix(
+            carried = planar_pose_to_matrix(self._base_target_world) @ pose_to_matrix(
                 touch.ee_target_base[:3], touch.ee_target_base[3:]
             )
             self._ee_target_world = _pose7(carried)
@@ -208,7 +202,7 @@ class PhoneMapping:
         """The arm's target (7,) in the frame of the base at ``base_pose_world``: ``base_from_world @ ee_target_world``."""
         assert self._ee_target_world is not None
         world_from_ee = pose_to_matrix(self._ee_target_world[:3], self._ee_target_world[3:])
-        return _pose7(invert_transform(planar_transform(base_pose_world)) @ world_from_ee)
+        return _pose7(invert_transform(planar_pose_to_matrix(base_pose_world)) @ world_from_ee)
 
     def targets(self) -> Targets:
         if self._ee_target_world is None:
