@@ -67,8 +67,11 @@ def test_a_decoupled_demonstration_parks_the_base_then_moves_the_arm_with_the_ba
     parked = modes.index(KEYPOSE)  # the first arm step
     assert set(modes[:parked]) == {BASE_KEYPOSE} and BASE_KEYPOSE not in modes[parked:]
     assert episode.keyposes[0].start_step == 0 and episode.keyposes[0].end_step == parked
-    goal = steps[0]["base_target"]
-    assert all(np.array_equal(a["base_target"], goal) for a in steps)
+    goal = steps[parked]["base_target"]
+    assert all(np.array_equal(a["base_target"], goal) for a in steps[parked:])
+    # while driving, the base target moves one control period's worth at a time, at most
+    moves = np.abs(np.diff([a["base_target"] for a in steps[:parked]], axis=0))
+    assert (moves <= np.asarray(env.config.wbc.base_velocity_limit) / env.config.control_hz + 1e-12).all()
     # from the first arm step on, the base command does not move at all
     assert all(np.array_equal(q, commanded_bases[parked - 1]) for q in commanded_bases[parked:])
     assert np.linalg.norm(commanded_bases[parked - 1][:2] - goal[:2]) < 0.011
@@ -106,7 +109,7 @@ def test_keypose_samples_label_the_base_keypose_with_its_arrival_pose(base_arm_d
     first = samples[0]
     assert first["next_mode"] == PolicyMode.KEYPOSE.label  # after parking, the arm's keypose
     # the arrival pose is the held arm carried by the base to its goal
-    goal = np.asarray(episode["action/base_target"][0])
+    goal = np.asarray(episode["action/base_target"][int(table["end_step"][0])])  # where it parked
     held = np.asarray(episode["action/ee_target_base"][0])
     arrival = matrix_to_pose_vector(planar_pose_to_matrix(goal) @ pose_vector_to_matrix(held))
     np.testing.assert_allclose(first["target_position"], arrival[:3], atol=1e-6)

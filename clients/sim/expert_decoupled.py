@@ -30,6 +30,8 @@ from homer.clients.sim.tasks import HingedDoorTask, Task
 from homer_client.geometry import invert_transform, matrix_to_pose_vector, planar_pose_to_matrix, pose_vector_to_matrix
 from homer_client.vocabulary import ObsKey
 
+from homer_wbc.interpolation import base_step_toward
+
 BASE_STEP_LIMIT = 120  # control steps the base may take to park before the expert gives up
 BASE_REACHED_M = 0.01  # the base is parked within this distance ...
 BASE_REACHED_RAD = math.radians(2.0)  # ... and this heading of its goal
@@ -67,8 +69,9 @@ def base_parked(base_now: np.ndarray, base_goal: np.ndarray) -> bool:
 
 
 def decoupled_plan(env: StepEnv, obs: dict[str, Any], rng: np.random.Generator, standoff_change_m: float = 0.0) -> Plan:
-    """The task's plan in decoupled form: a base keypose, then the whole-body plan's targets for
-    the arm alone, in the parked base's frame (every action carries ``base_target`` and
+    """The task's plan in decoupled form: a base keypose (the base target stepping toward the
+    parking pose at the base's velocity limit), then the whole-body plan's targets for the arm
+    alone, in the parked base's frame (every action carries ``base_target`` and
     ``ee_target_base``). ``standoff_change_m`` parks that much further back (negative: closer)."""
     plan = expert_plan(env, obs, rng)
     try:
@@ -81,13 +84,18 @@ def decoupled_plan(env: StepEnv, obs: dict[str, Any], rng: np.random.Generator, 
         held_base = np.asarray(obs[ObsKey.EE_POSE_BASE], np.float64).copy()  # the arm rides the base
         arrival_world = matrix_to_pose_vector(planar_pose_to_matrix(base_goal) @ pose_vector_to_matrix(held_base))
         goal = KeyposeGoal(arrival_world, 0.0, first.keypose.salient_point_world.copy(), max_step_m=0.0)
+        # The base target advances at the base's velocity limit, as a teleoperator's joystick
+        # does, so that each step's command is one control period's move (what DP (B+A) learns).
+        max_step = np.asarray(env.config.wbc.base_velocity_limit) / env.config.control_hz
+        commanded = np.asarray(obs[ObsKey.BASE_POSE], np.float64).copy()
         steps = 0
         while not base_parked(np.asarray(obs[ObsKey.BASE_POSE]), base_goal):
             if steps >= BASE_STEP_LIMIT:
                 error_m = float(np.linalg.norm(np.asarray(obs[ObsKey.BASE_POSE])[:2] - base_goal[:2]))
                 raise ExpertFailure(f"the base did not park in {BASE_STEP_LIMIT} steps ({error_m:.3f} m away)")
+            commanded = base_step_toward(commanded, base_goal, max_step)
             obs = yield PlannedAction(
-                arrival_world, 0.0, BASE_KEYPOSE, goal, base_target=base_goal.copy(), ee_target_base=held_base
+                arrival_world, 0.0, BASE_KEYPOSE, goal, base_target=commanded.copy(), ee_target_base=held_base
             )
             steps += 1
         planned = plan.send(obs)  # the plan's keypose interpolation goes on from the pose reached
