@@ -13,7 +13,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from homer_client.vocabulary import ControlForm, num_policy_modes
+from homer_client.vocabulary import ControlForm, dense_action_dim, num_policy_modes
 
 from homer_policy.train import precision
 
@@ -181,9 +181,10 @@ class DenseConfig:
 
     def __post_init__(self) -> None:
         ControlForm.parse(self.control, "DenseConfig.control")
-        if self.action_dim != (7 if self.control == "whole_body" else 10):
+        if self.action_dim != dense_action_dim(self.control):
             raise ValueError(
-                f"a {self.control} dense policy has {7 if self.control == 'whole_body' else 10}-wide actions, got action_dim {self.action_dim}"
+                f"a {self.control} dense policy has {dense_action_dim(self.control)}-wide actions, "
+                f"got action_dim {self.action_dim}"
             )
         if len(self.cameras) == 0:
             raise ValueError("the dense policy needs at least one camera")

@@ -20,7 +20,7 @@ import math
 from collections.abc import Callable
 
 import numpy as np
-from homer_client.geometry import invert_transform, matrix_to_pose_vector, planar_pose_to_matrix, pose_vector_to_matrix
+from homer_client.geometry import compose_planar, invert_transform, pose_in_planar_frame, pose_vector_to_matrix
 from homer_client.vocabulary import NUM_POLICY_MODES, ObsKey, PolicyMode, proprio_from_obs
 from numpy.typing import NDArray
 
@@ -33,17 +33,11 @@ from homer_policy.agent import (
     chunk_plan,
     gripper_command,
 )
-from homer_wbc.interpolation import interpolation_step, keypose_reached
+from homer_wbc.interpolation import interpolation_step, keypose_reached, planar_pose_reached
 
 BASE_REACHED_M = 0.02  # a base keypose is reached within this distance ...
 BASE_REACHED_RAD = math.radians(3.0)  # ... and this heading
 KEYPOSE_MODES = (PolicyMode.KEYPOSE, PolicyMode.BASE_KEYPOSE)
-
-
-def compose_planar(base: NDArray, delta: NDArray) -> NDArray[np.float64]:
-    """``base`` (x, y, theta) moved by ``delta`` given in its own frame: ``P(base) P(delta)``."""
-    c, s = math.cos(base[2]), math.sin(base[2])
-    return np.array([base[0] + c * delta[0] - s * delta[1], base[1] + s * delta[0] + c * delta[1], base[2] + delta[2]])
 
 
 def base_goal_for(ee_goal_world: NDArray, held_ee_base: NDArray) -> NDArray[np.float64]:
@@ -53,11 +47,6 @@ def base_goal_for(ee_goal_world: NDArray, held_ee_base: NDArray) -> NDArray[np.f
     return np.array(
         [world_from_base[0, 3], world_from_base[1, 3], math.atan2(world_from_base[1, 0], world_from_base[0, 0])]
     )
-
-
-def pose_in_base(base_pose: NDArray, pose_world: NDArray) -> NDArray[np.float64]:
-    """``inv(P(base_pose)) @ pose_world``: a world pose (7,) in a planar base pose's frame."""
-    return matrix_to_pose_vector(invert_transform(planar_pose_to_matrix(base_pose)) @ pose_vector_to_matrix(pose_world))
 
 
 class DecoupledAgent:
@@ -105,7 +94,7 @@ class DecoupledAgent:
             self._arm_cmd = np.asarray(obs[ObsKey.EE_POSE_BASE], np.float64).copy()
             self._goal = base_goal_for(ee_goal_world, self._arm_cmd)
         else:
-            self._goal = pose_in_base(self._base_cmd, ee_goal_world)
+            self._goal = pose_in_planar_frame(self._base_cmd, ee_goal_world)
         self._goal_gripper = self._gripper_command(float(pred.gripper))
         self._goal_next_mode = PolicyMode.parse(pred.next_mode)
         self._goal_steps = 0
@@ -185,10 +174,7 @@ class DecoupledAgent:
     def _reached(self, base_now: NDArray, arm_now: NDArray) -> bool:
         assert self._goal is not None
         if self.mode is PolicyMode.BASE_KEYPOSE:
-            heading_error = abs(math.remainder(float(base_now[2] - self._goal[2]), math.tau))
-            return bool(
-                np.linalg.norm(base_now[:2] - self._goal[:2]) <= BASE_REACHED_M and heading_error <= BASE_REACHED_RAD
-            )
+            return planar_pose_reached(base_now, self._goal, BASE_REACHED_M, BASE_REACHED_RAD)
         return keypose_reached(arm_now, self._goal)
 
     def _step_budget(self) -> int:

@@ -12,6 +12,8 @@ and roll-outs move alike.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from homer_client.geometry import quat_angle_between, quat_normalize, quat_slerp
 from numpy.typing import ArrayLike, NDArray
@@ -59,6 +61,15 @@ def keypose_reached(
     return bool(
         np.linalg.norm(goal[:3] - now[:3]) <= tolerance_m and quat_angle_between(now[3:], goal[3:]) <= tolerance_rad
     )
+
+
+def planar_pose_reached(base_pose: ArrayLike, goal_pose: ArrayLike, tolerance_m: float, tolerance_rad: float) -> bool:
+    """Whether a planar pose (x, y, theta) is within ``tolerance_m`` and ``tolerance_rad`` (the
+    shorter way round) of its goal."""
+    now = np.asarray(base_pose, dtype=np.float64)
+    goal = np.asarray(goal_pose, dtype=np.float64)
+    heading_error = abs(math.remainder(float(now[2] - goal[2]), math.tau))
+    return bool(np.linalg.norm(goal[:2] - now[:2]) <= tolerance_m and heading_error <= tolerance_rad)
 
 
 def base_step_toward(base_now: ArrayLike, base_target: ArrayLike, max_step: ArrayLike) -> NDArray[np.float64]:

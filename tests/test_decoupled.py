@@ -18,14 +18,14 @@ from homer.clients.sim.env import EnvConfig, HomerEnv
 from homer.clients.sim.expert import BASE_KEYPOSE, KEYPOSE, run_expert_episode
 from homer.clients.sim.expert_decoupled import decoupled_plan
 from homer.services.policy.cli import load_checked
-from homer_client.geometry import matrix_to_pose_vector, planar_pose_to_matrix, pose_vector_to_matrix, yaw_to_quat
+from homer_client.geometry import compose_planar, pose_from_planar_frame, yaw_to_quat
 from homer_client.vocabulary import ControlForm, ObsKey, PolicyMode
 
 from homer_policy.agent import AgentConfig, apply_delta
 from homer_policy.checkpoint import CheckpointError
 from homer_policy.data.readers import DenseSamples, KeyposeSamples
 from homer_policy.data.store import DatasetError, open_dataset
-from homer_policy.decoupled_agent import DecoupledAgent, base_goal_for, compose_planar
+from homer_policy.decoupled_agent import DecoupledAgent, base_goal_for
 from homer_policy.tiny import DENSE, save_dense
 
 SEED = 3
@@ -111,7 +111,7 @@ def test_keypose_samples_label_the_base_keypose_with_its_arrival_pose(base_arm_d
     # the arrival pose is the held arm carried by the base to its goal
     goal = np.asarray(episode["action/base_target"][int(table["end_step"][0])])  # where it parked
     held = np.asarray(episode["action/ee_target_base"][0])
-    arrival = matrix_to_pose_vector(planar_pose_to_matrix(goal) @ pose_vector_to_matrix(held))
+    arrival = pose_from_planar_frame(goal, held)
     np.testing.assert_allclose(first["target_position"], arrival[:3], atol=1e-6)
 
 
@@ -132,7 +132,7 @@ def test_a_dataset_mixing_control_forms_is_refused_by_name(base_arm_data: Path, 
 def test_the_base_goal_puts_the_held_end_effector_on_the_keypose() -> None:
     held = np.concatenate([[0.5, -0.05, 0.4], yaw_to_quat(0.2)])
     base = np.array([1.2, -0.7, 2.5])
-    keypose = matrix_to_pose_vector(planar_pose_to_matrix(base) @ pose_vector_to_matrix(held))
+    keypose = pose_from_planar_frame(base, held)
     np.testing.assert_allclose(base_goal_for(keypose, held), base, atol=1e-12)
     np.testing.assert_allclose(compose_planar(np.zeros(3), [0.1, 0.2, 0.3]), [0.1, 0.2, 0.3])
     np.testing.assert_allclose(
@@ -157,7 +157,7 @@ def test_the_decoupled_agent_never_moves_the_base_during_an_arm_keypose() -> Non
         obs = env.reset(SEED)
         held = np.asarray(obs[ObsKey.EE_POSE_BASE])
         base_goal = np.array([0.25, 0.1, 0.3])
-        arrival = matrix_to_pose_vector(planar_pose_to_matrix(base_goal) @ pose_vector_to_matrix(held))
+        arrival = pose_from_planar_frame(base_goal, held)
         arm_goal = arrival.copy()
         arm_goal[:3] += [0.05, 0.0, -0.1]  # the arm reaches forward and down, the base parked
         keyposes = _ScriptedKeyposes([(arrival, PolicyMode.KEYPOSE), (arm_goal, PolicyMode.TERMINATE)])

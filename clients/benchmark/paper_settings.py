@@ -13,17 +13,17 @@ from pathlib import Path
 
 from homer.clients.benchmark.settings import PresetName, names_option, parse_seeds
 from homer.clients.benchmark.training import (
-    BenchmarkError,
     Control,
     DataInfo,
     PolicyTrainConfig,
     TrainingConfig,
+    add_reuse_flags,
+    check_seed_start,
     check_training,
     samples_seen,
     seed_suffix,
     train_config,
 )
-from homer.clients.sim.tasks import EVALUATION_SEED_START
 
 from homer.config_cli import add_config_arguments, config_from_args, option, whole_number
 from homer_policy.agent import AgentConfig
@@ -138,11 +138,7 @@ class PaperConfig:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The benchmark's options: :class:`PaperConfig`'s, and the --reuse/--retrain pair."""
     add_config_arguments(parser, PaperConfig)
-    reuse = parser.add_mutually_exclusive_group()  # a pair of flags on one field: config_cli has no form for it
-    reuse.add_argument(
-        "--reuse", dest="reuse", action="store_true", default=True, help="reuse runs and cells of equal settings"
-    )
-    reuse.add_argument("--retrain", dest="reuse", action="store_false", help="train and evaluate all again")
+    add_reuse_flags(parser, "train and evaluate all again")
 
 
 def config_from_namespace(args: argparse.Namespace) -> PaperConfig:
@@ -150,11 +146,7 @@ def config_from_namespace(args: argparse.Namespace) -> PaperConfig:
 
 
 def check_config(config: PaperConfig) -> None:
-    if config.seed_start is not None and config.seed_start < EVALUATION_SEED_START:
-        raise BenchmarkError(
-            f"--seed-start {config.seed_start} is below the held-out evaluation seeds (>= {EVALUATION_SEED_START}); "
-            "lower seeds are the training scenes"
-        )
+    check_seed_start(config.seed_start)
     check_training(config.training)
 
 

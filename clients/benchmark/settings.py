@@ -14,7 +14,6 @@ from typing import Any, Literal
 from homer.clients.benchmark import training
 from homer.clients.benchmark.training import BenchmarkError, DataInfo, PolicyTrainConfig, TrainingConfig
 from homer.clients.remote import RemoteConfig
-from homer.clients.sim.tasks import EVALUATION_SEED_START
 
 from homer.config_cli import add_config_arguments, config_from_args, option, whole_number
 from homer_policy.agent import AgentConfig
@@ -175,17 +174,7 @@ class GeneralizationConfig:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The benchmark's options: :class:`GeneralizationConfig`'s, and the --reuse/--retrain pair."""
     add_config_arguments(parser, GeneralizationConfig)
-    reuse = parser.add_mutually_exclusive_group()  # a pair of flags on one field: config_cli has no form for it
-    reuse.add_argument(
-        "--reuse",
-        dest="reuse",
-        action="store_true",
-        default=True,
-        help="reuse runs and cells of equal settings (default)",
-    )
-    reuse.add_argument(
-        "--retrain", dest="reuse", action="store_false", help="delete the run folders and cells, then do all again"
-    )
+    training.add_reuse_flags(parser, "delete the run folders and cells, then do all again")
 
 
 def config_from_namespace(args: argparse.Namespace) -> GeneralizationConfig:
@@ -194,11 +183,7 @@ def config_from_namespace(args: argparse.Namespace) -> GeneralizationConfig:
 
 
 def check_config(config: GeneralizationConfig) -> None:
-    if config.seed_start is not None and config.seed_start < EVALUATION_SEED_START:
-        raise BenchmarkError(
-            f"--seed-start {config.seed_start} is below the held-out evaluation seeds (>= {EVALUATION_SEED_START}); "
-            "lower seeds are the training scenes"
-        )
+    training.check_seed_start(config.seed_start)
     training.check_training(config.training)
     if config.services.timeout_s <= 0:
         raise BenchmarkError(f"--timeout-s must be positive, got {config.services.timeout_s}")

@@ -6,6 +6,7 @@ backend's points where a run trains on them, and each run folder trained, resume
 
 from __future__ import annotations
 
+import argparse
 import hashlib
 import json
 import logging
@@ -22,6 +23,7 @@ import grpc
 from homer.clients.evaluate import local_keypoint_locator
 from homer.clients.keypoints.annotate import ANNOTATION_GROUP, annotate_dataset, server_locator, summary
 from homer.clients.sim.collect import CollectConfig, collect
+from homer.clients.sim.tasks import EVALUATION_SEED_START
 from homer_client.channel import token_or_env
 from homer_client.keypoints import KeypointClient
 
@@ -64,6 +66,28 @@ class TrainingConfig:
     """torch CPU threads for training; 0: torch's choice"""
     image_size: int = field(default=128, metadata=option(parse=_positive, metavar="PX"))
     """image side of newly collected data, px"""
+
+
+def add_reuse_flags(parser: argparse.ArgumentParser, retrain_help: str) -> None:
+    """The --reuse/--retrain pair on a config's ``reuse`` field (config_cli has no form for a pair)."""
+    reuse = parser.add_mutually_exclusive_group()
+    reuse.add_argument(
+        "--reuse",
+        dest="reuse",
+        action="store_true",
+        default=True,
+        help="reuse runs and cells of equal settings (default)",
+    )
+    reuse.add_argument("--retrain", dest="reuse", action="store_false", help=retrain_help)
+
+
+def check_seed_start(seed_start: int | None) -> None:
+    """``--seed-start`` must lie in the held-out evaluation range (lower seeds are the training scenes)."""
+    if seed_start is not None and seed_start < EVALUATION_SEED_START:
+        raise BenchmarkError(
+            f"--seed-start {seed_start} is below the held-out evaluation seeds (>= {EVALUATION_SEED_START}); "
+            "lower seeds are the training scenes"
+        )
 
 
 def check_training(training: TrainingConfig) -> None:

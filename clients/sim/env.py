@@ -26,14 +26,7 @@ from homer.clients.sim.cameras import CameraFrame, CameraRenderer, SegmentLabele
 from homer.clients.sim.pointcloud import WorkspaceCrop, fuse_frames, sample_point_cloud
 from homer.clients.sim.tasks import make_task
 from homer.clients.sim.tasks.base import Task
-from homer_client.geometry import (
-    invert_transform,
-    matrix_to_pose_vector,
-    matrix_to_quat,
-    planar_pose_to_matrix,
-    pose_to_matrix,
-    pose_vector_to_matrix,
-)
+from homer_client.geometry import invert_transform, matrix_to_quat, pose_from_planar_frame, pose_to_matrix
 from homer_client.vocabulary import ControlMode, Observation, ObsKey
 
 from homer_wbc.config import WbcConfig
@@ -230,7 +223,7 @@ class HomerEnv:
         if base_target is not None:
             q_start[:3] = self._base_step_toward(q_start[:3], base_target)
             if "ee_target_base" in action:
-                ee_target = matrix_to_pose_vector(planar_pose_to_matrix(q_start[:3]) @ pose_vector_to_matrix(ee_target))
+                ee_target = pose_from_planar_frame(q_start[:3], ee_target)
         result: SolveResult = self.wbc.solve(q_start, (ee_target[:3], ee_target[3:]), mode=mode)  # type: ignore[union-attr]
         self._q_command = result.q_command.copy()
         data.ctrl[self._actuator_index] = self._q_command
@@ -308,7 +301,7 @@ class HomerEnv:
         """The world-frame target (7,) a decoupled step with ``ee_target_base`` solves for:
         ``world_from_base' @ ee_target_base``, with ``base'`` the base command after this step."""
         base_next = self._base_step_toward(self._q_command[:3], np.asarray(base_target, np.float64))
-        return matrix_to_pose_vector(planar_pose_to_matrix(base_next) @ pose_vector_to_matrix(ee_target_base))
+        return pose_from_planar_frame(base_next, ee_target_base)
 
     def _base_step_toward(self, base_now: np.ndarray, base_target: np.ndarray) -> np.ndarray:
         """Base command one control period later: toward the target, each axis within ``v_max / control_hz``."""

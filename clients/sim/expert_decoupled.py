@@ -27,21 +27,16 @@ from homer.clients.sim.expert import (
     expert_plan,
 )
 from homer.clients.sim.tasks import HingedDoorTask, Task
-from homer_client.geometry import invert_transform, matrix_to_pose_vector, planar_pose_to_matrix, pose_vector_to_matrix
+from homer_client.geometry import pose_from_planar_frame, pose_in_planar_frame
 from homer_client.vocabulary import ObsKey
 
-from homer_wbc.interpolation import base_step_toward
+from homer_wbc.interpolation import base_step_toward, planar_pose_reached
 
 BASE_STEP_LIMIT = 120  # control steps the base may take to park before the expert gives up
 BASE_REACHED_M = 0.01  # the base is parked within this distance ...
 BASE_REACHED_RAD = math.radians(2.0)  # ... and this heading of its goal
 STANDOFF_M = {"door": 0.62, "floor": 0.48}  # base centre to the pre-grasp point, along the heading
 STANDOFF_CHANGES_M = (0.0, 0.08, -0.08)  # what a collector tries, in order, where the arm alone falls short
-
-
-def pose_in_base(base_pose: np.ndarray, pose_world: np.ndarray) -> np.ndarray:
-    """``inv(world_from_base) @ pose_world``: a world pose (7,) in the frame of a planar base pose."""
-    return matrix_to_pose_vector(invert_transform(planar_pose_to_matrix(base_pose)) @ pose_vector_to_matrix(pose_world))
 
 
 def pre_manipulation_base_pose(
@@ -63,11 +58,6 @@ def pre_manipulation_base_pose(
     return np.array([*(point - (standoff + standoff_change_m) * ahead), heading])
 
 
-def base_parked(base_now: np.ndarray, base_goal: np.ndarray) -> bool:
-    heading_error = abs(math.remainder(float(base_now[2] - base_goal[2]), math.tau))
-    return bool(np.linalg.norm(base_now[:2] - base_goal[:2]) <= BASE_REACHED_M and heading_error <= BASE_REACHED_RAD)
-
-
 def decoupled_plan(env: StepEnv, obs: dict[str, Any], rng: np.random.Generator, standoff_change_m: float = 0.0) -> Plan:
     """The task's plan in decoupled form: a base keypose (the base target stepping toward the
     parking pose at the base's velocity limit), then the whole-body plan's targets for the arm
@@ -82,14 +72,14 @@ def decoupled_plan(env: StepEnv, obs: dict[str, Any], rng: np.random.Generator, 
             env.task, env, np.asarray(obs[ObsKey.BASE_POSE]), first.keypose.target_pose_world, standoff_change_m
         )
         held_base = np.asarray(obs[ObsKey.EE_POSE_BASE], np.float64).copy()  # the arm rides the base
-        arrival_world = matrix_to_pose_vector(planar_pose_to_matrix(base_goal) @ pose_vector_to_matrix(held_base))
+        arrival_world = pose_from_planar_frame(base_goal, held_base)
         goal = KeyposeGoal(arrival_world, 0.0, first.keypose.salient_point_world.copy(), max_step_m=0.0)
         # The base target advances at the base's velocity limit, as a teleoperator's joystick
         # does, so that each step's command is one control period's move (what DP (B+A) learns).
         max_step = np.asarray(env.config.wbc.base_velocity_limit) / env.config.control_hz
         commanded = np.asarray(obs[ObsKey.BASE_POSE], np.float64).copy()
         steps = 0
-        while not base_parked(np.asarray(obs[ObsKey.BASE_POSE]), base_goal):
+        while not planar_pose_reached(np.asarray(obs[ObsKey.BASE_POSE]), base_goal, BASE_REACHED_M, BASE_REACHED_RAD):
             if steps >= BASE_STEP_LIMIT:
                 error_m = float(np.linalg.norm(np.asarray(obs[ObsKey.BASE_POSE])[:2] - base_goal[:2]))
                 raise ExpertFailure(f"the base did not park in {BASE_STEP_LIMIT} steps ({error_m:.3f} m away)")
@@ -100,7 +90,7 @@ def decoupled_plan(env: StepEnv, obs: dict[str, Any], rng: np.random.Generator, 
             steps += 1
         planned = plan.send(obs)  # the plan's keypose interpolation goes on from the pose reached
         while True:
-            in_base = pose_in_base(base_goal, planned.ee_target_world)
+            in_base = pose_in_planar_frame(base_goal, planned.ee_target_world)
             obs = yield replace(planned, base_target=base_goal.copy(), ee_target_base=in_base)
             planned = plan.send(obs)
     except StopIteration:

@@ -13,8 +13,15 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from homer_client.geometry import quat_canonical, quat_conjugate, quat_multiply, quat_normalize, quat_to_rotvec
-from homer_client.vocabulary import ControlForm, ObsKey, PolicyMode, proprio_vector
+from homer_client.geometry import (
+    planar_delta,
+    quat_canonical,
+    quat_conjugate,
+    quat_multiply,
+    quat_normalize,
+    quat_to_rotvec,
+)
+from homer_client.vocabulary import ControlForm, ObsKey, PolicyMode, dense_action_dim, proprio_vector
 
 from homer_policy.data.store import Dataset, DatasetError, Episode, episodes_control, open_dataset
 
@@ -27,21 +34,6 @@ BASE_KEYPOSE = PolicyMode.BASE_KEYPOSE.label
 PROMPTED_POINT_KEY = "keypoints/prompted_point_world"
 """Optional (T, 3) array written by ``homer keypoints annotate``: the point a keypoint backend
 gave for the episode's prompt at each keypose step, world (m); NaN where it gave none."""
-
-ACTION_DIM = 7  # delta position world (3) + delta rotation vector world (3) + absolute gripper (1)
-DECOUPLED_ACTION_DIM = 10  # delta base pose (x, y, theta) (3) + delta ee pose in the base frame (6) + gripper (1)
-
-
-def action_dim(control: ControlForm | str) -> int:
-    """Width of a dense action row for a control form: 7 whole-body, 10 base + arm."""
-    return ACTION_DIM if ControlForm.parse(control) is ControlForm.WHOLE_BODY else DECOUPLED_ACTION_DIM
-
-
-def planar_delta(to: np.ndarray, origin: np.ndarray) -> np.ndarray:
-    """``to`` (x, y, theta) seen from the planar pose ``origin``: ``(R(-theta_o) (xy - xy_o), wrap(theta - theta_o))``."""
-    c, s = np.cos(origin[2]), np.sin(origin[2])
-    dx, dy = to[0] - origin[0], to[1] - origin[1]
-    return np.array([c * dx + s * dy, -s * dx + c * dy, np.remainder(to[2] - origin[2] + np.pi, 2 * np.pi) - np.pi])
 
 
 def array_stats(values: np.ndarray) -> dict[str, np.ndarray]:
@@ -315,7 +307,7 @@ class DenseSamples:
     ``KeyposeSamples``), ``actions`` float32 (horizon, 7), ``modes`` int64 (horizon,).
 
     Decoupled (``base_arm``) recordings give rows of 10 (``control``, ``action_dim``): the base
-    target's :func:`planar_delta` from the previous one (x, y in its frame, theta), then the
+    target's ``geometry.planar_delta`` from the previous one (x, y in its frame, theta), then the
     deltas above of ``action/ee_target_base`` in the base frame (the previous *measured* base
     pose and ``ee_pose_base`` before a segment), then the gripper.
 
@@ -347,7 +339,7 @@ class DenseSamples:
             )
         self.horizon = int(horizon)
         self.control = episodes_control(self.dataset.episode(i) for i in self.episode_indices)
-        self.action_dim = action_dim(self.control)
+        self.action_dim = dense_action_dim(self.control)
         self._episodes = [_EpisodeArrays.load(self.dataset.episode(i)) for i in self.episode_indices]
         self._deltas: list[np.ndarray] = []  # per episode (T, action_dim - 1): row s = targets s relative to s-1
         self._segment_start: list[np.ndarray] = []  # per episode (T,): first step of the step's (segment, mode) run

@@ -114,7 +114,7 @@ class DenseDiffusionModel(nn.Module):
         num_inference_steps: int | None = None,
         generator: torch.Generator | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """DDIM-sampled normalised actions (B, horizon, action_dim) and mode logits (B, horizon, 3).
+        """DDIM-sampled normalised actions (B, horizon, action_dim) and mode logits (B, horizon, num_modes).
 
         With ``config.inference_samples`` S > 1, each observation's chunk is the mean of S
         samples denoised together (the condition repeated S times, S noise draws).

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from homer_client.vocabulary import ControlForm
+from homer_client.vocabulary import ControlForm, dense_action_dim
 
 from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
 from homer_policy.checkpoint import read_config
@@ -29,7 +29,7 @@ from homer_policy.config import (
     keypose_preset,
     train_preset,
 )
-from homer_policy.data.readers import DenseSamples, KeyposeSamples, action_dim
+from homer_policy.data.readers import DenseSamples, KeyposeSamples
 from homer_policy.data.store import DatasetError, episodes_control, open_dataset
 
 _LOGGER = logging.getLogger(__name__)
@@ -191,7 +191,7 @@ def build_configs(
         policy = "dense"
     control = data_control(run.data, run.episodes)
     if control is not ControlForm.WHOLE_BODY:  # the demonstrations' action space decides the model's
-        widths = {"action_dim": action_dim(control)} if isinstance(model, DenseConfig) else {}
+        widths = {"action_dim": dense_action_dim(control)} if isinstance(model, DenseConfig) else {}
         model = dataclasses.replace(model, control=control.value, **widths)
     return model, _override_train(train_preset(run.preset, policy), run)
 

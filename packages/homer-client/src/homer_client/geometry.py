@@ -172,6 +172,35 @@ def planar_pose_to_matrix(pose: ArrayLike) -> FloatArray:
     return np.array([[c, -s, 0.0, x], [s, c, 0.0, y], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
 
 
+def pose_in_planar_frame(base_pose: ArrayLike, pose_world: ArrayLike) -> FloatArray:
+    """``inv(P(base_pose)) @ pose_world``: a world pose (7,) in the frame of a planar pose."""
+    return matrix_to_pose_vector(invert_transform(planar_pose_to_matrix(base_pose)) @ pose_vector_to_matrix(pose_world))
+
+
+def pose_from_planar_frame(base_pose: ArrayLike, pose_base: ArrayLike) -> FloatArray:
+    """``P(base_pose) @ pose_base``: a pose (7,) given in a planar pose's frame, in the world."""
+    return matrix_to_pose_vector(planar_pose_to_matrix(base_pose) @ pose_vector_to_matrix(pose_base))
+
+
+def compose_planar(base_pose: ArrayLike, delta: ArrayLike) -> FloatArray:
+    """``P(base) P(delta)`` as (x, y, theta): ``base`` moved by ``delta`` given in its own frame
+    (theta not wrapped)."""
+    x, y, theta = (float(v) for v in np.asarray(base_pose, dtype=np.float64).reshape(3))
+    dx, dy, dtheta = (float(v) for v in np.asarray(delta, dtype=np.float64).reshape(3))
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([x + c * dx - s * dy, y + s * dx + c * dy, theta + dtheta])
+
+
+def planar_delta(to: ArrayLike, origin: ArrayLike) -> FloatArray:
+    """The inverse of :func:`compose_planar`: ``to`` (x, y, theta) seen from ``origin``,
+    ``(R(-theta_o) (xy - xy_o), wrap(theta - theta_o))``."""
+    to = np.asarray(to, dtype=np.float64)
+    origin = np.asarray(origin, dtype=np.float64)
+    c, s = np.cos(origin[2]), np.sin(origin[2])
+    dx, dy = to[0] - origin[0], to[1] - origin[1]
+    return np.array([c * dx + s * dy, -s * dx + c * dy, np.remainder(to[2] - origin[2] + np.pi, 2 * np.pi) - np.pi])
+
+
 def invert_transform(T: ArrayLike) -> FloatArray:
     """Inverse of a rigid 4x4 transform: ``b_from_a`` from ``a_from_b``."""
     T = np.asarray(T, dtype=np.float64)

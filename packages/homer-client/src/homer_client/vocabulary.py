@@ -69,6 +69,13 @@ def num_policy_modes(control: str) -> int:
     return len(WHOLE_BODY_MODES) if ControlForm.parse(control) is ControlForm.WHOLE_BODY else NUM_POLICY_MODES
 
 
+def dense_action_dim(control: str) -> int:
+    """The width of a dense action row for a control form: 7 whole-body (the end effector's delta
+    position and rotation vector, world, and the gripper), 10 base + arm (the base pose's planar
+    delta, the end effector's delta in the base frame, the gripper)."""
+    return 7 if ControlForm.parse(control) is ControlForm.WHOLE_BODY else 10
+
+
 class ControlMode(StrEnum):
     """How the whole-body controller moves toward a target: base and arm together, or the arm
     alone (the base joints are not IK variables, so they do not move)."""
