@@ -15,7 +15,9 @@ from pathlib import Path
 import grpc
 import mujoco
 import numpy as np
-from homer.clients.evaluate import TABLE_HEADER, EvalConfig, evaluate, write_results
+from homer.clients.evaluate import evaluate
+from homer.clients.evaluation.config import EvalConfig
+from homer.clients.evaluation.results import TABLE_HEADER, write_results
 from homer.clients.remote import RemoteConfig
 from homer.services.launcher import RunningServices, ServiceFailed, launch_services, service_process
 from homer_client.channel import open_channel, token_or_env, wait_for_health

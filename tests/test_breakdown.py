@@ -11,7 +11,7 @@ import mujoco
 import numpy as np
 import pytest
 from homer.clients.breakdown import breakdown, episode_factors, load_groups, long_axis_to_closing_rad
-from homer.clients.evaluate import EpisodeResult, summarize, write_results
+from homer.clients.evaluation.results import EpisodeResult, summarize, write_results
 from homer.clients.sim.tasks import make_task
 
 from homer.cli import main

@@ -9,7 +9,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import dataclasses
 
 import pytest
-from homer.clients.evaluate import EvalConfig, evaluate, parse_config
+from homer.clients.evaluate import evaluate
+from homer.clients.evaluation import runner
+from homer.clients.evaluation.config import EvalConfig, parse_config
 
 from homer.cli import main
 from homer_policy.checkpoint import load_policy
@@ -24,16 +26,14 @@ def eval_args(*argv: str) -> EvalConfig:
 @pytest.fixture
 def agent_configs(monkeypatch) -> list:
     """The ``AgentConfig`` of every agent ``evaluate`` builds, in order."""
-    import homer.clients.evaluate
-
     configs = []
 
-    class Recording(homer.clients.evaluate.HybridAgent):
+    class Recording(runner.HybridAgent):
         def __init__(self, *args, **kwargs) -> None:
             super().__init__(*args, **kwargs)
             configs.append(self.config)
 
-    monkeypatch.setattr(homer.clients.evaluate, "HybridAgent", Recording)
+    monkeypatch.setattr(runner, "HybridAgent", Recording)
     return configs
 
 

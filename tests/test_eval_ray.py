@@ -15,9 +15,10 @@ from pathlib import Path
 
 import pytest
 import torch
-from homer.clients import eval_ray
-from homer.clients.eval_ray import CACHE_FOLDER, CHECKPOINT_FILES, local_cluster, materialise_checkpoint
-from homer.clients.evaluate import evaluate, parse_config
+from homer.clients.evaluate import evaluate
+from homer.clients.evaluation import on_ray as eval_ray
+from homer.clients.evaluation.config import parse_config
+from homer.clients.evaluation.on_ray import CACHE_FOLDER, CHECKPOINT_FILES, local_cluster, materialise_checkpoint
 
 from homer.cli import main
 from homer_policy.checkpoint import load_policy

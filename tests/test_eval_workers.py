@@ -15,8 +15,10 @@ import torch
 from homer.clients.benchmark import generalization as gen
 from homer.clients.benchmark import settings
 from homer.clients.benchmark.training import DataInfo
-from homer.clients.eval_workers import WORKER_TORCH_THREADS
-from homer.clients.evaluate import EpisodeResult, evaluate, parse_config, resolve_workers
+from homer.clients.evaluate import evaluate
+from homer.clients.evaluation.config import parse_config, resolve_workers
+from homer.clients.evaluation.results import EpisodeResult
+from homer.clients.evaluation.workers import WORKER_TORCH_THREADS
 
 from homer.cli import build_parser, main
 from tests.tiny_policies import save_tiny_policies

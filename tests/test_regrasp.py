@@ -11,7 +11,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from homer.clients.evaluate import run_episode
+from homer.clients.evaluation.episode import run_episode
 from homer.clients.sim.env import EnvConfig, HomerEnv
 from homer.clients.sim.expert import run_expert_episode
 

@@ -22,7 +22,9 @@ import grpc
 import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
-from homer.clients.evaluate import EpisodeResult, EvalConfig, EvalSummary, evaluate, parse_config
+from homer.clients.evaluate import evaluate
+from homer.clients.evaluation.config import EvalConfig, parse_config
+from homer.clients.evaluation.results import EpisodeResult, EvalSummary
 from homer.clients.remote import RemoteController, RemoteStack
 from homer.services.launcher import ServiceFailed, ServiceProcess, launch_services, service_process
 from homer_client import wire

@@ -8,7 +8,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest
 import torch
-from homer.clients.evaluate import EvalConfig, evaluate, parse_config
+from homer.clients.evaluate import evaluate
+from homer.clients.evaluation.config import EvalConfig, parse_config
 from homer.clients.remote import RemoteStack
 from homer.services.launcher import launch_services
 from homer_client.channel import ServiceError

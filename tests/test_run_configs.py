@@ -16,7 +16,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import pytest
 from homer.clients.benchmark import generalization as gen
 from homer.clients.benchmark import settings, training
-from homer.clients.evaluate import EvalConfig, parse_config
+from homer.clients.evaluation.config import EvalConfig, parse_config
 
 from homer.cli import build_parser
 from homer.config_cli import add_config_arguments, config_from_args

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
-from homer.clients.evaluate import EpisodeResult, summarize, write_results
+from homer.clients.evaluation.results import EpisodeResult, summarize, write_results
 from homer.clients.software import SOURCE_ROOT, git_commit, software_versions
 
 

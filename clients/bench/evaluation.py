@@ -21,9 +21,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from homer.clients.eval_ray import local_cluster
-from homer.clients.eval_workers import WORKER_TORCH_THREADS
-from homer.clients.evaluate import EpisodeResult, EvalConfig, evaluate
+from homer.clients.evaluate import evaluate
+from homer.clients.evaluation.config import EvalConfig
+from homer.clients.evaluation.on_ray import local_cluster
+from homer.clients.evaluation.results import EpisodeResult
+from homer.clients.evaluation.workers import WORKER_TORCH_THREADS
 from homer.clients.software import cpu_cores, cpu_model, software_versions
 
 from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option, whole_number

@@ -21,7 +21,8 @@ from typing import Any, Literal
 
 import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
-from homer.clients.evaluate import EvalConfig, evaluate
+from homer.clients.evaluate import evaluate
+from homer.clients.evaluation.config import EvalConfig
 from homer.clients.remote import RemoteConfig, RemoteStack, image_format_for
 from homer.services.launcher import ServiceFailed, launch_services
 from homer.services.policy.batching import DEFAULT_BATCH_WAIT_MS, DEFAULT_MAX_BATCH

@@ -42,8 +42,9 @@ from homer.clients.benchmark.settings import (
     runs_needed,
 )
 from homer.clients.benchmark.training import DataInfo, json_equal, load_results, seed_suffix, write_json
-from homer.clients.eval_workers import WORKER_TORCH_THREADS
-from homer.clients.evaluate import EvalConfig, evaluate, resolve_workers
+from homer.clients.evaluate import evaluate
+from homer.clients.evaluation.config import EvalConfig, resolve_workers
+from homer.clients.evaluation.workers import WORKER_TORCH_THREADS
 from homer.clients.remote import RemoteConfig
 from homer.clients.sim.tasks import EVALUATION_SEED_START, make_task
 from homer.services.launcher import service_process

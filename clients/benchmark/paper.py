@@ -49,7 +49,8 @@ from homer.clients.benchmark.training import (
     run_stamp,
     write_json,
 )
-from homer.clients.evaluate import EvalConfig, evaluate
+from homer.clients.evaluate import evaluate
+from homer.clients.evaluation.config import EvalConfig
 from homer.clients.sim.tasks import EVALUATION_SEED_START
 
 from homer.config_cli import HelpFormatter, config_key

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 import grpc
-from homer.clients.evaluate import local_keypoint_locator
+from homer.clients.evaluation.salient import local_keypoint_locator
 from homer.clients.keypoints.annotate import ANNOTATION_GROUP, annotate_dataset, server_locator, summary
 from homer.clients.sim.collect import CollectConfig, collect
 from homer.clients.sim.tasks import EVALUATION_SEED_START

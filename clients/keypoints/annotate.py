@@ -16,7 +16,7 @@ from typing import Any, Literal
 
 import grpc
 import numpy as np
-from homer.clients.evaluate import local_keypoint_locator
+from homer.clients.evaluation.salient import local_keypoint_locator
 from homer_client.channel import token_or_env
 from homer_client.keypoints import LOCATE_CAMERAS, KeypointClient, first_point_world, observation_frames
 from numpy.typing import NDArray

@@ -22,7 +22,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from homer.clients.evaluate import EvalConfig, evaluate
+from homer.clients.evaluate import evaluate
+from homer.clients.evaluation.config import EvalConfig
 from homer.clients.robot.run import RobotServices, RunConfig, run
 from homer.clients.robot.standin import StandinConfig, StandinServers
 from homer.clients.robot.standin_cameras import StandinCameraServer

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
-from homer.clients.eval_workers import THREAD_VARIABLES, WORKER_TORCH_THREADS, limit_torch_threads
+from homer.clients.evaluation.workers import THREAD_VARIABLES, WORKER_TORCH_THREADS, limit_torch_threads
 
 from homer_policy.checkpoint import CONFIG_FILE, MODEL_FILE, check_safetensors_file, read_config
 
