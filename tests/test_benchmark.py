@@ -16,8 +16,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np
 import pytest
 import torch
+from homer.clients.benchmark import demos, settings, training
 from homer.clients.benchmark import generalization as gen
-from homer.clients.benchmark import settings, training
 from homer.clients.benchmark.report import Table, markdown
 
 from homer.cli import build_parser, main
@@ -85,7 +85,7 @@ def test_a_run_folder_is_identified_by_its_train_config_without_how_it_runs(tmp_
     config = settings.config_from_namespace(
         build_parser().parse_args(["benchmark", "generalization", *folders(tmp_path)])
     )
-    data = training.DataInfo(path=tmp_path / "data", episodes=20, image_size=64, seeds=list(range(20)))
+    data = demos.DataInfo(path=tmp_path / "data", episodes=20, image_size=64, seeds=list(range(20)))
     train = settings.train_config("keypose_cond_noaugs", config, data)
     assert train.cond and not train.augmentations and train.run.episodes == tuple(range(config.demos))
     identity = training.train_identity(train)

@@ -12,7 +12,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest
-from homer.clients.benchmark import paper, paper_settings, training
+from homer.clients.benchmark import demos, paper, paper_settings, training
 from homer.clients.benchmark.report import Table, markdown
 from homer.clients.benchmark.settings import GeneralizationConfig
 from homer.clients.sim.collect import CollectConfig, collect
@@ -57,8 +57,8 @@ def parse(argv: list[str]) -> paper_settings.PaperConfig:
     return paper_settings.config_from_namespace(build_parser().parse_args(["benchmark", "paper", *argv]))
 
 
-def info(path: Path) -> training.DataInfo:
-    return training.DataInfo(path=path, episodes=20, image_size=64, seeds=list(range(20)))
+def info(path: Path) -> demos.DataInfo:
+    return demos.DataInfo(path=path, episodes=20, image_size=64, seeds=list(range(20)))
 
 
 @pytest.mark.parametrize(
@@ -206,7 +206,7 @@ def test_the_whole_body_methods_train_evaluate_and_resume_only_what_is_missing(t
     assert document["settings"]["train_seeds"] == [0, 1]
     # each run folder's stamp: its train config, the data and the demonstrations' seeds
     config = parse([*argv[2:], "--train-seeds", "0,1"])
-    data = training.DataInfo(tmp_path / "data" / "cube", 2, 64, [0, 1])
+    data = demos.DataInfo(tmp_path / "data" / "cube", 2, 64, [0, 1])
     for name, train in paper_settings.method_trains(paper_settings.METHODS["homer"], config, "cube", data, 1).items():
         stamp = json.loads((tmp_path / "runs" / "cube" / name / training.STAMP_FILE).read_text())
         assert stamp == {"train": training.train_identity(train), "data": str(data.path.resolve()), "seeds": [0, 1]}

@@ -14,7 +14,7 @@ import pytest
 import torch
 from homer.clients.benchmark import generalization as gen
 from homer.clients.benchmark import settings
-from homer.clients.benchmark.training import DataInfo
+from homer.clients.benchmark.demos import DataInfo
 from homer.clients.evaluate import evaluate
 from homer.clients.evaluation.config import parse_config, resolve_workers
 from homer.clients.evaluation.results import EpisodeResult

@@ -14,8 +14,8 @@ from typing import Any
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest
+from homer.clients.benchmark import demos, settings
 from homer.clients.benchmark import generalization as gen
-from homer.clients.benchmark import settings, training
 from homer.clients.evaluation.config import EvalConfig, parse_config
 
 from homer.cli import build_parser
@@ -80,7 +80,7 @@ def fake_runs(tmp_path: Path) -> dict[str, dict[str, Any]]:
 def test_the_benchmark_cache_key_follows_every_agent_option_and_ignores_where_the_services_are(
     tmp_path, remote
 ) -> None:
-    data = training.DataInfo(tmp_path / "data", 2, 64, [0, 1])
+    data = demos.DataInfo(tmp_path / "data", 2, 64, [0, 1])
     runs = fake_runs(tmp_path)
     services = ["--remote"] if remote else []
     method, variant = settings.METHODS["homer_cond"], settings.VARIANTS["cube_specified_red"]
@@ -102,7 +102,7 @@ def test_the_benchmark_cache_key_follows_every_agent_option_and_ignores_where_th
 
 
 def test_a_cell_is_the_evaluation_the_method_needs(tmp_path) -> None:
-    data = training.DataInfo(tmp_path / "data", 2, 64, [0, 1])
+    data = demos.DataInfo(tmp_path / "data", 2, 64, [0, 1])
     runs = fake_runs(tmp_path)
     config = benchmark_config("--regrasps", "0", "--max-steps", "20")
     dp = gen.cell_config(settings.METHODS["dp"], settings.VARIANTS["cube"], config, data, runs, None)

@@ -19,6 +19,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from homer.clients.benchmark.demos import DataInfo
 from homer.clients.benchmark.report import Table, bar_chart, markdown
 from homer.clients.benchmark.settings import (
     CHART_FILE,
@@ -41,7 +42,8 @@ from homer.clients.benchmark.settings import (
     policy_runs,
     runs_needed,
 )
-from homer.clients.benchmark.training import DataInfo, json_equal, load_results, seed_suffix, write_json
+from homer.clients.benchmark.stages import json_equal, load_results, write_json
+from homer.clients.benchmark.training import seed_suffix
 from homer.clients.evaluate import evaluate
 from homer.clients.evaluation.config import EvalConfig, resolve_workers
 from homer.clients.evaluation.workers import WORKER_TORCH_THREADS

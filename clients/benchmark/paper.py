@@ -17,6 +17,7 @@ from pathlib import Path
 from statistics import mean
 from typing import Any
 
+from homer.clients.benchmark.demos import DataInfo, ensure_data
 from homer.clients.benchmark.generalization import policy_threads
 from homer.clients.benchmark.paper_settings import (
     CHART_FILE,
@@ -38,17 +39,8 @@ from homer.clients.benchmark.paper_settings import (
     rows,
 )
 from homer.clients.benchmark.report import Table, bar_chart, markdown
-from homer.clients.benchmark.training import (
-    BenchmarkError,
-    DataInfo,
-    Stages,
-    ensure_data,
-    ensure_run,
-    json_equal,
-    load_results,
-    run_stamp,
-    write_json,
-)
+from homer.clients.benchmark.stages import BenchmarkError, Stages, json_equal, load_results, write_json
+from homer.clients.benchmark.training import ensure_run, run_stamp
 from homer.clients.evaluate import evaluate
 from homer.clients.evaluation.config import EvalConfig
 from homer.clients.sim.tasks import EVALUATION_SEED_START

@@ -11,14 +11,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from homer.clients.benchmark.demos import Control, DataInfo
 from homer.clients.benchmark.settings import PresetName, names_option, parse_seeds
+from homer.clients.benchmark.stages import add_reuse_flags, check_seed_start
 from homer.clients.benchmark.training import (
-    Control,
-    DataInfo,
     PolicyTrainConfig,
     TrainingConfig,
-    add_reuse_flags,
-    check_seed_start,
     check_training,
     samples_seen,
     seed_suffix,

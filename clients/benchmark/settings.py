@@ -11,8 +11,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from homer.clients.benchmark import training
-from homer.clients.benchmark.training import BenchmarkError, DataInfo, PolicyTrainConfig, TrainingConfig
+from homer.clients.benchmark import demos, stages, training
+from homer.clients.benchmark.demos import DataInfo
+from homer.clients.benchmark.stages import BenchmarkError
+from homer.clients.benchmark.training import PolicyTrainConfig, TrainingConfig
 from homer.clients.remote import RemoteConfig
 
 from homer.config_cli import add_config_arguments, config_from_args, option, whole_number
@@ -174,7 +176,7 @@ class GeneralizationConfig:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The benchmark's options: :class:`GeneralizationConfig`'s, and the --reuse/--retrain pair."""
     add_config_arguments(parser, GeneralizationConfig)
-    training.add_reuse_flags(parser, "delete the run folders and cells, then do all again")
+    stages.add_reuse_flags(parser, "delete the run folders and cells, then do all again")
 
 
 def config_from_namespace(args: argparse.Namespace) -> GeneralizationConfig:
@@ -183,7 +185,7 @@ def config_from_namespace(args: argparse.Namespace) -> GeneralizationConfig:
 
 
 def check_config(config: GeneralizationConfig) -> None:
-    training.check_seed_start(config.seed_start)
+    stages.check_seed_start(config.seed_start)
     training.check_training(config.training)
     if config.services.timeout_s <= 0:
         raise BenchmarkError(f"--timeout-s must be positive, got {config.services.timeout_s}")
@@ -209,7 +211,7 @@ def runs_needed(methods: Sequence[str], remote: bool) -> list[str]:
 # -- data and run folders --------------------------------------------------------------------------
 def ensure_data(config: GeneralizationConfig) -> DataInfo:
     """``--demos`` cube demonstrations at ``--data``, collecting the missing ones."""
-    return training.ensure_data(
+    return demos.ensure_data(
         Path(config.data),
         TRAIN_TASK,
         config.demos,
@@ -248,7 +250,7 @@ def ensure_runs(
     A run folder's identity, which ``benchmark_run.json`` records, is its train config
     (``train_identity``), the dataset and its seeds, and the prompted points' backend."""
     prompted = runs_on_prompted_points(config, data, runs)
-    backend = training.ensure_prompted_points(data, config.keypoint_backend, config.services) if prompted else None
+    backend = demos.ensure_prompted_points(data, config.keypoint_backend, config.services) if prompted else None
     out: dict[str, dict[str, Any]] = {}
     for run in runs:
         train = train_config(run, config, data, seed)

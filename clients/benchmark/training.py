@@ -1,53 +1,32 @@
-"""The benchmarks' shared stages: demonstrations collected where missing, annotated with a keypoint
-backend's points where a run trains on them, and each run folder trained, resumed or reused
-(``benchmark_run.json`` records what it was trained with), each stage timed by :class:`Stages`.
-``homer benchmark generalization`` and ``homer benchmark paper`` both build on these.
+"""The benchmarks' run folders: each method's ``homer train`` config (:func:`train_config`), and
+each folder trained, resumed or reused (:func:`ensure_run`; ``benchmark_run.json`` records what it
+was trained with, the settings that make its weights what they are).
 """
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import logging
-import os
 import shutil
-import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any
 
-import grpc
-from homer.clients.evaluation.salient import local_keypoint_locator
-from homer.clients.keypoints.annotate import ANNOTATION_GROUP, annotate_dataset, server_locator, summary
-from homer.clients.sim.collect import CollectConfig, collect
-from homer.clients.sim.tasks import EVALUATION_SEED_START
-from homer_client.channel import token_or_env
-from homer_client.keypoints import KeypointClient
+from homer.clients.benchmark.demos import DataInfo
+from homer.clients.benchmark.stages import BenchmarkError, json_equal
 
 from homer.config_cli import config_key, option, whole_number
 from homer_policy.checkpoint import CONFIG_FILE, MODEL_FILE, read_config
 from homer_policy.config import TrainConfig, config_from_json
-from homer_policy.data.readers import PROMPTED_POINT_KEY
-from homer_policy.data.store import DatasetError, open_dataset
 from homer_policy.train.cli import DenseTrainConfig, KeyposeTrainConfig, TrainRunConfig, build_configs
 from homer_policy.train.cli import train as train_policy
-
-if TYPE_CHECKING:
-    from homer.clients.benchmark.settings import ServicesConfig
 
 _LOGGER = logging.getLogger(__name__)
 
 STAMP_FILE = "benchmark_run.json"
-Control = Literal["whole_body", "base_arm"]  # the demonstrations' control (``homer collect --control``)
+
 PolicyTrainConfig = KeyposeTrainConfig | DenseTrainConfig
-
-
-class BenchmarkError(Exception):
-    """Input or on-disk state the user has to change (exit code 2)."""
-
 
 _positive = whole_number(1)
 
@@ -68,125 +47,11 @@ class TrainingConfig:
     """image side of newly collected data, px"""
 
 
-def add_reuse_flags(parser: argparse.ArgumentParser, retrain_help: str) -> None:
-    """The --reuse/--retrain pair on a config's ``reuse`` field (config_cli has no form for a pair)."""
-    reuse = parser.add_mutually_exclusive_group()
-    reuse.add_argument(
-        "--reuse",
-        dest="reuse",
-        action="store_true",
-        default=True,
-        help="reuse runs and cells of equal settings (default)",
-    )
-    reuse.add_argument("--retrain", dest="reuse", action="store_false", help=retrain_help)
-
-
-def check_seed_start(seed_start: int | None) -> None:
-    """``--seed-start`` must lie in the held-out evaluation range (lower seeds are the training scenes)."""
-    if seed_start is not None and seed_start < EVALUATION_SEED_START:
-        raise BenchmarkError(
-            f"--seed-start {seed_start} is below the held-out evaluation seeds (>= {EVALUATION_SEED_START}); "
-            "lower seeds are the training scenes"
-        )
-
-
 def check_training(training: TrainingConfig) -> None:
     if training.train_workers is not None and training.train_workers < 0:
         raise BenchmarkError(f"--train-workers must be >= 0, got {training.train_workers}")
 
 
-# -- stages ---------------------------------------------------------------------------------------
-@dataclass
-class Stage:
-    name: str
-    outcome: str = "done"
-    seconds: float = 0.0
-
-
-class Stages:
-    """Each stage's name, outcome and wall time: logged as it ends, summarised at the end."""
-
-    def __init__(self, command: str) -> None:
-        self.command = command  # "homer benchmark paper"
-        self.done: list[Stage] = []
-
-    @contextmanager
-    def stage(self, name: str) -> Iterator[Stage]:
-        stage, start = Stage(name), time.monotonic()
-        yield stage
-        stage.seconds = time.monotonic() - start
-        self.done.append(stage)
-        _LOGGER.info("%s: %s: %s in %.1f s", self.command, name, stage.outcome, stage.seconds)
-
-    def summary(self) -> str:
-        total = sum(s.seconds for s in self.done)
-        lines = [f"{self.command}: {len(self.done)} stage(s) in {total:.1f} s"]
-        return "\n".join(lines + [f"  {s.name}: {s.outcome}, {s.seconds:.1f} s" for s in self.done])
-
-
-# -- 1. data ---------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class DataInfo:
-    path: Path
-    episodes: int  # complete episodes in the store (training uses the first ``demos``)
-    image_size: int
-    seeds: list[int]
-
-
-def _open_demos(path: Path, demos: int, task: str, control: str) -> Any:
-    """The dataset at ``path`` (None if absent), checked to start with ``demos`` episodes of ``task``
-    recorded with ``control``."""
-    if not path.exists():
-        return None
-    try:
-        dataset = open_dataset(path)
-        for episode in list(dataset)[:demos]:
-            if episode.task != task:
-                raise BenchmarkError(
-                    f"--data {path}: episode {episode.name} is a {episode.task!r} demonstration; this folder is for "
-                    f"{task!r} demonstrations only (choose another --data)"
-                )
-            if episode.control() != control:
-                raise BenchmarkError(
-                    f"--data {path}: episode {episode.name} is a {episode.control()} demonstration; this folder is "
-                    f"for {control} demonstrations only (choose another --data)"
-                )
-    except DatasetError as exc:
-        raise BenchmarkError(f"--data {path}: {exc}") from None
-    return dataset
-
-
-def ensure_data(
-    path: Path, task: str, demos: int, *, image_size: int, no_collect: bool, control: Control = "whole_body"
-) -> DataInfo:
-    """``demos`` demonstrations of ``task`` at ``path``, collecting the missing ones from scene seed 0
-    up (``homer collect`` skips the seeds the store holds); ``control`` is the expert's control."""
-    dataset = _open_demos(path, demos, task, control)
-    have = len(dataset) if dataset is not None else 0
-    if have < demos:
-        flag = f" --control {control}" if control != "whole_body" else ""
-        if no_collect:
-            raise BenchmarkError(
-                f"--data {path} holds {have} demonstrations, {demos} needed, and --no-collect forbids collecting "
-                f"(run `homer collect --task {task}{flag} --episodes {demos} --seed-start 0 --out {path}` "
-                "or drop --no-collect)"
-            )
-        collection = CollectConfig(
-            task=task, out=path, episodes=demos, seed_start=0, image_size=image_size, control=control
-        )
-        if dataset is not None:  # more of the same: the store's image size and cloud size
-            collection = replace(
-                collection, image_size=int(dataset.meta.image_size[0]), num_points=int(dataset.meta.num_points)
-            )
-        code = collect(collection)
-        dataset = _open_demos(path, demos, task, control)
-        if code != 0 or dataset is None or len(dataset) < demos:
-            raise RuntimeError(f"collecting {demos - have} {task} demonstrations into {path} failed (exit code {code})")
-    assert dataset is not None
-    return DataInfo(path, len(dataset), int(dataset.meta.image_size[0]), [e.seed for e in list(dataset)[:demos]])
-
-
-# -- 2. training -----------------------------------------------------------------------------------
 def seed_suffix(seed: int) -> str:
     """A run folder's suffix for training seed ``seed``: none for seed 0, ``_seed<k>`` otherwise."""
     return f"_seed{seed}" if seed else ""
@@ -240,10 +105,6 @@ def train_identity(train: KeyposeTrainConfig | DenseTrainConfig) -> dict[str, An
     for name in _EXECUTION_FIELDS:
         key["run"].pop(name)
     return key
-
-
-def json_equal(a: Any, b: Any) -> bool:
-    return json.loads(json.dumps(a)) == json.loads(json.dumps(b))
 
 
 def run_state(run_dir: Path, stamp: dict[str, Any], train: KeyposeTrainConfig | DenseTrainConfig) -> tuple[str, str]:
@@ -306,47 +167,6 @@ def _looks_like_run(run_dir: Path) -> bool:
     return any((run_dir / name).exists() for name in (STAMP_FILE, "config.json", "checkpoints", "metrics.jsonl"))
 
 
-def ensure_prompted_points(data: DataInfo, backend: str, services: ServicesConfig) -> str:
-    """Annotate ``data`` with ``backend``'s points unless it already is; the backend."""
-    episodes = list(open_dataset(data.path))
-    have = {
-        ep.group_attrs(ANNOTATION_GROUP).get("backend") if ep.get(PROMPTED_POINT_KEY) is not None else None
-        for ep in episodes
-    }
-    if have == {backend}:
-        return backend
-    others = sorted(b for b in have if b not in (None, backend))
-    if others:
-        raise BenchmarkError(
-            f"--data {data.path} has prompted points from the {others[0]!r} keypoint backend, and the cells use "
-            f"{backend!r}; run `homer keypoints annotate --data {data.path} --backend {backend} --overwrite`"
-        )
-    where = f"the keypoint server at {services.keypoints}" if services.remote else "in-process"
-    _LOGGER.info("homer benchmark: annotating %s with the %r keypoint backend (%s)", data.path, backend, where)
-    client = None
-    try:
-        if services.remote:  # the cells' own keypoint server (MolMo's weights need not be here)
-            client = KeypointClient(
-                services.keypoints,
-                token=token_or_env(services.token),
-                timeout_s=max(services.timeout_s, KeypointClient.default_timeout_s),
-            )
-            results = annotate_dataset(
-                str(data.path), server_locator(client, backend), backend, server=services.keypoints, overwrite=True
-            )
-        else:
-            results = annotate_dataset(str(data.path), local_keypoint_locator(backend), backend, overwrite=True)
-    except (DatasetError, grpc.RpcError) as exc:
-        raise BenchmarkError(
-            f"annotating --data {data.path} with the {backend!r} keypoint backend ({where}): {exc}"
-        ) from None
-    finally:
-        if client is not None:
-            client.close()
-    _LOGGER.info("homer benchmark: prompted points %s", json.dumps(summary(results)))
-    return backend
-
-
 def run_stamp(train: PolicyTrainConfig, data: DataInfo) -> dict[str, Any]:
     """What ``benchmark_run.json`` records of a run: its train config, the dataset and its seeds."""
     return {"train": train_identity(train), "data": str(data.path.resolve()), "seeds": data.seeds}
@@ -386,25 +206,3 @@ def run_record(run_dir: Path) -> dict[str, Any]:
         "sha256": digest,
         "samples_seen": int(meta["step"]) * int(meta["train_config"]["batch_size"]),
     }
-
-
-def load_results(path: Path, benchmark: str) -> dict[str, Any]:
-    """The results document of ``benchmark`` at ``path`` ({} if none); ``BenchmarkError`` if it is
-    not valid JSON or another benchmark's."""
-    if not path.is_file():
-        return {}
-    try:
-        document = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise BenchmarkError(f"{path} is not valid JSON ({exc}); delete it or pass --retrain") from None
-    if document.get("benchmark") != benchmark:
-        raise BenchmarkError(f"{path} is not a {benchmark} benchmark result; choose another --out")
-    return document
-
-
-def write_json(path: Path, document: dict[str, Any]) -> None:
-    """Write ``document`` atomically (a crash never leaves half a file)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(document, indent=2) + "\n")
-    os.replace(tmp, path)
