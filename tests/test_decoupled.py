@@ -15,8 +15,13 @@ import numpy as np
 import pytest
 from homer.clients.sim.collect import CollectConfig, collect
 from homer.clients.sim.env import EnvConfig, HomerEnv
-from homer.clients.sim.expert import BASE_KEYPOSE, KEYPOSE, run_expert_episode
-from homer.clients.sim.expert_decoupled import decoupled_plan
+from homer.clients.sim.expert import BASE_KEYPOSE, KEYPOSE, expert_plan, run_expert_episode
+from homer.clients.sim.expert_decoupled import (
+    PARKING_SPREAD,
+    decoupled_plan,
+    parking_offset,
+    pre_manipulation_base_pose,
+)
 from homer.services.policy.cli import load_checked
 from homer_client.geometry import compose_planar, pose_from_planar_frame, yaw_to_quat
 from homer_client.vocabulary import ControlForm, ObsKey, PolicyMode
@@ -77,6 +82,32 @@ def test_a_decoupled_demonstration_parks_the_base_then_moves_the_arm_with_the_ba
     assert np.linalg.norm(commanded_bases[parked - 1][:2] - goal[:2]) < 0.011
     # while the base drove, the arm was held at one pose in its frame
     assert all(np.array_equal(a["ee_target_base"], steps[0]["ee_target_base"]) for a in steps[:parked])
+
+
+def test_the_expert_parks_apart_each_seed_within_the_spread_and_keeps_the_whole_body_plans_draws() -> None:
+    env = HomerEnv("dishwasher", EnvConfig(render=False))
+    offsets = []
+    try:
+        for seed in (3, 4, 5):
+            obs = env.reset(seed)
+            pre_grasp = next(expert_plan(env, obs, np.random.default_rng(seed))).keypose.target_pose_world
+            first = next(decoupled_plan(env, obs, np.random.default_rng(seed)))
+            parked = base_goal_for(first.keypose.target_pose_world, first.ee_target_base)
+            base_now = np.asarray(obs[ObsKey.BASE_POSE])
+            nominal = pre_manipulation_base_pose(env.task, env, base_now, pre_grasp)
+            # the same pre-grasp draw as the whole-body plan, moved by the seed's own offset
+            offset = parking_offset(np.random.default_rng(seed).spawn(1)[0])
+            expected = pre_manipulation_base_pose(env.task, env, base_now, pre_grasp, offset=offset)
+            np.testing.assert_allclose(parked, expected, atol=1e-9)
+            ahead = np.array([math.cos(nominal[2]), math.sin(nominal[2])])
+            shift = parked[:2] - nominal[:2]
+            measured = np.array([-shift @ ahead, shift @ np.array([-ahead[1], ahead[0]]), parked[2] - nominal[2]])
+            np.testing.assert_allclose(measured, offset, atol=1e-9)
+            assert (np.abs(measured) <= np.asarray(PARKING_SPREAD)).all()
+            offsets.append(measured)
+    finally:
+        env.close()
+    assert min(np.linalg.norm(a[:2] - b[:2]) for i, a in enumerate(offsets) for b in offsets[i + 1 :]) > 1e-3
 
 
 def test_decoupled_dense_rows_recompose_the_base_and_arm_targets(base_arm_data: Path) -> None:
