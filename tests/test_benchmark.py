@@ -16,6 +16,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np
 import pytest
 import torch
+import zarr
 from homer.clients.benchmark import demos, settings, training
 from homer.clients.benchmark import generalization as gen
 from homer.clients.benchmark.report import Table, markdown
@@ -99,6 +100,29 @@ def test_a_run_folder_is_identified_by_its_train_config_without_how_it_runs(tmp_
     (run_dir / training.STAMP_FILE).write_text(json.dumps({"train_argv": ["keypose"], "data": "d", "seeds": []}))
     state, why = training.run_state(run_dir, {"train": identity}, train)
     assert state == "other" and "homer train arguments" in why
+
+
+def test_a_run_is_not_reused_once_its_demonstrations_are_recorded_again(tmp_path) -> None:
+    data = tmp_path / "data"
+    first = demos.ensure_data(data, "cube", 1, image_size=32, no_collect=False)
+    assert len(first.fingerprint) == 64
+    assert demos.ensure_data(data, "cube", 1, image_size=32, no_collect=True).fingerprint == first.fingerprint
+
+    config = settings.config_from_namespace(
+        build_parser().parse_args(["benchmark", "generalization", *folders(tmp_path), "--demos", "1"])
+    )
+    train = settings.train_config("keypose", config, first)
+    run_dir = tmp_path / "runs" / "keypose"
+    run_dir.mkdir(parents=True)
+    (run_dir / training.STAMP_FILE).write_text(json.dumps(training.run_stamp(train, first)))
+
+    # the same seed recorded again with one other gripper command (a changed expert, say)
+    gripper = zarr.open_group(str(data), mode="r+")["episodes/ep_000000/action/gripper"]
+    gripper[0] = 1.0 - gripper[0]
+    again = demos.ensure_data(data, "cube", 1, image_size=32, no_collect=True)
+    assert again.seeds == first.seeds and again.fingerprint != first.fingerprint
+    state, why = training.run_state(run_dir, training.run_stamp(train, again), train)
+    assert state == "other" and "data_sha256" in why
 
 
 def test_goal_is_one_above_the_best_paper_figure_and_scales_with_episodes() -> None:

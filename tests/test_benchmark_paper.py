@@ -204,12 +204,17 @@ def test_the_whole_body_methods_train_evaluate_and_resume_only_what_is_missing(t
     assert runs["cube/keypose"]["samples_seen"] == 4 and runs["cube/dense"]["samples_seen"] == 4
     assert runs["cube/dense_all_steps"]["step"] == 4 and runs["cube/dense_all_steps"]["samples_seen"] == 8
     assert document["settings"]["train_seeds"] == [0, 1]
-    # each run folder's stamp: its train config, the data and the demonstrations' seeds
+    # each run folder's stamp: its train config, the data, the demonstrations' seeds and fingerprint
     config = parse([*argv[2:], "--train-seeds", "0,1"])
-    data = demos.DataInfo(tmp_path / "data" / "cube", 2, 64, [0, 1])
+    data = demos.ensure_data(tmp_path / "data" / "cube", "cube", 2, image_size=64, no_collect=True)
     for name, train in paper_settings.method_trains(paper_settings.METHODS["homer"], config, "cube", data, 1).items():
         stamp = json.loads((tmp_path / "runs" / "cube" / name / training.STAMP_FILE).read_text())
-        assert stamp == {"train": training.train_identity(train), "data": str(data.path.resolve()), "seeds": [0, 1]}
+        assert stamp == {
+            "train": training.train_identity(train),
+            "data": str(data.path.resolve()),
+            "seeds": [0, 1],
+            "data_sha256": data.fingerprint,
+        }
 
     text = (out / "paper.md").read_text()
     assert text.strip() in printed.out

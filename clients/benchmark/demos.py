@@ -4,6 +4,7 @@ with a keypoint backend's prompted points where a run trains on them (:func:`ens
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 from dataclasses import dataclass, replace
@@ -11,6 +12,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 import grpc
+import numpy as np
 from homer.clients.benchmark.stages import BenchmarkError
 from homer.clients.evaluation.salient import local_keypoint_locator
 from homer.clients.keypoints.annotate import ANNOTATION_GROUP, annotate_dataset, server_locator, summary
@@ -30,12 +32,34 @@ _LOGGER = logging.getLogger(__name__)
 Control = Literal["whole_body", "base_arm"]  # the demonstrations' control (``homer collect --control``)
 
 
+# What a fingerprint leaves out: the camera arrays (large, and fixed by the recorded states and the
+# image size) and the prompted points (a run's stamp names their backend).
+FINGERPRINT_SKIPPED = ("rgb/", "depth/", "point_cloud", "keypoints/")
+
+
 @dataclass(frozen=True)
 class DataInfo:
     path: Path
     episodes: int  # complete episodes in the store (training uses the first ``demos``)
     image_size: int
     seeds: list[int]
+    fingerprint: str = ""  # :func:`demos_fingerprint` of the first ``demos`` episodes
+
+
+def demos_fingerprint(episodes: list[Any]) -> str:
+    """SHA-256 over ``episodes``' names, seeds and recorded arrays (states, actions and their
+    annotations, not ``FINGERPRINT_SKIPPED``): demonstrations recorded again into the same folder,
+    by a changed expert say, have another fingerprint."""
+    digest = hashlib.sha256()
+    for episode in episodes:
+        digest.update(f"{episode.name}\0{episode.seed}\0".encode())
+        for key in episode.keys():
+            if key.startswith(FINGERPRINT_SKIPPED):
+                continue
+            array = np.ascontiguousarray(episode[key][...])
+            digest.update(f"{key}\0{array.dtype.str}\0{array.shape}\0".encode())
+            digest.update(array.tobytes())
+    return digest.hexdigest()
 
 
 def _open_demos(path: Path, demos: int, task: str, control: str) -> Any:
@@ -88,7 +112,10 @@ def ensure_data(
         if code != 0 or dataset is None or len(dataset) < demos:
             raise RuntimeError(f"collecting {demos - have} {task} demonstrations into {path} failed (exit code {code})")
     assert dataset is not None
-    return DataInfo(path, len(dataset), int(dataset.meta.image_size[0]), [e.seed for e in list(dataset)[:demos]])
+    first = list(dataset)[:demos]
+    return DataInfo(
+        path, len(dataset), int(dataset.meta.image_size[0]), [e.seed for e in first], demos_fingerprint(first)
+    )
 
 
 def ensure_prompted_points(data: DataInfo, backend: str, services: ServicesConfig) -> str:

@@ -168,8 +168,14 @@ def _looks_like_run(run_dir: Path) -> bool:
 
 
 def run_stamp(train: PolicyTrainConfig, data: DataInfo) -> dict[str, Any]:
-    """What ``benchmark_run.json`` records of a run: its train config, the dataset and its seeds."""
-    return {"train": train_identity(train), "data": str(data.path.resolve()), "seeds": data.seeds}
+    """What ``benchmark_run.json`` records of a run: its train config, the dataset, its seeds and
+    the fingerprint of the demonstrations it trains on."""
+    return {
+        "train": train_identity(train),
+        "data": str(data.path.resolve()),
+        "seeds": data.seeds,
+        "data_sha256": data.fingerprint,
+    }
 
 
 def ensure_run(train: PolicyTrainConfig, stamp: dict[str, Any], reuse: bool) -> dict[str, Any]:
