@@ -89,7 +89,7 @@ def test_homer_calibrate_on_the_standin_finds_both_base_cameras_within_5_mm_and_
     # The marker's solve alone: on the rendered scene (a bare floor, the arm and a cube) ICP slides base2's
     # cloud along the floor (fitness about 0.67, some 4 cm and 6 degrees), a correction calibrate refuses
     # as more than a refinement (tests/test_calibration.py checks that guard).
-    code = main(standin_with_marker.arguments(tmp_path) + ["--settle-s", "0.2", "--no-icp"])
+    code = main(standin_with_marker.arguments(tmp_path) + ["--no-icp"])  # the default --settle-s
     captured = capsys.readouterr()
     assert code == 0, captured.err
     for name in ("base1_extrinsics.json", "base2_extrinsics.json", "fused_cloud_top.png"):
