@@ -362,6 +362,12 @@ class HybridAgent:
             self.done = True
         raise RuntimeError("agent mode switching did not settle")  # pragma: no cover
 
+    def take_over_dense(self, obs: dict) -> None:
+        """Go on in dense mode from ``obs``, where something else (the task's expert, in
+        ``homer eval --handoff expert``) brought the arm: the deltas start from the measured pose,
+        and a retry backs off to it."""
+        self._switch(PolicyMode.DENSE, np.asarray(obs[ObsKey.EE_POSE_WORLD], np.float64))
+
     def upcoming_target(self, measured_pose: NDArray | None = None) -> NDArray[np.float64] | None:
         """The end-effector target (7,) the next :meth:`act` will return, where it is already known.
 

@@ -79,6 +79,13 @@ class DecoupledAgent:
         self._goal_steps = 0
         self._chunk: list[tuple[NDArray, PolicyMode, float]] = []
 
+    def take_over_dense(self, obs: dict) -> None:
+        """Go on in dense mode from ``obs``, where something else (the task's decoupled expert, in
+        ``homer eval --handoff expert``) parked the base and moved the arm: the deltas start from
+        the measured base pose and arm pose."""
+        base_now = np.asarray(obs[ObsKey.BASE_POSE], np.float64)
+        self._switch(PolicyMode.DENSE, base_now, np.asarray(obs[ObsKey.EE_POSE_BASE], np.float64))
+
     def upcoming_target(self, measured_pose: NDArray | None = None) -> None:
         """Nothing is announced ahead (the remote WBC's solve-ahead is whole-body only)."""
         return None

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from homer.clients.evaluation.handoff import Handoff
 from homer.clients.evaluation.workers import worker_count
 from homer.clients.remote import RemoteConfig
 from homer.clients.sim.tasks import TASK_NAMES
@@ -49,6 +50,8 @@ class EvalConfig:
     """dense checkpoint folder (overrides --policy)"""
     dense_only: bool = False
     """the DP (WBC) baseline: the dense policy alone"""
+    handoff: Handoff = field(default="policy", metadata=option(metavar="WHO"))
+    """policy or expert: who brings the arm to dense mode"""
     execute_steps: int | None = field(default=None, metadata=option(metavar="N"))
     """dense actions per chunk (default: the checkpoint's; in-process)"""
     inference_samples: int | None = field(default=None, metadata=option(metavar="N"))

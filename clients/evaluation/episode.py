@@ -7,9 +7,12 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+from homer.clients.evaluation.handoff import Handoff, expert_to_dense
 from homer.clients.evaluation.results import EpisodeResult
 from homer.clients.sim.video import compose_frame, default_font, open_video
 from homer_client.vocabulary import ObsKey
+
+from homer_policy.decoupled_agent import DecoupledAgent
 
 
 def run_episode(
@@ -20,20 +23,30 @@ def run_episode(
     video_path: str | None = None,
     video_cameras: tuple[str, ...] = ("base1", "wrist"),
     max_steps: int | None = None,
+    handoff: Handoff = "policy",
 ) -> EpisodeResult:
-    """One roll-out of ``agent`` in ``env`` from ``seed`` until success, terminate or the step cap."""
+    """One roll-out of ``agent`` in ``env`` from ``seed`` until success, terminate or the step cap;
+    with ``handoff="expert"`` the task's expert drives it up to its first dense step
+    (:mod:`homer.clients.evaluation.handoff`), and the step cap counts its steps too."""
     obs = env.reset(seed)
     agent.reset()
     if on_reset is not None:
         on_reset(seed)
     start = time.perf_counter()
     success, steps, terminated = False, 0, False
+    step_cap = env.task.max_steps if max_steps is None else min(max_steps, env.task.max_steps)
+    expert_steps, ended = 0, False
+    if handoff == "expert":
+        decoupled = isinstance(agent, DecoupledAgent)
+        obs, expert_steps, success, ended = expert_to_dense(env, obs, seed, decoupled, step_cap)
+        steps = expert_steps
+        if not ended:
+            agent.take_over_dense(obs)
     dense_start_offset_m: float | None = None
     writer = open_video(video_path, fps=10.0) if video_path else None
     font = default_font(1) if writer else None
     try:
-        step_cap = env.task.max_steps if max_steps is None else min(max_steps, env.task.max_steps)
-        while steps < step_cap:
+        while steps < step_cap and not ended:
             action, info = agent.act(obs)
             if writer is not None:
                 views = [obs["rgb"][cam] for cam in video_cameras]
@@ -70,6 +83,7 @@ def run_episode(
         final_ee_pose_world=[float(x) for x in obs[ObsKey.EE_POSE_WORLD]],
         dense_start_offset_m=dense_start_offset_m,
         regrasps=int(getattr(agent, "regrasps", 0)),
+        expert_steps=expert_steps,
         scene=env.task.describe(),
         wall_s=time.perf_counter() - start,
         video=video_path or "",

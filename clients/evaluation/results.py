@@ -36,6 +36,7 @@ class EpisodeResult:
     # Horizontal distance (m) from the end effector to the target point when the agent first acts
     # in dense mode, i.e. how close the keypose hand-off left it; None if it never did.
     dense_start_offset_m: float | None = None
+    expert_steps: int = 0  # steps the task's expert drove before handing over (``--handoff expert``)
     regrasps: int = 0  # missed grasps the agent backed off from and retried (``AgentConfig.regrasps``)
     scene: dict = field(default_factory=dict)  # the task's sampled scene (``Task.describe()``)
     wall_s: float = 0.0

@@ -51,7 +51,9 @@ class EpisodeRunner:
         if config.video_dir is not None and i < config.video_episodes:
             video = str(Path(config.video_dir) / f"{config.task}_seed{seed}.mp4")
         try:
-            return run_episode(self.env, self.agent, seed, self.on_reset, video, max_steps=config.max_steps)
+            return run_episode(
+                self.env, self.agent, seed, self.on_reset, video, max_steps=config.max_steps, handoff=config.handoff
+            )
         except Exception as exc:  # an episode that crashes is a failure with its reason, not a lost run
             if not config.keep_going:
                 raise
@@ -112,6 +114,8 @@ def prepare_runner(
     if remote is not None:
         remote.solve_ahead_with(agent.upcoming_target if config.remote.solve_ahead else None)
     label = config.label or _default_label(conditioned, source, config.dense_only, control)
+    if config.label is None and config.handoff == "expert":
+        label += ", expert hand-off"
     return EpisodeRunner(env=env, agent=agent, on_reset=on_reset, config=config, label=label)
 
 
