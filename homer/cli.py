@@ -43,6 +43,7 @@ COMMANDS: dict[str, str | Group] = {
     "info": "homer.clients.sim.info",
     "train": "homer_policy.train.cli",
     "eval": "homer.clients.evaluate",
+    "fit": "homer_policy.keypose.fit",
     "breakdown": "homer.clients.breakdown",
     "up": "homer.services.launcher",
     "demo": "homer.clients.demo",

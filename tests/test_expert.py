@@ -22,6 +22,7 @@ from homer.clients.sim.expert import (
     TERMINATE_STEPS,
     DenseCommander,
     ExpertEpisode,
+    expert_plan,
     grasp_yaw_candidates,
     handle_grasp_quat,
     pad_clearance_m,
@@ -75,6 +76,26 @@ def test_handle_grasp_orientation() -> None:
         np.testing.assert_allclose(R[:, 2], approach, atol=1e-9)  # tool z = approach
         assert abs(R[:, 0] @ bar) < 1e-9  # fingers close across the bar
         assert np.linalg.det(R) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("task", ["dishwasher", "cabinet"])
+def test_the_door_expert_grasps_every_handle_of_a_task_with_one_wrist_roll(task) -> None:
+    """Demonstrations mixing the two rolls teach a keypose policy their average (fingers along the bar)."""
+    env = HomerEnv(task, PHYSICS_ONLY)
+    try:
+        closing_in_door_frame = []
+        for seed in range(8):
+            obs = env.reset(seed)
+            first = next(expert_plan(env, obs, np.random.default_rng([seed, 7])))
+            _, _, outward = env.task.handle_frame_world(env.model, env.data)
+            up = np.array([0.0, 0.0, 1.0])
+            door_from_world = np.stack([outward, np.cross(up, outward), up])
+            closing_in_door_frame.append(door_from_world @ quat_to_matrix(first.keypose.target_pose_world[3:])[:, 0])
+        first_axis = closing_in_door_frame[0]
+        angles = [np.degrees(np.arccos(np.clip(axis @ first_axis, -1.0, 1.0))) for axis in closing_in_door_frame]
+        assert max(angles) < 15.0, angles  # the 5-degree approach tilts apart, never the 180-degree roll
+    finally:
+        env.close()
 
 
 def test_dense_commander_arc_keeps_radius_and_turns_with_the_door() -> None:

@@ -312,6 +312,20 @@ def handle_grasp_quat(approach: np.ndarray, bar: np.ndarray, roll_sign: float) -
     return matrix_to_quat(np.column_stack([x_axis, np.cross(z_axis, x_axis), z_axis]))
 
 
+def one_roll_handle_grasp_quat(approach: np.ndarray, bar: np.ndarray) -> np.ndarray:
+    """Of :func:`handle_grasp_quat`'s two wrist rolls, the one whose closing axis (tool x) points
+    up, or for a vertical bar to the left of the approach: ``max x . (up + 0.3 left)`` with
+    ``left = normalize(up x approach)``. A parallel gripper closes alike at either roll, but a
+    policy regressing one orientation from demonstrations that mix the two (180 degrees apart
+    about the approach) learns their average, the fingers along the bar; a person teleoperating
+    keeps one."""
+    up = np.array([0.0, 0.0, 1.0])
+    left = np.cross(up, approach)
+    reference = up + 0.3 * left / np.linalg.norm(left)
+    candidates = [handle_grasp_quat(approach, bar, roll_sign) for roll_sign in (1.0, -1.0)]
+    return max(candidates, key=lambda q: float(quat_to_matrix(q)[:, 0] @ reference))
+
+
 def door_plan(env: StepEnv, task: HingedDoorTask, obs: dict[str, Any], rng: np.random.Generator) -> Plan:
     """Keypose to a pre-grasp pose in front of the handle, then dense: approach, close, pull along the arc."""
     model, data = env.model, env.data
@@ -319,11 +333,11 @@ def door_plan(env: StepEnv, task: HingedDoorTask, obs: dict[str, Any], rng: np.r
     half_length = task.geometry.handle_length / 2
     grasp_position = bar_center + rng.uniform(-0.4, 0.4) * (half_length - 0.03) * bar_axis
     grasp_position += rng.uniform(-0.004, 0.004) * outward
-    # A slightly tilted approach (up to 5 degrees) into the door, one of the two wrist rolls.
+    # A slightly tilted approach (up to 5 degrees) into the door, always at one wrist roll.
     tilt_axis = rng.normal(size=3)
     tilt_axis -= (tilt_axis @ outward) * outward
     approach = quat_to_matrix(quat_from_axis_angle(tilt_axis, rng.uniform(0.0, np.deg2rad(5.0)))) @ (-outward)
-    grasp_quat = handle_grasp_quat(approach, bar_axis, roll_sign=float(rng.choice([-1.0, 1.0])))
+    grasp_quat = one_roll_handle_grasp_quat(approach, bar_axis)
     grasp_pose = _pose(grasp_position, grasp_quat)
     side = np.cross(outward, bar_axis)
     pre_position = grasp_position - rng.uniform(0.08, 0.16) * approach
@@ -500,6 +514,7 @@ __all__ = [
     "expert_plan",
     "grasp_yaw_candidates",
     "handle_grasp_quat",
+    "one_roll_handle_grasp_quat",
     "pad_clearance_m",
     "run_expert_episode",
 ]

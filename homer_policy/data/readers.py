@@ -240,6 +240,10 @@ class KeyposeSamples:
     def __len__(self) -> int:
         return len(self._index)
 
+    def keypose_row(self, i: int) -> int:
+        """Sample ``i``'s keypose index within its episode (0: the episode's first keypose)."""
+        return self._index[i][2]
+
     def prompted_fraction(self) -> float:
         """Share of the samples whose step has a prompted point (0 for a dataset never annotated)."""
         if not self._index:
