@@ -51,7 +51,9 @@ def test_the_expert_drives_to_its_demonstrations_first_dense_step_and_the_dense_
     tmp_path, control, first_decisions
 ) -> None:
     data = tmp_path / "demo"
-    assert collect(CollectConfig(task="cube", out=data, episodes=1, seed_start=SEED, image_size=32, control=control)) == 0
+    assert (
+        collect(CollectConfig(task="cube", out=data, episodes=1, seed_start=SEED, image_size=32, control=control)) == 0
+    )
     if control == "whole_body":
         policy = ["--policy", str(save_tiny_policies(tmp_path / "run"))]
     else:  # DP (B+A): a 10-wide dense policy alone

@@ -20,9 +20,7 @@ from homer.clients.sim.expert_decoupled import decoupled_plan
 Handoff = Literal["policy", "expert"]
 
 
-def expert_to_dense(
-    env: Any, obs: dict, seed: int, decoupled: bool, step_cap: int
-) -> tuple[dict, int, bool, bool]:
+def expert_to_dense(env: Any, obs: dict, seed: int, decoupled: bool, step_cap: int) -> tuple[dict, int, bool, bool]:
     """Step ``env`` from ``obs`` (just reset with ``seed``) with the task's expert until its plan's
     first dense action, which it does not take. Returns the observation there, the steps taken,
     whether the task succeeded, and whether the episode already ended (success, the task's end,
