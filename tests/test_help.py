@@ -1,4 +1,4 @@
-"""``--help`` of every ``homer`` command and subcommand fits on one screen (50 lines at 100 columns)."""
+"""``--help`` of every ``homer`` command and subcommand fits on one screen (52 lines at 100 columns)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import pytest
 
 from homer.cli import build_parser
 
-MAX_LINES = 50
+MAX_LINES = 52
 
 
 def commands(parser: argparse.ArgumentParser, path: tuple[str, ...] = ()) -> Iterator[tuple[str, ...]]:

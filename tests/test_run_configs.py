@@ -147,5 +147,5 @@ def test_help_fits_on_one_screen(command, capsys, monkeypatch) -> None:
         homer_parser().parse_args([*command, "--help"])
     text = capsys.readouterr().out
     assert text.startswith(f"usage: homer {' '.join(command)}")
-    assert len(text.splitlines()) <= 52, text  # a laptop terminal's height
+    assert len(text.splitlines()) <= 52, text
     assert max(len(line) for line in text.splitlines()) <= 100
