@@ -86,7 +86,7 @@ def test_the_door_expert_grasps_every_handle_of_a_task_with_one_wrist_roll(task)
         closing_in_door_frame = []
         for seed in range(8):
             obs = env.reset(seed)
-            first = next(expert_plan(env, obs, np.random.default_rng([seed, 7])))
+            first = next(expert_plan(env, obs, np.random.default_rng([seed, collect_module.EXPERT_STREAM])))
             _, _, outward = env.task.handle_frame_world(env.model, env.data)
             up = np.array([0.0, 0.0, 1.0])
             door_from_world = np.stack([outward, np.cross(up, outward), up])
