@@ -9,6 +9,7 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import imageio.v2 as imageio
 import numpy as np
 import pytest
 from homer.clients.evaluate import evaluate
@@ -62,10 +63,13 @@ def test_the_expert_drives_to_its_demonstrations_first_dense_step_and_the_dense_
     expert_steps = steps_before_first_dense(data)
     argv = ["--task", "cube", "--episodes", "1", "--seed-start", str(SEED), "--max-steps", str(expert_steps + 3)]
     argv += ["--image-size", "32", "--workers", "1"]
-    summary = evaluate(parse_config([*argv, *policy, "--regrasps", "0", "--handoff", "expert"]))[0]
+    videos = ["--video-dir", str(tmp_path / "videos")]
+    summary = evaluate(parse_config([*argv, *policy, "--regrasps", "0", "--handoff", "expert", *videos]))[0]
     result = summary.results[0]
     assert result.expert_steps == expert_steps > 0
     assert result.steps == expert_steps + 3  # the cap counts the expert's steps too
+    with imageio.get_reader(result.video) as reader:  # one frame per step, the expert's included
+        assert sum(1 for _ in reader) == result.steps
     assert first_decisions == [PolicyMode.DENSE]
     assert summary.label.endswith("expert hand-off")
     # the agent's own keyposes (or DP from the start) take no expert step

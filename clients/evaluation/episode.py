@@ -35,26 +35,29 @@ def run_episode(
     start = time.perf_counter()
     success, steps, terminated = False, 0, False
     step_cap = env.task.max_steps if max_steps is None else min(max_steps, env.task.max_steps)
-    expert_steps, ended = 0, False
-    if handoff == "expert":
-        decoupled = isinstance(agent, DecoupledAgent)
-        obs, expert_steps, success, ended = expert_to_dense(env, obs, seed, decoupled, step_cap)
-        steps = expert_steps
-        if not ended:
-            agent.take_over_dense(obs)
-    dense_start_offset_m: float | None = None
     writer = open_video(video_path, fps=10.0) if video_path else None
     font = default_font(1) if writer else None
+
+    def record(obs: dict, step: int, mode: str) -> None:
+        if writer is not None:
+            views = [obs["rgb"][cam] for cam in video_cameras]
+            caption = f"seed {seed} step {step:3d}"
+            writer.append_data(compose_frame(views, caption, mode, float(obs["gripper_opening"]), 1, font))
+
+    expert_steps, ended = 0, False
+    dense_start_offset_m: float | None = None
     try:
+        if handoff == "expert":
+            decoupled = isinstance(agent, DecoupledAgent)
+            obs, expert_steps, success, ended = expert_to_dense(
+                env, obs, seed, decoupled, step_cap, lambda o, step: record(o, step, "expert")
+            )
+            steps = expert_steps
+            if not ended:
+                agent.take_over_dense(obs)
         while steps < step_cap and not ended:
             action, info = agent.act(obs)
-            if writer is not None:
-                views = [obs["rgb"][cam] for cam in video_cameras]
-                writer.append_data(
-                    compose_frame(
-                        views, f"seed {seed} step {steps:3d}", info.mode, float(obs["gripper_opening"]), 1, font
-                    )
-                )
+            record(obs, steps, info.mode)
             if action is None:
                 terminated = True
                 break

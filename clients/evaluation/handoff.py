@@ -10,6 +10,7 @@ keypose policy's errors.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any, Literal
 
 import numpy as np
@@ -20,11 +21,19 @@ from homer.clients.sim.expert_decoupled import decoupled_plan
 Handoff = Literal["policy", "expert"]
 
 
-def expert_to_dense(env: Any, obs: dict, seed: int, decoupled: bool, step_cap: int) -> tuple[dict, int, bool, bool]:
+def expert_to_dense(
+    env: Any,
+    obs: dict,
+    seed: int,
+    decoupled: bool,
+    step_cap: int,
+    on_step: Callable[[dict, int], None] | None = None,
+) -> tuple[dict, int, bool, bool]:
     """Step ``env`` from ``obs`` (just reset with ``seed``) with the task's expert until its plan's
-    first dense action, which it does not take. Returns the observation there, the steps taken,
-    whether the task succeeded, and whether the episode already ended (success, the task's end,
-    or ``step_cap`` steps)."""
+    first dense action, which it does not take. ``on_step(obs, step)`` sees each observation the
+    expert acts on (a video's frames). Returns the observation there, the steps taken, whether the
+    task succeeded, and whether the episode already ended (success, the task's end, or
+    ``step_cap`` steps)."""
     plan = (decoupled_plan if decoupled else expert_plan)(env, obs, np.random.default_rng([seed, EXPERT_STREAM]))
     steps = 0
     try:
@@ -32,6 +41,8 @@ def expert_to_dense(env: Any, obs: dict, seed: int, decoupled: bool, step_cap: i
         while planned.mode != DENSE:
             if steps >= step_cap:
                 return obs, steps, False, True
+            if on_step is not None:
+                on_step(obs, steps)
             if decoupled:
                 action = {"base_target": planned.base_target, "ee_target_base": planned.ee_target_base}
             else:
