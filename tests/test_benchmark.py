@@ -67,6 +67,7 @@ def folders(tmp_path: Path) -> list[str]:
         (["--train-workers", "-1"], "--train-workers must be >= 0"),
         (["--regrasps", "-1"], "expected a whole number >= 0"),
         (["--max-target-lead-m", "0"], "distance in metres > 0 or 'none'"),
+        (["--cells-from", "nowhere"], "--cells-from nowhere: there is no generalization.json in it"),
     ],
 )
 def test_bad_input_exits_2(tmp_path, capsys, extra, message) -> None:
@@ -282,6 +283,18 @@ def test_tiny_benchmark_end_to_end_with_cache_resume_and_retrain(
     assert main(argv) == 0
     assert calls == [("cube_specified", "red", "keypoints")]
     assert "homer_cond/cube_specified_red" in json.loads((out / "generalization.json").read_text())["cells"]
+
+    # a cell another folder evaluated with equal settings (--cells-from): taken, not evaluated again
+    other = tmp_path / "other"
+    other.mkdir()
+    shutil.copy(out / "generalization.json", other / "generalization.json")
+    taken = json.loads((other / "generalization.json").read_text())["cells"]["homer/cube_size"]
+    del document["cells"]["homer/cube_size"]
+    (out / "generalization.json").write_text(json.dumps(document))
+    calls.clear()
+    assert main([*argv, "--cells-from", str(other)]) == 0
+    assert calls == []
+    assert json.loads((out / "generalization.json").read_text())["cells"]["homer/cube_size"] == taken
 
     # --remote: the same cell through real WBC and keypoint servers and a policy server of its own
     # (at the thread count this process runs at: a dense chunk differs by ~1e-7 between counts,

@@ -12,7 +12,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest
-from homer.clients.benchmark import demos, paper, paper_settings, training
+from homer.clients.benchmark import demos, paper, paper_settings, stages, training
 from homer.clients.benchmark.report import Table, markdown
 from homer.clients.benchmark.settings import GeneralizationConfig
 from homer.clients.sim.collect import CollectConfig, collect
@@ -71,6 +71,8 @@ def info(path: Path) -> demos.DataInfo:
         (["--seed-start", "10"], "below the held-out evaluation seeds"),
         (["--no-collect"], "--no-collect forbids collecting"),
         (["--train-workers", "-1"], "--train-workers must be >= 0"),
+        (["--cells-from", "nowhere"], "--cells-from nowhere: there is no paper.json in it"),
+        (["--cells-from", ","], "expected folders like out/a,out/b"),
     ],
 )
 def test_bad_input_exits_2_with_a_message_that_names_it(tmp_path, capsys, extra, message) -> None:
@@ -157,6 +159,17 @@ def test_the_table_shows_the_papers_figures_beside_ours_with_each_seeds_figure()
     assert "## Paper" not in text  # beside ours, not a table of its own
 
 
+def test_a_cell_is_taken_from_another_folder_only_where_its_key_is_equal() -> None:
+    key = {"row": "homer", "task": "cube", "seed": 0, "checkpoints": {"cube/dense": "ab12"}}
+    mine = {"homer/cube/seed0": {"key": {**key, "checkpoints": {"cube/dense": "old"}}, "successes": 3}}
+    theirs = {"homer/cube/seed0": {"key": key, "successes": 5}, "dp_wbc/cube/seed0": {"key": key, "successes": 1}}
+    cache = stages.CellCache(mine, [(Path("out/a"), {}), (Path("out/b"), theirs)])
+    assert cache.find("homer/cube/seed0", key) == (theirs["homer/cube/seed0"], Path("out/b"))
+    assert cache.find("homer/cube/seed0", mine["homer/cube/seed0"]["key"]) == (mine["homer/cube/seed0"], None)
+    assert cache.find("dp_wbc/cube/seed0", {**key, "seed": 1}) is None
+    assert cache.find("homer/cube/seed1", key) is None
+
+
 def _calls(monkeypatch) -> tuple[list[str], list[tuple[str, str, int]]]:
     """Count the training runs and evaluation cells the benchmark starts."""
     trained: list[str] = []
@@ -228,6 +241,16 @@ def test_the_whole_body_methods_train_evaluate_and_resume_only_what_is_missing(t
     evaluated.clear()
     assert main([*argv, "--train-seeds", "0,1"]) == 0
     assert trained == [] and evaluated == []
+
+    # cells evaluated under another --out (a run beside this one): taken into a new folder's table
+    merged = tmp_path / "merged"
+    capsys.readouterr()
+    assert main([*argv, "--train-seeds", "0,1", "--out", str(merged), "--cells-from", str(out)]) == 0
+    assert trained == [] and evaluated == []
+    assert f"evaluate homer/cube/seed1: {document['cells']['homer/cube/seed1']['successes']}/1, taken from {out}" in (
+        capsys.readouterr().err
+    )
+    assert json.loads((merged / "paper.json").read_text())["cells"] == document["cells"]
 
     # an interrupted benchmark: the results JSON lacks a cell and a run folder is gone
     del document["cells"]["homer/cube/seed1"]

@@ -42,7 +42,7 @@ from homer.clients.benchmark.settings import (
     policy_runs,
     runs_needed,
 )
-from homer.clients.benchmark.stages import json_equal, load_results, write_json
+from homer.clients.benchmark.stages import CellCache, load_cell_cache, load_results, write_json
 from homer.clients.benchmark.training import seed_suffix
 from homer.clients.evaluate import evaluate
 from homer.clients.evaluation.config import EvalConfig, resolve_workers
@@ -164,9 +164,10 @@ def run_cells(
     runs_by_seed: dict[int, dict[str, dict[str, Any]]],
     document: dict[str, Any],
     results_path: Path,
+    cache: CellCache,
 ) -> tuple[int, int]:
-    """Evaluate every selected cell (per training seed) not cached with an equal key; returns
-    (evaluated, reused)."""
+    """Evaluate every selected cell (per training seed) not cached with an equal key (in
+    ``document`` or, taken into it, in a ``--cells-from`` folder); returns (evaluated, reused)."""
     cells: dict[str, Any] = document.setdefault("cells", {})
     evaluated = reused = 0
     total = len(config.methods) * len(config.variants) * len(runs_by_seed)
@@ -178,8 +179,9 @@ def run_cells(
             variant = VARIANTS[variant_name]
             # the key does not depend on the policy server's address, so any stands in for it here
             key = cell_key(method_name, variant_name, cell_config(method, variant, config, data, runs, ""), runs)
-            cached = cells.get(cell_name(method_name, variant_name, seed))
-            if config.reuse and cached is not None and json_equal(cached.get("key"), key):
+            found = cache.find(cell_name(method_name, variant_name, seed), key) if config.reuse else None
+            if found is not None:
+                cells[cell_name(method_name, variant_name, seed)] = found[0]
                 reused += 1
                 bar.update(1)
             else:
@@ -273,6 +275,7 @@ def run(config: GeneralizationConfig) -> int:
         out = Path(config.out)
         results_path = out / RESULTS_FILE
         document = load_results(results_path, "generalization") if config.reuse else {}
+        cache = load_cell_cache(document.setdefault("cells", {}), config.cells_from, RESULTS_FILE, "generalization")
         data = ensure_data(config)
         needed = runs_needed(config.methods, config.services.remote)
         runs_by_seed = {seed: ensure_runs(config, data, needed, seed) for seed in config.train_seeds}
@@ -305,7 +308,7 @@ def run(config: GeneralizationConfig) -> int:
         goal={"method": GOAL_METHOD, "successes_of_20": GOAL},
     )
     document.setdefault("cells", {})
-    evaluated, reused = run_cells(config, data, runs_by_seed, document, results_path)
+    evaluated, reused = run_cells(config, data, runs_by_seed, document, results_path, cache)
     table = build_table(config, document)
     document["goal"]["met"] = {v: table.goal_met(v) for v in config.variants}
     write_json(results_path, document)

@@ -39,7 +39,14 @@ from homer.clients.benchmark.paper_settings import (
     rows,
 )
 from homer.clients.benchmark.report import Table, bar_chart, markdown
-from homer.clients.benchmark.stages import BenchmarkError, Stages, json_equal, load_results, write_json
+from homer.clients.benchmark.stages import (
+    BenchmarkError,
+    CellCache,
+    Stages,
+    load_cell_cache,
+    load_results,
+    write_json,
+)
 from homer.clients.benchmark.training import ensure_run, run_stamp
 from homer.clients.evaluate import evaluate
 from homer.clients.evaluation.config import EvalConfig
@@ -137,8 +144,11 @@ def cell_key(row: str, task: str, seed: int, cell: EvalConfig, checkpoints: dict
     return {"row": row, "task": task, "seed": seed, "eval": settings, "checkpoints": checkpoints, "threads": threads}
 
 
-def run_cells(config: PaperConfig, data: dict, runs: dict, document: dict, path: Path, stages: Stages) -> None:
-    """Evaluate every selected cell not cached with an equal key, saving ``document`` after each."""
+def run_cells(
+    config: PaperConfig, data: dict, runs: dict, document: dict, path: Path, stages: Stages, cache: CellCache
+) -> None:
+    """Evaluate every selected cell not cached with an equal key (in ``document`` or, taken into
+    it, in a ``--cells-from`` folder), saving ``document`` after each."""
     cells: dict[str, Any] = document.setdefault("cells", {})
     for name in config.methods:
         method = METHODS[name]
@@ -149,8 +159,14 @@ def run_cells(config: PaperConfig, data: dict, runs: dict, document: dict, path:
                     checkpoints = cell_runs(method, config, task, seed, data)
                     cell = cell_config(method, row, task, checkpoints, config, info, runs)
                     key = cell_key(row.name, task, seed, cell, {k: runs[k]["sha256"] for k in checkpoints})
-                    cached = cells.get(cell_name(row.name, task, seed))
-                    if config.reuse and cached is not None and json_equal(cached.get("key"), key):
+                    found = cache.find(cell_name(row.name, task, seed), key) if config.reuse else None
+                    if found is not None:
+                        cached, folder = found
+                        if folder is not None:
+                            with stages.stage(f"evaluate {cell_name(row.name, task, seed)}") as stage:
+                                stage.outcome = f"{cached['successes']}/{cached['episodes']}, taken from {folder}"
+                            cells[cell_name(row.name, task, seed)] = cached
+                            write_json(path, document)
                         continue
                     with stages.stage(f"evaluate {cell_name(row.name, task, seed)}") as stage:
                         summary = evaluate(cell)[0]
@@ -251,12 +267,15 @@ def run(config: PaperConfig) -> int:
     try:
         check_config(config)
         document = load_results(results_path, "paper") if config.reuse else {}
+        cache = load_cell_cache(document.setdefault("cells", {}), config.cells_from, RESULTS_FILE, "paper")
         data = ensure_all_data(config, stages)
         runs = ensure_all_runs(config, data, stages)
     except BenchmarkError as exc:
         print(f"homer benchmark paper: {exc}", file=sys.stderr)
         return 2
-    settings = {k: v for k, v in config_key(config).items() if k not in ("out", "workers", "ray", "reuse")}
+    settings = {
+        k: v for k, v in config_key(config).items() if k not in ("out", "cells_from", "workers", "ray", "reuse")
+    }
     document.update(
         benchmark="paper",
         settings={**settings, "data_seeds": {path: info.seeds for path, info in data.items()}},
@@ -264,7 +283,7 @@ def run(config: PaperConfig) -> int:
         paper={"episodes": PAPER_EPISODES, "successes": {m.name: dict(zip(TASKS, m.paper)) for m in METHODS.values()}},
         goal={"row": GOAL_ROW, "successes_of_20": GOAL},
     )
-    run_cells(config, data, runs, document, results_path, stages)
+    run_cells(config, data, runs, document, results_path, stages, cache)
     table = build_table(config, document)
     document["goal"]["met"] = {t: table.goal_met(t) for t in config.tasks}
     document["stages"] = [asdict(s) for s in stages.done]

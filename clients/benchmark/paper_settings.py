@@ -13,7 +13,7 @@ from pathlib import Path
 
 from homer.clients.benchmark.demos import Control, DataInfo
 from homer.clients.benchmark.settings import PresetName, names_option, parse_seeds
-from homer.clients.benchmark.stages import add_reuse_flags, check_seed_start
+from homer.clients.benchmark.stages import add_reuse_flags, check_seed_start, parse_folders
 from homer.clients.benchmark.training import (
     PolicyTrainConfig,
     TrainingConfig,
@@ -101,6 +101,8 @@ class PaperConfig:
     """run folders at DIR/<task>/<run>"""
     out: Path = field(default=Path("out/paper"), metadata=option(metavar="DIR"))
     """folder for paper.md/.json/.png"""
+    cells_from: tuple[Path, ...] = field(default=(), metadata=option(parse=parse_folders, metavar="DIR,DIR"))
+    """also reuse the equal cells of these --out folders"""
     tasks: tuple[str, ...] = field(
         default=tuple(TASKS), metadata=option(parse=names_option("task", TASKS), metavar="A,B")
     )

@@ -136,6 +136,8 @@ class GeneralizationConfig:
     """folder of the five run folders"""
     out: Path = field(default=Path("out/generalization"), metadata=option(metavar="DIR"))
     """folder for generalization.md/.json/.png"""
+    cells_from: tuple[Path, ...] = field(default=(), metadata=option(parse=stages.parse_folders, metavar="DIR,DIR"))
+    """also reuse the equal cells of these --out folders"""
     demos: int = field(default=20, metadata=option(parse=_positive, metavar="N"))
     """cube demonstrations to train on"""
     episodes: int = field(default=20, metadata=option(parse=_positive, metavar="N"))

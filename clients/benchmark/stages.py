@@ -1,6 +1,7 @@
 """What both benchmarks share around their stages: :class:`BenchmarkError` (input the user has to
 change, exit code 2), the --reuse/--retrain flags, the held-out seed check, each stage timed
-(:class:`Stages`) and the results document, read checked and written atomically.
+(:class:`Stages`), the results document, read checked and written atomically, and the cells a
+run may reuse (:class:`CellCache`: its own and those of other folders, ``--cells-from``).
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import os
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -99,3 +100,42 @@ def write_json(path: Path, document: dict[str, Any]) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(document, indent=2) + "\n")
     os.replace(tmp, path)
+
+
+def parse_folders(text: str) -> tuple[Path, ...]:
+    """'out/a,out/b' -> (Path('out/a'), Path('out/b')): the ``--cells-from`` folders."""
+    folders = tuple(dict.fromkeys(Path(f.strip()) for f in text.split(",") if f.strip()))
+    if not folders:
+        raise argparse.ArgumentTypeError(f"expected folders like out/a,out/b, got {text!r}")
+    return folders
+
+
+@dataclass
+class CellCache:
+    """Evaluated cells a run may take instead of evaluating them again: its own results document's
+    (``own``), then those of other runs' folders (``others``, in order), each only where its key
+    equals the cell's: the same evaluation settings, checkpoints (SHA-256) and thread count."""
+
+    own: dict[str, Any]
+    others: list[tuple[Path, dict[str, Any]]] = field(default_factory=list)
+
+    def find(self, name: str, key: dict[str, Any]) -> tuple[dict[str, Any], Path | None] | None:
+        """``(cell, folder it came from or None for the run's own)``, or None if no cell matches."""
+        sources = [(None, self.own), *self.others]
+        for folder, cells in sources:
+            cell = cells.get(name)
+            if cell is not None and json_equal(cell.get("key"), key):
+                return cell, folder
+        return None
+
+
+def load_cell_cache(own: dict[str, Any], folders: tuple[Path, ...], file: str, benchmark: str) -> CellCache:
+    """The run's own cells and those of each ``folders``' ``file``; ``BenchmarkError`` if a folder
+    has none or holds another benchmark's results."""
+    others = []
+    for folder in folders:
+        path = Path(folder) / file
+        if not path.is_file():
+            raise BenchmarkError(f"--cells-from {folder}: there is no {file} in it")
+        others.append((Path(folder), load_results(path, benchmark).get("cells", {})))
+    return CellCache(own, others)
