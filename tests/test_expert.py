@@ -98,6 +98,27 @@ def test_the_door_expert_grasps_every_handle_of_a_task_with_one_wrist_roll(task)
         env.close()
 
 
+@pytest.mark.parametrize(("task", "slow_within_m"), [("cabinet", 0.04), ("dishwasher", None)])
+def test_the_door_expert_slows_for_the_last_stretch_to_the_handle_where_its_task_asks(task, slow_within_m) -> None:
+    """The cabinet's bar is held only when the fingers close within about 2 cm of it along the approach."""
+    for seed in range(3):
+        env, episode = _episode(task, seed, expert_seed=seed)
+        env.close()
+        approach = [
+            np.asarray(a["ee_target_world"][:3]) for a in episode.actions if a["mode"] == DENSE and a["gripper"] < 0.5
+        ]
+        grasp = approach[-1]  # the last open step ends within 3 mm of the grasp
+        steps_m = np.linalg.norm(np.diff(approach, axis=0), axis=1)
+        distance_m = np.linalg.norm(np.asarray(approach[:-1]) - grasp, axis=1)
+        far = steps_m[distance_m > 0.06]
+        assert far.size >= 1 and far.min() > 0.013  # the approach speed, 1.5-3 cm a step (less 1 mm noise)
+        near = steps_m[(distance_m <= 0.035) & (distance_m > 0.01)]
+        if slow_within_m is None:
+            assert near.size == 0 or near.max() > 0.013
+        else:
+            assert near.size >= 3 and near.max() < 0.0095  # 5-8 mm a step, plus the noise
+
+
 def test_dense_commander_arc_keeps_radius_and_turns_with_the_door() -> None:
     rng = np.random.default_rng(0)
     start = np.array([1.0, 0.4, 0.5, 1.0, 0.0, 0.0, 0.0])

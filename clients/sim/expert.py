@@ -347,10 +347,15 @@ def door_plan(env: StepEnv, task: HingedDoorTask, obs: dict[str, Any], rng: np.r
 
     dense = DenseCommander(obs[ObsKey.EE_POSE_WORLD], rng, noise_m=0.001, noise_rad=0.003)
     approach_speed = rng.uniform(0.015, 0.03)
-    while np.linalg.norm(dense.pose[:3] - grasp_position) > 0.003:
-        obs = yield PlannedAction(dense.toward(grasp_pose, approach_speed), 0.0, DENSE)
+    final_m, final_speed = 0.0, approach_speed  # the task's slow last stretch, if it has one
+    if task.FINAL_APPROACH is not None:
+        final_m, final_speed = task.FINAL_APPROACH[0], rng.uniform(*task.FINAL_APPROACH[1])
+    while (distance_m := float(np.linalg.norm(dense.pose[:3] - grasp_position))) > 0.003:
+        # the fast part ends where the slow stretch begins
+        speed = final_speed if distance_m <= final_m else min(approach_speed, max(distance_m - final_m, final_speed))
+        obs = yield PlannedAction(dense.toward(grasp_pose, speed), 0.0, DENSE)
     for _ in range(int(rng.integers(1, 3))):
-        obs = yield PlannedAction(dense.toward(grasp_pose, approach_speed), 0.0, DENSE)
+        obs = yield PlannedAction(dense.toward(grasp_pose, final_speed), 0.0, DENSE)
     for _ in range(int(rng.integers(5, 8))):
         obs = yield PlannedAction(dense.hold(), 1.0, DENSE)
 

@@ -14,6 +14,9 @@ class CabinetTask(HingedDoorTask):
     max_steps = 800
     success_angle_rad = 0.5
     X_OFFSET_RANGE = (0.1, 0.8)
+    # The fingers hold the vertical bar only when they close within about -2..+1 cm of it along
+    # the approach, so the expert slows for the last 4 cm, as a careful teleoperator would.
+    FINAL_APPROACH = (0.04, (0.005, 0.008))
     geometry = DoorGeometry(
         width=0.5,
         depth=0.4,

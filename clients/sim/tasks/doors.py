@@ -88,6 +88,9 @@ class HingedDoorTask(Task):
     success_angle_rad: float
     X_OFFSET_RANGE: tuple[float, float]
     Y_OFFSET_RANGE: tuple[float, float] = (-0.5, 0.5)
+    # The expert's last stretch to the handle: within this distance, m, it moves at a speed drawn
+    # from this range, m/step, instead of its approach speed (None: one speed all the way).
+    FINAL_APPROACH: tuple[float, tuple[float, float]] | None = None
 
     def __init__(self) -> None:
         self.offset_xy: tuple[float, float] | None = None
