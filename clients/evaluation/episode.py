@@ -46,6 +46,7 @@ def run_episode(
 
     expert_steps, ended = 0, False
     dense_start_offset_m: float | None = None
+    grasp_offset_target_m: list[float] | None = None
     try:
         if handoff == "expert":
             decoupled = isinstance(agent, DecoupledAgent)
@@ -65,6 +66,8 @@ def run_episode(
                 target_xy = env.task.target_point_world(env.model, env.data)[:2]
                 dense_start_offset_m = float(np.hypot(*(np.asarray(obs[ObsKey.EE_POSE_WORLD][:2]) - target_xy)))
             action = dict(action, gripper=float(np.clip(action["gripper"], 0.0, 1.0)))
+            if grasp_offset_target_m is None and action["gripper"] > 0.5:
+                grasp_offset_target_m = grasp_offset(env, obs)
             obs, success, done, _ = env.step(action)
             steps += 1
             if success or done:
@@ -85,9 +88,19 @@ def run_episode(
         target_point_world=[float(x) for x in target],
         final_ee_pose_world=[float(x) for x in obs[ObsKey.EE_POSE_WORLD]],
         dense_start_offset_m=dense_start_offset_m,
+        grasp_offset_target_m=grasp_offset_target_m,
         regrasps=int(getattr(agent, "regrasps", 0)),
         expert_steps=expert_steps,
         scene=env.task.describe(),
         wall_s=time.perf_counter() - start,
         video=video_path or "",
     )
+
+
+def grasp_offset(env: Any, obs: dict) -> list[float]:
+    """The end effector's offset (m) from the task's target point along its target axes:
+    ``axes^T (p_ee - p_target)``, everything in the world frame."""
+    target = env.task.target_point_world(env.model, env.data)
+    axes_world = env.task.target_axes_world(env.model, env.data)
+    offset = axes_world.T @ (np.asarray(obs[ObsKey.EE_POSE_WORLD][:3], np.float64) - target)
+    return [float(x) for x in offset]

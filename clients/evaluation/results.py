@@ -36,6 +36,10 @@ class EpisodeResult:
     # Horizontal distance (m) from the end effector to the target point when the agent first acts
     # in dense mode, i.e. how close the keypose hand-off left it; None if it never did.
     dense_start_offset_m: float | None = None
+    # Where the end effector was when the agent first commanded the gripper closed: its offset
+    # (m) from the target point along the task's target axes (a door's handle: x out of the door,
+    # z along the bar; a cube's own axes); None if it never closed.
+    grasp_offset_target_m: list[float] | None = None
     expert_steps: int = 0  # steps the task's expert drove before handing over (``--handoff expert``)
     regrasps: int = 0  # missed grasps the agent backed off from and retried (``AgentConfig.regrasps``)
     scene: dict = field(default_factory=dict)  # the task's sampled scene (``Task.describe()``)

@@ -35,6 +35,12 @@ class Task(abc.ABC):
     def target_point_world(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
         """The oracle salient point: the (3,) world point (m) the prompt names (cube centre, handle grasp point)."""
 
+    def target_axes_world(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+        """(3, 3) world directions (columns) that a grasp's offset from the target point is measured
+        along; the world's axes unless the task has a frame of its own (a handle's, a cube's)."""
+        del model, data
+        return np.eye(3)
+
     @abc.abstractmethod
     def prompt(self) -> str:
         """The object the task is about, as a short phrase ("green cube", "cabinet handle")."""

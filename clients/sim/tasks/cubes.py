@@ -111,6 +111,10 @@ class CubeLiftTask(Task):
     def target_point_world(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
         return data.body(self.target_body).xpos.copy()
 
+    def target_axes_world(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+        """The target cube's own axes."""
+        return data.body(self.target_body).xmat.reshape(3, 3).copy()
+
     def prompt(self) -> str:
         return self.target_body.replace("_", " ")
 

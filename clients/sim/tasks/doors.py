@@ -244,6 +244,10 @@ class HingedDoorTask(Task):
     def target_point_world(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
         return data.body(self.handle_body).xpos.copy()
 
+    def target_axes_world(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+        """The handle's frame: x out of the door (toward the robot), z along the bar."""
+        return data.body(self.handle_body).xmat.reshape(3, 3).copy()
+
     def prompt(self) -> str:
         return f"{self.prefix} handle"
 
