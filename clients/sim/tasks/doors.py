@@ -234,9 +234,8 @@ class HingedDoorTask(Task):
         self, model: mujoco.MjModel, data: mujoco.MjData
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(bar centre (3,), unit bar direction (3,), unit outward door normal (3,)), world."""
-        body = data.body(self.handle_body)
-        rot = body.xmat.reshape(3, 3)
-        return body.xpos.copy(), rot[:, 2].copy(), rot[:, 0].copy()
+        axes = self.target_axes_world(model, data)
+        return self.target_point_world(model, data), axes[:, 2].copy(), axes[:, 0].copy()
 
     def success(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
         return self.door_angle_rad(model, data) > self.success_angle_rad
