@@ -17,6 +17,7 @@ import numpy as np
 from homer_client.channel import is_loopback, token_or_env
 from homer_client.keypoints import KeypointClient, first_point_world, observation_frames
 from homer_client.policy import PolicyClient, RemoteDense, RemoteKeypose
+from homer_client.vocabulary import ControlForm
 from homer_client.wbc import PendingSolve, WbcClient
 from numpy.typing import NDArray
 
@@ -228,6 +229,11 @@ class RemoteStack:
     @property
     def cameras(self) -> tuple[str, ...]:
         return tuple(self._info.cameras) or ("base1", "base2", "wrist")
+
+    @property
+    def control(self) -> ControlForm:
+        """How the served policies' actions move the robot (whole-body, or base + arm: ``DecoupledAgent``)."""
+        return self._info.control
 
     @property
     def execute_steps(self) -> int:

@@ -2,4 +2,4 @@
 line; ``homer.clients`` (the folder ``clients/``) and ``homer.services`` (``services/``) hold the
 client programs and the servers."""
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"

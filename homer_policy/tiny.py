@@ -13,6 +13,7 @@ import pathlib
 from collections.abc import Sequence
 
 import torch
+from homer_client.vocabulary import dense_action_dim
 
 from homer_policy.checkpoint import save_checkpoint
 from homer_policy.config import DenseConfig, KeyposeConfig, config_to_json
@@ -55,7 +56,7 @@ def save_keypose(directory: pathlib.Path, config: KeyposeConfig = KEYPOSE) -> pa
     torch.manual_seed(0)
     model = KeyposeTransformer(config)
     with torch.no_grad():  # next mode: dense, and the gripper closed, clearly
-        model.mode_head.bias.copy_(torch.tensor([0.0, 6.0, 0.0]))
+        model.mode_head.bias.copy_(6.0 * (torch.arange(config.num_modes) == 1))  # modes: keypose, dense, ...
         model.gripper_head.bias.fill_(6.0)
     normalization = {"points": PointNormalizer(center_m=(0.5, 0.0, 0.4), scale_m=0.5).to_json()}
     meta = {
@@ -93,9 +94,13 @@ def save_dense(directory: pathlib.Path, config: DenseConfig = DENSE) -> pathlib.
     return save_checkpoint(directory, model.state_dict(), meta)
 
 
-def save_tiny_policies(root: pathlib.Path, cameras: Sequence[str] = CAMERAS) -> pathlib.Path:
-    """``root/keypose`` and ``root/dense`` (reading ``cameras``); returns ``root`` (a ``--policy`` run folder)."""
+def save_tiny_policies(
+    root: pathlib.Path, cameras: Sequence[str] = CAMERAS, control: str = "whole_body"
+) -> pathlib.Path:
+    """``root/keypose`` and ``root/dense`` (reading ``cameras``) of one control form (``base_arm``:
+    HoMeR (B+A)'s, 10-wide dense rows); returns ``root`` (a ``--policy`` run folder)."""
     root = pathlib.Path(root)
-    save_keypose(root / "keypose", KEYPOSE)
-    save_dense(root / "dense", dataclasses.replace(DENSE, cameras=tuple(cameras)))
+    save_keypose(root / "keypose", dataclasses.replace(KEYPOSE, control=control))
+    dense = dataclasses.replace(DENSE, cameras=tuple(cameras), control=control, action_dim=dense_action_dim(control))
+    save_dense(root / "dense", dense)
     return root

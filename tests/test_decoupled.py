@@ -22,16 +22,15 @@ from homer.clients.sim.expert_decoupled import (
     parking_offset,
     pre_manipulation_base_pose,
 )
-from homer.services.policy.cli import load_checked
 from homer_client.geometry import compose_planar, pose_from_planar_frame, yaw_to_quat
 from homer_client.vocabulary import ControlForm, ObsKey, PolicyMode
 
+from homer.cli import main
 from homer_policy.agent import AgentConfig, apply_delta
-from homer_policy.checkpoint import CheckpointError
 from homer_policy.data.readers import DenseSamples, KeyposeSamples
 from homer_policy.data.store import DatasetError, open_dataset
 from homer_policy.decoupled_agent import DecoupledAgent, base_goal_for
-from homer_policy.tiny import DENSE, save_dense
+from homer_policy.tiny import DENSE, save_dense, save_keypose
 
 SEED = 3
 
@@ -211,7 +210,9 @@ def test_the_decoupled_agent_never_moves_the_base_during_an_arm_keypose() -> Non
         env.close()
 
 
-def test_the_policy_service_refuses_a_base_arm_checkpoint(tmp_path: Path) -> None:
-    path = save_dense(tmp_path / "dense", dataclasses.replace(DENSE, control="base_arm", action_dim=10))
-    with pytest.raises(CheckpointError, match="base_arm .*B\\+A.* in-process"):
-        load_checked(path, "dense", "--dense", "cpu")
+def test_the_policy_service_refuses_keypose_and_dense_checkpoints_of_two_control_forms(tmp_path: Path, capsys) -> None:
+    keypose = save_keypose(tmp_path / "keypose")
+    dense = save_dense(tmp_path / "dense", dataclasses.replace(DENSE, control="base_arm", action_dim=10))
+    code = main(["policy", "serve", "--keypose", str(keypose), "--dense", str(dense), "--port", "0"])
+    assert code == 2
+    assert "keypose policy is whole_body and the dense one base_arm" in capsys.readouterr().err

@@ -36,7 +36,7 @@ from homer_client.policy import (
     observation_message,
 )
 from homer_client.v1 import common_pb2, policy_pb2, policy_pb2_grpc
-from homer_client.vocabulary import PolicyMode, proprio_from_obs
+from homer_client.vocabulary import ControlForm, PolicyMode, proprio_from_obs
 
 from homer_policy.agent import AgentConfig, HybridAgent
 from homer_policy.checkpoint import load_policy
@@ -122,6 +122,7 @@ def test_health_reflection_and_info(server, client, checkpoints) -> None:
     assert (info.keypose_preset, info.dense_preset) == ("tiny", "tiny")
     assert info.conditioned and info.num_points == 64 and info.has_dense
     assert info.cameras == CAMERAS and info.image_hw == (36, 36) and info.chunk_execute_steps == 8
+    assert info.control is ControlForm.WHOLE_BODY
 
 
 def test_token_is_required(server) -> None:
@@ -532,6 +533,31 @@ def test_remote_dense_checks_the_stacked_images(client) -> None:
     client.reset()
     with pytest.raises(ValueError, match=r"expected \(2, H, W, 3\) for cameras \['base1', 'wrist'\]"):
         RemoteDense(client).predict(np.zeros((3, 8, 8, 3), np.uint8), np.zeros(8))
+
+
+def test_a_dense_answer_is_read_as_base_arm_rows_only_when_every_step_has_a_base_delta() -> None:
+    def answer(*base_deltas: list[float]) -> policy_pb2.ActResponse:
+        reply = policy_pb2.ActResponse(policy_mode=policy_pb2.MODE_DENSE, next_policy_mode=policy_pb2.MODE_DENSE)
+        for base_delta in base_deltas:
+            reply.chunk.add(
+                delta=wire.pose_to_proto([0.01, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], "delta"),
+                gripper=1.0,
+                next_policy_mode=policy_pb2.MODE_DENSE,
+                base_delta=base_delta,
+            )
+        return reply
+
+    whole_body = PolicyClient._result(answer([], []))
+    assert whole_body.actions.shape == (2, 7)
+    base_arm = PolicyClient._result(answer([0.1, -0.2, 0.3], [0.0, 0.0, 0.0]))
+    assert base_arm.actions.shape == (2, 10)
+    np.testing.assert_allclose(base_arm.actions[0], [0.1, -0.2, 0.3, 0.01, 0, 0, 0, 0, 0, 1.0])
+    for bad in ([[0.1, 0.2], [0.1, 0.2]], [[0.1, 0.2, 0.3], []], [[float("nan"), 0.0, 0.0]]):
+        with pytest.raises(ValueError, match="base_delta"):
+            PolicyClient._result(answer(*bad))
+    assert wire.control_form_from_proto(policy_pb2.CONTROL_FORM_UNSPECIFIED) is ControlForm.WHOLE_BODY
+    with pytest.raises(ValueError, match="PolicyInfo.control: unknown"):
+        wire.control_form_from_proto(7, "PolicyInfo.control")
 
 
 def test_client_image_formats_errors_and_unreachable_server(server, free_port) -> None:

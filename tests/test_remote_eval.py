@@ -13,6 +13,7 @@ from homer.clients.evaluation.config import EvalConfig, parse_config
 from homer.clients.remote import RemoteStack
 from homer.services.launcher import launch_services
 from homer_client.channel import ServiceError
+from homer_client.vocabulary import ControlForm
 
 from homer.certificates import write_self_signed
 from homer.cli import main
@@ -91,6 +92,31 @@ def test_remote_evaluation_needs_no_local_checkpoint_and_matches_in_process(tmp_
         assert a.dense_start_offset_m is not None
         assert a.dense_start_offset_m == pytest.approx(b.dense_start_offset_m, abs=1e-9)
         assert a.scene == b.scene and {o["body"] for o in a.scene["objects"]} >= {"green_cube", "small_red_cube"}
+
+
+def test_a_base_arm_policy_served_remotely_runs_the_decoupled_agent_as_in_process(tmp_path) -> None:
+    run = save_tiny_policies(tmp_path / "run_base_arm", control="base_arm")
+    episode = ["--task", "cube", "--episodes", "1", "--max-steps", "40", "--salient-point", "oracle"]
+    threads = torch.get_num_threads()
+    local = evaluate(eval_args(*episode, "--policy", str(run), "--workers", "1"))[0]
+    with launch_services(["--policy", str(run), "--threads", str(threads)]) as services:
+        config = eval_args(
+            *episode, "--remote", "--wbc", services.address("wbc"), "--policy-server", services.address("policy")
+        )
+        stack = RemoteStack.connect(config.remote, keypoints=False)
+        try:
+            assert stack.control is ControlForm.BASE_ARM  # the policy server's GetInfo says so
+            remote = evaluate(config, remote=stack)[0]
+        finally:
+            stack.close()
+    assert local.label == remote.label == "HoMeR-Cond (B+A) (oracle)"
+    (a,), (b,) = local.results, remote.results
+    assert a.error == b.error == ""  # a 7-wide chunk would have stopped the decoupled agent
+    assert (a.steps, a.decisions, a.success) == (b.steps, b.decisions, b.success)
+    assert a.steps == 40 and a.decisions >= 3  # base keypose, dense, arm keypose at least
+    assert a.final_ee_pose_world == pytest.approx(b.final_ee_pose_world, abs=1e-9)
+    assert a.dense_start_offset_m is not None  # dense rows ran (10 wide: base, arm, gripper)
+    assert a.dense_start_offset_m == pytest.approx(b.dense_start_offset_m, abs=1e-9)
 
 
 def test_remote_evaluation_refuses_local_checkpoint_flags(tmp_path) -> None:

@@ -78,6 +78,7 @@ def prepare_runner(
     if remote is not None:
         keypose, dense = (None if config.dense_only else remote.keypose), remote.dense
         conditioned, cameras, execute_steps = remote.conditioned, remote.cameras, remote.execute_steps
+        control = remote.control
         on_reset = lambda seed: remote.reset(prompt, seed)  # noqa: E731
     else:
         keypose = load_policy(keypose_dir) if keypose_dir else None

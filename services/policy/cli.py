@@ -19,7 +19,6 @@ from typing import TYPE_CHECKING, Literal
 from homer.services.policy.batching import DEFAULT_BATCH_WAIT_MS, DEFAULT_MAX_BATCH
 from homer.services.policy.sessions import DEFAULT_MAX_SESSIONS
 from homer.services.server import ServerConfig, configure_logging, serve_until_signalled, start_server
-from homer_client.vocabulary import ControlForm
 
 from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option
 from homer_policy.checkpoint import CheckpointError, load_policy, read_config
@@ -103,13 +102,7 @@ def load_checked(path: pathlib.Path, kind: str, flag: str, device: str) -> Keypo
         raise CheckpointError(
             f"{flag}: {path} holds a {found} policy checkpoint, not a {kind} one (pass it to {other})"
         )
-    policy = load_policy(path, device=device)
-    if policy.config.control != ControlForm.WHOLE_BODY:
-        raise CheckpointError(
-            f"{flag}: {path} holds a {policy.config.control} (B+A) policy; the policy service serves whole-body "
-            "policies, and decoupled ones run in-process (homer eval without --remote)"
-        )
-    return policy
+    return load_policy(path, device=device)
 
 
 def _refusal(config: PolicyServeConfig, cuda: bool) -> str:

@@ -29,7 +29,7 @@ from homer.services.server import translate_errors
 from homer_client import wire
 from homer_client.geometry import quat_from_rotvec
 from homer_client.v1 import policy_pb2, policy_pb2_grpc
-from homer_client.vocabulary import PolicyMode
+from homer_client.vocabulary import ControlForm, PolicyMode
 from numpy.typing import NDArray
 
 from homer_policy.agent import chunk_plan
@@ -49,7 +49,8 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
     ``DensePolicy.predict_batch`` on one frame per camera of the dense config with the session's
     generator, so session ``s`` reset with seed ``k`` draws the chunks of an in-process
     ``DensePolicy`` after ``reseed(k)``; it answers the first ``execute_steps`` actions as
-    world-frame deltas, ``next_policy_mode`` as ``homer_policy.agent.chunk_plan`` executes them.
+    deltas (world-frame; base + arm policies: a ``base_delta`` and the arm's delta in the base
+    frame), ``next_policy_mode`` as ``homer_policy.agent.chunk_plan`` executes them.
     ``inference_time_ms`` is the call's decoding, validation and forward pass, without the waits.
     """
 
@@ -67,6 +68,11 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
             raise ValueError(f"the keypose policy must be a KeyposePolicy, got {type(keypose).__name__}")
         if dense is not None and not isinstance(dense, DensePolicy):
             raise ValueError(f"the dense policy must be a DensePolicy or None, got {type(dense).__name__}")
+        if dense is not None and dense.config.control != keypose.config.control:
+            raise ValueError(
+                f"the keypose policy is {keypose.config.control} and the dense one {dense.config.control}: "
+                "serve checkpoints trained on one control form"
+            )
         self.keypose = keypose
         self.dense = dense
         self.keypose_checkpoint = str(keypose_checkpoint)
@@ -163,11 +169,14 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
         steps = self.dense.config.execute_steps
         response = policy_pb2.ActResponse(policy_mode=policy_pb2.MODE_DENSE)
         modes = [PolicyMode.from_label(label) for label in prediction.modes[:steps]]
+        base_width = 3 if self.dense.config.control == ControlForm.BASE_ARM else 0  # base dx, dy, dtheta first
         for index, (action, mode) in enumerate(zip(prediction.actions[:steps], modes)):
+            arm = np.asarray(action[base_width:], np.float64)
             response.chunk.add(
-                delta=pose_message(action[:3], quat_from_rotvec(action[3:6]), f"chunk[{index}].delta"),
-                gripper=float(action[6]),
+                delta=pose_message(arm[:3], quat_from_rotvec(arm[3:6]), f"chunk[{index}].delta"),
+                gripper=float(arm[6]),
                 next_policy_mode=wire.policy_mode_to_proto(mode),
+                base_delta=[float(v) for v in action[:base_width]],
             )
         _, next_mode = chunk_plan(modes, steps)
         response.next_policy_mode = wire.policy_mode_to_proto(next_mode)
@@ -192,6 +201,7 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
             keypose_preset=self.keypose.preset,
             conditioned=bool(keypose_config.conditioned),
             num_points=int(keypose_config.num_points),
+            control=wire.control_form_to_proto(keypose_config.control),
         )
         if self.dense is not None:
             dense_config = self.dense.config

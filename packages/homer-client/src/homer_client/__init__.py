@@ -3,4 +3,4 @@ conversions, channel and health check, and the WBC, keypoint and policy clients.
 and protobuf; png and jpeg images also pillow (``pip install homer-client[images]``).
 """
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"

@@ -3,7 +3,7 @@
     with PolicyClient("127.0.0.1:50053") as policy:
         policy.reset(prompt="pick up the red cube", seed=0)       # one session per episode
         keypose = policy.act_keypose(obs, salient_point=None)     # .position .quaternion .gripper .next_mode
-        chunk = policy.act_dense(obs)                              # .actions (H, 7) .modes (H,)
+        chunk = policy.act_dense(obs)                              # .actions (H, 7 or 10) .modes (H,)
 
 :class:`RemoteKeypose` and :class:`RemoteDense` are ``homer_policy.agent`` predictors over one
 client, so the same ``HybridAgent`` runs in-process or remote. Retries, errors, lost sessions:
@@ -29,6 +29,7 @@ from homer_client.vocabulary import (
     PROPRIO_DIM,
     PROPRIO_EE_POSE_WORLD,
     PROPRIO_GRIPPER_OPENING,
+    ControlForm,
     ObsKey,
     PolicyMode,
 )
@@ -49,6 +50,7 @@ class PolicyInfo:
     cameras: tuple[str, ...]  # the dense policy's cameras, in its order
     image_hw: tuple[int, int]  # the size the dense policy resizes every frame to
     chunk_execute_steps: int  # actions per dense chunk
+    control: ControlForm = ControlForm.WHOLE_BODY  # how the served policies' actions move the robot
 
     @property
     def has_dense(self) -> bool:
@@ -69,9 +71,14 @@ class KeyposeAction:
 
 @dataclass(frozen=True)
 class DenseChunk:
-    """A dense decision: the chunk of world-frame delta actions to execute, in order (H: ``chunk_execute_steps``)."""
+    """A dense decision: the chunk of delta actions to execute, in order (H: ``chunk_execute_steps``).
 
-    actions: NDArray[np.float64]  # (H, 7): delta position (m), delta rotation vector (rad), gripper
+    Whole-body rows (H, 7) are world-frame end-effector deltas; base + arm rows (H, 10) are a planar
+    base delta in the base command's frame, then the arm target's delta in the base frame.
+    """
+
+    actions: NDArray[np.float64]  # (H, 7): delta position (m), delta rotation vector (rad), gripper;
+    # base + arm (H, 10): base dx, dy (m), dtheta (rad), then those 7
     modes: NDArray[np.int64]  # (H,) PolicyMode.label of the mode after each action
     delta_quaternions: NDArray[np.float64]  # (H, 4) the deltas' rotations as sent (w x y z)
     next_mode: PolicyMode  # the next decision's mode (chunk_plan: the first action's if not dense, else dense)
@@ -199,6 +206,7 @@ class PolicyClient(ServiceClient):
                 cameras=tuple(reply.cameras),
                 image_hw=(reply.image_height, reply.image_width),
                 chunk_execute_steps=reply.chunk_execute_steps,
+                control=wire.control_form_from_proto(reply.control, "PolicyInfo.control"),
             )
         return self._info
 
@@ -289,17 +297,35 @@ class PolicyClient(ServiceClient):
             position, quaternion = pose_from_reply(reply.target_pose_world, "target_pose_world")
             return KeyposeAction(position, quaternion, reply.gripper, next_mode, reply.inference_time_ms)
         if mode is PolicyMode.DENSE:
-            actions = np.empty((len(reply.chunk), 7))
+            base_width = _base_delta_width(reply.chunk)
+            actions = np.empty((len(reply.chunk), base_width + 7))
             quaternions = np.empty((len(reply.chunk), 4))
             modes = np.empty(len(reply.chunk), dtype=np.int64)
             for i, step in enumerate(reply.chunk):
                 delta_position, quaternions[i] = pose_from_reply(step.delta, f"chunk[{i}].delta")
-                actions[i, :3] = delta_position
-                actions[i, 3:6] = quat_to_rotvec(quaternions[i])
-                actions[i, 6] = step.gripper
+                actions[i, :base_width] = step.base_delta
+                actions[i, base_width : base_width + 3] = delta_position
+                actions[i, base_width + 3 : base_width + 6] = quat_to_rotvec(quaternions[i])
+                actions[i, base_width + 6] = step.gripper
                 modes[i] = wire.policy_mode_from_proto(step.next_policy_mode, f"chunk[{i}].next_policy_mode").label
             return DenseChunk(actions, modes, quaternions, next_mode, reply.inference_time_ms)
         raise ValueError(f"the server answered a decision in mode {mode.value!r}; a decision is keypose or dense")
+
+
+def _base_delta_width(chunk: Sequence[policy_pb2.DeltaAction]) -> int:
+    """3 when every step of ``chunk`` carries a finite base delta (base + arm), 0 when none does;
+    a ``ValueError`` naming the step otherwise."""
+    widths = {len(step.base_delta) for step in chunk}
+    if not widths <= {0, 3} or len(widths) > 1:
+        lengths = [len(step.base_delta) for step in chunk]
+        raise ValueError(
+            "the server's answer: chunk[i].base_delta must be empty (whole-body) or dx, dy, dtheta (base + arm) "
+            f"in every step alike, got lengths {lengths}"
+        )
+    for i, step in enumerate(chunk):
+        if not np.all(np.isfinite(step.base_delta)):
+            raise ValueError(f"the server's answer: chunk[{i}].base_delta must be finite, got {list(step.base_delta)}")
+    return widths.pop() if widths else 0
 
 
 # --------------------------------------------------------------------------- agent adapters

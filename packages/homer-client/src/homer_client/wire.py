@@ -19,7 +19,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from homer_client.geometry import quat_norm
 from homer_client.v1 import common_pb2, policy_pb2, wbc_pb2
-from homer_client.vocabulary import MAX_NAME_CHARS, MAX_PROMPT_CHARS, ControlMode, PolicyMode
+from homer_client.vocabulary import MAX_NAME_CHARS, MAX_PROMPT_CHARS, ControlForm, ControlMode, PolicyMode
 
 # Plain numeric dtypes that may travel in a Tensor, by numpy name.
 TENSOR_DTYPES: frozenset[str] = frozenset(
@@ -369,6 +369,11 @@ _CONTROL_MODE_TO_PROTO: dict[ControlMode, int] = {
     ControlMode.ARM_ONLY: wbc_pb2.CONTROL_MODE_ARM_ONLY,
 }
 _CONTROL_MODE_FROM_PROTO: dict[int, ControlMode] = {number: mode for mode, number in _CONTROL_MODE_TO_PROTO.items()}
+_CONTROL_FORM_TO_PROTO: dict[ControlForm, int] = {
+    ControlForm.WHOLE_BODY: policy_pb2.CONTROL_FORM_WHOLE_BODY,
+    ControlForm.BASE_ARM: policy_pb2.CONTROL_FORM_BASE_ARM,
+}
+_CONTROL_FORM_FROM_PROTO: dict[int, ControlForm] = {number: form for form, number in _CONTROL_FORM_TO_PROTO.items()}
 
 
 def policy_mode_to_proto(mode: PolicyMode | str) -> int:
@@ -407,3 +412,19 @@ def control_mode_from_proto(number: int, field: str = "control_mode") -> Control
     if number not in _CONTROL_MODE_FROM_PROTO:
         raise ValueError(f"{field}: unknown homer.v1.ControlMode value {number}")
     return _CONTROL_MODE_FROM_PROTO[number]
+
+
+def control_form_to_proto(form: ControlForm | str) -> int:
+    """The ``homer.v1.ControlForm`` number of a policy's control form (or of its name)."""
+    return _CONTROL_FORM_TO_PROTO[ControlForm.parse(form)]
+
+
+def control_form_from_proto(number: int, field: str = "control") -> ControlForm:
+    """The control form of a ``homer.v1.ControlForm`` number: ``CONTROL_FORM_UNSPECIFIED`` (a server
+    older than homer-client 0.3.0, which serves whole-body policies only) reads as whole-body; an
+    unknown number is a ``ValueError`` naming ``field``."""
+    if number == policy_pb2.CONTROL_FORM_UNSPECIFIED:
+        return ControlForm.WHOLE_BODY
+    if number not in _CONTROL_FORM_FROM_PROTO:
+        raise ValueError(f"{field}: unknown homer.v1.ControlForm value {number}")
+    return _CONTROL_FORM_FROM_PROTO[number]

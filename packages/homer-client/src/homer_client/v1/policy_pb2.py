@@ -25,15 +25,17 @@ _sym_db = _symbol_database.Default()
 from homer_client.v1 import common_pb2 as homer_dot_v1_dot_common__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x15homer/v1/policy.proto\x12\x08homer.v1\x1a\x15homer/v1/common.proto\"@\n\x0cResetRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x0e\n\x06prompt\x18\x02 \x01(\t\x12\x0c\n\x04seed\x18\x03 \x01(\x03\"#\n\rResetResponse\x12\x12\n\nsession_id\x18\x01 \x01(\t\"\x94\x01\n\x0eProprioception\x12%\n\ree_pose_world\x18\x01 \x01(\x0b\x32\x0e.homer.v1.Pose\x12$\n\x0c\x65\x65_pose_base\x18\x02 \x01(\x0b\x32\x0e.homer.v1.Pose\x12\x17\n\x0fgripper_opening\x18\x03 \x01(\x01\x12\x11\n\tbase_pose\x18\x04 \x03(\x01\x12\t\n\x01q\x18\x05 \x03(\x01\"\xa3\x01\n\x0bObservation\x12%\n\x0bpoint_cloud\x18\x01 \x01(\x0b\x32\x10.homer.v1.Tensor\x12%\n\x06\x66rames\x18\x02 \x03(\x0b\x32\x15.homer.v1.CameraFrame\x12)\n\x07proprio\x18\x03 \x01(\x0b\x32\x18.homer.v1.Proprioception\x12\x1b\n\x13salient_point_world\x18\x04 \x03(\x01\"\x8f\x01\n\nActRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12*\n\x0bobservation\x18\x02 \x01(\x0b\x32\x15.homer.v1.Observation\x12#\n\x0bpolicy_mode\x18\x05 \x01(\x0e\x32\x0e.homer.v1.Mode\x12\x10\n\x08sequence\x18\x04 \x01(\x04J\x04\x08\x03\x10\x04R\x04mode\"x\n\x0b\x44\x65ltaAction\x12\x1d\n\x05\x64\x65lta\x18\x01 \x01(\x0b\x32\x0e.homer.v1.Pose\x12\x0f\n\x07gripper\x18\x02 \x01(\x01\x12(\n\x10next_policy_mode\x18\x04 \x01(\x0e\x32\x0e.homer.v1.ModeJ\x04\x08\x03\x10\x04R\tnext_mode\"\xf6\x01\n\x0b\x41\x63tResponse\x12#\n\x0bpolicy_mode\x18\x07 \x01(\x0e\x32\x0e.homer.v1.Mode\x12)\n\x11target_pose_world\x18\x02 \x01(\x0b\x32\x0e.homer.v1.Pose\x12\x0f\n\x07gripper\x18\x03 \x01(\x01\x12$\n\x05\x63hunk\x18\x04 \x03(\x0b\x32\x15.homer.v1.DeltaAction\x12(\n\x10next_policy_mode\x18\x08 \x01(\x0e\x32\x0e.homer.v1.Mode\x12\x19\n\x11inference_time_ms\x18\x06 \x01(\x01J\x04\x08\x01\x10\x02J\x04\x08\x05\x10\x06R\x04modeR\tnext_mode\"\x13\n\x11PolicyInfoRequest\"\xf2\x01\n\nPolicyInfo\x12\x1a\n\x12keypose_checkpoint\x18\x01 \x01(\t\x12\x18\n\x10\x64\x65nse_checkpoint\x18\x02 \x01(\t\x12\x16\n\x0ekeypose_preset\x18\x03 \x01(\t\x12\x14\n\x0c\x64\x65nse_preset\x18\x04 \x01(\t\x12\x13\n\x0b\x63onditioned\x18\x05 \x01(\x08\x12\x12\n\nnum_points\x18\x06 \x01(\x05\x12\x0f\n\x07\x63\x61meras\x18\x07 \x03(\t\x12\x14\n\x0cimage_height\x18\x08 \x01(\x05\x12\x13\n\x0bimage_width\x18\t \x01(\x05\x12\x1b\n\x13\x63hunk_execute_steps\x18\n \x01(\x05*i\n\x04Mode\x12\x14\n\x10MODE_UNSPECIFIED\x10\x00\x12\x10\n\x0cMODE_KEYPOSE\x10\x01\x12\x0e\n\nMODE_DENSE\x10\x02\x12\x12\n\x0eMODE_TERMINATE\x10\x03\x12\x15\n\x11MODE_BASE_KEYPOSE\x10\x04\x32\xbb\x01\n\rPolicyService\x12\x38\n\x05Reset\x12\x16.homer.v1.ResetRequest\x1a\x17.homer.v1.ResetResponse\x12\x32\n\x03\x41\x63t\x12\x14.homer.v1.ActRequest\x1a\x15.homer.v1.ActResponse\x12<\n\x07GetInfo\x12\x1b.homer.v1.PolicyInfoRequest\x1a\x14.homer.v1.PolicyInfob\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x15homer/v1/policy.proto\x12\x08homer.v1\x1a\x15homer/v1/common.proto\"@\n\x0cResetRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x0e\n\x06prompt\x18\x02 \x01(\t\x12\x0c\n\x04seed\x18\x03 \x01(\x03\"#\n\rResetResponse\x12\x12\n\nsession_id\x18\x01 \x01(\t\"\x94\x01\n\x0eProprioception\x12%\n\ree_pose_world\x18\x01 \x01(\x0b\x32\x0e.homer.v1.Pose\x12$\n\x0c\x65\x65_pose_base\x18\x02 \x01(\x0b\x32\x0e.homer.v1.Pose\x12\x17\n\x0fgripper_opening\x18\x03 \x01(\x01\x12\x11\n\tbase_pose\x18\x04 \x03(\x01\x12\t\n\x01q\x18\x05 \x03(\x01\"\xa3\x01\n\x0bObservation\x12%\n\x0bpoint_cloud\x18\x01 \x01(\x0b\x32\x10.homer.v1.Tensor\x12%\n\x06\x66rames\x18\x02 \x03(\x0b\x32\x15.homer.v1.CameraFrame\x12)\n\x07proprio\x18\x03 \x01(\x0b\x32\x18.homer.v1.Proprioception\x12\x1b\n\x13salient_point_world\x18\x04 \x03(\x01\"\x8f\x01\n\nActRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12*\n\x0bobservation\x18\x02 \x01(\x0b\x32\x15.homer.v1.Observation\x12#\n\x0bpolicy_mode\x18\x05 \x01(\x0e\x32\x0e.homer.v1.Mode\x12\x10\n\x08sequence\x18\x04 \x01(\x04J\x04\x08\x03\x10\x04R\x04mode\"\x8c\x01\n\x0b\x44\x65ltaAction\x12\x1d\n\x05\x64\x65lta\x18\x01 \x01(\x0b\x32\x0e.homer.v1.Pose\x12\x0f\n\x07gripper\x18\x02 \x01(\x01\x12(\n\x10next_policy_mode\x18\x04 \x01(\x0e\x32\x0e.homer.v1.Mode\x12\x12\n\nbase_delta\x18\x05 \x03(\x01J\x04\x08\x03\x10\x04R\tnext_mode\"\xf6\x01\n\x0b\x41\x63tResponse\x12#\n\x0bpolicy_mode\x18\x07 \x01(\x0e\x32\x0e.homer.v1.Mode\x12)\n\x11target_pose_world\x18\x02 \x01(\x0b\x32\x0e.homer.v1.Pose\x12\x0f\n\x07gripper\x18\x03 \x01(\x01\x12$\n\x05\x63hunk\x18\x04 \x03(\x0b\x32\x15.homer.v1.DeltaAction\x12(\n\x10next_policy_mode\x18\x08 \x01(\x0e\x32\x0e.homer.v1.Mode\x12\x19\n\x11inference_time_ms\x18\x06 \x01(\x01J\x04\x08\x01\x10\x02J\x04\x08\x05\x10\x06R\x04modeR\tnext_mode\"\x13\n\x11PolicyInfoRequest\"\x9a\x02\n\nPolicyInfo\x12\x1a\n\x12keypose_checkpoint\x18\x01 \x01(\t\x12\x18\n\x10\x64\x65nse_checkpoint\x18\x02 \x01(\t\x12\x16\n\x0ekeypose_preset\x18\x03 \x01(\t\x12\x14\n\x0c\x64\x65nse_preset\x18\x04 \x01(\t\x12\x13\n\x0b\x63onditioned\x18\x05 \x01(\x08\x12\x12\n\nnum_points\x18\x06 \x01(\x05\x12\x0f\n\x07\x63\x61meras\x18\x07 \x03(\t\x12\x14\n\x0cimage_height\x18\x08 \x01(\x05\x12\x13\n\x0bimage_width\x18\t \x01(\x05\x12\x1b\n\x13\x63hunk_execute_steps\x18\n \x01(\x05\x12&\n\x07\x63ontrol\x18\x0b \x01(\x0e\x32\x15.homer.v1.ControlForm*i\n\x04Mode\x12\x14\n\x10MODE_UNSPECIFIED\x10\x00\x12\x10\n\x0cMODE_KEYPOSE\x10\x01\x12\x0e\n\nMODE_DENSE\x10\x02\x12\x12\n\x0eMODE_TERMINATE\x10\x03\x12\x15\n\x11MODE_BASE_KEYPOSE\x10\x04*c\n\x0b\x43ontrolForm\x12\x1c\n\x18\x43ONTROL_FORM_UNSPECIFIED\x10\x00\x12\x1b\n\x17\x43ONTROL_FORM_WHOLE_BODY\x10\x01\x12\x19\n\x15\x43ONTROL_FORM_BASE_ARM\x10\x02\x32\xbb\x01\n\rPolicyService\x12\x38\n\x05Reset\x12\x16.homer.v1.ResetRequest\x1a\x17.homer.v1.ResetResponse\x12\x32\n\x03\x41\x63t\x12\x14.homer.v1.ActRequest\x1a\x15.homer.v1.ActResponse\x12<\n\x07GetInfo\x12\x1b.homer.v1.PolicyInfoRequest\x1a\x14.homer.v1.PolicyInfob\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'homer.v1.policy_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_MODE']._serialized_start=1261
-  _globals['_MODE']._serialized_end=1366
+  _globals['_MODE']._serialized_start=1322
+  _globals['_MODE']._serialized_end=1427
+  _globals['_CONTROLFORM']._serialized_start=1429
+  _globals['_CONTROLFORM']._serialized_end=1528
   _globals['_RESETREQUEST']._serialized_start=58
   _globals['_RESETREQUEST']._serialized_end=122
   _globals['_RESETRESPONSE']._serialized_start=124
@@ -44,14 +46,14 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_OBSERVATION']._serialized_end=476
   _globals['_ACTREQUEST']._serialized_start=479
   _globals['_ACTREQUEST']._serialized_end=622
-  _globals['_DELTAACTION']._serialized_start=624
-  _globals['_DELTAACTION']._serialized_end=744
-  _globals['_ACTRESPONSE']._serialized_start=747
-  _globals['_ACTRESPONSE']._serialized_end=993
-  _globals['_POLICYINFOREQUEST']._serialized_start=995
-  _globals['_POLICYINFOREQUEST']._serialized_end=1014
-  _globals['_POLICYINFO']._serialized_start=1017
-  _globals['_POLICYINFO']._serialized_end=1259
-  _globals['_POLICYSERVICE']._serialized_start=1369
-  _globals['_POLICYSERVICE']._serialized_end=1556
+  _globals['_DELTAACTION']._serialized_start=625
+  _globals['_DELTAACTION']._serialized_end=765
+  _globals['_ACTRESPONSE']._serialized_start=768
+  _globals['_ACTRESPONSE']._serialized_end=1014
+  _globals['_POLICYINFOREQUEST']._serialized_start=1016
+  _globals['_POLICYINFOREQUEST']._serialized_end=1035
+  _globals['_POLICYINFO']._serialized_start=1038
+  _globals['_POLICYINFO']._serialized_end=1320
+  _globals['_POLICYSERVICE']._serialized_start=1531
+  _globals['_POLICYSERVICE']._serialized_end=1718
 # @@protoc_insertion_point(module_scope)

@@ -15,11 +15,20 @@ class Mode(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     MODE_DENSE: _ClassVar[Mode]
     MODE_TERMINATE: _ClassVar[Mode]
     MODE_BASE_KEYPOSE: _ClassVar[Mode]
+
+class ControlForm(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    CONTROL_FORM_UNSPECIFIED: _ClassVar[ControlForm]
+    CONTROL_FORM_WHOLE_BODY: _ClassVar[ControlForm]
+    CONTROL_FORM_BASE_ARM: _ClassVar[ControlForm]
 MODE_UNSPECIFIED: Mode
 MODE_KEYPOSE: Mode
 MODE_DENSE: Mode
 MODE_TERMINATE: Mode
 MODE_BASE_KEYPOSE: Mode
+CONTROL_FORM_UNSPECIFIED: ControlForm
+CONTROL_FORM_WHOLE_BODY: ControlForm
+CONTROL_FORM_BASE_ARM: ControlForm
 
 class ResetRequest(_message.Message):
     __slots__ = ("session_id", "prompt", "seed")
@@ -76,14 +85,16 @@ class ActRequest(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., observation: _Optional[_Union[Observation, _Mapping]] = ..., policy_mode: _Optional[_Union[Mode, str]] = ..., sequence: _Optional[int] = ...) -> None: ...
 
 class DeltaAction(_message.Message):
-    __slots__ = ("delta", "gripper", "next_policy_mode")
+    __slots__ = ("delta", "gripper", "next_policy_mode", "base_delta")
     DELTA_FIELD_NUMBER: _ClassVar[int]
     GRIPPER_FIELD_NUMBER: _ClassVar[int]
     NEXT_POLICY_MODE_FIELD_NUMBER: _ClassVar[int]
+    BASE_DELTA_FIELD_NUMBER: _ClassVar[int]
     delta: _common_pb2.Pose
     gripper: float
     next_policy_mode: Mode
-    def __init__(self, delta: _Optional[_Union[_common_pb2.Pose, _Mapping]] = ..., gripper: _Optional[float] = ..., next_policy_mode: _Optional[_Union[Mode, str]] = ...) -> None: ...
+    base_delta: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, delta: _Optional[_Union[_common_pb2.Pose, _Mapping]] = ..., gripper: _Optional[float] = ..., next_policy_mode: _Optional[_Union[Mode, str]] = ..., base_delta: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class ActResponse(_message.Message):
     __slots__ = ("policy_mode", "target_pose_world", "gripper", "chunk", "next_policy_mode", "inference_time_ms")
@@ -106,7 +117,7 @@ class PolicyInfoRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class PolicyInfo(_message.Message):
-    __slots__ = ("keypose_checkpoint", "dense_checkpoint", "keypose_preset", "dense_preset", "conditioned", "num_points", "cameras", "image_height", "image_width", "chunk_execute_steps")
+    __slots__ = ("keypose_checkpoint", "dense_checkpoint", "keypose_preset", "dense_preset", "conditioned", "num_points", "cameras", "image_height", "image_width", "chunk_execute_steps", "control")
     KEYPOSE_CHECKPOINT_FIELD_NUMBER: _ClassVar[int]
     DENSE_CHECKPOINT_FIELD_NUMBER: _ClassVar[int]
     KEYPOSE_PRESET_FIELD_NUMBER: _ClassVar[int]
@@ -117,6 +128,7 @@ class PolicyInfo(_message.Message):
     IMAGE_HEIGHT_FIELD_NUMBER: _ClassVar[int]
     IMAGE_WIDTH_FIELD_NUMBER: _ClassVar[int]
     CHUNK_EXECUTE_STEPS_FIELD_NUMBER: _ClassVar[int]
+    CONTROL_FIELD_NUMBER: _ClassVar[int]
     keypose_checkpoint: str
     dense_checkpoint: str
     keypose_preset: str
@@ -127,4 +139,5 @@ class PolicyInfo(_message.Message):
     image_height: int
     image_width: int
     chunk_execute_steps: int
-    def __init__(self, keypose_checkpoint: _Optional[str] = ..., dense_checkpoint: _Optional[str] = ..., keypose_preset: _Optional[str] = ..., dense_preset: _Optional[str] = ..., conditioned: _Optional[bool] = ..., num_points: _Optional[int] = ..., cameras: _Optional[_Iterable[str]] = ..., image_height: _Optional[int] = ..., image_width: _Optional[int] = ..., chunk_execute_steps: _Optional[int] = ...) -> None: ...
+    control: ControlForm
+    def __init__(self, keypose_checkpoint: _Optional[str] = ..., dense_checkpoint: _Optional[str] = ..., keypose_preset: _Optional[str] = ..., dense_preset: _Optional[str] = ..., conditioned: _Optional[bool] = ..., num_points: _Optional[int] = ..., cameras: _Optional[_Iterable[str]] = ..., image_height: _Optional[int] = ..., image_width: _Optional[int] = ..., chunk_execute_steps: _Optional[int] = ..., control: _Optional[_Union[ControlForm, str]] = ...) -> None: ...
