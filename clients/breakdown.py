@@ -1,6 +1,6 @@
 """``homer breakdown``: where episodes fail, by the target object's shape and pose.
 
-Merges the episodes of ``results.json`` / ``generalization.json`` files of one (task, policy) and
+Merges the episodes of ``results.json`` / ``generalization.json`` / ``paper.json`` files of one (task, policy) and
 counts episodes and successes per bin (``[low, high)``, the last closed) of each factor.
 """
 
@@ -98,7 +98,7 @@ def episode_factors(result: dict[str, Any]) -> dict[str, float | None]:
 
 
 def load_groups(paths: Sequence[str | Path]) -> dict[tuple[str, str], list[Episode]]:
-    """(task, policy label) -> its episodes, from ``results.json`` and ``generalization.json`` files.
+    """(task, policy label) -> its episodes, from ``results.json``, ``generalization.json`` and ``paper.json`` files.
 
     An episode seen twice for one group (the same seed in two files) is an error: merging
     overlapping runs would count it twice.
@@ -127,13 +127,24 @@ def _summaries(path: Path) -> list[tuple[str, str, list[dict[str, Any]]]]:
         raise ValueError(f"{path}: not JSON ({exc})") from None
     if isinstance(document, list):  # homer eval's results.json: a list of summaries
         summaries = [(s.get("task"), s.get("label"), s.get("results")) for s in document if isinstance(s, dict)]
-    elif isinstance(document, dict) and isinstance(document.get("cells"), dict):  # the benchmark's
-        summaries = [(c.get("task"), c.get("method"), c.get("results")) for c in document["cells"].values()]
+    elif isinstance(document, dict) and isinstance(document.get("cells"), dict):  # the benchmarks'
+        summaries = [(c.get("task"), _cell_label(c), c.get("results")) for c in document["cells"].values()]
     else:
         summaries = []
     if not summaries or any(not isinstance(r, list) or task is None or label is None for task, label, r in summaries):
-        raise ValueError(f"{path}: neither homer eval's results.json nor homer benchmark's generalization.json")
+        raise ValueError(
+            f"{path}: neither homer eval's results.json nor homer benchmark's generalization.json or paper.json"
+        )
     return summaries
+
+
+def _cell_label(cell: dict[str, Any]) -> str | None:
+    """A benchmark cell's policy: its table row (``paper.json``: ``homer_no_retries`` beside
+    ``homer``) or method, and its training seed where it has one (the seeds stay apart)."""
+    name = cell.get("row", cell.get("method"))
+    if name is None or "seed" not in cell:
+        return name
+    return f"{name}, training seed {cell['seed']}"
 
 
 def count_bins(episodes: list[Episode], factor: str, edges: tuple[float, ...]) -> list[dict[str, Any]]:
@@ -242,7 +253,7 @@ class BreakdownConfig:
     """Which results ``homer breakdown`` reads, and what it writes."""
 
     results: tuple[Path, ...] = field(metadata=option(positional=True, metavar="RESULTS"))
-    """results.json (homer eval) or generalization.json (homer benchmark) files"""
+    """results.json (homer eval), generalization.json or paper.json (homer benchmark) files"""
     plot: Path | None = field(default=None, metadata=option(metavar="PNG"))
     """write the success rates per bin as a PNG here"""
     compact: bool = False

@@ -128,6 +128,31 @@ def test_the_benchmark_file_is_read_per_method(tmp_path: Path) -> None:
     assert [e.success for e in groups[("cube_size", "homer_cond")]] == [True]
 
 
+def test_the_paper_benchmark_file_is_read_per_row_and_training_seed(tmp_path: Path) -> None:
+    scene = sampled_scene("cube", 0)
+    cells = {
+        f"{row}/cube/seed{seed}": {
+            "method": "homer",  # both rows run the HoMeR method, one without retries
+            "row": row,
+            "task": "cube",
+            "seed": seed,
+            "results": [asdict(episode(100000, row == "homer", scene))],
+        }
+        for row in ("homer", "homer_no_retries")
+        for seed in (0, 1)
+    }
+    path = tmp_path / "paper.json"
+    path.write_text(json.dumps({"cells": cells}))
+    groups = load_groups([str(path)])
+    assert sorted(groups) == [
+        ("cube", "homer, training seed 0"),
+        ("cube", "homer, training seed 1"),
+        ("cube", "homer_no_retries, training seed 0"),
+        ("cube", "homer_no_retries, training seed 1"),
+    ]
+    assert [e.success for e in groups[("cube", "homer_no_retries, training seed 1")]] == [False]
+
+
 def test_overlapping_files_are_refused(tmp_path: Path) -> None:
     scene = sampled_scene("cube_size", 0)
     first = write_eval(tmp_path / "a", "cube_size", "HoMeR", [episode(7, True, scene)])
