@@ -287,6 +287,26 @@ def test_homer_run_drives_the_tiny_policies_through_the_services_and_records_the
     assert len(keyposes["start_step"]) >= 1 and keyposes["start_step"][0] == 0  # the first decision's segment
 
 
+@pytest.mark.slow
+def test_homer_run_refuses_a_base_arm_policy_server_before_the_robot_moves(fake_wbc, scene_frames, tmp_path) -> None:
+    from homer.services.launcher import launch_services
+
+    from tests.tiny_policies import save_tiny_policies
+
+    servicer, address = fake_wbc
+    policies = save_tiny_policies(tmp_path / "run", control="base_arm")
+    specs = ",".join(f"{cam}=recorded:{scene_frames / cam}" for cam in CAMERAS)
+    with launch_services(["--policy", str(policies), "--threads", "1"]) as services:
+        config = parse_config(
+            ["--robot", "tidybot", "--task", "cube", "--prompt", "red cube", "--cameras", specs]
+            + ["--wbc", address, "--policy-server", services.address("policy")]
+            + ["--keypoints", services.address("keypoints")]
+        )
+        with pytest.raises(ValueError, match="serves base_arm .*B\\+A.* homer run drives whole-body"):
+            run(config)
+    assert servicer.starts == [] and servicer.targets == []  # no episode started, nothing tracked
+
+
 def test_homer_run_refuses_a_bad_camera_spec_with_exit_status_2(capsys) -> None:
     from homer.cli import main
 

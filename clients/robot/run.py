@@ -27,6 +27,7 @@ from homer.clients.robot.camera_specs import open_cameras, parse_camera_specs
 from homer.clients.robot.loop import LateChunkTrimmer, RobotLoop, RunReport
 from homer.clients.robot.observe import CROP_BOXES, POINT_CLOUD_CAMERAS, ObserveConfig, RobotObserver
 from homer_client.channel import ServiceError
+from homer_client.vocabulary import ControlForm
 from homer_client.wbc import WbcClient
 
 from homer.config_cli import HelpFormatter, add_config_arguments, config_from_args, option, whole_number
@@ -128,6 +129,11 @@ def run(config: RunConfig, cameras: Mapping[str, Camera] | None = None) -> RunRe
 def _run_with(config: RunConfig, stack: RemoteStack, cameras: Mapping[str, Camera]) -> RunReport:
     services = config.services
     info = stack.policy.info()
+    if info.control is not ControlForm.WHOLE_BODY:
+        raise ValueError(
+            f"the policy server serves {info.control} (B+A) policies; homer run drives whole-body ones "
+            "(base + arm policies run in simulation: homer eval --remote)"
+        )
     source = config.salient_point
     if source == "auto":
         source = "keypoints" if info.conditioned else "none"
