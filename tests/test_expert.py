@@ -31,7 +31,7 @@ from homer.clients.sim.expert import (
 from homer.clients.sim.tasks import EVALUATION_SEED_START, TASK_NAMES, CubeLiftTask, HingedDoorTask
 from homer.clients.sim.tasks.cubes import LIFT_HEIGHT_M, PlacedObject
 from homer_client.geometry import quat_angle_between, quat_to_matrix
-from homer_client.vocabulary import POLICY_MODE_NAMES, PolicyMode
+from homer_client.vocabulary import POLICY_MODE_NAMES, ObsKey, PolicyMode
 
 from homer.cli import main as homer_main
 from homer_policy.data.store import open_dataset
@@ -41,7 +41,13 @@ EXPERT_SEEDS = range(20)
 
 
 def _episode(name: str, seed: int, expert_seed: int = 0, **options: object) -> tuple[HomerEnv, ExpertEpisode]:
-    env = HomerEnv(name, PHYSICS_ONLY, **options)
+    return _episode_with(PHYSICS_ONLY, name, seed, expert_seed, **options)
+
+
+def _episode_with(
+    config: EnvConfig, name: str, seed: int, expert_seed: int = 0, **options: object
+) -> tuple[HomerEnv, ExpertEpisode]:
+    env = HomerEnv(name, config, **options)
     episode = run_expert_episode(env, seed, np.random.default_rng(expert_seed), keep_observations=True)
     return env, episode
 
@@ -117,6 +123,34 @@ def test_the_door_expert_slows_for_the_last_stretch_to_the_handle_where_its_task
             assert near.size == 0 or near.max() > 0.013
         else:
             assert near.size >= 3 and near.max() < 0.0095  # 5-8 mm a step, plus the noise
+
+
+def _nearest_cloud_point_m(observation: dict, point_world: np.ndarray) -> float:
+    return float(np.linalg.norm(observation[ObsKey.POINT_CLOUD][:, :3] - point_world, axis=1).min())
+
+
+def test_the_view_keypose_stops_where_the_base_cameras_see_the_handle_then_takes_the_same_pre_grasp() -> None:
+    """Cabinet seed 13: from the start pose the handle lies above the base cameras' view."""
+    rendered = EnvConfig()
+    plain_env, plain = _episode_with(rendered, "cabinet", 13)
+    view_env, view = _episode_with(rendered, "cabinet", 13, view_keypose=True)
+    plain_env.close()
+    view_env.close()
+    handle = view.keyposes[0].salient_point_world
+    assert len(plain.keyposes) == 1 and len(view.keyposes) == 2
+    assert _nearest_cloud_point_m(view.observations[view.keyposes[0].start_step], handle) > 0.04
+    assert _nearest_cloud_point_m(view.observations[view.keyposes[1].start_step], handle) < 0.025
+    np.testing.assert_array_equal(view.keyposes[1].target_pose_world, plain.keyposes[0].target_pose_world)
+    standoff_m = np.linalg.norm(view.keyposes[0].target_pose_world[:3] - view.keyposes[1].target_pose_world[:3])
+    assert HingedDoorTask.VIEW_STANDOFF_M[0] <= standoff_m <= HingedDoorTask.VIEW_STANDOFF_M[1]
+    dense = [[a["ee_target_world"] for a in e.actions if a["mode"] == DENSE] for e in (plain, view)]
+    assert len(dense[0]) == len(dense[1])  # the same plan after the pre-grasp: only the first stop is new
+    assert view.success
+
+
+def test_the_view_keypose_is_a_boolean_task_option() -> None:
+    with pytest.raises(ValueError, match="view_keypose"):
+        HomerEnv("cabinet", PHYSICS_ONLY, view_keypose="yes")
 
 
 def test_dense_commander_arc_keeps_radius_and_turns_with_the_door() -> None:

@@ -327,7 +327,8 @@ def one_roll_handle_grasp_quat(approach: np.ndarray, bar: np.ndarray) -> np.ndar
 
 
 def door_plan(env: StepEnv, task: HingedDoorTask, obs: dict[str, Any], rng: np.random.Generator) -> Plan:
-    """Keypose to a pre-grasp pose in front of the handle, then dense: approach, close, pull along the arc."""
+    """Keypose to a pre-grasp pose in front of the handle (with the task's ``view_keypose``, first
+    to a pose ``VIEW_STANDOFF_M`` behind it), then dense: approach, close, pull along the arc."""
     model, data = env.model, env.data
     bar_center, bar_axis, outward = task.handle_frame_world(model, data)
     half_length = task.geometry.handle_length / 2
@@ -343,6 +344,11 @@ def door_plan(env: StepEnv, task: HingedDoorTask, obs: dict[str, Any], rng: np.r
     pre_position = grasp_position - rng.uniform(0.08, 0.16) * approach
     pre_position += rng.uniform(-0.02, 0.02) * side + rng.uniform(-0.02, 0.02) * bar_axis
     goal = KeyposeGoal(_pose(pre_position, grasp_quat), 0.0, grasp_position.copy(), max_step_m=rng.uniform(0.06, 0.10))
+    if task.view_keypose:
+        # a spawned generator: the rest of the plan draws what it draws without the view keypose
+        standoff_m = rng.spawn(1)[0].uniform(*task.VIEW_STANDOFF_M)
+        view_pose = _pose(pre_position - standoff_m * approach, grasp_quat)
+        obs = yield from execute_keypose(obs, KeyposeGoal(view_pose, 0.0, grasp_position.copy(), goal.max_step_m))
     obs = yield from execute_keypose(obs, goal)
 
     dense = DenseCommander(obs[ObsKey.EE_POSE_WORLD], rng, noise_m=0.001, noise_rad=0.003)

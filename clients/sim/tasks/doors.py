@@ -91,8 +91,16 @@ class HingedDoorTask(Task):
     # The expert's last stretch to the handle: within this distance, m, it moves at a speed drawn
     # from this range, m/step, instead of its approach speed (None: one speed all the way).
     FINAL_APPROACH: tuple[float, tuple[float, float]] | None = None
+    # ``view_keypose``: the expert's first keypose stops this far (m, drawn from the range) behind
+    # its pre-grasp pose, along the approach. From the start pose the base cameras' view ends
+    # about 0.8 - 0.27 d m above the floor at d m ahead of them, below a handle 1.2 m or more away, so the
+    # second keypose is chosen from a cloud that shows the handle.
+    VIEW_STANDOFF_M: tuple[float, float] = (0.25, 0.35)
 
-    def __init__(self) -> None:
+    def __init__(self, view_keypose: bool = False) -> None:
+        if not isinstance(view_keypose, bool):
+            raise ValueError(f"view_keypose is true or false, got {view_keypose!r}")
+        self.view_keypose = view_keypose
         self.offset_xy: tuple[float, float] | None = None
 
     @property
@@ -259,4 +267,9 @@ class HingedDoorTask(Task):
 
     def describe(self) -> dict[str, object]:
         self._require_built(self.offset_xy)
-        return {"offset_xy": list(self.offset_xy), "front_x_m": self.front_x_m, "hinge": self.geometry.hinge}  # type: ignore[arg-type]
+        return {
+            "offset_xy": list(self.offset_xy),  # type: ignore[arg-type]
+            "front_x_m": self.front_x_m,
+            "hinge": self.geometry.hinge,
+            "view_keypose": self.view_keypose,
+        }
