@@ -267,9 +267,4 @@ class HingedDoorTask(Task):
 
     def describe(self) -> dict[str, object]:
         self._require_built(self.offset_xy)
-        return {
-            "offset_xy": list(self.offset_xy),  # type: ignore[arg-type]
-            "front_x_m": self.front_x_m,
-            "hinge": self.geometry.hinge,
-            "view_keypose": self.view_keypose,
-        }
+        return {"offset_xy": list(self.offset_xy), "front_x_m": self.front_x_m, "hinge": self.geometry.hinge}  # type: ignore[arg-type]
