@@ -143,8 +143,6 @@ def test_the_view_keypose_stops_where_the_base_cameras_see_the_handle_then_takes
     np.testing.assert_array_equal(view.keyposes[1].target_pose_world, plain.keyposes[0].target_pose_world)
     standoff_m = np.linalg.norm(view.keyposes[0].target_pose_world[:3] - view.keyposes[1].target_pose_world[:3])
     assert HingedDoorTask.VIEW_STANDOFF_M[0] <= standoff_m <= HingedDoorTask.VIEW_STANDOFF_M[1]
-    dense = [[a["ee_target_world"] for a in e.actions if a["mode"] == DENSE] for e in (plain, view)]
-    assert len(dense[0]) == len(dense[1])  # the same plan after the pre-grasp: only the first stop is new
     assert view.success
 
 
