@@ -32,6 +32,17 @@ def wait_until(predicate, timeout_s: float) -> None:
         time.sleep(0.05)
 
 
+def reached(displacement, target: list[float], tolerance: float, timeout_s: float = 15.0) -> np.ndarray:
+    """``displacement()`` once every component is within ``tolerance`` of ``target`` (or at the
+    timeout): on a loaded machine the stand-in robot lags the wall clock the phone streams by."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        now = np.asarray(displacement(), dtype=float)
+        if np.all(np.abs(now - target) < tolerance) or time.monotonic() > deadline:
+            return now
+        time.sleep(0.1)
+
+
 def test_the_phone_drives_the_stand_in_robot_through_the_wbc_and_the_episode_is_recorded(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -57,13 +68,15 @@ def test_the_phone_drives_the_stand_in_robot_through_the_wbc_and_the_episode_is_
                     wait_until(lambda: app.session.recording, timeout_s=5.0)  # applied at the next period
                     # 8 cm forward (WebXR -z) over 1.5 s, then the finger lifts
                     phone.stream("arm", 1.5, lambda f: (0.0, 0.0, -0.08 * min(1.0, 1.5 * f)))
-                    time.sleep(1.5)  # the robot reaches the target and holds it
-                    moved = np.asarray(app.session.observation[ObsKey.EE_POSE_WORLD][:3]) - start
+                    moved = reached(
+                        lambda: app.session.observation[ObsKey.EE_POSE_WORLD][:2] - start[:2], [0.08, 0], 0.03
+                    )
                     base_start = np.asarray(app.session.observation[ObsKey.BASE_POSE]).copy()
                     # base mode: 10 cm to the robot's left (WebXR -x), the decoupled Track's base target
                     phone.stream("base", 1.5, lambda f: (-0.10 * min(1.0, 1.5 * f), 0.0, 0.0))
-                    time.sleep(1.5)
-                    base_moved = np.asarray(app.session.observation[ObsKey.BASE_POSE]) - base_start
+                    base_moved = reached(
+                        lambda: app.session.observation[ObsKey.BASE_POSE][:2] - base_start[:2], [0, 0.1], 0.03
+                    )
                     phone.state("episode_ended")
                     wait_until(lambda: app.session.counts.episodes_recorded == 1, timeout_s=10.0)
                 finally:
