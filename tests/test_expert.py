@@ -409,6 +409,10 @@ def test_collect_refuses_evaluation_seeds_and_bad_options(tmp_path: Path, capsys
     assert "held-out evaluation seeds" in capsys.readouterr().err
     assert homer_main(["collect", "--task", "cube", "--out", str(tmp_path / "b"), "--target", "red"]) == 2
     assert "does not take the options" in capsys.readouterr().err
+    view_base_arm = ["--variant", "view_keypose=true", "--control", "base_arm"]
+    assert homer_main(["collect", "--task", "cabinet", "--out", str(tmp_path / "c"), *view_base_arm]) == 2
+    assert "view_keypose is an option of the whole-body door experts" in capsys.readouterr().err
+    assert not (tmp_path / "c").exists()
     with pytest.raises(ValueError, match="KEY=VALUE"):
         collect_module.parse_variant(["target"])
     assert collect_module.parse_variant(["target=red", "n=3"]) == {"target": "red", "n": 3}

@@ -116,6 +116,14 @@ def collect(config: CollectConfig) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    if config.control == "base_arm" and getattr(env.task, "view_keypose", False):
+        # the decoupled expert parks the base for the plan's first keypose, the pre-grasp
+        env.close()
+        print(
+            "error: view_keypose is an option of the whole-body door experts, not of --control base_arm",
+            file=sys.stderr,
+        )
+        return 2
     writer = DatasetWriter(
         config.out,
         cameras=env.config.cameras,
